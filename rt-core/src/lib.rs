@@ -1,2 +1,16 @@
+//! fieldctl control core.
+//!
+//! Everything here is SI inside (m, s, rad) and `no_std` unless the `std` feature is
+//! on. Controllers are `step(&mut self, input) -> output` over validated `Copy`
+//! parameters; no `step` allocates. See `docs/control.md` for frames, signs and the
+//! equations of the two source papers.
 #![cfg_attr(not(feature = "std"), no_std)]
-//! placeholder, filled by its issue
+
+pub mod control;
+pub mod drive;
+pub mod geodesy;
+pub mod job;
+pub mod kinematics;
+pub mod machine;
+pub mod metrics;
+pub mod route;

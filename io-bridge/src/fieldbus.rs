@@ -1,0 +1,1 @@
+//! Field-bus codecs (being written)

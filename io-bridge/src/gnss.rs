@@ -1,0 +1,1 @@
+//! GNSS receiver codecs (being written)

@@ -1,0 +1,1 @@
+//! geodesy (being written)
