@@ -8,3 +8,5 @@
 pub mod gnss;
 // RS-485 / CAN path: Modbus RTU, slcan, SocketCAN, drive register maps, WT901C485.
 pub mod fieldbus;
+// Serial, TCP (client with back-off, server with allowlist), pty pairs.
+pub mod transport;
