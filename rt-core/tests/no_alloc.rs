@@ -1,0 +1,134 @@
+//! Proves that no controller's `step` allocates: a counting global allocator wraps the
+//! system allocator, and every step runs many times between two reads of the counter.
+//!
+//! The counter is thread-local so that the test harness (which runs tests in parallel
+//! threads and allocates for its own bookkeeping) cannot disturb a measurement.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use rt_core::control::{
+    CascadeParams, NeuronParams, NeuronPid, PaperGains, PathInput, PathLaw, PathParams, Pid,
+    PidParams, RecursiveCascade, SubTowerCascade, project_by_heading,
+};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to `System`; the only addition is a thread-local counter that does
+// not allocate (const-initialised `Cell`).
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocs() -> u64 {
+    ALLOCS.with(|c| c.get())
+}
+
+/// Run `f` and return how many allocations it made on this thread.
+fn count(mut f: impl FnMut()) -> u64 {
+    let before = allocs();
+    f();
+    allocs() - before
+}
+
+#[test]
+fn counter_sees_allocations() {
+    // The harness itself must be able to fail: a Vec push is counted.
+    let n = count(|| {
+        let v: Vec<u64> = std::hint::black_box(vec![1, 2, 3]);
+        drop(v);
+    });
+    assert!(n >= 1);
+}
+
+#[test]
+fn path_law_step_does_not_allocate() {
+    let mut law = PathLaw::new(PathParams::paper()).unwrap();
+    let n = count(|| {
+        for k in 0..1000 {
+            let x = k as f64 * 1e-3;
+            let _ = std::hint::black_box(law.step(
+                PathInput {
+                    e_l: 0.5 - x,
+                    e_theta: 0.01 * x,
+                    v_s: 0.025,
+                },
+                0.1,
+            ));
+            let _ = std::hint::black_box(law.step(
+                PathInput {
+                    e_l: f64::NAN,
+                    e_theta: 0.0,
+                    v_s: 0.0,
+                },
+                0.1,
+            ));
+        }
+        law.reset();
+    });
+    assert_eq!(n, 0);
+}
+
+#[test]
+fn cascade_steps_do_not_allocate() {
+    let p = CascadeParams {
+        n_towers: 128,
+        ..CascadeParams::paper()
+    };
+    let mut c = SubTowerCascade::new(p).unwrap();
+    let mut r = RecursiveCascade::new(p).unwrap();
+    let errs = [0.05f64; 128];
+    let n = count(|| {
+        for _ in 0..200 {
+            let _ = std::hint::black_box(c.step(0.02, &errs, 0.5));
+            let _ = std::hint::black_box(r.step(0.02, &errs, 0.5));
+            let _ = std::hint::black_box(c.step(0.02, &errs[..3], 0.5));
+        }
+        c.reset();
+        r.reset();
+    });
+    assert_eq!(n, 0);
+}
+
+#[test]
+fn pid_and_neuron_steps_do_not_allocate() {
+    let mut pid = Pid::new(PidParams {
+        gains: PaperGains::sprayer_pid(),
+        out_min: -1.0,
+        out_max: 1.0,
+    })
+    .unwrap();
+    let mut neuron = NeuronPid::new(NeuronParams::sprayer(1.0)).unwrap();
+    let n = count(|| {
+        for k in 0..1000 {
+            let e = ((k % 17) as f64 - 8.0) * 0.01;
+            let _ = std::hint::black_box(pid.step(e, 0.1));
+            let _ = std::hint::black_box(neuron.step(e, 0.1));
+            let _ = std::hint::black_box(project_by_heading(e, 0.3));
+            let _ = std::hint::black_box(neuron.step(f64::INFINITY, 0.1));
+        }
+        pid.reset();
+        neuron.reset();
+    });
+    assert_eq!(n, 0);
+}
