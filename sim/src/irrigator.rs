@@ -1,0 +1,414 @@
+//! The lateral-move irrigator plant and the closed-loop run.
+//!
+//! Frame: the navigation frame of seed 000 eq 9-11 — origin at path point A, X along AB
+//! (direction of travel), Y left of travel; the sub-towers stand on the +Y side at
+//! nominal y = i L. Headings are radians counter-clockwise from X.
+//!
+//! Plant (truth): the main tower is a differential drive (eq 2) integrated as an exact
+//! arc; sub-tower i is joined to tower i-1 by a rigid span of length L, so its position
+//! is tower i-1's plus L (-sin th_i, cos th_i) and its heading rate is eq 4 without the
+//! small-angle step: (v_{i-1} . h_i - v_i) / L with h_i its heading unit vector and
+//! v_{i-1} the joint's velocity vector. Each drive's ground speed is its VFD output
+//! frequency (linear ramp) through the Table 1 map of `rt_core::drive`, times a slip
+//! factor, a soft-patch factor and (main tower) the left/right imbalance.
+//!
+//! Loop: RTK epochs per tower -> sensor link (delay) -> the control law of rt-core at
+//! its fixed rate -> command link (delay) -> VFD command. Everything runs in simulated
+//! time with a fixed plant step.
+
+use crate::law::{self, LawError, Obs};
+use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, VfdRamp, stream};
+use crate::report::{IrrigatorReport, Stats, TimeRow};
+use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant};
+
+/// True state of one tower.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TowerPose {
+    pub x: f64,
+    pub y: f64,
+    pub heading: f64,
+}
+
+/// The irrigator's true state and actuators.
+#[derive(Debug, Clone)]
+pub struct IrrigatorPlant {
+    pub spacing: f64,
+    pub track: f64,
+    /// Main tower pose.
+    pub main: TowerPose,
+    /// Headings of the sub-towers (1..=N at index 0..N).
+    pub span_heading: Vec<f64>,
+    /// VFDs: 0 main left, 1 main right, 1 + i sub-tower i.
+    pub vfd: Vec<VfdRamp>,
+    pub slip: Vec<SlipProcess>,
+    /// Multipliers fixed for the run (main-tower imbalance).
+    pub fixed_factor: Vec<f64>,
+    /// Ground speed of each drive at the last step, m/s.
+    pub wheel_speed: Vec<f64>,
+    /// Drives whose wheels are stuck.
+    pub stuck: Vec<bool>,
+    map: law::DriveMap,
+}
+
+impl IrrigatorPlant {
+    pub fn new(sc: &IrrigatorScenario, seed: u64) -> Self {
+        let n = sc.sub_towers;
+        let l = sc.spacing_m;
+        // Initial offsets x_i - x_0 give the span headings: x_i - x_{i-1} = -L sin th_i.
+        let mut span_heading = Vec::with_capacity(n);
+        let mut prev = 0.0;
+        for &o in &sc.initial_offset_m {
+            span_heading.push((-(o - prev) / l).asin());
+            prev = o;
+        }
+        let drives = n + 2;
+        let slip = (0..drives)
+            .map(|k| SlipProcess::new(sc.slip, Stream::new(seed, stream::SLIP + k as u64)))
+            .collect();
+        let mut fixed_factor = vec![1.0; drives];
+        fixed_factor[0] = 1.0 - sc.main_imbalance / 2.0;
+        fixed_factor[1] = 1.0 + sc.main_imbalance / 2.0;
+        Self {
+            spacing: l,
+            track: sc.track_width_m,
+            main: TowerPose {
+                x: 0.0,
+                y: 0.0,
+                heading: 0.0,
+            },
+            span_heading,
+            vfd: vec![VfdRamp::new(sc.drive); drives],
+            slip,
+            fixed_factor,
+            wheel_speed: vec![0.0; drives],
+            stuck: vec![false; drives],
+            map: law::drive_map(),
+        }
+    }
+
+    /// Poses of all towers, main first.
+    pub fn poses(&self) -> Vec<TowerPose> {
+        let mut out = Vec::with_capacity(self.span_heading.len() + 1);
+        out.push(self.main);
+        let (mut x, mut y) = (self.main.x, self.main.y);
+        for &th in &self.span_heading {
+            x += -self.spacing * th.sin();
+            y += self.spacing * th.cos();
+            out.push(TowerPose { x, y, heading: th });
+        }
+        out
+    }
+
+    /// Advance by `dt`; `patch(drive, x_along)` gives the soft-patch speed factor.
+    pub fn step(&mut self, dt: f64, patch: impl Fn(usize, f64) -> f64) {
+        let poses = self.poses();
+        for k in 0..self.vfd.len() {
+            self.vfd[k].step(dt);
+            self.slip[k].step(dt);
+            let tower = k.saturating_sub(1);
+            let hz = self.vfd[k].out_hz;
+            let v = law::freq_to_speed(&self.map, hz.abs()) * hz.signum();
+            self.wheel_speed[k] = if self.stuck[k] {
+                0.0
+            } else {
+                v * self.slip[k].factor() * self.fixed_factor[k] * patch(tower, poses[tower].x)
+            };
+        }
+        // Main tower, eq 2, exact arc.
+        let (vl, vr) = (self.wheel_speed[0], self.wheel_speed[1]);
+        let v0 = 0.5 * (vr + vl);
+        let w0 = (vr - vl) / self.track;
+        let th = self.main.heading;
+        let mut joint_v = (v0 * th.cos(), v0 * th.sin());
+        if w0.abs() < 1e-12 {
+            self.main.x += v0 * dt * th.cos();
+            self.main.y += v0 * dt * th.sin();
+        } else {
+            let th2 = th + w0 * dt;
+            self.main.x += v0 / w0 * (th2.sin() - th.sin());
+            self.main.y -= v0 / w0 * (th2.cos() - th.cos());
+        }
+        self.main.heading = th + w0 * dt;
+        // Sub-towers: rigid spans, eq 4 exact.
+        for i in 0..self.span_heading.len() {
+            let th = self.span_heading[i];
+            let h = (th.cos(), th.sin());
+            let s = (-th.sin(), th.cos());
+            let vi = self.wheel_speed[i + 2];
+            let v_perp = joint_v.0 * h.0 + joint_v.1 * h.1;
+            let v_span = joint_v.0 * s.0 + joint_v.1 * s.1;
+            let rate = (v_perp - vi) / self.spacing;
+            self.span_heading[i] = th + rate * dt;
+            joint_v = (vi * h.0 + v_span * s.0, vi * h.1 + v_span * s.1);
+        }
+    }
+}
+
+/// Result of one run.
+#[derive(Debug, Clone)]
+pub struct IrrigatorRun {
+    pub report: IrrigatorReport,
+    pub series: Vec<TimeRow>,
+}
+
+/// Run the scenario with a control variant (overrides the file's variant).
+pub fn run(
+    sc: &IrrigatorScenario,
+    seed: u64,
+    variant: IrrigatorVariant,
+) -> Result<IrrigatorRun, LawError> {
+    let n = sc.sub_towers;
+    let towers = n + 1;
+    let mut plant = IrrigatorPlant::new(sc, seed);
+    let mut law = law::irrigator_law(sc, variant)?;
+
+    let mut rtk: Vec<RtkReceiver> = (0..towers)
+        .map(|i| {
+            RtkReceiver::new(
+                sc.rtk.period_s,
+                sc.rtk.position_sigma_m,
+                sc.rtk.float_sigma_m,
+                sc.rtk.heading_sigma_rad,
+                sc.outages
+                    .iter()
+                    .filter(|o| o.tower == i)
+                    .copied()
+                    .collect(),
+                Stream::new(seed, stream::RTK + i as u64),
+            )
+        })
+        .collect();
+    let mut up: Vec<Link<RtkFix>> = (0..towers)
+        .map(|i| {
+            Link::new(
+                sc.link.sensor_min_s,
+                sc.link.sensor_max_s,
+                Stream::new(seed, stream::SENSOR_LINK + i as u64),
+            )
+        })
+        .collect();
+    // Command messages per tower: (left, right) for the main tower, (hz, _) for a sub-tower.
+    let mut down: Vec<Link<(f64, f64)>> = (0..towers)
+        .map(|i| {
+            Link::new(
+                sc.link.command_min_s,
+                sc.link.command_max_s,
+                Stream::new(seed, stream::COMMAND_LINK + i as u64),
+            )
+        })
+        .collect();
+    let mut latest: Vec<Option<(f64, RtkFix)>> = vec![None; towers];
+
+    let dt = sc.plant_dt_s;
+    let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
+    let ctl_dt = steps_per_tick as f64 * dt;
+    let mut stats = IrrigatorStats::new(n);
+    let mut series = Vec::new();
+    let mut stop_reason: Option<String> = None;
+    let mut stop_time: Option<f64> = None;
+    let mut stopped_at_x: Option<f64> = None;
+    let mut finished = false;
+    let mut k: u64 = 0;
+    let mut obs = vec![Obs::default(); towers];
+    let mut ticks = 0u64;
+    let mut hz = vec![0.0; n + 2];
+    let mut armed = false;
+    let mut armed_at = 0.0;
+
+    loop {
+        k += 1;
+        let t = k as f64 * dt;
+        // Commands that arrived.
+        for (i, link) in down.iter_mut().enumerate() {
+            while let Some((_, (a, b))) = link.recv(t) {
+                if i == 0 {
+                    plant.vfd[0].cmd_hz = a;
+                    plant.vfd[1].cmd_hz = b;
+                } else {
+                    plant.vfd[i + 1].cmd_hz = a;
+                }
+            }
+        }
+        for s in &sc.stuck {
+            if t >= s.at_s {
+                if s.tower == 0 {
+                    plant.stuck[0] = true;
+                    plant.stuck[1] = true;
+                } else {
+                    plant.stuck[s.tower + 1] = true;
+                }
+            }
+        }
+        let patches = &sc.patches;
+        plant.step(dt, |tower, x| {
+            patches
+                .iter()
+                .filter(|p| p.tower == tower && x >= p.from_m && x < p.to_m)
+                .fold(1.0, |f, p| f * p.speed_factor)
+        });
+        let poses = plant.poses();
+        for i in 0..towers {
+            let p = poses[i];
+            if let Some(fix) = rtk[i].poll(t, p.x, p.y, p.heading) {
+                up[i].send(fix.t, fix);
+            }
+            while let Some((arr, fix)) = up[i].recv(t) {
+                latest[i] = Some((arr, fix));
+            }
+        }
+
+        if k.is_multiple_of(steps_per_tick) {
+            ticks += 1;
+            for i in 0..towers {
+                obs[i] = match latest[i] {
+                    Some((_, f)) => Obs {
+                        x: f.x,
+                        y: f.y,
+                        heading: f.heading,
+                        age_s: t - f.t,
+                        fixed: f.fix == FixKind::Fixed,
+                        present: true,
+                    },
+                    None => Obs::default(),
+                };
+            }
+            // The operator arms the machine once every tower reports an RTK fixed pose.
+            if !armed {
+                armed = obs
+                    .iter()
+                    .all(|o| o.present && o.fixed && o.age_s <= sc.stale_after_s);
+                if armed {
+                    armed_at = t;
+                }
+            }
+            let moving = armed && !finished && stop_reason.is_none();
+            let out = if !armed {
+                law::LawOutput::stopped(n, "waiting for every tower's RTK fix")
+            } else if moving {
+                law.step(&obs, sc.speed_mps, ctl_dt)
+            } else {
+                law::LawOutput::stopped(n, "run complete")
+            };
+            match &out.stop {
+                Some(reason) if moving && armed => {
+                    stop_reason = Some(reason.clone());
+                    stop_time = Some(t);
+                    stopped_at_x = Some(plant.main.x);
+                }
+                _ => {}
+            }
+            hz.copy_from_slice(&out.drive_hz);
+            down[0].send(t, (hz[0], hz[1]));
+            for i in 1..towers {
+                down[i].send(t, (hz[i + 1], 0.0));
+            }
+            // Truth errors (eq 13) while the run is on.
+            let e_l = poses[0].y;
+            let e_th = wrap(poses[0].heading);
+            if armed && !finished && stop_reason.is_none() {
+                stats.add(e_l, e_th, &poses);
+            }
+            if ticks % 5 == 1 || finished {
+                series.push(TimeRow {
+                    t,
+                    x: poses.iter().map(|p| p.x).collect(),
+                    y: poses.iter().map(|p| p.y).collect(),
+                    e_l,
+                    e_theta: e_th,
+                    e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+                    cmd_hz: hz.clone(),
+                    out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+                });
+            }
+            if plant.main.x >= sc.distance_m && !finished {
+                finished = true;
+            }
+        }
+        let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
+            && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
+        if (finished || stop_reason.is_some()) && all_still {
+            break;
+        }
+        if t > sc.time_limit_s {
+            if stop_reason.is_none() && !finished {
+                stop_reason = Some(format!("time limit {} s reached", sc.time_limit_s));
+                stop_time = Some(t);
+            }
+            break;
+        }
+    }
+    let final_t = k as f64 * dt;
+    let poses = plant.poses();
+    let report = stats.finish(IrrigatorRunInfo {
+        variant,
+        speed_mps: sc.speed_mps,
+        distance_m: sc.distance_m,
+        travelled_m: plant.main.x,
+        sim_time_s: final_t,
+        armed_at_s: armed_at,
+        completed: finished && stop_reason.is_none(),
+        stop_reason,
+        stop_time_s: stop_time,
+        stopped_at_x_m: stopped_at_x,
+        final_x_m: poses.iter().map(|p| p.x).collect(),
+    });
+    Ok(IrrigatorRun { report, series })
+}
+
+fn wrap(a: f64) -> f64 {
+    let mut a = a % std::f64::consts::TAU;
+    if a > std::f64::consts::PI {
+        a -= std::f64::consts::TAU;
+    } else if a <= -std::f64::consts::PI {
+        a += std::f64::consts::TAU;
+    }
+    a
+}
+
+/// Facts about the run other than the error statistics.
+#[derive(Debug, Clone)]
+pub struct IrrigatorRunInfo {
+    pub variant: IrrigatorVariant,
+    pub speed_mps: f64,
+    pub distance_m: f64,
+    pub travelled_m: f64,
+    pub sim_time_s: f64,
+    /// When every tower first had a fixed pose and the law took over, s.
+    pub armed_at_s: f64,
+    pub completed: bool,
+    pub stop_reason: Option<String>,
+    pub stop_time_s: Option<f64>,
+    pub stopped_at_x_m: Option<f64>,
+    pub final_x_m: Vec<f64>,
+}
+
+struct IrrigatorStats {
+    lateral: Stats,
+    heading: Stats,
+    sync: Vec<Stats>,
+}
+
+impl IrrigatorStats {
+    fn new(n: usize) -> Self {
+        Self {
+            lateral: Stats::default(),
+            heading: Stats::default(),
+            sync: vec![Stats::default(); n],
+        }
+    }
+    fn add(&mut self, e_l: f64, e_th: f64, poses: &[TowerPose]) {
+        self.lateral.add(e_l);
+        self.heading.add(e_th);
+        for (i, s) in self.sync.iter_mut().enumerate() {
+            s.add(poses[i + 1].x - poses[0].x);
+        }
+    }
+    fn finish(self, info: IrrigatorRunInfo) -> IrrigatorReport {
+        IrrigatorReport {
+            info,
+            lateral: self.lateral,
+            heading: self.heading,
+            sync: self.sync,
+        }
+    }
+}

@@ -1,0 +1,303 @@
+//! Reports: seed 000 Table 3 (irrigator) and seed 001 Tables 4-5 (sprayer) shapes, with
+//! the paper's figures printed beside the simulated ones; JSON and CSV forms.
+//!
+//! Errors are computed from the simulator's *true* poses (not the noisy RTK samples the
+//! controller sees). Units in the printed tables are the papers': cm and degrees.
+
+use crate::irrigator::IrrigatorRunInfo;
+use serde_json::{Value, json};
+use std::fmt::Write as _;
+
+/// Streaming statistics of seed 000 Table 3: mean |e|, max |e| and the population
+/// standard deviation of e.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Stats {
+    n: u64,
+    sum_abs: f64,
+    max_abs: f64,
+    mean: f64,
+    m2: f64,
+}
+
+impl Stats {
+    pub fn add(&mut self, e: f64) {
+        self.n += 1;
+        self.sum_abs += e.abs();
+        self.max_abs = self.max_abs.max(e.abs());
+        // Welford.
+        let d = e - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (e - self.mean);
+    }
+    pub fn count(&self) -> u64 {
+        self.n
+    }
+    pub fn mean_abs(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            self.sum_abs / self.n as f64
+        }
+    }
+    pub fn max_abs(&self) -> f64 {
+        self.max_abs
+    }
+    pub fn std(&self) -> f64 {
+        if self.n == 0 {
+            0.0
+        } else {
+            (self.m2 / self.n as f64).sqrt()
+        }
+    }
+}
+
+/// One row of the time series (CSV).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimeRow {
+    pub t: f64,
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub e_l: f64,
+    pub e_theta: f64,
+    pub e_s: Vec<f64>,
+    pub cmd_hz: Vec<f64>,
+    pub out_hz: Vec<f64>,
+}
+
+/// Seed 000 Table 3, field figures: (mean |e|, max |e|, std) per row; rows are lateral
+/// (cm), heading (deg), sub-towers 1-4 sync (cm); columns 0.5, 1.0, 1.5 m/min.
+pub const PAPER_TABLE3: [(f64, [[f64; 3]; 6]); 3] = [
+    (
+        0.5,
+        [
+            [1.09, 2.65, 1.07],
+            [0.32, 1.03, 0.35],
+            [0.69, 5.37, 0.94],
+            [0.65, 3.97, 0.84],
+            [0.79, 3.67, 0.99],
+            [0.95, 5.66, 1.20],
+        ],
+    ),
+    (
+        1.0,
+        [
+            [0.91, 2.92, 1.06],
+            [0.74, 1.65, 0.33],
+            [1.40, 5.69, 1.81],
+            [1.49, 6.02, 1.84],
+            [1.71, 7.15, 2.15],
+            [1.91, 6.87, 2.37],
+        ],
+    ),
+    (
+        1.5,
+        [
+            [1.40, 3.26, 1.14],
+            [0.35, 1.49, 0.39],
+            [1.93, 8.95, 2.46],
+            [2.04, 7.15, 2.48],
+            [2.54, 9.30, 3.13],
+            [3.47, 13.07, 4.20],
+        ],
+    ),
+];
+
+/// The paper's Table 3 column for a speed (m/min), if the paper ran it.
+pub fn paper_table3(speed_mpm: f64) -> Option<&'static [[f64; 3]; 6]> {
+    PAPER_TABLE3
+        .iter()
+        .find(|(s, _)| (s - speed_mpm).abs() < 1e-6)
+        .map(|(_, t)| t)
+}
+
+/// Report of one irrigator run.
+#[derive(Debug, Clone)]
+pub struct IrrigatorReport {
+    pub info: IrrigatorRunInfo,
+    /// Main-tower lateral error e_l, m.
+    pub lateral: Stats,
+    /// Main-tower heading error e_theta, rad.
+    pub heading: Stats,
+    /// Sync error e_s,i, m, index 0 = sub-tower 1.
+    pub sync: Vec<Stats>,
+}
+
+impl IrrigatorReport {
+    /// Worst max |e_s,i| over all sub-towers, m.
+    pub fn max_sync(&self) -> f64 {
+        self.sync.iter().map(|s| s.max_abs()).fold(0.0, f64::max)
+    }
+
+    fn rows(&self) -> Vec<(String, [f64; 3])> {
+        let mut rows = vec![
+            (
+                "main tower lateral error / cm".to_string(),
+                [
+                    self.lateral.mean_abs() * 100.0,
+                    self.lateral.max_abs() * 100.0,
+                    self.lateral.std() * 100.0,
+                ],
+            ),
+            (
+                "main tower heading error / deg".to_string(),
+                [
+                    self.heading.mean_abs().to_degrees(),
+                    self.heading.max_abs().to_degrees(),
+                    self.heading.std().to_degrees(),
+                ],
+            ),
+        ];
+        for (i, s) in self.sync.iter().enumerate() {
+            rows.push((
+                format!("sub-tower {} sync error / cm", i + 1),
+                [s.mean_abs() * 100.0, s.max_abs() * 100.0, s.std() * 100.0],
+            ));
+        }
+        rows
+    }
+
+    /// Text table in the shape of seed 000 Table 3, paper beside.
+    pub fn to_text(&self, title: &str) -> String {
+        let speed_mpm = self.info.speed_mps * 60.0;
+        let paper = paper_table3(speed_mpm);
+        let mut s = String::new();
+        let _ = writeln!(s, "{title}");
+        let _ = writeln!(
+            s,
+            "irrigator, law `{}`, {:.1} m/min, {:.1} m planned, {:.2} m travelled, {:.1} s simulated (SIMULATED, not field data)",
+            self.info.variant,
+            speed_mpm,
+            self.info.distance_m,
+            self.info.travelled_m,
+            self.info.sim_time_s
+        );
+        match &self.info.stop_reason {
+            Some(r) => {
+                let _ = writeln!(
+                    s,
+                    "STOPPED by the controller at t = {:.1} s, x0 = {:.2} m: {r}",
+                    self.info.stop_time_s.unwrap_or(0.0),
+                    self.info.stopped_at_x_m.unwrap_or(self.info.travelled_m)
+                );
+            }
+            None => {
+                let _ = writeln!(s, "run completed");
+            }
+        }
+        let _ = writeln!(
+            s,
+            "{:<32} | {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9}",
+            "", "mean|e|", "max|e|", "std", "paper", "paper", "paper"
+        );
+        let _ = writeln!(
+            s,
+            "{:<32} | {:>9} {:>9} {:>9} | {:>9} {:>9} {:>9}",
+            "", "sim", "sim", "sim", "mean|e|", "max|e|", "std"
+        );
+        let _ = writeln!(s, "{}", "-".repeat(97));
+        for (k, (name, v)) in self.rows().iter().enumerate() {
+            let p = paper.and_then(|p| p.get(k));
+            let ps = match p {
+                Some(p) => format!("{:>9.2} {:>9.2} {:>9.2}", p[0], p[1], p[2]),
+                None => format!("{:>9} {:>9} {:>9}", "-", "-", "-"),
+            };
+            let _ = writeln!(
+                s,
+                "{name:<32} | {:>9.2} {:>9.2} {:>9.2} | {ps}",
+                v[0], v[1], v[2]
+            );
+        }
+        s
+    }
+
+    pub fn to_json(&self) -> Value {
+        let speed_mpm = self.info.speed_mps * 60.0;
+        let paper = paper_table3(speed_mpm);
+        let rows: Vec<Value> = self
+            .rows()
+            .iter()
+            .enumerate()
+            .map(|(k, (name, v))| {
+                json!({
+                    "quantity": name,
+                    "mean_abs": v[0],
+                    "max_abs": v[1],
+                    "std": v[2],
+                    "paper": paper.and_then(|p| p.get(k)).map(|p| json!({"mean_abs": p[0], "max_abs": p[1], "std": p[2]})),
+                })
+            })
+            .collect();
+        json!({
+            "machine": "irrigator",
+            "simulated": true,
+            "variant": self.info.variant.as_str(),
+            "speed_m_per_min": speed_mpm,
+            "distance_m": self.info.distance_m,
+            "travelled_m": self.info.travelled_m,
+            "sim_time_s": self.info.sim_time_s,
+            "completed": self.info.completed,
+            "stop_reason": self.info.stop_reason,
+            "stop_time_s": self.info.stop_time_s,
+            "samples": self.lateral.count(),
+            "max_sync_cm": self.max_sync() * 100.0,
+            "table3": rows,
+        })
+    }
+}
+
+/// CSV of an irrigator time series.
+pub fn irrigator_csv(series: &[TimeRow]) -> String {
+    let mut s = String::new();
+    let Some(first) = series.first() else {
+        return s;
+    };
+    let n = first.x.len();
+    s.push_str("t_s,e_l_m,e_theta_rad");
+    for i in 0..n {
+        let _ = write!(s, ",x{i}_m,y{i}_m");
+    }
+    for i in 1..n {
+        let _ = write!(s, ",e_s{i}_m");
+    }
+    for k in 0..first.cmd_hz.len() {
+        let _ = write!(s, ",cmd{k}_hz,out{k}_hz");
+    }
+    s.push('\n');
+    for r in series {
+        let _ = write!(s, "{},{},{}", r.t, r.e_l, r.e_theta);
+        for i in 0..n {
+            let _ = write!(s, ",{},{}", r.x[i], r.y[i]);
+        }
+        for e in &r.e_s {
+            let _ = write!(s, ",{e}");
+        }
+        for k in 0..r.cmd_hz.len() {
+            let _ = write!(s, ",{},{}", r.cmd_hz[k], r.out_hz[k]);
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_match_hand_computed_values() {
+        let mut s = Stats::default();
+        for e in [1.0, -3.0, 2.0, 0.0] {
+            s.add(e);
+        }
+        assert_eq!(s.mean_abs(), 1.5);
+        assert_eq!(s.max_abs(), 3.0);
+        // mean 0, population variance (1 + 9 + 4 + 0) / 4 = 3.5
+        assert!((s.std() - 3.5f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn paper_table_lookup() {
+        assert_eq!(paper_table3(1.5).unwrap()[5][1], 13.07);
+        assert!(paper_table3(0.7).is_none());
+    }
+}
