@@ -47,7 +47,7 @@ pub struct IrrigatorPlant {
     pub wheel_speed: Vec<f64>,
     /// Drives whose wheels are stuck.
     pub stuck: Vec<bool>,
-    map: law::DriveMap,
+    map: rt_core::drive::DriveMap,
 }
 
 impl IrrigatorPlant {
@@ -107,7 +107,7 @@ impl IrrigatorPlant {
             self.slip[k].step(dt);
             let tower = k.saturating_sub(1);
             let hz = self.vfd[k].out_hz;
-            let v = law::freq_to_speed(&self.map, hz.abs()) * hz.signum();
+            let v = self.map.freq_to_speed(hz).unwrap_or(0.0);
             self.wheel_speed[k] = if self.stuck[k] {
                 0.0
             } else {

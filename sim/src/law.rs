@@ -52,7 +52,14 @@ pub trait SimLaw {
     fn step(&mut self, obs: &[Obs], v_s: f64, dt: f64) -> LawOutput;
 }
 
-pub use interim::{DriveMap, drive_map, freq_to_speed, irrigator_law};
+pub use interim::irrigator_law;
+pub use rt_core::drive::DriveMap;
+
+/// The drive map of seed 000 Table 1 (`rt_core::drive`).
+pub fn drive_map() -> DriveMap {
+    // seed000() is a validated constant table.
+    DriveMap::new(rt_core::drive::DriveParams::seed000()).expect("seed 000 drive table is valid")
+}
 
 // Interim: until rt-core's drive map and machine laws are on main, this mirrors the
 // shapes of their API so that the plant and the loop can be exercised. Replaced by the
@@ -60,47 +67,8 @@ pub use interim::{DriveMap, drive_map, freq_to_speed, irrigator_law};
 mod interim {
     use super::*;
 
-    #[derive(Debug, Clone, Copy)]
-    pub struct DriveMap;
-
-    pub fn drive_map() -> DriveMap {
-        DriveMap
-    }
-
-    const F: [f64; 4] = [6.0, 60.0, 90.0, 120.0];
-    const RPM: [f64; 4] = [2.5, 29.0, 43.0, 58.0];
-
-    fn wheel_mps(rpm_motor: f64) -> f64 {
-        rpm_motor / 50.0 * std::f64::consts::PI * 1.2 / 60.0
-    }
-
-    pub fn freq_to_speed(_m: &DriveMap, hz: f64) -> f64 {
-        if hz < F[0] {
-            return 0.0;
-        }
-        let hz = hz.min(F[3]);
-        for k in 0..3 {
-            if hz <= F[k + 1] {
-                let r = RPM[k] + (RPM[k + 1] - RPM[k]) * (hz - F[k]) / (F[k + 1] - F[k]);
-                return wheel_mps(r);
-            }
-        }
-        wheel_mps(RPM[3])
-    }
-
-    pub fn speed_to_freq(v: f64) -> f64 {
-        let a = v.abs();
-        if a < wheel_mps(RPM[0]) * 0.5 {
-            return 0.0;
-        }
-        let rpm = (a * 60.0 / (std::f64::consts::PI * 1.2) * 50.0).clamp(RPM[0], RPM[3]);
-        for k in 0..3 {
-            if rpm <= RPM[k + 1] {
-                let f = F[k] + (F[k + 1] - F[k]) * (rpm - RPM[k]) / (RPM[k + 1] - RPM[k]);
-                return f * v.signum();
-            }
-        }
-        F[3] * v.signum()
+    fn speed_to_freq(v: f64) -> f64 {
+        drive_map().speed_to_freq(v).map_or(0.0, |c| c.signed_hz())
     }
 
     struct Interim {
