@@ -132,3 +132,38 @@ fn pid_and_neuron_steps_do_not_allocate() {
     });
     assert_eq!(n, 0);
 }
+
+#[test]
+fn route_tracker_and_job_fsm_do_not_allocate() {
+    use rt_core::job::{JobFsm, JobInput};
+    use rt_core::route::{FieldPlan, Point, Route, RouteTracker, Side, TrackerParams};
+    let route = Route::plan(&FieldPlan::rectangle(
+        Point::new(0.0, 0.0),
+        0.0,
+        20.0,
+        3.0,
+        4,
+        Side::Left,
+    ))
+    .unwrap();
+    let mut tracker = RouteTracker::new(TrackerParams::default()).unwrap();
+    let mut fsm = JobFsm::new();
+    let n = count(|| {
+        for k in 0..400 {
+            let x = (k as f64 * 0.1) % 20.0;
+            let p = tracker.update(&route, Point::new(x, 0.0)).unwrap();
+            let o = fsm.step(&JobInput {
+                run: true,
+                position_valid: true,
+                kind: p.segment.kind,
+                direction: p.segment.direction,
+                route_done: p.done,
+                fault: None,
+            });
+            std::hint::black_box(o);
+        }
+        tracker.reset();
+        fsm.reset();
+    });
+    assert_eq!(n, 0);
+}
