@@ -1,0 +1,254 @@
+//! Opening nodes, publishers and subscribers the same way in every process.
+//!
+//! iceoryx2 refuses to connect a port whose service was created with smaller limits
+//! than the opener requests, so the limits live here, per topic class, and nobody
+//! passes their own. The limits allow hot swap: a replacement bridge may open its
+//! publisher while the old one still exists (`max_publishers` >= 2 everywhere), and
+//! every subscriber gets the last sample on connect (`history` 1), so a new bridge or
+//! a restarted kernel sees the current command / safety state at once.
+
+use core::fmt::Debug;
+
+use iceoryx2::node::NodeState;
+use iceoryx2::prelude::{
+    CallbackProgression, Config, NodeBuilder, NodeName, ServiceName, SignalHandlingMode,
+    ZeroCopySend,
+};
+
+use crate::msg::Role;
+use crate::names::{NameError, Names, Topic};
+
+/// The iceoryx2 service flavour used by fieldctl (inter-process, single-threaded ports).
+pub type Service = iceoryx2::prelude::ipc::Service;
+/// A node of [`Service`].
+pub type Node = iceoryx2::node::Node<Service>;
+/// A publisher of `T`.
+pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Service, T, ()>;
+/// A subscriber of `T`.
+pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Service, T, ()>;
+
+/// Limits of one topic class.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Samples a new subscriber receives on connect.
+    pub history: usize,
+    /// Samples queued per subscriber; the oldest is overwritten when full.
+    pub buffer: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+    /// Samples a publisher may hold loaned at once.
+    pub max_loans: usize,
+}
+
+impl Qos {
+    /// Sensor samples and actuator feedback (rtk, imu, drive/steer/pump status).
+    pub const SENSOR: Qos = Qos {
+        history: 1,
+        buffer: 8,
+        max_publishers: 4,
+        max_subscribers: 8,
+        max_nodes: 16,
+        max_loans: 2,
+    };
+    /// Commands from the kernel (drive, steer, pump).
+    pub const COMMAND: Qos = Qos {
+        history: 1,
+        buffer: 4,
+        max_publishers: 4,
+        max_subscribers: 8,
+        max_nodes: 16,
+        max_loans: 2,
+    };
+    /// The supervisor's safety state.
+    pub const SAFETY: Qos = Qos {
+        history: 1,
+        buffer: 4,
+        max_publishers: 4,
+        max_subscribers: 16,
+        max_nodes: 24,
+        max_loans: 2,
+    };
+    /// Heartbeats, kernel status, latency snapshots.
+    pub const STATUS: Qos = Qos {
+        history: 1,
+        buffer: 4,
+        max_publishers: 2,
+        max_subscribers: 8,
+        max_nodes: 16,
+        max_loans: 2,
+    };
+}
+
+/// Failure to open a node or a port.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error(transparent)]
+    Name(#[from] NameError),
+    #[error("iceoryx2 rejected the name {name:?}: {detail}")]
+    BadIceoryxName { name: String, detail: String },
+    #[error("creating iceoryx2 node {name:?}: {detail}")]
+    Node { name: String, detail: String },
+    #[error("opening service {service:?}: {detail}")]
+    Service { service: String, detail: String },
+    #[error("creating {kind} on {service:?}: {detail}")]
+    Port {
+        kind: &'static str,
+        service: String,
+        detail: String,
+    },
+    #[error("receiving on {service:?}: {detail}")]
+    Receive { service: String, detail: String },
+    #[error("sending on {service:?}: {detail}")]
+    Send { service: String, detail: String },
+}
+
+/// Create the node of one process, named `fieldctl/<instance>/<role>/<id>`.
+///
+/// `signals`: `Disabled` lets the process install its own SIGTERM/SIGINT handling
+/// (the kernel does); `HandleTerminationRequests` makes `node.wait()` return an error
+/// on SIGTERM/SIGINT (handy for simple bridge loops).
+pub fn open_node(
+    names: &Names,
+    role: Role,
+    id: &str,
+    signals: SignalHandlingMode,
+) -> Result<Node, IpcError> {
+    // iceoryx2 warns on every start that no config file exists; keep its log for
+    // real errors unless IOX2_LOG_LEVEL says otherwise.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let name = names.node_name(role, id)?;
+    let node_name = NodeName::new(&name).map_err(|e| IpcError::BadIceoryxName {
+        name: name.clone(),
+        detail: format!("{e:?}"),
+    })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(signals)
+        .create::<Service>()
+        .map_err(|e| IpcError::Node {
+            name,
+            detail: format!("{e:?}"),
+        })
+}
+
+fn service_name(topic_name: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(topic_name).map_err(|e| IpcError::BadIceoryxName {
+        name: topic_name.to_owned(),
+        detail: format!("{e:?}"),
+    })
+}
+
+fn open_service<T: Debug + ZeroCopySend + 'static>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, ()>, IpcError>
+{
+    let q = topic.qos();
+    node.service_builder(&service_name(topic.name())?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(q.history)
+        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(q.max_nodes)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// Open (or create) the topic's service and a publisher on it.
+pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<Publisher<T>, IpcError> {
+    let svc = open_service(node, topic)?;
+    svc.publisher_builder()
+        .max_loaned_samples(topic.qos().max_loans)
+        .create()
+        .map_err(|e| IpcError::Port {
+            kind: "publisher",
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// Open (or create) the topic's service and a subscriber on it (with history).
+///
+/// The history sample arrives when the publisher next sends or calls
+/// `UpdateConnections::update_connections`.
+pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<Subscriber<T>, IpcError> {
+    let svc = open_service(node, topic)?;
+    let q = topic.qos();
+    svc.subscriber_builder()
+        .buffer_size(q.buffer)
+        .history_request(q.history)
+        .create()
+        .map_err(|e| IpcError::Port {
+            kind: "subscriber",
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// Publish a copy of `value`. Returns the number of subscribers reached.
+pub fn send<T: Debug + ZeroCopySend + Copy + 'static>(
+    publisher: &Publisher<T>,
+    value: T,
+) -> Result<usize, iceoryx2::port::SendError> {
+    let sample = publisher
+        .loan_uninit()
+        .map_err(iceoryx2::port::SendError::from)?;
+    sample.write_payload(value).send()
+}
+
+/// Drain `sub` without blocking and return the newest sample (if any) and how many
+/// were drained. Never blocks, never allocates.
+pub fn drain_latest<T: Debug + ZeroCopySend + Copy + 'static>(
+    sub: &Subscriber<T>,
+) -> Result<(Option<T>, usize), iceoryx2::port::ReceiveError> {
+    let mut latest = None;
+    let mut n = 0;
+    while let Some(s) = sub.receive()? {
+        latest = Some(*s.payload());
+        n += 1;
+    }
+    Ok((latest, n))
+}
+
+/// Remove the iceoryx2 resources (shared memory, service tags) of dead processes, e.g.
+/// after a `SIGKILL`. Returns how many dead nodes were cleaned. Safe to call at any
+/// time; live nodes are not touched.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut cleaned = 0;
+    let _ = Node::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Whether any service whose name starts with `prefix` exists (used by tests and
+/// the CLI to check for leftovers).
+pub fn services_with_prefix(prefix: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let _ = <Service as iceoryx2::service::Service>::list(Config::global_config(), |s| {
+        let name = s.static_details.name().as_str();
+        if name.starts_with(prefix) {
+            out.push(name.to_owned());
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
