@@ -216,7 +216,8 @@ impl Enu {
         Self { e, n, u }
     }
 
-    fn is_finite(&self) -> bool {
+    /// All three coordinates are finite.
+    pub fn is_finite(&self) -> bool {
         self.e.is_finite() && self.n.is_finite() && self.u.is_finite()
     }
 }

@@ -167,3 +167,79 @@ fn route_tracker_and_job_fsm_do_not_allocate() {
     });
     assert_eq!(n, 0);
 }
+
+#[test]
+fn machine_controller_steps_do_not_allocate() {
+    use rt_core::job::JobFault;
+    use rt_core::kinematics::Pose;
+    use rt_core::machine::{
+        IrrigatorController, IrrigatorInput, IrrigatorParams, PaperLaw, SprayerController,
+        SprayerInput, SprayerLawKind, SprayerParams, TowerSample,
+    };
+    use rt_core::route::{FieldPlan, Point, Route, Side};
+
+    // irrigator at the largest tower count
+    let mut p = IrrigatorParams::paper();
+    p.cascade.n_towers = rt_core::control::MAX_SUB_TOWERS;
+    let mut irr = IrrigatorController::new(PaperLaw::new(p).unwrap());
+    let mut input = IrrigatorInput {
+        time: 0.0,
+        v_s: 0.02,
+        towers: heapless::Vec::new(),
+    };
+    for i in 0..=p.cascade.n_towers {
+        input
+            .towers
+            .push(TowerSample {
+                x: 0.01 * (i % 3) as f64,
+                y: 50.0 * i as f64,
+                heading_error: 0.001,
+                valid: true,
+                age: 0.1,
+            })
+            .unwrap();
+    }
+    let mut stale = input.clone();
+    stale.towers[7].age = 1.0;
+
+    let route = Route::plan(&FieldPlan::rectangle(
+        Point::new(0.0, 0.0),
+        0.0,
+        20.0,
+        3.0,
+        4,
+        Side::Left,
+    ))
+    .unwrap();
+    let mut pid =
+        SprayerController::new(SprayerParams::paper(SprayerLawKind::Pid), route.clone()).unwrap();
+    let mut neuron =
+        SprayerController::new(SprayerParams::paper(SprayerLawKind::Neuron), route).unwrap();
+    let mut s_in = SprayerInput {
+        pose: Pose::new(1.0, 0.05, 0.01),
+        valid: true,
+        age: 0.05,
+        run: true,
+        fault: None,
+        steer_angles: None,
+    };
+
+    let n = count(|| {
+        irr.rearm();
+        for k in 0..200 {
+            input.time = k as f64;
+            std::hint::black_box(irr.step(&input, 1.0));
+        }
+        std::hint::black_box(irr.step(&stale, 1.0));
+        for k in 0..400 {
+            s_in.pose.x = 1.0 + (k as f64) * 0.07;
+            std::hint::black_box(pid.step(&s_in, 0.1));
+            std::hint::black_box(neuron.step(&s_in, 0.1));
+        }
+        s_in.fault = Some(JobFault::Actuator);
+        std::hint::black_box(pid.step(&s_in, 0.1));
+        pid.rearm();
+        neuron.restart();
+    });
+    assert_eq!(n, 0);
+}

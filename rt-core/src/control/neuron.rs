@@ -19,6 +19,19 @@
 //! weights kept; if they grow past 1e6 they are rescaled by 1/Σ|w|, which eq 14 does
 //! not see.
 //!
+//! Sign and scale of the weights: the shared factor of eq 13 is negative whenever e
+//! and u have opposite signs (an overshoot, or the integral still pushing after the
+//! error has crossed zero), and then lowers all three weights together; the small
+//! w_i and w_d cross zero first. A negative weight turns its term into positive
+//! feedback. Because eq 14 removes the weights' scale, the scale of the *initial*
+//! weights sets how fast learning reshapes the gains: with w(0) = (0.5, 0.02, 0.01) the
+//! sprayer's closed loop (an integrating lateral plant, 0.3 m initial offset) lost its
+//! P and I weights within one row and stalled 10 cm off the line; with the default
+//! w(0) = (5, 0.2, 0.1) (the same 0.5 : 0.02 : 0.01 shape, ten times the scale) it
+//! tracks within 5 cm. As a guard the weights are also projected onto w ≥ 0 after each
+//! update (`nonnegative_weights = true`, default), which keeps the neuron a PID with
+//! non-negative gains and leaves eq 14 intact; `false` runs the printed rule unmodified.
+//!
 //! Sample period: the gains are per sample. The law is tuned for `sample_period` T;
 //! at another dt the integral input is scaled by dt/T and the derivative input by T/dt,
 //! which is the identity at dt = T.
@@ -43,18 +56,23 @@ pub struct NeuronParams {
     pub out_min: f64,
     /// Highest output, in (out_min, 1e6].
     pub out_max: f64,
+    /// Project the weights onto w ≥ 0 after every update (see the module docs).
+    /// `false` runs the printed rule unmodified.
+    pub nonnegative_weights: bool,
 }
 
 impl NeuronParams {
-    /// The sprayer's neuron (seed 001 §4.1) at 10 Hz. The initial weights take the
-    /// plain PID's ratio 0.5 : 0.02 : 0.01 so the neuron starts shaped like it.
+    /// The sprayer's neuron (seed 001 §4.1) at 10 Hz. The initial weights (5, 0.2, 0.1)
+    /// take the plain PID's ratio 0.5 : 0.02 : 0.01 so the neuron starts shaped like it;
+    /// their scale sets the learning speed (see the module docs).
     pub fn sprayer(out_limit: f64) -> Self {
         Self {
             gains: super::PaperGains::sprayer_neuron(),
-            initial_weights: super::PaperGains::SPRAYER_PID_PRINTED,
+            initial_weights: [5.0, 0.2, 0.1],
             sample_period: super::PaperGains::SPRAYER_SAMPLE_PERIOD,
             out_min: -out_limit,
             out_max: out_limit,
+            nonnegative_weights: true,
         }
     }
 
@@ -146,6 +164,11 @@ impl NeuronPid {
             self.w[1] + g.eta_i * hebb,
             self.w[2] + g.eta_d * hebb,
         ];
+        if self.params.nonnegative_weights {
+            for x in w.iter_mut() {
+                *x = x.max(0.0);
+            }
+        }
         let s: f64 = w.iter().map(|x| x.abs()).sum();
         if !(s.is_finite() && s > 1e-12) {
             w = self.w;
@@ -211,7 +234,11 @@ mod tests {
 
     #[test]
     fn hand_computed_first_steps() {
-        let mut n = NeuronPid::new(NeuronParams::sprayer(10.0)).unwrap();
+        let p = NeuronParams {
+            initial_weights: [0.5, 0.02, 0.01],
+            ..NeuronParams::sprayer(10.0)
+        };
+        let mut n = NeuronPid::new(p).unwrap();
         let t = 0.1;
         // step 1: u(k-1) = 0 so no learning; k = 0.25 * (0.5, 0.02, 0.01) / 0.53
         let o1 = n.step(0.2, t).unwrap();
@@ -278,7 +305,29 @@ mod tests {
         assert!(n.step(1.0, -0.1).is_err());
         assert_eq!(n, before);
         n.reset();
-        assert_eq!(n.weights(), [0.5, 0.02, 0.01]);
+        assert_eq!(n.weights(), [5.0, 0.2, 0.1]);
+    }
+
+    #[test]
+    fn projection_keeps_weights_nonnegative() {
+        // e and u > 0 but the error shrinking fast (2e(k) < e(k-1)): the shared factor
+        // of eq 13 is negative and the printed rule drives w_i and w_d below zero.
+        let run = |nonneg: bool| {
+            let p = NeuronParams {
+                initial_weights: [0.5, 0.02, 0.01],
+                nonnegative_weights: nonneg,
+                ..NeuronParams::sprayer(10.0)
+            };
+            let mut n = NeuronPid::new(p).unwrap();
+            n.step(10.0, 0.1).unwrap(); // u = K_c * 10 = 2.5 > 0
+            n.step(1.0, 0.1).unwrap(); // hebb = 1 * 2.5 * (-9 + 1) = -20
+            n.weights()
+        };
+        let raw = run(false);
+        assert!(raw[1] < 0.0 || raw[2] < 0.0, "{raw:?}");
+        let projected = run(true);
+        assert!(projected.iter().all(|&w| w >= 0.0), "{projected:?}");
+        assert!(projected.iter().any(|&w| w > 0.0));
     }
 
     #[test]
