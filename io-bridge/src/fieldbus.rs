@@ -1,1 +1,0 @@
-//! Field-bus codecs (being written)
