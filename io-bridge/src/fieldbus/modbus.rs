@@ -120,6 +120,8 @@ pub enum ModbusError {
 }
 
 /// A master request. FC16 values live in a fixed array.
+// Fixed-size on purpose: no allocation per transaction.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Request {
     ReadHolding {
@@ -246,6 +248,8 @@ impl Request {
 }
 
 /// A validated normal response.
+// Fixed-size on purpose: no allocation per transaction.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Response {
     Registers {
@@ -407,6 +411,8 @@ pub struct MasterStats {
     pub malformed: u64,
 }
 
+// Fixed-size on purpose: no allocation per transaction.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum State {
     Idle,
@@ -670,6 +676,8 @@ impl Master {
 }
 
 /// A request as a slave sees it.
+// Fixed-size on purpose: no allocation per transaction.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SlaveRequest {
     ReadHolding {

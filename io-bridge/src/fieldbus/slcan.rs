@@ -81,8 +81,8 @@ fn hex_digit(b: u8, pos: usize) -> Result<u8, SlcanError> {
 
 fn hex_value(line: &[u8], start: usize, digits: usize) -> Result<u32, SlcanError> {
     let mut v = 0u32;
-    for i in start..start + digits {
-        v = (v << 4) | u32::from(hex_digit(line[i], i)?);
+    for (i, &b) in line.iter().enumerate().skip(start).take(digits) {
+        v = (v << 4) | u32::from(hex_digit(b, i)?);
     }
     Ok(v)
 }
