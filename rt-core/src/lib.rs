@@ -9,6 +9,7 @@
 pub mod control;
 pub mod drive;
 pub mod geodesy;
+pub mod improved;
 pub mod job;
 pub mod kinematics;
 pub mod machine;

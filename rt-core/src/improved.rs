@@ -1,0 +1,739 @@
+//! `improved`: an irrigator law that goes beyond seed 000's eq 14-22.
+//!
+//! Units SI (m, s, rad, m/s); frame: the navigation frame (X along AB, Y left of travel),
+//! sub-tower i nominally at y = i L, sync error e_s,i = x_i - x_0 (eq 13).
+//!
+//! Seed 000 says its errors grow with speed because its law has no speed-adapted term
+//! and the drives ramp their output frequency linearly. The paper's PI acts on raw,
+//! delayed RTK samples and on the *commanded* speed, so it (a) feeds the full position
+//! noise into the drive commands, (b) reacts a sample period plus two link delays late,
+//! (c) winds its integrator up while the VFD ramps, and (d) references every sub-tower to
+//! the main tower only. This law replaces the PI by a small model-based loop per tower:
+//!
+//! 1. **Drive model (feed-forward through ramp and map).** The law knows each VFD's ramp
+//!    rate and the Table 1 map (`rt_core::drive`), so it integrates the output frequency
+//!    each drive is actually producing and, from it, the ground speed m_k every tower
+//!    is expected to make — not the speed it was told to make.
+//! 2. **Per-tower observer with delay compensation from timestamps.** Each tower has a
+//!    predicted along-track position x̂_k (x̂_k += (m_k + d̂_k) dt) and a speed-bias
+//!    estimate d̂_k (slip, terrain, load). When a sample arrives, its epoch is known
+//!    (`now - age`): the innovation is taken against the prediction *at that epoch*
+//!    (from a short history ring), and the correction is applied to the present estimate.
+//!    So a 0.4 s old sample corrects the state as it was 0.4 s ago; nothing is thrown away
+//!    and nothing is used as if it were fresh. The α-β gains low-pass the RTK noise.
+//! 3. **Sync law.** With ê_i = x̂_i - x̂_0, the target ground speed of tower i is the main
+//!    tower's *estimated actual* speed minus k_s ê_i minus k_n (ê_i - ê_{i-1}) (the
+//!    neighbour term limits the span angle between adjacent spans), and the command
+//!    removes the tower's estimated bias: c_i = target - d̂_i. The bias estimate plays the
+//!    role of the paper's integral, but it is bounded (`max_bias`), it is not charged
+//!    while a drive saturates or ramps (the model already accounts for that: no windup),
+//!    and it tracks a multiplicative slip at any speed.
+//! 4. **Speed-scheduled gain.** k_s grows linearly with the set speed between
+//!    `k_sync_low` (at 0) and `k_sync_high` (at `speed_ref`): disturbances that are
+//!    fractions of the ground speed need proportionally more authority at higher speed.
+//! 5. **Faults.** A tower without a valid, fresh sample, a tower whose estimated speed
+//!    stays below `stuck_ratio` of its modelled speed for `stuck_time` (a stuck drive), or
+//!    a sample further than `max_innovation` from its prediction (the drive does not do
+//!    what the model says), or an estimated sync error beyond `max_sync` stops every
+//!    drive (0 Hz) with the reason.
+//!
+//! The main tower keeps the paper's state-feedback path law ([`PathLaw`], eq 14-16), fed
+//! with lateral and heading errors predicted forward over the sample's age.
+//!
+//! No allocation: fixed arrays sized by [`MAX_SUB_TOWERS`]; `step` checks every input
+//! before it changes any state.
+
+use crate::control::{MAX_DT, ParamError, PathInput, PathLaw, PathParams, StepError, TowerFault};
+use crate::drive::{DriveMap, DriveParams, FreqCommand};
+
+/// Largest number of sub-towers.
+pub use crate::control::MAX_SUB_TOWERS;
+
+const TOWERS: usize = MAX_SUB_TOWERS + 1;
+const DRIVES: usize = MAX_SUB_TOWERS + 2;
+/// History length of the per-tower prediction (ticks).
+const HIST: usize = 64;
+
+/// Parameters of [`ImprovedLaw`], SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImprovedParams {
+    /// Number of sub-towers, 1..=128.
+    pub n_towers: usize,
+    /// Main-tower path law (eq 14-16).
+    pub path: PathParams,
+    /// Drive map of every drive.
+    pub drive: DriveParams,
+    /// VFD acceleration ramp, Hz/s (base frequency / acceleration time).
+    pub ramp_up_hz_per_s: f64,
+    /// VFD deceleration ramp, Hz/s.
+    pub ramp_down_hz_per_s: f64,
+    /// Sync gain at zero speed, 1/s.
+    pub k_sync_low: f64,
+    /// Sync gain at `speed_ref`, 1/s.
+    pub k_sync_high: f64,
+    /// Speed at which `k_sync_high` applies, m/s.
+    pub speed_ref: f64,
+    /// Neighbour (span-angle) gain, 1/s.
+    pub k_neighbour: f64,
+    /// Observer position gain α, (0, 1].
+    pub alpha: f64,
+    /// Observer bias gain β, [0, 1].
+    pub beta: f64,
+    /// Integral gain on the main tower's lateral error, rad/(m·s²).
+    pub k_lateral_i: f64,
+    /// Bound of |∫e_l dt|, m·s.
+    pub max_lateral_int: f64,
+    /// Bound of |d̂|, m/s.
+    pub max_bias: f64,
+    /// Oldest usable sample, s.
+    pub max_age: f64,
+    /// Largest accepted |sample - prediction| along the path, m.
+    pub max_innovation: f64,
+    /// Estimated |sync error| that stops the machine, m.
+    pub max_sync: f64,
+    /// A drive is stuck when its estimated speed is below this fraction of its model...
+    pub stuck_ratio: f64,
+    /// ... for this long, s.
+    pub stuck_time: f64,
+}
+
+impl ImprovedParams {
+    /// Defaults for the seed 000 machine with `n` sub-towers, the paper's path gains and
+    /// a VFD ramp of 50 Hz in `accel_s` seconds.
+    pub fn seed000(n: usize, accel_s: f64) -> Self {
+        let ramp = 50.0 / accel_s;
+        Self {
+            n_towers: n,
+            path: PathParams::paper(),
+            drive: DriveParams::seed000(),
+            ramp_up_hz_per_s: ramp,
+            ramp_down_hz_per_s: ramp,
+            k_sync_low: 0.08,
+            k_sync_high: 0.15,
+            speed_ref: 0.025,
+            k_neighbour: 0.03,
+            alpha: 0.1,
+            beta: 0.01,
+            k_lateral_i: 0.000025,
+            max_lateral_int: 5.0,
+            max_bias: 0.08,
+            max_age: 1.5,
+            max_innovation: 0.08,
+            max_sync: 0.30,
+            stuck_ratio: 0.3,
+            stuck_time: 10.0,
+        }
+    }
+
+    /// Validate every field.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        chk("n_towers", self.n_towers as f64, 1.0, MAX_SUB_TOWERS as f64)?;
+        self.path.validate()?;
+        DriveMap::new(self.drive).map_err(|_| ParamError {
+            field: "drive",
+            value: f64::NAN,
+            min: 0.0,
+            max: 0.0,
+        })?;
+        chk("ramp_up_hz_per_s", self.ramp_up_hz_per_s, 1e-3, 1e4)?;
+        chk("ramp_down_hz_per_s", self.ramp_down_hz_per_s, 1e-3, 1e4)?;
+        chk("k_sync_low", self.k_sync_low, 0.0, 10.0)?;
+        chk("k_sync_high", self.k_sync_high, 0.0, 10.0)?;
+        chk("speed_ref", self.speed_ref, 1e-6, 10.0)?;
+        chk("k_neighbour", self.k_neighbour, 0.0, 10.0)?;
+        chk("alpha", self.alpha, 1e-6, 1.0)?;
+        chk("beta", self.beta, 0.0, 1.0)?;
+        chk("k_lateral_i", self.k_lateral_i, 0.0, 1.0)?;
+        chk("max_lateral_int", self.max_lateral_int, 0.0, 1e6)?;
+        chk("max_bias", self.max_bias, 0.0, 10.0)?;
+        chk("max_age", self.max_age, 1e-3, 60.0)?;
+        chk("max_innovation", self.max_innovation, 1e-3, 100.0)?;
+        chk("max_sync", self.max_sync, 1e-3, 100.0)?;
+        chk("stuck_ratio", self.stuck_ratio, 0.0, 1.0)?;
+        chk("stuck_time", self.stuck_time, 1e-3, 3600.0)?;
+        Ok(())
+    }
+}
+
+fn chk(field: &'static str, value: f64, min: f64, max: f64) -> Result<(), ParamError> {
+    if value.is_finite() && value >= min && value <= max {
+        Ok(())
+    } else {
+        Err(ParamError {
+            field,
+            value,
+            min,
+            max,
+        })
+    }
+}
+
+/// One tower's newest sample as the law sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TowerSample {
+    /// Position along the path, m.
+    pub x: f64,
+    /// Position across the path, m.
+    pub y: f64,
+    /// Heading error θ - θ_s, rad.
+    pub heading_error: f64,
+    /// Age of the sample at this step (now - epoch), s.
+    pub age: f64,
+    /// The sample is a valid RTK fixed solution.
+    pub valid: bool,
+}
+
+/// Why the law stopped the machine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ImprovedFault {
+    /// A tower's pose is unusable.
+    Tower { index: usize, reason: TowerFault },
+    /// A sample disagrees with the drive model by more than `max_innovation`, m.
+    ModelMismatch { index: usize, innovation: f64 },
+    /// A drive does not move the tower as commanded.
+    DriveStuck { drive: usize },
+    /// Estimated sync error beyond the limit, m.
+    SyncLimit { index: usize, e_s: f64 },
+    /// The path law refused (heading error too large etc.).
+    Path(StepError),
+}
+
+/// Output of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImprovedOutput {
+    /// Commanded ground speed per drive (0 main left, 1 main right, 1 + i sub-tower i), m/s.
+    pub speeds: [f64; DRIVES],
+    /// Frequency command per drive.
+    pub freq: [FreqCommand; DRIVES],
+    /// Estimated e_l, e_θ (main tower) and e_s,i (index i - 1).
+    pub e_l: f64,
+    pub e_theta: f64,
+    pub e_s: [f64; MAX_SUB_TOWERS],
+    /// Estimated speed bias per tower (0 main), m/s.
+    pub bias: [f64; TOWERS],
+    /// Set when the machine must stop: every command is 0 Hz.
+    pub fault: Option<ImprovedFault>,
+}
+
+/// The improved irrigator law.
+#[derive(Debug, Clone)]
+pub struct ImprovedLaw {
+    p: ImprovedParams,
+    map: DriveMap,
+    path: PathLaw,
+    /// Modelled output frequency per drive (signed), Hz.
+    out_hz: [f64; DRIVES],
+    /// Last command per drive (signed), Hz.
+    cmd_hz: [f64; DRIVES],
+    /// Estimated along-track position and bias per tower.
+    xh: [f64; TOWERS],
+    dh: [f64; TOWERS],
+    /// Epoch of the last sample used per tower (law clock), s.
+    last_epoch: [f64; TOWERS],
+    /// Ring of (time, x̂) per tower.
+    hist_t: [f64; HIST],
+    hist_x: [[f64; TOWERS]; HIST],
+    head: usize,
+    filled: usize,
+    /// Law clock, s.
+    now: f64,
+    stuck_for: [f64; DRIVES],
+    initialised: bool,
+    /// Last main-tower yaw-rate command, rad/s.
+    omega: f64,
+    /// ∫ e_l dt, m·s.
+    lat_int: f64,
+}
+
+impl ImprovedLaw {
+    pub fn new(p: ImprovedParams) -> Result<Self, ParamError> {
+        p.validate()?;
+        let map = DriveMap::new(p.drive).map_err(|_| ParamError {
+            field: "drive",
+            value: f64::NAN,
+            min: 0.0,
+            max: 0.0,
+        })?;
+        Ok(Self {
+            p,
+            map,
+            path: PathLaw::new(p.path)?,
+            out_hz: [0.0; DRIVES],
+            cmd_hz: [0.0; DRIVES],
+            xh: [0.0; TOWERS],
+            dh: [0.0; TOWERS],
+            last_epoch: [f64::NEG_INFINITY; TOWERS],
+            hist_t: [0.0; HIST],
+            hist_x: [[0.0; TOWERS]; HIST],
+            head: 0,
+            filled: 0,
+            now: 0.0,
+            stuck_for: [0.0; DRIVES],
+            initialised: false,
+            omega: 0.0,
+            lat_int: 0.0,
+        })
+    }
+
+    pub fn params(&self) -> &ImprovedParams {
+        &self.p
+    }
+
+    /// Forget every estimate; the drives are assumed stopped.
+    pub fn reset(&mut self) {
+        let p = self.p;
+        let map = self.map;
+        let path = {
+            let mut l = self.path;
+            l.reset();
+            l
+        };
+        *self = Self {
+            p,
+            map,
+            path,
+            out_hz: [0.0; DRIVES],
+            cmd_hz: [0.0; DRIVES],
+            xh: [0.0; TOWERS],
+            dh: [0.0; TOWERS],
+            last_epoch: [f64::NEG_INFINITY; TOWERS],
+            hist_t: [0.0; HIST],
+            hist_x: [[0.0; TOWERS]; HIST],
+            head: 0,
+            filled: 0,
+            now: 0.0,
+            stuck_for: [0.0; DRIVES],
+            initialised: false,
+            omega: 0.0,
+            lat_int: 0.0,
+        };
+    }
+
+    fn k_sync(&self, v_s: f64) -> f64 {
+        let r = (libm::fabs(v_s) / self.p.speed_ref).min(1.0);
+        self.p.k_sync_low + (self.p.k_sync_high - self.p.k_sync_low) * r
+    }
+
+    /// Modelled ground speed of a drive from its modelled output frequency, m/s.
+    fn model_speed(&self, k: usize) -> f64 {
+        self.map.freq_to_speed(self.out_hz[k]).unwrap_or(0.0)
+    }
+
+    /// Prediction of tower k's x̂ at time t from the history (nearest older entry).
+    fn x_at(&self, k: usize, t: f64) -> f64 {
+        let mut best = self.xh[k];
+        for j in 0..self.filled {
+            let idx = (self.head + HIST - 1 - j) % HIST;
+            best = self.hist_x[idx][k];
+            if self.hist_t[idx] <= t {
+                break;
+            }
+        }
+        best
+    }
+
+    fn stopped(&self, fault: ImprovedFault, e_l: f64, e_theta: f64) -> ImprovedOutput {
+        let mut e_s = [0.0; MAX_SUB_TOWERS];
+        for (i, e) in e_s.iter_mut().enumerate().take(self.p.n_towers) {
+            *e = self.xh[i + 1] - self.xh[0];
+        }
+        ImprovedOutput {
+            speeds: [0.0; DRIVES],
+            freq: [FreqCommand::STOP; DRIVES],
+            e_l,
+            e_theta,
+            e_s,
+            bias: self.dh,
+            fault: Some(fault),
+        }
+    }
+
+    /// One step. `towers[0]` is the main tower, `towers[i]` sub-tower i; `v_s` the set
+    /// speed along the path, m/s; `dt` the time since the previous step, s.
+    pub fn step(
+        &mut self,
+        towers: &[TowerSample],
+        v_s: f64,
+        dt: f64,
+    ) -> Result<ImprovedOutput, StepError> {
+        let n = self.p.n_towers;
+        if towers.len() != n + 1 {
+            return Err(StepError::TowerCount {
+                got: towers.len(),
+                expected: n + 1,
+            });
+        }
+        for t in towers {
+            for (name, v) in [
+                ("x", t.x),
+                ("y", t.y),
+                ("heading_error", t.heading_error),
+                ("age", t.age),
+            ] {
+                if !v.is_finite() {
+                    return Err(StepError::NonFinite {
+                        input: name,
+                        value: v,
+                    });
+                }
+            }
+        }
+        if !v_s.is_finite() {
+            return Err(StepError::NonFinite {
+                input: "v_s",
+                value: v_s,
+            });
+        }
+        if !(dt.is_finite() && dt > 0.0 && dt <= MAX_DT) {
+            return Err(StepError::BadDt { dt, max: MAX_DT });
+        }
+
+        // Validity first: never drive blind.
+        for (i, t) in towers.iter().enumerate() {
+            let reason = if !t.valid {
+                Some(TowerFault::Invalid)
+            } else if t.age > self.p.max_age || t.age < 0.0 {
+                Some(TowerFault::Stale)
+            } else {
+                None
+            };
+            if let Some(reason) = reason {
+                self.halt();
+                return Ok(self.stopped(ImprovedFault::Tower { index: i, reason }, 0.0, 0.0));
+            }
+        }
+
+        // 1. Advance the drive model and the prediction to `now`.
+        self.now += dt;
+        if !self.initialised {
+            for (k, t) in towers.iter().enumerate() {
+                self.xh[k] = t.x;
+                self.last_epoch[k] = self.now - t.age;
+            }
+            self.initialised = true;
+        } else {
+            for k in 0..n + 2 {
+                let (o, c) = (self.out_hz[k], self.cmd_hz[k]);
+                let rising = libm::fabs(c) > libm::fabs(o) && (o == 0.0 || (o > 0.0) == (c > 0.0));
+                let rate = if rising {
+                    self.p.ramp_up_hz_per_s
+                } else {
+                    self.p.ramp_down_hz_per_s
+                } * dt;
+                let d = c - o;
+                self.out_hz[k] = if libm::fabs(d) <= rate {
+                    c
+                } else {
+                    o + rate * d.signum()
+                };
+            }
+            let th0 = towers[0].heading_error;
+            let m0 = 0.5 * (self.model_speed(0) + self.model_speed(1)) * libm::cos(th0);
+            self.xh[0] += (m0 + self.dh[0]) * dt;
+            for i in 1..=n {
+                self.xh[i] += (self.model_speed(i + 1) + self.dh[i]) * dt;
+            }
+        }
+        // History entry for `now`.
+        self.hist_t[self.head] = self.now;
+        self.hist_x[self.head] = self.xh;
+        self.head = (self.head + 1) % HIST;
+        self.filled = (self.filled + 1).min(HIST);
+
+        // 2. Observer updates from new samples, against the prediction at their epoch.
+        for (k, t) in towers.iter().enumerate() {
+            let epoch = self.now - t.age;
+            if epoch > self.last_epoch[k] + 1e-9 {
+                let gap = (epoch - self.last_epoch[k]).clamp(1e-3, 5.0);
+                self.last_epoch[k] = epoch;
+                let innov = t.x - self.x_at(k, epoch);
+                if libm::fabs(innov) > self.p.max_innovation {
+                    // The tower is not where its drive model puts it: a stuck or
+                    // spinning drive (or a jump of the receiver). Never drive on it.
+                    self.halt();
+                    return Ok(self.stopped(
+                        ImprovedFault::ModelMismatch {
+                            index: k,
+                            innovation: innov,
+                        },
+                        0.0,
+                        0.0,
+                    ));
+                }
+                self.xh[k] += self.p.alpha * innov;
+                // Shift the stored history too so later innovations are consistent.
+                for row in self.hist_x.iter_mut() {
+                    row[k] += self.p.alpha * innov;
+                }
+                self.dh[k] = (self.dh[k] + self.p.beta * innov / gap)
+                    .clamp(-self.p.max_bias, self.p.max_bias);
+            }
+        }
+
+        // 3. Main tower: path law on errors predicted over the sample age.
+        let m = towers[0];
+        let e_theta = m.heading_error + self.omega * m.age;
+        let e_l = m.y + v_s * libm::sin(m.heading_error) * m.age;
+        let path = match self.path.step(PathInput { e_l, e_theta, v_s }, dt) {
+            Ok(p) => p,
+            Err(e) => {
+                self.halt();
+                return Ok(self.stopped(ImprovedFault::Path(e), e_l, e_theta));
+            }
+        };
+        // Integral on the lateral error removes the offset a left/right imbalance leaves
+        // with the proportional eq 14 (conditional integration: held at its bound).
+        let li = (self.lat_int + e_l * dt).clamp(-self.p.max_lateral_int, self.p.max_lateral_int);
+        self.lat_int = li;
+        let w_i = -self.p.k_lateral_i * li;
+        self.omega = path.omega + w_i;
+        let half = w_i * self.p.path.track_width / 2.0;
+        let mut speeds = [0.0; DRIVES];
+        speeds[0] = path.v_left - half;
+        speeds[1] = path.v_right + half;
+
+        // 4. Sub-towers.
+        let ks = self.k_sync(v_s);
+        let mut e_s = [0.0; MAX_SUB_TOWERS];
+        for i in 1..=n {
+            let e = self.xh[i] - self.xh[0];
+            e_s[i - 1] = e;
+            if libm::fabs(e) > self.p.max_sync {
+                self.halt();
+                return Ok(self.stopped(
+                    ImprovedFault::SyncLimit { index: i, e_s: e },
+                    e_l,
+                    e_theta,
+                ));
+            }
+            let e_prev = if i == 1 { 0.0 } else { e_s[i - 2] };
+            // Feed-forward: the main tower's command plus its estimated bias. All drives
+            // ramp at the same rate, so a common command keeps them together through the
+            // ramp; the bias makes the sub-towers follow what the main tower really does.
+            let base = path.v0 + self.dh[0];
+            let target = base - ks * e - self.p.k_neighbour * (e - e_prev);
+            speeds[i + 1] = target - self.dh[i];
+        }
+
+        // 5. Frequencies, stuck-drive watch.
+        let mut freq = [FreqCommand::STOP; DRIVES];
+        for k in 0..n + 2 {
+            let c = self
+                .map
+                .speed_to_freq(speeds[k])
+                .unwrap_or(FreqCommand::STOP);
+            // The irrigator drives forward only.
+            let c = if c.reverse { FreqCommand::STOP } else { c };
+            freq[k] = c;
+            self.cmd_hz[k] = c.signed_hz();
+            let tower = k.saturating_sub(1);
+            let model = self.model_speed(k);
+            let est = model + self.dh[tower];
+            if model > 0.5 * self.map.speed_range().0 && est < self.p.stuck_ratio * model {
+                self.stuck_for[k] += dt;
+            } else {
+                self.stuck_for[k] = 0.0;
+            }
+            if self.stuck_for[k] >= self.p.stuck_time {
+                self.halt();
+                return Ok(self.stopped(ImprovedFault::DriveStuck { drive: k }, e_l, e_theta));
+            }
+        }
+        Ok(ImprovedOutput {
+            speeds,
+            freq,
+            e_l,
+            e_theta,
+            e_s,
+            bias: self.dh,
+            fault: None,
+        })
+    }
+
+    /// Command every drive to 0 Hz in the model (the machine is being stopped).
+    fn halt(&mut self) {
+        self.cmd_hz = [0.0; DRIVES];
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::needless_range_loop)]
+mod tests {
+    use super::*;
+
+    fn samples(xs: &[f64], age: f64) -> [TowerSample; 5] {
+        let mut s = [TowerSample::default(); 5];
+        for (k, t) in s.iter_mut().enumerate() {
+            *t = TowerSample {
+                x: xs[k],
+                y: 0.0,
+                heading_error: 0.0,
+                age,
+                valid: true,
+            };
+        }
+        s
+    }
+
+    const V: f64 = 0.025;
+
+    #[test]
+    fn lagging_tower_is_sped_up_and_leading_tower_slowed() {
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();
+        let out = law
+            .step(&samples(&[0.0, -0.05, 0.0, 0.05, 0.0], 0.2), V, 0.1)
+            .unwrap();
+        assert!(out.fault.is_none());
+        let main = 0.5 * (out.speeds[0] + out.speeds[1]);
+        assert!(
+            out.speeds[2] > main + 1e-4,
+            "lagging tower 1 must speed up: {:?}",
+            &out.speeds[..6]
+        );
+        assert!(
+            out.speeds[4] < main - 1e-4,
+            "leading tower 3 must slow down"
+        );
+        assert!((out.speeds[3] - main).abs() < 0.05 * 0.05 + 1e-9);
+        assert!(out.freq[2].hz > out.freq[0].hz);
+    }
+
+    #[test]
+    fn invalid_or_stale_tower_stops_every_drive() {
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();
+        let mut s = samples(&[0.0; 5], 0.2);
+        assert!(law.step(&s, V, 0.1).unwrap().fault.is_none());
+        s[3].valid = false;
+        let out = law.step(&s, V, 0.1).unwrap();
+        assert_eq!(
+            out.fault,
+            Some(ImprovedFault::Tower {
+                index: 3,
+                reason: TowerFault::Invalid
+            })
+        );
+        assert!(out.freq.iter().all(|f| f.hz == 0.0));
+        s[3].valid = true;
+        s[0].age = 5.0;
+        let out = law.step(&s, V, 0.1).unwrap();
+        assert_eq!(
+            out.fault,
+            Some(ImprovedFault::Tower {
+                index: 0,
+                reason: TowerFault::Stale
+            })
+        );
+    }
+
+    #[test]
+    fn non_finite_input_is_rejected_before_any_state_change() {
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();
+        law.step(&samples(&[0.0; 5], 0.2), V, 0.1).unwrap();
+        let before = law.clone();
+        let mut s = samples(&[0.0; 5], 0.2);
+        s[2].x = f64::NAN;
+        assert!(matches!(
+            law.step(&s, V, 0.1),
+            Err(StepError::NonFinite { .. })
+        ));
+        assert!(matches!(
+            law.step(&samples(&[0.0; 5], 0.2), V, 0.0),
+            Err(StepError::BadDt { .. })
+        ));
+        assert_eq!(law.xh, before.xh);
+        assert_eq!(law.now, before.now);
+        assert_eq!(law.cmd_hz, before.cmd_hz);
+    }
+
+    #[test]
+    fn old_sample_is_judged_against_the_prediction_at_its_epoch() {
+        // Towers really move at the modelled speed; samples arrive 0.5 s old. With the
+        // epoch taken into account the innovations stay ~0 and no bias is learnt; a law
+        // that used the samples as fresh would see every tower 0.5 s behind.
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(4, 0.01)).unwrap();
+        let dt = 0.1;
+        let mut t = 0.0;
+        let mut truth = [0.0f64; 5];
+        let mut speeds = [0.0f64; 6];
+        let mut hist: [[f64; 5]; 8] = [[0.0; 5]; 8];
+        for k in 0..600 {
+            t += dt;
+            for i in 0..5 {
+                let v = if i == 0 {
+                    0.5 * (speeds[0] + speeds[1])
+                } else {
+                    speeds[i + 1]
+                };
+                truth[i] += v * dt;
+            }
+            hist[k % 8] = truth;
+            let old = hist[(k + 8 - 5) % 8]; // 0.5 s ago
+            let out = law
+                .step(&samples(&old, if k >= 5 { 0.5 } else { 0.0 }), V, dt)
+                .unwrap();
+            assert!(out.fault.is_none());
+            for d in 0..6 {
+                speeds[d] = law.map.command_speed(&out.freq[d]).unwrap();
+            }
+        }
+        for b in &law.dh[..5] {
+            assert!(
+                b.abs() < 2e-4,
+                "bias learnt from a mere delay: {:?}",
+                &law.dh[..5]
+            );
+        }
+        // The estimate is of the present position, not of the delayed sample's.
+        for i in 0..5 {
+            assert!(
+                (law.xh[i] - truth[i]).abs() < 2e-3,
+                "tower {i}: {} vs {}",
+                law.xh[i],
+                truth[i]
+            );
+        }
+        assert!(t > 59.0);
+    }
+
+    #[test]
+    fn stuck_drive_stops_the_machine() {
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(1, 0.01)).unwrap();
+        let dt = 0.1;
+        let (mut x0, mut x1) = (0.0, 0.0);
+        let mut v0 = 0.0;
+        for _ in 0..3000 {
+            x0 += v0 * dt; // sub-tower 1 never moves
+            let s = [
+                TowerSample {
+                    x: x0,
+                    valid: true,
+                    ..Default::default()
+                },
+                TowerSample {
+                    x: x1,
+                    valid: true,
+                    ..Default::default()
+                },
+            ];
+            let out = law.step(&s, V, dt).unwrap();
+            if let Some(f) = out.fault {
+                assert!(
+                    matches!(
+                        f,
+                        ImprovedFault::DriveStuck { drive: 2 }
+                            | ImprovedFault::SyncLimit { index: 1, .. }
+                            | ImprovedFault::ModelMismatch { index: 1, .. }
+                    ),
+                    "{f:?}"
+                );
+                assert!((x1 - x0).abs() <= 0.31, "stopped only at {} m", x1 - x0);
+                return;
+            }
+            v0 = 0.5
+                * (law.map.command_speed(&out.freq[0]).unwrap()
+                    + law.map.command_speed(&out.freq[1]).unwrap());
+            x1 += 0.0;
+        }
+        panic!("a stuck drive was never detected");
+    }
+}
