@@ -339,6 +339,16 @@ pub fn run(
     }
     let final_t = k as f64 * dt;
     let poses = plant.poses();
+    series.push(TimeRow {
+        t: final_t,
+        x: poses.iter().map(|p| p.x).collect(),
+        y: poses.iter().map(|p| p.y).collect(),
+        e_l: poses[0].y,
+        e_theta: wrap(poses[0].heading),
+        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+        cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
+        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+    });
     let report = stats.finish(IrrigatorRunInfo {
         variant,
         speed_mps: sc.speed_mps,

@@ -298,7 +298,7 @@ pub enum Machine {
 /// Irrigator control variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum IrrigatorVariant {
-    /// Seed 000 eq 14-22 with the paper's gains (`rt_core::machine::PaperLaw`).
+    /// Seed 000 eq 14-22 with the paper's gains (`rt_core::control` path law + cascade PI).
     Paper,
     /// `rt_core::improved::ImprovedLaw`.
     Improved,

@@ -1,0 +1,143 @@
+//! Closed-loop irrigator runs of the shipped scenarios (seed 000 experiment).
+
+use fieldctl_sim::irrigator::run;
+use fieldctl_sim::report::irrigator_csv;
+use fieldctl_sim::scenario::{IrrigatorScenario, IrrigatorVariant, Machine, Scenario};
+
+fn scenario_text(speed: &str) -> String {
+    let path = format!(
+        "{}/scenarios/irrigator-{speed}.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    std::fs::read_to_string(path).unwrap()
+}
+
+fn irrigator(text: &str) -> (IrrigatorScenario, u64) {
+    let sc = Scenario::from_toml(text).unwrap();
+    match sc.machine {
+        Machine::Irrigator(i) => (i, sc.seed),
+        _ => panic!("not an irrigator scenario"),
+    }
+}
+
+#[test]
+fn shipped_paper_scenarios_meet_the_field_requirement() {
+    for speed in ["0.5", "1.0", "1.5"] {
+        let (sc, seed) = irrigator(&scenario_text(speed));
+        let r = run(&sc, seed, IrrigatorVariant::Paper).unwrap().report;
+        assert!(r.info.completed, "{speed}: {:?}", r.info.stop_reason);
+        assert!(r.info.travelled_m >= 40.0);
+        assert!(
+            r.max_sync() <= 0.30,
+            "{speed} m/min: max sync {} m",
+            r.max_sync()
+        );
+        // The run is not trivially quiet either: the disturbances show.
+        assert!(
+            r.max_sync() > 0.01,
+            "{speed} m/min: max sync {} m",
+            r.max_sync()
+        );
+        assert!(r.lateral.max_abs() < 0.30);
+        assert!(r.sync.iter().all(|s| s.count() > 100));
+    }
+}
+
+#[test]
+fn improved_law_halves_the_paper_laws_max_sync_error_at_1_5() {
+    let (sc, seed) = irrigator(&scenario_text("1.5"));
+    let paper = run(&sc, seed, IrrigatorVariant::Paper).unwrap().report;
+    let improved = run(&sc, seed, IrrigatorVariant::Improved).unwrap().report;
+    assert!(improved.info.completed, "{:?}", improved.info.stop_reason);
+    assert!(
+        improved.max_sync() <= 0.5 * paper.max_sync(),
+        "improved {} m vs paper {} m",
+        improved.max_sync(),
+        paper.max_sync()
+    );
+    // And it is not bought with a worse path: mean sync and lateral errors also drop.
+    let mean = |r: &fieldctl_sim::report::IrrigatorReport| {
+        r.sync.iter().map(|s| s.mean_abs()).sum::<f64>() / r.sync.len() as f64
+    };
+    assert!(mean(&improved) < mean(&paper));
+    assert!(improved.lateral.mean_abs() <= paper.lateral.mean_abs());
+}
+
+#[test]
+fn same_seed_gives_bit_identical_output_and_another_seed_does_not() {
+    let text = scenario_text("1.5");
+    let (sc, seed) = irrigator(&text);
+    let a = run(&sc, seed, IrrigatorVariant::Paper).unwrap();
+    let b = run(&sc, seed, IrrigatorVariant::Paper).unwrap();
+    assert_eq!(irrigator_csv(&a.series), irrigator_csv(&b.series));
+    assert_eq!(
+        a.report.to_json().to_string(),
+        b.report.to_json().to_string()
+    );
+    let c = run(&sc, seed + 1, IrrigatorVariant::Paper).unwrap();
+    assert_ne!(irrigator_csv(&a.series), irrigator_csv(&c.series));
+}
+
+fn with_extra(text: &str, extra: &str) -> String {
+    // Insert a table right after the [irrigator.sensor] block's keys.
+    format!("{text}\n{extra}\n")
+}
+
+#[test]
+fn dead_rtk_stops_the_machine_with_either_law() {
+    let text = with_extra(
+        &scenario_text("1.5"),
+        "[[irrigator.sensor.outage]]\ntower = 2\nfrom_s = 300.0\nto_s = 100000.0\nfix = \"none\"",
+    );
+    let (sc, seed) = irrigator(&text);
+    for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        let r = run(&sc, seed, v).unwrap();
+        let info = &r.report.info;
+        assert!(!info.completed, "{v}");
+        let why = info.stop_reason.as_deref().unwrap();
+        assert!(why.contains('2'), "{v}: {why}");
+        let t_stop = info.stop_time_s.unwrap();
+        // Newest sample at 300 s, stale after 1.5 s, plus a tick.
+        assert!(
+            t_stop > 300.0 && t_stop < 300.0 + 1.5 + 1.0,
+            "{v}: stopped at {t_stop}"
+        );
+        // Everything ends still, not far from where the stop was commanded.
+        let last = r.series.last().unwrap();
+        assert!(
+            last.out_hz.iter().all(|&h| h == 0.0),
+            "{v}: {:?}",
+            last.out_hz
+        );
+        // Stopping distance: the 10 s / 50 Hz decel ramp from ~41 Hz (~0.1 m) plus the
+        // command link delay.
+        let coast = info.travelled_m - info.stopped_at_x_m.unwrap();
+        assert!(coast > 0.0 && coast < 0.2, "{v}: coasted {coast} m");
+        assert!(info.travelled_m < 10.0);
+    }
+}
+
+#[test]
+fn stuck_drive_stops_the_improved_law_before_the_field_limit() {
+    let text = scenario_text("1.5").replace(
+        "[irrigator.sensor]",
+        "[[irrigator.disturbance.stuck]]\ntower = 3\nat_s = 200.0\n\n[irrigator.sensor]",
+    );
+    let (sc, seed) = irrigator(&text);
+    let r = run(&sc, seed, IrrigatorVariant::Improved).unwrap();
+    let info = &r.report.info;
+    assert!(!info.completed);
+    let why = info.stop_reason.as_deref().unwrap();
+    assert!(
+        why.contains("DriveStuck") || why.contains("SyncLimit") || why.contains("ModelMismatch"),
+        "{why}"
+    );
+    assert!(info.stop_time_s.unwrap() > 200.0);
+    assert!(
+        r.report.max_sync() <= 0.31,
+        "drove on to {} m",
+        r.report.max_sync()
+    );
+    let last = r.series.last().unwrap();
+    assert!(last.out_hz.iter().all(|&h| h == 0.0));
+}
