@@ -12,4 +12,5 @@ pub mod law;
 pub mod models;
 pub mod report;
 pub mod scenario;
+pub mod sprayer;
 pub mod svg;

@@ -3,7 +3,8 @@
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use fieldctl_sim::scenario::{IrrigatorVariant, Machine, Scenario};
-use fieldctl_sim::{irrigator, report, svg};
+use fieldctl_sim::sprayer::SprayerLawKind;
+use fieldctl_sim::{irrigator, report, sprayer, svg};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -66,11 +67,35 @@ fn main() -> Result<()> {
                             .with_context(|| format!("writing {}", p.display()))?;
                     }
                 }
-                Machine::Sprayer(_) => {
+                Machine::Sprayer(spr) => {
                     if variant.is_some() {
-                        bail!("--variant applies to irrigator scenarios only");
+                        bail!(
+                            "--variant applies to irrigator scenarios only (a sprayer run compares pid and neuron)"
+                        );
                     }
-                    bail!("sprayer scenarios are not wired yet");
+                    let pid = sprayer::run(spr, sc.seed, SprayerLawKind::Pid)?;
+                    let neuron = sprayer::run(spr, sc.seed, SprayerLawKind::Neuron)?;
+                    let rep = report::SprayerReport {
+                        ground: spr.ground,
+                        shape: spr.shape,
+                        speed_mps: spr.speed_mps,
+                        pid,
+                        neuron,
+                    };
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&rep.to_json())?);
+                    } else {
+                        print!("{}", rep.to_text(&sc.name));
+                    }
+                    let runs = [&rep.pid, &rep.neuron];
+                    if let Some(p) = csv {
+                        std::fs::write(&p, report::sprayer_csv(&runs))
+                            .with_context(|| format!("writing {}", p.display()))?;
+                    }
+                    if let Some(p) = svg_path {
+                        std::fs::write(&p, svg::sprayer_svg(&sc.name, &runs))
+                            .with_context(|| format!("writing {}", p.display()))?;
+                    }
                 }
             }
         }

@@ -5,6 +5,8 @@
 //! controller sees). Units in the printed tables are the papers': cm and degrees.
 
 use crate::irrigator::IrrigatorRunInfo;
+use crate::scenario::{FieldShape, GroundKind};
+use crate::sprayer::{SprayerRun, law_name};
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 
@@ -300,4 +302,279 @@ mod tests {
         assert_eq!(paper_table3(1.5).unwrap()[5][1], 13.07);
         assert!(paper_table3(0.7).is_none());
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// Sprayer: seed 001 Tables 4-5
+// ---------------------------------------------------------------------------------------
+
+/// One block of seed 001 Table 4 / 5: (max, mean |d|) in cm for paths 1-3 and their
+/// average, per law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PaperSprayerBlock {
+    pub pid: [(f64, f64); 3],
+    pub pid_avg: (f64, f64),
+    pub neuron: [(f64, f64); 3],
+    pub neuron_avg: (f64, f64),
+    /// Eq 17 improvement (max, mean), %.
+    pub improvement: (f64, f64),
+}
+
+/// Seed 001 Table 4 (hard flat ground), square field.
+pub const PAPER_T4_SQUARE: PaperSprayerBlock = PaperSprayerBlock {
+    pid: [(7.41, 4.15), (7.52, 4.21), (7.97, 4.45)],
+    pid_avg: (7.63, 4.27),
+    neuron: [(6.52, 3.15), (6.23, 3.21), (6.68, 3.35)],
+    neuron_avg: (6.48, 3.24),
+    improvement: (15.9, 24.1),
+};
+/// Seed 001 Table 4, irregular (oblique) field.
+pub const PAPER_T4_OBLIQUE: PaperSprayerBlock = PaperSprayerBlock {
+    pid: [(7.06, 4.21), (7.63, 4.22), (7.46, 4.25)],
+    pid_avg: (7.38, 4.23),
+    neuron: [(6.24, 3.11), (6.46, 3.18), (6.55, 3.24)],
+    neuron_avg: (6.42, 3.17),
+    improvement: (13.0, 25.1),
+};
+/// Seed 001 Table 5 (field), square field.
+pub const PAPER_T5_SQUARE: PaperSprayerBlock = PaperSprayerBlock {
+    pid: [(10.41, 6.35), (11.66, 7.18), (10.97, 6.45)],
+    pid_avg: (11.01, 6.66),
+    neuron: [(8.88, 4.85), (8.23, 4.21), (8.68, 4.35)],
+    neuron_avg: (8.60, 4.47),
+    improvement: (21.8, 32.8),
+};
+/// Seed 001 Table 5, irregular (oblique) field (6.28 is a printed figure, not 2π).
+#[allow(clippy::approx_constant)]
+pub const PAPER_T5_OBLIQUE: PaperSprayerBlock = PaperSprayerBlock {
+    pid: [(10.61, 6.49), (10.47, 6.28), (11.66, 7.11)],
+    pid_avg: (10.91, 6.63),
+    neuron: [(8.19, 4.15), (8.85, 4.36), (8.86, 4.75)],
+    neuron_avg: (8.63, 4.42),
+    improvement: (20.9, 33.3),
+};
+
+/// The paper's block for a ground and field shape, and its table number.
+pub fn paper_sprayer(ground: GroundKind, shape: FieldShape) -> (u8, &'static PaperSprayerBlock) {
+    match (ground, shape) {
+        (GroundKind::Hard, FieldShape::Square) => (4, &PAPER_T4_SQUARE),
+        (GroundKind::Hard, FieldShape::Oblique) => (4, &PAPER_T4_OBLIQUE),
+        (GroundKind::Field, FieldShape::Square) => (5, &PAPER_T5_SQUARE),
+        (GroundKind::Field, FieldShape::Oblique) => (5, &PAPER_T5_OBLIQUE),
+    }
+}
+
+/// Eq 17, M = (S - M) / S · 100 %, or `None` when the baseline is zero.
+pub fn eq17(pid: f64, neuron: f64) -> Option<f64> {
+    rt_core::metrics::improvement_percent(pid, neuron).ok()
+}
+
+/// PID and single-neuron PID on the same plant and seed.
+#[derive(Debug, Clone)]
+pub struct SprayerReport {
+    pub ground: GroundKind,
+    pub shape: FieldShape,
+    pub speed_mps: f64,
+    pub pid: SprayerRun,
+    pub neuron: SprayerRun,
+}
+
+fn cm(v: f64) -> f64 {
+    v * 100.0
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.1}"))
+}
+
+impl SprayerReport {
+    /// Eq 17 on the line-change averages (max, mean), %.
+    pub fn improvement(&self) -> (Option<f64>, Option<f64>) {
+        let (pm, pa) = self.pid.line_change_average();
+        let (nm, na) = self.neuron.line_change_average();
+        (eq17(pm, nm), eq17(pa, na))
+    }
+
+    pub fn to_text(&self, title: &str) -> String {
+        let (table, paper) = paper_sprayer(self.ground, self.shape);
+        let mut s = String::new();
+        let _ = writeln!(s, "{title}");
+        let _ = writeln!(
+            s,
+            "sprayer, {} field on {} ground, {:.2} m/s (SIMULATED, not field data); paper: seed 001 Table {table}",
+            self.shape.as_str(),
+            self.ground.as_str(),
+            self.speed_mps
+        );
+        for r in [&self.pid, &self.neuron] {
+            let _ = writeln!(
+                s,
+                "  law {:<6}: {} after {:.1} s simulated ({}), pump on in line changes: {} ticks",
+                law_name(r.law),
+                if r.completed {
+                    "route completed"
+                } else {
+                    "STOPPED"
+                },
+                r.sim_time_s,
+                r.stop_reason.as_deref().unwrap_or("-"),
+                r.pump_on_in_line_change
+            );
+        }
+        let _ = writeln!(
+            s,
+            "line-change tracking error (eq 15-16 point-to-line, true pose) / cm"
+        );
+        let _ = writeln!(
+            s,
+            "{:<8} {:<7} | {:>8} {:>8} | {:>8} {:>8}",
+            "law", "path", "max|d|", "mean|d|", "paper", "paper"
+        );
+        let _ = writeln!(s, "{}", "-".repeat(58));
+        for (r, pp, pa) in [
+            (&self.pid, &paper.pid, paper.pid_avg),
+            (&self.neuron, &paper.neuron, paper.neuron_avg),
+        ] {
+            for (k, seg) in r.line_changes().enumerate() {
+                let p = pp.get(k);
+                let _ = writeln!(
+                    s,
+                    "{:<8} {:<7} | {:>8.2} {:>8.2} | {:>8} {:>8}",
+                    law_name(r.law),
+                    k + 1,
+                    cm(seg.stats.max_abs()),
+                    cm(seg.stats.mean_abs()),
+                    p.map_or("-".into(), |p| format!("{:.2}", p.0)),
+                    p.map_or("-".into(), |p| format!("{:.2}", p.1)),
+                );
+            }
+            let (m, a) = r.line_change_average();
+            let _ = writeln!(
+                s,
+                "{:<8} {:<7} | {:>8.2} {:>8.2} | {:>8.2} {:>8.2}",
+                law_name(r.law),
+                "average",
+                cm(m),
+                cm(a),
+                pa.0,
+                pa.1
+            );
+        }
+        let (im, ia) = self.improvement();
+        let _ = writeln!(
+            s,
+            "eq 17 improvement neuron vs pid: max {} %, mean {} %   (paper: {:.1} %, {:.1} %)",
+            opt(im),
+            opt(ia),
+            paper.improvement.0,
+            paper.improvement.1
+        );
+        let _ = writeln!(s, "spray rows (not in the paper's tables) / cm");
+        for r in [&self.pid, &self.neuron] {
+            let (m, a) = r.row_average();
+            let rows: Vec<String> = r
+                .rows()
+                .map(|x| format!("{:.2}/{:.2}", cm(x.stats.max_abs()), cm(x.stats.mean_abs())))
+                .collect();
+            let _ = writeln!(
+                s,
+                "{:<8} rows max/mean: {}  average {:.2}/{:.2}",
+                law_name(r.law),
+                rows.join("  "),
+                cm(m),
+                cm(a)
+            );
+        }
+        s
+    }
+
+    pub fn to_json(&self) -> Value {
+        let (table, paper) = paper_sprayer(self.ground, self.shape);
+        let law = |r: &SprayerRun, pp: &[(f64, f64); 3], pa: (f64, f64)| {
+            let paths: Vec<Value> = r
+                .line_changes()
+                .enumerate()
+                .map(|(k, seg)| {
+                    json!({
+                        "path": k + 1,
+                        "segment": seg.index,
+                        "max_abs_cm": cm(seg.stats.max_abs()),
+                        "mean_abs_cm": cm(seg.stats.mean_abs()),
+                        "paper": pp.get(k).map(|p| json!({"max_abs_cm": p.0, "mean_abs_cm": p.1})),
+                    })
+                })
+                .collect();
+            let rows: Vec<Value> = r
+                .rows()
+                .map(|seg| {
+                    json!({
+                        "segment": seg.index,
+                        "max_abs_cm": cm(seg.stats.max_abs()),
+                        "mean_abs_cm": cm(seg.stats.mean_abs()),
+                        "pump_on_ticks": seg.pump_on_ticks,
+                        "ticks": seg.ticks,
+                    })
+                })
+                .collect();
+            let (m, a) = r.line_change_average();
+            json!({
+                "law": law_name(r.law),
+                "completed": r.completed,
+                "stop_reason": r.stop_reason,
+                "stop_time_s": r.stop_time_s,
+                "sim_time_s": r.sim_time_s,
+                "pump_on_in_line_change_ticks": r.pump_on_in_line_change,
+                "line_changes": paths,
+                "average": {"max_abs_cm": cm(m), "mean_abs_cm": cm(a),
+                            "paper": {"max_abs_cm": pa.0, "mean_abs_cm": pa.1}},
+                "rows": rows,
+            })
+        };
+        let (im, ia) = self.improvement();
+        json!({
+            "machine": "sprayer",
+            "simulated": true,
+            "paper_table": table,
+            "ground": self.ground.as_str(),
+            "field": self.shape.as_str(),
+            "speed_m_per_s": self.speed_mps,
+            "pid": law(&self.pid, &paper.pid, paper.pid_avg),
+            "neuron": law(&self.neuron, &paper.neuron, paper.neuron_avg),
+            "eq17_improvement_percent": {"max": im, "mean": ia,
+                "paper": {"max": paper.improvement.0, "mean": paper.improvement.1}},
+        })
+    }
+}
+
+/// CSV of both sprayer runs (column `law`).
+pub fn sprayer_csv(runs: &[&SprayerRun]) -> String {
+    let mut s = String::from(
+        "law,t_s,x_m,y_m,theta_rad,segment,kind,state,pump,d_m,steer_lf_rad,steer_lr_rad,steer_rr_rad,steer_rf_rad,speed_lf_mps,speed_lr_mps,speed_rr_mps,speed_rf_mps\n",
+    );
+    for r in runs {
+        for row in &r.series {
+            let _ = write!(
+                s,
+                "{},{},{},{},{},{},{:?},{:?},{},{}",
+                law_name(r.law),
+                row.t,
+                row.x,
+                row.y,
+                row.theta,
+                row.segment,
+                row.kind,
+                row.state,
+                u8::from(row.pump),
+                row.d
+            );
+            for a in row.steer {
+                let _ = write!(s, ",{a}");
+            }
+            for v in row.speed {
+                let _ = write!(s, ",{v}");
+            }
+            s.push('\n');
+        }
+    }
+    s
 }

@@ -216,6 +216,8 @@ struct RawField {
     row_spacing_m: f64,
     /// Angle of the headland edge against the perpendicular of the rows (oblique only).
     edge_angle_deg: f64,
+    /// Straight drive with the pump off before the first row (FSM S1), m.
+    lead_in_m: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -243,6 +245,8 @@ struct RawSprController {
 #[serde(deny_unknown_fields)]
 struct RawChassis {
     steer_rate_deg_per_s: f64,
+    /// Steady-state steering following error as a percentage of the commanded angle.
+    steer_error_percent: f64,
     wheel_speed_tau_s: f64,
 }
 
@@ -476,6 +480,7 @@ pub struct SprayerScenario {
     pub row_length_m: f64,
     pub row_spacing_m: f64,
     pub edge_angle_rad: f64,
+    pub lead_in_m: f64,
     pub track_m: f64,
     pub wheelbase_m: f64,
     pub steer_limit_rad: f64,
@@ -488,6 +493,8 @@ pub struct SprayerScenario {
     pub eta_d: f64,
     pub stale_after_s: f64,
     pub steer_rate_rad_s: f64,
+    /// Bound of each wheel's steady-state steering gain error (0.022 = 2.2 %).
+    pub steer_error: f64,
     pub wheel_speed_tau_s: f64,
     pub ground: GroundKind,
     pub slip: SlipWalk,
@@ -922,6 +929,7 @@ impl RawSprayer {
             row_length_m,
             row_spacing_m,
             edge_angle_rad: edge_angle_deg.to_radians(),
+            lead_in_m: range("sprayer.field.lead_in_m", f.lead_in_m, 0.0, 100.0)?,
             track_m: range("sprayer.geometry.track_m", g.track_m, 0.3, 10.0)?,
             wheelbase_m: range("sprayer.geometry.wheelbase_m", g.wheelbase_m, 0.3, 10.0)?,
             steer_limit_rad: range(
@@ -951,6 +959,12 @@ impl RawSprayer {
                 720.0,
             )?
             .to_radians(),
+            steer_error: range(
+                "sprayer.chassis.steer_error_percent",
+                ch.steer_error_percent,
+                0.0,
+                20.0,
+            )? / 100.0,
             wheel_speed_tau_s: range(
                 "sprayer.chassis.wheel_speed_tau_s",
                 ch.wheel_speed_tau_s,

@@ -263,3 +263,75 @@ pub fn irrigator_svg(title: &str, series: &[TimeRow]) -> String {
     );
     document(900.0, 1160.0, &body)
 }
+
+/// Sprayer plot after seed 001 Fig. 10/12: planned route and the driven tracks of both
+/// laws, and the tracking error over time.
+pub fn sprayer_svg(title: &str, runs: &[&crate::sprayer::SprayerRun]) -> String {
+    let mut body = String::new();
+    let _ = writeln!(
+        body,
+        "<text x=\"450\" y=\"22\" text-anchor=\"middle\" font-size=\"16\">{} (simulated)</text>",
+        esc(title)
+    );
+    let route: Vec<(f64, f64)> = runs
+        .first()
+        .map(|r| {
+            let mut v: Vec<(f64, f64)> = r.route.iter().map(|s| s.0).collect();
+            if let Some(last) = r.route.last() {
+                v.push(last.1);
+            }
+            v
+        })
+        .unwrap_or_default();
+    let tracks: Vec<Vec<(f64, f64)>> = runs
+        .iter()
+        .map(|r| r.series.iter().map(|p| (p.x, p.y)).collect())
+        .collect();
+    let mut ts = vec![Series {
+        label: "planned route".into(),
+        points: &route,
+    }];
+    for (r, p) in runs.iter().zip(&tracks) {
+        ts.push(Series {
+            label: format!("track, {}", crate::sprayer::law_name(r.law)),
+            points: p,
+        });
+    }
+    panel(
+        &mut body,
+        (0.0, 30.0, 900.0, 420.0),
+        "route and driven track (route frame)",
+        "x / m",
+        "y / m",
+        &ts,
+        true,
+    );
+    let errs: Vec<Vec<(f64, f64)>> = runs
+        .iter()
+        .map(|r| {
+            r.series
+                .iter()
+                .filter(|p| p.d.is_finite())
+                .map(|p| (p.t, p.d * 100.0))
+                .collect()
+        })
+        .collect();
+    let es: Vec<Series<'_>> = runs
+        .iter()
+        .zip(&errs)
+        .map(|(r, p)| Series {
+            label: crate::sprayer::law_name(r.law).into(),
+            points: p,
+        })
+        .collect();
+    panel(
+        &mut body,
+        (0.0, 450.0, 900.0, 300.0),
+        "tracking error d to the current segment (eq 15-16, signed)",
+        "t / s",
+        "d / cm",
+        &es,
+        false,
+    );
+    document(900.0, 760.0, &body)
+}
