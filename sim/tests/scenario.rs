@@ -88,3 +88,36 @@ fn missing_key_is_an_error_naming_it() {
     let e = Scenario::from_toml(&t).unwrap_err();
     assert!(e.to_string().contains("stale_after_s"), "{e}");
 }
+
+#[test]
+fn sprayer_keys_are_checked_and_named() {
+    let base = std::fs::read_to_string(format!(
+        "{}/scenarios/sprayer-oblique-field.toml",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let t = base.replace(
+        "wheel_speed_tau_s = 0.3",
+        "wheel_speed_tau_s = 0.3\nwheel_tau = 1.0",
+    );
+    let e = Scenario::from_toml(&t).unwrap_err();
+    assert!(e.to_string().contains("wheel_tau"), "{e}");
+    let t = base.replace("steer_error_percent = 2.2", "steer_error_percent = 45.0");
+    match Scenario::from_toml(&t).unwrap_err() {
+        ScenarioError::Range { key, allowed, .. } => {
+            assert_eq!(key, "sprayer.chassis.steer_error_percent");
+            assert_eq!(allowed, "0 ..= 20");
+        }
+        e => panic!("{e}"),
+    }
+    let t = base.replace("edge_angle_deg = 20.0", "edge_angle_deg = 0.0");
+    match Scenario::from_toml(&t).unwrap_err() {
+        ScenarioError::Invalid { key, .. } => assert_eq!(key, "sprayer.field.edge_angle_deg"),
+        e => panic!("{e}"),
+    }
+    let t = base.replace("kind = \"field\"", "kind = \"ice\"");
+    match Scenario::from_toml(&t).unwrap_err() {
+        ScenarioError::Invalid { key, .. } => assert_eq!(key, "sprayer.ground.kind"),
+        e => panic!("{e}"),
+    }
+}
