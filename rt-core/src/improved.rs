@@ -44,7 +44,10 @@
 //! before it changes any state.
 
 use crate::control::{MAX_DT, ParamError, PathInput, PathLaw, PathParams, StepError, TowerFault};
-use crate::drive::{DriveMap, DriveParams, FreqCommand};
+use crate::drive::{DriveMap, DriveParams, FreqCommand, Saturation};
+use crate::machine::{
+    DriveCommand, IrrigatorErrors, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, StopReason,
+};
 
 /// Largest number of sub-towers.
 pub use crate::control::MAX_SUB_TOWERS;
@@ -168,20 +171,9 @@ fn chk(field: &'static str, value: f64, min: f64, max: f64) -> Result<(), ParamE
     }
 }
 
-/// One tower's newest sample as the law sees it.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TowerSample {
-    /// Position along the path, m.
-    pub x: f64,
-    /// Position across the path, m.
-    pub y: f64,
-    /// Heading error θ - θ_s, rad.
-    pub heading_error: f64,
-    /// Age of the sample at this step (now - epoch), s.
-    pub age: f64,
-    /// The sample is a valid RTK fixed solution.
-    pub valid: bool,
-}
+/// One tower's newest sample: the same type every irrigator law takes
+/// (`crate::machine::TowerSample`; `age` is now − epoch, `heading_error` θ − θ_s).
+pub use crate::machine::TowerSample;
 
 /// Why the law stopped the machine.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -364,10 +356,17 @@ impl ImprovedLaw {
             });
         }
         for t in towers {
+            // An invalid tower's coordinates are not inspected (they may be NaN); it
+            // stops the machine below.
+            let coords = if t.valid {
+                [t.x, t.y, t.heading_error]
+            } else {
+                [0.0; 3]
+            };
             for (name, v) in [
-                ("x", t.x),
-                ("y", t.y),
-                ("heading_error", t.heading_error),
+                ("x", coords[0]),
+                ("y", coords[1]),
+                ("heading_error", coords[2]),
                 ("age", t.age),
             ] {
                 if !v.is_finite() {
@@ -556,6 +555,61 @@ impl ImprovedLaw {
     }
 }
 
+/// The improved law behind the common irrigator interface, so the kernel (and the
+/// safety latch of `crate::machine::IrrigatorController`) runs it exactly like the
+/// paper's law. `input.time` is not used: the law keeps its own clock from `dt`.
+impl IrrigatorLaw for ImprovedLaw {
+    fn n_sub(&self) -> usize {
+        self.p.n_towers
+    }
+
+    fn step(&mut self, input: &IrrigatorInput, dt: f64) -> Result<IrrigatorOutput, StepError> {
+        let n = self.p.n_towers;
+        let out = ImprovedLaw::step(self, &input.towers, input.v_s, dt)?;
+        if let Some(f) = out.fault {
+            let reason = match f {
+                ImprovedFault::Tower { index, reason } => StopReason::Tower {
+                    index,
+                    fault: reason,
+                },
+                ImprovedFault::Path(e) => StopReason::Step(e),
+                other => StopReason::Supervision(other),
+            };
+            return Ok(IrrigatorOutput::stopped(n, reason));
+        }
+        let cmd = |k: usize| DriveCommand {
+            speed: out.speeds[k],
+            freq: out.freq[k],
+        };
+        let mut sub = heapless::Vec::new();
+        let mut sync = heapless::Vec::new();
+        for i in 0..n {
+            // n <= MAX_SUB_TOWERS, validated at construction
+            let _ = sub.push(cmd(i + 2));
+            let _ = sync.push(out.e_s[i]);
+        }
+        let saturated = out.freq[..n + 2]
+            .iter()
+            .any(|f| f.saturated != Saturation::None);
+        Ok(IrrigatorOutput {
+            main_left: cmd(0),
+            main_right: cmd(1),
+            sub,
+            errors: IrrigatorErrors {
+                e_l: out.e_l,
+                e_theta: out.e_theta,
+                sync,
+            },
+            stop: None,
+            saturated,
+        })
+    }
+
+    fn reset(&mut self) {
+        ImprovedLaw::reset(self);
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::needless_range_loop)]
 mod tests {
@@ -735,5 +789,48 @@ mod tests {
             x1 += 0.0;
         }
         panic!("a stuck drive was never detected");
+    }
+
+    #[test]
+    fn runs_behind_the_common_interface_and_latch() {
+        use crate::machine::{IrrigatorController, IrrigatorInput, StopReason};
+        let law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();
+        let mut ctl = IrrigatorController::new(law);
+        let mut input = IrrigatorInput {
+            time: 0.0,
+            v_s: V,
+            towers: heapless::Vec::new(),
+        };
+        for t in samples(&[0.0, -0.05, 0.0, 0.0, 0.0], 0.2) {
+            input.towers.push(t).unwrap();
+        }
+        assert_eq!(ctl.step(&input, 0.1).stop, Some(StopReason::NotArmed));
+        ctl.rearm();
+        let out = ctl.step(&input, 0.1);
+        assert_eq!(out.stop, None);
+        assert_eq!(out.sub.len(), 4);
+        assert!(
+            out.sub[0].speed > out.sub[1].speed,
+            "lagging tower 1 sped up"
+        );
+        assert!(out.main_left.freq.hz > 0.0);
+        // An invalid tower may carry NaN: it is a stop, not a refused step.
+        input.towers[2].valid = false;
+        input.towers[2].x = f64::NAN;
+        let out = ctl.step(&input, 0.1);
+        assert!(out.all_stopped());
+        assert_eq!(
+            out.stop,
+            Some(StopReason::Tower {
+                index: 2,
+                fault: TowerFault::Invalid
+            })
+        );
+        input.towers[2].valid = true;
+        input.towers[2].x = 0.0;
+        assert!(
+            ctl.step(&input, 0.1).all_stopped(),
+            "latched until re-armed"
+        );
     }
 }

@@ -53,12 +53,14 @@ pub trait SimLaw {
     fn step(&mut self, obs: &[Obs], v_s: f64, dt: f64) -> LawOutput;
 }
 
-use rt_core::control::{
-    CascadeParams, IrrigatorGains, PaperGains, PathInput, PathLaw, PathParams, SubTowerCascade,
-};
+use rt_core::control::{CascadeParams, IrrigatorGains, PaperGains, PathParams};
 pub use rt_core::drive::DriveMap;
-use rt_core::drive::{DriveParams, FreqCommand};
-use rt_core::improved::{ImprovedLaw, ImprovedParams, TowerSample};
+use rt_core::drive::DriveParams;
+use rt_core::improved::{ImprovedLaw, ImprovedParams};
+use rt_core::machine::{
+    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, IrrigatorParams, PaperLaw,
+    StopReason, TowerSample,
+};
 
 /// The drive map of seed 000 Table 1 (`rt_core::drive`).
 pub fn drive_map() -> DriveMap {
@@ -90,31 +92,26 @@ fn params_err(e: impl std::fmt::Display) -> LawError {
     LawError::Params(e.to_string())
 }
 
-/// Build the law of `variant` for a scenario.
+/// Build the law of `variant` for a scenario, behind rt-core's safety latch, armed.
 pub fn irrigator_law(
     sc: &IrrigatorScenario,
     variant: IrrigatorVariant,
 ) -> Result<Box<dyn SimLaw>, LawError> {
-    let map = drive_map();
-    match variant {
+    let law: Box<dyn IrrigatorLaw> = match variant {
         IrrigatorVariant::Paper => {
             let g = gains(sc);
-            let cascade = SubTowerCascade::new(CascadeParams {
-                n_towers: sc.sub_towers,
-                k_p: g.k_p,
-                k_i: g.k_i,
-                ..CascadeParams::paper()
-            })
-            .map_err(params_err)?;
-            let path = PathLaw::new(path_params(sc)).map_err(params_err)?;
-            Ok(Box::new(Paper {
-                n: sc.sub_towers,
-                path,
-                cascade,
-                map,
-                stale: sc.stale_after_s,
-                e_s: vec![0.0; sc.sub_towers],
-            }))
+            let p = IrrigatorParams {
+                path: path_params(sc),
+                cascade: CascadeParams {
+                    n_towers: sc.sub_towers,
+                    k_p: g.k_p,
+                    k_i: g.k_i,
+                    ..CascadeParams::paper()
+                },
+                max_sample_age: sc.stale_after_s,
+                ..IrrigatorParams::paper()
+            };
+            Box::new(PaperLaw::new(p).map_err(params_err)?)
         }
         IrrigatorVariant::Improved => {
             let mut p = ImprovedParams::seed000(sc.sub_towers, sc.drive.accel_s.max(1e-3));
@@ -122,110 +119,64 @@ pub fn irrigator_law(
             p.ramp_up_hz_per_s = sc.drive.base_hz / sc.drive.accel_s.max(1e-3);
             p.ramp_down_hz_per_s = sc.drive.base_hz / sc.drive.decel_s.max(1e-3);
             p.max_age = sc.stale_after_s;
-            let law = ImprovedLaw::new(p).map_err(params_err)?;
-            Ok(Box::new(Improved {
-                n: sc.sub_towers,
-                law,
-                samples: vec![TowerSample::default(); sc.sub_towers + 1],
-            }))
+            Box::new(ImprovedLaw::new(p).map_err(params_err)?)
         }
-    }
+    };
+    let mut ctl = IrrigatorController::new(law);
+    // The simulated operator arms once every tower has a fix (see `irrigator::run`).
+    ctl.rearm();
+    Ok(Box::new(Machine {
+        n: sc.sub_towers,
+        ctl,
+        time: 0.0,
+    }))
 }
 
-fn check_towers(obs: &[Obs], stale: f64) -> Option<String> {
-    for (i, o) in obs.iter().enumerate() {
-        if !o.present {
-            return Some(format!("tower {i}: no RTK sample"));
-        }
-        if !o.fixed {
-            return Some(format!("tower {i}: no RTK fixed solution"));
-        }
-        if o.age_s > stale {
-            return Some(format!("tower {i}: newest sample {:.2} s old", o.age_s));
-        }
-    }
-    None
-}
-
-fn hz(map: &DriveMap, v: f64) -> f64 {
-    map.speed_to_freq(v)
-        .map_or(0.0, |c: FreqCommand| c.signed_hz())
-}
-
-/// Seed 000 eq 14-22 from `rt_core::control` (path law + cascade PI, eq 22 form).
-struct Paper {
+/// `rt_core::machine::IrrigatorController` around either law: the kernel's code path.
+struct Machine {
     n: usize,
-    path: PathLaw,
-    cascade: SubTowerCascade,
-    map: DriveMap,
-    stale: f64,
-    e_s: Vec<f64>,
+    ctl: IrrigatorController<Box<dyn IrrigatorLaw>>,
+    time: f64,
 }
 
-impl SimLaw for Paper {
+fn reason(r: &StopReason) -> String {
+    match r {
+        StopReason::Tower { index, fault } => format!("tower {index}: {fault}"),
+        other => format!("{other:?}"),
+    }
+}
+
+impl SimLaw for Machine {
     fn step(&mut self, obs: &[Obs], v_s: f64, dt: f64) -> LawOutput {
-        if let Some(why) = check_towers(obs, self.stale) {
-            return LawOutput::stopped(self.n, &why);
-        }
-        let input = PathInput {
-            e_l: obs[0].y,
-            e_theta: obs[0].heading,
+        self.time += dt;
+        let mut input = IrrigatorInput {
+            time: self.time,
             v_s,
+            ..IrrigatorInput::default()
         };
-        let path = match self.path.step(input, dt) {
-            Ok(p) => p,
-            Err(e) => return LawOutput::stopped(self.n, &format!("path law: {e}")),
-        };
-        for i in 0..self.n {
-            self.e_s[i] = obs[i + 1].x - obs[0].x;
-        }
-        let casc = match self.cascade.step(path.v0, &self.e_s, dt) {
-            Ok(c) => c,
-            Err(e) => return LawOutput::stopped(self.n, &format!("cascade: {e}")),
-        };
-        let mut drive_hz = vec![0.0; self.n + 2];
-        drive_hz[0] = hz(&self.map, path.v_left);
-        drive_hz[1] = hz(&self.map, path.v_right);
-        for i in 0..self.n {
-            drive_hz[i + 2] = hz(&self.map, casc.speeds[i]);
-        }
-        LawOutput {
-            drive_hz,
-            stop: None,
-        }
-    }
-}
-
-/// `rt_core::improved::ImprovedLaw`.
-struct Improved {
-    n: usize,
-    law: ImprovedLaw,
-    samples: Vec<TowerSample>,
-}
-
-impl SimLaw for Improved {
-    fn step(&mut self, obs: &[Obs], v_s: f64, dt: f64) -> LawOutput {
-        for (s, o) in self.samples.iter_mut().zip(obs) {
-            *s = TowerSample {
+        for o in obs {
+            let s = TowerSample {
                 x: o.x,
                 y: o.y,
                 heading_error: o.heading,
-                age: if o.present { o.age_s } else { f64::MAX },
                 valid: o.present && o.fixed,
+                age: if o.present { o.age_s } else { f64::MAX },
             };
+            if input.towers.push(s).is_err() {
+                return LawOutput::stopped(self.n, "more towers than rt-core supports");
+            }
         }
-        match self.law.step(&self.samples, v_s, dt) {
-            Ok(out) => match out.fault {
-                Some(f) => LawOutput::stopped(self.n, &format!("{f:?}")),
-                None => LawOutput {
-                    drive_hz: out.freq[..self.n + 2]
-                        .iter()
-                        .map(|c| c.signed_hz())
-                        .collect(),
-                    stop: None,
-                },
-            },
-            Err(e) => LawOutput::stopped(self.n, &format!("improved law: {e}")),
+        let out: IrrigatorOutput = self.ctl.step(&input, dt);
+        if let Some(r) = out.stop {
+            return LawOutput::stopped(self.n, &reason(&r));
+        }
+        let mut drive_hz = Vec::with_capacity(self.n + 2);
+        drive_hz.push(out.main_left.freq.signed_hz());
+        drive_hz.push(out.main_right.freq.signed_hz());
+        drive_hz.extend(out.sub.iter().map(|d| d.freq.signed_hz()));
+        LawOutput {
+            drive_hz,
+            stop: None,
         }
     }
 }

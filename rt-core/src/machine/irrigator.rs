@@ -143,6 +143,9 @@ pub enum StopReason {
     },
     /// The law refused the step.
     Step(StepError),
+    /// A law's own supervision tripped (the improved law's drive-model, stuck-drive
+    /// and sync-limit checks, `crate::improved`).
+    Supervision(crate::improved::ImprovedFault),
 }
 
 /// Output of one irrigator step.
