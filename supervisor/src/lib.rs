@@ -1,3 +1,13 @@
-//! placeholder, filled by its issue
+//! fieldctl supervisor: starts and watches every process of a machine's stack, enforces the
+//! sensor-to-actuator latency budget, latches safe stops, hot-swaps bridges and serves the
+//! operator CLI over a Unix socket.
+//!
+//! The pure parts ([`config`], [`safety`], [`latency`]) have no I/O; [`process`] and
+//! [`control`] hold the OS glue.
 
+pub mod config;
+pub mod control;
 pub mod host_check;
+pub mod latency;
+pub mod process;
+pub mod safety;

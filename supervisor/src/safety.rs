@@ -1,0 +1,610 @@
+//! The latched safety state machine, pure: no clock, no I/O. Time is passed in as a
+//! [`Duration`] since supervisor start (wall clock; budgets are already divided by K).
+//!
+//! [`Monitor`] turns observations (process liveness, heartbeats, sample ages, drive faults,
+//! fix quality, sync errors) into the set of *active* stop conditions. [`Latch`] holds the
+//! safety state: the first active condition while armed latches `SafeStopped(cause)`; it
+//! stays latched until an operator re-arms, and re-arming is refused while any condition
+//! is still active.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::time::Duration;
+
+/// Why the machine is (or would be) stopped.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "cause", rename_all = "snake_case")]
+pub enum Cause {
+    /// Start-up: nothing has been armed yet.
+    NotArmed,
+    /// An operator asked for a stop.
+    Operator,
+    /// A supervised process is dead (or hung) and not back within the allowed time.
+    ProcessDown { process: String, down_ms: u32 },
+    /// An input's newest sample is older than the budget.
+    StaleInput { input: String, age_ms: u32 },
+    /// A drive reports a fault code.
+    DriveFault { drive: String, code: u32 },
+    /// RTK fixed solution lost beyond the grace period.
+    RtkFixLost { input: String, lost_ms: u32 },
+    /// A sub-tower's sync error beyond the field limit.
+    SyncError { tower: u32, error_mm: i32 },
+    /// Sensor-to-actuator latency over the budget.
+    LatencyOverBudget { latency_ms: u32 },
+    /// The kernel itself stopped the machine and says why.
+    KernelStop { code: u32 },
+    /// A hot-swapped bridge was not healthy within the budget.
+    SwapFailed { bridge: String },
+    /// The job finished (simulated run done).
+    JobDone,
+    /// The stack is shutting down.
+    Shutdown,
+}
+
+impl Cause {
+    /// Stable numeric code, carried in the iceoryx2 SafetyState.
+    pub fn code(&self) -> u32 {
+        match self {
+            Cause::NotArmed => 1,
+            Cause::Operator => 2,
+            Cause::ProcessDown { .. } => 3,
+            Cause::StaleInput { .. } => 4,
+            Cause::DriveFault { .. } => 5,
+            Cause::RtkFixLost { .. } => 6,
+            Cause::SyncError { .. } => 7,
+            Cause::LatencyOverBudget { .. } => 8,
+            Cause::KernelStop { .. } => 9,
+            Cause::SwapFailed { .. } => 10,
+            Cause::JobDone => 11,
+            Cause::Shutdown => 12,
+        }
+    }
+
+    /// Same kind of condition on the same subject (ignores the measured figure), used to
+    /// decide whether a latched cause still persists.
+    pub fn same_subject(&self, other: &Cause) -> bool {
+        use Cause::*;
+        match (self, other) {
+            (ProcessDown { process: a, .. }, ProcessDown { process: b, .. }) => a == b,
+            (StaleInput { input: a, .. }, StaleInput { input: b, .. }) => a == b,
+            (DriveFault { drive: a, .. }, DriveFault { drive: b, .. }) => a == b,
+            (RtkFixLost { input: a, .. }, RtkFixLost { input: b, .. }) => a == b,
+            (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
+            (SwapFailed { bridge: a }, SwapFailed { bridge: b }) => a == b,
+            (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
+        }
+    }
+}
+
+impl fmt::Display for Cause {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Cause::NotArmed => write!(f, "not armed yet"),
+            Cause::Operator => write!(f, "operator stop"),
+            Cause::ProcessDown { process, down_ms } => write!(f, "process {process} down for {down_ms} ms"),
+            Cause::StaleInput { input, age_ms } => write!(f, "input {input} stale: newest sample {age_ms} ms old"),
+            Cause::DriveFault { drive, code } => write!(f, "drive {drive} fault code {code:#06x}"),
+            Cause::RtkFixLost { input, lost_ms } => write!(f, "RTK fixed solution of {input} lost for {lost_ms} ms"),
+            Cause::SyncError { tower, error_mm } => write!(f, "tower {tower} sync error {error_mm} mm beyond limit"),
+            Cause::LatencyOverBudget { latency_ms } => write!(f, "sensor-to-actuator latency {latency_ms} ms over budget"),
+            Cause::KernelStop { code } => write!(f, "kernel stopped the machine (code {code})"),
+            Cause::SwapFailed { bridge } => write!(f, "hot swap of {bridge} failed: replacement not healthy in time"),
+            Cause::JobDone => write!(f, "job done"),
+            Cause::Shutdown => write!(f, "shutdown"),
+        }
+    }
+}
+
+/// The safety state.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum SafetyState {
+    Armed { since_ms: u64 },
+    SafeStopped { cause: Cause, since_ms: u64 },
+}
+
+impl SafetyState {
+    pub fn is_armed(&self) -> bool {
+        matches!(self, SafetyState::Armed { .. })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ArmError {
+    #[error("re-arm refused: {0} (still active)")]
+    CausePersists(Cause),
+}
+
+fn ms(d: Duration) -> u64 {
+    d.as_millis() as u64
+}
+
+fn ms32(d: Duration) -> u32 {
+    d.as_millis().min(u32::MAX as u128) as u32
+}
+
+/// Latched safety state.
+#[derive(Debug, Clone)]
+pub struct Latch {
+    state: SafetyState,
+    /// Every transition, for the final report.
+    events: Vec<Event>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Event {
+    pub at_ms: u64,
+    pub state: SafetyState,
+}
+
+impl Default for Latch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Latch {
+    pub fn new() -> Self {
+        Latch { state: SafetyState::SafeStopped { cause: Cause::NotArmed, since_ms: 0 }, events: Vec::new() }
+    }
+
+    pub fn state(&self) -> &SafetyState {
+        &self.state
+    }
+
+    pub fn events(&self) -> &[Event] {
+        &self.events
+    }
+
+    fn set(&mut self, now: Duration, state: SafetyState) {
+        self.events.push(Event { at_ms: ms(now), state: state.clone() });
+        self.state = state;
+    }
+
+    /// Feeds the active conditions; returns true if this call latched a safe stop.
+    /// While stopped, new conditions do not replace the first cause.
+    pub fn update(&mut self, now: Duration, active: &[Cause]) -> bool {
+        if self.state.is_armed()
+            && let Some(c) = active.first()
+        {
+            self.set(now, SafetyState::SafeStopped { cause: c.clone(), since_ms: ms(now) });
+            return true;
+        }
+        false
+    }
+
+    /// Operator stop; always accepted. Returns true if it changed the state.
+    pub fn stop(&mut self, now: Duration, cause: Cause) -> bool {
+        if self.state.is_armed() {
+            self.set(now, SafetyState::SafeStopped { cause, since_ms: ms(now) });
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Operator re-arm; refused while any stop condition is active.
+    pub fn arm(&mut self, now: Duration, active: &[Cause]) -> Result<(), ArmError> {
+        if let Some(c) = active.first() {
+            return Err(ArmError::CausePersists(c.clone()));
+        }
+        if !self.state.is_armed() {
+            self.set(now, SafetyState::Armed { since_ms: ms(now) });
+        }
+        Ok(())
+    }
+}
+
+/// Thresholds in wall-clock time.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub budget: Duration,
+    pub process_return: Duration,
+    pub heartbeat_deadline: Duration,
+    pub rtk_fix_grace: Duration,
+    pub sync_limit_m: f64,
+}
+
+impl From<crate::config::Budget> for Limits {
+    fn from(b: crate::config::Budget) -> Self {
+        Limits {
+            budget: b.total,
+            process_return: b.bridge_return,
+            heartbeat_deadline: b.heartbeat_deadline,
+            rtk_fix_grace: b.rtk_fix_grace,
+            sync_limit_m: b.sync_limit_m,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+struct ProcWatch {
+    alive: bool,
+    last_heartbeat: Option<Duration>,
+    /// When the process was last seen dead or hung; None while healthy.
+    down_since: Option<Duration>,
+    /// Liveness is not judged while a swap is in progress (the swap has its own deadline).
+    exempt: bool,
+}
+
+#[derive(Debug, Clone, Default)]
+struct InputWatch {
+    /// Wall time at which the newest sample was received (by its bridge).
+    newest_rx: Option<Duration>,
+    fixed: bool,
+    fix_lost_since: Option<Duration>,
+    /// Only GNSS inputs have a fix.
+    has_fix: bool,
+}
+
+/// Evaluates the stop conditions from observations. Pure.
+#[derive(Debug, Clone)]
+pub struct Monitor {
+    limits: Limits,
+    procs: BTreeMap<String, ProcWatch>,
+    inputs: BTreeMap<String, InputWatch>,
+    drive_faults: BTreeMap<String, u32>,
+    sync_errors_m: BTreeMap<u32, f64>,
+    worst_latency: Option<Duration>,
+    kernel_stop: Option<u32>,
+    swap_failed: Option<String>,
+}
+
+impl Monitor {
+    pub fn new(limits: Limits) -> Self {
+        Monitor {
+            limits,
+            procs: BTreeMap::new(),
+            inputs: BTreeMap::new(),
+            drive_faults: BTreeMap::new(),
+            sync_errors_m: BTreeMap::new(),
+            worst_latency: None,
+            kernel_stop: None,
+            swap_failed: None,
+        }
+    }
+
+    pub fn limits(&self) -> Limits {
+        self.limits
+    }
+
+    /// Registers a process to watch; `now` starts its first heartbeat deadline. A process
+    /// without a heartbeat is judged by OS liveness alone.
+    pub fn watch_process(&mut self, name: &str, now: Duration, heartbeats: bool) {
+        self.procs.insert(
+            name.to_string(),
+            ProcWatch {
+                alive: true,
+                last_heartbeat: heartbeats.then_some(now),
+                down_since: None,
+                exempt: false,
+            },
+        );
+    }
+
+    /// Whether the process is running and (if it heartbeats) on time.
+    pub fn healthy(&self, name: &str, now: Duration) -> bool {
+        self.procs.get(name).is_some_and(|p| {
+            p.alive
+                && p.down_since.is_none()
+                && p.last_heartbeat.is_none_or(|t| now.saturating_sub(t) <= self.limits.heartbeat_deadline)
+        })
+    }
+
+    pub fn unwatch_process(&mut self, name: &str) {
+        self.procs.remove(name);
+    }
+
+    /// The OS reports the process (or its iceoryx2 node) dead.
+    pub fn process_died(&mut self, name: &str, now: Duration) {
+        if let Some(p) = self.procs.get_mut(name) {
+            p.alive = false;
+            p.down_since.get_or_insert(now);
+        }
+    }
+
+    /// A (re)started process; it must heartbeat to count as back.
+    pub fn process_started(&mut self, name: &str) {
+        if let Some(p) = self.procs.get_mut(name) {
+            p.alive = true;
+        }
+    }
+
+    pub fn heartbeat(&mut self, name: &str, now: Duration) {
+        if let Some(p) = self.procs.get_mut(name) {
+            p.last_heartbeat = Some(now);
+            if p.alive {
+                p.down_since = None;
+            }
+        }
+    }
+
+    /// A process without heartbeats counts as back as soon as it runs.
+    pub fn process_running(&mut self, name: &str) {
+        if let Some(p) = self.procs.get_mut(name)
+            && p.last_heartbeat.is_none()
+        {
+            p.alive = true;
+            p.down_since = None;
+        }
+    }
+
+    pub fn set_exempt(&mut self, name: &str, exempt: bool, now: Duration) {
+        if let Some(p) = self.procs.get_mut(name) {
+            p.exempt = exempt;
+            if !exempt {
+                // the swap handed over: the new process must keep heartbeating from here
+                if p.last_heartbeat.is_some() {
+                    p.last_heartbeat = Some(now);
+                }
+                p.down_since = None;
+                p.alive = true;
+            }
+        }
+    }
+
+    /// Name of every process whose heartbeat is overdue while the OS says it runs (hung).
+    pub fn hung(&self, now: Duration) -> Vec<String> {
+        self.procs
+            .iter()
+            .filter(|(_, p)| {
+                p.alive
+                    && !p.exempt
+                    && p.last_heartbeat.is_some_and(|t| now.saturating_sub(t) > self.limits.heartbeat_deadline)
+            })
+            .map(|(n, _)| n.clone())
+            .collect()
+    }
+
+    /// An input sample, with its receive time converted to supervisor wall time.
+    pub fn sample(&mut self, input: &str, rx: Duration, rtk_fixed: Option<bool>, now: Duration) {
+        let w = self.inputs.entry(input.to_string()).or_default();
+        if w.newest_rx.is_none_or(|t| rx > t) {
+            w.newest_rx = Some(rx);
+        }
+        if let Some(fixed) = rtk_fixed {
+            w.has_fix = true;
+            if fixed {
+                w.fix_lost_since = None;
+            } else if w.fixed || w.fix_lost_since.is_none() {
+                w.fix_lost_since.get_or_insert(now);
+            }
+            w.fixed = fixed;
+        }
+    }
+
+    /// Declares an input that must deliver; its age counts from `now` until its first sample.
+    pub fn expect_input(&mut self, input: &str, now: Duration) {
+        let w = self.inputs.entry(input.to_string()).or_default();
+        w.newest_rx.get_or_insert(now);
+    }
+
+    pub fn drive_fault(&mut self, drive: &str, code: u32) {
+        if code == 0 {
+            self.drive_faults.remove(drive);
+        } else {
+            self.drive_faults.insert(drive.to_string(), code);
+        }
+    }
+
+    pub fn sync_error(&mut self, tower: u32, error_m: f64) {
+        self.sync_errors_m.insert(tower, error_m);
+    }
+
+    pub fn latency(&mut self, worst: Option<Duration>) {
+        self.worst_latency = worst;
+    }
+
+    pub fn kernel_stop(&mut self, code: Option<u32>) {
+        self.kernel_stop = code;
+    }
+
+    pub fn swap_failed(&mut self, bridge: Option<String>) {
+        self.swap_failed = bridge;
+    }
+
+    /// Every stop condition active at `now`, most fundamental first.
+    pub fn active(&self, now: Duration) -> Vec<Cause> {
+        let l = &self.limits;
+        let mut out = Vec::new();
+        if let Some(b) = &self.swap_failed {
+            out.push(Cause::SwapFailed { bridge: b.clone() });
+        }
+        for (name, p) in &self.procs {
+            if p.exempt {
+                continue;
+            }
+            let hb_down = p.last_heartbeat.map(|t| t + l.heartbeat_deadline);
+            let since = match (p.down_since, hb_down) {
+                (Some(d), _) => Some(d),
+                (None, Some(h)) if now > h => Some(h),
+                _ => None,
+            };
+            if let Some(since) = since {
+                let down = now.saturating_sub(since);
+                if down >= l.process_return {
+                    out.push(Cause::ProcessDown { process: name.clone(), down_ms: ms32(down) });
+                }
+            }
+        }
+        for (name, w) in &self.inputs {
+            if let Some(rx) = w.newest_rx {
+                let age = now.saturating_sub(rx);
+                if age > l.budget {
+                    out.push(Cause::StaleInput { input: name.clone(), age_ms: ms32(age) });
+                }
+            }
+            if w.has_fix
+                && let Some(since) = w.fix_lost_since
+            {
+                let lost = now.saturating_sub(since);
+                if lost > l.rtk_fix_grace {
+                    out.push(Cause::RtkFixLost { input: name.clone(), lost_ms: ms32(lost) });
+                }
+            }
+        }
+        for (drive, code) in &self.drive_faults {
+            out.push(Cause::DriveFault { drive: drive.clone(), code: *code });
+        }
+        for (tower, e) in &self.sync_errors_m {
+            if !e.is_finite() || e.abs() > l.sync_limit_m {
+                let mm = if e.is_finite() { (e * 1000.0).round() as i32 } else { i32::MAX };
+                out.push(Cause::SyncError { tower: *tower, error_mm: mm });
+            }
+        }
+        if let Some(lat) = self.worst_latency
+            && lat > l.budget
+        {
+            out.push(Cause::LatencyOverBudget { latency_ms: ms32(lat) });
+        }
+        if let Some(code) = self.kernel_stop {
+            out.push(Cause::KernelStop { code });
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(ms: u64) -> Duration {
+        Duration::from_millis(ms)
+    }
+
+    fn limits() -> Limits {
+        Limits {
+            budget: t(440),
+            process_return: t(220),
+            heartbeat_deadline: t(100),
+            rtk_fix_grace: t(2000),
+            sync_limit_m: 0.30,
+        }
+    }
+
+    #[test]
+    fn starts_stopped_and_arms_when_clear() {
+        let mut l = Latch::new();
+        assert_eq!(l.state(), &SafetyState::SafeStopped { cause: Cause::NotArmed, since_ms: 0 });
+        l.arm(t(5), &[]).unwrap();
+        assert!(l.state().is_armed());
+    }
+
+    #[test]
+    fn latches_first_cause_and_refuses_rearm_while_it_persists() {
+        let mut l = Latch::new();
+        l.arm(t(0), &[]).unwrap();
+        let fault = Cause::DriveFault { drive: "vfd1".into(), code: 0x21 };
+        assert!(l.update(t(10), &[fault.clone()]));
+        // a second cause does not replace the first
+        assert!(!l.update(t(20), &[Cause::Operator]));
+        assert_eq!(l.state(), &SafetyState::SafeStopped { cause: fault.clone(), since_ms: 10 });
+        assert_eq!(l.arm(t(30), &[fault.clone()]), Err(ArmError::CausePersists(fault.clone())));
+        assert!(!l.state().is_armed());
+        // the cause cleared: still latched until the operator re-arms
+        assert!(!l.update(t(40), &[]));
+        assert!(!l.state().is_armed());
+        l.arm(t(50), &[]).unwrap();
+        assert!(l.state().is_armed());
+        assert_eq!(l.events().len(), 3);
+    }
+
+    #[test]
+    fn process_death_trips_only_after_return_window() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("rtk0", t(0), true);
+        m.heartbeat("rtk0", t(50));
+        m.process_died("rtk0", t(60));
+        assert!(m.active(t(279)).is_empty());
+        let a = m.active(t(281));
+        assert!(matches!(&a[..], [Cause::ProcessDown { process, .. }] if process == "rtk0"), "{a:?}");
+        // restarted and heartbeating again: clear
+        m.process_started("rtk0");
+        m.heartbeat("rtk0", t(300));
+        assert!(m.active(t(301)).is_empty());
+    }
+
+    #[test]
+    fn back_in_time_is_no_stop() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("vfd", t(0), true);
+        m.process_died("vfd", t(100));
+        m.process_started("vfd");
+        m.heartbeat("vfd", t(250));
+        assert!(m.active(t(400)).is_empty());
+    }
+
+    #[test]
+    fn stopped_process_detected_by_heartbeat_deadline() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("kernel", t(0), true);
+        m.heartbeat("kernel", t(1000));
+        assert!(m.hung(t(1100)).is_empty());
+        assert_eq!(m.hung(t(1101)), vec!["kernel".to_string()]);
+        // down counts from the missed deadline (1100), trips at 1100 + 220
+        assert!(m.active(t(1319)).is_empty());
+        assert!(matches!(&m.active(t(1321))[..], [Cause::ProcessDown { .. }]));
+    }
+
+    #[test]
+    fn stale_input_over_budget() {
+        let mut m = Monitor::new(limits());
+        m.sample("rtk0", t(1000), Some(true), t(1010));
+        assert!(m.active(t(1440)).is_empty());
+        let a = m.active(t(1441));
+        assert_eq!(a, vec![Cause::StaleInput { input: "rtk0".into(), age_ms: 441 }]);
+        // an older sample arriving late does not make the input fresh
+        m.sample("rtk0", t(900), Some(true), t(1450));
+        assert!(!m.active(t(1450)).is_empty());
+    }
+
+    #[test]
+    fn rtk_fix_grace() {
+        let mut m = Monitor::new(limits());
+        m.sample("rtk0", t(0), Some(true), t(0));
+        m.sample("rtk0", t(100), Some(false), t(100));
+        for k in 2..=21 {
+            m.sample("rtk0", t(k * 100), Some(false), t(k * 100));
+        }
+        assert!(m.active(t(2100)).is_empty(), "{:?}", m.active(t(2100)));
+        m.sample("rtk0", t(2200), Some(false), t(2200));
+        assert!(matches!(&m.active(t(2200))[..], [Cause::RtkFixLost { lost_ms: 2100, .. }]));
+        m.sample("rtk0", t(2300), Some(true), t(2300));
+        assert!(m.active(t(2300)).is_empty());
+    }
+
+    #[test]
+    fn sync_error_limit_both_signs_and_nan() {
+        let mut m = Monitor::new(limits());
+        m.sync_error(1, 0.29);
+        m.sync_error(2, -0.29);
+        assert!(m.active(t(0)).is_empty());
+        m.sync_error(2, -0.31);
+        assert_eq!(m.active(t(0)), vec![Cause::SyncError { tower: 2, error_mm: -310 }]);
+        m.sync_error(2, f64::NAN);
+        assert!(matches!(&m.active(t(0))[..], [Cause::SyncError { tower: 2, .. }]));
+    }
+
+    #[test]
+    fn drive_fault_and_latency() {
+        let mut m = Monitor::new(limits());
+        m.drive_fault("vfd0", 7);
+        m.latency(Some(t(300)));
+        assert_eq!(m.active(t(0)), vec![Cause::DriveFault { drive: "vfd0".into(), code: 7 }]);
+        m.drive_fault("vfd0", 0);
+        m.latency(Some(t(441)));
+        assert_eq!(m.active(t(0)), vec![Cause::LatencyOverBudget { latency_ms: 441 }]);
+    }
+
+    #[test]
+    fn exempt_process_not_judged() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("rtk0", t(0), true);
+        m.set_exempt("rtk0", true, t(0));
+        m.process_died("rtk0", t(10));
+        assert!(m.active(t(1000)).is_empty());
+        assert!(m.hung(t(1000)).is_empty());
+        m.set_exempt("rtk0", false, t(1000));
+        assert!(m.active(t(1100)).is_empty());
+    }
+}
