@@ -24,17 +24,28 @@ pub enum ConfigError {
     #[error("{0}")]
     Parse(String),
     #[error("`{field}` = {value} is out of range: allowed {allowed}")]
-    OutOfRange { field: String, value: String, allowed: String },
+    OutOfRange {
+        field: String,
+        value: String,
+        allowed: String,
+    },
     #[error("`{field}`: {reason}")]
     Invalid { field: String, reason: String },
 }
 
 fn range<T: std::fmt::Display>(field: &str, value: T, allowed: &str) -> ConfigError {
-    ConfigError::OutOfRange { field: field.into(), value: value.to_string(), allowed: allowed.into() }
+    ConfigError::OutOfRange {
+        field: field.into(),
+        value: value.to_string(),
+        allowed: allowed.into(),
+    }
 }
 
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid { field: field.into(), reason: reason.into() }
+    ConfigError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
 }
 
 // ---------------------------------------------------------------- raw file layout
@@ -219,19 +230,33 @@ impl DataTopic {
 }
 
 /// Heartbeat roles a process may declare (the ipc role slugs).
-pub const ROLES: [&str; 7] =
-    ["kernel", "rtk-bridge", "imu-bridge", "vfd-bridge", "can-bridge", "sim", "bench"];
+pub const ROLES: [&str; 7] = [
+    "kernel",
+    "rtk-bridge",
+    "imu-bridge",
+    "vfd-bridge",
+    "can-bridge",
+    "sim",
+    "bench",
+];
 
 /// Lowercase name segment as the ipc contract requires: `[a-z0-9][a-z0-9_-]{0,31}`.
 fn check_segment(field: &str, s: &str) -> Result<(), ConfigError> {
-    let ok_first = s.as_bytes().first().is_some_and(|c| c.is_ascii_lowercase() || c.is_ascii_digit());
+    let ok_first = s
+        .as_bytes()
+        .first()
+        .is_some_and(|c| c.is_ascii_lowercase() || c.is_ascii_digit());
     let ok = s.len() <= 32
         && ok_first
-        && s.bytes().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == b'-' || c == b'_');
+        && s.bytes()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == b'-' || c == b'_');
     if ok {
         Ok(())
     } else {
-        Err(invalid(field, format!("{s:?}: allowed 1..=32 characters of [a-z0-9_-], starting with [a-z0-9]")))
+        Err(invalid(
+            field,
+            format!("{s:?}: allowed 1..=32 characters of [a-z0-9_-], starting with [a-z0-9]"),
+        ))
     }
 }
 
@@ -254,7 +279,13 @@ pub struct StackConfig {
     pub config_dir: PathBuf,
 }
 
-fn ms(field: &str, v: Option<f64>, default: f64, lo: f64, hi: f64) -> Result<Duration, ConfigError> {
+fn ms(
+    field: &str,
+    v: Option<f64>,
+    default: f64,
+    lo: f64,
+    hi: f64,
+) -> Result<Duration, ConfigError> {
     let v = v.unwrap_or(default);
     if !v.is_finite() || v < lo || v > hi {
         return Err(range(field, v, &format!("{lo} ..= {hi} ms")));
@@ -267,8 +298,14 @@ fn check_ident(field: &str, s: &str) -> Result<(), ConfigError> {
     if s.is_empty() || s.len() > 32 {
         return Err(range(field, format!("{s:?}"), "1 ..= 32 characters"));
     }
-    if !s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-        return Err(invalid(field, format!("{s:?} may contain only ASCII letters, digits, '-' and '_'")));
+    if !s
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(invalid(
+            field,
+            format!("{s:?} may contain only ASCII letters, digits, '-' and '_'"),
+        ));
     }
     Ok(())
 }
@@ -276,10 +313,16 @@ fn check_ident(field: &str, s: &str) -> Result<(), ConfigError> {
 impl StackConfig {
     /// Reads, parses and validates a stack file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Read { path: path.display().to_string(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
         let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
+        let dir = if dir.as_os_str().is_empty() {
+            PathBuf::from(".")
+        } else {
+            dir
+        };
         Self::parse(&text, dir)
     }
 
@@ -296,7 +339,10 @@ impl StackConfig {
             "irrigator" => Machine::Irrigator,
             "sprayer" => Machine::Sprayer,
             other => {
-                return Err(invalid("stack.machine", format!("{other:?}: allowed \"irrigator\" or \"sprayer\"")));
+                return Err(invalid(
+                    "stack.machine",
+                    format!("{other:?}: allowed \"irrigator\" or \"sprayer\""),
+                ));
             }
         };
         let time_scale = s.time_scale.unwrap_or(1.0);
@@ -305,31 +351,71 @@ impl StackConfig {
         }
         let max_run = match s.max_run_s {
             None => None,
-            Some(v) if v.is_finite() && (1.0..=86_400.0).contains(&v) => Some(Duration::from_secs_f64(v)),
+            Some(v) if v.is_finite() && (1.0..=86_400.0).contains(&v) => {
+                Some(Duration::from_secs_f64(v))
+            }
             Some(v) => return Err(range("stack.max_run_s", v, "1 ..= 86400 s")),
         };
 
         let b = raw.budget;
         let total = ms("budget.total_ms", b.total_ms, 440.0, 10.0, 10_000.0)?;
         let total_ms = total.as_secs_f64() * 1000.0;
-        let bridge_return =
-            ms("budget.bridge_return_ms", b.bridge_return_ms, total_ms / 2.0, 1.0, total_ms)?;
+        let bridge_return = ms(
+            "budget.bridge_return_ms",
+            b.bridge_return_ms,
+            total_ms / 2.0,
+            1.0,
+            total_ms,
+        )?;
         if bridge_return >= total {
-            return Err(range("budget.bridge_return_ms", total_ms, &format!("below budget.total_ms = {total_ms}")));
+            return Err(range(
+                "budget.bridge_return_ms",
+                total_ms,
+                &format!("below budget.total_ms = {total_ms}"),
+            ));
         }
         // wall-clock (not scaled by K): processes heartbeat at >= 10 Hz of real time
-        let heartbeat_deadline =
-            ms("budget.heartbeat_deadline_ms", b.heartbeat_deadline_ms, 250.0, 20.0, 10_000.0)?;
-        let rtk_fix_grace = ms("budget.rtk_fix_grace_ms", b.rtk_fix_grace_ms, 2000.0, 0.0, 60_000.0)?;
+        let heartbeat_deadline = ms(
+            "budget.heartbeat_deadline_ms",
+            b.heartbeat_deadline_ms,
+            250.0,
+            20.0,
+            10_000.0,
+        )?;
+        let rtk_fix_grace = ms(
+            "budget.rtk_fix_grace_ms",
+            b.rtk_fix_grace_ms,
+            2000.0,
+            0.0,
+            60_000.0,
+        )?;
         let sync_limit_m = b.sync_limit_m.unwrap_or(0.30);
         if !sync_limit_m.is_finite() || !(0.01..=2.0).contains(&sync_limit_m) {
             return Err(range("budget.sync_limit_m", sync_limit_m, "0.01 ..= 2.0 m"));
         }
-        let swap_healthy = ms("budget.swap_healthy_ms", b.swap_healthy_ms, total_ms, 1.0, total_ms)?;
+        let swap_healthy = ms(
+            "budget.swap_healthy_ms",
+            b.swap_healthy_ms,
+            total_ms,
+            1.0,
+            total_ms,
+        )?;
 
         let r = raw.restart;
-        let initial_backoff = ms("restart.initial_backoff_ms", r.initial_backoff_ms, 50.0, 1.0, 60_000.0)?;
-        let max_backoff = ms("restart.max_backoff_ms", r.max_backoff_ms, 5000.0, 1.0, 600_000.0)?;
+        let initial_backoff = ms(
+            "restart.initial_backoff_ms",
+            r.initial_backoff_ms,
+            50.0,
+            1.0,
+            60_000.0,
+        )?;
+        let max_backoff = ms(
+            "restart.max_backoff_ms",
+            r.max_backoff_ms,
+            5000.0,
+            1.0,
+            600_000.0,
+        )?;
         if max_backoff < initial_backoff {
             return Err(range(
                 "restart.max_backoff_ms",
@@ -344,7 +430,11 @@ impl StackConfig {
 
         let socket_mode = raw.control.mode.unwrap_or(0o600);
         if socket_mode != 0o600 && socket_mode != 0o660 {
-            return Err(range("control.mode", format!("0o{socket_mode:o}"), "0o600 or 0o660"));
+            return Err(range(
+                "control.mode",
+                format!("0o{socket_mode:o}"),
+                "0o600 or 0o660",
+            ));
         }
         let socket = raw.control.socket.map(PathBuf::from);
 
@@ -365,7 +455,10 @@ impl StackConfig {
                 "bridge" => ProcessKind::Bridge,
                 "sim" => ProcessKind::Sim,
                 other => {
-                    return Err(invalid(f("kind"), format!("{other:?}: allowed \"kernel\", \"bridge\" or \"sim\"")));
+                    return Err(invalid(
+                        f("kind"),
+                        format!("{other:?}: allowed \"kernel\", \"bridge\" or \"sim\""),
+                    ));
                 }
             };
             if kind == ProcessKind::Kernel {
@@ -378,14 +471,23 @@ impl StackConfig {
                 (ProcessKind::Bridge, Some("tcp")) => Transport::Tcp,
                 (ProcessKind::Bridge, Some("serial")) => Transport::Serial,
                 (ProcessKind::Bridge, None) => {
-                    return Err(invalid(f("transport"), "a bridge needs \"tcp\" or \"serial\" (decides the hot-swap order)"));
+                    return Err(invalid(
+                        f("transport"),
+                        "a bridge needs \"tcp\" or \"serial\" (decides the hot-swap order)",
+                    ));
                 }
                 (ProcessKind::Bridge, Some(other)) => {
-                    return Err(invalid(f("transport"), format!("{other:?}: allowed \"tcp\" or \"serial\"")));
+                    return Err(invalid(
+                        f("transport"),
+                        format!("{other:?}: allowed \"tcp\" or \"serial\""),
+                    ));
                 }
                 (_, None) | (_, Some("none")) => Transport::None,
                 (_, Some(other)) => {
-                    return Err(invalid(f("transport"), format!("{other:?}: only a bridge has a transport")));
+                    return Err(invalid(
+                        f("transport"),
+                        format!("{other:?}: only a bridge has a transport"),
+                    ));
                 }
             };
             for a in &p.args {
@@ -398,10 +500,16 @@ impl StackConfig {
                 None => None,
                 Some(h) => {
                     let Some((role, id)) = h.split_once('/') else {
-                        return Err(invalid(f("heartbeat"), format!("{h:?}: expected \"<role>/<id>\"")));
+                        return Err(invalid(
+                            f("heartbeat"),
+                            format!("{h:?}: expected \"<role>/<id>\""),
+                        ));
                     };
                     if !ROLES.contains(&role) {
-                        return Err(invalid(f("heartbeat"), format!("role {role:?}: allowed {ROLES:?}")));
+                        return Err(invalid(
+                            f("heartbeat"),
+                            format!("role {role:?}: allowed {ROLES:?}"),
+                        ));
                     }
                     check_segment(&f("heartbeat"), id)?;
                     Some((role.to_string(), id.to_string()))
@@ -411,7 +519,12 @@ impl StackConfig {
                 None => None,
                 Some(d) => {
                     let Some((kind, id)) = d.split_once('/') else {
-                        return Err(invalid(f("data"), format!("{d:?}: expected \"rtk/<receiver>\", \"imu/<id>\", \"drive/<bus>\" or \"steer/<bus>\"")));
+                        return Err(invalid(
+                            f("data"),
+                            format!(
+                                "{d:?}: expected \"rtk/<receiver>\", \"imu/<id>\", \"drive/<bus>\" or \"steer/<bus>\""
+                            ),
+                        ));
                     };
                     check_segment(&f("data"), id)?;
                     let id = id.to_string();
@@ -421,7 +534,12 @@ impl StackConfig {
                         "drive" => DataTopic::Drive(id),
                         "steer" => DataTopic::Steer(id),
                         other => {
-                            return Err(invalid(f("data"), format!("topic kind {other:?}: allowed \"rtk\", \"imu\", \"drive\", \"steer\"")));
+                            return Err(invalid(
+                                f("data"),
+                                format!(
+                                    "topic kind {other:?}: allowed \"rtk\", \"imu\", \"drive\", \"steer\""
+                                ),
+                            ));
                         }
                     })
                 }
@@ -448,7 +566,10 @@ impl StackConfig {
         if let Some(f) = &s.finish_with
             && !names.contains(f)
         {
-            return Err(invalid("stack.finish_with", format!("{f:?} is not a [[process]] name")));
+            return Err(invalid(
+                "stack.finish_with",
+                format!("{f:?} is not a [[process]] name"),
+            ));
         }
 
         Ok(StackConfig {
@@ -459,8 +580,19 @@ impl StackConfig {
             arm_on_start: s.arm_on_start,
             finish_with: s.finish_with,
             max_run,
-            budget: Budget { total, bridge_return, heartbeat_deadline, rtk_fix_grace, sync_limit_m, swap_healthy },
-            restart: RestartPolicy { initial_backoff, max_backoff, max_restarts },
+            budget: Budget {
+                total,
+                bridge_return,
+                heartbeat_deadline,
+                rtk_fix_grace,
+                sync_limit_m,
+                swap_healthy,
+            },
+            restart: RestartPolicy {
+                initial_backoff,
+                max_backoff,
+                max_restarts,
+            },
             socket,
             socket_mode,
             processes,
@@ -483,6 +615,25 @@ impl StackConfig {
         }
     }
 
+    /// Applies the command line's `--instance` / `--time-scale`, validated like the file.
+    pub fn override_with(
+        &mut self,
+        instance: Option<&str>,
+        time_scale: Option<f64>,
+    ) -> Result<(), ConfigError> {
+        if let Some(i) = instance {
+            check_segment("--instance", i)?;
+            self.instance = i.to_string();
+        }
+        if let Some(k) = time_scale {
+            if !k.is_finite() || !(1.0..=100.0).contains(&k) {
+                return Err(range("--time-scale", k, "1 ..= 100"));
+            }
+            self.time_scale = k;
+        }
+        Ok(())
+    }
+
     pub fn process(&self, name: &str) -> Option<&ProcessSpec> {
         self.processes.iter().find(|p| p.name == name)
     }
@@ -498,7 +649,10 @@ fn check_placeholders(field: &str, s: &str) -> Result<(), ConfigError> {
         };
         let key = &rest[start + 1..start + len];
         if !PLACEHOLDERS.contains(&key) {
-            return Err(invalid(field, format!("unknown placeholder {{{key}}} in {s:?}: allowed {PLACEHOLDERS:?}")));
+            return Err(invalid(
+                field,
+                format!("unknown placeholder {{{key}}} in {s:?}: allowed {PLACEHOLDERS:?}"),
+            ));
         }
         rest = &rest[start + len + 1..];
     }
@@ -566,7 +720,10 @@ data = "rtk/tower0"
         assert_eq!(c.wall().heartbeat_deadline, Duration::from_millis(250));
         assert_eq!(c.wall().bridge_return, Duration::from_millis(22));
         assert_eq!(c.processes[1].data, Some(DataTopic::Rtk("tower0".into())));
-        assert_eq!(c.processes[1].heartbeat, Some(("rtk-bridge".into(), "tower0".into())));
+        assert_eq!(
+            c.processes[1].heartbeat,
+            Some(("rtk-bridge".into(), "tower0".into()))
+        );
         assert!((c.budget.sync_limit_m - 0.30).abs() < 1e-12);
         assert_eq!(c.wall().total, Duration::from_millis(44));
         assert_eq!(c.processes[1].transport, Transport::Tcp);
@@ -585,15 +742,39 @@ data = "rtk/tower0"
         let cases = [
             ("total_ms = 440", "total_ms = 5", "budget.total_ms"),
             ("time_scale = 10", "time_scale = 0.5", "stack.time_scale"),
-            ("total_ms = 440", "total_ms = 440\nsync_limit_m = -1", "budget.sync_limit_m"),
-            ("total_ms = 440", "total_ms = 440\nbridge_return_ms = 440", "budget.bridge_return_ms"),
-            ("total_ms = 440", "total_ms = 440\nheartbeat_deadline_ms = 5", "budget.heartbeat_deadline_ms"),
-            ("machine = \"irrigator\"", "machine = \"tractor\"", "stack.machine"),
-            ("transport = \"tcp\"", "transport = \"usb\"", "process[1].transport"),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nsync_limit_m = -1",
+                "budget.sync_limit_m",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nbridge_return_ms = 440",
+                "budget.bridge_return_ms",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nheartbeat_deadline_ms = 5",
+                "budget.heartbeat_deadline_ms",
+            ),
+            (
+                "machine = \"irrigator\"",
+                "machine = \"tractor\"",
+                "stack.machine",
+            ),
+            (
+                "transport = \"tcp\"",
+                "transport = \"usb\"",
+                "process[1].transport",
+            ),
             ("transport = \"tcp\"\n", "", "process[1].transport"),
             ("name = \"rtk0\"", "name = \"kernel\"", "process[1].name"),
             ("instance = \"t1\"", "instance = \"T1\"", "stack.instance"),
-            ("\"rtk-bridge/tower0\"", "\"rtk-brigde/tower0\"", "process[1].heartbeat"),
+            (
+                "\"rtk-bridge/tower0\"",
+                "\"rtk-brigde/tower0\"",
+                "process[1].heartbeat",
+            ),
             ("\"rtk/tower0\"", "\"gps/tower0\"", "process[1].data"),
             ("\"rtk/tower0\"", "\"rtk/Tower0\"", "process[1].data"),
             ("\"{instance}\"", "\"{instanse}\"", "process[0].args"),
@@ -604,9 +785,12 @@ data = "rtk/tower0"
             let e = parse(&text).unwrap_err().to_string();
             assert!(e.contains(field), "{field}: got {e}");
         }
-        let e = parse(&format!("{GOOD}\n[control]\nmode = 0o644\n")).unwrap_err().to_string();
+        let e = parse(&format!("{GOOD}\n[control]\nmode = 0o644\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("control.mode") && e.contains("0o644"), "{e}");
-        let e = parse(&GOOD.replace("time_scale = 10", "time_scale = 10\nfinish_with = \"simx\"")).unwrap_err();
+        let e = parse(&GOOD.replace("time_scale = 10", "time_scale = 10\nfinish_with = \"simx\""))
+            .unwrap_err();
         assert!(e.to_string().contains("stack.finish_with"), "{e}");
     }
 
@@ -619,6 +803,9 @@ data = "rtk/tower0"
             time_scale: 10.0,
             name: "rtk0",
         };
-        assert_eq!(expand("{run_dir}/{name}.pty@{instance}x{time_scale}", &v), "run/rtk0.pty@i7x10");
+        assert_eq!(
+            expand("{run_dir}/{name}.pty@{instance}x{time_scale}", &v),
+            "run/rtk0.pty@i7x10"
+        );
     }
 }

@@ -18,7 +18,10 @@ pub enum Request {
     Status,
     Arm,
     Stop,
-    Swap { bridge: String, exec: Option<String> },
+    Swap {
+        bridge: String,
+        exec: Option<String>,
+    },
     /// Histograms as an interval log.
     Latency,
     /// Stop the machine and end the run.
@@ -60,6 +63,18 @@ pub struct TowerStatus {
     pub sync_error_m: Option<f64>,
     pub drive_hz: Option<f64>,
     pub fault: u32,
+    pub sample_age_ms: Option<f64>,
+    pub fix: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HistSummary {
+    pub kind: String,
+    pub count: u64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub p999_ms: f64,
+    pub max_ms: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -70,6 +85,8 @@ pub struct KernelView {
     pub lateral_error_m: Option<f64>,
     pub heading_error_deg: Option<f64>,
     pub stop_reason: Option<u32>,
+    pub mode: String,
+    pub plant_time_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,6 +104,7 @@ pub struct Status {
     pub towers: Vec<TowerStatus>,
     pub kernel: Option<KernelView>,
     pub swaps: Vec<SwapReport>,
+    pub kernel_latency: Option<Vec<HistSummary>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -112,17 +130,19 @@ pub enum ControlError {
     BadReply(String),
 }
 
-/// Default socket path for an instance: `$XDG_RUNTIME_DIR/fieldctl/<instance>.sock`, or
-/// `/run/fieldctl/` for root, or the temp dir.
+/// Default run directory of an instance: `<runtime dir>/<instance>` (the runtime dir is
+/// `$FIELDCTL_RUNTIME_DIR`, else `$XDG_RUNTIME_DIR/fieldctl`, else `/tmp/fieldctl-<uid>`;
+/// see `fieldctl_ipc::lock::runtime_dir`).
+pub fn default_run_dir(instance: &str) -> PathBuf {
+    fieldctl_ipc::lock::runtime_dir().join(instance)
+}
+
+/// File name of the control socket inside the run directory.
+pub const SOCKET_NAME: &str = "control.sock";
+
+/// Default socket path for an instance: `<default run dir>/control.sock`.
 pub fn default_socket(instance: &str) -> PathBuf {
-    let base = match std::env::var_os("XDG_RUNTIME_DIR") {
-        Some(d) => PathBuf::from(d).join("fieldctl"),
-        // SAFETY: geteuid has no preconditions.
-        None if unsafe { libc::geteuid() } == 0 => PathBuf::from("/run/fieldctl"),
-        // SAFETY: as above.
-        None => std::env::temp_dir().join(format!("fieldctl-{}", unsafe { libc::geteuid() })),
-    };
-    base.join(format!("{instance}.sock"))
+    default_run_dir(instance).join(SOCKET_NAME)
 }
 
 pub struct Server {
@@ -131,7 +151,10 @@ pub struct Server {
 }
 
 fn sock_err(path: &Path, e: impl std::fmt::Display) -> ControlError {
-    ControlError::Socket { path: path.display().to_string(), reason: e.to_string() }
+    ControlError::Socket {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
 }
 
 impl Server {
@@ -141,7 +164,10 @@ impl Server {
             && !dir.as_os_str().is_empty()
         {
             std::fs::create_dir_all(dir).map_err(|e| sock_err(dir, e))?;
-            let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700 | (mode & 0o070)));
+            let _ = std::fs::set_permissions(
+                dir,
+                std::fs::Permissions::from_mode(0o700 | (mode & 0o070)),
+            );
         }
         if path.exists() {
             if UnixStream::connect(path).is_ok() {
@@ -156,9 +182,15 @@ impl Server {
         // SAFETY: as above.
         unsafe { libc::umask(old) };
         let listener = bound.map_err(|e| sock_err(path, e))?;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).map_err(|e| sock_err(path, e))?;
-        listener.set_nonblocking(true).map_err(|e| sock_err(path, e))?;
-        Ok(Server { listener, path: path.to_path_buf() })
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
+            .map_err(|e| sock_err(path, e))?;
+        listener
+            .set_nonblocking(true)
+            .map_err(|e| sock_err(path, e))?;
+        Ok(Server {
+            listener,
+            path: path.to_path_buf(),
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -179,9 +211,13 @@ impl Server {
             match r.read_line(&mut line) {
                 Ok(_) => match serde_json::from_str::<Request>(line.trim()) {
                     Ok(req) => return Some((conn, req)),
-                    Err(e) => conn.reply(&Reply::Error { message: format!("bad request: {e}") }),
+                    Err(e) => conn.reply(&Reply::Error {
+                        message: format!("bad request: {e}"),
+                    }),
                 },
-                Err(e) => conn.reply(&Reply::Error { message: format!("read: {e}") }),
+                Err(e) => conn.reply(&Reply::Error {
+                    message: format!("read: {e}"),
+                }),
             }
         }
     }
@@ -212,13 +248,18 @@ impl Conn {
 /// Sends one request and waits up to `timeout` for the reply.
 pub fn request(path: &Path, req: &Request, timeout: Duration) -> Result<Reply, ControlError> {
     let mut s = UnixStream::connect(path).map_err(|e| sock_err(path, e))?;
-    s.set_read_timeout(Some(timeout)).map_err(|e| sock_err(path, e))?;
+    s.set_read_timeout(Some(timeout))
+        .map_err(|e| sock_err(path, e))?;
     let mut line = serde_json::to_string(req).map_err(|e| ControlError::BadReply(e.to_string()))?;
     line.push('\n');
-    s.write_all(line.as_bytes()).map_err(|e| sock_err(path, e))?;
+    s.write_all(line.as_bytes())
+        .map_err(|e| sock_err(path, e))?;
     let mut reply = String::new();
-    BufReader::new(s).read_line(&mut reply).map_err(|e| sock_err(path, e))?;
-    serde_json::from_str(reply.trim()).map_err(|e| ControlError::BadReply(format!("{e}: {reply:?}")))
+    BufReader::new(s)
+        .read_line(&mut reply)
+        .map_err(|e| sock_err(path, e))?;
+    serde_json::from_str(reply.trim())
+        .map_err(|e| ControlError::BadReply(format!("{e}: {reply:?}")))
 }
 
 #[cfg(test)]
@@ -233,11 +274,22 @@ mod tests {
         let server = Server::bind(&path, 0o600).unwrap();
         assert_eq!(std::fs::metadata(&path).unwrap().mode() & 0o777, 0o600);
         // a second supervisor on the same socket is refused
-        assert!(matches!(Server::bind(&path, 0o600), Err(ControlError::InUse(_))));
+        assert!(matches!(
+            Server::bind(&path, 0o600),
+            Err(ControlError::InUse(_))
+        ));
 
         let p2 = path.clone();
         let client = std::thread::spawn(move || {
-            request(&p2, &Request::Swap { bridge: "rtk0".into(), exec: None }, Duration::from_secs(5)).unwrap()
+            request(
+                &p2,
+                &Request::Swap {
+                    bridge: "rtk0".into(),
+                    exec: None,
+                },
+                Duration::from_secs(5),
+            )
+            .unwrap()
         });
         let (mut conn, req) = loop {
             if let Some(x) = server.poll() {
@@ -245,9 +297,22 @@ mod tests {
             }
             std::thread::sleep(Duration::from_millis(2));
         };
-        assert_eq!(req, Request::Swap { bridge: "rtk0".into(), exec: None });
-        conn.reply(&Reply::Ok { message: "done".into() });
-        assert_eq!(client.join().unwrap(), Reply::Ok { message: "done".into() });
+        assert_eq!(
+            req,
+            Request::Swap {
+                bridge: "rtk0".into(),
+                exec: None
+            }
+        );
+        conn.reply(&Reply::Ok {
+            message: "done".into(),
+        });
+        assert_eq!(
+            client.join().unwrap(),
+            Reply::Ok {
+                message: "done".into()
+            }
+        );
 
         // garbage gets a specific error, and the server keeps serving
         let p3 = path.clone();

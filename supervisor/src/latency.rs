@@ -50,7 +50,11 @@ pub fn table(set: &Set) -> String {
     );
     for (name, h) in set {
         if h.is_empty() {
-            let _ = writeln!(s, "{name:<28} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}", "-", "-", "-", "-", "-", "-", 0);
+            let _ = writeln!(
+                s,
+                "{name:<28} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
+                "-", "-", "-", "-", "-", "-", 0
+            );
             continue;
         }
         let q = |p: f64| h.value_at_quantile(p) as f64 / US_PER_MS;
@@ -73,7 +77,11 @@ pub fn table(set: &Set) -> String {
 /// values in ms).
 pub fn hgrm(h: &Histogram<u64>) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "{:>12} {:>14} {:>10} {:>14}\n", "Value", "Percentile", "TotalCount", "1/(1-Percentile)");
+    let _ = writeln!(
+        s,
+        "{:>12} {:>14} {:>10} {:>14}\n",
+        "Value", "Percentile", "TotalCount", "1/(1-Percentile)"
+    );
     let mut last = None;
     for v in h.iter_quantiles(5) {
         let p = v.quantile_iterated_to();
@@ -83,7 +91,11 @@ pub fn hgrm(h: &Histogram<u64>) -> String {
         let _ = total;
         let count = h.count_between(0, v.value_iterated_to());
         if p < 1.0 {
-            let _ = writeln!(s, "{value:12.3} {p:2.12} {count:10} {:14.2}", 1.0 / (1.0 - p));
+            let _ = writeln!(
+                s,
+                "{value:12.3} {p:2.12} {count:10} {:14.2}",
+                1.0 / (1.0 - p)
+            );
         } else {
             let _ = writeln!(s, "{value:12.3} {p:2.12} {count:10}");
         }
@@ -97,8 +109,18 @@ pub fn hgrm(h: &Histogram<u64>) -> String {
         h.mean() / US_PER_MS,
         h.stdev() / US_PER_MS
     );
-    let _ = writeln!(s, "#[Max     = {:12.3}, Total count    = {:12}]", h.max() as f64 / US_PER_MS, h.len());
-    let _ = writeln!(s, "#[Buckets = {:12}, SubBuckets     = {:12}]", h.buckets(), h.distinct_values());
+    let _ = writeln!(
+        s,
+        "#[Max     = {:12.3}, Total count    = {:12}]",
+        h.max() as f64 / US_PER_MS,
+        h.len()
+    );
+    let _ = writeln!(
+        s,
+        "#[Buckets = {:12}, SubBuckets     = {:12}]",
+        h.buckets(),
+        h.distinct_values()
+    );
     s
 }
 
@@ -113,7 +135,8 @@ pub fn hlog(set: &Set, start: Duration, interval: Duration) -> Result<String, La
             .begin_log_with(&mut buf, &mut ser)
             .map_err(|e| LatencyError::Histogram(e.to_string()))?;
         for (name, h) in set {
-            let tag = Tag::new(name).ok_or_else(|| LatencyError::Histogram(format!("bad tag {name:?}")))?;
+            let tag = Tag::new(name)
+                .ok_or_else(|| LatencyError::Histogram(format!("bad tag {name:?}")))?;
             w.write_histogram(h, start, interval, Some(tag))
                 .map_err(|e| LatencyError::Histogram(format!("{e}")))?;
         }
@@ -126,16 +149,28 @@ pub fn read_hlog(text: &str) -> Result<Set, LatencyError> {
     let mut set = Set::new();
     let mut de = hdrhistogram::serialization::Deserializer::new();
     for (i, entry) in IntervalLogIterator::new(text.as_bytes()).enumerate() {
-        let entry = entry.map_err(|e| LatencyError::Log { line: i + 1, reason: format!("{e:?}") })?;
+        let entry = entry.map_err(|e| LatencyError::Log {
+            line: i + 1,
+            reason: format!("{e:?}"),
+        })?;
         if let LogEntry::Interval(ih) = entry {
-            let bytes = base64_decode(ih.encoded_histogram())
-                .ok_or_else(|| LatencyError::Log { line: i + 1, reason: "bad base64".into() })?;
-            let h: Histogram<u64> = de
-                .deserialize(&mut bytes.as_slice())
-                .map_err(|e| LatencyError::Log { line: i + 1, reason: format!("{e:?}") })?;
-            let name = ih.tag().map(|t| t.as_str().to_string()).unwrap_or_else(|| "untagged".into());
+            let bytes = base64_decode(ih.encoded_histogram()).ok_or_else(|| LatencyError::Log {
+                line: i + 1,
+                reason: "bad base64".into(),
+            })?;
+            let h: Histogram<u64> =
+                de.deserialize(&mut bytes.as_slice())
+                    .map_err(|e| LatencyError::Log {
+                        line: i + 1,
+                        reason: format!("{e:?}"),
+                    })?;
+            let name = ih
+                .tag()
+                .map(|t| t.as_str().to_string())
+                .unwrap_or_else(|| "untagged".into());
             let acc = set.entry(name).or_insert_with(new_histogram);
-            acc.add(&h).map_err(|e| LatencyError::Histogram(format!("{e:?}")))?;
+            acc.add(&h)
+                .map_err(|e| LatencyError::Histogram(format!("{e:?}")))?;
         }
     }
     Ok(set)
@@ -152,7 +187,10 @@ fn base64_decode(s: &str) -> Option<Vec<u8>> {
             _ => return None,
         })
     };
-    let bytes: Vec<u8> = s.bytes().filter(|&c| c != b'=' && !c.is_ascii_whitespace()).collect();
+    let bytes: Vec<u8> = s
+        .bytes()
+        .filter(|&c| c != b'=' && !c.is_ascii_whitespace())
+        .collect();
     let mut out = Vec::with_capacity(bytes.len() * 3 / 4);
     for chunk in bytes.chunks(4) {
         let mut acc = 0u32;
@@ -174,7 +212,9 @@ fn base64_decode(s: &str) -> Option<Vec<u8>> {
     Some(out)
 }
 
-const COLOURS: [&str; 8] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+const COLOURS: [&str; 8] = [
+    "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+];
 
 /// SVG percentile plot of every non-empty histogram; `budget_ms` draws a limit line.
 pub fn svg(set: &Set, title: &str, budget_ms: Option<f64>) -> String {
@@ -191,7 +231,9 @@ pub fn svg(set: &Set, title: &str, budget_ms: Option<f64>) -> String {
         ymax = 1.0;
     }
     let x_of = |p: f64| {
-        let nines = (1.0 / (1.0 - p.min(1.0 - 1e-6))).log10().clamp(0.0, max_nines);
+        let nines = (1.0 / (1.0 - p.min(1.0 - 1e-6)))
+            .log10()
+            .clamp(0.0, max_nines);
         ml + pw * nines / max_nines
     };
     let y_of = |v: f64| mt + ph - ph * (v / ymax).clamp(0.0, 1.0);
@@ -201,26 +243,59 @@ pub fn svg(set: &Set, title: &str, budget_ms: Option<f64>) -> String {
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
     );
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
-    let _ = writeln!(s, r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{}</text>"#, ml + pw / 2.0, xml(title));
-    for (i, label) in ["0%", "90%", "99%", "99.9%", "99.99%", "99.999%", "99.9999%"].iter().enumerate() {
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{}</text>"#,
+        ml + pw / 2.0,
+        xml(title)
+    );
+    for (i, label) in ["0%", "90%", "99%", "99.9%", "99.99%", "99.999%", "99.9999%"]
+        .iter()
+        .enumerate()
+    {
         let x = ml + pw * i as f64 / max_nines;
-        let _ = writeln!(s, r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{}" stroke="#ddd"/>"##, mt + ph);
-        let _ = writeln!(s, r#"<text x="{x:.1}" y="{}" text-anchor="middle">{label}</text>"#, mt + ph + 18.0);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{}" stroke="#ddd"/>"##,
+            mt + ph
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{x:.1}" y="{}" text-anchor="middle">{label}</text>"#,
+            mt + ph + 18.0
+        );
     }
     for i in 0..=5 {
         let v = ymax * i as f64 / 5.0;
         let y = y_of(v);
-        let _ = writeln!(s, r##"<line x1="{ml}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/>"##, ml + pw);
-        let _ = writeln!(s, r#"<text x="{}" y="{:.1}" text-anchor="end">{v:.2}</text>"#, ml - 6.0, y + 4.0);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{ml}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/>"##,
+            ml + pw
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{:.1}" text-anchor="end">{v:.2}</text>"#,
+            ml - 6.0,
+            y + 4.0
+        );
     }
-    let _ = writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">Percentile</text>"#, ml + pw / 2.0, h - 15.0);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">Percentile</text>"#,
+        ml + pw / 2.0,
+        h - 15.0
+    );
     let _ = writeln!(
         s,
         r#"<text x="18" y="{}" text-anchor="middle" transform="rotate(-90 18 {})">Latency (ms)</text>"#,
         mt + ph / 2.0,
         mt + ph / 2.0
     );
-    let _ = writeln!(s, r##"<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" fill="none" stroke="#333"/>"##);
+    let _ = writeln!(
+        s,
+        r##"<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" fill="none" stroke="#333"/>"##
+    );
     if let Some(b) = budget_ms {
         let y = y_of(b);
         let _ = writeln!(
@@ -239,10 +314,23 @@ pub fn svg(set: &Set, title: &str, budget_ms: Option<f64>) -> String {
             if p >= 1.0 - 1e-6 {
                 break;
             }
-            let _ = write!(pts, "{:.1},{:.1} ", x_of(p), y_of(v.value_iterated_to() as f64 / US_PER_MS));
+            let _ = write!(
+                pts,
+                "{:.1},{:.1} ",
+                x_of(p),
+                y_of(v.value_iterated_to() as f64 / US_PER_MS)
+            );
         }
-        let _ = write!(pts, "{:.1},{:.1}", ml + pw, y_of(hist.max() as f64 / US_PER_MS));
-        let _ = writeln!(s, r#"<polyline fill="none" stroke="{c}" stroke-width="2" points="{pts}"/>"#);
+        let _ = write!(
+            pts,
+            "{:.1},{:.1}",
+            ml + pw,
+            y_of(hist.max() as f64 / US_PER_MS)
+        );
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="2" points="{pts}"/>"#
+        );
         let ly = mt + 10.0 + 18.0 * k as f64;
         let _ = writeln!(
             s,
@@ -259,7 +347,9 @@ pub fn svg(set: &Set, title: &str, budget_ms: Option<f64>) -> String {
 }
 
 fn xml(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 #[cfg(test)]
@@ -282,7 +372,10 @@ mod tests {
     #[test]
     fn table_percentiles() {
         let t = table(&sample_set());
-        let row = t.lines().find(|l| l.starts_with("sensor_to_actuator")).unwrap();
+        let row = t
+            .lines()
+            .find(|l| l.starts_with("sensor_to_actuator"))
+            .unwrap();
         let cols: Vec<&str> = row.split_whitespace().collect();
         // p50 of 0.1..100 ms uniform is ~50 ms, p99 ~99 ms, max 100 ms
         let p50: f64 = cols[1].parse().unwrap();
@@ -302,10 +395,20 @@ mod tests {
         assert_eq!(back.len(), 2);
         let a = &back["sensor_to_actuator"];
         assert_eq!(a.len(), 1000);
-        assert_eq!(a.value_at_quantile(0.5), set["sensor_to_actuator"].value_at_quantile(0.5));
+        assert_eq!(
+            a.value_at_quantile(0.5),
+            set["sensor_to_actuator"].value_at_quantile(0.5)
+        );
         assert_eq!(back["swap_gap"].max(), set["swap_gap"].max());
         // two intervals of one tag add up
-        let twice = format!("{text}{}", text.lines().filter(|l| !l.starts_with('#')).collect::<Vec<_>>().join("\n") + "\n");
+        let twice = format!(
+            "{text}{}",
+            text.lines()
+                .filter(|l| !l.starts_with('#'))
+                .collect::<Vec<_>>()
+                .join("\n")
+                + "\n"
+        );
         assert_eq!(read_hlog(&twice).unwrap()["swap_gap"].len(), 2);
     }
 
@@ -314,7 +417,10 @@ mod tests {
         let set = sample_set();
         let t = hgrm(&set["sensor_to_actuator"]);
         assert!(t.contains("Total count    =         1000"), "{t}");
-        let last = t.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).last().unwrap();
+        let last = t
+            .lines()
+            .rfind(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .unwrap();
         let cols: Vec<&str> = last.split_whitespace().collect();
         assert_eq!(cols[1], "1.000000000000");
         assert_eq!(cols[2], "1000");

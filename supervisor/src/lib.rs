@@ -9,5 +9,8 @@ pub mod config;
 pub mod control;
 pub mod host_check;
 pub mod latency;
+pub mod link;
 pub mod process;
 pub mod safety;
+pub mod status_view;
+pub mod supervise;

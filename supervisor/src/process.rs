@@ -13,7 +13,11 @@ use crate::config::RestartPolicy;
 #[derive(Debug, thiserror::Error)]
 pub enum SpawnError {
     #[error("cannot start {name} ({exec}): {reason}")]
-    Spawn { name: String, exec: String, reason: String },
+    Spawn {
+        name: String,
+        exec: String,
+        reason: String,
+    },
     #[error("cannot create log file {path}: {reason}")]
     Log { path: String, reason: String },
 }
@@ -105,12 +109,20 @@ pub fn spawn(
         .create(true)
         .append(true)
         .open(log)
-        .map_err(|e| SpawnError::Log { path: log.display().to_string(), reason: e.to_string() })?;
-    let err = out
-        .try_clone()
-        .map_err(|e| SpawnError::Log { path: log.display().to_string(), reason: e.to_string() })?;
+        .map_err(|e| SpawnError::Log {
+            path: log.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    let err = out.try_clone().map_err(|e| SpawnError::Log {
+        path: log.display().to_string(),
+        reason: e.to_string(),
+    })?;
     let mut cmd = Command::new(exec);
-    cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err).process_group(0);
+    cmd.args(args)
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err)
+        .process_group(0);
     for (k, v) in env {
         cmd.env(k, v);
     }
@@ -127,7 +139,11 @@ pub fn spawn(
         exec: exec.display().to_string(),
         reason: e.to_string(),
     })?;
-    Ok(Running { child, started: Instant::now(), exec: exec.to_path_buf() })
+    Ok(Running {
+        child,
+        started: Instant::now(),
+        exec: exec.to_path_buf(),
+    })
 }
 
 /// Exponential restart backoff: initial, 2x, 4x ... capped; reset after a stable run.
@@ -143,7 +159,11 @@ impl Backoff {
     pub const STABLE: Duration = Duration::from_secs(5);
 
     pub fn new(policy: RestartPolicy) -> Self {
-        Backoff { policy, next: policy.initial_backoff, restarts: 0 }
+        Backoff {
+            policy,
+            next: policy.initial_backoff,
+            restarts: 0,
+        }
     }
 
     /// Delay before the next restart, or None once `max_restarts` is used up.
@@ -198,8 +218,14 @@ mod tests {
     fn spawn_reap_and_stop_real_processes() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("x.log");
-        let mut p = spawn("echo", Path::new("/bin/sh"), &["-c".into(), "echo hi; exit 3".into()], &log, &[])
-            .unwrap();
+        let mut p = spawn(
+            "echo",
+            Path::new("/bin/sh"),
+            &["-c".into(), "echo hi; exit 3".into()],
+            &log,
+            &[],
+        )
+        .unwrap();
         let st = loop {
             if let Some(st) = p.try_exit() {
                 break st;
@@ -210,8 +236,14 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&log).unwrap(), "hi\n");
 
         // a process that ignores SIGTERM is killed after the grace period
-        let p = spawn("stubborn", Path::new("/bin/sh"), &["-c".into(), "trap '' TERM; sleep 30".into()], &log, &[])
-            .unwrap();
+        let p = spawn(
+            "stubborn",
+            Path::new("/bin/sh"),
+            &["-c".into(), "trap '' TERM; sleep 30".into()],
+            &log,
+            &[],
+        )
+        .unwrap();
         std::thread::sleep(Duration::from_millis(50));
         let t0 = Instant::now();
         let st = p.stop(Duration::from_millis(100)).unwrap();
@@ -219,6 +251,9 @@ mod tests {
         assert!(t0.elapsed() < Duration::from_secs(5));
 
         let e = spawn("nope", Path::new("/nonexistent/prog"), &[], &log, &[]).unwrap_err();
-        assert!(e.to_string().contains("nope") && e.to_string().contains("/nonexistent/prog"), "{e}");
+        assert!(
+            e.to_string().contains("nope") && e.to_string().contains("/nonexistent/prog"),
+            "{e}"
+        );
     }
 }

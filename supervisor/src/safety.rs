@@ -81,14 +81,27 @@ impl fmt::Display for Cause {
         match self {
             Cause::NotArmed => write!(f, "not armed yet"),
             Cause::Operator => write!(f, "operator stop"),
-            Cause::ProcessDown { process, down_ms } => write!(f, "process {process} down for {down_ms} ms"),
-            Cause::StaleInput { input, age_ms } => write!(f, "input {input} stale: newest sample {age_ms} ms old"),
+            Cause::ProcessDown { process, down_ms } => {
+                write!(f, "process {process} down for {down_ms} ms")
+            }
+            Cause::StaleInput { input, age_ms } => {
+                write!(f, "input {input} stale: newest sample {age_ms} ms old")
+            }
             Cause::DriveFault { drive, code } => write!(f, "drive {drive} fault code {code:#06x}"),
-            Cause::RtkFixLost { input, lost_ms } => write!(f, "RTK fixed solution of {input} lost for {lost_ms} ms"),
-            Cause::SyncError { tower, error_mm } => write!(f, "tower {tower} sync error {error_mm} mm beyond limit"),
-            Cause::LatencyOverBudget { latency_ms } => write!(f, "sensor-to-actuator latency {latency_ms} ms over budget"),
+            Cause::RtkFixLost { input, lost_ms } => {
+                write!(f, "RTK fixed solution of {input} lost for {lost_ms} ms")
+            }
+            Cause::SyncError { tower, error_mm } => {
+                write!(f, "tower {tower} sync error {error_mm} mm beyond limit")
+            }
+            Cause::LatencyOverBudget { latency_ms } => {
+                write!(f, "sensor-to-actuator latency {latency_ms} ms over budget")
+            }
             Cause::KernelStop { code } => write!(f, "kernel stopped the machine (code {code})"),
-            Cause::SwapFailed { bridge } => write!(f, "hot swap of {bridge} failed: replacement not healthy in time"),
+            Cause::SwapFailed { bridge } => write!(
+                f,
+                "hot swap of {bridge} failed: replacement not healthy in time"
+            ),
             Cause::JobDone => write!(f, "job done"),
             Cause::Shutdown => write!(f, "shutdown"),
         }
@@ -145,7 +158,13 @@ impl Default for Latch {
 
 impl Latch {
     pub fn new() -> Self {
-        Latch { state: SafetyState::SafeStopped { cause: Cause::NotArmed, since_ms: 0 }, events: Vec::new() }
+        Latch {
+            state: SafetyState::SafeStopped {
+                cause: Cause::NotArmed,
+                since_ms: 0,
+            },
+            events: Vec::new(),
+        }
     }
 
     pub fn state(&self) -> &SafetyState {
@@ -157,7 +176,10 @@ impl Latch {
     }
 
     fn set(&mut self, now: Duration, state: SafetyState) {
-        self.events.push(Event { at_ms: ms(now), state: state.clone() });
+        self.events.push(Event {
+            at_ms: ms(now),
+            state: state.clone(),
+        });
         self.state = state;
     }
 
@@ -167,7 +189,13 @@ impl Latch {
         if self.state.is_armed()
             && let Some(c) = active.first()
         {
-            self.set(now, SafetyState::SafeStopped { cause: c.clone(), since_ms: ms(now) });
+            self.set(
+                now,
+                SafetyState::SafeStopped {
+                    cause: c.clone(),
+                    since_ms: ms(now),
+                },
+            );
             return true;
         }
         false
@@ -176,7 +204,13 @@ impl Latch {
     /// Operator stop; always accepted. Returns true if it changed the state.
     pub fn stop(&mut self, now: Duration, cause: Cause) -> bool {
         if self.state.is_armed() {
-            self.set(now, SafetyState::SafeStopped { cause, since_ms: ms(now) });
+            self.set(
+                now,
+                SafetyState::SafeStopped {
+                    cause,
+                    since_ms: ms(now),
+                },
+            );
             true
         } else {
             false
@@ -287,7 +321,8 @@ impl Monitor {
         self.procs.get(name).is_some_and(|p| {
             p.alive
                 && p.down_since.is_none()
-                && p.last_heartbeat.is_none_or(|t| now.saturating_sub(t) <= self.limits.heartbeat_deadline)
+                && p.last_heartbeat
+                    .is_none_or(|t| now.saturating_sub(t) <= self.limits.heartbeat_deadline)
         })
     }
 
@@ -350,7 +385,8 @@ impl Monitor {
             .filter(|(_, p)| {
                 p.alive
                     && !p.exempt
-                    && p.last_heartbeat.is_some_and(|t| now.saturating_sub(t) > self.limits.heartbeat_deadline)
+                    && p.last_heartbeat
+                        .is_some_and(|t| now.saturating_sub(t) > self.limits.heartbeat_deadline)
             })
             .map(|(n, _)| n.clone())
             .collect()
@@ -423,7 +459,10 @@ impl Monitor {
             if let Some(since) = since {
                 let down = now.saturating_sub(since);
                 if down >= l.process_return {
-                    out.push(Cause::ProcessDown { process: name.clone(), down_ms: ms32(down) });
+                    out.push(Cause::ProcessDown {
+                        process: name.clone(),
+                        down_ms: ms32(down),
+                    });
                 }
             }
         }
@@ -431,7 +470,10 @@ impl Monitor {
             if let Some(rx) = w.newest_rx {
                 let age = now.saturating_sub(rx);
                 if age > l.budget {
-                    out.push(Cause::StaleInput { input: name.clone(), age_ms: ms32(age) });
+                    out.push(Cause::StaleInput {
+                        input: name.clone(),
+                        age_ms: ms32(age),
+                    });
                 }
             }
             if w.has_fix
@@ -439,23 +481,38 @@ impl Monitor {
             {
                 let lost = now.saturating_sub(since);
                 if lost > l.rtk_fix_grace {
-                    out.push(Cause::RtkFixLost { input: name.clone(), lost_ms: ms32(lost) });
+                    out.push(Cause::RtkFixLost {
+                        input: name.clone(),
+                        lost_ms: ms32(lost),
+                    });
                 }
             }
         }
         for (drive, code) in &self.drive_faults {
-            out.push(Cause::DriveFault { drive: drive.clone(), code: *code });
+            out.push(Cause::DriveFault {
+                drive: drive.clone(),
+                code: *code,
+            });
         }
         for (tower, e) in &self.sync_errors_m {
             if !e.is_finite() || e.abs() > l.sync_limit_m {
-                let mm = if e.is_finite() { (e * 1000.0).round() as i32 } else { i32::MAX };
-                out.push(Cause::SyncError { tower: *tower, error_mm: mm });
+                let mm = if e.is_finite() {
+                    (e * 1000.0).round() as i32
+                } else {
+                    i32::MAX
+                };
+                out.push(Cause::SyncError {
+                    tower: *tower,
+                    error_mm: mm,
+                });
             }
         }
         if let Some(lat) = self.worst_latency
             && lat > l.budget
         {
-            out.push(Cause::LatencyOverBudget { latency_ms: ms32(lat) });
+            out.push(Cause::LatencyOverBudget {
+                latency_ms: ms32(lat),
+            });
         }
         if let Some(code) = self.kernel_stop {
             out.push(Cause::KernelStop { code });
@@ -485,7 +542,13 @@ mod tests {
     #[test]
     fn starts_stopped_and_arms_when_clear() {
         let mut l = Latch::new();
-        assert_eq!(l.state(), &SafetyState::SafeStopped { cause: Cause::NotArmed, since_ms: 0 });
+        assert_eq!(
+            l.state(),
+            &SafetyState::SafeStopped {
+                cause: Cause::NotArmed,
+                since_ms: 0
+            }
+        );
         l.arm(t(5), &[]).unwrap();
         assert!(l.state().is_armed());
     }
@@ -494,12 +557,24 @@ mod tests {
     fn latches_first_cause_and_refuses_rearm_while_it_persists() {
         let mut l = Latch::new();
         l.arm(t(0), &[]).unwrap();
-        let fault = Cause::DriveFault { drive: "vfd1".into(), code: 0x21 };
-        assert!(l.update(t(10), &[fault.clone()]));
+        let fault = Cause::DriveFault {
+            drive: "vfd1".into(),
+            code: 0x21,
+        };
+        assert!(l.update(t(10), std::slice::from_ref(&fault)));
         // a second cause does not replace the first
         assert!(!l.update(t(20), &[Cause::Operator]));
-        assert_eq!(l.state(), &SafetyState::SafeStopped { cause: fault.clone(), since_ms: 10 });
-        assert_eq!(l.arm(t(30), &[fault.clone()]), Err(ArmError::CausePersists(fault.clone())));
+        assert_eq!(
+            l.state(),
+            &SafetyState::SafeStopped {
+                cause: fault.clone(),
+                since_ms: 10
+            }
+        );
+        assert_eq!(
+            l.arm(t(30), std::slice::from_ref(&fault)),
+            Err(ArmError::CausePersists(fault.clone()))
+        );
         assert!(!l.state().is_armed());
         // the cause cleared: still latched until the operator re-arms
         assert!(!l.update(t(40), &[]));
@@ -517,7 +592,10 @@ mod tests {
         m.process_died("rtk0", t(60));
         assert!(m.active(t(279)).is_empty());
         let a = m.active(t(281));
-        assert!(matches!(&a[..], [Cause::ProcessDown { process, .. }] if process == "rtk0"), "{a:?}");
+        assert!(
+            matches!(&a[..], [Cause::ProcessDown { process, .. }] if process == "rtk0"),
+            "{a:?}"
+        );
         // restarted and heartbeating again: clear
         m.process_started("rtk0");
         m.heartbeat("rtk0", t(300));
@@ -543,7 +621,10 @@ mod tests {
         assert_eq!(m.hung(t(1101)), vec!["kernel".to_string()]);
         // down counts from the missed deadline (1100), trips at 1100 + 220
         assert!(m.active(t(1319)).is_empty());
-        assert!(matches!(&m.active(t(1321))[..], [Cause::ProcessDown { .. }]));
+        assert!(matches!(
+            &m.active(t(1321))[..],
+            [Cause::ProcessDown { .. }]
+        ));
     }
 
     #[test]
@@ -552,7 +633,13 @@ mod tests {
         m.sample("rtk0", t(1000), Some(true), t(1010));
         assert!(m.active(t(1440)).is_empty());
         let a = m.active(t(1441));
-        assert_eq!(a, vec![Cause::StaleInput { input: "rtk0".into(), age_ms: 441 }]);
+        assert_eq!(
+            a,
+            vec![Cause::StaleInput {
+                input: "rtk0".into(),
+                age_ms: 441
+            }]
+        );
         // an older sample arriving late does not make the input fresh
         m.sample("rtk0", t(900), Some(true), t(1450));
         assert!(!m.active(t(1450)).is_empty());
@@ -568,7 +655,10 @@ mod tests {
         }
         assert!(m.active(t(2100)).is_empty(), "{:?}", m.active(t(2100)));
         m.sample("rtk0", t(2200), Some(false), t(2200));
-        assert!(matches!(&m.active(t(2200))[..], [Cause::RtkFixLost { lost_ms: 2100, .. }]));
+        assert!(matches!(
+            &m.active(t(2200))[..],
+            [Cause::RtkFixLost { lost_ms: 2100, .. }]
+        ));
         m.sample("rtk0", t(2300), Some(true), t(2300));
         assert!(m.active(t(2300)).is_empty());
     }
@@ -580,9 +670,18 @@ mod tests {
         m.sync_error(2, -0.29);
         assert!(m.active(t(0)).is_empty());
         m.sync_error(2, -0.31);
-        assert_eq!(m.active(t(0)), vec![Cause::SyncError { tower: 2, error_mm: -310 }]);
+        assert_eq!(
+            m.active(t(0)),
+            vec![Cause::SyncError {
+                tower: 2,
+                error_mm: -310
+            }]
+        );
         m.sync_error(2, f64::NAN);
-        assert!(matches!(&m.active(t(0))[..], [Cause::SyncError { tower: 2, .. }]));
+        assert!(matches!(
+            &m.active(t(0))[..],
+            [Cause::SyncError { tower: 2, .. }]
+        ));
     }
 
     #[test]
@@ -590,10 +689,19 @@ mod tests {
         let mut m = Monitor::new(limits());
         m.drive_fault("vfd0", 7);
         m.latency(Some(t(300)));
-        assert_eq!(m.active(t(0)), vec![Cause::DriveFault { drive: "vfd0".into(), code: 7 }]);
+        assert_eq!(
+            m.active(t(0)),
+            vec![Cause::DriveFault {
+                drive: "vfd0".into(),
+                code: 7
+            }]
+        );
         m.drive_fault("vfd0", 0);
         m.latency(Some(t(441)));
-        assert_eq!(m.active(t(0)), vec![Cause::LatencyOverBudget { latency_ms: 441 }]);
+        assert_eq!(
+            m.active(t(0)),
+            vec![Cause::LatencyOverBudget { latency_ms: 441 }]
+        );
     }
 
     #[test]

@@ -1,0 +1,200 @@
+//! `fieldctl`: the operator CLI. Talks to a running supervisor over its Unix control
+//! socket (no network surface): `status`, `arm`, `stop`, `swap`, `latency`, `shutdown`.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context as _, bail};
+use clap::{Parser, Subcommand};
+use supervisor::control::{self, Reply, Request};
+use supervisor::latency;
+use supervisor::status_view;
+
+#[derive(Parser)]
+#[command(
+    name = "fieldctl",
+    about = "fieldctl operator CLI (talks to the supervisor's control socket)"
+)]
+struct Cli {
+    /// Control socket (default: <run dir of the instance>/control.sock).
+    #[arg(long, global = true)]
+    socket: Option<PathBuf>,
+    /// Run directory of the supervisor (its socket is <run_dir>/control.sock).
+    #[arg(long, global = true)]
+    run_dir: Option<PathBuf>,
+    /// Machine instance, to find the default run directory.
+    #[arg(long, global = true, default_value = "default")]
+    instance: String,
+    /// Reply timeout, seconds.
+    #[arg(long, global = true, default_value_t = 5.0)]
+    timeout_s: f64,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Processes, towers with sample ages and errors, safety state, overruns.
+    Status {
+        /// Refresh every this many seconds until Ctrl-C.
+        #[arg(long)]
+        watch: Option<f64>,
+        /// Print the raw JSON status.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Re-arm after a safe stop (refused while a stop cause persists).
+    Arm,
+    /// Safe stop (latched).
+    Stop,
+    /// Hot-swap a bridge process (same binary, or --exec a new one).
+    Swap {
+        bridge: String,
+        #[arg(long)]
+        exec: Option<String>,
+    },
+    /// Percentile table per histogram; export .hlog/.hgrm and an SVG percentile plot.
+    Latency {
+        /// Read histograms from this .hlog (or a .hgrm) file instead of the supervisor.
+        #[arg(long)]
+        from: Option<PathBuf>,
+        /// Write the histograms as an interval log.
+        #[arg(long)]
+        hlog: Option<PathBuf>,
+        /// Write one <name>.hgrm percentile distribution per histogram into this directory.
+        #[arg(long)]
+        hgrm_dir: Option<PathBuf>,
+        /// Write an SVG percentile plot.
+        #[arg(long)]
+        svg: Option<PathBuf>,
+    },
+    /// Stop the machine and end the run.
+    Shutdown,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let socket = cli
+        .socket
+        .clone()
+        .or_else(|| cli.run_dir.as_ref().map(|d| d.join(control::SOCKET_NAME)))
+        .unwrap_or_else(|| control::default_socket(&cli.instance));
+    let timeout = Duration::from_secs_f64(cli.timeout_s.max(0.1));
+    let ask = |req: &Request, t: Duration| {
+        control::request(&socket, req, t)
+            .with_context(|| format!("supervisor at {}", socket.display()))
+    };
+    match cli.cmd {
+        Cmd::Status { watch, json } => loop {
+            match ask(&Request::Status, timeout)? {
+                Reply::Status(st) if json => println!("{}", serde_json::to_string_pretty(&st)?),
+                Reply::Status(st) => {
+                    if watch.is_some() {
+                        print!("\x1b[2J\x1b[H");
+                    }
+                    print!("{}", status_view::render(&st));
+                }
+                other => bail!("unexpected reply {other:?}"),
+            }
+            match watch {
+                Some(s) => std::thread::sleep(Duration::from_secs_f64(s.max(0.1))),
+                None => return Ok(()),
+            }
+        },
+        Cmd::Arm => simple(ask(&Request::Arm, timeout)?),
+        Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
+        Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
+        Cmd::Swap { bridge, exec } => {
+            // a swap waits for the replacement; give it more than the reply timeout
+            match ask(
+                &Request::Swap { bridge, exec },
+                timeout.max(Duration::from_secs(30)),
+            )? {
+                Reply::Swap(r) => {
+                    println!(
+                        "swap {} ({}): {}; data gap {} ms; healthy after {} ms",
+                        r.bridge,
+                        r.mode,
+                        if r.ok { "ok" } else { "FAILED" },
+                        r.gap_ms.map_or("-".into(), |g| format!("{g:.1}")),
+                        r.healthy_after_ms.map_or("-".into(), |g| format!("{g:.1}")),
+                    );
+                    if !r.ok {
+                        bail!("swap failed: {}", r.message);
+                    }
+                    Ok(())
+                }
+                Reply::Error { message } => bail!("{message}"),
+                other => bail!("unexpected reply {other:?}"),
+            }
+        }
+        Cmd::Latency {
+            from,
+            hlog,
+            hgrm_dir,
+            svg,
+        } => {
+            let (set, budget_ms, kernel) = match &from {
+                Some(f) => {
+                    let text = std::fs::read_to_string(f)
+                        .with_context(|| format!("reading {}", f.display()))?;
+                    if f.extension().is_some_and(|e| e == "hgrm") {
+                        print!(
+                            "{}",
+                            status_view::hgrm_table(&f.display().to_string(), &text)?
+                        );
+                        return Ok(());
+                    }
+                    (latency::read_hlog(&text)?, None, None)
+                }
+                None => {
+                    let (hlog_text, budget) = match ask(&Request::Latency, timeout)? {
+                        Reply::Latency { hlog, budget_ms } => (hlog, budget_ms),
+                        Reply::Error { message } => bail!("{message}"),
+                        other => bail!("unexpected reply {other:?}"),
+                    };
+                    let kernel = match ask(&Request::Status, timeout)? {
+                        Reply::Status(st) => st.kernel_latency,
+                        _ => None,
+                    };
+                    (latency::read_hlog(&hlog_text)?, Some(budget), kernel)
+                }
+            };
+            print!("{}", latency::table(&set));
+            if let Some(k) = kernel {
+                print!("{}", status_view::kernel_latency(&k));
+            }
+            if let Some(p) = hlog {
+                std::fs::write(
+                    &p,
+                    latency::hlog(&set, Duration::ZERO, Duration::from_secs(1))?,
+                )?;
+                println!("wrote {}", p.display());
+            }
+            if let Some(d) = hgrm_dir {
+                std::fs::create_dir_all(&d)?;
+                for (name, h) in &set {
+                    let p = d.join(format!("{name}.hgrm"));
+                    std::fs::write(&p, latency::hgrm(h))?;
+                    println!("wrote {}", p.display());
+                }
+            }
+            if let Some(p) = svg {
+                std::fs::write(&p, latency::svg(&set, "fieldctl latency", budget_ms))?;
+                println!("wrote {}", p.display());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn simple(r: Reply) -> anyhow::Result<()> {
+    match r {
+        Reply::Ok { message } => {
+            println!("{message}");
+            Ok(())
+        }
+        Reply::Error { message } => bail!("{message}"),
+        other => bail!("unexpected reply {other:?}"),
+    }
+}

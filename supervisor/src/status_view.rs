@@ -1,0 +1,220 @@
+//! Text rendering for the operator CLI: the `status` view, the kernel's latency summaries
+//! and a percentile table from a `.hgrm` file. Latencies in ms, errors in cm.
+
+use std::fmt::Write as _;
+
+use crate::control::{HistSummary, Status};
+use crate::latency::LatencyError;
+use crate::safety::SafetyState;
+
+/// The `fieldctl status` screen.
+pub fn render(st: &Status) -> String {
+    let mut s = String::new();
+    let safety = match &st.safety {
+        SafetyState::Armed { since_ms } => format!("ARMED since {:.1} s", *since_ms as f64 / 1e3),
+        SafetyState::SafeStopped { cause, since_ms } => {
+            format!(
+                "SAFE-STOPPED (latched) since {:.1} s: {cause}",
+                *since_ms as f64 / 1e3
+            )
+        }
+    };
+    let _ = writeln!(
+        s,
+        "{} [{}] {}  K={}  budget {:.1} ms wall  up {:.1} s",
+        st.name,
+        st.instance,
+        st.machine,
+        st.time_scale,
+        st.budget_ms,
+        st.uptime_ms as f64 / 1e3
+    );
+    let _ = writeln!(s, "safety: {safety}");
+    if st.active.is_empty() {
+        let _ = writeln!(s, "active stop causes: none (arming allowed)");
+    } else {
+        for c in &st.active {
+            let _ = writeln!(s, "active stop cause: {c}");
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\n{:<14} {:<7} {:>8} {:<11} {:>8} {:>8}  exec",
+        "process", "kind", "pid", "state", "restarts", "hb age"
+    );
+    for p in &st.processes {
+        let _ = writeln!(
+            s,
+            "{:<14} {:<7} {:>8} {:<11} {:>8} {:>8}  {}",
+            p.name,
+            p.kind,
+            p.pid.map_or("-".into(), |x| x.to_string()),
+            p.state,
+            p.restarts,
+            p.heartbeat_age_ms.map_or("-".into(), |x| format!("{x} ms")),
+            p.exec
+        );
+    }
+    if !st.inputs.is_empty() {
+        let _ = writeln!(s, "\n{:<20} {:>10} {:>8}", "input", "age", "errors");
+        for i in &st.inputs {
+            let _ = writeln!(
+                s,
+                "{:<20} {:>10} {:>8}",
+                i.name,
+                i.age_ms.map_or("-".into(), |x| format!("{x} ms")),
+                i.errors
+            );
+        }
+    }
+    if let Some(k) = &st.kernel {
+        let _ = writeln!(
+            s,
+            "\nkernel: {} plant t={:.1} s  cycles {}  overruns {}  missed periods {}{}{}",
+            k.mode,
+            k.plant_time_s,
+            k.cycles,
+            k.overruns,
+            k.missed_periods,
+            k.lateral_error_m
+                .map_or(String::new(), |e| format!("  e_lat {:+.1} cm", e * 100.0)),
+            k.heading_error_deg
+                .map_or(String::new(), |e| format!("  e_head {e:+.2} deg")),
+        );
+    }
+    if !st.towers.is_empty() {
+        let _ = writeln!(
+            s,
+            "{:<6} {:>10} {:>12} {:<10}",
+            "tower", "age", "sync err", "fix"
+        );
+        for t in &st.towers {
+            let _ = writeln!(
+                s,
+                "{:<6} {:>10} {:>12} {:<10}",
+                t.tower,
+                t.sample_age_ms.map_or("-".into(), |x| format!("{x:.1} ms")),
+                t.sync_error_m
+                    .map_or("-".into(), |e| format!("{:+.1} cm", e * 100.0)),
+                t.fix.as_deref().unwrap_or("-"),
+            );
+        }
+    }
+    if let Some(k) = &st.kernel_latency {
+        s += &kernel_latency(k);
+    }
+    if !st.swaps.is_empty() {
+        let _ = writeln!(s, "\nhot swaps:");
+        for w in &st.swaps {
+            let _ = writeln!(
+                s,
+                "  {} {} {} gap {} ms{}",
+                w.bridge,
+                w.mode,
+                if w.ok { "ok" } else { "FAILED" },
+                w.gap_ms.map_or("-".into(), |g| format!("{g:.1}")),
+                if w.ok {
+                    String::new()
+                } else {
+                    format!(" ({})", w.message)
+                }
+            );
+        }
+    }
+    s
+}
+
+/// The kernel's last `LatencySnapshot`, one row per histogram.
+pub fn kernel_latency(k: &[HistSummary]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\n{:<28} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "kernel histogram (ms)", "p50", "p99", "p99.9", "max", "count"
+    );
+    for h in k {
+        let _ = writeln!(
+            s,
+            "{:<28} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>10}",
+            h.kind, h.p50_ms, h.p99_ms, h.p999_ms, h.max_ms, h.count
+        );
+    }
+    s
+}
+
+/// Percentile table from a `.hgrm` percentile distribution (`Value Percentile TotalCount
+/// 1/(1-Percentile)` rows, values in the file's unit).
+pub fn hgrm_table(name: &str, text: &str) -> Result<String, LatencyError> {
+    let mut rows: Vec<(f64, f64, u64)> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') || l.starts_with("Value") {
+            continue;
+        }
+        let mut it = l.split_whitespace();
+        let parse = || LatencyError::Log {
+            line: i + 1,
+            reason: format!("not a percentile row: {l:?}"),
+        };
+        let v: f64 = it.next().and_then(|x| x.parse().ok()).ok_or_else(parse)?;
+        let p: f64 = it.next().and_then(|x| x.parse().ok()).ok_or_else(parse)?;
+        let n: u64 = it.next().and_then(|x| x.parse().ok()).ok_or_else(parse)?;
+        if !(0.0..=1.0).contains(&p) {
+            return Err(parse());
+        }
+        rows.push((v, p, n));
+    }
+    let Some(last) = rows.last().copied() else {
+        return Err(LatencyError::Log {
+            line: 0,
+            reason: "no percentile rows".into(),
+        });
+    };
+    let at = |q: f64| rows.iter().find(|r| r.1 >= q).map_or(last.0, |r| r.0);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<28} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "histogram", "p50", "p90", "p99", "p99.9", "max", "count"
+    );
+    let _ = writeln!(
+        s,
+        "{:<28} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>10}",
+        name,
+        at(0.5),
+        at(0.9),
+        at(0.99),
+        at(0.999),
+        last.0,
+        last.2
+    );
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::latency;
+
+    #[test]
+    fn hgrm_table_reads_our_own_hgrm() {
+        let mut h = latency::new_histogram();
+        for i in 1..=1000u64 {
+            h.record(i * 100).unwrap();
+        }
+        let t = hgrm_table("x", &latency::hgrm(&h)).unwrap();
+        let row: Vec<&str> = t.lines().nth(1).unwrap().split_whitespace().collect();
+        let p50: f64 = row[1].parse().unwrap();
+        let p99: f64 = row[3].parse().unwrap();
+        assert!((p50 - 50.0).abs() < 0.5, "{t}");
+        assert!((p99 - 99.0).abs() < 0.5, "{t}");
+        assert_eq!(row[6], "1000");
+    }
+
+    #[test]
+    fn hgrm_table_rejects_garbage() {
+        assert!(hgrm_table("x", "hello world\n").is_err());
+        assert!(hgrm_table("x", "# only comments\n").is_err());
+        assert!(hgrm_table("x", "1.0 7.0 3\n").is_err());
+    }
+}

@@ -1,0 +1,1350 @@
+//! The supervisor run loop: starts every process of the stack, watches them (OS exit,
+//! iceoryx2 dead nodes, heartbeats with deadlines, sample ages, kernel status), drives the
+//! safety latch, publishes the safety state, restarts crashed processes with backoff,
+//! performs hot swaps, serves the control socket and prints progress and a final report.
+//!
+//! Time: the loop runs on absolute wall-clock deadlines every [`TICK`]; every budget is
+//! the configured machine-time value divided by the time scale K (see
+//! [`crate::config::StackConfig::wall`]). iceoryx2 stamps are CLOCK_MONOTONIC ns, the
+//! same clock as [`Instant`], converted by [`Clock`].
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::os::unix::fs::PermissionsExt as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::Instance;
+use fieldctl_ipc::lock::InstanceLock;
+use fieldctl_ipc::time::monotonic_ns;
+use fieldctl_ipc::{
+    FixQuality, Heartbeat, KernelMode, KernelStatus, LatencySnapshot, Role, SafetyMode,
+    SafetyState as WireSafety, StopReason, Subscriber,
+};
+
+use crate::config::{DataTopic, ProcessKind, ProcessSpec, StackConfig, Transport, Vars, expand};
+use crate::control::{
+    self, Conn, KernelView, ProcStatus, Reply, Request, Server, Status, SwapReport,
+};
+use crate::latency::{self, Set};
+use crate::link::{self, Data, DataSub, Link};
+use crate::process::{self, Backoff, Running};
+use crate::safety::{Cause, Latch, Limits, Monitor, SafetyState};
+
+/// Supervisor loop period (wall clock).
+pub const TICK: Duration = Duration::from_millis(2);
+/// The safety state is re-published at least this often (wall clock).
+pub const SAFETY_REPUBLISH: Duration = Duration::from_millis(20);
+/// How long a process gets to exit on SIGTERM before SIGKILL.
+const STOP_GRACE: Duration = Duration::from_millis(1500);
+/// How often dead iceoryx2 nodes are looked for.
+const NODE_SCAN: Duration = Duration::from_millis(100);
+/// How long `arm_on_start` waits for a clear stack.
+const ARM_WAIT: Duration = Duration::from_secs(60);
+/// How long a make-before-break replacement may take to come up while the old one still
+/// serves (it is not responsible for data yet).
+const MBB_START: Duration = Duration::from_secs(10);
+
+static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP_REQUESTED.store(true, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("iceoryx2: {0}")]
+    Ipc(#[from] fieldctl_ipc::IpcError),
+    #[error(transparent)]
+    Control(#[from] control::ControlError),
+    #[error(transparent)]
+    Spawn(#[from] process::SpawnError),
+    #[error("{0}")]
+    Io(String),
+    #[error("process {name}: waited {waited_s:.1} s for {path} to appear")]
+    WaitPath {
+        name: String,
+        path: String,
+        waited_s: f64,
+    },
+}
+
+/// How the run is shown.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Working directory for logs, ptys and reports; a fresh temp dir if None.
+    pub run_dir: Option<PathBuf>,
+    /// Print a progress line every this often (None: quiet).
+    pub progress: Option<Duration>,
+    /// Control socket (overrides the config).
+    pub socket: Option<PathBuf>,
+}
+
+/// What a run ends with.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub events: Vec<crate::safety::Event>,
+    pub swaps: Vec<SwapReport>,
+    pub histograms: Set,
+    pub reports: Vec<(String, String)>,
+    pub finished: bool,
+    pub run_dir: PathBuf,
+    /// Wall time from supervisor start to the end of the run.
+    pub uptime: Duration,
+}
+
+/// Converts CLOCK_MONOTONIC ns stamps to supervisor time.
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    start: Instant,
+    start_ns: u64,
+}
+
+impl Clock {
+    fn new() -> Self {
+        // Instant is CLOCK_MONOTONIC on Linux; take both as close together as possible
+        Clock {
+            start: Instant::now(),
+            start_ns: monotonic_ns(),
+        }
+    }
+    fn now(&self) -> Duration {
+        self.start.elapsed()
+    }
+    fn of_ns(&self, ns: u64) -> Duration {
+        Duration::from_nanos(ns.saturating_sub(self.start_ns))
+    }
+}
+
+struct Proc {
+    spec: ProcessSpec,
+    exec: PathBuf,
+    args: Vec<String>,
+    run: Option<Running>,
+    backoff: Backoff,
+    restart_at: Option<Instant>,
+    gave_up: bool,
+    hb: Option<Subscriber<Heartbeat>>,
+    data: Option<DataSub>,
+    last_hb: Option<Instant>,
+    last_data: Option<Instant>,
+    exits: u32,
+    /// Set after a failed swap: cleared by the first heartbeat of a healthy process.
+    swap_failed: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum SwapPhase {
+    /// mbb: the new process starts while the old one serves.
+    NewStarting,
+    /// The old process was told to stop; waiting for it to exit.
+    OldStopping,
+    /// bbm: the new process is starting after the old one exited.
+    NewAfterOld,
+    /// Waiting for the first data sample (or heartbeat) from the new process alone.
+    AwaitData,
+}
+
+struct Swap {
+    idx: usize,
+    mbb: bool,
+    phase: SwapPhase,
+    started: Instant,
+    /// When the new process became responsible for data (deadline origin).
+    responsible_from: Option<Instant>,
+    old: Option<Running>,
+    new: Option<Running>,
+    new_exec: PathBuf,
+    old_exec: PathBuf,
+    max_gap: Duration,
+    healthy_at: Option<Instant>,
+    conn: Option<Conn>,
+}
+
+pub struct Supervisor {
+    cfg: StackConfig,
+    wall: crate::config::Budget,
+    clock: Clock,
+    run_dir: PathBuf,
+    _lock: InstanceLock,
+    link: Link,
+    procs: Vec<Proc>,
+    monitor: Monitor,
+    latch: Latch,
+    epoch: u64,
+    seq: u64,
+    last_safety_pub: Option<Instant>,
+    server: Server,
+    swap: Option<Swap>,
+    swaps: Vec<SwapReport>,
+    hists: Set,
+    kernel: Option<KernelStatus>,
+    kernel_latency: Option<LatencySnapshot>,
+    last_acks: BTreeMap<(usize, u8), u64>,
+    job_done: bool,
+    finished: bool,
+    shutdown: bool,
+    last_scan: Instant,
+    progress: Option<Duration>,
+    last_progress: Instant,
+    arm_pending: bool,
+    inputs_err: BTreeMap<String, u64>,
+}
+
+fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
+    match c {
+        Cause::NotArmed => (StopReason::NotArmed, 0),
+        Cause::Operator => (StopReason::Operator, 0),
+        Cause::ProcessDown { process, .. } => match kind_of(process) {
+            Some(ProcessKind::Kernel) => (StopReason::KernelLost, 0),
+            _ => (StopReason::BridgeLost, 0),
+        },
+        Cause::StaleInput { age_ms, .. } => (StopReason::StaleSample, *age_ms),
+        Cause::DriveFault { code, .. } => (StopReason::DriveFault, *code),
+        Cause::RtkFixLost { lost_ms, .. } => (StopReason::FixLost, *lost_ms),
+        Cause::SyncError { tower, .. } => (StopReason::SyncLimit, *tower),
+        Cause::LatencyOverBudget { latency_ms } => (StopReason::LatencyBudget, *latency_ms),
+        Cause::KernelStop { code } => (
+            StopReason::try_from(*code as u8).unwrap_or(StopReason::Other),
+            0,
+        ),
+        Cause::SwapFailed { .. } => (StopReason::BridgeLost, 1),
+        Cause::JobDone => (StopReason::JobDone, 0),
+        Cause::Shutdown => (StopReason::Shutdown, 0),
+    }
+}
+
+impl Supervisor {
+    pub fn new(cfg: StackConfig, opts: &RunOptions) -> Result<Self, RunError> {
+        let run_dir = opts
+            .run_dir
+            .clone()
+            .unwrap_or_else(|| control::default_run_dir(&cfg.instance));
+        std::fs::create_dir_all(&run_dir)
+            .map_err(|e| RunError::Io(format!("{}: {e}", run_dir.display())))?;
+        let _ = std::fs::set_permissions(&run_dir, std::fs::Permissions::from_mode(0o700));
+        let instance = Instance::new(&cfg.instance).map_err(|e| RunError::Io(e.to_string()))?;
+        // one supervisor per instance; released by the OS also on SIGKILL
+        let lock = InstanceLock::acquire_in(&run_dir, &instance, Role::Supervisor, "")
+            .map_err(|e| RunError::Io(e.to_string()))?;
+        // ready files of an earlier run would let us start bridges before their device exists
+        if let Ok(rd) = std::fs::read_dir(&run_dir) {
+            for e in rd.flatten() {
+                if e.path().extension().is_some_and(|x| x == "ready") {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        let socket = opts
+            .socket
+            .clone()
+            .or_else(|| cfg.socket.as_ref().map(|s| run_dir.join(s)))
+            .unwrap_or_else(|| run_dir.join(control::SOCKET_NAME));
+        let server = Server::bind(&socket, cfg.socket_mode)?;
+        // stale resources of an earlier crashed run would block service creation
+        let _ = link::dead_nodes(&cfg.instance);
+        let link = Link::open(&cfg.instance)?;
+        let wall = cfg.wall();
+        let clock = Clock::new();
+        let monitor = Monitor::new(Limits::from(wall));
+        let mut procs = Vec::with_capacity(cfg.processes.len());
+        for spec in &cfg.processes {
+            let vars = Vars {
+                instance: &cfg.instance,
+                config_dir: &cfg.config_dir,
+                run_dir: &run_dir,
+                time_scale: cfg.time_scale,
+                name: &spec.name,
+            };
+            let args = spec.args.iter().map(|a| expand(a, &vars)).collect();
+            let hb = match &spec.heartbeat {
+                Some((role, id)) => Some(link.heartbeat_sub(role, id)?),
+                None => None,
+            };
+            let data = match &spec.data {
+                Some(t) => Some(link.data_sub(t)?),
+                None => None,
+            };
+            procs.push(Proc {
+                exec: process::resolve_exec(&spec.exec),
+                spec: spec.clone(),
+                args,
+                run: None,
+                backoff: Backoff::new(cfg.restart),
+                restart_at: None,
+                gave_up: false,
+                hb,
+                data,
+                last_hb: None,
+                last_data: None,
+                exits: 0,
+                swap_failed: false,
+            });
+        }
+        let mut hists = Set::new();
+        for h in ["sensor_to_actuator", "rtk_age_at_supervisor", "swap_gap"] {
+            hists.insert(h.to_string(), latency::new_histogram());
+        }
+        let now = Instant::now();
+        Ok(Supervisor {
+            wall,
+            clock,
+            run_dir,
+            _lock: lock,
+            link,
+            procs,
+            monitor,
+            latch: Latch::new(),
+            epoch: 0,
+            seq: 0,
+            last_safety_pub: None,
+            server,
+            swap: None,
+            swaps: Vec::new(),
+            hists,
+            kernel: None,
+            kernel_latency: None,
+            last_acks: BTreeMap::new(),
+            job_done: false,
+            finished: false,
+            shutdown: false,
+            last_scan: now,
+            progress: opts.progress,
+            last_progress: now,
+            arm_pending: cfg.arm_on_start,
+            inputs_err: BTreeMap::new(),
+            cfg,
+        })
+    }
+
+    pub fn socket_path(&self) -> &Path {
+        self.server.path()
+    }
+
+    pub fn run_dir(&self) -> &Path {
+        &self.run_dir
+    }
+
+    fn vars_path(&self, s: &str, name: &str) -> PathBuf {
+        PathBuf::from(expand(
+            s,
+            &Vars {
+                instance: &self.cfg.instance,
+                config_dir: &self.cfg.config_dir,
+                run_dir: &self.run_dir,
+                time_scale: self.cfg.time_scale,
+                name,
+            },
+        ))
+    }
+
+    fn log_path(&self, i: usize) -> PathBuf {
+        self.run_dir
+            .join(format!("{}.log", self.procs[i].spec.name))
+    }
+
+    fn spawn_idx(&mut self, i: usize, exec: &Path) -> Result<Running, RunError> {
+        let log = self.log_path(i);
+        let env = vec![
+            ("FIELDCTL_INSTANCE".to_string(), self.cfg.instance.clone()),
+            (
+                "FIELDCTL_TIME_SCALE".to_string(),
+                self.cfg.time_scale.to_string(),
+            ),
+            (
+                "FIELDCTL_RUN_DIR".to_string(),
+                self.run_dir.display().to_string(),
+            ),
+        ];
+        Ok(process::spawn(
+            &self.procs[i].spec.name,
+            exec,
+            &self.procs[i].args,
+            &log,
+            &env,
+        )?)
+    }
+
+    /// Starts every process in file order, waiting for each `wait_path` first.
+    pub fn start_all(&mut self) -> Result<(), RunError> {
+        install_signal_handlers();
+        for i in 0..self.procs.len() {
+            if let Some(w) = self.procs[i].spec.wait_path.clone() {
+                let path = self.vars_path(&w, &self.procs[i].spec.name.clone());
+                let t0 = Instant::now();
+                while !path.exists() {
+                    if t0.elapsed() > Duration::from_secs(30)
+                        || STOP_REQUESTED.load(Ordering::SeqCst)
+                    {
+                        return Err(RunError::WaitPath {
+                            name: self.procs[i].spec.name.clone(),
+                            path: path.display().to_string(),
+                            waited_s: t0.elapsed().as_secs_f64(),
+                        });
+                    }
+                    // keep the previously started processes judged and the safety state
+                    // published while we wait
+                    self.tick();
+                    std::thread::sleep(TICK);
+                }
+            }
+            let exec = self.procs[i].exec.clone();
+            let r = self.spawn_idx(i, &exec)?;
+            let now = self.clock.now();
+            let p = &mut self.procs[i];
+            self.monitor
+                .watch_process(&p.spec.name, now, p.hb.is_some());
+            if let Some(t) = &p.spec.data {
+                self.monitor.expect_input(&t.label(), now);
+            }
+            let msg = format!("started {} (pid {})", p.spec.name, r.pid());
+            p.run = Some(r);
+            self.say(&msg);
+        }
+        if self
+            .procs
+            .iter()
+            .any(|p| p.spec.kind == ProcessKind::Kernel)
+        {
+            self.monitor.expect_input("kernel/status", self.clock.now());
+        }
+        Ok(())
+    }
+
+    fn say(&self, msg: &str) {
+        if self.progress.is_some() {
+            let t = self.clock.now().as_secs_f64();
+            println!("[{t:8.3}] {msg}");
+        }
+    }
+
+    /// Runs until the job is done, a shutdown request or a signal.
+    pub fn run(mut self) -> Result<Summary, RunError> {
+        let mut next = Instant::now();
+        let t0 = Instant::now();
+        loop {
+            self.tick();
+            if STOP_REQUESTED.load(Ordering::SeqCst) {
+                self.say("signal: stopping the machine and shutting down");
+                self.shutdown = true;
+            }
+            if let Some(max) = self.cfg.max_run
+                && t0.elapsed() > max
+            {
+                self.say("max_run_s reached: stopping the machine and shutting down");
+                self.shutdown = true;
+            }
+            if self.shutdown || self.finished {
+                break;
+            }
+            next += TICK;
+            let now = Instant::now();
+            if next > now {
+                std::thread::sleep(next - now);
+            } else {
+                next = now; // overran: keep phase from here
+            }
+        }
+        self.wind_down()
+    }
+
+    /// Stops the machine and every started process (after a failed start-up).
+    pub fn abort(self) -> Result<Summary, RunError> {
+        self.wind_down()
+    }
+
+    fn wind_down(mut self) -> Result<Summary, RunError> {
+        let now = self.clock.now();
+        let cause = if self.finished {
+            Cause::JobDone
+        } else {
+            Cause::Shutdown
+        };
+        if self.latch.stop(now, cause) {
+            self.epoch += 1;
+        }
+        self.publish_safety(true);
+        // give the bridges a moment to act on the stop before they are told to exit
+        let until = Instant::now() + Duration::from_millis(50).max(self.wall.total / 4);
+        while Instant::now() < until {
+            self.publish_safety(false);
+            std::thread::sleep(TICK);
+        }
+        if let Some(sw) = self.swap.take() {
+            for r in [sw.old, sw.new].into_iter().flatten() {
+                r.stop(STOP_GRACE);
+            }
+        }
+        // reverse start order: bridges after the kernel, the simulator last
+        for i in (0..self.procs.len()).rev() {
+            if let Some(r) = self.procs[i].run.take() {
+                let name = self.procs[i].spec.name.clone();
+                let st = r.stop(STOP_GRACE);
+                self.say(&format!(
+                    "stopped {name}: {}",
+                    st.as_ref().map_or("?".into(), process::describe)
+                ));
+            }
+            self.publish_safety(false);
+        }
+        let mut reports = Vec::new();
+        for p in &self.procs {
+            if let Some(r) = &p.spec.report_file {
+                let path = self.vars_path(r, &p.spec.name);
+                if let Ok(text) = std::fs::read_to_string(&path) {
+                    reports.push((p.spec.name.clone(), text));
+                }
+            }
+        }
+        let _ = link::dead_nodes(&self.cfg.instance);
+        let run_dir = self.run_dir.clone();
+        Ok(Summary {
+            events: self.latch.events().to_vec(),
+            swaps: self.swaps.clone(),
+            histograms: self.hists.clone(),
+            reports,
+            finished: self.finished,
+            run_dir,
+            uptime: self.clock.now(),
+        })
+    }
+
+    /// One supervisor cycle.
+    pub fn tick(&mut self) {
+        let now = self.clock.now();
+        self.reap(now);
+        self.drain(now);
+        if self.last_scan.elapsed() >= NODE_SCAN {
+            self.last_scan = Instant::now();
+            self.scan_nodes(now);
+        }
+        self.judge_hung(now);
+        self.advance_swap();
+        self.restarts();
+        let active = self.active(now);
+        if self.latch.update(now, &active) {
+            self.epoch += 1;
+            self.say(&format!("SAFE STOP: {}", active[0]));
+            self.publish_safety(true);
+        }
+        if self.arm_pending && !self.latch.state().is_armed() {
+            if active.is_empty() {
+                self.arm_pending = false;
+                if self.latch.arm(now, &active).is_ok() {
+                    self.epoch += 1;
+                    self.say("armed (arm_on_start)");
+                    self.publish_safety(true);
+                }
+            } else if now > ARM_WAIT {
+                self.arm_pending = false;
+                self.say(&format!("arm_on_start gave up: {}", active[0]));
+            }
+        }
+        self.publish_safety(false);
+        while let Some((conn, req)) = self.server.poll() {
+            self.handle(conn, req);
+        }
+        self.progress_line(now);
+    }
+
+    fn active(&self, now: Duration) -> Vec<Cause> {
+        self.monitor.active(now)
+    }
+
+    fn publish_safety(&mut self, force: bool) {
+        if !force
+            && self
+                .last_safety_pub
+                .is_some_and(|t| t.elapsed() < SAFETY_REPUBLISH)
+        {
+            return;
+        }
+        self.seq += 1;
+        let kind_of = |n: &str| self.cfg.process(n).map(|p| p.kind);
+        let mut w = WireSafety {
+            seq: self.seq,
+            issued_mono_ns: monotonic_ns(),
+            epoch: self.epoch,
+            ..Default::default()
+        };
+        w.issuer_role = Role::Supervisor.code();
+        w.issuer_id = std::process::id();
+        match self.latch.state() {
+            SafetyState::Armed { .. } => {
+                w.mode = SafetyMode::Armed.code();
+                w.reason = StopReason::None.code();
+            }
+            SafetyState::SafeStopped { cause, .. } => {
+                let (r, d) = wire_reason(cause, kind_of);
+                w.mode = SafetyMode::SafeStopped.code();
+                w.reason = r.code();
+                w.detail = d;
+                w.latched = 1;
+            }
+        }
+        self.link.publish_safety(w);
+        self.last_safety_pub = Some(Instant::now());
+    }
+
+    fn reap(&mut self, now: Duration) {
+        for i in 0..self.procs.len() {
+            let Some(st) = self.procs[i].run.as_mut().and_then(Running::try_exit) else {
+                continue;
+            };
+            let r = self.procs[i].run.take().expect("checked");
+            let name = self.procs[i].spec.name.clone();
+            let uptime = r.started.elapsed();
+            self.procs[i].exits += 1;
+            self.monitor.process_died(&name, now);
+            let desc = process::describe(&st);
+            if self.cfg.finish_with.as_deref() == Some(name.as_str()) && st.success() {
+                self.say(&format!("{name} finished ({desc})"));
+                self.finished = true;
+                continue;
+            }
+            self.say(&format!(
+                "{name} exited ({desc}) after {:.3} s",
+                uptime.as_secs_f64()
+            ));
+            self.schedule_restart(i, uptime);
+        }
+    }
+
+    fn schedule_restart(&mut self, i: usize, uptime: Duration) {
+        let p = &mut self.procs[i];
+        if !p.spec.restart || self.shutdown {
+            p.gave_up = true;
+            return;
+        }
+        match p.backoff.on_exit(uptime) {
+            Some(d) => p.restart_at = Some(Instant::now() + d),
+            None => {
+                p.gave_up = true;
+                let msg = format!("{}: restart limit reached, not restarting", p.spec.name);
+                self.say(&msg);
+            }
+        }
+    }
+
+    fn restarts(&mut self) {
+        for i in 0..self.procs.len() {
+            let due = self.procs[i]
+                .restart_at
+                .is_some_and(|t| Instant::now() >= t);
+            if !due || self.procs[i].run.is_some() {
+                continue;
+            }
+            self.procs[i].restart_at = None;
+            let exec = self.procs[i].exec.clone();
+            match self.spawn_idx(i, &exec) {
+                Ok(r) => {
+                    let name = self.procs[i].spec.name.clone();
+                    self.say(&format!(
+                        "restarted {name} (pid {}, restart {})",
+                        r.pid(),
+                        self.procs[i].backoff.restarts
+                    ));
+                    self.procs[i].run = Some(r);
+                    self.monitor.process_started(&name);
+                    if self.procs[i].hb.is_none() {
+                        self.monitor.process_running(&name);
+                    }
+                }
+                Err(e) => {
+                    self.say(&format!("restart failed: {e}"));
+                    self.schedule_restart(i, Duration::ZERO);
+                }
+            }
+        }
+    }
+
+    fn judge_hung(&mut self, now: Duration) {
+        for name in self.monitor.hung(now) {
+            if let Some(i) = self.procs.iter().position(|p| p.spec.name == name)
+                && let Some(r) = &self.procs[i].run
+            {
+                // a stopped or hung process still looks alive to the OS: kill it so it
+                // gets reaped and restarted
+                self.say(&format!(
+                    "{name} missed its heartbeat deadline: killing pid {}",
+                    r.pid()
+                ));
+                r.signal(libc::SIGCONT);
+                r.signal(libc::SIGKILL);
+                self.monitor.process_died(&name, now);
+            }
+        }
+    }
+
+    fn scan_nodes(&mut self, now: Duration) {
+        let (dead, cleaned) = link::dead_nodes(&self.cfg.instance);
+        for node in dead {
+            // node name fieldctl/<instance>/<role>/<id>
+            let mut parts = node.rsplitn(3, '/');
+            let (Some(id), Some(role)) = (parts.next(), parts.next()) else {
+                continue;
+            };
+            for p in &self.procs {
+                if p.spec
+                    .heartbeat
+                    .as_ref()
+                    .is_some_and(|(r, i)| r == role && i == id)
+                    && p.run.is_none()
+                {
+                    self.monitor.process_died(&p.spec.name, now);
+                }
+            }
+        }
+        if cleaned > 0 {
+            self.say(&format!(
+                "cleaned stale iceoryx2 resources of {cleaned} dead node(s)"
+            ));
+        }
+    }
+
+    fn pid_of(&self, i: usize) -> Vec<u32> {
+        let mut v: Vec<u32> = self.procs[i].run.iter().map(|r| r.pid()).collect();
+        if let Some(sw) = &self.swap
+            && sw.idx == i
+        {
+            v.extend(sw.old.iter().chain(sw.new.iter()).map(|r| r.pid()));
+        }
+        v
+    }
+
+    fn drain(&mut self, now: Duration) {
+        let mut buf = Vec::new();
+        for i in 0..self.procs.len() {
+            let pids = self.pid_of(i);
+            let name = self.procs[i].spec.name.clone();
+            if let Some(hb) = &self.procs[i].hb {
+                for h in link::drain_all(hb) {
+                    if let Some(sw) = &mut self.swap
+                        && sw.idx == i
+                        && sw.new.as_ref().is_some_and(|r| r.pid() == h.pid)
+                        && sw.healthy_at.is_none()
+                        && h.health & fieldctl_ipc::health::OK != 0
+                    {
+                        sw.healthy_at = Some(Instant::now());
+                    }
+                    if pids.contains(&h.pid) {
+                        self.procs[i].last_hb = Some(Instant::now());
+                        self.monitor.heartbeat(&name, now);
+                        if self.procs[i].swap_failed && self.swap.is_none() {
+                            self.procs[i].swap_failed = false;
+                            self.monitor.swap_failed(None);
+                        }
+                    }
+                }
+            }
+            buf.clear();
+            if let Some(d) = &self.procs[i].data {
+                d.drain(&mut buf);
+            }
+            for d in buf.drain(..) {
+                let at = Instant::now();
+                if let Some(last) = self.procs[i].last_data
+                    && let Some(sw) = &mut self.swap
+                    && sw.idx == i
+                {
+                    sw.max_gap = sw.max_gap.max(at - last);
+                }
+                self.procs[i].last_data = Some(at);
+                let through = self
+                    .swap
+                    .as_ref()
+                    .is_some_and(|sw| sw.idx == i && sw.phase == SwapPhase::AwaitData);
+                if through {
+                    // first sample from the replacement alone: the swap is through
+                    self.finish_swap(true, "");
+                }
+                self.on_data(i, d, now);
+            }
+        }
+        for k in link::drain_all(&self.link.kernel_status) {
+            self.on_kernel(k, now);
+        }
+        if let Some(l) = link::drain_all(&self.link.kernel_latency).pop() {
+            self.kernel_latency = Some(l);
+        }
+    }
+
+    fn on_data(&mut self, i: usize, d: Data, now: Duration) {
+        let label = self.procs[i]
+            .spec
+            .data
+            .as_ref()
+            .map(DataTopic::label)
+            .unwrap_or_default();
+        match d {
+            Data::Rtk(s) => {
+                let rx = self.clock.of_ns(s.receive_mono_ns);
+                let fixed = s.fix() == Ok(FixQuality::RtkFixed);
+                self.monitor.sample(&label, rx, Some(fixed), now);
+                if let Some(h) = self.hists.get_mut("rtk_age_at_supervisor") {
+                    latency::record(h, now.saturating_sub(rx));
+                }
+                if s.fix().is_err() {
+                    *self.inputs_err.entry(label).or_default() += 1;
+                }
+            }
+            Data::Imu(s) => {
+                self.monitor
+                    .sample(&label, self.clock.of_ns(s.receive_mono_ns), None, now);
+            }
+            Data::Drive(s) => {
+                self.monitor
+                    .sample(&label, self.clock.of_ns(s.publish_mono_ns), None, now);
+                let running = self
+                    .kernel
+                    .is_some_and(|k| k.mode == KernelMode::Running.code());
+                let mut worst = None::<Duration>;
+                for f in s.active() {
+                    self.monitor
+                        .drive_fault(&format!("{label}#{}", f.drive_id), f.fault_code as u32);
+                    let key = (i, f.drive_id);
+                    if f.ack_mono_ns != 0 && self.last_acks.get(&key) != Some(&f.ack_mono_ns) {
+                        self.last_acks.insert(key, f.ack_mono_ns);
+                        if f.acked_source_mono_ns != 0 && running {
+                            let lat = Duration::from_nanos(
+                                f.ack_mono_ns.saturating_sub(f.acked_source_mono_ns),
+                            );
+                            if let Some(h) = self.hists.get_mut("sensor_to_actuator") {
+                                latency::record(h, lat);
+                            }
+                            worst = Some(worst.map_or(lat, |w| w.max(lat)));
+                        }
+                    }
+                }
+                if worst.is_some() || !running {
+                    self.monitor.latency(worst);
+                }
+            }
+            Data::Steer(s) => {
+                self.monitor
+                    .sample(&label, self.clock.of_ns(s.publish_mono_ns), None, now);
+                for (w, f) in s.wheels.iter().enumerate() {
+                    self.monitor
+                        .drive_fault(&format!("{label}#{w}"), f.fault_code as u32);
+                }
+            }
+        }
+    }
+
+    fn on_kernel(&mut self, k: KernelStatus, now: Duration) {
+        self.monitor
+            .sample("kernel/status", self.clock.of_ns(k.mono_ns), None, now);
+        for (t, tw) in k.active_towers().iter().enumerate().skip(1) {
+            if tw.sync_error_m.is_finite() {
+                self.monitor.sync_error(t as u32, tw.sync_error_m as f64);
+            }
+        }
+        let holding = k.mode == KernelMode::Holding.code();
+        self.monitor
+            .kernel_stop(holding.then_some(k.stop_reason as u32));
+        if k.mode == KernelMode::Done.code() && !self.job_done {
+            self.job_done = true;
+            self.say("kernel: job done");
+            if self.cfg.finish_with.is_none() {
+                self.finished = true;
+            }
+        }
+        self.kernel = Some(k);
+    }
+
+    // ------------------------------------------------------------------ hot swap
+
+    fn start_swap(&mut self, conn: Conn, bridge: &str, exec: Option<String>) {
+        let mut conn = conn;
+        let Some(idx) = self.procs.iter().position(|p| p.spec.name == bridge) else {
+            conn.reply(&Reply::Error {
+                message: format!("no process named {bridge:?}"),
+            });
+            return;
+        };
+        if self.procs[idx].spec.kind != ProcessKind::Bridge {
+            conn.reply(&Reply::Error {
+                message: format!("{bridge} is not a bridge; only bridges are hot-swapped"),
+            });
+            return;
+        }
+        if self.swap.is_some() {
+            conn.reply(&Reply::Error {
+                message: "a swap is already in progress".into(),
+            });
+            return;
+        }
+        let Some(old) = self.procs[idx].run.take() else {
+            conn.reply(&Reply::Error {
+                message: format!("{bridge} is not running"),
+            });
+            return;
+        };
+        let new_exec = exec
+            .map(|e| process::resolve_exec(&e))
+            .unwrap_or_else(|| self.procs[idx].exec.clone());
+        let mbb = self.procs[idx].spec.transport == Transport::Tcp;
+        let now = self.clock.now();
+        self.monitor.set_exempt(bridge, true, now);
+        let mut sw = Swap {
+            idx,
+            mbb,
+            phase: SwapPhase::NewStarting,
+            started: Instant::now(),
+            responsible_from: None,
+            old: Some(old),
+            new: None,
+            old_exec: self.procs[idx].exec.clone(),
+            new_exec,
+            max_gap: Duration::ZERO,
+            healthy_at: None,
+            conn: Some(conn),
+        };
+        self.say(&format!(
+            "swap {bridge}: {} to {}",
+            if mbb {
+                "make-before-break"
+            } else {
+                "break-before-make"
+            },
+            sw.new_exec.display()
+        ));
+        if mbb {
+            match self.spawn_idx(idx, &sw.new_exec.clone()) {
+                Ok(r) => sw.new = Some(r),
+                Err(e) => {
+                    self.swap = Some(sw);
+                    self.finish_swap(false, &e.to_string());
+                    return;
+                }
+            }
+        } else {
+            if let Some(o) = &sw.old {
+                o.signal(libc::SIGTERM);
+            }
+            sw.responsible_from = Some(Instant::now());
+            sw.phase = SwapPhase::OldStopping;
+        }
+        self.swap = Some(sw);
+    }
+
+    fn advance_swap(&mut self) {
+        let Some(sw) = &mut self.swap else { return };
+        let deadline = self.wall.swap_healthy;
+        // the replacement died during the swap
+        if let Some(n) = sw.new.as_mut()
+            && let Some(st) = n.try_exit()
+        {
+            let msg = format!("replacement exited ({})", process::describe(&st));
+            sw.new = None;
+            self.finish_swap(false, &msg);
+            return;
+        }
+        match sw.phase {
+            SwapPhase::NewStarting => {
+                if sw.healthy_at.is_some() {
+                    if let Some(o) = &sw.old {
+                        o.signal(libc::SIGTERM);
+                    }
+                    sw.responsible_from = Some(Instant::now());
+                    sw.phase = SwapPhase::OldStopping;
+                } else if sw.started.elapsed() > MBB_START {
+                    self.finish_swap(false, "replacement not healthy while the old bridge served");
+                    return;
+                }
+            }
+            SwapPhase::OldStopping => {
+                let exited = sw.old.as_mut().is_none_or(|o| o.try_exit().is_some());
+                if exited {
+                    sw.old = None;
+                    if sw.mbb {
+                        sw.phase = SwapPhase::AwaitData;
+                    } else {
+                        let exec = sw.new_exec.clone();
+                        let idx = sw.idx;
+                        match self.spawn_idx(idx, &exec) {
+                            Ok(r) => {
+                                if let Some(sw) = &mut self.swap {
+                                    sw.new = Some(r);
+                                    sw.phase = SwapPhase::NewAfterOld;
+                                }
+                            }
+                            Err(e) => {
+                                self.finish_swap(false, &e.to_string());
+                                return;
+                            }
+                        }
+                    }
+                } else if sw
+                    .responsible_from
+                    .is_some_and(|t| t.elapsed() > STOP_GRACE)
+                    && let Some(o) = &sw.old
+                {
+                    o.signal(libc::SIGKILL);
+                }
+            }
+            SwapPhase::NewAfterOld => {
+                if sw.healthy_at.is_some() {
+                    sw.phase = SwapPhase::AwaitData;
+                }
+            }
+            SwapPhase::AwaitData => {
+                if self.procs[sw.idx].data.is_none() && sw.healthy_at.is_some() {
+                    self.finish_swap(true, "");
+                    return;
+                }
+            }
+        }
+        let Some(sw) = &self.swap else { return };
+        if let Some(t) = sw.responsible_from
+            && t.elapsed() > deadline
+        {
+            let msg = format!(
+                "replacement not healthy within {:.1} ms (budget)",
+                deadline.as_secs_f64() * 1000.0
+            );
+            self.finish_swap(false, &msg);
+        }
+    }
+
+    fn finish_swap(&mut self, ok: bool, msg: &str) {
+        let Some(mut sw) = self.swap.take() else {
+            return;
+        };
+        let idx = sw.idx;
+        let name = self.procs[idx].spec.name.clone();
+        let now = self.clock.now();
+        // the open gap since the last sample counts too
+        if let Some(last) = self.procs[idx].last_data {
+            let since = last.max(sw.started);
+            if !ok {
+                sw.max_gap = sw.max_gap.max(since.elapsed());
+            }
+        }
+        let has_data = self.procs[idx].data.is_some();
+        let report = SwapReport {
+            bridge: name.clone(),
+            mode: if sw.mbb {
+                "make-before-break"
+            } else {
+                "break-before-make"
+            }
+            .into(),
+            ok,
+            gap_ms: has_data.then_some(sw.max_gap.as_secs_f64() * 1000.0),
+            healthy_after_ms: sw
+                .healthy_at
+                .map(|t| (t - sw.started).as_secs_f64() * 1000.0),
+            message: if ok { "ok".into() } else { msg.to_string() },
+        };
+        if ok {
+            self.procs[idx].run = sw.new.take();
+            self.procs[idx].exec = sw.new_exec.clone();
+            self.procs[idx].backoff = Backoff::new(self.cfg.restart);
+            if has_data && let Some(h) = self.hists.get_mut("swap_gap") {
+                latency::record(h, sw.max_gap);
+            }
+        } else {
+            if let Some(n) = sw.new.take() {
+                n.stop(Duration::from_millis(200));
+            }
+            self.procs[idx].swap_failed = true;
+            self.monitor.swap_failed(Some(name.clone()));
+            let active = self.monitor.active(now);
+            if self.latch.update(now, &active) {
+                self.epoch += 1;
+                self.publish_safety(true);
+            }
+            self.say(&format!("SAFE STOP: swap of {name} failed: {msg}"));
+            match sw.old.take() {
+                // make-before-break: the old bridge never stopped; keep it
+                Some(o) if sw.mbb => self.procs[idx].run = Some(o),
+                Some(o) => {
+                    o.stop(Duration::from_millis(200));
+                    self.procs[idx].exec = sw.old_exec.clone();
+                    self.procs[idx].restart_at = Some(Instant::now());
+                }
+                None => {
+                    // back to the known-good binary
+                    self.procs[idx].exec = sw.old_exec.clone();
+                    self.procs[idx].restart_at = Some(Instant::now());
+                }
+            }
+        }
+        self.monitor.set_exempt(&name, false, now);
+        if self.procs[idx].run.is_none() {
+            self.monitor.process_died(&name, now);
+        } else {
+            self.monitor.process_started(&name);
+        }
+        self.say(&format!(
+            "swap {name}: {} gap {} ms",
+            if ok { "ok" } else { "FAILED" },
+            report.gap_ms.map_or("-".into(), |g| format!("{g:.1}"))
+        ));
+        self.swaps.push(report.clone());
+        if let Some(mut c) = sw.conn.take() {
+            c.reply(&Reply::Swap(report));
+        }
+    }
+
+    // ------------------------------------------------------------------ control
+
+    fn handle(&mut self, mut conn: Conn, req: Request) {
+        let now = self.clock.now();
+        match req {
+            Request::Status => {
+                let st = self.status(now);
+                conn.reply(&Reply::Status(Box::new(st)));
+            }
+            Request::Arm => {
+                let active = self.active(now);
+                match self.latch.arm(now, &active) {
+                    Ok(()) => {
+                        self.arm_pending = false;
+                        self.epoch += 1;
+                        self.publish_safety(true);
+                        self.say("armed by operator");
+                        conn.reply(&Reply::Ok {
+                            message: "armed".into(),
+                        });
+                    }
+                    Err(e) => conn.reply(&Reply::Error {
+                        message: e.to_string(),
+                    }),
+                }
+            }
+            Request::Stop => {
+                self.arm_pending = false;
+                if self.latch.stop(now, Cause::Operator) {
+                    self.epoch += 1;
+                    self.publish_safety(true);
+                    self.say("SAFE STOP: operator");
+                }
+                conn.reply(&Reply::Ok {
+                    message: "safe-stopped (latched)".into(),
+                });
+            }
+            Request::Swap { bridge, exec } => self.start_swap(conn, &bridge, exec),
+            Request::Latency => match latency::hlog(&self.hists, now, now) {
+                Ok(hlog) => conn.reply(&Reply::Latency {
+                    hlog,
+                    budget_ms: self.wall.total.as_secs_f64() * 1000.0,
+                }),
+                Err(e) => conn.reply(&Reply::Error {
+                    message: e.to_string(),
+                }),
+            },
+            Request::Shutdown => {
+                self.shutdown = true;
+                conn.reply(&Reply::Ok {
+                    message: "shutting down".into(),
+                });
+            }
+        }
+    }
+
+    fn status(&self, now: Duration) -> Status {
+        let processes = self
+            .procs
+            .iter()
+            .map(|p| {
+                let state = match (&p.run, p.restart_at, p.gave_up) {
+                    (Some(_), _, _) if self.monitor.healthy(&p.spec.name, now) => "running",
+                    (Some(_), _, _) => "unhealthy",
+                    (None, Some(_), _) => "restarting",
+                    (None, None, true) => "stopped",
+                    (None, None, false) => "down",
+                };
+                let swapping = self
+                    .swap
+                    .as_ref()
+                    .is_some_and(|s| self.procs[s.idx].spec.name == p.spec.name);
+                ProcStatus {
+                    name: p.spec.name.clone(),
+                    kind: format!("{:?}", p.spec.kind).to_lowercase(),
+                    pid: p.run.as_ref().map(Running::pid),
+                    state: if swapping {
+                        "swapping".into()
+                    } else {
+                        state.into()
+                    },
+                    restarts: p.backoff.restarts,
+                    heartbeat_age_ms: p.last_hb.map(|t| t.elapsed().as_millis() as u64),
+                    exec: p.exec.display().to_string(),
+                }
+            })
+            .collect();
+        let inputs = self
+            .procs
+            .iter()
+            .filter_map(|p| p.spec.data.as_ref().map(|d| (p, d.label())))
+            .map(|(p, label)| control::InputStatus {
+                age_ms: p.last_data.map(|t| t.elapsed().as_millis() as u64),
+                fix: None,
+                errors: self.inputs_err.get(&label).copied().unwrap_or(0),
+                name: label,
+            })
+            .collect();
+        let towers = self
+            .kernel
+            .map(|k| {
+                k.active_towers()
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| control::TowerStatus {
+                        tower: i as u32,
+                        sync_error_m: t.sync_error_m.is_finite().then_some(t.sync_error_m as f64),
+                        drive_hz: None,
+                        fault: 0,
+                        sample_age_ms: Some(t.sample_age_ms as f64),
+                        fix: FixQuality::try_from(t.fix_quality)
+                            .ok()
+                            .map(|f| f.as_str().to_string()),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let kernel = self.kernel.map(|k| {
+            let t0 = k.active_towers().first();
+            KernelView {
+                cycles: k.cycle_count,
+                overruns: k.overruns,
+                missed_periods: k.missed_periods,
+                lateral_error_m: t0
+                    .map(|t| t.lateral_error_m as f64)
+                    .filter(|v| v.is_finite()),
+                heading_error_deg: t0
+                    .map(|t| (t.heading_error_rad as f64).to_degrees())
+                    .filter(|v| v.is_finite()),
+                stop_reason: Some(k.stop_reason as u32),
+                mode: KernelMode::try_from(k.mode)
+                    .map(|m| m.as_str().to_string())
+                    .unwrap_or_default(),
+                plant_time_s: k.plant_time_ms as f64 / 1000.0,
+            }
+        });
+        Status {
+            name: self.cfg.name.clone(),
+            instance: self.cfg.instance.clone(),
+            machine: format!("{:?}", self.cfg.machine).to_lowercase(),
+            time_scale: self.cfg.time_scale,
+            budget_ms: self.wall.total.as_secs_f64() * 1000.0,
+            uptime_ms: now.as_millis() as u64,
+            safety: self.latch.state().clone(),
+            active: self.active(now),
+            processes,
+            inputs,
+            towers,
+            kernel,
+            swaps: self.swaps.clone(),
+            kernel_latency: self.kernel_latency.map(|l| {
+                l.active()
+                    .iter()
+                    .map(|h| control::HistSummary {
+                        kind: fieldctl_ipc::HistogramKind::try_from(h.kind)
+                            .map(|k| k.as_str().to_string())
+                            .unwrap_or_else(|_| format!("kind{}", h.kind)),
+                        count: h.count,
+                        p50_ms: h.p50_ns as f64 / 1e6,
+                        p99_ms: h.p99_ns as f64 / 1e6,
+                        p999_ms: h.p999_ns as f64 / 1e6,
+                        max_ms: h.max_ns as f64 / 1e6,
+                    })
+                    .collect()
+            }),
+        }
+    }
+
+    fn progress_line(&mut self, now: Duration) {
+        let Some(every) = self.progress else { return };
+        if self.last_progress.elapsed() < every {
+            return;
+        }
+        self.last_progress = Instant::now();
+        let st = self.status(now);
+        let safety = match &st.safety {
+            SafetyState::Armed { .. } => "ARMED".to_string(),
+            SafetyState::SafeStopped { cause, .. } => format!("SAFE-STOPPED ({cause})"),
+        };
+        let mut line = format!("[{:8.3}] {safety}", now.as_secs_f64());
+        if let Some(k) = &st.kernel {
+            line += &format!(" | kernel {} plant t={:.1}s", k.mode, k.plant_time_s);
+            if let Some(e) = k.lateral_error_m {
+                line += &format!(" e_l={:+.1}cm", e * 100.0);
+            }
+            if let Some(e) = k.heading_error_deg {
+                line += &format!(" e_h={:+.2}deg", e);
+            }
+        }
+        let syncs: Vec<String> = st
+            .towers
+            .iter()
+            .filter_map(|t| t.sync_error_m.map(|s| format!("{:+.1}", s * 100.0)))
+            .collect();
+        if !syncs.is_empty() {
+            line += &format!(" sync[cm]={}", syncs.join(","));
+        }
+        let down: Vec<&str> = st
+            .processes
+            .iter()
+            .filter(|p| p.state != "running")
+            .map(|p| p.name.as_str())
+            .collect();
+        if !down.is_empty() {
+            line += &format!(" | not running: {}", down.join(","));
+        }
+        println!("{line}");
+        let _ = std::io::stdout().flush();
+    }
+}
+
+/// The final report: safety events, swaps, latency table and the processes' reports.
+pub fn final_report(s: &Summary, budget_ms: f64) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n==================== fieldctl run report ===================="
+    );
+    for (name, text) in &s.reports {
+        let _ = writeln!(out, "--- {name} report ---\n{}", text.trim_end());
+    }
+    let _ = writeln!(
+        out,
+        "--- latency (supervisor view, wall clock; budget {budget_ms:.1} ms) ---"
+    );
+    out += &latency::table(&s.histograms);
+    let _ = writeln!(out, "--- safety events ---");
+    for e in &s.events {
+        let what = match &e.state {
+            SafetyState::Armed { .. } => "armed".to_string(),
+            SafetyState::SafeStopped { cause, .. } => format!("safe stop: {cause}"),
+        };
+        let _ = writeln!(out, "{:>10.3} s  {what}", e.at_ms as f64 / 1000.0);
+    }
+    if !s.swaps.is_empty() {
+        let _ = writeln!(out, "--- hot swaps ---");
+        for w in &s.swaps {
+            let _ = writeln!(
+                out,
+                "{} {} {} gap {} ms",
+                w.bridge,
+                w.mode,
+                if w.ok { "ok" } else { "FAILED" },
+                w.gap_ms.map_or("-".into(), |g| format!("{g:.1}"))
+            );
+        }
+    }
+    let _ = writeln!(out, "logs: {}", s.run_dir.display());
+    out
+}

@@ -1,0 +1,144 @@
+//! A minimal bridge for the supervisor's process tests: it speaks the real ipc contract
+//! (heartbeats, an output topic, the safety state, SIGTERM) but has no field device.
+//! Used where a test needs a process it can make misbehave on purpose (`--mode`).
+
+use std::time::Duration;
+
+use anyhow::{Context as _, bail};
+use clap::Parser;
+use fieldctl_ipc::ports::{self, drain_latest};
+use fieldctl_ipc::time::monotonic_ns;
+use fieldctl_ipc::{
+    DriveFeedback, DriveStatus, FixQuality, Heartbeat, Names, ReceiverTimeBase, Role, RtkSample,
+    SafetyState, health,
+};
+use iceoryx2::prelude::SignalHandlingMode;
+
+#[derive(Parser)]
+struct Args {
+    #[arg(long)]
+    instance: String,
+    /// Heartbeat role slug (`rtk-bridge`, `vfd-bridge`, ...).
+    #[arg(long)]
+    role: String,
+    /// Heartbeat id.
+    #[arg(long)]
+    id: String,
+    /// `rtk/<receiver>` or `drive/<bus>`; none: heartbeat only.
+    #[arg(long)]
+    data: Option<String>,
+    #[arg(long, default_value_t = 20.0)]
+    rate_hz: f64,
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
+    /// `healthy`; `silent` (runs, never heartbeats nor publishes); `exit` (exits 1 at
+    /// once); `no-data` (heartbeats, never publishes); `fault` (drive fault code 0x21).
+    #[arg(long, default_value = "healthy")]
+    mode: String,
+    /// Touch this file when the ports are open.
+    #[arg(long)]
+    ready_file: Option<std::path::PathBuf>,
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    if a.mode == "exit" {
+        bail!("asked to fail (--mode exit)");
+    }
+    let names = Names::for_instance(&a.instance)?;
+    let role = Role::ALL
+        .iter()
+        .copied()
+        .find(|r| r.slug() == a.role)
+        .context("unknown role")?;
+    let node = ports::open_node(
+        &names,
+        role,
+        &a.id,
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
+    let hb = ports::publisher(&node, &names.heartbeat(role, &a.id)?)?;
+    let safety = ports::subscriber(&node, &names.safety())?;
+    enum Out {
+        Rtk(fieldctl_ipc::Publisher<RtkSample>),
+        Drive(fieldctl_ipc::Publisher<DriveStatus>),
+        None,
+    }
+    let out = match a.data.as_deref().and_then(|d| d.split_once('/')) {
+        Some(("rtk", r)) => Out::Rtk(ports::publisher(&node, &names.rtk(r)?)?),
+        Some(("drive", b)) => Out::Drive(ports::publisher(&node, &names.drive_status(b)?)?),
+        Some(_) => bail!("unsupported --data"),
+        None => Out::None,
+    };
+    if let Some(f) = &a.ready_file {
+        std::fs::write(f, b"")?;
+    }
+    let period = Duration::from_secs_f64(1.0 / a.rate_hz.max(1.0));
+    let hb_every = Duration::from_millis(50);
+    let (mut seq, mut hb_seq) = (0u64, 0u64);
+    let mut last_hb = 0u64;
+    let mut armed = SafetyState::default();
+    let start = monotonic_ns();
+    while node.wait(period).is_ok() {
+        if let Ok((Some(s), _)) = drain_latest(&safety) {
+            armed = s;
+        }
+        if a.mode == "silent" {
+            continue;
+        }
+        let now = monotonic_ns();
+        if now - last_hb >= hb_every.as_nanos() as u64 {
+            hb_seq += 1;
+            last_hb = now;
+            let beat = Heartbeat {
+                seq: hb_seq,
+                mono_ns: now,
+                health: health::OK,
+                pid: std::process::id(),
+                role: role.code(),
+                ..Default::default()
+            };
+            let _ = ports::send(&hb, beat);
+        }
+        if a.mode == "no-data" {
+            continue;
+        }
+        seq += 1;
+        match &out {
+            Out::Rtk(p) => {
+                let sim_ms = ((now - start) as f64 / 1e6 * a.time_scale) as u64;
+                let s = RtkSample {
+                    seq,
+                    receive_mono_ns: now,
+                    receiver_time_ms: sim_ms,
+                    lat_deg: 40.0,
+                    lon_deg: -96.0,
+                    fix_quality: FixQuality::RtkFixed.code(),
+                    satellites: 20,
+                    time_base: ReceiverTimeBase::SimMs.code(),
+                    ..Default::default()
+                };
+                let _ = ports::send(p, s);
+            }
+            Out::Drive(p) => {
+                let mut st = DriveStatus {
+                    seq,
+                    publish_mono_ns: now,
+                    count: 1,
+                    ..Default::default()
+                };
+                st.drives[0] = DriveFeedback {
+                    read_mono_ns: now,
+                    actual_freq_hz: if armed.is_armed() { 30.0 } else { 0.0 },
+                    fault_code: if a.mode == "fault" { 0x21 } else { 0 },
+                    online: 1,
+                    slave_addr: 1,
+                    ..Default::default()
+                };
+                let _ = ports::send(p, st);
+            }
+            Out::None => {}
+        }
+    }
+    Ok(())
+}
