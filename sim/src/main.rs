@@ -35,6 +35,16 @@ enum Cmd {
     },
 }
 
+/// Write the report to stdout; a closed pipe (`fieldsim ... | head`) is not an error.
+fn emit(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.context("writing the report to stdout"),
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
@@ -54,9 +64,12 @@ fn main() -> Result<()> {
                     };
                     let run = irrigator::run(irr, sc.seed, v)?;
                     if json {
-                        println!("{}", serde_json::to_string_pretty(&run.report.to_json())?);
+                        emit(&format!(
+                            "{}\n",
+                            serde_json::to_string_pretty(&run.report.to_json())?
+                        ))?;
                     } else {
-                        print!("{}", run.report.to_text(&sc.name));
+                        emit(&run.report.to_text(&sc.name))?;
                     }
                     if let Some(p) = csv {
                         std::fs::write(&p, report::irrigator_csv(&run.series))
@@ -79,13 +92,17 @@ fn main() -> Result<()> {
                         ground: spr.ground,
                         shape: spr.shape,
                         speed_mps: spr.speed_mps,
+                        control_period_s: spr.control_period_s,
                         pid,
                         neuron,
                     };
                     if json {
-                        println!("{}", serde_json::to_string_pretty(&rep.to_json())?);
+                        emit(&format!(
+                            "{}\n",
+                            serde_json::to_string_pretty(&rep.to_json())?
+                        ))?;
                     } else {
-                        print!("{}", rep.to_text(&sc.name));
+                        emit(&rep.to_text(&sc.name))?;
                     }
                     let runs = [&rep.pid, &rep.neuron];
                     if let Some(p) = csv {

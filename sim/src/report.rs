@@ -375,6 +375,7 @@ pub struct SprayerReport {
     pub ground: GroundKind,
     pub shape: FieldShape,
     pub speed_mps: f64,
+    pub control_period_s: f64,
     pub pid: SprayerRun,
     pub neuron: SprayerRun,
 }
@@ -409,7 +410,7 @@ impl SprayerReport {
         for r in [&self.pid, &self.neuron] {
             let _ = writeln!(
                 s,
-                "  law {:<6}: {} after {:.1} s simulated ({}), pump on in line changes: {} ticks",
+                "  law {:<6}: {} after {:.1} s simulated ({}), pump on in line changes: {} ticks, wheels held for steering: {:.1} s",
                 law_name(r.law),
                 if r.completed {
                     "route completed"
@@ -418,7 +419,8 @@ impl SprayerReport {
                 },
                 r.sim_time_s,
                 r.stop_reason.as_deref().unwrap_or("-"),
-                r.pump_on_in_line_change
+                r.pump_on_in_line_change,
+                r.waiting_ticks as f64 * self.control_period_s
             );
         }
         let _ = writeln!(
@@ -524,6 +526,7 @@ impl SprayerReport {
                 "stop_time_s": r.stop_time_s,
                 "sim_time_s": r.sim_time_s,
                 "pump_on_in_line_change_ticks": r.pump_on_in_line_change,
+                "steering_wait_ticks": r.waiting_ticks,
                 "line_changes": paths,
                 "average": {"max_abs_cm": cm(m), "mean_abs_cm": cm(a),
                             "paper": {"max_abs_cm": pa.0, "mean_abs_cm": pa.1}},

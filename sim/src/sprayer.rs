@@ -260,6 +260,8 @@ pub struct SprayerRun {
     pub series: Vec<SprayerRow>,
     /// Ticks with the pump on while the controller was on a line change.
     pub pump_on_in_line_change: u64,
+    /// Ticks the controller held the wheels because the steering had not arrived.
+    pub waiting_ticks: u64,
     /// Route segments (start, end) for plots.
     pub route: Vec<((f64, f64), (f64, f64))>,
 }
@@ -366,6 +368,7 @@ pub fn run(
         .collect();
     let mut series = Vec::new();
     let mut pump_on_in_line_change = 0;
+    let mut waiting_ticks = 0;
     let mut ran = false;
     let mut stop_reason = None;
     let mut stop_time = None;
@@ -418,6 +421,9 @@ pub fn run(
             let running = matches!(state, JobState::S1 | JobState::S2 | JobState::S3);
             if running {
                 ran = true;
+            }
+            if out.waiting_for_steering {
+                waiting_ticks += 1;
             }
             let seg = ctl.segment_index();
             let d = lines[seg].signed_offset((p.x, p.y)).unwrap_or(f64::NAN);
@@ -474,6 +480,7 @@ pub fn run(
         segments,
         series,
         pump_on_in_line_change,
+        waiting_ticks,
         route: segs
             .iter()
             .map(|s| ((s.start.x, s.start.y), (s.end.x, s.end.y)))
