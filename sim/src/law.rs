@@ -119,10 +119,13 @@ pub fn irrigator_law(
             p.ramp_up_hz_per_s = sc.drive.base_hz / sc.drive.accel_s.max(1e-3);
             p.ramp_down_hz_per_s = sc.drive.base_hz / sc.drive.decel_s.max(1e-3);
             p.max_age = sc.stale_after_s;
+            p.max_sync = sc.max_sync_m;
             Box::new(ImprovedLaw::new(p).map_err(params_err)?)
         }
     };
-    let mut ctl = IrrigatorController::new(law);
+    let mut ctl = IrrigatorController::new(law)
+        .with_sync_limit(sc.max_sync_m)
+        .map_err(params_err)?;
     // The simulated operator arms once every tower has a fix (see `irrigator::run`).
     ctl.rearm();
     Ok(Box::new(Machine {

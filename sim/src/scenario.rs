@@ -115,6 +115,8 @@ struct RawIrrController {
     k_p: f64,
     k_i: f64,
     stale_after_s: f64,
+    /// Measured |sync error| that stops the machine, m (any law).
+    max_sync_m: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -349,6 +351,8 @@ pub struct IrrigatorScenario {
     pub k_p: f64,
     pub k_i: f64,
     pub stale_after_s: f64,
+    /// Measured |e_s,i| beyond which the controller stops the machine, m.
+    pub max_sync_m: f64,
     pub drive: DriveRamp,
     pub slip: SlipWalk,
     /// Main tower left/right imbalance: right wheels run (1 + m/2), left (1 - m/2).
@@ -688,6 +692,7 @@ impl RawIrrigator {
             10.0,
         )?;
 
+        let max_sync_m = range("irrigator.controller.max_sync_m", c.max_sync_m, 0.01, 2.0)?;
         let d = &self.drive;
         let drive = DriveRamp {
             accel_s: range("irrigator.drive.accel_time_s", d.accel_time_s, 0.0, 600.0)?,
@@ -811,6 +816,7 @@ impl RawIrrigator {
             k_p,
             k_i,
             stale_after_s,
+            max_sync_m,
             drive,
             slip,
             main_imbalance,

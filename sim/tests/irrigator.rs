@@ -118,26 +118,35 @@ fn dead_rtk_stops_the_machine_with_either_law() {
 }
 
 #[test]
-fn stuck_drive_stops_the_improved_law_before_the_field_limit() {
+fn stuck_drive_stops_either_law_before_the_field_limit() {
     let text = scenario_text("1.5").replace(
         "[irrigator.sensor]",
         "[[irrigator.disturbance.stuck]]\ntower = 3\nat_s = 200.0\n\n[irrigator.sensor]",
     );
     let (sc, seed) = irrigator(&text);
-    let r = run(&sc, seed, IrrigatorVariant::Improved).unwrap();
-    let info = &r.report.info;
-    assert!(!info.completed);
-    let why = info.stop_reason.as_deref().unwrap();
-    assert!(
-        why.contains("DriveStuck") || why.contains("SyncLimit") || why.contains("ModelMismatch"),
-        "{why}"
-    );
-    assert!(info.stop_time_s.unwrap() > 200.0);
-    assert!(
-        r.report.max_sync() <= 0.31,
-        "drove on to {} m",
-        r.report.max_sync()
-    );
-    let last = r.series.last().unwrap();
-    assert!(last.out_hz.iter().all(|&h| h == 0.0));
+    for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        let r = run(&sc, seed, v).unwrap();
+        let info = &r.report.info;
+        assert!(!info.completed, "{v}");
+        let why = info.stop_reason.as_deref().unwrap();
+        let expected: &[&str] = match v {
+            // The paper's law has no detection of its own: the controller's sync
+            // limit (rt_core::machine::IrrigatorController::with_sync_limit) stops it.
+            IrrigatorVariant::Paper => &["SyncLimit { index: 3"],
+            IrrigatorVariant::Improved => &["DriveStuck", "SyncLimit", "ModelMismatch"],
+        };
+        assert!(expected.iter().any(|e| why.contains(e)), "{v}: {why}");
+        assert!(info.stop_time_s.unwrap() > 200.0);
+        // The true sync error, including the coast down the decel ramp, stays within
+        // the 30 cm field requirement.
+        assert!(
+            r.report.max_sync() <= 0.30,
+            "{v}: drove on to {} m",
+            r.report.max_sync()
+        );
+        let last = r.series.last().unwrap();
+        assert!(last.out_hz.iter().all(|&h| h == 0.0));
+        let e3 = last.e_s[2].abs();
+        assert!(e3 <= 0.30, "{v}: ended {e3} m out of line");
+    }
 }

@@ -143,6 +143,14 @@ pub enum StopReason {
     },
     /// The law refused the step.
     Step(StepError),
+    /// A sub-tower's measured sync error |x_i − x_0| exceeded the controller's limit
+    /// ([`IrrigatorController::with_sync_limit`]).
+    SyncLimit {
+        /// Sub-tower index i (1-based).
+        index: usize,
+        /// The measured e_s,i, m.
+        e_s: f64,
+    },
     /// A law's own supervision tripped (the improved law's drive-model, stuck-drive
     /// and sync-limit checks, `crate::improved`).
     Supervision(crate::improved::ImprovedFault),
@@ -390,6 +398,7 @@ impl IrrigatorLaw for PaperLaw {
 pub struct IrrigatorController<L: IrrigatorLaw> {
     law: L,
     latched: Option<StopReason>,
+    max_sync: Option<f64>,
 }
 
 impl<L: IrrigatorLaw> IrrigatorController<L> {
@@ -398,7 +407,35 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
         Self {
             law,
             latched: Some(StopReason::NotArmed),
+            max_sync: None,
         }
+    }
+
+    /// Also stop (latched) when any sub-tower's *measured* sync error |x_i − x_0|
+    /// exceeds `limit` m, whatever the law (the field requirement is 0.30 m). The
+    /// paper's law has no stuck-drive detection of its own: without this check a
+    /// sub-tower whose wheels stop turning is left behind while the rest drives on.
+    /// `limit` in [1e-3, 100] m.
+    pub fn with_sync_limit(mut self, limit: f64) -> Result<Self, ParamError> {
+        check_param("max_sync", limit, 1e-3, 100.0)?;
+        self.max_sync = Some(limit);
+        Ok(self)
+    }
+
+    fn sync_violation(&self, input: &IrrigatorInput) -> Option<StopReason> {
+        let limit = self.max_sync?;
+        let main = input.towers.first()?;
+        if !main.valid {
+            return None;
+        }
+        for (index, t) in input.towers.iter().enumerate().skip(1) {
+            let e_s = t.x - main.x;
+            // invalid or non-finite samples are the law's to refuse
+            if t.valid && e_s.is_finite() && libm::fabs(e_s) > limit {
+                return Some(StopReason::SyncLimit { index, e_s });
+            }
+        }
+        None
     }
 
     /// The wrapped law.
@@ -415,6 +452,10 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
     pub fn step(&mut self, input: &IrrigatorInput, dt: f64) -> IrrigatorOutput {
         let n = self.law.n_sub();
         if let Some(reason) = self.latched {
+            return IrrigatorOutput::stopped(n, reason);
+        }
+        if let Some(reason) = self.sync_violation(input) {
+            self.latched = Some(reason);
             return IrrigatorOutput::stopped(n, reason);
         }
         match self.law.step(input, dt) {
