@@ -1,1 +1,0 @@
-//! GNSS receiver codecs (being written)
