@@ -10,6 +10,7 @@
 //! input and reports structured [`DecodeError`]s. Frames are bounded by
 //! [`stream::MAX_ASCII_LINE`] and [`stream::MAX_UBX_PAYLOAD`].
 
+pub mod bridge;
 pub mod emulator;
 pub mod epoch;
 pub mod nmea;
