@@ -378,7 +378,7 @@ fn spin_receive<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
             continue;
         }
         polls = polls.wrapping_add(1);
-        if polls % 1024 == 0 && monotonic_ns() > deadline_ns {
+        if polls.is_multiple_of(1024) && monotonic_ns() > deadline_ns {
             return Ok(None);
         }
     }
@@ -566,7 +566,7 @@ fn run_iox_ref(ctx: &Ctx<'_>) -> Result<ModeResult, BenchError> {
                         break;
                     }
                     polls = polls.wrapping_add(1);
-                    if polls % 1024 == 0 && monotonic_ns() > deadline {
+                    if polls.is_multiple_of(1024) && monotonic_ns() > deadline {
                         return Err(BenchError::Timeout {
                             mode: "iox-ref peer",
                             iteration: i,
@@ -602,7 +602,7 @@ fn run_iox_ref(ctx: &Ctx<'_>) -> Result<ModeResult, BenchError> {
                     };
                 }
                 polls = polls.wrapping_add(1);
-                if polls % 1024 == 0 && monotonic_ns() > deadline {
+                if polls.is_multiple_of(1024) && monotonic_ns() > deadline {
                     return Err(BenchError::Timeout {
                         mode: "iox-ref",
                         iteration: seq,
