@@ -405,7 +405,7 @@ impl StackConfig {
         let initial_backoff = ms(
             "restart.initial_backoff_ms",
             r.initial_backoff_ms,
-            50.0,
+            1000.0,
             1.0,
             60_000.0,
         )?;

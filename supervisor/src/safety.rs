@@ -237,7 +237,13 @@ pub struct Limits {
     pub heartbeat_deadline: Duration,
     pub rtk_fix_grace: Duration,
     pub sync_limit_m: f64,
+    /// A (re)started process must send its first heartbeat within this, else it is
+    /// killed and restarted. Not scaled by K.
+    pub startup_grace: Duration,
 }
+
+/// Default [`Limits::startup_grace`].
+pub const STARTUP_GRACE: Duration = Duration::from_secs(10);
 
 impl From<crate::config::Budget> for Limits {
     fn from(b: crate::config::Budget) -> Self {
@@ -247,6 +253,7 @@ impl From<crate::config::Budget> for Limits {
             heartbeat_deadline: b.heartbeat_deadline,
             rtk_fix_grace: b.rtk_fix_grace,
             sync_limit_m: b.sync_limit_m,
+            startup_grace: STARTUP_GRACE,
         }
     }
 }
@@ -259,6 +266,12 @@ struct ProcWatch {
     down_since: Option<Duration>,
     /// Liveness is not judged while a swap is in progress (the swap has its own deadline).
     exempt: bool,
+    /// The process publishes heartbeats.
+    hb_expected: bool,
+    /// A heartbeat arrived since the process was (re)started (arming needs it).
+    hb_seen: bool,
+    /// When the process was (re)started.
+    started_at: Duration,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -269,6 +282,8 @@ struct InputWatch {
     fix_lost_since: Option<Duration>,
     /// Only GNSS inputs have a fix.
     has_fix: bool,
+    /// At least one sample arrived (arming needs it).
+    seen: bool,
 }
 
 /// Evaluates the stop conditions from observations. Pure.
@@ -312,6 +327,9 @@ impl Monitor {
                 last_heartbeat: heartbeats.then_some(now),
                 down_since: None,
                 exempt: false,
+                hb_expected: heartbeats,
+                hb_seen: !heartbeats,
+                started_at: now,
             },
         );
     }
@@ -339,15 +357,18 @@ impl Monitor {
     }
 
     /// A (re)started process; it must heartbeat to count as back.
-    pub fn process_started(&mut self, name: &str) {
+    pub fn process_started(&mut self, name: &str, now: Duration) {
         if let Some(p) = self.procs.get_mut(name) {
             p.alive = true;
+            p.hb_seen = !p.hb_expected;
+            p.started_at = now;
         }
     }
 
     pub fn heartbeat(&mut self, name: &str, now: Duration) {
         if let Some(p) = self.procs.get_mut(name) {
             p.last_heartbeat = Some(now);
+            p.hb_seen = true;
             if p.alive {
                 p.down_since = None;
             }
@@ -385,8 +406,15 @@ impl Monitor {
             .filter(|(_, p)| {
                 p.alive
                     && !p.exempt
-                    && p.last_heartbeat
-                        .is_some_and(|t| now.saturating_sub(t) > self.limits.heartbeat_deadline)
+                    && p.hb_expected
+                    && if p.hb_seen {
+                        p.last_heartbeat
+                            .is_some_and(|t| now.saturating_sub(t) > self.limits.heartbeat_deadline)
+                    } else {
+                        // still starting up: a first heartbeat may take a while (ports,
+                        // devices), the machine is stopped meanwhile anyway
+                        now.saturating_sub(p.started_at) > self.limits.startup_grace
+                    }
             })
             .map(|(n, _)| n.clone())
             .collect()
@@ -395,6 +423,7 @@ impl Monitor {
     /// An input sample, with its receive time converted to supervisor wall time.
     pub fn sample(&mut self, input: &str, rx: Duration, rtk_fixed: Option<bool>, now: Duration) {
         let w = self.inputs.entry(input.to_string()).or_default();
+        w.seen = true;
         if w.newest_rx.is_none_or(|t| rx > t) {
             w.newest_rx = Some(rx);
         }
@@ -439,6 +468,23 @@ impl Monitor {
         self.swap_failed = bridge;
     }
 
+    /// What still keeps the stack from being armable although no stop condition is
+    /// active: a process without its first heartbeat since (re)start, or an input that
+    /// never delivered.
+    pub fn not_ready(&self) -> Option<String> {
+        for (name, p) in &self.procs {
+            if !p.exempt && !p.hb_seen {
+                return Some(format!("process {name} has not sent its first heartbeat"));
+            }
+        }
+        for (name, w) in &self.inputs {
+            if !w.seen {
+                return Some(format!("input {name} has not delivered a sample yet"));
+            }
+        }
+        None
+    }
+
     /// Every stop condition active at `now`, most fundamental first.
     pub fn active(&self, now: Duration) -> Vec<Cause> {
         let l = &self.limits;
@@ -450,20 +496,21 @@ impl Monitor {
             if p.exempt {
                 continue;
             }
-            let hb_down = p.last_heartbeat.map(|t| t + l.heartbeat_deadline);
-            let since = match (p.down_since, hb_down) {
-                (Some(d), _) => Some(d),
-                (None, Some(h)) if now > h => Some(h),
+            let hb_due = p.last_heartbeat.map(|t| t + l.heartbeat_deadline);
+            let down = match (p.down_since, hb_due) {
+                // dead: it may come back (restart) within the allowed time
+                (Some(d), _) => Some(now.saturating_sub(d)).filter(|d| *d >= l.process_return),
+                // alive but silent past its deadline (hung, SIGSTOP): stop at once
+                (None, Some(h)) if p.hb_seen && now > h => {
+                    p.last_heartbeat.map(|t| now.saturating_sub(t))
+                }
                 _ => None,
             };
-            if let Some(since) = since {
-                let down = now.saturating_sub(since);
-                if down >= l.process_return {
-                    out.push(Cause::ProcessDown {
-                        process: name.clone(),
-                        down_ms: ms32(down),
-                    });
-                }
+            if let Some(down) = down {
+                out.push(Cause::ProcessDown {
+                    process: name.clone(),
+                    down_ms: ms32(down),
+                });
             }
         }
         for (name, w) in &self.inputs {
@@ -536,6 +583,7 @@ mod tests {
             heartbeat_deadline: t(100),
             rtk_fix_grace: t(2000),
             sync_limit_m: 0.30,
+            startup_grace: t(1000),
         }
     }
 
@@ -597,7 +645,7 @@ mod tests {
             "{a:?}"
         );
         // restarted and heartbeating again: clear
-        m.process_started("rtk0");
+        m.process_started("rtk0", t(290));
         m.heartbeat("rtk0", t(300));
         assert!(m.active(t(301)).is_empty());
     }
@@ -607,8 +655,9 @@ mod tests {
         let mut m = Monitor::new(limits());
         m.watch_process("vfd", t(0), true);
         m.process_died("vfd", t(100));
-        m.process_started("vfd");
+        m.process_started("vfd", t(150));
         m.heartbeat("vfd", t(250));
+        m.heartbeat("vfd", t(340));
         assert!(m.active(t(400)).is_empty());
     }
 
@@ -619,12 +668,35 @@ mod tests {
         m.heartbeat("kernel", t(1000));
         assert!(m.hung(t(1100)).is_empty());
         assert_eq!(m.hung(t(1101)), vec!["kernel".to_string()]);
-        // down counts from the missed deadline (1100), trips at 1100 + 220
-        assert!(m.active(t(1319)).is_empty());
-        assert!(matches!(
-            &m.active(t(1321))[..],
-            [Cause::ProcessDown { .. }]
-        ));
+        // a hung process is not coming back by itself: the deadline miss trips at once
+        assert!(m.active(t(1100)).is_empty());
+        assert_eq!(
+            m.active(t(1101)),
+            vec![Cause::ProcessDown {
+                process: "kernel".into(),
+                down_ms: 101
+            }]
+        );
+    }
+
+    #[test]
+    fn not_ready_until_first_heartbeat_and_sample() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("rtk0", t(0), true);
+        m.watch_process("sim", t(0), false);
+        m.expect_input("rtk/tower0", t(0));
+        assert!(m.active(t(10)).is_empty());
+        assert!(m.not_ready().unwrap().contains("rtk0"));
+        m.heartbeat("rtk0", t(20));
+        assert!(m.not_ready().unwrap().contains("rtk/tower0"));
+        m.sample("rtk/tower0", t(25), Some(true), t(30));
+        assert_eq!(m.not_ready(), None);
+        // a restarted process needs a new heartbeat; it is not hung while starting up
+        m.process_died("rtk0", t(40));
+        m.process_started("rtk0", t(300));
+        assert!(m.not_ready().unwrap().contains("rtk0"));
+        assert!(m.hung(t(1299)).is_empty());
+        assert_eq!(m.hung(t(1301)), vec!["rtk0".to_string()]);
     }
 
     #[test]

@@ -44,7 +44,7 @@ const NODE_SCAN: Duration = Duration::from_millis(100);
 const ARM_WAIT: Duration = Duration::from_secs(60);
 /// How long a make-before-break replacement may take to come up while the old one still
 /// serves (it is not responsible for data yet).
-const MBB_START: Duration = Duration::from_secs(10);
+const MBB_START: Duration = Duration::from_secs(3);
 
 static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
 
@@ -537,16 +537,16 @@ impl Supervisor {
             self.publish_safety(true);
         }
         if self.arm_pending && !self.latch.state().is_armed() {
-            if active.is_empty() {
-                self.arm_pending = false;
-                if self.latch.arm(now, &active).is_ok() {
-                    self.epoch += 1;
+            match self.try_arm(now) {
+                Ok(()) => {
+                    self.arm_pending = false;
                     self.say("armed (arm_on_start)");
-                    self.publish_safety(true);
                 }
-            } else if now > ARM_WAIT {
-                self.arm_pending = false;
-                self.say(&format!("arm_on_start gave up: {}", active[0]));
+                Err(e) if now > ARM_WAIT => {
+                    self.arm_pending = false;
+                    self.say(&format!("arm_on_start gave up: {e}"));
+                }
+                Err(_) => {}
             }
         }
         self.publish_safety(false);
@@ -554,6 +554,27 @@ impl Supervisor {
             self.handle(conn, req);
         }
         self.progress_line(now);
+    }
+
+    /// Arms if nothing keeps the machine from driving: no active stop cause, every
+    /// process heartbeating since its (re)start, every input delivered, no swap running.
+    fn try_arm(&mut self, now: Duration) -> Result<(), String> {
+        if self.latch.state().is_armed() {
+            return Ok(());
+        }
+        if self.swap.is_some() {
+            return Err("re-arm refused: a hot swap is in progress".into());
+        }
+        let active = self.active(now);
+        if active.is_empty()
+            && let Some(what) = self.monitor.not_ready()
+        {
+            return Err(format!("re-arm refused: {what}"));
+        }
+        self.latch.arm(now, &active).map_err(|e| e.to_string())?;
+        self.epoch += 1;
+        self.publish_safety(true);
+        Ok(())
     }
 
     fn active(&self, now: Duration) -> Vec<Cause> {
@@ -636,6 +657,7 @@ impl Supervisor {
     }
 
     fn restarts(&mut self) {
+        let now = self.clock.now();
         for i in 0..self.procs.len() {
             let due = self.procs[i]
                 .restart_at
@@ -654,7 +676,7 @@ impl Supervisor {
                         self.procs[i].backoff.restarts
                     ));
                     self.procs[i].run = Some(r);
-                    self.monitor.process_started(&name);
+                    self.monitor.process_started(&name, now);
                     if self.procs[i].hb.is_none() {
                         self.monitor.process_running(&name);
                     }
@@ -1084,7 +1106,7 @@ impl Supervisor {
         if self.procs[idx].run.is_none() {
             self.monitor.process_died(&name, now);
         } else {
-            self.monitor.process_started(&name);
+            self.monitor.process_started(&name, now);
         }
         self.say(&format!(
             "swap {name}: {} gap {} ms",
@@ -1106,23 +1128,16 @@ impl Supervisor {
                 let st = self.status(now);
                 conn.reply(&Reply::Status(Box::new(st)));
             }
-            Request::Arm => {
-                let active = self.active(now);
-                match self.latch.arm(now, &active) {
-                    Ok(()) => {
-                        self.arm_pending = false;
-                        self.epoch += 1;
-                        self.publish_safety(true);
-                        self.say("armed by operator");
-                        conn.reply(&Reply::Ok {
-                            message: "armed".into(),
-                        });
-                    }
-                    Err(e) => conn.reply(&Reply::Error {
-                        message: e.to_string(),
-                    }),
+            Request::Arm => match self.try_arm(now) {
+                Ok(()) => {
+                    self.arm_pending = false;
+                    self.say("armed by operator");
+                    conn.reply(&Reply::Ok {
+                        message: "armed".into(),
+                    });
                 }
-            }
+                Err(e) => conn.reply(&Reply::Error { message: e }),
+            },
             Request::Stop => {
                 self.arm_pending = false;
                 if self.latch.stop(now, Cause::Operator) {

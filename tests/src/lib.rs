@@ -19,25 +19,32 @@ pub fn profile_dir() -> PathBuf {
         .to_path_buf()
 }
 
-static BUILD: Mutex<()> = Mutex::new(());
+static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
 
-/// Path of workspace binary `bin` of package `pkg`, building it first if it is missing
-/// (`cargo test -p fieldctl-tests` alone does not build other packages' binaries).
-pub fn workspace_bin(pkg: &str, bin: &str) -> PathBuf {
-    let path = profile_dir().join(bin);
-    let _g = BUILD.lock().unwrap_or_else(|e| e.into_inner());
-    if !path.is_file() {
+/// Path of the workspace binary `bin` in this profile directory. The first call per test
+/// process runs `cargo build --bins` on the workspace's default members (a no-op when up
+/// to date; CI builds the binaries before the tests), so a test never runs a stale binary
+/// of another package.
+pub fn workspace_bin(bin: &str) -> PathBuf {
+    BUILT.get_or_init(|| {
         let dir = profile_dir();
         let target = dir.parent().expect("target dir");
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.args(["build", "-p", pkg, "--bin", bin, "--target-dir"])
-            .arg(target);
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+        cmd.arg("build").arg("--manifest-path").arg(manifest);
+        cmd.args(["--bins", "--target-dir"]).arg(target);
         if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
         let st = cmd.status().expect("running cargo build");
-        assert!(st.success(), "cargo build -p {pkg} --bin {bin} failed");
-    }
+        assert!(st.success(), "cargo build --bins failed");
+    });
+    let path = profile_dir().join(bin);
+    assert!(
+        path.is_file(),
+        "{} is missing after the build",
+        path.display()
+    );
     path
 }
 
@@ -69,7 +76,7 @@ impl Stack {
         let stdout = run_dir.path().join("supervisor.out");
         let out = std::fs::File::create(&stdout).expect("stdout file");
         let err = out.try_clone().expect("clone");
-        let child = Command::new(workspace_bin("supervisor", "supervisor"))
+        let child = Command::new(workspace_bin("supervisor"))
             .arg("run")
             .arg(&cfg)
             .arg("--run-dir")
@@ -174,4 +181,127 @@ impl Drop for Stack {
 pub fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) has no memory-safety preconditions.
     unsafe { libc::kill(pid as libc::pid_t, sig) };
+}
+
+/// One change of the safety state as a subscriber saw it.
+#[derive(Debug, Clone, Copy)]
+pub struct SafetySeen {
+    /// CLOCK_MONOTONIC when this process received it.
+    pub rx_ns: u64,
+    pub armed: bool,
+    pub reason: u8,
+    pub epoch: u64,
+}
+
+/// Subscribes to the instance's `safety` topic from a background thread (the way a bridge
+/// does) and records every change of mode, with its receive time.
+pub struct SafetyWatch {
+    seen: std::sync::Arc<Mutex<Vec<SafetySeen>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SafetyWatch {
+    pub fn start(instance: &str) -> SafetyWatch {
+        use fieldctl_ipc::ports;
+        use std::sync::atomic::Ordering;
+        let seen = std::sync::Arc::new(Mutex::new(Vec::new()));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (seen2, stop2) = (seen.clone(), stop.clone());
+        let instance = instance.to_string();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || {
+            let names = fieldctl_ipc::Names::for_instance(&instance).expect("instance");
+            let node = ports::open_node(
+                &names,
+                fieldctl_ipc::Role::Cli,
+                "test-watch",
+                iceoryx2::prelude::SignalHandlingMode::Disabled,
+            )
+            .expect("node");
+            let sub = ports::subscriber(&node, &names.safety()).expect("safety subscriber");
+            let _ = tx.send(());
+            let mut last: Option<(bool, u64)> = None;
+            while !stop2.load(Ordering::Relaxed) {
+                while let Ok(Some(s)) = sub.receive() {
+                    let rx_ns = fieldctl_ipc::time::monotonic_ns();
+                    let p = *s.payload();
+                    let key = (p.is_armed(), p.epoch);
+                    if last != Some(key) {
+                        last = Some(key);
+                        seen2
+                            .lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .push(SafetySeen {
+                                rx_ns,
+                                armed: p.is_armed(),
+                                reason: p.reason,
+                                epoch: p.epoch,
+                            });
+                    }
+                }
+                std::thread::sleep(Duration::from_micros(500));
+            }
+        });
+        let _ = rx.recv_timeout(Duration::from_secs(30));
+        SafetyWatch {
+            seen,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    pub fn events(&self) -> Vec<SafetySeen> {
+        self.seen.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// The first safe stop received at or after `since_ns`, if any.
+    pub fn stop_after(&self, since_ns: u64) -> Option<SafetySeen> {
+        self.events()
+            .into_iter()
+            .find(|e| !e.armed && e.rx_ns >= since_ns)
+    }
+
+    /// Waits up to `timeout` for a safe stop received at or after `since_ns`.
+    pub fn wait_stop_after(&self, since_ns: u64, timeout: Duration) -> Option<SafetySeen> {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(e) = self.stop_after(since_ns) {
+                return Some(e);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        None
+    }
+
+    /// Whether the last state seen is armed.
+    pub fn armed(&self) -> bool {
+        self.events().last().is_some_and(|e| e.armed)
+    }
+}
+
+impl Drop for SafetyWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Arms the stack, retrying while the supervisor refuses (e.g. a restarted process has not
+/// heartbeated yet). Panics after `timeout`.
+pub fn arm(stack: &Stack, timeout: Duration) {
+    let t0 = Instant::now();
+    loop {
+        match stack.request(&Request::Arm) {
+            Ok(Reply::Ok { .. }) => return,
+            other => {
+                if t0.elapsed() > timeout {
+                    panic!("could not arm: {other:?}\n{}", stack.output());
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }

@@ -9,8 +9,8 @@ use clap::Parser;
 use fieldctl_ipc::ports::{self, drain_latest};
 use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_ipc::{
-    DriveFeedback, DriveStatus, FixQuality, Heartbeat, Names, ReceiverTimeBase, Role, RtkSample,
-    SafetyState, health,
+    DriveFeedback, DriveStatus, FixQuality, Heartbeat, KernelMode, KernelStatus, Names,
+    ReceiverTimeBase, Role, RtkSample, SafetyState, health,
 };
 use iceoryx2::prelude::SignalHandlingMode;
 
@@ -24,7 +24,7 @@ struct Args {
     /// Heartbeat id.
     #[arg(long)]
     id: String,
-    /// `rtk/<receiver>` or `drive/<bus>`; none: heartbeat only.
+    /// `rtk/<receiver>`, `drive/<bus>` or `kernel` (kernel status); none: heartbeat only.
     #[arg(long)]
     data: Option<String>,
     #[arg(long, default_value_t = 20.0)]
@@ -62,9 +62,15 @@ fn main() -> anyhow::Result<()> {
     enum Out {
         Rtk(fieldctl_ipc::Publisher<RtkSample>),
         Drive(fieldctl_ipc::Publisher<DriveStatus>),
+        Kernel(fieldctl_ipc::Publisher<KernelStatus>),
         None,
     }
-    let out = match a.data.as_deref().and_then(|d| d.split_once('/')) {
+    let out = match a
+        .data
+        .as_deref()
+        .map(|d| d.split_once('/').unwrap_or((d, "")))
+    {
+        Some(("kernel", _)) => Out::Kernel(ports::publisher(&node, &names.kernel_status())?),
         Some(("rtk", r)) => Out::Rtk(ports::publisher(&node, &names.rtk(r)?)?),
         Some(("drive", b)) => Out::Drive(ports::publisher(&node, &names.drive_status(b)?)?),
         Some(_) => bail!("unsupported --data"),
@@ -136,6 +142,26 @@ fn main() -> anyhow::Result<()> {
                     ..Default::default()
                 };
                 let _ = ports::send(p, st);
+            }
+            Out::Kernel(p) => {
+                let mode = if armed.is_armed() {
+                    KernelMode::Running
+                } else {
+                    KernelMode::SafeStopped
+                };
+                let mut k = KernelStatus {
+                    seq,
+                    mono_ns: now,
+                    cycle_count: seq,
+                    safety_epoch: armed.epoch,
+                    mode: mode.code(),
+                    n_towers: 1,
+                    ..Default::default()
+                };
+                k.towers[0].fix_quality = FixQuality::RtkFixed.code();
+                k.towers[0].fresh = 1;
+                k.towers[0].sync_error_m = f32::NAN;
+                let _ = ports::send(p, k);
             }
             Out::None => {}
         }
