@@ -467,6 +467,13 @@ impl PtyMasterLink {
     }
 }
 
+/// The master descriptor, so an emulator can `poll(2)` several links at once.
+impl AsFd for PtyMasterLink {
+    fn as_fd(&self) -> BorrowedFd<'_> {
+        self.pair.master.as_fd()
+    }
+}
+
 impl Link for PtyMasterLink {
     fn read_timeout(
         &mut self,

@@ -7,6 +7,7 @@
 //! ([`report`]). SI units inside (m, s, rad); the navigation frame has X along the path
 //! and Y to the left of travel. Same scenario and seed give bit-identical output.
 
+pub mod field;
 pub mod irrigator;
 pub mod law;
 pub mod models;

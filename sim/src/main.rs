@@ -1,4 +1,5 @@
-//! `fieldsim`: run a scenario in simulated time and print the accuracy report.
+//! `fieldsim`: run a scenario in simulated time and print the accuracy report, or run
+//! the emulated field (`fieldsim field`) for the whole stack.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -33,6 +34,35 @@ enum Cmd {
         #[arg(long, value_name = "FILE")]
         svg: Option<PathBuf>,
     },
+    /// Run the emulated field: the plant in scaled wall time behind device emulators on
+    /// ptys / TCP, until the configured experiment ends; prints the accuracy report.
+    Field {
+        /// Field TOML file (see docs/simulator.md, "Field mode").
+        #[arg(long)]
+        config: PathBuf,
+        /// Directory for endpoints, the ready file and reports (default: the config's).
+        #[arg(long, value_name = "DIR")]
+        run_dir: Option<PathBuf>,
+        /// K: simulated time runs K times faster than wall time (overrides the file).
+        #[arg(long, value_name = "K")]
+        time_scale: Option<f64>,
+        /// Ready-file name `<run_dir>/<NAME>.ready` (overrides `field.name`).
+        #[arg(long)]
+        name: Option<String>,
+        /// iceoryx2 machine-instance prefix (accepted for the process contract; the
+        /// field itself talks only over its device wires).
+        #[arg(long)]
+        instance: Option<String>,
+        /// Print the report as JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Write the time series as CSV.
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+        /// No progress lines on stderr.
+        #[arg(long)]
+        quiet: bool,
+    },
 }
 
 /// Write the report to stdout; a closed pipe (`fieldsim ... | head`) is not an error.
@@ -48,6 +78,16 @@ fn emit(text: &str) -> Result<()> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Field {
+            config,
+            run_dir,
+            time_scale,
+            name,
+            instance: _,
+            json,
+            csv,
+            quiet,
+        } => return field_main(config, run_dir, time_scale, name, json, csv, quiet),
         Cmd::Run {
             scenario,
             variant,
@@ -118,4 +158,58 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn field_main(
+    config: PathBuf,
+    run_dir: Option<PathBuf>,
+    time_scale: Option<f64>,
+    name: Option<String>,
+    json: bool,
+    csv: Option<PathBuf>,
+    quiet: bool,
+) -> Result<()> {
+    use fieldctl_sim::field::{self, Ending, FieldConfig, RunOptions};
+    if let Some(k) = time_scale
+        && !(k.is_finite() && (1.0..=1000.0).contains(&k))
+    {
+        bail!("--time-scale {k}: allowed 1 ..= 1000");
+    }
+    let cfg = FieldConfig::load(&config)?;
+    let run_dir = run_dir.unwrap_or_else(|| {
+        config
+            .parent()
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from("."))
+    });
+    let opts = RunOptions {
+        run_dir: Some(run_dir.clone()),
+        time_scale,
+        name,
+        progress: !quiet,
+    };
+    let out = field::irrigator::run(&cfg, &opts)?;
+    let text = out.to_text();
+    let js = serde_json::to_string_pretty(&out.to_json())?;
+    if let Some(p) = &cfg.report_file {
+        let p = field::resolve(&run_dir, p);
+        field::write_atomic(&p, &text)?;
+    }
+    if let Some(p) = &cfg.report_json_file {
+        let p = field::resolve(&run_dir, p);
+        field::write_atomic(&p, &js)?;
+    }
+    if let Some(p) = csv {
+        std::fs::write(&p, report::irrigator_csv(&out.series))
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    if json {
+        println!("{js}");
+    } else {
+        print!("{text}");
+    }
+    match out.ending {
+        Ending::Completed | Ending::Interrupted => Ok(()),
+        Ending::TimeLimit => std::process::exit(2),
+    }
 }

@@ -1,0 +1,94 @@
+//! Field mode (`fieldsim field --config <file>`): the simulator's plant run in wall time
+//! scaled by K, behind protocol-speaking device emulators on real ptys and TCP sockets,
+//! so the whole stack (bridges, kernel, supervisor) runs against it as against a field.
+//!
+//! - Time: a fixed plant step `dt` (default 10 ms machine time) on absolute wall
+//!   deadlines `start + k dt / K`; simulated time is `k dt`. Every device sees machine
+//!   time: receiver time stamps, VFD ramps and comm-loss watchdogs all run on `k dt`.
+//! - RTK: one emulated dual-antenna receiver per configured tower (the
+//!   `io_bridge::gnss::emulator`), fed with the plant's true tower pose plus the
+//!   scenario's noise, fix-quality schedule and sensor link delay (`crate::models`).
+//!   Positions are WGS-84 from the navigation frame of the configured path A -> B;
+//!   heading is that of the tower's direction of travel, degrees clockwise from north.
+//! - VFDs: one Modbus RTU slave bank (`io_bridge::fieldbus::emulator::VfdSlave`); each
+//!   drive ramps its output frequency with the scenario's acceleration time, and the
+//!   plant's wheel speed follows the *actual output frequency* through the seed 000
+//!   Table 1 map, times the scenario's slip, soft patches and imbalance.
+//! - The run ends when the main tower has covered the scenario distance and the drives
+//!   have stopped (or `end_hold_s` later), or at the scenario's time limit, or on
+//!   SIGTERM/SIGINT; the accuracy report (seed 000 Table 3 shape) is computed from the
+//!   plant's true poses.
+
+pub mod config;
+pub mod endpoint;
+pub mod irrigator;
+mod signal;
+
+pub use config::{FieldConfig, FieldConfigError};
+
+use std::path::{Path, PathBuf};
+
+/// The field could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum FieldError {
+    #[error(transparent)]
+    Config(#[from] FieldConfigError),
+    #[error(transparent)]
+    Endpoint(#[from] endpoint::EndpointError),
+    #[error("geodesy: {0}")]
+    Geo(String),
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot install signal handlers: {0}")]
+    Signal(std::io::Error),
+}
+
+/// Command-line overrides of a field run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Directory for endpoints, the ready file and reports (default: the config's dir).
+    pub run_dir: Option<PathBuf>,
+    /// K (overrides `field.time_scale`).
+    pub time_scale: Option<f64>,
+    /// Ready-file name (overrides `field.name`).
+    pub name: Option<String>,
+    /// Print progress lines to stderr.
+    pub progress: bool,
+}
+
+/// How a field run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// The distance was covered.
+    Completed,
+    /// The scenario's time limit passed first.
+    TimeLimit,
+    /// SIGTERM / SIGINT.
+    Interrupted,
+}
+
+/// Resolve `p` against `base` unless it is absolute.
+pub fn resolve(base: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+/// Write `text` to `path` atomically (temporary file + rename), so a reader never sees
+/// half a file.
+pub fn write_atomic(path: &Path, text: &str) -> Result<(), FieldError> {
+    let err = |source| FieldError::Write {
+        path: path.display().to_string(),
+        source,
+    };
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    std::fs::write(&tmp, text).map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
+}

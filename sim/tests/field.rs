@@ -1,0 +1,390 @@
+//! `fieldsim field` as a real process: its ptys and TCP listener are read and written
+//! with the io-bridge codecs (NMEA decoder, Modbus RTU master), exactly as the bridges do.
+//!
+//! Timing checks are one-sided bounds that a loaded machine cannot break: a slow field
+//! only lags, so "the output frequency never rises faster than the configured ramp"
+//! holds however late the field runs, and the waits are generous.
+
+use io_bridge::fieldbus::modbus::{self, ExceptionCode, Master, ModbusError, Request, Response};
+use io_bridge::gnss::nmea::Sentence;
+use io_bridge::gnss::{Decoder, FixQuality, Message};
+use io_bridge::transport::{Readiness, wait_fd};
+use std::fs::File;
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::os::fd::AsFd;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const K: f64 = 5.0;
+/// Scenario drive ramp: 10 s (machine) from 0 to 50 Hz.
+const RAMP_HZ_PER_S: f64 = 5.0;
+const A_LAT: f64 = 34.2611;
+const A_LON: f64 = 108.9422;
+
+fn config(dir: &Path) -> PathBuf {
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/irrigator-1.5.toml");
+    let text = format!(
+        r#"
+[field]
+name = "testfield"
+scenario = "{}"
+time_scale = 1
+report_file = "report.txt"
+report_json_file = "report.json"
+sensor_link_delay = false
+
+[site]
+a_lat_deg = {A_LAT}
+a_lon_deg = {A_LON}
+a_height_m = 400.0
+b_lat_deg = {A_LAT}
+b_lon_deg = 108.94437
+b_height_m = 400.0
+
+[[rtk]]
+tower = 0
+pty = "dev/rtk0"
+messages = ["gga", "hdt", "gst"]
+
+[[rtk]]
+tower = 1
+tcp = "127.0.0.1:0"
+
+[vfd]
+pty = "dev/vfd0"
+comm_timeout_reg = 0x0E04
+"#,
+        scenario.display()
+    );
+    let p = dir.join("field.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+struct Field {
+    child: Child,
+    run_dir: PathBuf,
+}
+
+impl Field {
+    fn start(dir: &Path) -> Self {
+        let cfg = config(dir);
+        let run_dir = dir.join("run");
+        let child = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
+            .args(["field", "--config"])
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args(["--time-scale", &K.to_string(), "--quiet"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        Self { child, run_dir }
+    }
+
+    fn wait_ready(&mut self) -> String {
+        let ready = self.run_dir.join("testfield.ready");
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(60) {
+            if let Ok(s) = std::fs::read_to_string(&ready) {
+                return s;
+            }
+            if let Some(st) = self.child.try_wait().unwrap() {
+                panic!("fieldsim exited early: {st}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        panic!("no ready file after 60 s");
+    }
+
+    fn terminate(mut self) -> (std::process::ExitStatus, String) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let t0 = Instant::now();
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                let mut out = String::new();
+                self.child
+                    .stdout
+                    .take()
+                    .unwrap()
+                    .read_to_string(&mut out)
+                    .unwrap();
+                return (st, out);
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "no exit after SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Field {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn open_port(p: &Path) -> File {
+    use std::os::unix::fs::OpenOptionsExt;
+    std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NOCTTY)
+        .open(p)
+        .unwrap()
+}
+
+/// Read from `r` for up to `timeout`, feeding a decoder, until `enough` says so.
+fn read_nmea<R: Read + AsFd>(
+    r: &mut R,
+    timeout: Duration,
+    mut enough: impl FnMut(&[Message]) -> bool,
+) -> (Vec<Message>, u64) {
+    let mut dec = Decoder::new();
+    let mut msgs = Vec::new();
+    let mut errors = 0;
+    let t0 = Instant::now();
+    let mut buf = [0u8; 512];
+    while t0.elapsed() < timeout && !enough(&msgs) {
+        if wait_fd(r.as_fd(), false, Duration::from_millis(100)).unwrap() != Readiness::Ready {
+            continue;
+        }
+        let n = r.read(&mut buf).unwrap();
+        for m in dec.feed(&buf[..n]) {
+            match m {
+                Ok(m) => msgs.push(m),
+                Err(_) => errors += 1,
+            }
+        }
+    }
+    (msgs, errors)
+}
+
+fn ggas(msgs: &[Message]) -> Vec<(f64, f64, FixQuality)> {
+    msgs.iter()
+        .filter_map(|m| match m {
+            Message::Nmea(Sentence::Gga(g)) => Some((g.lat_deg?, g.lon_deg?, g.quality?)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// One Modbus transaction over the pty, framed by the io-bridge master.
+fn transact(port: &mut File, req: &Request) -> Result<Response, ModbusError> {
+    let mut m = Master::new(modbus::Link::Stream, 2_000_000);
+    let mut tx = [0u8; modbus::MAX_FRAME];
+    let t0 = Instant::now();
+    let now = |t0: Instant| t0.elapsed().as_micros() as u64;
+    let n = m.start(req, now(t0), &mut tx).unwrap();
+    port.write_all(&tx[..n]).unwrap();
+    let mut buf = [0u8; 256];
+    loop {
+        if wait_fd(port.as_fd(), false, Duration::from_millis(20)).unwrap() == Readiness::Ready {
+            let k = port.read(&mut buf).unwrap();
+            if let Some(r) = m.feed(&buf[..k], now(t0)) {
+                return r;
+            }
+        }
+        if let Some(r) = m.poll(now(t0)) {
+            return r;
+        }
+    }
+}
+
+fn read_reg(port: &mut File, slave: u8, reg: u16) -> Result<u16, ModbusError> {
+    transact(
+        port,
+        &Request::ReadHolding {
+            slave,
+            start: reg,
+            count: 1,
+        },
+    )
+    .map(|r| r.registers()[0])
+}
+
+#[test]
+fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut field = Field::start(dir.path());
+    let ready = field.wait_ready();
+    let lines: Vec<&str> = ready.lines().collect();
+    assert_eq!(lines.len(), 3, "{ready}");
+    assert!(lines[0].starts_with("rtk0 pty ") && lines[0].contains("dev/rtk0"));
+    assert!(lines[2].starts_with("vfd pty "));
+    let tcp_addr = lines[1]
+        .strip_prefix("rtk1 tcp ")
+        .expect(lines[1])
+        .to_string();
+
+    // RTK over the pty: valid checksums, RTK fixed, at point A, not moving yet.
+    let mut rtk0 = open_port(&field.run_dir.join("dev/rtk0"));
+    let (msgs, errors) = read_nmea(&mut rtk0, Duration::from_secs(30), |m| ggas(m).len() >= 3);
+    assert_eq!(errors, 0, "checksum / framing errors on a clean wire");
+    let g = ggas(&msgs);
+    assert!(g.len() >= 3, "{msgs:?}");
+    let metres = |lat: f64, lon: f64| {
+        let dn = (lat - A_LAT).to_radians() * 6_371_000.0;
+        let de = (lon - A_LON).to_radians() * 6_371_000.0 * A_LAT.to_radians().cos();
+        (de, dn)
+    };
+    for &(lat, lon, q) in &g {
+        assert_eq!(q, FixQuality::RtkFixed);
+        let (de, dn) = metres(lat, lon);
+        assert!(
+            de.abs() < 0.1 && dn.abs() < 0.1,
+            "main tower at A: {de} {dn}"
+        );
+    }
+    assert!(
+        msgs.iter()
+            .any(|m| matches!(m, Message::Nmea(Sentence::Hdt(_))))
+    );
+    assert!(
+        msgs.iter()
+            .any(|m| matches!(m, Message::Nmea(Sentence::Gst(_))))
+    );
+
+    // RTK over TCP (sub-tower 1, 50 m left of the path = north of A here).
+    let mut tcp = TcpStream::connect(&tcp_addr).unwrap();
+    let (msgs, errors) = read_nmea(&mut tcp, Duration::from_secs(30), |m| !ggas(m).is_empty());
+    assert_eq!(errors, 0);
+    let (lat, lon, _) = ggas(&msgs)[0];
+    let (_, dn) = metres(lat, lon);
+    assert!((dn - 50.0).abs() < 0.5, "sub-tower 1 at 50 m: {dn}");
+
+    // Modbus: an unmapped register is answered with exception 02.
+    let mut bus = open_port(&field.run_dir.join("dev/vfd0"));
+    assert_eq!(
+        read_reg(&mut bus, 1, 0x1234),
+        Err(ModbusError::Exception {
+            slave: 1,
+            function: 3,
+            code: ExceptionCode::ILLEGAL_DATA_ADDRESS
+        })
+    );
+    // A slave that is not on the bus does not answer.
+    assert_eq!(read_reg(&mut bus, 99, 0x3000), Err(ModbusError::Timeout));
+
+    // Both main-tower drives (slaves 1, 2): 40 Hz forward. Setpoint 0.01 Hz units.
+    for slave in [1, 2] {
+        transact(
+            &mut bus,
+            &Request::write_multiple(slave, 0x2000, &[1, 4000]).unwrap(),
+        )
+        .unwrap();
+    }
+    let t_cmd = Instant::now();
+    let mut seen = Vec::new();
+    let mut prev = 0.0;
+    while t_cmd.elapsed() < Duration::from_secs(60) {
+        let hz = f64::from(read_reg(&mut bus, 1, 0x3000).unwrap()) * 0.01;
+        // Never faster than the ramp (machine time = K x wall), 1 Hz margin.
+        let bound = RAMP_HZ_PER_S * K * t_cmd.elapsed().as_secs_f64() + 1.0;
+        assert!(
+            hz <= bound,
+            "{hz} Hz after {:?}: ramp bound {bound}",
+            t_cmd.elapsed()
+        );
+        assert!(hz + 1e-9 >= prev, "ramp is monotone: {prev} -> {hz}");
+        prev = hz;
+        seen.push(hz);
+        if (hz - 40.0).abs() < 1e-6 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(prev, 40.0, "reached the setpoint: {seen:?}");
+    assert!(
+        seen.iter().any(|&h| h > 1.0 && h < 39.0),
+        "passed through intermediate frequencies: {seen:?}"
+    );
+    // Sub-tower drive 1 (slave 3) was not commanded.
+    assert_eq!(read_reg(&mut bus, 3, 0x3000), Ok(0));
+    // Status register: running forward (1) vs stopped (3).
+    assert_eq!(read_reg(&mut bus, 1, 0x2100), Ok(1));
+    assert_eq!(read_reg(&mut bus, 3, 0x2100), Ok(3));
+
+    // The main tower now moves east along AB (azimuth 90 deg): RTK longitude grows.
+    let mut drain = [0u8; 4096];
+    while wait_fd(rtk0.as_fd(), false, Duration::ZERO).unwrap() == Readiness::Ready {
+        let _ = rtk0.read(&mut drain).unwrap();
+    }
+    let (msgs, _) = read_nmea(&mut rtk0, Duration::from_secs(30), |m| ggas(m).len() >= 2);
+    let g = ggas(&msgs);
+    let (e1, _) = metres(g[0].0, g[0].1);
+    std::thread::sleep(Duration::from_secs(2));
+    while wait_fd(rtk0.as_fd(), false, Duration::ZERO).unwrap() == Readiness::Ready {
+        let _ = rtk0.read(&mut drain).unwrap();
+    }
+    let (msgs, _) = read_nmea(&mut rtk0, Duration::from_secs(30), |m| !ggas(m).is_empty());
+    let g = ggas(&msgs);
+    let (e2, _) = metres(g[0].0, g[0].1);
+    // 40 Hz is about 4 m/min; 2 s wall at K = 5 is 10 s machine, about 0.6 m.
+    assert!(e2 - e1 > 0.2, "moved east: {e1} -> {e2}");
+
+    // Stop: ramp down to 0.
+    for slave in [1, 2] {
+        transact(
+            &mut bus,
+            &Request::WriteSingle {
+                slave,
+                addr: 0x2000,
+                value: 5,
+            },
+        )
+        .unwrap();
+    }
+    let t0 = Instant::now();
+    while read_reg(&mut bus, 1, 0x3000).unwrap() != 0 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "drive did not stop");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    let run_dir = field.run_dir.clone();
+    let (status, stdout) = field.terminate();
+    assert!(status.success(), "{status}");
+    assert!(stdout.contains("main tower lateral error / cm"), "{stdout}");
+    assert!(stdout.contains("INTERRUPTED"), "{stdout}");
+    assert!(
+        !run_dir.join("testfield.ready").exists(),
+        "ready file removed"
+    );
+    assert!(
+        std::fs::symlink_metadata(run_dir.join("dev/rtk0")).is_err(),
+        "symlink removed"
+    );
+    let report = std::fs::read_to_string(run_dir.join("report.txt")).unwrap();
+    assert_eq!(report, stdout);
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(js["ending"], "interrupted");
+    assert!(js["field"]["modbus_requests"].as_u64().unwrap() > 10);
+    assert!(js["travelled_m"].as_f64().unwrap() > 0.2);
+}
+
+#[test]
+fn bad_field_config_is_refused_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("time_scale = 1\n", "time_scale = 0\n");
+    std::fs::write(&cfg, text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
+        .args(["field", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("field.time_scale"), "{err}");
+}
