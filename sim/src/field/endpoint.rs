@@ -186,18 +186,15 @@ impl Endpoint {
     pub fn service(&mut self, input: &mut Vec<u8>) {
         let mut buf = [0u8; 1024];
         match &mut self.kind {
-            Kind::Pty { link, .. } => loop {
-                match link.read_timeout(&mut buf, Duration::ZERO) {
-                    Ok(ReadOutcome::Data(n)) => {
-                        input.extend_from_slice(&buf[..n]);
-                        self.stats.bytes_in += n as u64;
-                        if n < buf.len() {
-                            break;
-                        }
+            Kind::Pty { link, .. } => {
+                while let Ok(ReadOutcome::Data(n)) = link.read_timeout(&mut buf, Duration::ZERO) {
+                    input.extend_from_slice(&buf[..n]);
+                    self.stats.bytes_in += n as u64;
+                    if n < buf.len() {
+                        break;
                     }
-                    Ok(ReadOutcome::Timeout | ReadOutcome::Closed) | Err(_) => break,
                 }
-            },
+            }
             Kind::Tcp {
                 listener, clients, ..
             } => {
