@@ -10,7 +10,6 @@ use crate::scenario::{IrrigatorVariant, Machine, Scenario, ScenarioError};
 use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
 use io_bridge::gnss::Talker;
 use io_bridge::gnss::emulator::GnssTime;
-use io_bridge::gnss::epoch::kinds;
 use io_bridge::gnss::nmea::AttitudeSentence;
 use io_bridge::gnss::unicore::HeadingLog;
 use rt_core::geodesy::Lla;
@@ -223,21 +222,8 @@ pub struct FieldConfig {
     pub vfd: Option<VfdSpec>,
 }
 
-/// Names accepted in `rtk.messages` (the rtk-bridge's names) and their kind bits.
-pub const MESSAGE_NAMES: [(&str, u16); 12] = [
-    ("gga", kinds::GGA),
-    ("rmc", kinds::RMC),
-    ("vtg", kinds::VTG),
-    ("hdt", kinds::HDT),
-    ("gst", kinds::GST),
-    ("hpr", kinds::HPR),
-    ("tra", kinds::HPR),
-    ("headinga", kinds::HEADING_LOG),
-    ("uniheadinga", kinds::HEADING_LOG),
-    ("dualantennaheadinga", kinds::HEADING_LOG),
-    ("nav-pvt", kinds::NAV_PVT),
-    ("nav-relposned", kinds::RELPOSNED),
-];
+/// Names accepted in `rtk.messages`: the rtk-bridge's names and their kind bits.
+pub use io_bridge::gnss::bridge::MESSAGE_NAMES;
 
 /// Default ready-file name.
 pub const DEFAULT_NAME: &str = "field";
@@ -554,6 +540,7 @@ impl RawField {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use io_bridge::gnss::epoch::kinds;
 
     fn dir() -> PathBuf {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenarios")
