@@ -15,3 +15,5 @@ pub mod kinematics;
 pub mod machine;
 pub mod metrics;
 pub mod route;
+#[cfg(feature = "kernel")]
+pub mod kernel;

@@ -1,0 +1,841 @@
+//! Kernel configuration: TOML parsed into raw serde structs (`deny_unknown_fields`),
+//! then validated into typed values. Every error names the field (dotted TOML path)
+//! and the allowed range.
+//!
+//! Units: durations in the file are *machine time* in milliseconds; the loop compares
+//! them with wall time divided by the time scale K. Angles in degrees in the file,
+//! radians inside. Speeds m/s, gains SI (see `docs/control.md`).
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use fieldctl_ipc::msg::{FixQuality, MAX_DRIVES, MAX_TOWERS};
+use fieldctl_ipc::names::{Instance, validate_segment};
+
+use crate::control::{CascadeParams, PathParams};
+use crate::geodesy::Lla;
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// TOML syntax error, unknown field, missing field or wrong type.
+    #[error("{0}")]
+    Parse(String),
+    /// A value outside its allowed range.
+    #[error("config field `{field}` = {value}: allowed {allowed}")]
+    Invalid {
+        /// Dotted path of the field, e.g. `irrigator.gains.k_l`.
+        field: String,
+        /// The rejected value as written.
+        value: String,
+        /// The allowed range or set.
+        allowed: String,
+    },
+}
+
+fn invalid(field: impl Into<String>, value: impl ToString, allowed: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.into(),
+        value: value.to_string(),
+        allowed: allowed.into(),
+    }
+}
+
+fn range(field: &str, v: f64, min: f64, max: f64) -> Result<f64, ConfigError> {
+    if v.is_finite() && v >= min && v <= max {
+        Ok(v)
+    } else {
+        Err(invalid(field, v, format!("[{min}, {max}]")))
+    }
+}
+
+fn range_u(field: &str, v: u64, min: u64, max: u64) -> Result<u64, ConfigError> {
+    if (min..=max).contains(&v) {
+        Ok(v)
+    } else {
+        Err(invalid(field, v, format!("{min}..={max}")))
+    }
+}
+
+// ---------------------------------------------------------------- raw (serde) form
+
+/// The file as written.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawConfig {
+    /// iceoryx2 machine-instance prefix.
+    pub instance: String,
+    /// Time scale K >= 1 (simulated field runs K times faster than real time).
+    #[serde(default = "one")]
+    pub time_scale: f64,
+    /// Loop rate, Hz (machine time).
+    pub loop_rate_hz: f64,
+    /// Heartbeat period, ms of wall time (not scaled).
+    #[serde(default = "default_hb_ms")]
+    pub heartbeat_period_ms: f64,
+    /// `irrigator` or `sprayer`.
+    pub machine: String,
+    pub irrigator: Option<RawIrrigator>,
+    pub sprayer: Option<RawSprayer>,
+    #[serde(default)]
+    pub staleness: RawStaleness,
+    #[serde(default)]
+    pub rt: RawRt,
+    #[serde(default)]
+    pub histograms: RawHistograms,
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn default_hb_ms() -> f64 {
+    50.0
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLatLon {
+    pub lat_deg: f64,
+    pub lon_deg: f64,
+    #[serde(default)]
+    pub height_m: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawIrrigator {
+    /// Sub-towers N (the main tower is extra).
+    pub sub_towers: u64,
+    /// Tower spacing L, m.
+    pub span_m: f64,
+    /// Main-tower track width W_s, m.
+    pub track_width_m: f64,
+    /// Set speed along A->B, m/s (negative drives B->A).
+    pub set_speed_mps: f64,
+    /// `paper`.
+    #[serde(default = "paper")]
+    pub controller: String,
+    #[serde(default)]
+    pub gains: RawIrrigatorGains,
+    #[serde(default = "default_heading_limit")]
+    pub max_heading_error_deg: f64,
+    #[serde(default = "default_yaw")]
+    pub max_yaw_rate: f64,
+    /// `rtk_fixed`, `rtk_float`, `dgps` or `gps`.
+    #[serde(default = "rtk_fixed")]
+    pub min_fix: String,
+    pub path: RawPath,
+    pub drives: Vec<RawDrive>,
+}
+
+fn paper() -> String {
+    "paper".into()
+}
+fn rtk_fixed() -> String {
+    "rtk_fixed".into()
+}
+fn default_heading_limit() -> f64 {
+    30.0
+}
+fn default_yaw() -> f64 {
+    0.02
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawIrrigatorGains {
+    pub k_l: f64,
+    pub k_theta: f64,
+    pub k_p: f64,
+    pub k_i: f64,
+}
+
+impl Default for RawIrrigatorGains {
+    fn default() -> Self {
+        let g = crate::control::PaperGains::irrigator();
+        Self {
+            k_l: g.k_l,
+            k_theta: g.k_theta,
+            k_p: g.k_p,
+            k_i: g.k_i,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPath {
+    pub a: RawLatLon,
+    pub b: RawLatLon,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawDrive {
+    /// Logical drive id (0 main-left, 1 main-right, 1+i sub-tower i).
+    pub id: u64,
+    /// Bus name (service segment).
+    pub bus: String,
+    /// Modbus slave address 1..=247.
+    pub slave: u64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSprayer {
+    /// `pid` or `neuron`.
+    pub controller: String,
+    /// Start A and end B of the first row.
+    pub row: RawPath,
+    pub row_spacing_m: f64,
+    pub rows: u64,
+    /// `left` or `right` of A->B.
+    pub side: String,
+    #[serde(default = "default_row_speed")]
+    pub row_speed_mps: f64,
+    /// Steering bus (service segment).
+    pub steer_bus: String,
+    #[serde(default = "rtk_fixed")]
+    pub min_fix: String,
+}
+
+fn default_row_speed() -> f64 {
+    0.7
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawStaleness {
+    /// Oldest usable RTK sample, ms machine time.
+    pub rtk_ms: f64,
+    /// Oldest usable drive/steering status, ms machine time.
+    pub actuator_status_ms: f64,
+    /// Oldest usable safety state, ms machine time.
+    pub safety_ms: f64,
+}
+
+impl Default for RawStaleness {
+    fn default() -> Self {
+        Self {
+            rtk_ms: 440.0,
+            actuator_status_ms: 1000.0,
+            safety_ms: 1000.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRt {
+    /// SCHED_FIFO priority 1..=99, 0 = leave the scheduler alone.
+    #[serde(default)]
+    pub sched_fifo_priority: u64,
+    #[serde(default = "warn")]
+    pub sched_fifo_policy: String,
+    #[serde(default)]
+    pub mlockall: bool,
+    #[serde(default = "warn")]
+    pub mlockall_policy: String,
+    /// CPU to pin the loop thread to; absent = no pinning.
+    pub cpu: Option<u64>,
+    #[serde(default = "warn")]
+    pub cpu_policy: String,
+}
+
+fn warn() -> String {
+    "warn".into()
+}
+
+impl Default for RawRt {
+    fn default() -> Self {
+        Self {
+            sched_fifo_priority: 0,
+            sched_fifo_policy: warn(),
+            mlockall: false,
+            mlockall_policy: warn(),
+            cpu: None,
+            cpu_policy: warn(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawHistograms {
+    /// Interval log path (relative: to the histogram directory).
+    #[serde(default = "default_hlog")]
+    pub hlog: String,
+    /// Percentile output path (relative: to the histogram directory).
+    #[serde(default = "default_hgrm")]
+    pub hgrm: String,
+    /// Snapshot / interval period, ms of wall time.
+    #[serde(default = "default_snapshot_ms")]
+    pub snapshot_period_ms: f64,
+    /// Highest trackable value, ms (larger values are clamped and counted).
+    #[serde(default = "default_highest_ms")]
+    pub highest_ms: f64,
+}
+
+fn default_hlog() -> String {
+    "kernel.hlog".into()
+}
+fn default_hgrm() -> String {
+    "kernel.hgrm".into()
+}
+fn default_snapshot_ms() -> f64 {
+    2000.0
+}
+fn default_highest_ms() -> f64 {
+    10_000.0
+}
+
+impl Default for RawHistograms {
+    fn default() -> Self {
+        Self {
+            hlog: default_hlog(),
+            hgrm: default_hgrm(),
+            snapshot_period_ms: default_snapshot_ms(),
+            highest_ms: default_highest_ms(),
+        }
+    }
+}
+
+// ---------------------------------------------------------------- validated form
+
+/// What to do when the host refuses an RT setting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Policy {
+    /// Log a warning, set `RT_DEGRADED` in the heartbeat and continue.
+    Warn,
+    /// Refuse to start.
+    Strict,
+}
+
+fn policy(field: &str, s: &str) -> Result<Policy, ConfigError> {
+    match s {
+        "warn" => Ok(Policy::Warn),
+        "strict" => Ok(Policy::Strict),
+        _ => Err(invalid(field, s, "one of \"warn\", \"strict\"")),
+    }
+}
+
+fn min_fix(field: &str, s: &str) -> Result<FixQuality, ConfigError> {
+    match s {
+        "rtk_fixed" => Ok(FixQuality::RtkFixed),
+        "rtk_float" => Ok(FixQuality::RtkFloat),
+        "dgps" => Ok(FixQuality::Dgps),
+        "gps" => Ok(FixQuality::Gps),
+        _ => Err(invalid(
+            field,
+            s,
+            "one of \"rtk_fixed\", \"rtk_float\", \"dgps\", \"gps\"",
+        )),
+    }
+}
+
+/// True if `q` meets the required level (RTK fixed > float > DGPS > GPS; dead
+/// reckoning and none never do).
+pub fn fix_meets(q: u8, required: FixQuality) -> bool {
+    let rank = |f: FixQuality| match f {
+        FixQuality::RtkFixed => 4,
+        FixQuality::RtkFloat => 3,
+        FixQuality::Dgps => 2,
+        FixQuality::Gps => 1,
+        FixQuality::None | FixQuality::DeadReckoning => 0,
+    };
+    match FixQuality::try_from(q) {
+        Ok(f) => rank(f) > 0 && rank(f) >= rank(required),
+        Err(_) => false,
+    }
+}
+
+/// RT settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RtSettings {
+    /// 1..=99, or `None`.
+    pub sched_fifo: Option<(u8, Policy)>,
+    pub mlockall: Option<Policy>,
+    pub cpu: Option<(usize, Policy)>,
+}
+
+/// One drive on a bus.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DriveSlot {
+    pub id: u8,
+    pub bus: String,
+    pub slave: u8,
+}
+
+/// Validated irrigator profile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IrrigatorConfig {
+    /// N.
+    pub sub_towers: usize,
+    /// L, m.
+    pub span_m: f64,
+    /// Set speed along A->B, m/s.
+    pub set_speed_mps: f64,
+    pub path_a: Lla,
+    pub path_b: Lla,
+    pub path: PathParams,
+    pub cascade: CascadeParams,
+    pub min_fix: FixQuality,
+    /// Drive id i at index i (all ids 0..=N+1 present).
+    pub drives: Vec<DriveSlot>,
+    /// Distinct bus names, in first-seen order.
+    pub buses: Vec<String>,
+}
+
+/// Sprayer steering law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SprayerLaw {
+    Pid,
+    Neuron,
+}
+
+/// Validated sprayer profile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SprayerConfig {
+    pub law: SprayerLaw,
+    pub row_a: Lla,
+    pub row_b: Lla,
+    pub row_spacing_m: f64,
+    pub rows: usize,
+    pub left: bool,
+    pub row_speed_mps: f64,
+    pub steer_bus: String,
+    pub min_fix: FixQuality,
+}
+
+/// Machine profile.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MachineConfig {
+    Irrigator(IrrigatorConfig),
+    Sprayer(SprayerConfig),
+}
+
+/// Staleness limits in *wall* nanoseconds (machine-time limit / K).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Staleness {
+    pub rtk_ns: u64,
+    pub actuator_status_ns: u64,
+    pub safety_ns: u64,
+}
+
+/// Histogram output.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HistConfig {
+    pub hlog: PathBuf,
+    pub hgrm: PathBuf,
+    /// Wall ns.
+    pub snapshot_period_ns: u64,
+    pub highest_ns: u64,
+}
+
+/// The validated kernel configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KernelConfig {
+    pub instance: Instance,
+    pub time_scale: f64,
+    /// Loop rate in machine time, Hz.
+    pub loop_rate_hz: f64,
+    /// Loop period in wall time (machine period / K), ns.
+    pub period_ns: u64,
+    /// Loop period in machine time, s.
+    pub machine_period_s: f64,
+    /// Heartbeat period, wall ns.
+    pub heartbeat_period_ns: u64,
+    pub machine: MachineConfig,
+    pub staleness: Staleness,
+    /// Staleness limit of RTK samples in machine time, s (passed to the laws).
+    pub rtk_max_age_s: f64,
+    pub rt: RtSettings,
+    pub hist: HistConfig,
+}
+
+/// Command-line overrides (the process contract).
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub instance: Option<String>,
+    pub time_scale: Option<f64>,
+    /// Directory relative histogram paths are resolved against (default: the config
+    /// file's directory).
+    pub hist_dir: Option<PathBuf>,
+}
+
+impl KernelConfig {
+    /// Read, parse and validate `path`.
+    pub fn load(path: &Path, ov: &Overrides) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let base = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        Self::parse(&text, ov, &base)
+    }
+
+    /// Parse and validate TOML text; relative histogram paths resolve against
+    /// `ov.hist_dir` or else `base`.
+    pub fn parse(text: &str, ov: &Overrides, base: &Path) -> Result<Self, ConfigError> {
+        let raw: RawConfig =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        Self::validate(raw, ov, base)
+    }
+
+    /// Validate a raw configuration.
+    pub fn validate(mut raw: RawConfig, ov: &Overrides, base: &Path) -> Result<Self, ConfigError> {
+        if let Some(i) = &ov.instance {
+            raw.instance = i.clone();
+        }
+        if let Some(k) = ov.time_scale {
+            raw.time_scale = k;
+        }
+        let instance = Instance::new(&raw.instance).map_err(|e| {
+            invalid("instance", &raw.instance, format!("1..=32 chars of [a-z0-9_-] starting with [a-z0-9] ({})", e.reason))
+        })?;
+        let k = range("time_scale", raw.time_scale, 1.0, 1000.0)?;
+        let rate = range("loop_rate_hz", raw.loop_rate_hz, 0.1, 2000.0)?;
+        let period_ns = (1e9 / rate / k).round() as u64;
+        if !(super::timing::MIN_PERIOD_NS..=super::timing::MAX_PERIOD_NS).contains(&period_ns) {
+            return Err(invalid(
+                "loop_rate_hz",
+                rate,
+                format!(
+                    "loop_rate_hz * time_scale within [0.1, 10000] Hz (got {} Hz wall)",
+                    rate * k
+                ),
+            ));
+        }
+        let hb = range("heartbeat_period_ms", raw.heartbeat_period_ms, 1.0, 1000.0)?;
+
+        let machine = match raw.machine.as_str() {
+            "irrigator" => {
+                if raw.sprayer.is_some() {
+                    return Err(invalid("sprayer", "present", "absent when machine = \"irrigator\""));
+                }
+                let Some(ir) = raw.irrigator.as_ref() else {
+                    return Err(invalid("irrigator", "missing", "an [irrigator] table when machine = \"irrigator\""));
+                };
+                MachineConfig::Irrigator(validate_irrigator(ir)?)
+            }
+            "sprayer" => {
+                if raw.irrigator.is_some() {
+                    return Err(invalid("irrigator", "present", "absent when machine = \"sprayer\""));
+                }
+                let Some(sp) = raw.sprayer.as_ref() else {
+                    return Err(invalid("sprayer", "missing", "a [sprayer] table when machine = \"sprayer\""));
+                };
+                MachineConfig::Sprayer(validate_sprayer(sp)?)
+            }
+            other => {
+                return Err(invalid("machine", other, "one of \"irrigator\", \"sprayer\""));
+            }
+        };
+
+        let s = &raw.staleness;
+        let rtk_ms = range("staleness.rtk_ms", s.rtk_ms, 1.0, 10_000.0)?;
+        let act_ms = range("staleness.actuator_status_ms", s.actuator_status_ms, 1.0, 60_000.0)?;
+        let saf_ms = range("staleness.safety_ms", s.safety_ms, 1.0, 60_000.0)?;
+        let wall = |ms: f64| (ms * 1e6 / k).round() as u64;
+        let staleness = Staleness {
+            rtk_ns: wall(rtk_ms),
+            actuator_status_ns: wall(act_ms),
+            safety_ns: wall(saf_ms),
+        };
+
+        let r = &raw.rt;
+        let prio = range_u("rt.sched_fifo_priority", r.sched_fifo_priority, 0, 99)?;
+        let prio_pol = policy("rt.sched_fifo_policy", &r.sched_fifo_policy)?;
+        let mlock_pol = policy("rt.mlockall_policy", &r.mlockall_policy)?;
+        let cpu_pol = policy("rt.cpu_policy", &r.cpu_policy)?;
+        let cpu = match r.cpu {
+            None => None,
+            Some(c) => Some((range_u("rt.cpu", c, 0, 1023)? as usize, cpu_pol)),
+        };
+        let rt = RtSettings {
+            sched_fifo: (prio > 0).then_some((prio as u8, prio_pol)),
+            mlockall: r.mlockall.then_some(mlock_pol),
+            cpu,
+        };
+
+        let h = &raw.histograms;
+        let hist_base = ov.hist_dir.clone().unwrap_or_else(|| base.to_path_buf());
+        let path_of = |field: &str, p: &str| -> Result<PathBuf, ConfigError> {
+            if p.is_empty() {
+                return Err(invalid(field, "\"\"", "a non-empty path"));
+            }
+            let p = PathBuf::from(p);
+            Ok(if p.is_absolute() { p } else { hist_base.join(p) })
+        };
+        let hist = HistConfig {
+            hlog: path_of("histograms.hlog", &h.hlog)?,
+            hgrm: path_of("histograms.hgrm", &h.hgrm)?,
+            snapshot_period_ns: (range("histograms.snapshot_period_ms", h.snapshot_period_ms, 100.0, 60_000.0)? * 1e6) as u64,
+            highest_ns: (range("histograms.highest_ms", h.highest_ms, 1.0, 600_000.0)? * 1e6) as u64,
+        };
+
+        Ok(Self {
+            instance,
+            time_scale: k,
+            loop_rate_hz: rate,
+            period_ns,
+            machine_period_s: 1.0 / rate,
+            heartbeat_period_ns: (hb * 1e6) as u64,
+            machine,
+            staleness,
+            rtk_max_age_s: rtk_ms / 1000.0,
+            rt,
+            hist,
+        })
+    }
+
+    /// Number of RTK receivers (towers) the kernel subscribes to.
+    pub fn n_towers(&self) -> usize {
+        match &self.machine {
+            MachineConfig::Irrigator(i) => i.sub_towers + 1,
+            MachineConfig::Sprayer(_) => 1,
+        }
+    }
+}
+
+fn lla(field: &str, p: &RawLatLon) -> Result<Lla, ConfigError> {
+    let lat = range(&format!("{field}.lat_deg"), p.lat_deg, -89.0, 89.0)?;
+    let lon = range(&format!("{field}.lon_deg"), p.lon_deg, -180.0, 180.0)?;
+    let h = range(&format!("{field}.height_m"), p.height_m, -1000.0, 10_000.0)?;
+    Lla::from_deg(lat, lon, h).map_err(|e| invalid(field, format!("{lat}, {lon}"), e.to_string()))
+}
+
+fn path_ends(field: &str, p: &RawPath) -> Result<(Lla, Lla), ConfigError> {
+    let a = lla(&format!("{field}.a"), &p.a)?;
+    let b = lla(&format!("{field}.b"), &p.b)?;
+    crate::geodesy::NavFrame::from_lla(a, b)
+        .map_err(|e| invalid(field, "a -> b", format!("a path of at least {} m ({e})", crate::geodesy::MIN_PATH_LENGTH_M)))?;
+    Ok((a, b))
+}
+
+fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> {
+    let n = range_u("irrigator.sub_towers", r.sub_towers, 1, (MAX_TOWERS - 1) as u64)? as usize;
+    let span = range("irrigator.span_m", r.span_m, 1.0, 1000.0)?;
+    let w = range("irrigator.track_width_m", r.track_width_m, 0.1, 50.0)?;
+    let v_s = range("irrigator.set_speed_mps", r.set_speed_mps, -1.0, 1.0)?;
+    if r.controller != "paper" {
+        return Err(invalid("irrigator.controller", &r.controller, "\"paper\""));
+    }
+    let g = &r.gains;
+    let path = PathParams {
+        k_l: range("irrigator.gains.k_l", g.k_l, 1e-9, 10.0)?,
+        k_theta: range("irrigator.gains.k_theta", g.k_theta, 1e-9, 10.0)?,
+        track_width: w,
+        max_yaw_rate: range("irrigator.max_yaw_rate", r.max_yaw_rate, 1e-6, 1.0)?,
+        max_wheel_speed: PathParams::paper().max_wheel_speed,
+        max_heading_error: range("irrigator.max_heading_error_deg", r.max_heading_error_deg, 1.0, 80.0)?.to_radians(),
+    };
+    let mut cascade = CascadeParams::paper();
+    cascade.n_towers = n;
+    cascade.k_p = range("irrigator.gains.k_p", g.k_p, 0.0, 100.0)?;
+    cascade.k_i = range("irrigator.gains.k_i", g.k_i, 0.0, 100.0)?;
+    path.validate().map_err(|e| invalid(format!("irrigator.{}", e.field), e.value, format!("[{}, {}]", e.min, e.max)))?;
+    cascade.validate().map_err(|e| invalid(format!("irrigator.{}", e.field), e.value, format!("[{}, {}]", e.min, e.max)))?;
+    let (a, b) = path_ends("irrigator.path", &r.path)?;
+    let min_fix = min_fix("irrigator.min_fix", &r.min_fix)?;
+
+    let n_drives = n + 2;
+    if n_drives > MAX_DRIVES {
+        return Err(invalid("irrigator.sub_towers", n, format!("at most {} drives", MAX_DRIVES)));
+    }
+    let mut slots: Vec<Option<DriveSlot>> = vec![None; n_drives];
+    let mut buses: Vec<String> = Vec::new();
+    for (k, d) in r.drives.iter().enumerate() {
+        let f = |name: &str| format!("irrigator.drives[{k}].{name}");
+        let id = range_u(&f("id"), d.id, 0, (n_drives - 1) as u64)? as usize;
+        let slave = range_u(&f("slave"), d.slave, 1, 247)? as u8;
+        validate_segment("bus", &d.bus).map_err(|e| invalid(f("bus"), &d.bus, format!("1..=32 chars of [a-z0-9_-] ({})", e.reason)))?;
+        if slots[id].is_some() {
+            return Err(invalid(f("id"), id, "each drive id once"));
+        }
+        if slots.iter().flatten().any(|s| s.bus == d.bus && s.slave == slave) {
+            return Err(invalid(f("slave"), slave, format!("a slave address not used twice on bus {:?}", d.bus)));
+        }
+        if !buses.contains(&d.bus) {
+            buses.push(d.bus.clone());
+        }
+        slots[id] = Some(DriveSlot { id: id as u8, bus: d.bus.clone(), slave });
+    }
+    let mut drives = Vec::with_capacity(n_drives);
+    for (id, s) in slots.into_iter().enumerate() {
+        match s {
+            Some(s) => drives.push(s),
+            None => {
+                return Err(invalid(
+                    "irrigator.drives",
+                    format!("drive id {id} missing"),
+                    format!("one entry for every drive id 0..={} (0 main-left, 1 main-right, 1+i sub-tower i)", n_drives - 1),
+                ));
+            }
+        }
+    }
+    Ok(IrrigatorConfig {
+        sub_towers: n,
+        span_m: span,
+        set_speed_mps: v_s,
+        path_a: a,
+        path_b: b,
+        path,
+        cascade,
+        min_fix,
+        drives,
+        buses,
+    })
+}
+
+fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
+    let law = match r.controller.as_str() {
+        "pid" => SprayerLaw::Pid,
+        "neuron" => SprayerLaw::Neuron,
+        other => return Err(invalid("sprayer.controller", other, "one of \"pid\", \"neuron\"")),
+    };
+    let (a, b) = path_ends("sprayer.row", &r.row)?;
+    let left = match r.side.as_str() {
+        "left" => true,
+        "right" => false,
+        other => return Err(invalid("sprayer.side", other, "one of \"left\", \"right\"")),
+    };
+    validate_segment("bus", &r.steer_bus)
+        .map_err(|e| invalid("sprayer.steer_bus", &r.steer_bus, format!("1..=32 chars of [a-z0-9_-] ({})", e.reason)))?;
+    Ok(SprayerConfig {
+        law,
+        row_a: a,
+        row_b: b,
+        row_spacing_m: range("sprayer.row_spacing_m", r.row_spacing_m, 0.1, 1000.0)?,
+        rows: range_u("sprayer.rows", r.rows, 1, 100)? as usize,
+        left,
+        row_speed_mps: range("sprayer.row_speed_mps", r.row_speed_mps, 0.01, 5.0)?,
+        steer_bus: r.steer_bus.clone(),
+        min_fix: min_fix("sprayer.min_fix", &r.min_fix)?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const IRRIGATOR: &str = r#"
+instance = "irr-test"
+loop_rate_hz = 100
+machine = "irrigator"
+
+[irrigator]
+sub_towers = 2
+span_m = 50
+track_width_m = 2.9
+set_speed_mps = 0.02
+
+[irrigator.path]
+a = { lat_deg = 34.0, lon_deg = 108.0 }
+b = { lat_deg = 34.001, lon_deg = 108.0 }
+
+[[irrigator.drives]]
+id = 0
+bus = "bus0"
+slave = 1
+[[irrigator.drives]]
+id = 1
+bus = "bus0"
+slave = 2
+[[irrigator.drives]]
+id = 2
+bus = "bus0"
+slave = 3
+[[irrigator.drives]]
+id = 3
+bus = "bus1"
+slave = 1
+"#;
+
+    fn parse(text: &str) -> Result<KernelConfig, ConfigError> {
+        KernelConfig::parse(text, &Overrides::default(), Path::new("/base"))
+    }
+
+    fn field_of(e: ConfigError) -> String {
+        match e {
+            ConfigError::Invalid { field, .. } => field,
+            other => panic!("expected Invalid, got {other}"),
+        }
+    }
+
+    #[test]
+    fn example_parses_and_scales() {
+        let c = parse(IRRIGATOR).unwrap();
+        assert_eq!(c.period_ns, 10_000_000);
+        assert_eq!(c.n_towers(), 3);
+        assert_eq!(c.hist.hgrm, PathBuf::from("/base/kernel.hgrm"));
+        let MachineConfig::Irrigator(i) = &c.machine else { panic!() };
+        assert_eq!(i.buses, vec!["bus0".to_string(), "bus1".to_string()]);
+        assert_eq!(i.drives[3].slave, 1);
+        let ov = Overrides {
+            time_scale: Some(10.0),
+            instance: Some("other".into()),
+            hist_dir: Some("/run".into()),
+        };
+        let c = KernelConfig::parse(IRRIGATOR, &ov, Path::new("/base")).unwrap();
+        assert_eq!(c.period_ns, 1_000_000);
+        assert_eq!(c.staleness.rtk_ns, 44_000_000);
+        assert_eq!(c.instance.as_str(), "other");
+        assert_eq!(c.hist.hlog, PathBuf::from("/run/kernel.hlog"));
+    }
+
+    #[test]
+    fn errors_name_field_and_range() {
+        let e = parse(&IRRIGATOR.replace("loop_rate_hz = 100", "loop_rate_hz = 0")).unwrap_err();
+        assert!(e.to_string().contains("loop_rate_hz") && e.to_string().contains("[0.1, 2000]"), "{e}");
+        let e = parse(&IRRIGATOR.replace("sub_towers = 2", "sub_towers = 9")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.sub_towers");
+        let e = parse(&IRRIGATOR.replace("slave = 3", "slave = 300")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.drives[2].slave");
+        let e = parse(&IRRIGATOR.replace("id = 3", "id = 2")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.drives[3].id");
+        let e = parse(&IRRIGATOR.replace("lat_deg = 34.001", "lat_deg = 34.0")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.path");
+        let e = parse(&IRRIGATOR.replace("instance = \"irr-test\"", "instance = \"Bad/Name\"")).unwrap_err();
+        assert_eq!(field_of(e), "instance");
+        let e = parse(&format!("{IRRIGATOR}\n[rt]\nsched_fifo_policy = \"maybe\"\n")).unwrap_err();
+        assert_eq!(field_of(e), "rt.sched_fifo_policy");
+        let e = KernelConfig::parse(
+            IRRIGATOR,
+            &Overrides {
+                time_scale: Some(0.5),
+                ..Default::default()
+            },
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert_eq!(field_of(e), "time_scale");
+    }
+
+    #[test]
+    fn unknown_fields_are_refused() {
+        let e = parse(&IRRIGATOR.replace("span_m = 50", "span_m = 50\nspan_ft = 3")).unwrap_err();
+        assert!(matches!(&e, ConfigError::Parse(s) if s.contains("span_ft")), "{e}");
+    }
+
+    #[test]
+    fn fix_ranking() {
+        assert!(fix_meets(4, FixQuality::RtkFixed));
+        assert!(!fix_meets(5, FixQuality::RtkFixed));
+        assert!(fix_meets(5, FixQuality::RtkFloat));
+        assert!(!fix_meets(6, FixQuality::Gps));
+        assert!(!fix_meets(3, FixQuality::Gps));
+    }
+}
