@@ -11,9 +11,9 @@ pub mod drive;
 pub mod geodesy;
 pub mod improved;
 pub mod job;
+#[cfg(feature = "kernel")]
+pub mod kernel;
 pub mod kinematics;
 pub mod machine;
 pub mod metrics;
 pub mod route;
-#[cfg(feature = "kernel")]
-pub mod kernel;

@@ -189,7 +189,12 @@ unsafe impl GlobalAlloc for KernelAllocator {
             // SAFETY: the block is at least MIN_BLOCK bytes, aligned for RemoteNode,
             // and ours to reuse (the caller gives it up).
             unsafe { node.write(RemoteNode { next: head, align }) };
-            match REMOTE_FREE.compare_exchange_weak(head, node, Ordering::Release, Ordering::Relaxed) {
+            match REMOTE_FREE.compare_exchange_weak(
+                head,
+                node,
+                Ordering::Release,
+                Ordering::Relaxed,
+            ) {
                 Ok(_) => return,
                 Err(h) => head = h,
             }

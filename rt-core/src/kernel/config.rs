@@ -42,7 +42,11 @@ pub enum ConfigError {
     },
 }
 
-fn invalid(field: impl Into<String>, value: impl ToString, allowed: impl Into<String>) -> ConfigError {
+fn invalid(
+    field: impl Into<String>,
+    value: impl ToString,
+    allowed: impl Into<String>,
+) -> ConfigError {
     ConfigError::Invalid {
         field: field.into(),
         value: value.to_string(),
@@ -115,8 +119,6 @@ pub struct RawLatLon {
 pub struct RawIrrigator {
     /// Sub-towers N (the main tower is extra).
     pub sub_towers: u64,
-    /// Tower spacing L, m.
-    pub span_m: f64,
     /// Main-tower track width W_s, m.
     pub track_width_m: f64,
     /// Set speed along A->B, m/s (negative drives B->A).
@@ -380,8 +382,6 @@ pub struct DriveSlot {
 pub struct IrrigatorConfig {
     /// N.
     pub sub_towers: usize,
-    /// L, m.
-    pub span_m: f64,
     /// Set speed along A->B, m/s.
     pub set_speed_mps: f64,
     pub path_a: Lla,
@@ -489,8 +489,7 @@ impl KernelConfig {
     /// Parse and validate TOML text; relative histogram paths resolve against
     /// `ov.hist_dir` or else `base`.
     pub fn parse(text: &str, ov: &Overrides, base: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig =
-            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
         Self::validate(raw, ov, base)
     }
 
@@ -503,7 +502,14 @@ impl KernelConfig {
             raw.time_scale = k;
         }
         let instance = Instance::new(&raw.instance).map_err(|e| {
-            invalid("instance", &raw.instance, format!("1..=32 chars of [a-z0-9_-] starting with [a-z0-9] ({})", e.reason))
+            invalid(
+                "instance",
+                &raw.instance,
+                format!(
+                    "1..=32 chars of [a-z0-9_-] starting with [a-z0-9] ({})",
+                    e.reason
+                ),
+            )
         })?;
         let k = range("time_scale", raw.time_scale, 1.0, 1000.0)?;
         let rate = range("loop_rate_hz", raw.loop_rate_hz, 0.1, 2000.0)?;
@@ -523,30 +529,55 @@ impl KernelConfig {
         let machine = match raw.machine.as_str() {
             "irrigator" => {
                 if raw.sprayer.is_some() {
-                    return Err(invalid("sprayer", "present", "absent when machine = \"irrigator\""));
+                    return Err(invalid(
+                        "sprayer",
+                        "present",
+                        "absent when machine = \"irrigator\"",
+                    ));
                 }
                 let Some(ir) = raw.irrigator.as_ref() else {
-                    return Err(invalid("irrigator", "missing", "an [irrigator] table when machine = \"irrigator\""));
+                    return Err(invalid(
+                        "irrigator",
+                        "missing",
+                        "an [irrigator] table when machine = \"irrigator\"",
+                    ));
                 };
                 MachineConfig::Irrigator(validate_irrigator(ir)?)
             }
             "sprayer" => {
                 if raw.irrigator.is_some() {
-                    return Err(invalid("irrigator", "present", "absent when machine = \"sprayer\""));
+                    return Err(invalid(
+                        "irrigator",
+                        "present",
+                        "absent when machine = \"sprayer\"",
+                    ));
                 }
                 let Some(sp) = raw.sprayer.as_ref() else {
-                    return Err(invalid("sprayer", "missing", "a [sprayer] table when machine = \"sprayer\""));
+                    return Err(invalid(
+                        "sprayer",
+                        "missing",
+                        "a [sprayer] table when machine = \"sprayer\"",
+                    ));
                 };
                 MachineConfig::Sprayer(validate_sprayer(sp)?)
             }
             other => {
-                return Err(invalid("machine", other, "one of \"irrigator\", \"sprayer\""));
+                return Err(invalid(
+                    "machine",
+                    other,
+                    "one of \"irrigator\", \"sprayer\"",
+                ));
             }
         };
 
         let s = &raw.staleness;
         let rtk_ms = range("staleness.rtk_ms", s.rtk_ms, 1.0, 10_000.0)?;
-        let act_ms = range("staleness.actuator_status_ms", s.actuator_status_ms, 1.0, 60_000.0)?;
+        let act_ms = range(
+            "staleness.actuator_status_ms",
+            s.actuator_status_ms,
+            1.0,
+            60_000.0,
+        )?;
         let saf_ms = range("staleness.safety_ms", s.safety_ms, 1.0, 60_000.0)?;
         let wall = |ms: f64| (ms * 1e6 / k).round() as u64;
         let staleness = Staleness {
@@ -577,13 +608,23 @@ impl KernelConfig {
                 return Err(invalid(field, "\"\"", "a non-empty path"));
             }
             let p = PathBuf::from(p);
-            Ok(if p.is_absolute() { p } else { hist_base.join(p) })
+            Ok(if p.is_absolute() {
+                p
+            } else {
+                hist_base.join(p)
+            })
         };
         let hist = HistConfig {
             hlog: path_of("histograms.hlog", &h.hlog)?,
             hgrm: path_of("histograms.hgrm", &h.hgrm)?,
-            snapshot_period_ns: (range("histograms.snapshot_period_ms", h.snapshot_period_ms, 100.0, 60_000.0)? * 1e6) as u64,
-            highest_ns: (range("histograms.highest_ms", h.highest_ms, 1.0, 600_000.0)? * 1e6) as u64,
+            snapshot_period_ns: (range(
+                "histograms.snapshot_period_ms",
+                h.snapshot_period_ms,
+                100.0,
+                60_000.0,
+            )? * 1e6) as u64,
+            highest_ns: (range("histograms.highest_ms", h.highest_ms, 1.0, 600_000.0)? * 1e6)
+                as u64,
         };
 
         Ok(Self {
@@ -620,14 +661,26 @@ fn lla(field: &str, p: &RawLatLon) -> Result<Lla, ConfigError> {
 fn path_ends(field: &str, p: &RawPath) -> Result<(Lla, Lla), ConfigError> {
     let a = lla(&format!("{field}.a"), &p.a)?;
     let b = lla(&format!("{field}.b"), &p.b)?;
-    crate::geodesy::NavFrame::from_lla(a, b)
-        .map_err(|e| invalid(field, "a -> b", format!("a path of at least {} m ({e})", crate::geodesy::MIN_PATH_LENGTH_M)))?;
+    crate::geodesy::NavFrame::from_lla(a, b).map_err(|e| {
+        invalid(
+            field,
+            "a -> b",
+            format!(
+                "a path of at least {} m ({e})",
+                crate::geodesy::MIN_PATH_LENGTH_M
+            ),
+        )
+    })?;
     Ok((a, b))
 }
 
 fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> {
-    let n = range_u("irrigator.sub_towers", r.sub_towers, 1, (MAX_TOWERS - 1) as u64)? as usize;
-    let span = range("irrigator.span_m", r.span_m, 1.0, 1000.0)?;
+    let n = range_u(
+        "irrigator.sub_towers",
+        r.sub_towers,
+        1,
+        (MAX_TOWERS - 1) as u64,
+    )? as usize;
     let w = range("irrigator.track_width_m", r.track_width_m, 0.1, 50.0)?;
     let v_s = range("irrigator.set_speed_mps", r.set_speed_mps, -1.0, 1.0)?;
     if r.controller != "paper" {
@@ -640,20 +693,42 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         track_width: w,
         max_yaw_rate: range("irrigator.max_yaw_rate", r.max_yaw_rate, 1e-6, 1.0)?,
         max_wheel_speed: PathParams::paper().max_wheel_speed,
-        max_heading_error: range("irrigator.max_heading_error_deg", r.max_heading_error_deg, 1.0, 80.0)?.to_radians(),
+        max_heading_error: range(
+            "irrigator.max_heading_error_deg",
+            r.max_heading_error_deg,
+            1.0,
+            80.0,
+        )?
+        .to_radians(),
     };
     let mut cascade = CascadeParams::paper();
     cascade.n_towers = n;
     cascade.k_p = range("irrigator.gains.k_p", g.k_p, 0.0, 100.0)?;
     cascade.k_i = range("irrigator.gains.k_i", g.k_i, 0.0, 100.0)?;
-    path.validate().map_err(|e| invalid(format!("irrigator.{}", e.field), e.value, format!("[{}, {}]", e.min, e.max)))?;
-    cascade.validate().map_err(|e| invalid(format!("irrigator.{}", e.field), e.value, format!("[{}, {}]", e.min, e.max)))?;
+    path.validate().map_err(|e| {
+        invalid(
+            format!("irrigator.{}", e.field),
+            e.value,
+            format!("[{}, {}]", e.min, e.max),
+        )
+    })?;
+    cascade.validate().map_err(|e| {
+        invalid(
+            format!("irrigator.{}", e.field),
+            e.value,
+            format!("[{}, {}]", e.min, e.max),
+        )
+    })?;
     let (a, b) = path_ends("irrigator.path", &r.path)?;
     let min_fix = min_fix("irrigator.min_fix", &r.min_fix)?;
 
     let n_drives = n + 2;
     if n_drives > MAX_DRIVES {
-        return Err(invalid("irrigator.sub_towers", n, format!("at most {} drives", MAX_DRIVES)));
+        return Err(invalid(
+            "irrigator.sub_towers",
+            n,
+            format!("at most {} drives", MAX_DRIVES),
+        ));
     }
     let mut slots: Vec<Option<DriveSlot>> = vec![None; n_drives];
     let mut buses: Vec<String> = Vec::new();
@@ -661,17 +736,35 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         let f = |name: &str| format!("irrigator.drives[{k}].{name}");
         let id = range_u(&f("id"), d.id, 0, (n_drives - 1) as u64)? as usize;
         let slave = range_u(&f("slave"), d.slave, 1, 247)? as u8;
-        validate_segment("bus", &d.bus).map_err(|e| invalid(f("bus"), &d.bus, format!("1..=32 chars of [a-z0-9_-] ({})", e.reason)))?;
+        validate_segment("bus", &d.bus).map_err(|e| {
+            invalid(
+                f("bus"),
+                &d.bus,
+                format!("1..=32 chars of [a-z0-9_-] ({})", e.reason),
+            )
+        })?;
         if slots[id].is_some() {
             return Err(invalid(f("id"), id, "each drive id once"));
         }
-        if slots.iter().flatten().any(|s| s.bus == d.bus && s.slave == slave) {
-            return Err(invalid(f("slave"), slave, format!("a slave address not used twice on bus {:?}", d.bus)));
+        if slots
+            .iter()
+            .flatten()
+            .any(|s| s.bus == d.bus && s.slave == slave)
+        {
+            return Err(invalid(
+                f("slave"),
+                slave,
+                format!("a slave address not used twice on bus {:?}", d.bus),
+            ));
         }
         if !buses.contains(&d.bus) {
             buses.push(d.bus.clone());
         }
-        slots[id] = Some(DriveSlot { id: id as u8, bus: d.bus.clone(), slave });
+        slots[id] = Some(DriveSlot {
+            id: id as u8,
+            bus: d.bus.clone(),
+            slave,
+        });
     }
     let mut drives = Vec::with_capacity(n_drives);
     for (id, s) in slots.into_iter().enumerate() {
@@ -681,14 +774,16 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
                 return Err(invalid(
                     "irrigator.drives",
                     format!("drive id {id} missing"),
-                    format!("one entry for every drive id 0..={} (0 main-left, 1 main-right, 1+i sub-tower i)", n_drives - 1),
+                    format!(
+                        "one entry for every drive id 0..={} (0 main-left, 1 main-right, 1+i sub-tower i)",
+                        n_drives - 1
+                    ),
                 ));
             }
         }
     }
     Ok(IrrigatorConfig {
         sub_towers: n,
-        span_m: span,
         set_speed_mps: v_s,
         path_a: a,
         path_b: b,
@@ -704,7 +799,13 @@ fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
     let law = match r.controller.as_str() {
         "pid" => SprayerLaw::Pid,
         "neuron" => SprayerLaw::Neuron,
-        other => return Err(invalid("sprayer.controller", other, "one of \"pid\", \"neuron\"")),
+        other => {
+            return Err(invalid(
+                "sprayer.controller",
+                other,
+                "one of \"pid\", \"neuron\"",
+            ));
+        }
     };
     let (a, b) = path_ends("sprayer.row", &r.row)?;
     let left = match r.side.as_str() {
@@ -712,8 +813,13 @@ fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
         "right" => false,
         other => return Err(invalid("sprayer.side", other, "one of \"left\", \"right\"")),
     };
-    validate_segment("bus", &r.steer_bus)
-        .map_err(|e| invalid("sprayer.steer_bus", &r.steer_bus, format!("1..=32 chars of [a-z0-9_-] ({})", e.reason)))?;
+    validate_segment("bus", &r.steer_bus).map_err(|e| {
+        invalid(
+            "sprayer.steer_bus",
+            &r.steer_bus,
+            format!("1..=32 chars of [a-z0-9_-] ({})", e.reason),
+        )
+    })?;
     Ok(SprayerConfig {
         law,
         row_a: a,
@@ -738,7 +844,6 @@ machine = "irrigator"
 
 [irrigator]
 sub_towers = 2
-span_m = 50
 track_width_m = 2.9
 set_speed_mps = 0.02
 
@@ -781,7 +886,9 @@ slave = 1
         assert_eq!(c.period_ns, 10_000_000);
         assert_eq!(c.n_towers(), 3);
         assert_eq!(c.hist.hgrm, PathBuf::from("/base/kernel.hgrm"));
-        let MachineConfig::Irrigator(i) = &c.machine else { panic!() };
+        let MachineConfig::Irrigator(i) = &c.machine else {
+            panic!()
+        };
         assert_eq!(i.buses, vec!["bus0".to_string(), "bus1".to_string()]);
         assert_eq!(i.drives[3].slave, 1);
         let ov = Overrides {
@@ -799,7 +906,10 @@ slave = 1
     #[test]
     fn errors_name_field_and_range() {
         let e = parse(&IRRIGATOR.replace("loop_rate_hz = 100", "loop_rate_hz = 0")).unwrap_err();
-        assert!(e.to_string().contains("loop_rate_hz") && e.to_string().contains("[0.1, 2000]"), "{e}");
+        assert!(
+            e.to_string().contains("loop_rate_hz") && e.to_string().contains("[0.1, 2000]"),
+            "{e}"
+        );
         let e = parse(&IRRIGATOR.replace("sub_towers = 2", "sub_towers = 9")).unwrap_err();
         assert_eq!(field_of(e), "irrigator.sub_towers");
         let e = parse(&IRRIGATOR.replace("slave = 3", "slave = 300")).unwrap_err();
@@ -808,9 +918,13 @@ slave = 1
         assert_eq!(field_of(e), "irrigator.drives[3].id");
         let e = parse(&IRRIGATOR.replace("lat_deg = 34.001", "lat_deg = 34.0")).unwrap_err();
         assert_eq!(field_of(e), "irrigator.path");
-        let e = parse(&IRRIGATOR.replace("instance = \"irr-test\"", "instance = \"Bad/Name\"")).unwrap_err();
+        let e = parse(&IRRIGATOR.replace("instance = \"irr-test\"", "instance = \"Bad/Name\""))
+            .unwrap_err();
         assert_eq!(field_of(e), "instance");
-        let e = parse(&format!("{IRRIGATOR}\n[rt]\nsched_fifo_policy = \"maybe\"\n")).unwrap_err();
+        let e = parse(&format!(
+            "{IRRIGATOR}\n[rt]\nsched_fifo_policy = \"maybe\"\n"
+        ))
+        .unwrap_err();
         assert_eq!(field_of(e), "rt.sched_fifo_policy");
         let e = KernelConfig::parse(
             IRRIGATOR,
@@ -826,8 +940,13 @@ slave = 1
 
     #[test]
     fn unknown_fields_are_refused() {
-        let e = parse(&IRRIGATOR.replace("span_m = 50", "span_m = 50\nspan_ft = 3")).unwrap_err();
-        assert!(matches!(&e, ConfigError::Parse(s) if s.contains("span_ft")), "{e}");
+        let e =
+            parse(&IRRIGATOR.replace("track_width_m = 2.9", "track_width_m = 2.9\nspan_ft = 3"))
+                .unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Parse(s) if s.contains("span_ft")),
+            "{e}"
+        );
     }
 
     #[test]

@@ -152,7 +152,7 @@ impl LoopSide<'_> {
     }
 }
 
-impl ReaderSide<'_> {
+impl<'a> ReaderSide<'a> {
     /// Ask the loop for its interval and wait (sleeping, up to `timeout`) for the
     /// flip. Returns the finished interval and its end time, or `None` if the loop did
     /// not flip in time (the request stays pending and is served on a later call).
@@ -172,7 +172,10 @@ impl ReaderSide<'_> {
         }
         let mine = 1 - self.h.active.load(Ordering::Acquire);
         // SAFETY: the loop flipped away from `mine`; it is ours until the next request.
-        Some((unsafe { &*self.h.bufs[mine].get() }, self.h.flip_ns.load(Ordering::Relaxed)))
+        Some((
+            unsafe { &*self.h.bufs[mine].get() },
+            self.h.flip_ns.load(Ordering::Relaxed),
+        ))
     }
 
     /// After the loop has exited for good: the set it was recording into.
@@ -187,18 +190,13 @@ impl ReaderSide<'_> {
     }
 
     /// The shared counters.
-    pub fn counters(&self) -> &Counters {
+    pub fn counters(&self) -> &'a Counters {
         &self.h.counters
     }
 }
 
 /// A [`LatencySnapshot`] of one interval.
-pub fn snapshot(
-    set: &HistSet,
-    end_ns: u64,
-    seq: u64,
-    counters: &Counters,
-) -> LatencySnapshot {
+pub fn snapshot(set: &HistSet, end_ns: u64, seq: u64, counters: &Counters) -> LatencySnapshot {
     let mut s = LatencySnapshot {
         seq,
         mono_ns: end_ns,
@@ -266,7 +264,11 @@ mod tests {
             let (n, _lp) = t.join().unwrap();
             // SAFETY: the loop thread has finished.
             let rest = unsafe { rd.final_active() }.hists[WAKE].len();
-            assert_eq!(seen + rest, n, "every recorded value is in exactly one interval");
+            assert_eq!(
+                seen + rest,
+                n,
+                "every recorded value is in exactly one interval"
+            );
         });
     }
 

@@ -32,7 +32,7 @@ fn os_err(rc: i32) -> String {
 /// Apply the settings to the calling thread (and `mlockall` to the process).
 pub fn apply(rt: &RtSettings) -> Result<RtReport, RtError> {
     let mut rep = RtReport::default();
-    let mut warn = |rep: &mut RtReport, msg: String| {
+    let warn = |rep: &mut RtReport, msg: String| {
         tracing::warn!("{msg}; continuing (policy warn)");
         rep.degraded = true;
         rep.notes.push(msg);
@@ -77,7 +77,8 @@ pub fn apply(rt: &RtSettings) -> Result<RtReport, RtError> {
             sched_priority: priority as i32,
         };
         // SAFETY: valid param for the calling thread.
-        let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+        let rc =
+            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
         if rc != 0 {
             let detail = os_err(rc);
             match pol {

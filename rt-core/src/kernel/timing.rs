@@ -328,7 +328,11 @@ impl LatencyHistogram {
         let (mean, sd, max) = if h.is_empty() {
             (0.0, 0.0, 0.0)
         } else {
-            (h.mean() / 1000.0, h.stdev() / 1000.0, h.max() as f64 / 1000.0)
+            (
+                h.mean() / 1000.0,
+                h.stdev() / 1000.0,
+                h.max() as f64 / 1000.0,
+            )
         };
         let _ = writeln!(
             s,

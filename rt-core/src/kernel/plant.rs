@@ -1,0 +1,544 @@
+//! The kernel's machine adapter: RTK samples (WGS-84, CLOCK_MONOTONIC stamps) in,
+//! rt-core machine controllers stepped in SI machine time, IPC command messages out.
+//!
+//! Irrigator: positions go into the navigation frame of path A-B (X along AB, Y left),
+//! headings into e_θ; `rt_core::machine::IrrigatorController` gives the wheel speeds
+//! and VFD frequencies. Sprayer: positions go into the ENU frame at row start A (the
+//! route frame), the antenna is taken as the chassis centre; `SprayerController` gives
+//! four wheel angles/speeds and the pump.
+//!
+//! Both controllers latch every stop until [`Plant::rearm`], which the kernel calls
+//! only on a new `Armed` safety epoch: the kernel never resumes on its own.
+
+use fieldctl_ipc::msg::{
+    Direction, DriveCommand, DriveSetpoint, KernelStatus, MAX_WHEELS, RtkSample, SteeringCommand,
+    SteeringStatus, StopReason, TowerStatus, WheelSetpoint,
+};
+
+use crate::control::{StepError, TowerFault};
+use crate::geodesy::{EnuFrame, GeoError, Lla, NavFrame, enu_heading_from_true_deg};
+use crate::job::{JobFault, JobState, StopCause};
+use crate::machine::{
+    IrrigatorController, IrrigatorInput, IrrigatorOutput, IrrigatorParams, PaperLaw,
+    SprayerController, SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams,
+    StopReason as MStop, TowerSample,
+};
+use crate::route::{FieldPlan, Point, Route, Side};
+
+use super::config::{IrrigatorConfig, MachineConfig, SprayerConfig, SprayerLaw, fix_meets};
+
+/// Detail codes of `StopReason::StaleSample` for inputs that are not towers.
+pub mod detail {
+    /// Drive/steering status of bus `b`: `ACTUATOR + b`.
+    pub const ACTUATOR: u32 = 0x100;
+    /// The safety state.
+    pub const SAFETY: u32 = 0x200;
+}
+
+/// A machine controller could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum PlantError {
+    #[error("machine controller: {0}")]
+    Config(#[from] crate::machine::ConfigError),
+    #[error("geodesy: {0}")]
+    Geo(#[from] GeoError),
+    #[error("route: {0}")]
+    Route(#[from] crate::route::RouteError),
+}
+
+/// The inputs of one step.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInput<'a> {
+    /// Newest sample per tower (index = tower id).
+    pub towers: &'a [Option<RtkSample>],
+    /// Now, CLOCK_MONOTONIC ns.
+    pub now_ns: u64,
+    /// Time scale K (machine seconds per wall second).
+    pub time_scale: f64,
+    /// Fresh steering feedback (sprayer).
+    pub steering: Option<&'a SteeringStatus>,
+}
+
+/// Why a step's output is a stop, in the IPC vocabulary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Hold {
+    pub reason: StopReason,
+    pub detail: u32,
+}
+
+fn map_step_error(e: &StepError) -> Hold {
+    match e {
+        StepError::HeadingErrorTooLarge { .. } => Hold {
+            reason: StopReason::TrackLimit,
+            detail: 0,
+        },
+        StepError::InvalidTower { index, reason } => tower_hold(*index, *reason),
+        _ => Hold {
+            reason: StopReason::Other,
+            detail: 0,
+        },
+    }
+}
+
+fn tower_hold(index: usize, fault: TowerFault) -> Hold {
+    Hold {
+        reason: match fault {
+            TowerFault::Invalid => StopReason::FixLost,
+            TowerFault::Stale => StopReason::StaleSample,
+        },
+        detail: index as u32,
+    }
+}
+
+fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
+    match s {
+        MStop::NotArmed => Hold {
+            reason: StopReason::NotArmed,
+            detail: 0,
+        },
+        MStop::SafeStop => external,
+        MStop::Tower { index, fault } => tower_hold(*index, *fault),
+        MStop::Step(e) => map_step_error(e),
+    }
+}
+
+/// Machine time of a sample in seconds (receiver time).
+fn receiver_s(s: &RtkSample) -> f64 {
+    s.receiver_time_ms as f64 / 1000.0
+}
+
+/// Sample age in machine seconds.
+fn age_s(now_ns: u64, s: &RtkSample, k: f64) -> f64 {
+    now_ns.saturating_sub(s.receive_mono_ns) as f64 * 1e-9 * k
+}
+
+/// Irrigator adapter.
+pub struct Irrigator {
+    cfg: IrrigatorConfig,
+    enu: EnuFrame,
+    nav: NavFrame,
+    ctl: IrrigatorController<PaperLaw>,
+    out: IrrigatorOutput,
+    external: Hold,
+    min_fix: fieldctl_ipc::msg::FixQuality,
+}
+
+/// Sprayer adapter.
+pub struct Sprayer {
+    cfg: SprayerConfig,
+    enu: EnuFrame,
+    ctl: SprayerController,
+    out: Option<SprayerOutput>,
+    external: Hold,
+    held: bool,
+}
+
+/// One of the two machines.
+pub enum Plant {
+    Irrigator(Box<Irrigator>),
+    Sprayer(Box<Sprayer>),
+}
+
+impl Plant {
+    /// Build the controller of the configured machine. `max_age_s` is the RTK staleness
+    /// limit in machine seconds.
+    pub fn new(m: &MachineConfig, max_age_s: f64) -> Result<Self, PlantError> {
+        match m {
+            MachineConfig::Irrigator(c) => {
+                let (enu, nav) = NavFrame::from_lla(c.path_a, c.path_b)?;
+                let mut p = IrrigatorParams::paper();
+                p.path = c.path;
+                p.cascade = c.cascade;
+                p.max_sample_age = max_age_s;
+                let ctl = IrrigatorController::new(PaperLaw::new(p)?);
+                let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
+                Ok(Plant::Irrigator(Box::new(Irrigator {
+                    cfg: c.clone(),
+                    enu,
+                    nav,
+                    ctl,
+                    out,
+                    external: Hold {
+                        reason: StopReason::NotArmed,
+                        detail: 0,
+                    },
+                    min_fix: c.min_fix,
+                })))
+            }
+            MachineConfig::Sprayer(c) => {
+                let enu = EnuFrame::new(c.row_a);
+                let b = enu.enu_from_lla(&c.row_b);
+                let heading = libm::atan2(b.n, b.e);
+                let length = libm::hypot(b.e, b.n);
+                let plan = FieldPlan::rectangle(
+                    Point::new(0.0, 0.0),
+                    heading,
+                    length,
+                    c.row_spacing_m,
+                    c.rows,
+                    if c.left { Side::Left } else { Side::Right },
+                );
+                let route = Route::plan(&plan)?;
+                let mut p = SprayerParams::paper(match c.law {
+                    SprayerLaw::Pid => SprayerLawKind::Pid,
+                    SprayerLaw::Neuron => SprayerLawKind::Neuron,
+                });
+                p.row_speed = c.row_speed_mps;
+                p.max_sample_age = max_age_s;
+                let mut ctl = SprayerController::new(p, route)?;
+                ctl.safe_stop();
+                Ok(Plant::Sprayer(Box::new(Sprayer {
+                    cfg: c.clone(),
+                    enu,
+                    ctl,
+                    out: None,
+                    external: Hold {
+                        reason: StopReason::NotArmed,
+                        detail: 0,
+                    },
+                    held: true,
+                })))
+            }
+        }
+    }
+
+    /// Machine code of `KernelStatus::machine`.
+    pub fn machine_code(&self) -> u8 {
+        match self {
+            Plant::Irrigator(_) => 0,
+            Plant::Sprayer(_) => 1,
+        }
+    }
+
+    /// Clear every latch and reset the laws (new arming epoch).
+    pub fn rearm(&mut self) {
+        match self {
+            Plant::Irrigator(p) => p.ctl.rearm(),
+            Plant::Sprayer(p) => {
+                p.ctl.rearm();
+                p.held = false;
+            }
+        }
+    }
+
+    /// Latch a stop decided outside the controller (stale input, safe stop).
+    pub fn hold(&mut self, why: Hold) {
+        match self {
+            Plant::Irrigator(p) => {
+                p.external = why;
+                p.ctl.stop(MStop::SafeStop);
+                p.out = IrrigatorOutput::stopped(p.cfg.sub_towers, MStop::SafeStop);
+            }
+            Plant::Sprayer(p) => {
+                p.external = why;
+                p.ctl.safe_stop();
+                p.held = true;
+            }
+        }
+    }
+
+    /// Step the controller on the current samples with `dt` machine seconds. Returns
+    /// `None` when the output drives, or why it is a stop.
+    pub fn step(&mut self, inp: &StepInput<'_>, dt: f64) -> Option<Hold> {
+        match self {
+            Plant::Irrigator(p) => p.step(inp, dt),
+            Plant::Sprayer(p) => p.step(inp, dt),
+        }
+    }
+
+    /// Fill the drive command of `bus` (irrigator; no-op for the sprayer).
+    pub fn fill_drive(&self, bus: &str, source_ns: u64, cmd: &mut DriveCommand) {
+        let Plant::Irrigator(p) = self else {
+            return;
+        };
+        let stopped = p.out.stop.is_some();
+        let mut n = 0;
+        for slot in p.cfg.drives.iter().filter(|d| d.bus == bus) {
+            let id = slot.id as usize;
+            let d = match id {
+                0 => Some(&p.out.main_left),
+                1 => Some(&p.out.main_right),
+                i => p.out.sub.get(i - 2),
+            };
+            cmd.drives[n] = match d {
+                Some(d) if !stopped && d.freq.hz > 0.0 => DriveSetpoint {
+                    source_mono_ns: source_ns,
+                    freq_hz: d.freq.hz as f32,
+                    drive_id: slot.id,
+                    slave_addr: slot.slave,
+                    direction: if d.freq.reverse {
+                        Direction::Reverse.code()
+                    } else {
+                        Direction::Forward.code()
+                    },
+                    run: 1,
+                },
+                _ => DriveSetpoint::stop(slot.id, slot.slave, source_ns),
+            };
+            n += 1;
+        }
+        cmd.count = n as u8;
+    }
+
+    /// Fill the steering command (sprayer; all wheels held for the irrigator).
+    pub fn fill_steer(&self, cmd: &mut SteeringCommand) {
+        cmd.wheels = [WheelSetpoint::HOLD; MAX_WHEELS];
+        let Plant::Sprayer(p) = self else {
+            return;
+        };
+        let Some(out) = p.out.as_ref() else {
+            return;
+        };
+        // rt-core wheel order LF, LR, RR, RF; IPC order FL, FR, RL, RR.
+        const MAP: [usize; 4] = [0, 3, 1, 2];
+        for (ipc_i, &m_i) in MAP.iter().enumerate() {
+            let w = out.wheels[m_i];
+            let moving = !p.held && out.job.state != JobState::Stop;
+            cmd.wheels[ipc_i] = WheelSetpoint {
+                angle_rad: w.angle as f32,
+                speed_mps: if moving { w.speed as f32 } else { 0.0 },
+                hold: u8::from(!moving),
+                _reserved: [0; 7],
+            };
+        }
+    }
+
+    /// Pump on?
+    pub fn pump_on(&self) -> bool {
+        match self {
+            // The irrigator's water pump runs while the machine travels.
+            Plant::Irrigator(p) => p.out.stop.is_none() && !p.out.all_stopped(),
+            Plant::Sprayer(p) => !p.held && p.out.as_ref().is_some_and(|o| o.pump),
+        }
+    }
+
+    /// Job state code for `KernelStatus::job_state` (sprayer FSM; 0 for the irrigator).
+    pub fn job_state(&self) -> u8 {
+        match self {
+            Plant::Irrigator(_) => 0,
+            Plant::Sprayer(p) => match p.ctl.state() {
+                JobState::Start => 0,
+                JobState::S1 => 1,
+                JobState::S2 => 2,
+                JobState::S3 => 3,
+                JobState::Stop => 4,
+            },
+        }
+    }
+
+    /// The route is finished (sprayer).
+    pub fn done(&self) -> bool {
+        matches!(self, Plant::Sprayer(p) if p.ctl.cause() == Some(StopCause::Done))
+    }
+
+    /// Per-tower errors and commanded speeds into the status.
+    pub fn fill_status(&self, st: &mut KernelStatus) {
+        match self {
+            Plant::Irrigator(p) => {
+                let o = &p.out;
+                let n = p.cfg.sub_towers + 1;
+                for i in 0..n.min(st.towers.len()) {
+                    let t = &mut st.towers[i];
+                    if i == 0 {
+                        t.lateral_error_m = o.errors.e_l as f32;
+                        t.heading_error_rad = o.errors.e_theta as f32;
+                        t.sync_error_m = f32::NAN;
+                        t.cmd_speed_mps = (0.5 * (o.main_left.speed + o.main_right.speed)) as f32;
+                    } else {
+                        t.lateral_error_m = f32::NAN;
+                        t.heading_error_rad = f32::NAN;
+                        t.sync_error_m =
+                            o.errors.sync.get(i - 1).copied().unwrap_or(f64::NAN) as f32;
+                        t.cmd_speed_mps = o.sub.get(i - 1).map_or(0.0, |d| d.speed) as f32;
+                    }
+                }
+            }
+            Plant::Sprayer(p) => {
+                let t = &mut st.towers[0];
+                match &p.out {
+                    Some(o) => {
+                        t.lateral_error_m = o.errors.cross as f32;
+                        t.heading_error_rad = o.errors.heading as f32;
+                        t.cmd_speed_mps = if p.held {
+                            0.0
+                        } else {
+                            libm::hypot(o.twist.vx, o.twist.vy) as f32
+                        };
+                    }
+                    None => {
+                        t.lateral_error_m = f32::NAN;
+                        t.heading_error_rad = f32::NAN;
+                        t.cmd_speed_mps = 0.0;
+                    }
+                }
+                t.sync_error_m = f32::NAN;
+            }
+        }
+    }
+
+    /// The IPC stop reason of the controller's current (latched) stop, if any.
+    pub fn stop_reason(&self) -> Option<Hold> {
+        match self {
+            Plant::Irrigator(p) => p.ctl.latched().map(|s| map_irrigator_stop(&s, p.external)),
+            Plant::Sprayer(p) => p.stop_reason(),
+        }
+    }
+}
+
+impl Irrigator {
+    fn tower(&self, s: &RtkSample, index: usize, now_ns: u64, k: f64) -> TowerSample {
+        let age = age_s(now_ns, s, k);
+        let fix_ok = fix_meets(s.fix_quality, self.min_fix);
+        let pos = Lla::from_deg(s.lat_deg, s.lon_deg, s.height_m)
+            .map(|l| self.nav.to_nav(&self.enu.enu_from_lla(&l)));
+        // Only the main tower's heading enters the laws (eq 14); sub-towers use x_i.
+        let heading = if index == 0 {
+            if s.heading_valid == 1 {
+                self.nav.nav_heading_error(s.heading_deg).ok()
+            } else {
+                None
+            }
+        } else {
+            Some(0.0)
+        };
+        match (fix_ok, pos, heading) {
+            (true, Ok((x, y)), Some(h)) => TowerSample {
+                x,
+                y,
+                heading_error: h,
+                valid: true,
+                age,
+            },
+            _ => TowerSample {
+                x: f64::NAN,
+                y: f64::NAN,
+                heading_error: f64::NAN,
+                valid: false,
+                age,
+            },
+        }
+    }
+
+    fn step(&mut self, inp: &StepInput<'_>, dt: f64) -> Option<Hold> {
+        let n = self.cfg.sub_towers + 1;
+        let mut input = IrrigatorInput {
+            time: 0.0,
+            v_s: self.cfg.set_speed_mps,
+            towers: heapless::Vec::new(),
+        };
+        for i in 0..n {
+            let t = match inp.towers.get(i).copied().flatten() {
+                Some(s) => {
+                    if i == 0 {
+                        input.time = receiver_s(&s);
+                    }
+                    self.tower(&s, i, inp.now_ns, inp.time_scale)
+                }
+                None => TowerSample {
+                    valid: false,
+                    age: f64::INFINITY,
+                    ..Default::default()
+                },
+            };
+            let _ = input.towers.push(t);
+        }
+        self.out = self.ctl.step(&input, dt);
+        self.out
+            .stop
+            .as_ref()
+            .map(|s| map_irrigator_stop(s, self.external))
+    }
+}
+
+impl Sprayer {
+    fn stop_reason(&self) -> Option<Hold> {
+        if self.ctl.state() != JobState::Stop {
+            return None;
+        }
+        Some(match self.ctl.cause() {
+            Some(StopCause::Done) => Hold {
+                reason: StopReason::JobDone,
+                detail: 0,
+            },
+            Some(StopCause::Fault(JobFault::SafeStop)) | None => self.external,
+            Some(StopCause::Halted) => Hold {
+                reason: StopReason::Operator,
+                detail: 0,
+            },
+            Some(StopCause::Fault(JobFault::PositionLost)) => Hold {
+                reason: StopReason::FixLost,
+                detail: 0,
+            },
+            Some(StopCause::Fault(JobFault::OffRoute)) => Hold {
+                reason: StopReason::TrackLimit,
+                detail: 0,
+            },
+            Some(StopCause::Fault(_)) => Hold {
+                reason: StopReason::Other,
+                detail: 0,
+            },
+        })
+    }
+
+    fn step(&mut self, inp: &StepInput<'_>, dt: f64) -> Option<Hold> {
+        let s = inp.towers.first().copied().flatten();
+        let (pose, valid, age) = match s {
+            Some(s) => {
+                let age = age_s(inp.now_ns, &s, inp.time_scale);
+                let fix_ok = fix_meets(s.fix_quality, self.cfg.min_fix) && s.heading_valid == 1;
+                let pos = Lla::from_deg(s.lat_deg, s.lon_deg, s.height_m)
+                    .map(|l| self.enu.enu_from_lla(&l));
+                let th = enu_heading_from_true_deg(s.heading_deg);
+                match (fix_ok, pos, th) {
+                    (true, Ok(p), Ok(th)) => (
+                        crate::kinematics::Pose {
+                            x: p.e,
+                            y: p.n,
+                            theta: th,
+                        },
+                        true,
+                        age,
+                    ),
+                    _ => (crate::kinematics::Pose::default(), false, age),
+                }
+            }
+            None => (crate::kinematics::Pose::default(), false, 1e9),
+        };
+        let steer_angles = inp.steering.map(|st| {
+            // IPC order FL, FR, RL, RR -> rt-core LF, LR, RR, RF
+            let w = &st.wheels;
+            [
+                w[0].angle_rad as f64,
+                w[2].angle_rad as f64,
+                w[3].angle_rad as f64,
+                w[1].angle_rad as f64,
+            ]
+        });
+        let out = self.ctl.step(
+            &SprayerInput {
+                pose,
+                valid,
+                age,
+                run: !self.held,
+                fault: None,
+                steer_angles,
+            },
+            dt,
+        );
+        self.out = Some(out);
+        if out.job.state == JobState::Stop {
+            return self.stop_reason();
+        }
+        None
+    }
+}
+
+/// Default status entry for a tower.
+pub fn tower_status_default() -> TowerStatus {
+    TowerStatus {
+        lateral_error_m: f32::NAN,
+        heading_error_rad: f32::NAN,
+        sync_error_m: f32::NAN,
+        ..Default::default()
+    }
+}
