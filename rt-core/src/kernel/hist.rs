@@ -115,11 +115,13 @@ pub struct LoopSide<'a> {
 /// The reporter's handle (exactly one).
 pub struct ReaderSide<'a> {
     h: &'a Handoff,
+    /// A request was raised and not yet collected.
+    pending: bool,
 }
 
 /// Split a handoff into its two handles. Call once.
 pub fn split(h: &Handoff) -> (LoopSide<'_>, ReaderSide<'_>) {
-    (LoopSide { h }, ReaderSide { h })
+    (LoopSide { h }, ReaderSide { h, pending: false })
 }
 
 impl LoopSide<'_> {
@@ -155,13 +157,14 @@ impl LoopSide<'_> {
 impl<'a> ReaderSide<'a> {
     /// Ask the loop for its interval and wait (sleeping, up to `timeout`) for the
     /// flip. Returns the finished interval and its end time, or `None` if the loop did
-    /// not flip in time (the request stays pending and is served on a later call).
+    /// not flip in time (the request stays pending; a later call collects it).
     pub fn take(&mut self, timeout: Duration) -> Option<(&HistSet, u64)> {
-        if !self.h.request.load(Ordering::Acquire) {
+        if !self.pending {
             let mine = 1 - self.h.active.load(Ordering::Acquire);
-            // SAFETY: not requested, so `mine` is the reporter's set.
+            // SAFETY: no request outstanding, so `mine` is the reporter's set.
             unsafe { (*self.h.bufs[mine].get()).reset() };
             self.h.request.store(true, Ordering::Release);
+            self.pending = true;
         }
         let t0 = std::time::Instant::now();
         while self.h.request.load(Ordering::Acquire) {
@@ -170,6 +173,7 @@ impl<'a> ReaderSide<'a> {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
+        self.pending = false;
         let mine = 1 - self.h.active.load(Ordering::Acquire);
         // SAFETY: the loop flipped away from `mine`; it is ours until the next request.
         Some((
@@ -241,9 +245,9 @@ mod tests {
     fn handoff_moves_intervals_without_losing_values() {
         let h = Handoff::new(1_000_000_000, 0).unwrap();
         let (mut lp, mut rd) = split(&h);
+        let stop = AtomicBool::new(false);
+        let stop = &stop;
         std::thread::scope(|s| {
-            let stop = AtomicBool::new(false);
-            let stop = &stop;
             let t = s.spawn(move || {
                 let mut n = 0u64;
                 while !stop.load(Ordering::Relaxed) {

@@ -244,11 +244,10 @@ fn run_loop(
     let mut send_errors = 0u64;
     let mut counted_allocs = 0u64;
     let mut counted_cycles = 0u64;
-    let fallbacks_at_start;
     let k = cfg.time_scale;
 
     let claimed = alloc::claim_arena();
-    fallbacks_at_start = alloc::arena_fallbacks();
+    let fallbacks_at_start = alloc::arena_fallbacks();
     if !claimed {
         tracing::warn!(
             "allocation arena already owned by another thread; loop allocations use the system allocator"
@@ -471,34 +470,34 @@ fn run_loop(
                 if plant.stop_reason().is_none() {
                     plant.hold(h);
                 }
-            } else if let Some(s0) = inp.towers[0] {
-                if s0.seq != last_step_seq || last_step_seq == 0 {
-                    let dt = match last_rt_ms {
-                        Some(prev) if s0.receiver_time_ms > prev => {
-                            (s0.receiver_time_ms - prev) as f64 / 1000.0
-                        }
-                        // first step of an epoch or a receiver-time wrap: one loop period
-                        _ => cfg.machine_period_s,
-                    };
-                    let step = StepInput {
-                        towers: &inp.towers[..n_towers],
-                        now_ns: now,
-                        time_scale: k,
-                        steering: steering_fresh.as_ref(),
-                    };
-                    let _ = plant.step(&step, dt);
-                    last_step_seq = s0.seq;
-                    last_rt_ms = Some(s0.receiver_time_ms);
-                    status.plant_time_ms = s0.receiver_time_ms;
-                    source_ns = inp.towers[..n_towers]
-                        .iter()
-                        .flatten()
-                        .map(|s| s.receive_mono_ns)
-                        .max()
-                        .unwrap_or(0);
-                    for s in inp.towers[..n_towers].iter().flatten() {
-                        hs.set().hists[AGE].record(now.saturating_sub(s.receive_mono_ns));
+            } else if let Some(s0) = inp.towers[0]
+                && (s0.seq != last_step_seq || last_step_seq == 0)
+            {
+                let dt = match last_rt_ms {
+                    Some(prev) if s0.receiver_time_ms > prev => {
+                        (s0.receiver_time_ms - prev) as f64 / 1000.0
                     }
+                    // first step of an epoch or a receiver-time wrap: one loop period
+                    _ => cfg.machine_period_s,
+                };
+                let step = StepInput {
+                    towers: &inp.towers[..n_towers],
+                    now_ns: now,
+                    time_scale: k,
+                    steering: steering_fresh.as_ref(),
+                };
+                let _ = plant.step(&step, dt);
+                last_step_seq = s0.seq;
+                last_rt_ms = Some(s0.receiver_time_ms);
+                status.plant_time_ms = s0.receiver_time_ms;
+                source_ns = inp.towers[..n_towers]
+                    .iter()
+                    .flatten()
+                    .map(|s| s.receive_mono_ns)
+                    .max()
+                    .unwrap_or(0);
+                for s in inp.towers[..n_towers].iter().flatten() {
+                    hs.set().hists[AGE].record(now.saturating_sub(s.receive_mono_ns));
                 }
             }
         }
@@ -742,7 +741,12 @@ fn reporter(
             write_hgrm(&total, counters);
         }
     }
-    // The loop has returned: its last interval is ours.
+    // The loop has returned. An interval it flipped after a timed-out request is
+    // collected first, then the one it was recording into is ours.
+    if let Some((set, end)) = rd.take(Duration::ZERO) {
+        total.add(set);
+        write_interval(set, end, &mut writer);
+    }
     // SAFETY: `stop` is set only after `run_loop` returned.
     let last = unsafe { rd.final_active() };
     let end = monotonic_ns();
