@@ -123,9 +123,12 @@ pub struct RawIrrigator {
     pub track_width_m: f64,
     /// Set speed along A->B, m/s (negative drives B->A).
     pub set_speed_mps: f64,
-    /// `paper`.
+    /// `paper` or `improved`.
     #[serde(default = "paper")]
     pub controller: String,
+    /// VFD ramp settings (used by the `improved` law's drive model).
+    #[serde(default)]
+    pub vfd: RawVfd,
     #[serde(default)]
     pub gains: RawIrrigatorGains,
     #[serde(default = "default_heading_limit")]
@@ -150,6 +153,27 @@ fn default_heading_limit() -> f64 {
 }
 fn default_yaw() -> f64 {
     0.02
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawVfd {
+    /// Frequency the ramp times refer to, Hz.
+    pub ramp_base_hz: f64,
+    /// Acceleration time 0 -> `ramp_base_hz`, s (machine time).
+    pub accel_time_s: f64,
+    /// Deceleration time `ramp_base_hz` -> 0, s.
+    pub decel_time_s: f64,
+}
+
+impl Default for RawVfd {
+    fn default() -> Self {
+        Self {
+            ramp_base_hz: 50.0,
+            accel_time_s: 10.0,
+            decel_time_s: 10.0,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, Deserialize)]
@@ -377,6 +401,18 @@ pub struct DriveSlot {
     pub slave: u8,
 }
 
+/// Which irrigator law runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum IrrigatorLawKind {
+    /// Seed 000 eq 14-22 (`rt_core::machine::PaperLaw`).
+    Paper,
+    /// `rt_core::improved::ImprovedLaw` with the VFD ramps of its drive model, Hz/s.
+    Improved {
+        ramp_up_hz_per_s: f64,
+        ramp_down_hz_per_s: f64,
+    },
+}
+
 /// Validated irrigator profile.
 #[derive(Debug, Clone, PartialEq)]
 pub struct IrrigatorConfig {
@@ -389,6 +425,7 @@ pub struct IrrigatorConfig {
     pub path: PathParams,
     pub cascade: CascadeParams,
     pub min_fix: FixQuality,
+    pub law: IrrigatorLawKind,
     /// Drive id i at index i (all ids 0..=N+1 present).
     pub drives: Vec<DriveSlot>,
     /// Distinct bus names, in first-seen order.
@@ -683,9 +720,33 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
     )? as usize;
     let w = range("irrigator.track_width_m", r.track_width_m, 0.1, 50.0)?;
     let v_s = range("irrigator.set_speed_mps", r.set_speed_mps, -1.0, 1.0)?;
-    if r.controller != "paper" {
-        return Err(invalid("irrigator.controller", &r.controller, "\"paper\""));
-    }
+    let base = range("irrigator.vfd.ramp_base_hz", r.vfd.ramp_base_hz, 1.0, 400.0)?;
+    let acc = range(
+        "irrigator.vfd.accel_time_s",
+        r.vfd.accel_time_s,
+        0.01,
+        600.0,
+    )?;
+    let dec = range(
+        "irrigator.vfd.decel_time_s",
+        r.vfd.decel_time_s,
+        0.01,
+        600.0,
+    )?;
+    let law = match r.controller.as_str() {
+        "paper" => IrrigatorLawKind::Paper,
+        "improved" => IrrigatorLawKind::Improved {
+            ramp_up_hz_per_s: base / acc,
+            ramp_down_hz_per_s: base / dec,
+        },
+        other => {
+            return Err(invalid(
+                "irrigator.controller",
+                other,
+                "one of \"paper\", \"improved\"",
+            ));
+        }
+    };
     let g = &r.gains;
     let path = PathParams {
         k_l: range("irrigator.gains.k_l", g.k_l, 1e-9, 10.0)?,
@@ -790,6 +851,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         path,
         cascade,
         min_fix,
+        law,
         drives,
         buses,
     })
@@ -936,6 +998,31 @@ slave = 1
         )
         .unwrap_err();
         assert_eq!(field_of(e), "time_scale");
+    }
+
+    #[test]
+    fn irrigator_law_choice() {
+        let c = parse(&IRRIGATOR.replace(
+            "set_speed_mps = 0.02",
+            "set_speed_mps = 0.02\ncontroller = \"improved\"\nvfd = { ramp_base_hz = 50, accel_time_s = 10, decel_time_s = 5 }",
+        ))
+        .unwrap();
+        let MachineConfig::Irrigator(i) = &c.machine else {
+            panic!()
+        };
+        assert_eq!(
+            i.law,
+            IrrigatorLawKind::Improved {
+                ramp_up_hz_per_s: 5.0,
+                ramp_down_hz_per_s: 10.0
+            }
+        );
+        let e = parse(&IRRIGATOR.replace(
+            "set_speed_mps = 0.02",
+            "set_speed_mps = 0.02\ncontroller = \"pid\"",
+        ))
+        .unwrap_err();
+        assert_eq!(field_of(e), "irrigator.controller");
     }
 
     #[test]

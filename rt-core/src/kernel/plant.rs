@@ -17,15 +17,18 @@ use fieldctl_ipc::msg::{
 
 use crate::control::{StepError, TowerFault};
 use crate::geodesy::{EnuFrame, GeoError, Lla, NavFrame, enu_heading_from_true_deg};
+use crate::improved::{ImprovedFault, ImprovedLaw, ImprovedParams};
 use crate::job::{JobFault, JobState, StopCause};
 use crate::machine::{
-    IrrigatorController, IrrigatorInput, IrrigatorOutput, IrrigatorParams, PaperLaw,
+    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, IrrigatorParams, PaperLaw,
     SprayerController, SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams,
     StopReason as MStop, TowerSample,
 };
 use crate::route::{FieldPlan, Point, Route, Side};
 
-use super::config::{IrrigatorConfig, MachineConfig, SprayerConfig, SprayerLaw, fix_meets};
+use super::config::{
+    IrrigatorConfig, IrrigatorLawKind, MachineConfig, SprayerConfig, SprayerLaw, fix_meets,
+};
 
 /// Detail codes of `StopReason::StaleSample` for inputs that are not towers.
 pub mod detail {
@@ -99,6 +102,22 @@ fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
         MStop::SafeStop => external,
         MStop::Tower { index, fault } => tower_hold(*index, *fault),
         MStop::Step(e) => map_step_error(e),
+        MStop::Supervision(f) => match f {
+            ImprovedFault::Tower { index, reason } => tower_hold(*index, *reason),
+            ImprovedFault::SyncLimit { index, .. } => Hold {
+                reason: StopReason::SyncLimit,
+                detail: *index as u32,
+            },
+            ImprovedFault::DriveStuck { drive } => Hold {
+                reason: StopReason::DriveFault,
+                detail: (*drive as u32) << 16,
+            },
+            ImprovedFault::ModelMismatch { index, .. } => Hold {
+                reason: StopReason::Other,
+                detail: *index as u32,
+            },
+            ImprovedFault::Path(e) => map_step_error(e),
+        },
     }
 }
 
@@ -117,7 +136,7 @@ pub struct Irrigator {
     cfg: IrrigatorConfig,
     enu: EnuFrame,
     nav: NavFrame,
-    ctl: IrrigatorController<PaperLaw>,
+    ctl: IrrigatorController<Box<dyn IrrigatorLaw>>,
     out: IrrigatorOutput,
     external: Hold,
     min_fix: fieldctl_ipc::msg::FixQuality,
@@ -146,11 +165,29 @@ impl Plant {
         match m {
             MachineConfig::Irrigator(c) => {
                 let (enu, nav) = NavFrame::from_lla(c.path_a, c.path_b)?;
-                let mut p = IrrigatorParams::paper();
-                p.path = c.path;
-                p.cascade = c.cascade;
-                p.max_sample_age = max_age_s;
-                let ctl = IrrigatorController::new(PaperLaw::new(p)?);
+                let law: Box<dyn IrrigatorLaw> = match c.law {
+                    IrrigatorLawKind::Paper => {
+                        let mut p = IrrigatorParams::paper();
+                        p.path = c.path;
+                        p.cascade = c.cascade;
+                        p.max_sample_age = max_age_s;
+                        Box::new(PaperLaw::new(p)?)
+                    }
+                    IrrigatorLawKind::Improved {
+                        ramp_up_hz_per_s,
+                        ramp_down_hz_per_s,
+                    } => {
+                        let mut p = ImprovedParams::seed000(c.sub_towers, 1.0);
+                        p.path = c.path;
+                        p.ramp_up_hz_per_s = ramp_up_hz_per_s;
+                        p.ramp_down_hz_per_s = ramp_down_hz_per_s;
+                        p.max_age = max_age_s;
+                        Box::new(ImprovedLaw::new(p).map_err(|e| {
+                            PlantError::Config(crate::machine::ConfigError::Param(e))
+                        })?)
+                    }
+                };
+                let ctl = IrrigatorController::new(law);
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
                     cfg: c.clone(),
