@@ -317,12 +317,12 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
         },
     );
 
-    // Armed, fresh samples, sub-tower 0.5 m behind: drives run.
+    // Armed, fresh samples, sub-tower 0.2 m behind: drives run.
     let mut x = 0.0;
     let feed = |f: &mut Field, x: &mut f64| {
         *x += 0.001;
         f.send_tower(0, *x, 0.2);
-        f.send_tower(1, *x - 0.5, 50.0);
+        f.send_tower(1, *x - 0.2, 50.0);
         f.send_drive_status();
     };
     until(
@@ -351,7 +351,7 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
     let st = f.last_status.unwrap();
     assert_eq!(st.n_towers, 2);
     assert!(
-        (st.towers[1].sync_error_m + 0.5).abs() < 0.05,
+        (st.towers[1].sync_error_m + 0.2).abs() < 0.05,
         "{:?}",
         st.towers[1]
     );
@@ -363,7 +363,7 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
 
     // Sub-tower 1 goes silent: stop with the reason, soon after the staleness limit.
     let t_last = Instant::now();
-    f.send_tower(1, x - 0.5, 50.0);
+    f.send_tower(1, x - 0.2, 50.0);
     let took = until(
         &mut f,
         long,
@@ -418,6 +418,29 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
                 && f.last_cmd.is_some_and(|c| c.active()[0].run == 1)
         },
     );
+
+    // A sub-tower left 0.5 m behind (beyond the default max_sync_m = 0.30 m): a
+    // SyncLimit stop naming the tower.
+    until(
+        &mut f,
+        long,
+        "sync-limit stop",
+        &k,
+        |f| {
+            f.send_safety(SafetyMode::Armed, 2);
+            x += 0.001;
+            f.send_tower(0, x, 0.2);
+            f.send_tower(1, x - 0.5, 50.0);
+            f.send_drive_status();
+        },
+        |f| {
+            f.last_cmd.is_some_and(|c| Field::all_stopped(&c))
+                && matches!(f.mode(), Some(KernelMode::Holding))
+        },
+    );
+    let st = f.last_status.unwrap();
+    assert_eq!(st.stop_reason, StopReason::SyncLimit.code());
+    assert_eq!(st.stop_detail, 1);
 
     // Safe stop from the supervisor: 0 Hz on every drive.
     until(

@@ -135,6 +135,9 @@ pub struct RawIrrigator {
     pub max_heading_error_deg: f64,
     #[serde(default = "default_yaw")]
     pub max_yaw_rate: f64,
+    /// Measured |x_i - x_0| that stops the machine (latched), m.
+    #[serde(default = "default_max_sync")]
+    pub max_sync_m: f64,
     /// `rtk_fixed`, `rtk_float`, `dgps` or `gps`.
     #[serde(default = "rtk_fixed")]
     pub min_fix: String,
@@ -153,6 +156,9 @@ fn default_heading_limit() -> f64 {
 }
 fn default_yaw() -> f64 {
     0.02
+}
+fn default_max_sync() -> f64 {
+    0.30
 }
 
 #[derive(Debug, Clone, Copy, Deserialize)]
@@ -426,6 +432,8 @@ pub struct IrrigatorConfig {
     pub cascade: CascadeParams,
     pub min_fix: FixQuality,
     pub law: IrrigatorLawKind,
+    /// Sync-error stop limit, m.
+    pub max_sync_m: f64,
     /// Drive id i at index i (all ids 0..=N+1 present).
     pub drives: Vec<DriveSlot>,
     /// Distinct bus names, in first-seen order.
@@ -852,6 +860,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         cascade,
         min_fix,
         law,
+        max_sync_m: range("irrigator.max_sync_m", r.max_sync_m, 1e-3, 100.0)?,
         drives,
         buses,
     })

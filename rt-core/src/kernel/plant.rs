@@ -102,6 +102,10 @@ fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
         MStop::SafeStop => external,
         MStop::Tower { index, fault } => tower_hold(*index, *fault),
         MStop::Step(e) => map_step_error(e),
+        MStop::SyncLimit { index, .. } => Hold {
+            reason: StopReason::SyncLimit,
+            detail: *index as u32,
+        },
         MStop::Supervision(f) => match f {
             ImprovedFault::Tower { index, reason } => tower_hold(*index, *reason),
             ImprovedFault::SyncLimit { index, .. } => Hold {
@@ -187,7 +191,9 @@ impl Plant {
                         })?)
                     }
                 };
-                let ctl = IrrigatorController::new(law);
+                let ctl = IrrigatorController::new(law)
+                    .with_sync_limit(c.max_sync_m)
+                    .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
                     cfg: c.clone(),

@@ -331,15 +331,10 @@ fn run_loop(
             .is_some_and(|s| now.saturating_sub(s.issued_mono_ns) <= cfg.staleness.safety_ns);
         let armed = !stopping && safety_fresh && inp.safety.is_some_and(|s| s.is_armed());
         let safety_epoch = inp.safety.map_or(0, |s| s.epoch);
-        if armed {
-            if armed_epoch != Some(safety_epoch) {
-                plant.rearm();
-                armed_epoch = Some(safety_epoch);
-                last_rt_ms = None;
-                last_step_seq = 0;
-            }
-        } else if was_armed || armed_epoch.is_none() {
-            let why = if stopping {
+        let safety_why = if armed {
+            None
+        } else {
+            Some(if stopping {
                 Hold {
                     reason: StopReason::Shutdown,
                     detail: 0,
@@ -352,10 +347,24 @@ fn run_loop(
             } else {
                 let s = inp.safety.unwrap_or_default();
                 Hold {
-                    reason: StopReason::try_from(s.reason).unwrap_or(StopReason::NotArmed),
+                    reason: match StopReason::try_from(s.reason) {
+                        Ok(StopReason::None) | Err(_) => StopReason::NotArmed,
+                        Ok(r) => r,
+                    },
                     detail: s.detail,
                 }
-            };
+            })
+        };
+        if armed {
+            if armed_epoch != Some(safety_epoch) {
+                plant.rearm();
+                armed_epoch = Some(safety_epoch);
+                last_rt_ms = None;
+                last_step_seq = 0;
+            }
+        } else if let Some(why) = safety_why
+            && (was_armed || armed_epoch.is_none())
+        {
             plant.hold(why);
             // forget the armed epoch so the same epoch cannot re-arm after a stale spell
             if was_armed {
@@ -559,6 +568,10 @@ fn run_loop(
         let (reason, det) = match (mode, stop) {
             (KernelMode::Running, _) => (StopReason::None, 0),
             (KernelMode::Stopping, _) => (StopReason::Shutdown, 0),
+            // not armed: the supervisor's reason, whatever the controller latched
+            (KernelMode::SafeStopped | KernelMode::Starting, _) => {
+                safety_why.map_or((StopReason::NotArmed, 0), |h| (h.reason, h.detail))
+            }
             (_, Some(h)) => (h.reason, h.detail),
             (_, None) => (StopReason::NotArmed, 0),
         };
