@@ -23,8 +23,15 @@ const RAMP_HZ_PER_S: f64 = 5.0;
 const A_LAT: f64 = 34.2611;
 const A_LON: f64 = 108.9422;
 
+fn shipped_scenario() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/irrigator-1.5.toml")
+}
+
 fn config(dir: &Path) -> PathBuf {
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/irrigator-1.5.toml");
+    config_with(dir, &shipped_scenario())
+}
+
+fn config_with(dir: &Path, scenario: &Path) -> PathBuf {
     let text = format!(
         r#"
 [field]
@@ -34,6 +41,7 @@ time_scale = 1
 report_file = "report.txt"
 report_json_file = "report.json"
 sensor_link_delay = false
+end_hold_s = 600
 
 [site]
 a_lat_deg = {A_LAT}
@@ -70,14 +78,18 @@ struct Field {
 
 impl Field {
     fn start(dir: &Path) -> Self {
-        let cfg = config(dir);
+        Self::start_with(config(dir), K)
+    }
+
+    fn start_with(cfg: PathBuf, k: f64) -> Self {
+        let dir = cfg.parent().unwrap();
         let run_dir = dir.join("run");
         let child = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
             .args(["field", "--config"])
             .arg(&cfg)
             .arg("--run-dir")
             .arg(&run_dir)
-            .args(["--time-scale", &K.to_string(), "--quiet"])
+            .args(["--time-scale", &k.to_string(), "--quiet"])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -100,9 +112,13 @@ impl Field {
         panic!("no ready file after 60 s");
     }
 
-    fn terminate(mut self) -> (std::process::ExitStatus, String) {
+    fn terminate(self) -> (std::process::ExitStatus, String) {
         // SAFETY: kill(2) on our own child's pid.
         unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        self.wait_exit()
+    }
+
+    fn wait_exit(mut self) -> (std::process::ExitStatus, String) {
         let t0 = Instant::now();
         loop {
             if let Some(st) = self.child.try_wait().unwrap() {
@@ -117,7 +133,7 @@ impl Field {
             }
             assert!(
                 t0.elapsed() < Duration::from_secs(30),
-                "no exit after SIGTERM"
+                "fieldsim did not exit"
             );
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -387,4 +403,56 @@ fn bad_field_config_is_refused_naming_the_key() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("field.time_scale"), "{err}");
+}
+
+#[test]
+fn experiment_ends_with_a_report_once_the_distance_is_covered_and_the_drives_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    // The shipped experiment, shortened to 0.3 m.
+    let sc = std::fs::read_to_string(shipped_scenario())
+        .unwrap()
+        .replace("distance_m = 40.0", "distance_m = 0.3");
+    assert!(sc.contains("distance_m = 0.3"));
+    let sc_path = dir.path().join("short.toml");
+    std::fs::write(&sc_path, sc).unwrap();
+    let mut field = Field::start_with(config_with(dir.path(), &sc_path), 10.0);
+    field.wait_ready();
+    let mut bus = open_port(&field.run_dir.join("dev/vfd0"));
+    // Every drive 50 Hz forward (slaves 1..=6): about 4.4 m/min.
+    for slave in 1..=6 {
+        transact(
+            &mut bus,
+            &Request::write_multiple(slave, 0x2000, &[1, 5000]).unwrap(),
+        )
+        .unwrap();
+    }
+    // 10 s machine of ramp plus 4 s to cover 0.3 m; 5 s wall at K = 10 is 50 s machine.
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(
+        field.child.try_wait().unwrap().is_none(),
+        "ends only once the drives stop"
+    );
+    for slave in 1..=6 {
+        transact(
+            &mut bus,
+            &Request::WriteSingle {
+                slave,
+                addr: 0x2000,
+                value: 5,
+            },
+        )
+        .unwrap();
+    }
+    let run_dir = field.run_dir.clone();
+    let (status, stdout) = field.wait_exit();
+    assert!(status.success(), "{status}");
+    assert!(stdout.contains("run completed"), "{stdout}");
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(js["ending"], "completed");
+    assert_eq!(js["completed"], true);
+    assert!(js["travelled_m"].as_f64().unwrap() >= 0.3);
+    assert!(js["samples"].as_u64().unwrap() > 10, "{js}");
+    assert_eq!(js["field"]["drives_running_at_end"], false);
 }
