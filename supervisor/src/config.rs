@@ -323,6 +323,8 @@ impl StackConfig {
         } else {
             dir
         };
+        // processes run in the run directory: `{config_dir}` must not depend on the cwd
+        let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
         Self::parse(&text, dir)
     }
 

@@ -26,7 +26,9 @@ pub enum SpawnError {
 /// the running executable (and its parent, for test executables in `deps/`), then in PATH.
 pub fn resolve_exec(exec: &str) -> PathBuf {
     if exec.contains('/') {
-        return PathBuf::from(exec);
+        // children run in the run directory: pin a relative path to our cwd now
+        let p = PathBuf::from(exec);
+        return std::path::absolute(&p).unwrap_or(p);
     }
     if let Ok(me) = std::env::current_exe()
         && let Some(dir) = me.parent()
@@ -102,6 +104,7 @@ pub fn spawn(
     name: &str,
     exec: &Path,
     args: &[String],
+    cwd: &Path,
     log: &Path,
     env: &[(String, String)],
 ) -> Result<Running, SpawnError> {
@@ -122,6 +125,7 @@ pub fn spawn(
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err)
+        .current_dir(cwd)
         .process_group(0);
     for (k, v) in env {
         cmd.env(k, v);
@@ -221,7 +225,8 @@ mod tests {
         let mut p = spawn(
             "echo",
             Path::new("/bin/sh"),
-            &["-c".into(), "echo hi; exit 3".into()],
+            &["-c".into(), "pwd; exit 3".into()],
+            dir.path(),
             &log,
             &[],
         )
@@ -233,13 +238,19 @@ mod tests {
             std::thread::sleep(Duration::from_millis(5));
         };
         assert_eq!(describe(&st), "exit 3");
-        assert_eq!(std::fs::read_to_string(&log).unwrap(), "hi\n");
+        // runs in the given directory, output appended to the log
+        let cwd = std::fs::canonicalize(dir.path()).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&log).unwrap(),
+            format!("{}\n", cwd.display())
+        );
 
         // a process that ignores SIGTERM is killed after the grace period
         let p = spawn(
             "stubborn",
             Path::new("/bin/sh"),
             &["-c".into(), "trap '' TERM; sleep 30".into()],
+            dir.path(),
             &log,
             &[],
         )
@@ -250,7 +261,15 @@ mod tests {
         assert_eq!(describe(&st), "signal 9");
         assert!(t0.elapsed() < Duration::from_secs(5));
 
-        let e = spawn("nope", Path::new("/nonexistent/prog"), &[], &log, &[]).unwrap_err();
+        let e = spawn(
+            "nope",
+            Path::new("/nonexistent/prog"),
+            &[],
+            dir.path(),
+            &log,
+            &[],
+        )
+        .unwrap_err();
         assert!(
             e.to_string().contains("nope") && e.to_string().contains("/nonexistent/prog"),
             "{e}"

@@ -231,6 +231,7 @@ impl Supervisor {
             .unwrap_or_else(|| control::default_run_dir(&cfg.instance));
         std::fs::create_dir_all(&run_dir)
             .map_err(|e| RunError::Io(format!("{}: {e}", run_dir.display())))?;
+        let run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
         let _ = std::fs::set_permissions(&run_dir, std::fs::Permissions::from_mode(0o700));
         let instance = Instance::new(&cfg.instance).map_err(|e| RunError::Io(e.to_string()))?;
         // one supervisor per instance; released by the OS also on SIGKILL
@@ -369,6 +370,7 @@ impl Supervisor {
             &self.procs[i].spec.name,
             exec,
             &self.procs[i].args,
+            &self.run_dir,
             &log,
             &env,
         )?)
@@ -870,7 +872,9 @@ impl Supervisor {
                 self.monitor.sync_error(t as u32, tw.sync_error_m as f64);
             }
         }
-        let holding = k.mode == KernelMode::Holding.code();
+        // a Holding reported under an older epoch is the stop we already latched; the
+        // kernel re-arms only when it sees the new epoch
+        let holding = k.mode == KernelMode::Holding.code() && k.safety_epoch == self.epoch;
         self.monitor
             .kernel_stop(holding.then_some(k.stop_reason as u32));
         if k.mode == KernelMode::Done.code() && !self.job_done {
