@@ -720,6 +720,93 @@ impl SteerNode {
     }
 }
 
+/// An emulated device that speaks bytes: [`VfdSlave`] (Modbus RTU), [`SteerNode`]
+/// (slcan).
+pub trait WireDevice {
+    /// Bytes received from the bridge at `now_us`; replies are appended to `out`.
+    fn on_bytes(&mut self, bytes: &[u8], now_us: u64, out: &mut Vec<u8>);
+    /// Advance the device to `now_us`; spontaneous output (CAN TPDOs) goes to `out`.
+    fn step(&mut self, now_us: u64, out: &mut Vec<u8>);
+}
+
+impl WireDevice for VfdSlave {
+    fn on_bytes(&mut self, bytes: &[u8], now_us: u64, out: &mut Vec<u8>) {
+        VfdSlave::on_bytes(self, bytes, now_us, out);
+    }
+    fn step(&mut self, now_us: u64, _out: &mut Vec<u8>) {
+        VfdSlave::step(self, now_us);
+    }
+}
+
+impl WireDevice for SteerNode {
+    fn on_bytes(&mut self, bytes: &[u8], now_us: u64, out: &mut Vec<u8>) {
+        SteerNode::on_bytes(self, bytes, now_us, out);
+    }
+    fn step(&mut self, now_us: u64, out: &mut Vec<u8>) {
+        SteerNode::step(self, now_us, out);
+    }
+}
+
+/// An emulator served on a link (a pty master, a TCP stream): the plain API a plant
+/// loop calls once per step.
+///
+/// ```text
+/// let mut bank = Served::new(VfdSlave::new(..), Box::new(pty.into_master_link()));
+/// loop { bank.poll_io(sim_now_us, Duration::from_millis(2))?; plant(bank.device.output_hz(1)); }
+/// ```
+pub struct Served<D> {
+    pub device: D,
+    link: Box<dyn crate::transport::Link>,
+    rx: [u8; 512],
+    out: Vec<u8>,
+}
+
+impl<D: WireDevice> Served<D> {
+    pub fn new(device: D, link: Box<dyn crate::transport::Link>) -> Self {
+        Self {
+            device,
+            link,
+            rx: [0; 512],
+            out: Vec::with_capacity(512),
+        }
+    }
+
+    /// Wait at most `wait` for bytes, answer them, advance the device to `now_us`
+    /// (device time: machine time in the simulator) and write its output. Returns
+    /// the bytes received.
+    pub fn poll_io(
+        &mut self,
+        now_us: u64,
+        wait: std::time::Duration,
+    ) -> Result<usize, crate::transport::TransportError> {
+        use crate::transport::ReadOutcome;
+        self.out.clear();
+        let mut got = 0;
+        let mut wait = wait;
+        // Drain what is there; only the first read waits.
+        for _ in 0..16 {
+            match self.link.read_timeout(&mut self.rx, wait)? {
+                ReadOutcome::Data(n) => {
+                    got += n;
+                    self.device.on_bytes(&self.rx[..n], now_us, &mut self.out);
+                }
+                ReadOutcome::Timeout | ReadOutcome::Closed => break,
+            }
+            wait = std::time::Duration::ZERO;
+        }
+        self.device.step(now_us, &mut self.out);
+        if !self.out.is_empty() {
+            self.link
+                .write_all_timeout(&self.out, std::time::Duration::from_millis(200))?;
+        }
+        Ok(got)
+    }
+
+    pub fn into_parts(self) -> (D, Box<dyn crate::transport::Link>) {
+        (self.device, self.link)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

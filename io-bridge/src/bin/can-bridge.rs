@@ -1,0 +1,30 @@
+//! `can-bridge`: the sprayer's four steered wheels over slcan or SocketCAN <->
+//! iceoryx2 (`steer/<bus>/cmd`, `steer/<bus>/status`, `safety`). Thin glue over
+//! `io_bridge::fieldbus::steer`; config schema in docs/configuration.md.
+
+use anyhow::Context;
+use clap::Parser;
+use io_bridge::fieldbus::process::{self, CommonArgs};
+use io_bridge::fieldbus::steer::{self, RawSteerConfig};
+
+#[derive(Parser)]
+#[command(
+    name = "can-bridge",
+    about = "CAN steering bridge (CiA 402-style wheels)"
+)]
+struct Cli {
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+fn main() -> anyhow::Result<()> {
+    process::init_tracing();
+    let cli = Cli::parse();
+    let path = &cli.common.config;
+    let text = process::read_config(path)?;
+    let cfg = RawSteerConfig::parse(&text)
+        .and_then(|r| r.validate())
+        .map_err(|e| process::config_error(path, e))?;
+    let (instance, k) = process::resolve(&cli.common, cfg.instance.as_deref(), cfg.time_scale)?;
+    steer::run(&cfg, &instance, k).context("can-bridge")
+}

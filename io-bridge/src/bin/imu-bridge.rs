@@ -1,0 +1,26 @@
+//! `imu-bridge`: WT901C485 attitude sensor over Modbus RTU -> iceoryx2 `imu/<id>`.
+//! Thin glue over `io_bridge::fieldbus::imu`; config schema in docs/configuration.md.
+
+use anyhow::Context;
+use clap::Parser;
+use io_bridge::fieldbus::imu::{self, RawImuConfig};
+use io_bridge::fieldbus::process::{self, CommonArgs};
+
+#[derive(Parser)]
+#[command(name = "imu-bridge", about = "WT901C485 attitude sensor bridge")]
+struct Cli {
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+fn main() -> anyhow::Result<()> {
+    process::init_tracing();
+    let cli = Cli::parse();
+    let path = &cli.common.config;
+    let text = process::read_config(path)?;
+    let cfg = RawImuConfig::parse(&text)
+        .and_then(|r| r.validate())
+        .map_err(|e| process::config_error(path, e))?;
+    let (instance, k) = process::resolve(&cli.common, cfg.instance.as_deref(), cfg.time_scale)?;
+    imu::run(&cfg, &instance, k).context("imu-bridge")
+}

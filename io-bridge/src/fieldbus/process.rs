@@ -1,0 +1,154 @@
+//! Process glue shared by the field-bus bridges (`vfd-bridge`, `can-bridge`,
+//! `imu-bridge`): the common command line (`--config`, `--instance`,
+//! `--time-scale`), config loading, and the heartbeat publisher.
+
+use std::path::{Path, PathBuf};
+
+use fieldctl_ipc::{Heartbeat, Names, Role, ports, time::monotonic_ns};
+
+use super::vfd_config::{ConfigError, validate_time_scale};
+
+/// The command line every stack process accepts.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CommonArgs {
+    /// Config file (TOML, this process's schema).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// iceoryx2 machine-instance prefix; overrides the config file.
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Time scale K >= 1 (the field runs K times faster than real time); overrides
+    /// the config file. Default 1.
+    #[arg(long)]
+    pub time_scale: Option<f64>,
+}
+
+/// Errors of the bridge processes (the binaries wrap them with `anyhow`).
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error("cannot read config {path}: {source}")]
+    ReadConfig {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config {path}: {source}")]
+    Config {
+        path: String,
+        #[source]
+        source: ConfigError,
+    },
+    #[error(transparent)]
+    Ipc(#[from] fieldctl_ipc::IpcError),
+    #[error(transparent)]
+    Name(#[from] fieldctl_ipc::NameError),
+    #[error(transparent)]
+    Transport(#[from] crate::transport::TransportError),
+    #[error(transparent)]
+    Modbus(#[from] super::modbus::ModbusError),
+    #[error("{0}")]
+    Other(String),
+}
+
+/// Read a config file as text.
+pub fn read_config(path: &Path) -> Result<String, BridgeError> {
+    std::fs::read_to_string(path).map_err(|source| BridgeError::ReadConfig {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Attach the file name to a config error.
+pub fn config_error(path: &Path, source: ConfigError) -> BridgeError {
+    BridgeError::Config {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Resolve instance and time scale: command line over file; the instance is
+/// required from one of them, K defaults to 1.
+pub fn resolve(
+    args: &CommonArgs,
+    file_instance: Option<&str>,
+    file_time_scale: Option<f64>,
+) -> Result<(String, f64), BridgeError> {
+    let err = |e| config_error(&args.config, e);
+    let instance = args
+        .instance
+        .as_deref()
+        .or(file_instance)
+        .ok_or_else(|| {
+            err(ConfigError::new(
+                "instance",
+                "required: set `instance` in the file or pass --instance",
+            ))
+        })?
+        .to_owned();
+    Names::for_instance(&instance)?;
+    let k = match args.time_scale {
+        Some(k) => validate_time_scale("--time-scale", k).map_err(err)?,
+        None => file_time_scale.unwrap_or(1.0),
+    };
+    Ok((instance, k))
+}
+
+/// `tracing` to stderr, filter from `RUST_LOG` (default `info`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Publishes `Heartbeat` on `hb/<role>/<id>` at a fixed wall period.
+pub struct Heartbeater {
+    publisher: ports::Publisher<Heartbeat>,
+    role: Role,
+    period_ns: u64,
+    next_ns: u64,
+    seq: u64,
+}
+
+impl Heartbeater {
+    pub fn new(
+        node: &ports::Node,
+        names: &Names,
+        role: Role,
+        id: &str,
+        period_ms: u64,
+    ) -> Result<Self, BridgeError> {
+        let publisher = ports::publisher(node, &names.heartbeat(role, id)?)?;
+        Ok(Self {
+            publisher,
+            role,
+            period_ns: period_ms * 1_000_000,
+            next_ns: 0,
+            seq: 0,
+        })
+    }
+
+    /// Publish if the period has passed (or `force`).
+    pub fn tick(&mut self, health: u32, force: bool) {
+        let now = monotonic_ns();
+        if !force && now < self.next_ns {
+            return;
+        }
+        self.next_ns = now + self.period_ns;
+        self.seq += 1;
+        let hb = Heartbeat {
+            seq: self.seq,
+            mono_ns: now,
+            health,
+            pid: std::process::id(),
+            instance_id: std::process::id(),
+            role: self.role as u8,
+            ..Default::default()
+        };
+        if let Err(e) = ports::send(&self.publisher, hb) {
+            tracing::warn!(error = ?e, "heartbeat not sent");
+        }
+    }
+}

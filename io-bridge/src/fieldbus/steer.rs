@@ -1,0 +1,807 @@
+//! The `can-bridge` for the sprayer's four steered wheels: config, the sans-IO
+//! steering engine, and the process loop.
+//!
+//! Engine ([`SteerBus`]): every `tx_period_ms` (and at once on a new command) it
+//! sends, per wheel, RPDO1 (controlword + target angle) and RPDO2 (controlword +
+//! target wheel speed) of the CiA 402-style map (docs/protocols.md). A wheel is
+//! driven (controlword 0x000F, commanded angle and speed) only while the safety state
+//! is `Armed`, the newest `SteeringCommand` is younger than `command_timeout_ms`, of
+//! the current safety epoch or newer, and its wheel entry has `hold = 0` with finite
+//! values. Otherwise the wheel is halted (controlword 0x010F) at 0 m/s and its steering
+//! holds the angle it had when the hold began. TPDO1/TPDO2 feedback fills
+//! `SteeringStatus`; a wheel is online while feedback is younger than
+//! `feedback_timeout_ms`. CAN has no write acknowledge: `ack_mono_ns` is when the
+//! frames carrying a command were handed to the adapter without error.
+//!
+//! Angles rad (positive = wheel turned left), speeds m/s; time CLOCK_MONOTONIC ns.
+
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use fieldctl_ipc::{
+    MAX_WHEELS, Names, Role, SafetyState, SteeringCommand, SteeringStatus, WheelFeedback, health,
+    ports, time::monotonic_ns,
+};
+use iceoryx2::prelude::SignalHandlingMode;
+
+use super::can::{CanBus, CanFrame};
+use super::canopen::{
+    CW_ENABLE_OPERATION, CW_HALT, Feedback, FrameMap, HB_OPERATIONAL, NMT_START, SW_FAULT,
+};
+use super::process::{BridgeError, Heartbeater};
+use super::vfd_config::{ConfigError, validate_time_scale};
+
+/// `[can]` as written.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum RawCan {
+    /// Lawicel ASCII adapter on a serial port / pty.
+    Slcan {
+        path: String,
+        /// Serial baud of the adapter link (USB CDC adapters ignore it); default 115200.
+        #[serde(default)]
+        baud: Option<u32>,
+        /// CAN bit rate, bit/s; default 500000.
+        #[serde(default)]
+        bitrate: Option<u32>,
+    },
+    /// Linux SocketCAN interface.
+    Socketcan { interface: String },
+}
+
+/// `[frame_map]` as written.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawFrameMap {
+    /// Node ids FL, FR, RL, RR (1..=127, distinct); default [1, 2, 3, 4].
+    #[serde(default)]
+    pub nodes: Option<[u8; MAX_WHEELS]>,
+    /// Degrees per steering position count; default 0.01.
+    #[serde(default)]
+    pub angle_lsb_deg: Option<f32>,
+    /// m/s per wheel velocity count; default 0.001.
+    #[serde(default)]
+    pub speed_lsb_mps: Option<f32>,
+}
+
+/// The `can-bridge` config file as written.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawSteerConfig {
+    #[serde(default)]
+    pub instance: Option<String>,
+    #[serde(default)]
+    pub time_scale: Option<f64>,
+    /// Services `steer/<bus>/cmd` and `steer/<bus>/status`.
+    pub bus: String,
+    #[serde(default)]
+    pub id: Option<String>,
+    pub can: RawCan,
+    #[serde(default)]
+    pub frame_map: Option<RawFrameMap>,
+    /// Machine ms; older commands halt and hold (default 300, 20..=60000).
+    #[serde(default)]
+    pub command_timeout_ms: Option<u64>,
+    /// Machine ms between command frame sets (default 20, 5..=1000).
+    #[serde(default)]
+    pub tx_period_ms: Option<u64>,
+    /// Machine ms without feedback after which a wheel is offline (default 200).
+    #[serde(default)]
+    pub feedback_timeout_ms: Option<u64>,
+    /// Wall ms between heartbeats (default 50, 10..=1000).
+    #[serde(default)]
+    pub heartbeat_ms: Option<u64>,
+}
+
+/// Validated CAN back-end.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CanSpec {
+    Slcan {
+        path: String,
+        baud: u32,
+        bitrate: u32,
+    },
+    Socketcan {
+        interface: String,
+    },
+}
+
+/// Validated `can-bridge` config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SteerConfig {
+    pub instance: Option<String>,
+    pub time_scale: Option<f64>,
+    pub bus: String,
+    pub id: String,
+    pub can: CanSpec,
+    pub map: FrameMap,
+    pub command_timeout_ms: u64,
+    pub tx_period_ms: u64,
+    pub feedback_timeout_ms: u64,
+    pub heartbeat_ms: u64,
+}
+
+fn ms(field: &str, v: Option<u64>, default: u64, lo: u64, hi: u64) -> Result<u64, ConfigError> {
+    let v = v.unwrap_or(default);
+    if !(lo..=hi).contains(&v) {
+        return Err(ConfigError::new(
+            field,
+            format!("{v} is out of range, allowed {lo}..={hi}"),
+        ));
+    }
+    Ok(v)
+}
+
+fn seg(field: &str, v: &str) -> Result<(), ConfigError> {
+    fieldctl_ipc::names::validate_segment("name", v)
+        .map_err(|e| ConfigError::new(field, e.to_string()))
+}
+
+impl RawSteerConfig {
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::new("config", e.to_string()))
+    }
+
+    pub fn validate(&self) -> Result<SteerConfig, ConfigError> {
+        seg("bus", &self.bus)?;
+        let id = self.id.clone().unwrap_or_else(|| self.bus.clone());
+        seg("id", &id)?;
+        if let Some(i) = &self.instance {
+            seg("instance", i)?;
+        }
+        let time_scale = match self.time_scale {
+            Some(k) => Some(validate_time_scale("time_scale", k)?),
+            None => None,
+        };
+        let can = match &self.can {
+            RawCan::Slcan {
+                path,
+                baud,
+                bitrate,
+            } => {
+                if path.trim().is_empty() {
+                    return Err(ConfigError::new("can.path", "must name a serial device"));
+                }
+                let bitrate = bitrate.unwrap_or(500_000);
+                if super::slcan::bitrate_code(bitrate).is_none() {
+                    return Err(ConfigError::new(
+                        "can.bitrate",
+                        format!("{bitrate}, allowed {:?}", super::slcan::BITRATES),
+                    ));
+                }
+                let baud = baud.unwrap_or(115_200);
+                if !(1200..=4_000_000).contains(&baud) {
+                    return Err(ConfigError::new(
+                        "can.baud",
+                        format!("{baud} is out of range, allowed 1200..=4000000"),
+                    ));
+                }
+                CanSpec::Slcan {
+                    path: path.clone(),
+                    baud,
+                    bitrate,
+                }
+            }
+            RawCan::Socketcan { interface } => {
+                if interface.is_empty() || interface.len() > 15 {
+                    return Err(ConfigError::new(
+                        "can.interface",
+                        "must be a network interface name of 1..=15 characters",
+                    ));
+                }
+                CanSpec::Socketcan {
+                    interface: interface.clone(),
+                }
+            }
+        };
+        let mut map = FrameMap::default();
+        if let Some(fm) = &self.frame_map {
+            if let Some(nodes) = fm.nodes {
+                for (i, &n) in nodes.iter().enumerate() {
+                    if !(1..=127).contains(&n) {
+                        return Err(ConfigError::new(
+                            format!("frame_map.nodes[{i}]"),
+                            format!("{n} is out of range, allowed 1..=127"),
+                        ));
+                    }
+                    if nodes[..i].contains(&n) {
+                        return Err(ConfigError::new(
+                            format!("frame_map.nodes[{i}]"),
+                            format!("node id {n} is used twice"),
+                        ));
+                    }
+                }
+                map.nodes = nodes;
+            }
+            if let Some(lsb) = fm.angle_lsb_deg {
+                if !(lsb.is_finite() && lsb > 0.0 && lsb <= 10.0) {
+                    return Err(ConfigError::new(
+                        "frame_map.angle_lsb_deg",
+                        format!("{lsb} is out of range, allowed (0, 10]"),
+                    ));
+                }
+                map.angle_lsb_rad = lsb.to_radians();
+            }
+            if let Some(lsb) = fm.speed_lsb_mps {
+                if !(lsb.is_finite() && lsb > 0.0 && lsb <= 1.0) {
+                    return Err(ConfigError::new(
+                        "frame_map.speed_lsb_mps",
+                        format!("{lsb} is out of range, allowed (0, 1]"),
+                    ));
+                }
+                map.speed_lsb_mps = lsb;
+            }
+        }
+        Ok(SteerConfig {
+            instance: self.instance.clone(),
+            time_scale,
+            bus: self.bus.clone(),
+            id,
+            can,
+            map,
+            command_timeout_ms: ms(
+                "command_timeout_ms",
+                self.command_timeout_ms,
+                300,
+                20,
+                60_000,
+            )?,
+            tx_period_ms: ms("tx_period_ms", self.tx_period_ms, 20, 5, 1000)?,
+            feedback_timeout_ms: ms(
+                "feedback_timeout_ms",
+                self.feedback_timeout_ms,
+                200,
+                20,
+                60_000,
+            )?,
+            heartbeat_ms: ms("heartbeat_ms", self.heartbeat_ms, 50, 10, 1000)?,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Wheel {
+    driving: bool,
+    hold_angle_rad: f32,
+    target_angle_rad: f32,
+    target_speed_mps: f32,
+    angle_rad: Option<f32>,
+    speed_mps: f32,
+    statusword: u16,
+    error_code: u16,
+    nmt_state: u8,
+    last_feedback_ns: u64,
+    ack_mono_ns: u64,
+    acked_source_mono_ns: u64,
+}
+
+/// The sans-IO steering engine.
+pub struct SteerBus {
+    map: FrameMap,
+    command_timeout_ns: u64,
+    tx_period_ns: u64,
+    feedback_timeout_ns: u64,
+    wheels: [Wheel; MAX_WHEELS],
+    next_tx_ns: u64,
+    next_nmt_ns: u64,
+    last_cmd_seq: u64,
+    pending_source: Option<u64>,
+    commanding: bool,
+    shutting_down: bool,
+    seq: u64,
+    pub range_errors: u64,
+}
+
+impl SteerBus {
+    /// Durations in machine time, `k` the time scale.
+    pub fn new(cfg: &SteerConfig, k: f64) -> Self {
+        let k = if k.is_finite() && k >= 1.0 { k } else { 1.0 };
+        let scaled = |ms: u64| (ms as f64 * 1e6 / k) as u64;
+        Self {
+            map: cfg.map,
+            command_timeout_ns: scaled(cfg.command_timeout_ms),
+            tx_period_ns: scaled(cfg.tx_period_ms),
+            feedback_timeout_ns: scaled(cfg.feedback_timeout_ms),
+            wheels: [Wheel::default(); MAX_WHEELS],
+            next_tx_ns: 0,
+            next_nmt_ns: 0,
+            last_cmd_seq: 0,
+            pending_source: None,
+            commanding: false,
+            shutting_down: false,
+            seq: 0,
+            range_errors: 0,
+        }
+    }
+
+    pub fn commanding(&self) -> bool {
+        self.commanding
+    }
+
+    /// Recompute each wheel's target from the newest command and safety state.
+    pub fn set_inputs(&mut self, cmd: Option<&SteeringCommand>, safety: &SafetyState, now_ns: u64) {
+        let usable = cmd.filter(|c| {
+            !self.shutting_down
+                && safety.is_armed()
+                && c.safety_epoch >= safety.epoch
+                && now_ns.saturating_sub(c.issued_mono_ns) <= self.command_timeout_ns
+        });
+        self.commanding = usable.is_some();
+        if let Some(c) = usable
+            && c.seq != self.last_cmd_seq
+        {
+            self.last_cmd_seq = c.seq;
+            self.pending_source = Some(c.source_mono_ns);
+            // A new command goes out now, not at the next period.
+            self.next_tx_ns = now_ns;
+        }
+        for (i, w) in self.wheels.iter_mut().enumerate() {
+            let sp = usable.map(|c| c.wheels[i]);
+            let drive =
+                sp.filter(|s| s.hold == 0 && s.angle_rad.is_finite() && s.speed_mps.is_finite());
+            match drive {
+                Some(s) => {
+                    w.driving = true;
+                    w.target_angle_rad = s.angle_rad;
+                    w.target_speed_mps = s.speed_mps;
+                }
+                None => {
+                    if w.driving || w.angle_rad.is_none() {
+                        // Hold where the wheel is now (or the last target if it never
+                        // reported).
+                        w.hold_angle_rad = w.angle_rad.unwrap_or(w.target_angle_rad);
+                        if w.driving {
+                            self.next_tx_ns = now_ns;
+                        }
+                    }
+                    w.driving = false;
+                }
+            }
+        }
+    }
+
+    /// Halt and hold every wheel from now on.
+    pub fn begin_shutdown(&mut self, now_ns: u64) {
+        self.shutting_down = true;
+        self.set_inputs(None, &SafetyState::default(), now_ns);
+        self.next_tx_ns = now_ns;
+    }
+
+    /// Frames due at `now_ns` (NMT start when a node is not operational, then the
+    /// command set). Returns how many were written into `out`.
+    pub fn frames_due(&mut self, now_ns: u64, out: &mut [CanFrame; 1 + 2 * MAX_WHEELS]) -> usize {
+        let mut n = 0;
+        if now_ns >= self.next_nmt_ns && self.wheels.iter().any(|w| w.nmt_state != HB_OPERATIONAL) {
+            out[n] = self.map.nmt(NMT_START, 0);
+            n += 1;
+            self.next_nmt_ns = now_ns + 1_000_000_000;
+        }
+        if now_ns < self.next_tx_ns {
+            return n;
+        }
+        self.next_tx_ns = now_ns + self.tx_period_ns;
+        for (i, w) in self.wheels.iter().enumerate() {
+            let (cw, angle, speed) = if w.driving {
+                (CW_ENABLE_OPERATION, w.target_angle_rad, w.target_speed_mps)
+            } else {
+                (CW_ENABLE_OPERATION | CW_HALT, w.hold_angle_rad, 0.0)
+            };
+            match (
+                self.map.position_command(i, cw, angle),
+                self.map.velocity_command(i, cw, speed),
+            ) {
+                (Ok(p), Ok(v)) => {
+                    out[n] = p;
+                    out[n + 1] = v;
+                    n += 2;
+                }
+                _ => {
+                    // Out of the frame's range: halt this wheel instead.
+                    self.range_errors += 1;
+                    if let (Ok(p), Ok(v)) = (
+                        self.map.position_command(
+                            i,
+                            CW_ENABLE_OPERATION | CW_HALT,
+                            w.hold_angle_rad,
+                        ),
+                        self.map
+                            .velocity_command(i, CW_ENABLE_OPERATION | CW_HALT, 0.0),
+                    ) {
+                        out[n] = p;
+                        out[n + 1] = v;
+                        n += 2;
+                    }
+                }
+            }
+        }
+        n
+    }
+
+    /// The frames returned by [`Self::frames_due`] were handed to the adapter.
+    pub fn frames_sent(&mut self, now_ns: u64) {
+        if let Some(src) = self.pending_source.take() {
+            for w in &mut self.wheels {
+                w.ack_mono_ns = now_ns;
+                w.acked_source_mono_ns = src;
+            }
+        }
+    }
+
+    /// A received frame.
+    pub fn on_frame(&mut self, f: &CanFrame, now_ns: u64) {
+        match self.map.decode_feedback(f) {
+            Some(Feedback::Position {
+                wheel,
+                statusword,
+                angle_rad,
+            }) => {
+                let w = &mut self.wheels[wheel];
+                w.angle_rad = Some(angle_rad);
+                w.statusword = statusword;
+                w.last_feedback_ns = now_ns;
+                w.nmt_state = HB_OPERATIONAL;
+            }
+            Some(Feedback::Velocity {
+                wheel,
+                error_code,
+                speed_mps,
+            }) => {
+                let w = &mut self.wheels[wheel];
+                w.speed_mps = speed_mps;
+                w.error_code = error_code;
+                w.last_feedback_ns = now_ns;
+            }
+            Some(Feedback::Heartbeat { wheel, state }) => self.wheels[wheel].nmt_state = state,
+            None => {}
+        }
+    }
+
+    fn online(&self, w: &Wheel, now_ns: u64) -> bool {
+        w.last_feedback_ns != 0
+            && now_ns.saturating_sub(w.last_feedback_ns) <= self.feedback_timeout_ns
+    }
+
+    pub fn status(&mut self, now_ns: u64) -> SteeringStatus {
+        self.seq += 1;
+        let mut st = SteeringStatus {
+            seq: self.seq,
+            publish_mono_ns: now_ns,
+            ..Default::default()
+        };
+        for (dst, w) in st.wheels.iter_mut().zip(&self.wheels) {
+            let fault = if w.error_code != 0 {
+                w.error_code
+            } else if w.statusword & SW_FAULT != 0 {
+                // Fault bit without an error code: report a generic CiA 402 fault.
+                0xFF00
+            } else {
+                0
+            };
+            *dst = WheelFeedback {
+                ack_mono_ns: w.ack_mono_ns,
+                acked_source_mono_ns: w.acked_source_mono_ns,
+                angle_rad: w.angle_rad.unwrap_or(f32::NAN),
+                speed_mps: w.speed_mps,
+                fault_code: fault,
+                online: u8::from(self.online(w, now_ns)),
+                ..Default::default()
+            };
+        }
+        st
+    }
+
+    pub fn any_offline(&self, now_ns: u64) -> bool {
+        self.wheels.iter().any(|w| !self.online(w, now_ns))
+    }
+}
+
+/// Open the configured CAN back-end.
+pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
+    match spec {
+        CanSpec::Slcan {
+            path,
+            baud,
+            bitrate,
+        } => {
+            let link = crate::transport::SerialLink::open(&crate::transport::SerialSettings::new(
+                path, *baud,
+            ))?;
+            let bus =
+                super::slcan_bus::SlcanBus::open(Box::new(link), *bitrate, Duration::from_secs(2))
+                    .map_err(|e| BridgeError::Other(format!("slcan adapter {path}: {e}")))?;
+            Ok(Box::new(bus))
+        }
+        CanSpec::Socketcan { interface } => Ok(Box::new(
+            super::socketcan::SocketCanBus::open(interface)
+                .map_err(|e| BridgeError::Other(e.to_string()))?,
+        )),
+    }
+}
+
+/// Run the `can-bridge` until SIGTERM/SIGINT; on exit every wheel is halted and its
+/// steering held (the halt set is sent three times).
+pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
+    let names = Names::for_instance(instance)?;
+    let node = ports::open_node(
+        &names,
+        Role::CanBridge,
+        &cfg.id,
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
+    let cmd_sub = ports::subscriber(&node, &names.steer_cmd(&cfg.bus)?)?;
+    let safety_sub = ports::subscriber(&node, &names.safety())?;
+    let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
+    let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
+    let mut can = open_can(&cfg.can)?;
+    let mut bus = SteerBus::new(cfg, k);
+    tracing::info!(bus = %cfg.bus, can = %can.describe(), time_scale = k, "can-bridge running");
+
+    let mut safety = SafetyState::default();
+    let mut cmd: Option<SteeringCommand> = None;
+    let mut frames = [CanFrame::data_frame(super::can::CanId::Standard(0), &[])
+        .unwrap_or_else(|_| unreachable!()); 1 + 2 * MAX_WHEELS];
+    let status_period_ns = (cfg.tx_period_ms as f64 * 1e6 / k.max(1.0)) as u64;
+    let mut next_status = 0u64;
+    let mut send_errors = 0u64;
+    let health_of = |bus: &SteerBus, safety: &SafetyState, stopping: bool, now: u64| {
+        let mut h = health::OK;
+        if bus.any_offline(now) {
+            h |= health::DEGRADED;
+        }
+        if safety.is_armed() && !bus.commanding() {
+            h |= health::STALE_INPUT;
+        }
+        if stopping {
+            h |= health::STOPPING;
+        }
+        h
+    };
+    let mut send_all =
+        |can: &mut Box<dyn CanBus>, bus: &mut SteerBus, n: usize, frames: &[CanFrame]| {
+            let mut ok = true;
+            for f in &frames[..n] {
+                if let Err(e) = can.send(f) {
+                    ok = false;
+                    send_errors += 1;
+                    tracing::debug!(error = %e, "CAN send failed");
+                    break;
+                }
+            }
+            if ok {
+                bus.frames_sent(monotonic_ns());
+            }
+        };
+
+    loop {
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        if let Ok((Some(s), _)) = ports::drain_latest(&safety_sub) {
+            safety = s;
+        }
+        if let Ok((Some(c), _)) = ports::drain_latest(&cmd_sub) {
+            cmd = Some(c);
+        }
+        let now = monotonic_ns();
+        bus.set_inputs(cmd.as_ref(), &safety, now);
+        let n = bus.frames_due(now, &mut frames);
+        if n > 0 {
+            send_all(&mut can, &mut bus, n, &frames);
+        }
+        // Drain feedback for up to 2 ms.
+        let until = monotonic_ns() + 2_000_000;
+        loop {
+            let left = until.saturating_sub(monotonic_ns());
+            match can.recv(Duration::from_nanos(left)) {
+                Ok(Some(f)) => bus.on_frame(&f, monotonic_ns()),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::debug!(error = %e, "CAN receive failed");
+                    std::thread::sleep(Duration::from_millis(2));
+                    break;
+                }
+            }
+            if left == 0 {
+                break;
+            }
+        }
+        let now = monotonic_ns();
+        if now >= next_status {
+            next_status = now + status_period_ns;
+            if let Err(e) = ports::send(&status_pub, bus.status(now)) {
+                tracing::warn!(error = ?e, "steering status not sent");
+            }
+        }
+        hb.tick(health_of(&bus, &safety, false, now), false);
+    }
+
+    tracing::info!("termination requested: halting every wheel, steering held");
+    let now = monotonic_ns();
+    bus.begin_shutdown(now);
+    for i in 0..3 {
+        let n = bus.frames_due(monotonic_ns() + i * 1_000_000_000, &mut frames);
+        send_all(&mut can, &mut bus, n, &frames);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let now = monotonic_ns();
+    let _ = ports::send(&status_pub, bus.status(now));
+    hb.tick(health_of(&bus, &safety, true, now), true);
+    if send_errors > 0 {
+        tracing::warn!(send_errors, "CAN send errors during the run");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::emulator::{SteerNode, SteerParams};
+    use super::*;
+    use fieldctl_ipc::{SafetyMode, WheelSetpoint};
+
+    const MS: u64 = 1_000_000;
+
+    fn cfg() -> SteerConfig {
+        RawSteerConfig::parse("bus = \"can0\"\n[can]\nkind = \"slcan\"\npath = \"x\"\n")
+            .unwrap()
+            .validate()
+            .unwrap()
+    }
+
+    fn armed() -> SafetyState {
+        SafetyState {
+            mode: SafetyMode::Armed as u8,
+            epoch: 1,
+            ..Default::default()
+        }
+    }
+
+    fn cmd(seq: u64, now: u64, angle: f32, speed: f32) -> SteeringCommand {
+        let w = WheelSetpoint {
+            angle_rad: angle,
+            speed_mps: speed,
+            hold: 0,
+            _reserved: [0; 7],
+        };
+        SteeringCommand {
+            seq,
+            issued_mono_ns: now,
+            source_mono_ns: now - MS,
+            safety_epoch: 1,
+            wheels: [w; MAX_WHEELS],
+        }
+    }
+
+    /// Engine against the emulated nodes, frames passed through slcan bytes. With
+    /// `refresh` the command is re-issued every ms (a live kernel), else it ages.
+    fn run(
+        bus: &mut SteerBus,
+        node: &mut SteerNode,
+        now: &mut u64,
+        ms: u64,
+        c: Option<&SteeringCommand>,
+        s: &SafetyState,
+        refresh: bool,
+    ) {
+        let mut frames =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        let mut dec = super::super::slcan::Decoder::new();
+        let mut line = [0u8; super::super::slcan::MAX_LINE];
+        let mut out = Vec::new();
+        let mut c = c.copied();
+        for _ in 0..ms {
+            if refresh && let Some(k) = c.as_mut() {
+                k.seq += 1;
+                k.issued_mono_ns = *now;
+                k.source_mono_ns = *now - MS;
+            }
+            bus.set_inputs(c.as_ref(), s, *now);
+            let n = bus.frames_due(*now, &mut frames);
+            for f in &frames[..n] {
+                let k = super::super::slcan::encode_frame(f, &mut line);
+                node.on_bytes(&line[..k], *now / 1000, &mut out);
+            }
+            bus.frames_sent(*now);
+            node.step(*now / 1000, &mut out);
+            for &b in &out {
+                if let Some(Ok(super::super::slcan::Event::Frame(f))) = dec.push(b) {
+                    bus.on_frame(&f, *now);
+                }
+            }
+            out.clear();
+            *now += MS;
+        }
+    }
+
+    #[test]
+    fn config_validation_names_fields() {
+        let e = RawSteerConfig::parse(
+            "bus = \"can0\"\n[can]\nkind = \"slcan\"\npath = \"x\"\nbitrate = 33\n",
+        )
+        .unwrap()
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "can.bitrate");
+        let e = RawSteerConfig::parse("bus = \"can0\"\n[can]\nkind = \"socketcan\"\ninterface = \"can0\"\n[frame_map]\nnodes = [1, 2, 2, 4]\n")
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.field, "frame_map.nodes[2]");
+        assert!(
+            RawSteerConfig::parse(
+                "bus = \"can0\"\nfoo = 1\n[can]\nkind = \"socketcan\"\ninterface = \"can0\"\n"
+            )
+            .is_err()
+        );
+        assert_eq!(cfg().map.nodes, [1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn steers_then_holds_on_safety_stop_and_stale_commands() {
+        let c = cfg();
+        let mut bus = SteerBus::new(&c, 1.0);
+        let mut node = SteerNode::new(SteerParams::default());
+        // The adapter is open (SlcanBus does that on a real link).
+        let mut out = Vec::new();
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        let mut now = 1000 * MS;
+        let target = 10f32.to_radians();
+        let k = cmd(1, now, target, 0.5);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            1000,
+            Some(&k),
+            &armed(),
+            true,
+        );
+        let k = cmd(2, now, target, 0.5);
+        run(&mut bus, &mut node, &mut now, 500, Some(&k), &armed(), true);
+        let w = node.wheel(0);
+        assert!(w.enabled(), "{w:?}");
+        assert!((w.angle_rad - target).abs() < 1e-3, "{w:?}");
+        assert!(w.speed_mps > 0.4, "{w:?}");
+        let st = bus.status(now);
+        assert!(st.wheels.iter().all(|f| f.online == 1));
+        assert!((st.wheels[0].angle_rad - target).abs() < 1e-3);
+        assert_eq!(st.wheels[0].acked_source_mono_ns, now - 2 * MS);
+
+        // Safety stop: halt, speed decays, the steering holds its angle.
+        let k = cmd(3, now, -target, 0.5);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            1500,
+            Some(&k),
+            &SafetyState::default(),
+            true,
+        );
+        let w = node.wheel(0);
+        assert!(!w.enabled());
+        assert!(w.speed_mps.abs() < 0.01, "{w:?}");
+        assert!((w.angle_rad - target).abs() < 1e-3, "held at {w:?}");
+
+        // Re-armed and driving, then the commands stop: stale -> halt.
+        let k = cmd(4, now, target, 0.5);
+        run(&mut bus, &mut node, &mut now, 200, Some(&k), &armed(), true);
+        assert!(node.wheel(1).enabled());
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            400,
+            Some(&k),
+            &armed(),
+            false,
+        );
+        assert!(!node.wheel(1).enabled());
+        assert!(!bus.commanding());
+
+        // Shutdown: halted.
+        bus.begin_shutdown(now);
+        run(&mut bus, &mut node, &mut now, 50, Some(&k), &armed(), true);
+        assert!(!node.wheel(2).enabled());
+    }
+}

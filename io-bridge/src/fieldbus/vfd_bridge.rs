@@ -1,0 +1,182 @@
+//! The `vfd-bridge` process loop: iceoryx2 in (`drive/<bus>/cmd`, `safety`), Modbus
+//! RTU on one link (serial RS-485 or a TCP stream to a transparent DTU), iceoryx2 out
+//! (`drive/<bus>/status`, `hb/vfd-bridge/<id>`).
+//!
+//! The loop never blocks longer than [`MAX_WAIT`] (a bounded `poll(2)` on the link),
+//! so commands, safety changes and SIGTERM are seen within a few ms. On
+//! SIGTERM/SIGINT every drive is written its stop command (bounded retries) before
+//! the process exits; a drive that cannot be reached is logged.
+
+use std::time::Duration;
+
+use fieldctl_ipc::{DriveCommand, Names, Role, SafetyState, health, ports, time::monotonic_ns};
+use iceoryx2::prelude::SignalHandlingMode;
+
+use super::modbus::MAX_FRAME;
+use super::process::{BridgeError, Heartbeater};
+use super::vfd_bus::{BusCounters, VfdBus};
+use super::vfd_config::VfdConfig;
+use crate::transport::{self, Link, ReadOutcome};
+
+/// Longest single wait on the link.
+pub const MAX_WAIT: Duration = Duration::from_millis(5);
+/// Status is published at least this often even if nothing changed.
+const STATUS_PERIOD_NS: u64 = 100_000_000;
+const WRITE_TIMEOUT: Duration = Duration::from_millis(200);
+
+/// What the run ended with.
+#[derive(Debug, Clone, Copy)]
+pub struct RunSummary {
+    pub counters: BusCounters,
+    /// Every drive acknowledged the final stop.
+    pub all_stopped: bool,
+}
+
+fn io_step(bus: &mut VfdBus, link: &mut dyn Link, out: &mut [u8; MAX_FRAME], rx: &mut [u8]) {
+    let now = monotonic_ns();
+    if let Some(n) = bus.next_request(now, out) {
+        // A late reply to an abandoned request must not be taken for this one.
+        let _ = link.discard_input();
+        if let Err(e) = link.write_all_timeout(&out[..n], WRITE_TIMEOUT) {
+            tracing::debug!(error = %e, "write failed");
+            bus.link_lost(monotonic_ns());
+        }
+    }
+    let now = monotonic_ns();
+    let wait_ns = bus
+        .next_wakeup_ns(now)
+        .saturating_sub(now)
+        .min(MAX_WAIT.as_nanos() as u64);
+    match link.read_timeout(rx, Duration::from_nanos(wait_ns)) {
+        Ok(ReadOutcome::Data(n)) => bus.on_bytes(&rx[..n], monotonic_ns()),
+        Ok(ReadOutcome::Timeout) => bus.poll(monotonic_ns()),
+        Ok(ReadOutcome::Closed) => {
+            bus.link_lost(monotonic_ns());
+            std::thread::sleep(MAX_WAIT);
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "read failed");
+            bus.link_lost(monotonic_ns());
+            std::thread::sleep(MAX_WAIT);
+        }
+    }
+}
+
+/// Run the bridge until SIGTERM/SIGINT. `k` is the time scale.
+pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, BridgeError> {
+    let names = Names::for_instance(instance)?;
+    let node = ports::open_node(
+        &names,
+        Role::VfdBridge,
+        &cfg.id,
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
+    let cmd_sub = ports::subscriber(&node, &names.drive_cmd(&cfg.bus)?)?;
+    let safety_sub = ports::subscriber(&node, &names.safety())?;
+    let status_pub = ports::publisher(&node, &names.drive_status(&cfg.bus)?)?;
+    let mut hb = Heartbeater::new(
+        &node,
+        &names,
+        Role::VfdBridge,
+        &cfg.id,
+        cfg.timing.heartbeat_ms,
+    )?;
+    let mut link = transport::open(&cfg.transport)?;
+    let mut bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
+    tracing::info!(
+        bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
+        "vfd-bridge running"
+    );
+
+    let mut safety = SafetyState::default();
+    let mut cmd: Option<DriveCommand> = None;
+    let mut out = [0u8; MAX_FRAME];
+    let mut rx = [0u8; 512];
+    let mut last_publish = 0u64;
+    let mut last_log = monotonic_ns();
+    let publish = |bus: &mut VfdBus, last: &mut u64, force: bool| {
+        let now = monotonic_ns();
+        let st = match bus.take_status(now) {
+            Some(s) => Some(s),
+            None if force || now.saturating_sub(*last) >= STATUS_PERIOD_NS => Some(bus.status(now)),
+            None => None,
+        };
+        if let Some(s) = st {
+            *last = now;
+            if let Err(e) = ports::send(&status_pub, s) {
+                tracing::warn!(error = ?e, "drive status not sent");
+            }
+        }
+    };
+    let health_of = |bus: &VfdBus, safety: &SafetyState, stopping: bool| {
+        let mut h = health::OK;
+        if bus.any_offline() {
+            h |= health::DEGRADED;
+        }
+        if bus.any_fault() {
+            h |= health::DEVICE_FAULT;
+        }
+        if safety.is_armed() && !bus.commanding() {
+            h |= health::STALE_INPUT;
+        }
+        if stopping {
+            h |= health::STOPPING;
+        }
+        h
+    };
+
+    loop {
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        match ports::drain_latest(&safety_sub) {
+            Ok((Some(s), _)) => {
+                if s.mode != safety.mode || s.epoch != safety.epoch {
+                    tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
+                }
+                safety = s;
+            }
+            Ok((None, _)) => {}
+            Err(e) => tracing::warn!(error = ?e, "safety receive failed"),
+        }
+        match ports::drain_latest(&cmd_sub) {
+            Ok((Some(c), _)) => cmd = Some(c),
+            Ok((None, _)) => {}
+            Err(e) => tracing::warn!(error = ?e, "command receive failed"),
+        }
+        bus.set_inputs(cmd.as_ref(), &safety, monotonic_ns());
+        io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        publish(&mut bus, &mut last_publish, false);
+        hb.tick(health_of(&bus, &safety, false), false);
+        let now = monotonic_ns();
+        if now - last_log > 10_000_000_000 {
+            last_log = now;
+            let c = bus.counters();
+            tracing::info!(counters = ?c, "bus counters");
+        }
+    }
+
+    tracing::info!("termination requested: stopping every drive");
+    bus.begin_shutdown();
+    hb.tick(health_of(&bus, &safety, true), true);
+    // Enough for every drive to use all its attempts, plus margin.
+    let per_drive = cfg.timing.response_timeout_ms * (u64::from(cfg.timing.retries) + 1) * 2;
+    let budget_ns = (per_drive * cfg.drives.len() as u64 + 500) * 1_000_000;
+    let deadline = monotonic_ns() + budget_ns;
+    while !bus.shutdown_complete() && monotonic_ns() < deadline {
+        io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        hb.tick(health_of(&bus, &safety, true), false);
+    }
+    publish(&mut bus, &mut last_publish, true);
+    let all_stopped = bus.all_stopped_acked();
+    let counters = bus.counters();
+    if all_stopped {
+        tracing::info!(counters = ?counters, "all drives stopped; exiting");
+    } else {
+        tracing::error!(counters = ?counters, "not every drive acknowledged the stop");
+    }
+    Ok(RunSummary {
+        counters,
+        all_stopped,
+    })
+}

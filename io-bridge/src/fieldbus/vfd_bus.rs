@@ -1,0 +1,921 @@
+//! The `vfd-bridge` bus engine, sans-IO: decides which Modbus RTU transaction goes on
+//! the bus next, judges the replies, and keeps the per-drive feedback.
+//!
+//! Time is CLOCK_MONOTONIC nanoseconds passed in (the same clock as the `*_mono_ns`
+//! fields of the IPC messages). The caller writes the request bytes it is given,
+//! feeds received bytes back, and publishes [`VfdBus::take_status`].
+//!
+//! What each drive is told (its *desired* state) is recomputed from the newest
+//! `DriveCommand` and `SafetyState` on every [`VfdBus::set_inputs`]:
+//! it runs only if the safety state is `Armed`, the command is younger than the
+//! command timeout, was computed under the current (or a newer) safety epoch, has an
+//! entry for this drive (same drive id and slave address) with `run = 1`, a valid
+//! direction and a frequency within `0..=max_hz`. Anything else means stop (the
+//! drive's ramp-down stop command, setpoint 0).
+//!
+//! Scheduling, one transaction at a time: pending writes first (round robin), then
+//! the start-up comm-loss parameter writes, then due status polls. A transaction that
+//! fails (timeout, CRC error, malformed reply, exception) is retried up to
+//! `retries` times; then the drive is reported (offline, or the exception code in
+//! `fault_code`) and skipped for one poll period so a dead drive cannot starve the
+//! others.
+//!
+//! `fault_code` in the feedback is the drive's own fault register; when the drive
+//! answers with a Modbus exception and has no fault of its own it is
+//! [`EXCEPTION_FAULT_BASE`]` | function << 8 | exception code` (e.g. `0x9002`: FC16
+//! rejected with "illegal data address").
+
+use fieldctl_ipc::{Direction, DriveCommand, DriveFeedback, DriveStatus, SafetyState};
+
+use super::drives::RunState;
+use super::modbus::{
+    FC_WRITE_MULTIPLE, FC_WRITE_SINGLE, Link, MAX_FRAME, Master, MasterStats, ModbusError, Request,
+    Response, RtuTiming,
+};
+use super::vfd_config::{DriveSpec, WallTiming};
+
+/// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
+pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
+
+/// Most contiguous read groups a drive's status needs (status, frequency, fault).
+const MAX_GROUPS: usize = 3;
+/// Registers at most this far apart are read in one FC03 request. 1 = only
+/// adjacent ones: a drive may answer "illegal data address" for a gap register.
+const MERGE_SPAN: u16 = 1;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Desired {
+    run: bool,
+    reverse: bool,
+    setpoint_raw: u16,
+    source_mono_ns: u64,
+    cmd_seq: u64,
+}
+
+impl Desired {
+    const STOP: Desired = Desired {
+        run: false,
+        reverse: false,
+        setpoint_raw: 0,
+        source_mono_ns: 0,
+        cmd_seq: 0,
+    };
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Op {
+    /// Comm-loss timeout parameter (start-up).
+    CommTimeout,
+    /// FC16 control word + setpoint (adjacent registers).
+    WriteBoth,
+    WriteSetpoint,
+    WriteControl,
+    /// FC03 of read group `n`.
+    Read(u8),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Job {
+    drive: usize,
+    ops: [Option<Op>; MAX_GROUPS],
+    next: usize,
+    attempt: u8,
+    /// What a write job carries (snapshot at job start).
+    desired: Desired,
+    is_write: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    spec: DriveSpec,
+    groups: [(u16, u16); MAX_GROUPS],
+    n_groups: usize,
+    desired: Desired,
+    written: Option<Desired>,
+    last_write_ns: u64,
+    comm_timeout_pending: bool,
+    next_poll_ns: u64,
+    skip_until_ns: u64,
+    /// Values of the poll in progress.
+    read_status: Option<u16>,
+    read_freq: Option<u16>,
+    read_fault: Option<u16>,
+    exception: Option<(u8, u8)>,
+    fb: DriveFeedback,
+    /// Shutdown: a stop was written (or tried to the end).
+    stop_done: bool,
+}
+
+/// Counters of the bus engine (the master's wire counters plus per-job outcomes).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BusCounters {
+    pub wire: MasterStats,
+    pub retries: u64,
+    pub failed_jobs: u64,
+    pub writes_acked: u64,
+    pub polls_done: u64,
+    /// Commands dropped because their safety epoch was older than the state held.
+    pub old_epoch_commands: u64,
+}
+
+/// The bus engine of one `vfd-bridge`.
+pub struct VfdBus {
+    timing: WallTiming,
+    master: Master,
+    slots: Vec<Slot>,
+    job: Option<Job>,
+    rr_write: usize,
+    rr_poll: usize,
+    shutting_down: bool,
+    dirty: bool,
+    seq: u64,
+    counters: BusCounters,
+    last_cmd_seq_counted: u64,
+    /// True while the newest command is fresh, armed and of the right epoch.
+    commanding: bool,
+}
+
+fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
+    let m = &spec.map;
+    let mut regs = [m.status_reg, m.output_freq_reg, m.fault_reg];
+    regs.sort_unstable();
+    let mut groups = [(0u16, 0u16); MAX_GROUPS];
+    let mut n = 0;
+    for r in regs {
+        if n > 0 {
+            let (start, count) = groups[n - 1];
+            let end = start + count - 1;
+            if r <= end {
+                continue;
+            }
+            if r - end <= MERGE_SPAN {
+                groups[n - 1].1 = r - start + 1;
+                continue;
+            }
+        }
+        groups[n] = (r, 1);
+        n += 1;
+    }
+    (groups, n)
+}
+
+impl VfdBus {
+    /// `baud`: Some for an RS-485 line (RTU silences), None for a stream (DTU).
+    pub fn new(
+        drives: &[DriveSpec],
+        baud: Option<u32>,
+        timing: WallTiming,
+    ) -> Result<Self, ModbusError> {
+        let link = match baud {
+            Some(b) => Link::Serial(RtuTiming::for_baud(b)?),
+            None => Link::Stream,
+        };
+        let slots = drives
+            .iter()
+            .map(|spec| {
+                let (groups, n_groups) = read_groups(spec);
+                Slot {
+                    spec: *spec,
+                    groups,
+                    n_groups,
+                    desired: Desired::STOP,
+                    written: None,
+                    last_write_ns: 0,
+                    comm_timeout_pending: spec.comm_timeout.is_some(),
+                    next_poll_ns: 0,
+                    skip_until_ns: 0,
+                    read_status: None,
+                    read_freq: None,
+                    read_fault: None,
+                    exception: None,
+                    fb: DriveFeedback {
+                        drive_id: spec.drive_id,
+                        slave_addr: spec.slave,
+                        ..Default::default()
+                    },
+                    stop_done: false,
+                }
+            })
+            .collect();
+        Ok(Self {
+            timing,
+            master: Master::new(link, timing.response_timeout_ns / 1000),
+            slots,
+            job: None,
+            rr_write: 0,
+            rr_poll: 0,
+            shutting_down: false,
+            dirty: false,
+            seq: 0,
+            counters: BusCounters::default(),
+            last_cmd_seq_counted: 0,
+            commanding: false,
+        })
+    }
+
+    pub fn counters(&self) -> BusCounters {
+        BusCounters {
+            wire: self.master.stats,
+            ..self.counters
+        }
+    }
+
+    /// Whether the newest command currently drives the bus (armed, fresh, epoch ok).
+    pub fn commanding(&self) -> bool {
+        self.commanding
+    }
+
+    /// Recompute every drive's desired state from the newest command and safety state.
+    pub fn set_inputs(&mut self, cmd: Option<&DriveCommand>, safety: &SafetyState, now_ns: u64) {
+        let mut usable = None;
+        if !self.shutting_down
+            && safety.is_armed()
+            && let Some(c) = cmd
+        {
+            let fresh = now_ns.saturating_sub(c.issued_mono_ns) <= self.timing.command_timeout_ns;
+            if c.safety_epoch < safety.epoch {
+                if c.seq != self.last_cmd_seq_counted {
+                    self.last_cmd_seq_counted = c.seq;
+                    self.counters.old_epoch_commands += 1;
+                }
+            } else if fresh {
+                usable = Some(c);
+            }
+        }
+        self.commanding = usable.is_some();
+        for s in &mut self.slots {
+            s.desired = usable
+                .and_then(|c| {
+                    c.active()
+                        .iter()
+                        .find(|e| e.drive_id == s.spec.drive_id && e.slave_addr == s.spec.slave)
+                })
+                .map_or(Desired::STOP, |e| {
+                    let dir = Direction::try_from(e.direction);
+                    let raw = s.spec.map.encode_setpoint(e.freq_hz);
+                    match (e.run, dir, raw) {
+                        (1, Ok(d), Ok(raw)) => Desired {
+                            run: true,
+                            reverse: d == Direction::Reverse,
+                            setpoint_raw: raw,
+                            source_mono_ns: e.source_mono_ns,
+                            cmd_seq: usable.map_or(0, |c| c.seq),
+                        },
+                        // A valid stop entry keeps its stamps (latency of stops too).
+                        (0, _, _) => Desired {
+                            source_mono_ns: e.source_mono_ns,
+                            cmd_seq: usable.map_or(0, |c| c.seq),
+                            ..Desired::STOP
+                        },
+                        _ => Desired::STOP,
+                    }
+                });
+        }
+    }
+
+    /// Stop every drive and never run again; see [`Self::shutdown_complete`].
+    pub fn begin_shutdown(&mut self) {
+        self.shutting_down = true;
+        self.commanding = false;
+        for s in &mut self.slots {
+            s.desired = Desired::STOP;
+            s.written = None;
+            s.stop_done = false;
+            s.skip_until_ns = 0;
+            s.comm_timeout_pending = false;
+        }
+        // A running poll may finish; a running write is re-done as a stop.
+    }
+
+    /// Every drive has acknowledged a stop since [`Self::begin_shutdown`] (or failed
+    /// all attempts).
+    pub fn shutdown_complete(&self) -> bool {
+        self.shutting_down && self.job.is_none() && self.slots.iter().all(|s| s.stop_done)
+    }
+
+    /// Whether every drive acknowledged its current stop (no drive told to run).
+    pub fn all_stopped_acked(&self) -> bool {
+        self.slots
+            .iter()
+            .all(|s| !s.desired.run && s.written.is_some_and(|w| !w.run))
+    }
+
+    /// When [`Self::poll`] / [`Self::next_request`] next want to run, ns: the reply
+    /// deadline of the outstanding request, the end of the bus silence, or, with
+    /// nothing outstanding, `u64::MAX` (the caller caps its wait).
+    pub fn next_wakeup_ns(&self, now_ns: u64) -> u64 {
+        if let Some(d) = self.master.deadline() {
+            return d.saturating_mul(1000).max(now_ns);
+        }
+        let ready = self.master.ready_at().saturating_mul(1000);
+        if ready > now_ns || self.job.is_some() {
+            return ready.max(now_ns);
+        }
+        u64::MAX
+    }
+
+    fn pending_write(&self, s: &Slot, now_ns: u64) -> bool {
+        // A stop after a run is never held back by a failed earlier transaction.
+        let stopping = !s.desired.run && s.written.is_none_or(|w| w.run);
+        if now_ns < s.skip_until_ns && !stopping {
+            return false;
+        }
+        match s.written {
+            None => true,
+            Some(w) => {
+                w != s.desired
+                    || now_ns.saturating_sub(s.last_write_ns) >= self.timing.refresh_period_ns
+            }
+        }
+    }
+
+    fn pick_job(&mut self, now_ns: u64) -> Option<Job> {
+        let n = self.slots.len();
+        for k in 0..n {
+            let i = (self.rr_write + k) % n;
+            if self.pending_write(&self.slots[i], now_ns) {
+                self.rr_write = (i + 1) % n;
+                let s = &self.slots[i];
+                let d = s.desired;
+                let ops = if s.spec.map.control_and_setpoint_adjacent() {
+                    [Some(Op::WriteBoth), None, None]
+                } else if d.run {
+                    [Some(Op::WriteSetpoint), Some(Op::WriteControl), None]
+                } else {
+                    // Stop first; the zero setpoint can follow.
+                    [Some(Op::WriteControl), Some(Op::WriteSetpoint), None]
+                };
+                return Some(Job {
+                    drive: i,
+                    ops,
+                    next: 0,
+                    attempt: 0,
+                    desired: d,
+                    is_write: true,
+                });
+            }
+        }
+        if self.shutting_down {
+            return None;
+        }
+        for (i, s) in self.slots.iter().enumerate() {
+            if s.comm_timeout_pending && now_ns >= s.skip_until_ns {
+                return Some(Job {
+                    drive: i,
+                    ops: [Some(Op::CommTimeout), None, None],
+                    next: 0,
+                    attempt: 0,
+                    desired: s.desired,
+                    is_write: false,
+                });
+            }
+        }
+        for k in 0..n {
+            let i = (self.rr_poll + k) % n;
+            let s = &self.slots[i];
+            if now_ns >= s.next_poll_ns && now_ns >= s.skip_until_ns {
+                self.rr_poll = (i + 1) % n;
+                let mut ops = [None; MAX_GROUPS];
+                for (g, op) in ops.iter_mut().enumerate().take(s.n_groups) {
+                    *op = Some(Op::Read(g as u8));
+                }
+                return Some(Job {
+                    drive: i,
+                    ops,
+                    next: 0,
+                    attempt: 0,
+                    desired: s.desired,
+                    is_write: false,
+                });
+            }
+        }
+        None
+    }
+
+    fn request_for(&self, job: &Job) -> Request {
+        let s = &self.slots[job.drive];
+        let m = &s.spec.map;
+        let d = job.desired;
+        let control = if d.run && d.reverse {
+            m.cmd_run_reverse
+        } else if d.run {
+            m.cmd_run_forward
+        } else {
+            m.cmd_stop
+        };
+        let slave = s.spec.slave;
+        match job.ops[job.next].unwrap_or(Op::Read(0)) {
+            Op::CommTimeout => {
+                let (addr, value) = s.spec.comm_timeout.unwrap_or((0, 0));
+                Request::WriteSingle { slave, addr, value }
+            }
+            Op::WriteBoth => {
+                let mut values = [0u16; super::modbus::MAX_WRITE];
+                values[0] = control;
+                values[1] = d.setpoint_raw;
+                Request::WriteMultiple {
+                    slave,
+                    start: m.control_reg,
+                    count: 2,
+                    values,
+                }
+            }
+            Op::WriteSetpoint => Request::WriteSingle {
+                slave,
+                addr: m.setpoint_reg,
+                value: d.setpoint_raw,
+            },
+            Op::WriteControl => Request::WriteSingle {
+                slave,
+                addr: m.control_reg,
+                value: control,
+            },
+            Op::Read(g) => {
+                let (start, count) = s.groups[usize::from(g)];
+                Request::ReadHolding {
+                    slave,
+                    start,
+                    count,
+                }
+            }
+        }
+    }
+
+    /// The next request to put on the wire, if the bus is free and something is due.
+    /// Returns the frame length written into `out`.
+    pub fn next_request(&mut self, now_ns: u64, out: &mut [u8; MAX_FRAME]) -> Option<usize> {
+        let now_us = now_ns / 1000;
+        if !self.master.is_idle() || now_us < self.master.ready_at() {
+            return None;
+        }
+        if self.job.is_none() {
+            self.job = self.pick_job(now_ns);
+        }
+        let job = self.job?;
+        let req = self.request_for(&job);
+        match self.master.start(&req, now_us, out) {
+            Ok(n) => Some(n),
+            Err(e) => {
+                // Only reachable with a map that encodes an illegal request.
+                tracing::error!(slave = req.slave(), error = %e, "cannot encode request");
+                self.fail_job(e, now_ns);
+                None
+            }
+        }
+    }
+
+    /// Bytes received from the bus.
+    pub fn on_bytes(&mut self, bytes: &[u8], now_ns: u64) {
+        if let Some(r) = self.master.feed(bytes, now_ns / 1000) {
+            self.complete(r, now_ns);
+        }
+    }
+
+    /// Check the response timeout; call when no bytes arrived.
+    pub fn poll(&mut self, now_ns: u64) {
+        if let Some(r) = self.master.poll(now_ns / 1000) {
+            self.complete(r, now_ns);
+        }
+    }
+
+    /// The link went down (TCP peer lost, write failed): the outstanding
+    /// transaction failed.
+    pub fn link_lost(&mut self, now_ns: u64) {
+        if !self.master.is_idle() {
+            self.master.abort();
+            self.fail_job(ModbusError::Timeout, now_ns);
+        }
+    }
+
+    fn complete(&mut self, r: Result<Response, ModbusError>, now_ns: u64) {
+        let Some(mut job) = self.job else { return };
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                if job.attempt < self.timing.retries {
+                    job.attempt += 1;
+                    self.counters.retries += 1;
+                    self.job = Some(job);
+                    return;
+                }
+                self.fail_job(e, now_ns);
+                return;
+            }
+        };
+        let op = job.ops[job.next];
+        let s = &mut self.slots[job.drive];
+        s.fb.online = 1;
+        if let Some(Op::Read(g)) = op {
+            let (start, _) = s.groups[usize::from(g)];
+            let m = s.spec.map;
+            for (k, &v) in r.registers().iter().enumerate() {
+                let addr = start + k as u16;
+                if addr == m.status_reg {
+                    s.read_status = Some(v);
+                }
+                if addr == m.output_freq_reg {
+                    s.read_freq = Some(v);
+                }
+                if addr == m.fault_reg {
+                    s.read_fault = Some(v);
+                }
+            }
+        }
+        job.next += 1;
+        job.attempt = 0;
+        if job.next < MAX_GROUPS && job.ops[job.next].is_some() {
+            self.job = Some(job);
+            return;
+        }
+        // Job done.
+        self.job = None;
+        match op {
+            Some(Op::CommTimeout) => {
+                s.comm_timeout_pending = false;
+                tracing::info!(slave = s.spec.slave, "comm-loss timeout written");
+            }
+            Some(Op::Read(_)) => {
+                let m = s.spec.map;
+                if let (Some(st), Some(f), Some(fault)) = (s.read_status, s.read_freq, s.read_fault)
+                {
+                    s.fb.status_word = st;
+                    s.fb.actual_freq_hz = m.decode_output_hz(f);
+                    s.fb.direction = match m.decode_status(st) {
+                        RunState::RunningReverse => Direction::Reverse as u8,
+                        _ => Direction::Forward as u8,
+                    };
+                    if s.exception.map(|(fc, _)| fc) == Some(0x03) {
+                        s.exception = None;
+                    }
+                    s.fb.fault_code = if fault != 0 {
+                        fault
+                    } else {
+                        s.exception.map_or(0, |(fc, code)| {
+                            EXCEPTION_FAULT_BASE | u16::from(fc) << 8 | u16::from(code)
+                        })
+                    };
+                    s.fb.read_mono_ns = now_ns;
+                }
+                s.read_status = None;
+                s.read_freq = None;
+                s.read_fault = None;
+                s.next_poll_ns = now_ns + self.timing.poll_period_ns;
+                self.counters.polls_done += 1;
+                self.dirty = true;
+            }
+            _ if job.is_write => {
+                s.written = Some(job.desired);
+                s.last_write_ns = now_ns;
+                if matches!(s.exception, Some((fc, _)) if fc == FC_WRITE_SINGLE || fc == FC_WRITE_MULTIPLE)
+                {
+                    s.exception = None;
+                    if s.fb.fault_code & EXCEPTION_FAULT_BASE != 0 {
+                        s.fb.fault_code = 0;
+                    }
+                }
+                s.fb.ack_mono_ns = now_ns;
+                s.fb.acked_source_mono_ns = job.desired.source_mono_ns;
+                s.fb.acked_cmd_seq = job.desired.cmd_seq;
+                if self.shutting_down && !job.desired.run {
+                    s.stop_done = true;
+                }
+                self.counters.writes_acked += 1;
+                self.dirty = true;
+            }
+            _ => {}
+        }
+    }
+
+    fn fail_job(&mut self, e: ModbusError, now_ns: u64) {
+        let Some(job) = self.job.take() else { return };
+        self.counters.failed_jobs += 1;
+        let s = &mut self.slots[job.drive];
+        s.read_status = None;
+        s.read_freq = None;
+        s.read_fault = None;
+        s.skip_until_ns = now_ns + self.timing.poll_period_ns;
+        match e {
+            ModbusError::Exception { function, code, .. } => {
+                // It answered: online, but say what it refused.
+                s.fb.online = 1;
+                s.exception = Some((function, code.0));
+                if s.fb.fault_code == 0 || s.fb.fault_code & EXCEPTION_FAULT_BASE != 0 {
+                    s.fb.fault_code =
+                        EXCEPTION_FAULT_BASE | u16::from(function) << 8 | u16::from(code.0);
+                }
+                if job.ops[0] == Some(Op::CommTimeout) {
+                    // The drive refuses the parameter; do not insist.
+                    s.comm_timeout_pending = false;
+                }
+                tracing::warn!(slave = s.spec.slave, error = %e, "drive refused request");
+            }
+            _ => {
+                if s.fb.online != 0 {
+                    tracing::warn!(slave = s.spec.slave, error = %e, "drive not answering");
+                }
+                s.fb.online = 0;
+            }
+        }
+        if self.shutting_down && job.is_write && !job.desired.run {
+            s.stop_done = true;
+        }
+        self.dirty = true;
+    }
+
+    /// A fresh `DriveStatus` if feedback changed since the last call.
+    pub fn take_status(&mut self, now_ns: u64) -> Option<DriveStatus> {
+        if !self.dirty {
+            return None;
+        }
+        self.dirty = false;
+        Some(self.status(now_ns))
+    }
+
+    /// The current feedback of every drive (advances `seq`).
+    pub fn status(&mut self, now_ns: u64) -> DriveStatus {
+        self.seq += 1;
+        let mut st = DriveStatus {
+            seq: self.seq,
+            publish_mono_ns: now_ns,
+            count: self.slots.len() as u8,
+            ..Default::default()
+        };
+        for (dst, s) in st.drives.iter_mut().zip(&self.slots) {
+            *dst = s.fb;
+        }
+        st
+    }
+
+    /// Any drive offline.
+    pub fn any_offline(&self) -> bool {
+        self.slots.iter().any(|s| s.fb.online == 0)
+    }
+
+    /// Any drive reports a fault or an exception.
+    pub fn any_fault(&self) -> bool {
+        self.slots.iter().any(|s| s.fb.fault_code != 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::drives::{DriveMap, DriveModel};
+    use super::super::emulator::{FaultInjection, VfdParams, VfdSlave};
+    use super::super::modbus::ExceptionCode;
+    use super::super::vfd_config::BusTiming;
+    use super::*;
+    use fieldctl_ipc::{DriveSetpoint, SafetyMode};
+
+    const MS: u64 = 1_000_000;
+
+    fn specs() -> Vec<DriveSpec> {
+        vec![
+            DriveSpec {
+                drive_id: 0,
+                slave: 1,
+                map: DriveMap::builtin(DriveModel::Ski600, 50.0),
+                comm_timeout: None,
+            },
+            DriveSpec {
+                drive_id: 1,
+                slave: 2,
+                map: DriveMap::builtin(DriveModel::InovanceMd, 50.0),
+                comm_timeout: Some((0xFD04, 10)),
+            },
+        ]
+    }
+
+    fn emulator(specs: &[DriveSpec]) -> VfdSlave {
+        VfdSlave::new(
+            specs
+                .iter()
+                .map(|s| VfdParams {
+                    slave: s.slave,
+                    map: s.map,
+                    accel_s: 1.0,
+                    decel_s: 1.0,
+                })
+                .collect(),
+            None,
+        )
+    }
+
+    struct Rig {
+        bus: VfdBus,
+        emu: VfdSlave,
+        now: u64,
+    }
+
+    impl Rig {
+        fn new() -> Self {
+            let s = specs();
+            Self {
+                bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+                emu: emulator(&s),
+                now: 1_000 * MS,
+            }
+        }
+
+        /// Run the bus for `ms` in 1 ms steps with the emulator answering in-memory.
+        fn run(&mut self, ms: u64, cmd: Option<&DriveCommand>, safety: &SafetyState) {
+            let mut out = [0u8; MAX_FRAME];
+            let mut reply = Vec::new();
+            for _ in 0..ms {
+                self.bus.set_inputs(cmd, safety, self.now);
+                if let Some(n) = self.bus.next_request(self.now, &mut out) {
+                    reply.clear();
+                    self.emu.on_bytes(&out[..n], self.now / 1000, &mut reply);
+                    if !reply.is_empty() {
+                        self.bus.on_bytes(&reply, self.now + 200_000);
+                    }
+                }
+                self.now += MS;
+                self.emu.step(self.now / 1000);
+                self.bus.poll(self.now);
+            }
+        }
+    }
+
+    fn armed(epoch: u64) -> SafetyState {
+        SafetyState {
+            mode: SafetyMode::Armed as u8,
+            epoch,
+            ..Default::default()
+        }
+    }
+
+    fn command(seq: u64, now: u64, epoch: u64, hz: f32) -> DriveCommand {
+        let mut c = DriveCommand {
+            seq,
+            issued_mono_ns: now,
+            safety_epoch: epoch,
+            count: 2,
+            ..Default::default()
+        };
+        c.drives[0] = DriveSetpoint {
+            source_mono_ns: now - 5 * MS,
+            freq_hz: hz,
+            drive_id: 0,
+            slave_addr: 1,
+            direction: Direction::Forward as u8,
+            run: 1,
+        };
+        c.drives[1] = DriveSetpoint {
+            source_mono_ns: now - 5 * MS,
+            freq_hz: hz / 2.0,
+            drive_id: 1,
+            slave_addr: 2,
+            direction: Direction::Reverse as u8,
+            run: 1,
+        };
+        c
+    }
+
+    #[test]
+    fn read_groups_merge_close_registers() {
+        let s = specs();
+        let (g, n) = read_groups(&s[0]);
+        // INVT layout: 0x2100 status, 0x2102 fault, 0x3000 freq: no adjacent pair.
+        assert_eq!(&g[..n], &[(0x2100, 1), (0x2102, 1), (0x3000, 1)]);
+        let mut adj = s[0];
+        adj.map.fault_reg = 0x2101;
+        let (g, n) = read_groups(&adj);
+        assert_eq!(&g[..n], &[(0x2100, 2), (0x3000, 1)]);
+        let (g, n) = read_groups(&s[1]);
+        assert_eq!(&g[..n], &[(0x1001, 1), (0x3000, 1), (0x8000, 1)]);
+    }
+
+    #[test]
+    fn command_runs_drives_and_feedback_acks_it() {
+        let mut rig = Rig::new();
+        let safety = armed(1);
+        // Start-up: stop written to both drives, comm timeout written to drive 2.
+        rig.run(50, None, &safety);
+        assert!(rig.bus.all_stopped_acked());
+        assert_eq!(rig.emu.drive(2).unwrap().comm_timeout_s(), 1.0);
+        let c = command(7, rig.now, 1, 40.0);
+        rig.run(30, Some(&c), &safety);
+        let d1 = rig.emu.drive(1).unwrap();
+        assert!(
+            d1.is_running(),
+            "{:?} {:?} {:?}",
+            rig.bus.counters(),
+            rig.bus.status(rig.now),
+            rig.emu.stats
+        );
+        assert!((d1.setpoint_hz() - 40.0).abs() < 0.01);
+        let d2 = rig.emu.drive(2).unwrap();
+        assert!((d2.setpoint_hz() - 20.0).abs() < 0.01);
+        // Let the ramps run and the polls report.
+        let mut st = None;
+        for _ in 0..10 {
+            let c = command(8, rig.now, 1, 40.0);
+            rig.run(40, Some(&c), &safety);
+            if let Some(s) = rig.bus.take_status(rig.now) {
+                st = Some(s);
+            }
+        }
+        let st = st.unwrap();
+        let f = st.active();
+        assert_eq!(f[0].acked_cmd_seq, 8);
+        assert!(f[0].ack_mono_ns > f[0].acked_source_mono_ns);
+        assert_eq!(f[0].online, 1);
+        assert!(f[0].actual_freq_hz > 5.0, "{:?}", f[0]);
+        assert_eq!(f[1].direction, Direction::Reverse as u8);
+        assert!(rig.emu.output_hz(2).unwrap() < -3.0);
+    }
+
+    #[test]
+    fn safety_stop_stale_and_old_epoch_stop_the_drives() {
+        let mut rig = Rig::new();
+        let c = command(1, rig.now, 1, 30.0);
+        rig.run(40, Some(&c), &armed(1));
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        // Safety stop (default state = SafeStopped), command still fresh.
+        let c = command(2, rig.now, 1, 30.0);
+        rig.run(20, Some(&c), &SafetyState::default());
+        assert!(!rig.emu.drive(1).unwrap().is_running());
+        assert!(!rig.emu.drive(2).unwrap().is_running());
+        // Re-armed under epoch 3: a command of epoch 1 is dropped.
+        let c = command(3, rig.now, 1, 30.0);
+        rig.run(20, Some(&c), &armed(3));
+        assert!(!rig.emu.drive(1).unwrap().is_running());
+        assert!(rig.bus.counters().old_epoch_commands >= 1);
+        // Fresh command of the new epoch runs; then it goes stale (no new command).
+        let c = command(4, rig.now, 3, 30.0);
+        rig.run(20, Some(&c), &armed(3));
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        rig.run(600, Some(&c), &armed(3));
+        assert!(!rig.emu.drive(1).unwrap().is_running());
+        assert!(!rig.bus.commanding());
+    }
+
+    #[test]
+    fn shutdown_writes_stop_to_every_drive() {
+        let mut rig = Rig::new();
+        let c = command(1, rig.now, 1, 30.0);
+        rig.run(40, Some(&c), &armed(1));
+        rig.bus.begin_shutdown();
+        for _ in 0..50 {
+            rig.run(1, Some(&c), &armed(1));
+            if rig.bus.shutdown_complete() {
+                break;
+            }
+        }
+        assert!(rig.bus.shutdown_complete());
+        assert!(!rig.emu.drive(1).unwrap().is_running());
+        assert!(!rig.emu.drive(2).unwrap().is_running());
+    }
+
+    #[test]
+    fn exception_and_dead_drive_are_reported_and_bounded() {
+        let mut rig = Rig::new();
+        rig.emu.inject(
+            2,
+            FaultInjection {
+                exception: Some(ExceptionCode::ILLEGAL_DATA_ADDRESS),
+                ..Default::default()
+            },
+        );
+        rig.emu.inject(
+            1,
+            FaultInjection {
+                no_reply: true,
+                ..Default::default()
+            },
+        );
+        rig.run(1500, None, &armed(1));
+        let st = rig.bus.status(rig.now);
+        let f = st.active();
+        assert_eq!(f[0].online, 0);
+        assert_eq!(f[1].online, 1);
+        assert_eq!(f[1].fault_code & 0xFF, 0x02);
+        assert_ne!(f[1].fault_code & EXCEPTION_FAULT_BASE, 0);
+        let c = rig.bus.counters();
+        assert!(c.wire.timeouts >= 3, "{c:?}");
+        assert!(c.wire.exceptions >= 3, "{c:?}");
+        // Bounded: one failed job per drive per poll period (200 ms) at most, each
+        // with 1 + retries attempts.
+        assert!(c.failed_jobs <= 2 * (1500 / 200 + 2), "{c:?}");
+        // The drive comes back: reported online again.
+        rig.emu.inject(1, FaultInjection::default());
+        rig.run(600, None, &armed(1));
+        assert_eq!(rig.bus.status(rig.now).active()[0].online, 1);
+    }
+
+    #[test]
+    fn crc_errors_are_retried_and_counted() {
+        let mut rig = Rig::new();
+        rig.emu.inject(
+            1,
+            FaultInjection {
+                corrupt_crc: true,
+                ..Default::default()
+            },
+        );
+        rig.run(450, None, &armed(1));
+        assert!(rig.bus.counters().wire.crc_errors >= 3);
+        assert!(rig.bus.counters().retries >= 2);
+        assert_eq!(rig.bus.status(rig.now).active()[0].online, 0);
+    }
+}

@@ -1,0 +1,526 @@
+//! Configuration of the `vfd-bridge` process: one RS-485 bus (or a TCP stream to a
+//! transparent DTU) with several VFDs by slave address.
+//!
+//! Parsed raw ([`RawVfdConfig`], serde, unknown keys rejected) and validated into
+//! [`VfdConfig`]; every error names the key and the allowed range. Durations:
+//! `command_timeout_ms`, `poll_period_ms` and `refresh_period_ms` are machine time
+//! (divided by the time scale K); `response_timeout_ms` and `heartbeat_ms` are wall
+//! time, because the bus and the IPC run in real time even when the field is sped up.
+
+use serde::Deserialize;
+
+use super::drives::{DriveMap, DriveModel, SetpointScale};
+use crate::transport::{RawTransport, TransportSpec};
+
+/// A config value outside what is allowed; `field` is the dotted key.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct ConfigError {
+    pub field: String,
+    pub message: String,
+}
+
+impl ConfigError {
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// `[[drive]]` as written.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawDrive {
+    /// Logical drive id of the kernel's `DriveSetpoint::drive_id`.
+    pub drive_id: u8,
+    /// Modbus slave address, 1..=247.
+    pub slave: u8,
+    /// Register map; default `ski600`.
+    #[serde(default)]
+    pub model: Option<DriveModel>,
+    /// Highest frequency the drive accepts, Hz (default 50).
+    #[serde(default)]
+    pub max_hz: Option<f32>,
+    /// Communication-loss timeout written to the drive at start-up, s (0.1..=60).
+    #[serde(default)]
+    pub comm_timeout_s: Option<f32>,
+    /// Per-register overrides of the model's map.
+    #[serde(default)]
+    pub registers: Option<RawRegisters>,
+}
+
+/// Register overrides (holding-register addresses and values).
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawRegisters {
+    pub control: Option<u16>,
+    pub run_forward: Option<u16>,
+    pub run_reverse: Option<u16>,
+    pub stop: Option<u16>,
+    pub fault_reset: Option<u16>,
+    pub setpoint: Option<u16>,
+    /// Hz per count of the setpoint register (switches to plain Hz scaling).
+    pub setpoint_lsb_hz: Option<f32>,
+    pub status: Option<u16>,
+    pub status_forward: Option<u16>,
+    pub status_reverse: Option<u16>,
+    pub status_stopped: Option<u16>,
+    pub status_fault: Option<u16>,
+    pub output_freq: Option<u16>,
+    pub output_freq_lsb_hz: Option<f32>,
+    pub fault: Option<u16>,
+    pub comm_timeout: Option<u16>,
+    pub comm_timeout_lsb_s: Option<f32>,
+}
+
+/// The whole `vfd-bridge` config file as written.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawVfdConfig {
+    /// iceoryx2 machine instance (overridden by `--instance`).
+    #[serde(default)]
+    pub instance: Option<String>,
+    /// Time scale K >= 1 (overridden by `--time-scale`).
+    #[serde(default)]
+    pub time_scale: Option<f64>,
+    /// Bus name: services `drive/<bus>/cmd` and `drive/<bus>/status`.
+    pub bus: String,
+    /// Process id in heartbeat and node names (default: the bus name).
+    #[serde(default)]
+    pub id: Option<String>,
+    pub transport: RawTransport,
+    /// Wall ms to wait for a reply (default 100, 5..=5000).
+    #[serde(default)]
+    pub response_timeout_ms: Option<u64>,
+    /// Extra attempts after a failed transaction (default 2, 0..=5).
+    #[serde(default)]
+    pub retries: Option<u8>,
+    /// Machine ms after which a command is stale and the drives stop (default 500).
+    #[serde(default)]
+    pub command_timeout_ms: Option<u64>,
+    /// Machine ms between status polls of one drive (default 200).
+    #[serde(default)]
+    pub poll_period_ms: Option<u64>,
+    /// Machine ms after which an unchanged setpoint is written again (default 1000).
+    #[serde(default)]
+    pub refresh_period_ms: Option<u64>,
+    /// Wall ms between heartbeats (default 50, 10..=1000).
+    #[serde(default)]
+    pub heartbeat_ms: Option<u64>,
+    pub drive: Vec<RawDrive>,
+}
+
+/// One validated drive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveSpec {
+    pub drive_id: u8,
+    pub slave: u8,
+    pub map: DriveMap,
+    /// Raw value for the comm-loss parameter, written at start-up (register, value).
+    pub comm_timeout: Option<(u16, u16)>,
+}
+
+/// Validated bus timing, machine time as configured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BusTiming {
+    pub response_timeout_ms: u64,
+    pub retries: u8,
+    pub command_timeout_ms: u64,
+    pub poll_period_ms: u64,
+    pub refresh_period_ms: u64,
+    pub heartbeat_ms: u64,
+}
+
+impl Default for BusTiming {
+    fn default() -> Self {
+        Self {
+            response_timeout_ms: 100,
+            retries: 2,
+            command_timeout_ms: 500,
+            poll_period_ms: 200,
+            refresh_period_ms: 1000,
+            heartbeat_ms: 50,
+        }
+    }
+}
+
+impl BusTiming {
+    /// Wall-clock timing for time scale `k` (machine durations divided by K).
+    pub fn wall(&self, k: f64) -> WallTiming {
+        let k = if k.is_finite() && k >= 1.0 { k } else { 1.0 };
+        let scaled = |ms: u64| ((ms as f64 * 1e6) / k) as u64;
+        WallTiming {
+            response_timeout_ns: self.response_timeout_ms * 1_000_000,
+            retries: self.retries,
+            command_timeout_ns: scaled(self.command_timeout_ms),
+            poll_period_ns: scaled(self.poll_period_ms),
+            refresh_period_ns: scaled(self.refresh_period_ms),
+        }
+    }
+}
+
+/// Timing the bus engine runs on, wall nanoseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WallTiming {
+    pub response_timeout_ns: u64,
+    pub retries: u8,
+    pub command_timeout_ns: u64,
+    pub poll_period_ns: u64,
+    pub refresh_period_ns: u64,
+}
+
+/// The validated config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VfdConfig {
+    pub instance: Option<String>,
+    pub time_scale: Option<f64>,
+    pub bus: String,
+    pub id: String,
+    pub transport: TransportSpec,
+    /// Baud rate if the transport is a serial line (RTU silences), None for streams.
+    pub baud: Option<u32>,
+    pub timing: BusTiming,
+    pub drives: Vec<DriveSpec>,
+}
+
+fn range_u64(
+    field: &str,
+    v: Option<u64>,
+    default: u64,
+    lo: u64,
+    hi: u64,
+) -> Result<u64, ConfigError> {
+    let v = v.unwrap_or(default);
+    if !(lo..=hi).contains(&v) {
+        return Err(ConfigError::new(
+            field,
+            format!("{v} is out of range, allowed {lo}..={hi}"),
+        ));
+    }
+    Ok(v)
+}
+
+fn positive(field: &str, v: f32, hi: f32) -> Result<f32, ConfigError> {
+    if !v.is_finite() || v <= 0.0 || v > hi {
+        return Err(ConfigError::new(
+            field,
+            format!("{v} is out of range, allowed (0, {hi}]"),
+        ));
+    }
+    Ok(v)
+}
+
+/// Validate the time scale (`time_scale` key or `--time-scale`): finite, 1..=1000.
+pub fn validate_time_scale(field: &str, k: f64) -> Result<f64, ConfigError> {
+    if !k.is_finite() || !(1.0..=1000.0).contains(&k) {
+        return Err(ConfigError::new(
+            field,
+            format!("{k} is out of range, allowed 1..=1000"),
+        ));
+    }
+    Ok(k)
+}
+
+/// Bus / process names are iceoryx2 name segments.
+fn segment(field: &str, v: &str) -> Result<(), ConfigError> {
+    let ok = !v.is_empty()
+        && v.len() <= 32
+        && (v.as_bytes()[0].is_ascii_lowercase() || v.as_bytes()[0].is_ascii_digit())
+        && v.bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("{v:?}: allowed 1..=32 chars of [a-z0-9_-], starting with [a-z0-9]"),
+        ))
+    }
+}
+
+impl RawDrive {
+    fn validate(&self, i: usize) -> Result<DriveSpec, ConfigError> {
+        let f = |k: &str| format!("drive[{i}].{k}");
+        if !(1..=247).contains(&self.slave) {
+            return Err(ConfigError::new(
+                f("slave"),
+                format!("{} is out of range, allowed 1..=247", self.slave),
+            ));
+        }
+        let max_hz = positive(&f("max_hz"), self.max_hz.unwrap_or(50.0), 650.0)?;
+        let mut map = DriveMap::builtin(self.model.unwrap_or(DriveModel::Ski600), max_hz);
+        if let Some(r) = &self.registers {
+            let set = |dst: &mut u16, v: Option<u16>| {
+                if let Some(v) = v {
+                    *dst = v;
+                }
+            };
+            set(&mut map.control_reg, r.control);
+            set(&mut map.cmd_run_forward, r.run_forward);
+            set(&mut map.cmd_run_reverse, r.run_reverse);
+            set(&mut map.cmd_stop, r.stop);
+            set(&mut map.cmd_fault_reset, r.fault_reset);
+            set(&mut map.setpoint_reg, r.setpoint);
+            set(&mut map.status_reg, r.status);
+            set(&mut map.status_forward, r.status_forward);
+            set(&mut map.status_reverse, r.status_reverse);
+            set(&mut map.status_stopped, r.status_stopped);
+            set(&mut map.output_freq_reg, r.output_freq);
+            set(&mut map.fault_reg, r.fault);
+            if r.status_fault.is_some() {
+                map.status_fault = r.status_fault;
+            }
+            if r.comm_timeout.is_some() {
+                map.comm_timeout_reg = r.comm_timeout;
+            }
+            if let Some(lsb) = r.setpoint_lsb_hz {
+                map.setpoint = SetpointScale::Hz {
+                    lsb_hz: positive(&f("registers.setpoint_lsb_hz"), lsb, 10.0)?,
+                };
+            }
+            if let Some(lsb) = r.output_freq_lsb_hz {
+                map.output_freq_lsb_hz = positive(&f("registers.output_freq_lsb_hz"), lsb, 10.0)?;
+            }
+            if let Some(lsb) = r.comm_timeout_lsb_s {
+                map.comm_timeout_lsb_s = positive(&f("registers.comm_timeout_lsb_s"), lsb, 10.0)?;
+            }
+        }
+        let cmds = [
+            map.cmd_run_forward,
+            map.cmd_run_reverse,
+            map.cmd_stop,
+            map.cmd_fault_reset,
+        ];
+        for (a, b) in [(0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3)] {
+            if cmds[a] == cmds[b] {
+                return Err(ConfigError::new(
+                    f("registers"),
+                    "run_forward, run_reverse, stop and fault_reset must be distinct values",
+                ));
+            }
+        }
+        if map.setpoint_reg == map.control_reg {
+            return Err(ConfigError::new(
+                f("registers.setpoint"),
+                "must differ from the control register",
+            ));
+        }
+        let comm_timeout = match self.comm_timeout_s {
+            None => None,
+            Some(s) => {
+                let Some(reg) = map.comm_timeout_reg else {
+                    return Err(ConfigError::new(
+                        f("comm_timeout_s"),
+                        "this model has no built-in comm-loss parameter; set registers.comm_timeout",
+                    ));
+                };
+                let raw = map
+                    .encode_comm_timeout(s)
+                    .map_err(|e| ConfigError::new(f("comm_timeout_s"), e.to_string()))?;
+                Some((reg, raw))
+            }
+        };
+        Ok(DriveSpec {
+            drive_id: self.drive_id,
+            slave: self.slave,
+            map,
+            comm_timeout,
+        })
+    }
+}
+
+impl RawVfdConfig {
+    /// Parse TOML text.
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::new("config", e.to_string()))
+    }
+
+    pub fn validate(&self) -> Result<VfdConfig, ConfigError> {
+        segment("bus", &self.bus)?;
+        let id = self.id.clone().unwrap_or_else(|| self.bus.clone());
+        segment("id", &id)?;
+        if let Some(i) = &self.instance {
+            segment("instance", i)?;
+        }
+        let time_scale = match self.time_scale {
+            Some(k) => Some(validate_time_scale("time_scale", k)?),
+            None => None,
+        };
+        let transport = self
+            .transport
+            .validate()
+            .map_err(|e| ConfigError::new(format!("transport.{}", e.field), e.message))?;
+        let baud = match &transport {
+            TransportSpec::Serial(s) => Some(s.baud),
+            _ => None,
+        };
+        let d = BusTiming::default();
+        let timing = BusTiming {
+            response_timeout_ms: range_u64(
+                "response_timeout_ms",
+                self.response_timeout_ms,
+                d.response_timeout_ms,
+                5,
+                5000,
+            )?,
+            retries: {
+                let r = self.retries.unwrap_or(d.retries);
+                if r > 5 {
+                    return Err(ConfigError::new(
+                        "retries",
+                        format!("{r} is out of range, allowed 0..=5"),
+                    ));
+                }
+                r
+            },
+            command_timeout_ms: range_u64(
+                "command_timeout_ms",
+                self.command_timeout_ms,
+                d.command_timeout_ms,
+                20,
+                60_000,
+            )?,
+            poll_period_ms: range_u64(
+                "poll_period_ms",
+                self.poll_period_ms,
+                d.poll_period_ms,
+                10,
+                10_000,
+            )?,
+            refresh_period_ms: range_u64(
+                "refresh_period_ms",
+                self.refresh_period_ms,
+                d.refresh_period_ms,
+                50,
+                60_000,
+            )?,
+            heartbeat_ms: range_u64("heartbeat_ms", self.heartbeat_ms, d.heartbeat_ms, 10, 1000)?,
+        };
+        if self.drive.is_empty() {
+            return Err(ConfigError::new(
+                "drive",
+                "at least one [[drive]] is required",
+            ));
+        }
+        if self.drive.len() > fieldctl_ipc::MAX_DRIVES {
+            return Err(ConfigError::new(
+                "drive",
+                format!(
+                    "{} drives, allowed 1..={} per bus",
+                    self.drive.len(),
+                    fieldctl_ipc::MAX_DRIVES
+                ),
+            ));
+        }
+        let mut drives = Vec::with_capacity(self.drive.len());
+        for (i, raw) in self.drive.iter().enumerate() {
+            let spec = raw.validate(i)?;
+            if drives.iter().any(|d: &DriveSpec| d.slave == spec.slave) {
+                return Err(ConfigError::new(
+                    format!("drive[{i}].slave"),
+                    format!("slave address {} is used twice", spec.slave),
+                ));
+            }
+            if drives
+                .iter()
+                .any(|d: &DriveSpec| d.drive_id == spec.drive_id)
+            {
+                return Err(ConfigError::new(
+                    format!("drive[{i}].drive_id"),
+                    format!("drive id {} is used twice", spec.drive_id),
+                ));
+            }
+            drives.push(spec);
+        }
+        Ok(VfdConfig {
+            instance: self.instance.clone(),
+            time_scale,
+            bus: self.bus.clone(),
+            id,
+            transport,
+            baud,
+            timing,
+            drives,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+bus = "rs485-0"
+[transport]
+kind = "serial"
+path = "vfd0"
+baud = 19200
+[[drive]]
+drive_id = 0
+slave = 1
+[[drive]]
+drive_id = 1
+slave = 2
+model = "inovance-md"
+comm_timeout_s = 1.5
+"#;
+
+    #[test]
+    fn good_config_validates_with_defaults() {
+        let c = RawVfdConfig::parse(GOOD).unwrap().validate().unwrap();
+        assert_eq!(c.id, "rs485-0");
+        assert_eq!(c.baud, Some(19200));
+        assert_eq!(c.timing, BusTiming::default());
+        assert_eq!(c.drives[0].map.control_reg, 0x2000);
+        assert_eq!(c.drives[0].map.setpoint_reg, 0x2001);
+        assert_eq!(c.drives[0].comm_timeout, None);
+        assert_eq!(c.drives[1].comm_timeout, Some((0xFD04, 15)));
+        let w = c.timing.wall(10.0);
+        assert_eq!(w.command_timeout_ns, 50_000_000);
+        assert_eq!(w.response_timeout_ns, 100_000_000);
+    }
+
+    #[test]
+    fn errors_name_the_field_and_range() {
+        let bad = |from: &str, to: &str| {
+            RawVfdConfig::parse(&GOOD.replace(from, to))
+                .and_then(|r| r.validate())
+                .unwrap_err()
+        };
+        let e = bad("slave = 2", "slave = 0");
+        assert_eq!(e.field, "drive[1].slave");
+        assert!(e.message.contains("1..=247"), "{e}");
+        let e = bad("slave = 2", "slave = 1");
+        assert!(e.message.contains("used twice"), "{e}");
+        let e = bad("comm_timeout_s = 1.5", "comm_timeout_s = 99.0");
+        assert_eq!(e.field, "drive[1].comm_timeout_s");
+        let e = bad("bus = \"rs485-0\"", "bus = \"RS485\"");
+        assert_eq!(e.field, "bus");
+        let e = bad("baud = 19200", "baud = 12345");
+        assert_eq!(e.field, "transport.baud");
+        let e = bad("bus = \"rs485-0\"", "retries = 9\nbus = \"rs485-0\"");
+        assert_eq!(e.field, "retries");
+        let e = bad("slave = 1\n", "slave = 1\nbogus = 3\n");
+        assert!(e.message.contains("bogus"), "{e}");
+        // The SKI600 map has no built-in comm-loss parameter.
+        let e = bad("model = \"inovance-md\"\n", "");
+        assert!(e.message.contains("registers.comm_timeout"), "{e}");
+        let e = bad("model = \"inovance-md\"", "model = \"acme\"");
+        assert_eq!(e.field, "config");
+    }
+
+    #[test]
+    fn register_overrides_apply() {
+        let text = GOOD.replace(
+            "slave = 1\n",
+            "slave = 1\n[drive.registers]\nsetpoint = 0x3001\nsetpoint_lsb_hz = 0.1\ncomm_timeout = 0x0F09\n",
+        );
+        let c = RawVfdConfig::parse(&text).unwrap().validate().unwrap();
+        let m = c.drives[0].map;
+        assert_eq!(m.setpoint_reg, 0x3001);
+        assert_eq!(m.encode_setpoint(12.3).unwrap(), 123);
+        assert_eq!(m.comm_timeout_reg, Some(0x0F09));
+    }
+}

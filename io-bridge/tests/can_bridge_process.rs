@@ -1,0 +1,242 @@
+//! `can-bridge` as a real process against the emulated slcan adapter + four CiA 402
+//! wheel nodes on a real pty, commanded over real iceoryx2 (unique instance).
+//!
+//! SocketCAN is not exercised here: this machine has no CAN netdev and no `vcan`
+//! module. The SocketCAN back-end is compiled and unit-tested (frame conversion,
+//! missing interface) in `io_bridge::fieldbus::socketcan`.
+//!
+//! Timeouts are generous (seconds); nothing asserts a latency figure.
+
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::{
+    MAX_WHEELS, Names, Role, SafetyMode, SafetyState, SteeringCommand, SteeringStatus,
+    WheelSetpoint, ports, time::monotonic_ns,
+};
+use iceoryx2::prelude::SignalHandlingMode;
+use io_bridge::fieldbus::emulator::{Served, SteerNode, SteerParams};
+use io_bridge::transport::PtyPair;
+
+const WAIT: Duration = Duration::from_secs(15);
+
+struct Ipc {
+    _node: ports::Node,
+    safety: ports::Publisher<SafetyState>,
+    cmd: ports::Publisher<SteeringCommand>,
+    status: ports::Subscriber<SteeringStatus>,
+    seq: u64,
+    armed: bool,
+    epoch: u64,
+    last: Option<SteeringStatus>,
+}
+
+impl Ipc {
+    fn tick(&mut self, angle: Option<f32>) {
+        self.seq += 1;
+        let now = monotonic_ns();
+        let s = SafetyState {
+            seq: self.seq,
+            issued_mono_ns: now,
+            epoch: self.epoch,
+            mode: if self.armed {
+                SafetyMode::Armed as u8
+            } else {
+                SafetyMode::SafeStopped as u8
+            },
+            ..Default::default()
+        };
+        ports::send(&self.safety, s).unwrap();
+        if let Some(a) = angle {
+            let w = WheelSetpoint {
+                angle_rad: a,
+                speed_mps: 0.6,
+                hold: 0,
+                _reserved: [0; 7],
+            };
+            let c = SteeringCommand {
+                seq: self.seq,
+                issued_mono_ns: now,
+                source_mono_ns: now - 1_000_000,
+                safety_epoch: self.epoch,
+                wheels: [w; MAX_WHEELS],
+            };
+            ports::send(&self.cmd, c).unwrap();
+        }
+        if let (Some(s), _) = ports::drain_latest(&self.status).unwrap() {
+            self.last = Some(s);
+        }
+    }
+}
+
+fn until(what: &str, ipc: &mut Ipc, angle: Option<f32>, mut done: impl FnMut(&Ipc) -> bool) {
+    let t0 = Instant::now();
+    loop {
+        ipc.tick(angle);
+        if done(ipc) {
+            return;
+        }
+        assert!(t0.elapsed() < WAIT, "timed out waiting for: {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        if t0.elapsed() > WAIT {
+            let _ = child.kill();
+            panic!("can-bridge did not exit after SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!(
+        "t-can-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    );
+    let pty = PtyPair::open().unwrap();
+    let cfg = dir.path().join("can.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
+            pty.slave_path().display()
+        ),
+    )
+    .unwrap();
+
+    let served = Arc::new(Mutex::new(Served::new(
+        SteerNode::new(SteerParams::default()),
+        Box::new(pty.into_master_link()),
+    )));
+    let stop = Arc::new(AtomicBool::new(false));
+    let emu = {
+        let served = served.clone();
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                let now_us = monotonic_ns() / 1000;
+                let r = served
+                    .lock()
+                    .unwrap()
+                    .poll_io(now_us, Duration::from_millis(2));
+                if r.is_err() {
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                std::thread::yield_now();
+            }
+        })
+    };
+
+    let names = Names::for_instance(&instance).unwrap();
+    let node = ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
+    let mut ipc = Ipc {
+        safety: ports::publisher(&node, &names.safety()).unwrap(),
+        cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
+        status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
+        _node: node,
+        seq: 0,
+        armed: false,
+        epoch: 0,
+        last: None,
+    };
+    let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn can-bridge");
+
+    let wheel = |i: usize| served.lock().unwrap().device.wheel(i);
+    let target = 12f32.to_radians();
+
+    // Not armed: the nodes are started but halted.
+    until(
+        "adapter opened, wheels online in the status",
+        &mut ipc,
+        Some(target),
+        |i| {
+            i.last
+                .is_some_and(|s| s.wheels.iter().all(|w| w.online == 1))
+        },
+    );
+    assert!(served.lock().unwrap().device.is_open());
+    assert!(!wheel(0).enabled());
+
+    ipc.armed = true;
+    ipc.epoch = 1;
+    until(
+        "wheels steer to 12 deg and drive",
+        &mut ipc,
+        Some(target),
+        |_| {
+            (0..4).all(|i| {
+                let w = wheel(i);
+                w.enabled() && (w.angle_rad - target).abs() < 2e-3 && w.speed_mps > 0.3
+            })
+        },
+    );
+    until(
+        "status reports the angle and acks the command",
+        &mut ipc,
+        Some(target),
+        |i| {
+            i.last.is_some_and(|s| {
+                s.wheels
+                    .iter()
+                    .all(|w| (w.angle_rad - target).abs() < 2e-3 && w.acked_source_mono_ns > 0)
+            })
+        },
+    );
+
+    // Safety stop while commands keep coming: halt, steering held at its angle.
+    ipc.armed = false;
+    ipc.epoch = 2;
+    until(
+        "safety stop halts the wheels",
+        &mut ipc,
+        Some(-target),
+        |_| {
+            (0..4).all(|i| {
+                let w = wheel(i);
+                !w.enabled() && w.speed_mps.abs() < 0.02
+            })
+        },
+    );
+    assert!((wheel(0).angle_rad - target).abs() < 2e-3, "steering held");
+
+    // Re-armed, driving; then commands stop: stale -> halted.
+    ipc.armed = true;
+    ipc.epoch = 3;
+    until("re-armed wheels drive", &mut ipc, Some(0.0), |_| {
+        wheel(3).enabled()
+    });
+    until("stale commands halt", &mut ipc, None, |_| {
+        !wheel(3).enabled()
+    });
+
+    // Driving again, SIGTERM: halted on exit.
+    until("driving before SIGTERM", &mut ipc, Some(0.0), |_| {
+        wheel(1).enabled()
+    });
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe { libc::kill(bridge.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(wait_exit(&mut bridge).success());
+    assert!((0..4).all(|i| !wheel(i).enabled()));
+
+    stop.store(true, Ordering::Relaxed);
+    emu.join().unwrap();
+}

@@ -1,0 +1,456 @@
+//! `vfd-bridge` as a real process against the Modbus RTU VFD emulator on a real pty
+//! (and on a TCP socket, as a transparent DTU), commanded over real iceoryx2 with a
+//! unique instance name.
+//!
+//! Timeouts are generous (seconds) so a loaded 2-core machine does not make the test
+//! flaky; nothing here asserts a latency figure.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::{
+    Direction, DriveCommand, DriveSetpoint, DriveStatus, Names, Role, SafetyMode, SafetyState,
+    ports, time::monotonic_ns,
+};
+use iceoryx2::prelude::SignalHandlingMode;
+use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
+use io_bridge::fieldbus::emulator::{FaultInjection, Served, VfdParams, VfdSlave};
+use io_bridge::fieldbus::modbus::{ExceptionCode, RtuTiming};
+use io_bridge::fieldbus::vfd_bus::EXCEPTION_FAULT_BASE;
+use io_bridge::transport::{Link, PtyPair, TcpLink};
+
+const WAIT: Duration = Duration::from_secs(15);
+
+fn unique_instance(tag: &str) -> String {
+    format!(
+        "t-{tag}-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    )
+}
+
+fn emulator(serial: bool) -> VfdSlave {
+    let drives = vec![
+        VfdParams {
+            slave: 1,
+            map: DriveMap::builtin(DriveModel::Ski600, 50.0),
+            accel_s: 1.0,
+            decel_s: 1.0,
+        },
+        VfdParams {
+            slave: 2,
+            map: DriveMap::builtin(DriveModel::InovanceMd, 50.0),
+            accel_s: 1.0,
+            decel_s: 1.0,
+        },
+    ];
+    let timing = serial.then(|| RtuTiming::for_baud(115_200).unwrap());
+    VfdSlave::new(drives, timing)
+}
+
+/// Serve the emulator on `link` from a thread until `stop`.
+fn serve(
+    link: Box<dyn Link>,
+    emu: VfdSlave,
+    stop: Arc<AtomicBool>,
+) -> (Arc<Mutex<Served<VfdSlave>>>, std::thread::JoinHandle<()>) {
+    let served = Arc::new(Mutex::new(Served::new(emu, link)));
+    let s2 = served.clone();
+    let h = std::thread::spawn(move || {
+        while !stop.load(Ordering::Relaxed) {
+            let now_us = monotonic_ns() / 1000;
+            // The lock is held only for one bounded poll.
+            let r = s2.lock().unwrap().poll_io(now_us, Duration::from_millis(2));
+            if r.is_err() {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            std::thread::yield_now();
+        }
+    });
+    (served, h)
+}
+
+fn write_config(dir: &Path, transport: &str, instance_in_file: &str) -> std::path::PathBuf {
+    let text = format!(
+        r#"
+instance = "{instance_in_file}"
+bus = "bus0"
+command_timeout_ms = 400
+poll_period_ms = 100
+{transport}
+
+[[drive]]
+drive_id = 0
+slave = 1
+model = "ski600"
+
+[[drive]]
+drive_id = 1
+slave = 2
+model = "inovance-md"
+comm_timeout_s = 2.0
+"#
+    );
+    let p = dir.join("vfd.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn spawn_bridge(config: &Path, instance: &str) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
+        .args(["--config", config.to_str().unwrap(), "--instance", instance])
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn vfd-bridge")
+}
+
+struct Ipc {
+    _node: ports::Node,
+    safety: ports::Publisher<SafetyState>,
+    cmd: ports::Publisher<DriveCommand>,
+    status: ports::Subscriber<DriveStatus>,
+    cmd_seq: u64,
+    safety_seq: u64,
+    current_safety: (bool, u64),
+    last_status: Option<DriveStatus>,
+}
+
+impl Ipc {
+    fn new(instance: &str) -> Self {
+        let names = Names::for_instance(instance).unwrap();
+        let node =
+            ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
+        Self {
+            safety: ports::publisher(&node, &names.safety()).unwrap(),
+            cmd: ports::publisher(&node, &names.drive_cmd("bus0").unwrap()).unwrap(),
+            status: ports::subscriber(&node, &names.drive_status("bus0").unwrap()).unwrap(),
+            _node: node,
+            cmd_seq: 0,
+            safety_seq: 0,
+            current_safety: (false, 0),
+            last_status: None,
+        }
+    }
+
+    /// Publish (and keep re-publishing with every command, as the supervisor does
+    /// periodically) the safety state.
+    fn safety(&mut self, armed: bool, epoch: u64) {
+        self.current_safety = (armed, epoch);
+        self.safety_seq += 1;
+        let s = SafetyState {
+            seq: self.safety_seq,
+            issued_mono_ns: monotonic_ns(),
+            epoch,
+            mode: if armed {
+                SafetyMode::Armed as u8
+            } else {
+                SafetyMode::SafeStopped as u8
+            },
+            ..Default::default()
+        };
+        ports::send(&self.safety, s).unwrap();
+    }
+
+    fn command(&mut self, epoch: u64, hz: f32) {
+        let (armed, e) = self.current_safety;
+        self.safety(armed, e);
+        self.cmd_seq += 1;
+        let now = monotonic_ns();
+        let mut c = DriveCommand {
+            seq: self.cmd_seq,
+            issued_mono_ns: now,
+            safety_epoch: epoch,
+            count: 2,
+            ..Default::default()
+        };
+        c.drives[0] = DriveSetpoint {
+            source_mono_ns: now - 1_000_000,
+            freq_hz: hz,
+            drive_id: 0,
+            slave_addr: 1,
+            direction: Direction::Forward as u8,
+            run: 1,
+        };
+        c.drives[1] = DriveSetpoint {
+            source_mono_ns: now - 1_000_000,
+            freq_hz: hz,
+            drive_id: 1,
+            slave_addr: 2,
+            direction: Direction::Reverse as u8,
+            run: 1,
+        };
+        ports::send(&self.cmd, c).unwrap();
+    }
+
+    fn status(&mut self) -> Option<DriveStatus> {
+        if let (Some(s), _) = ports::drain_latest(&self.status).unwrap() {
+            self.last_status = Some(s);
+        }
+        self.last_status
+    }
+}
+
+/// Repeat `tick` every 20 ms until `done` or the timeout.
+fn until(
+    what: &str,
+    ipc: &mut Ipc,
+    mut tick: impl FnMut(&mut Ipc),
+    mut done: impl FnMut(&mut Ipc) -> bool,
+) {
+    let t0 = Instant::now();
+    while !done(ipc) {
+        assert!(t0.elapsed() < WAIT, "timed out waiting for: {what}");
+        tick(ipc);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn drive_state(served: &Arc<Mutex<Served<VfdSlave>>>, slave: u8) -> (bool, f32, f32) {
+    let s = served.lock().unwrap();
+    let d = s.device.drive(slave).unwrap();
+    (d.is_running(), d.setpoint_hz(), d.output_hz())
+}
+
+fn sigterm(child: &Child) {
+    // SAFETY: plain kill(2) on our own child's pid.
+    let r = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(r, 0);
+}
+
+fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        if t0.elapsed() > WAIT {
+            let _ = child.kill();
+            panic!("vfd-bridge did not exit after SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn vfd_bridge_over_pty_runs_stops_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdpty");
+    let pty = PtyPair::open().unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
+        pty.slave_path().display()
+    );
+    // The file names another instance; --instance must win.
+    let cfg = write_config(dir.path(), &transport, "not-this-one");
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(
+        Box::new(pty.into_master_link()),
+        emulator(true),
+        stop.clone(),
+    );
+    let mut ipc = Ipc::new(&instance);
+    let mut bridge = spawn_bridge(&cfg, &instance);
+
+    // Start-up: no safety publisher yet = SafeStopped; the comm-loss timeout is written.
+    until(
+        "comm-loss timeout written and status published",
+        &mut ipc,
+        |i| i.safety(false, 0),
+        |i| {
+            let written = served
+                .lock()
+                .unwrap()
+                .device
+                .drive(2)
+                .unwrap()
+                .comm_timeout_s()
+                == 2.0;
+            written && i.status().is_some()
+        },
+    );
+    assert!(!drive_state(&served, 1).0);
+
+    // Armed + fresh commands: both drives run at the setpoint, status acks the command.
+    ipc.safety(true, 1);
+    until(
+        "drives running at 30 Hz",
+        &mut ipc,
+        |i| i.command(1, 30.0),
+        |_| {
+            let (r1, sp1, out1) = drive_state(&served, 1);
+            let (r2, sp2, out2) = drive_state(&served, 2);
+            r1 && r2
+                && (sp1 - 30.0).abs() < 0.01
+                && (sp2 - 30.0).abs() < 0.01
+                && out1 > 1.0
+                && out2 < -1.0
+        },
+    );
+    until(
+        "status shows the running drives and the acked command",
+        &mut ipc,
+        |i| i.command(1, 30.0),
+        |i| {
+            i.status().is_some_and(|s| {
+                let f = s.active();
+                f.len() == 2
+                    && f.iter().all(|d| d.online == 1 && d.acked_cmd_seq > 0)
+                    && f[0].actual_freq_hz > 1.0
+                    && f[0].ack_mono_ns >= f[0].acked_source_mono_ns
+                    && f[1].direction == Direction::Reverse as u8
+            })
+        },
+    );
+
+    // Safety stop while the kernel keeps sending: both drives stop, ramp to 0 Hz.
+    ipc.safety(false, 2);
+    until(
+        "safety stop -> drives at 0 Hz",
+        &mut ipc,
+        |i| i.command(1, 30.0),
+        |_| {
+            let (r1, _, o1) = drive_state(&served, 1);
+            let (r2, _, o2) = drive_state(&served, 2);
+            !r1 && !r2 && o1 == 0.0 && o2 == 0.0
+        },
+    );
+    // Commands of the old epoch do not restart them after a re-arm.
+    ipc.safety(true, 3);
+    for _ in 0..20 {
+        ipc.command(1, 30.0);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!drive_state(&served, 1).0, "old-epoch command must not run");
+
+    // New epoch runs; then the commands stop coming: stale -> stopped.
+    until(
+        "re-armed drives run",
+        &mut ipc,
+        |i| i.command(3, 20.0),
+        |_| drive_state(&served, 1).0,
+    );
+    until(
+        "stale commands -> stopped",
+        &mut ipc,
+        |_| {},
+        |_| !drive_state(&served, 1).0 && !drive_state(&served, 2).0,
+    );
+
+    // An exception reply is reported with its code; the drive stays online.
+    served.lock().unwrap().device.inject(
+        2,
+        FaultInjection {
+            exception: Some(ExceptionCode::SERVER_DEVICE_BUSY),
+            ..Default::default()
+        },
+    );
+    until(
+        "exception code in the status",
+        &mut ipc,
+        |i| i.command(3, 20.0),
+        |i| {
+            i.status().is_some_and(|s| {
+                let f = s.active()[1];
+                f.online == 1
+                    && f.fault_code & EXCEPTION_FAULT_BASE != 0
+                    && f.fault_code & 0xFF == 6
+            })
+        },
+    );
+    served
+        .lock()
+        .unwrap()
+        .device
+        .inject(2, FaultInjection::default());
+
+    // Running again, then SIGTERM: the bridge stops both drives before it exits.
+    until(
+        "running before SIGTERM",
+        &mut ipc,
+        |i| i.command(3, 25.0),
+        |_| drive_state(&served, 1).0 && drive_state(&served, 2).0,
+    );
+    sigterm(&bridge);
+    let st = wait_exit(&mut bridge);
+    assert!(st.success(), "vfd-bridge exit status {st}");
+    assert!(!drive_state(&served, 1).0);
+    assert!(!drive_state(&served, 2).0);
+    let counters = served.lock().unwrap().device.codec_stats();
+    assert_eq!(counters.crc_errors, 0, "{counters:?}");
+
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}
+
+#[test]
+fn vfd_bridge_over_tcp_dtu_survives_a_lost_link() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdtcp");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"tcp-client\"\naddr = \"{addr}\"\nbackoff_initial_ms = 50\nbackoff_max_ms = 200\n"
+    );
+    let cfg = write_config(dir.path(), &transport, &instance);
+    let mut ipc = Ipc::new(&instance);
+    let mut bridge = spawn_bridge(&cfg, &instance);
+    ipc.safety(true, 1);
+
+    // The "DTU": accept, serve RTU frames on the stream.
+    let accept = |l: &std::net::TcpListener| {
+        l.set_nonblocking(false).unwrap();
+        let (s, _) = l.accept().unwrap();
+        Box::new(TcpLink::new(s).unwrap()) as Box<dyn Link>
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(accept(&listener), emulator(false), stop.clone());
+    until(
+        "drive runs over the DTU",
+        &mut ipc,
+        |i| i.command(1, 15.0),
+        |i| drive_state(&served, 1).0 && i.status().is_some_and(|s| s.active()[0].online == 1),
+    );
+
+    // Link lost: the drives are reported offline.
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+    let emu = Arc::try_unwrap(served)
+        .ok()
+        .unwrap()
+        .into_inner()
+        .unwrap()
+        .into_parts()
+        .0;
+    until(
+        "offline reported",
+        &mut ipc,
+        |i| i.command(1, 15.0),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.active().iter().all(|d| d.online == 0))
+        },
+    );
+
+    // The DTU comes back: the bridge reconnects and the drives are online again.
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(accept(&listener), emu, stop.clone());
+    until(
+        "online again after reconnect",
+        &mut ipc,
+        |i| i.command(1, 15.0),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.active().iter().all(|d| d.online == 1))
+        },
+    );
+    sigterm(&bridge);
+    assert!(wait_exit(&mut bridge).success());
+    assert!(!drive_state(&served, 1).0);
+    assert!(!drive_state(&served, 2).0);
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}
