@@ -133,6 +133,9 @@ pub struct RawProcess {
     /// A text report the process writes; printed in the final report.
     #[serde(default)]
     pub report_file: Option<String>,
+    /// Staleness limit of `data`, ms machine time (default `budget.total_ms`).
+    #[serde(default)]
+    pub stale_ms: Option<f64>,
 }
 
 // ---------------------------------------------------------------- validated
@@ -207,6 +210,8 @@ pub struct ProcessSpec {
     pub heartbeat: Option<(String, String)>,
     pub data: Option<DataTopic>,
     pub report_file: Option<String>,
+    /// Staleness limit of `data`, machine time.
+    pub stale: Duration,
 }
 
 /// A bridge output the supervisor subscribes to (sample ages, fix, faults, swap gaps).
@@ -546,6 +551,16 @@ impl StackConfig {
                     })
                 }
             };
+            // a sensor slower than the budget (seed 000: RTK at 2 Hz behind a 4G DTU)
+            // needs a limit of its period plus link jitter; the budget itself still
+            // applies to the sensor-to-actuator latency
+            let stale = ms(&f("stale_ms"), p.stale_ms, total_ms, 10.0, 60_000.0)?;
+            if p.stale_ms.is_some() && p.data.is_none() {
+                return Err(invalid(
+                    f("stale_ms"),
+                    "only a process with `data` has a staleness limit",
+                ));
+            }
             if let Some(r) = &p.report_file {
                 check_placeholders(&f("report_file"), r)?;
             }
@@ -560,6 +575,7 @@ impl StackConfig {
                 heartbeat,
                 data,
                 report_file: p.report_file,
+                stale,
             });
         }
         if kernels > 1 {
@@ -794,6 +810,22 @@ data = "rtk/tower0"
         let e = parse(&GOOD.replace("time_scale = 10", "time_scale = 10\nfinish_with = \"simx\""))
             .unwrap_err();
         assert!(e.to_string().contains("stack.finish_with"), "{e}");
+    }
+
+    #[test]
+    fn shipped_stack_configs_are_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            if name.starts_with("stack-") && name.ends_with(".toml") {
+                let c = StackConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
+                assert!(c.time_scale >= 1.0);
+                n += 1;
+            }
+        }
+        assert!(n >= 1, "no stack-*.toml in {}", dir.display());
     }
 
     #[test]

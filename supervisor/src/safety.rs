@@ -284,6 +284,8 @@ struct InputWatch {
     has_fix: bool,
     /// At least one sample arrived (arming needs it).
     seen: bool,
+    /// Staleness limit; None = the budget.
+    limit: Option<Duration>,
 }
 
 /// Evaluates the stop conditions from observations. Pure.
@@ -438,10 +440,12 @@ impl Monitor {
         }
     }
 
-    /// Declares an input that must deliver; its age counts from `now` until its first sample.
-    pub fn expect_input(&mut self, input: &str, now: Duration) {
+    /// Declares an input that must deliver; its age counts from `now` until its first
+    /// sample. `limit`: its staleness limit (wall), None = the budget.
+    pub fn expect_input(&mut self, input: &str, now: Duration, limit: Option<Duration>) {
         let w = self.inputs.entry(input.to_string()).or_default();
         w.newest_rx.get_or_insert(now);
+        w.limit = limit;
     }
 
     pub fn drive_fault(&mut self, drive: &str, code: u32) {
@@ -516,7 +520,7 @@ impl Monitor {
         for (name, w) in &self.inputs {
             if let Some(rx) = w.newest_rx {
                 let age = now.saturating_sub(rx);
-                if age > l.budget {
+                if age > w.limit.unwrap_or(l.budget) {
                     out.push(Cause::StaleInput {
                         input: name.clone(),
                         age_ms: ms32(age),
@@ -684,7 +688,7 @@ mod tests {
         let mut m = Monitor::new(limits());
         m.watch_process("rtk0", t(0), true);
         m.watch_process("sim", t(0), false);
-        m.expect_input("rtk/tower0", t(0));
+        m.expect_input("rtk/tower0", t(0), None);
         assert!(m.active(t(10)).is_empty());
         assert!(m.not_ready().unwrap().contains("rtk0"));
         m.heartbeat("rtk0", t(20));
@@ -715,6 +719,10 @@ mod tests {
         // an older sample arriving late does not make the input fresh
         m.sample("rtk0", t(900), Some(true), t(1450));
         assert!(!m.active(t(1450)).is_empty());
+        // a slow sensor with its own limit
+        m.expect_input("rtk0", t(0), Some(t(1000)));
+        assert!(m.active(t(1999)).is_empty());
+        assert!(!m.active(t(2001)).is_empty());
     }
 
     #[test]

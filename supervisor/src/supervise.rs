@@ -100,6 +100,10 @@ pub struct Summary {
     pub run_dir: PathBuf,
     /// Wall time from supervisor start to the end of the run.
     pub uptime: Duration,
+    /// The kernel's last latency snapshot (its own histograms, wall clock).
+    pub kernel_latency: Option<Vec<control::HistSummary>>,
+    /// The kernel's last counters: cycles, overruns, missed periods.
+    pub kernel: Option<KernelView>,
 }
 
 /// Converts CLOCK_MONOTONIC ns stamps to supervisor time.
@@ -406,7 +410,9 @@ impl Supervisor {
             self.monitor
                 .watch_process(&p.spec.name, now, p.hb.is_some());
             if let Some(t) = &p.spec.data {
-                self.monitor.expect_input(&t.label(), now);
+                let limit = p.spec.stale.as_secs_f64() / self.cfg.time_scale;
+                self.monitor
+                    .expect_input(&t.label(), now, Some(Duration::from_secs_f64(limit)));
             }
             let msg = format!("started {} (pid {})", p.spec.name, r.pid());
             p.run = Some(r);
@@ -417,7 +423,8 @@ impl Supervisor {
             .iter()
             .any(|p| p.spec.kind == ProcessKind::Kernel)
         {
-            self.monitor.expect_input("kernel/status", self.clock.now());
+            self.monitor
+                .expect_input("kernel/status", self.clock.now(), None);
         }
         Ok(())
     }
@@ -509,10 +516,13 @@ impl Supervisor {
         }
         let _ = link::dead_nodes(&self.cfg.instance);
         let run_dir = self.run_dir.clone();
+        let last = self.status(self.clock.now());
         Ok(Summary {
             events: self.latch.events().to_vec(),
             swaps: self.swaps.clone(),
             histograms: self.hists.clone(),
+            kernel_latency: last.kernel_latency,
+            kernel: last.kernel,
             reports,
             finished: self.finished,
             run_dir,
@@ -1343,6 +1353,16 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
         "--- latency (supervisor view, wall clock; budget {budget_ms:.1} ms) ---"
     );
     out += &latency::table(&s.histograms);
+    if let Some(k) = &s.kernel_latency {
+        out += crate::status_view::kernel_latency(k).trim_start_matches('\n');
+    }
+    if let Some(k) = &s.kernel {
+        let _ = writeln!(
+            out,
+            "kernel: {} cycles, {} overruns, {} missed periods, last mode {}",
+            k.cycles, k.overruns, k.missed_periods, k.mode
+        );
+    }
     let _ = writeln!(out, "--- safety events ---");
     for e in &s.events {
         let what = match &e.state {
