@@ -255,6 +255,9 @@ impl Supervisor {
             .or_else(|| cfg.socket.as_ref().map(|s| run_dir.join(s)))
             .unwrap_or_else(|| run_dir.join(control::SOCKET_NAME));
         let server = Server::bind(&socket, cfg.socket_mode)?;
+        // iceoryx2 warns about its missing config file on first use; keep its log for
+        // real errors unless IOX2_LOG_LEVEL says otherwise
+        iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
         // stale resources of an earlier crashed run would block service creation
         let _ = link::dead_nodes(&cfg.instance);
         let link = Link::open(&cfg.instance)?;
