@@ -30,6 +30,10 @@ struct Args {
     /// Create a pseudo-terminal and print its slave path.
     #[arg(long, conflicts_with_all = ["tcp_listen", "tcp_connect"])]
     pty: bool,
+    /// With --pty: also symlink the slave at this path (replacing an old link), so a
+    /// bridge configured with a fixed path finds the new pty after a restart.
+    #[arg(long, requires = "pty")]
+    pty_link: Option<std::path::PathBuf>,
     /// Listen on this address (e.g. 127.0.0.1:0) and stream to one client at a time.
     #[arg(long)]
     tcp_listen: Option<String>,
@@ -226,6 +230,15 @@ fn main() -> Result<()> {
 
     let mut out = if args.pty {
         let pair = PtyPair::open()?;
+        if let Some(link) = &args.pty_link {
+            // Build the link beside the target name and rename it over, so a bridge
+            // never sees the path missing.
+            let tmp = link.with_extension("tmp-link");
+            let _ = std::fs::remove_file(&tmp);
+            std::os::unix::fs::symlink(pair.slave_path(), &tmp)
+                .with_context(|| format!("symlink {}", tmp.display()))?;
+            std::fs::rename(&tmp, link).with_context(|| format!("rename to {}", link.display()))?;
+        }
         println!("pty {}", pair.slave_path().display());
         Out::Pty(pair.into_master_link())
     } else if let Some(addr) = &args.tcp_listen {

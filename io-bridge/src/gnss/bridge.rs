@@ -7,36 +7,39 @@
 
 use std::time::Duration;
 
+use fieldctl_ipc::time::monotonic_ns;
+use fieldctl_ipc::{FixQuality as IpcFix, ReceiverTimeBase, RtkSample};
 use serde::Deserialize;
 
-use super::DecodeError;
 use super::epoch::{Epoch, EpochMerger, MergeConfig, kinds};
 use super::stream::Decoder;
+use super::{DecodeError, FixQuality};
 use crate::transport::{Link, RawTransport, ReadOutcome, TransportError, TransportSpec};
 
-/// CLOCK_MONOTONIC now, in nanoseconds.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-/// `rtk-bridge` configuration as written (TOML).
+/// `rtk-bridge` configuration as written (TOML). Durations are machine time
+/// (divided by the time scale K to get wall time) unless the key says `wall`.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RawBridgeConfig {
-    /// Process instance name, unique per machine (e.g. "rtk-tower0").
-    pub instance: String,
-    /// Receiver / tower id carried in every sample.
-    pub receiver_id: u16,
-    /// Machine-instance prefix of the IPC service names.
+    /// Machine-instance prefix of the iceoryx2 service names (`--instance` overrides).
     #[serde(default)]
-    pub machine: Option<String>,
-    pub receiver: RawReceiver,
+    pub instance: Option<String>,
+    /// Tower index on the machine (0 = main tower), carried in every sample.
+    pub tower_id: u8,
+    /// Receiver index within the bridge, carried in every sample (default 0).
+    #[serde(default)]
+    pub receiver_id: Option<u8>,
+    /// Receiver segment of the output service `rtk/<receiver>` (default `tower<tower_id>`).
+    #[serde(default)]
+    pub receiver: Option<String>,
+    /// Process id in the heartbeat service `hb/rtk-bridge/<id>` (default = receiver).
+    #[serde(default)]
+    pub id: Option<String>,
+    /// Time scale K >= 1 (`--time-scale` overrides; default 1 = real hardware).
+    #[serde(default)]
+    pub time_scale: Option<f64>,
+    #[serde(rename = "gnss")]
+    pub gnss: RawReceiver,
     pub transport: RawTransport,
     #[serde(default)]
     pub timing: RawTiming,
@@ -49,24 +52,29 @@ pub struct RawReceiver {
     /// Messages the receiver is configured to send every epoch, e.g.
     /// `["gga", "hdt"]`, `["gga", "uniheadinga"]`, `["nav-pvt", "nav-relposned"]`.
     pub messages: Vec<String>,
-    /// GPS - UTC leap seconds until the receiver reports them.
+    /// GPS - UTC leap seconds until the receiver reports them (default 18).
     #[serde(default)]
     pub leap_seconds: Option<u8>,
+    /// Whether an RTK-float heading counts as valid (default false: fixed only).
+    #[serde(default)]
+    pub heading_accept_float: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RawTiming {
-    /// Emit an incomplete epoch this long after its first message.
+    /// Emit an incomplete epoch this long after its first message (machine ms).
     pub epoch_wait_ms: Option<u64>,
-    /// The link counts as down after this long without a byte.
+    /// The link counts as down after this long without a byte (machine ms).
     pub link_timeout_ms: Option<u64>,
-    /// Heartbeat period.
-    pub heartbeat_ms: Option<u64>,
+    /// Reopen a lost serial port this often (wall ms).
+    pub reopen_wall_ms: Option<u64>,
+    /// Heartbeat period (wall ms).
+    pub heartbeat_wall_ms: Option<u64>,
 }
 
 /// A configuration value out of range.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ConfigError {
     #[error("{field}: {message}")]
     Field {
@@ -90,15 +98,22 @@ fn field(field: &'static str, message: impl Into<String>) -> ConfigError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct BridgeConfig {
     pub instance: String,
-    pub receiver_id: u16,
-    pub machine: String,
+    pub tower_id: u8,
+    pub receiver_id: u8,
+    pub receiver: String,
+    pub id: String,
+    pub time_scale: f64,
+    pub heading_accept_float: bool,
     pub transport: TransportSpec,
+    /// Merger windows already in wall time.
     pub merge: MergeConfig,
+    /// Wall time.
     pub link_timeout: Duration,
+    pub reopen: Duration,
     pub heartbeat: Duration,
 }
 
-/// Names accepted in `receiver.messages` and the kind bit each sets.
+/// Names accepted in `gnss.messages` and the kind bit each sets.
 pub const MESSAGE_NAMES: [(&str, u16); 12] = [
     ("gga", kinds::GGA),
     ("rmc", kinds::RMC),
@@ -114,9 +129,11 @@ pub const MESSAGE_NAMES: [(&str, u16); 12] = [
     ("nav-relposned", kinds::RELPOSNED),
 ];
 
+/// Same rule as the ipc name segments: 1..=32 of `[a-z0-9_-]`, first `[a-z0-9]`.
 fn valid_name(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 32
+        && s.as_bytes()[0].is_ascii_alphanumeric()
         && s.bytes()
             .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
 }
@@ -138,36 +155,71 @@ fn ms(
     Ok(Duration::from_millis(v))
 }
 
+/// Largest time scale accepted.
+pub const MAX_TIME_SCALE: f64 = 1000.0;
+/// Most towers of one machine (`ipc::MAX_TOWERS`).
+pub const MAX_TOWERS: u8 = 8;
+
+/// Command-line values that override the file.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Overrides {
+    pub instance: Option<String>,
+    pub time_scale: Option<f64>,
+}
+
 impl RawBridgeConfig {
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
         toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))
     }
 
-    pub fn validate(&self) -> Result<BridgeConfig, ConfigError> {
-        if !valid_name(&self.instance) {
+    pub fn validate(&self, ov: &Overrides) -> Result<BridgeConfig, ConfigError> {
+        let instance = ov
+            .instance
+            .clone()
+            .or_else(|| self.instance.clone())
+            .ok_or_else(|| field("instance", "missing: set it in the file or pass --instance"))?;
+        if !valid_name(&instance) {
             return Err(field(
                 "instance",
+                format!("{instance:?}: 1..=32 characters of a-z, 0-9, '-' or '_'"),
+            ));
+        }
+        if self.tower_id >= MAX_TOWERS {
+            return Err(field(
+                "tower_id",
                 format!(
-                    "{:?}: 1..=32 characters of a-z, 0-9, '-' or '_'",
-                    self.instance
+                    "{} is out of range, allowed 0..={}",
+                    self.tower_id,
+                    MAX_TOWERS - 1
                 ),
             ));
         }
-        let machine = self.machine.clone().unwrap_or_else(|| "fieldctl".into());
-        if !valid_name(&machine) {
+        let receiver = self
+            .receiver
+            .clone()
+            .unwrap_or_else(|| format!("tower{}", self.tower_id));
+        if !valid_name(&receiver) {
             return Err(field(
-                "machine",
-                format!("{machine:?}: 1..=32 characters of a-z, 0-9, '-' or '_'"),
+                "receiver",
+                format!("{receiver:?}: 1..=32 characters of a-z, 0-9, '-' or '_'"),
             ));
         }
-        if self.receiver_id > 255 {
+        let id = self.id.clone().unwrap_or_else(|| receiver.clone());
+        if !valid_name(&id) {
             return Err(field(
-                "receiver_id",
-                format!("{} is out of range, allowed 0..=255", self.receiver_id),
+                "id",
+                format!("{id:?}: 1..=32 characters of a-z, 0-9, '-' or '_'"),
+            ));
+        }
+        let k = ov.time_scale.or(self.time_scale).unwrap_or(1.0);
+        if !(k.is_finite() && (1.0..=MAX_TIME_SCALE).contains(&k)) {
+            return Err(field(
+                "time_scale",
+                format!("{k} is out of range, allowed 1..={MAX_TIME_SCALE}"),
             ));
         }
         let mut expected = 0u16;
-        for m in &self.receiver.messages {
+        for m in &self.gnss.messages {
             let bit = MESSAGE_NAMES
                 .iter()
                 .find(|(n, _)| n == m)
@@ -175,7 +227,7 @@ impl RawBridgeConfig {
                 .ok_or_else(|| {
                     let names: Vec<_> = MESSAGE_NAMES.iter().map(|(n, _)| *n).collect();
                     field(
-                        "receiver.messages",
+                        "gnss.messages",
                         format!("unknown message {m:?}, allowed {names:?}"),
                     )
                 })?;
@@ -183,42 +235,54 @@ impl RawBridgeConfig {
         }
         if expected & (kinds::GGA | kinds::NAV_PVT) == 0 {
             return Err(field(
-                "receiver.messages",
+                "gnss.messages",
                 "must include a position message (\"gga\" or \"nav-pvt\")",
             ));
         }
-        let leap = self.receiver.leap_seconds.unwrap_or(18);
+        let leap = self.gnss.leap_seconds.unwrap_or(18);
         if leap > 60 {
             return Err(field(
-                "receiver.leap_seconds",
+                "gnss.leap_seconds",
                 format!("{leap} is out of range, allowed 0..=60"),
             ));
         }
-        let wait = ms(
+        let wall = |d: Duration| Duration::from_secs_f64(d.as_secs_f64() / k);
+        let wait = wall(ms(
             "timing.epoch_wait_ms",
             self.timing.epoch_wait_ms,
             60,
             5,
             1000,
-        )?;
-        let link_timeout = ms(
+        )?);
+        let link_timeout = wall(ms(
             "timing.link_timeout_ms",
             self.timing.link_timeout_ms,
             1000,
             100,
             60_000,
+        )?);
+        let reopen = ms(
+            "timing.reopen_wall_ms",
+            self.timing.reopen_wall_ms,
+            200,
+            10,
+            10_000,
         )?;
         let heartbeat = ms(
-            "timing.heartbeat_ms",
-            self.timing.heartbeat_ms,
-            100,
+            "timing.heartbeat_wall_ms",
+            self.timing.heartbeat_wall_ms,
+            50,
             10,
-            5000,
+            100,
         )?;
         Ok(BridgeConfig {
-            instance: self.instance.clone(),
-            receiver_id: self.receiver_id,
-            machine,
+            instance,
+            tower_id: self.tower_id,
+            receiver_id: self.receiver_id.unwrap_or(0),
+            receiver,
+            id,
+            time_scale: k,
+            heading_accept_float: self.gnss.heading_accept_float.unwrap_or(false),
             transport: self.transport.validate()?,
             merge: MergeConfig {
                 expected,
@@ -227,6 +291,7 @@ impl RawBridgeConfig {
                 default_leap_seconds: leap,
             },
             link_timeout,
+            reopen,
             heartbeat,
         })
     }
@@ -288,26 +353,51 @@ pub enum LinkDownReason {
     Silent,
 }
 
-/// Bridge state over one link.
+/// Bridge state over one link. A serial port that hangs up (USB unplugged, the
+/// emulator's pty closed) is dropped and reopened every `reopen` until it is back;
+/// TCP links reconnect by themselves (see [`crate::transport`]).
 pub struct RtkBridgeCore {
-    link: Box<dyn Link>,
+    spec: TransportSpec,
+    link: Option<Box<dyn Link>>,
     decoder: Decoder,
     merger: EpochMerger,
     counters: WireCounters,
     link_timeout_ns: u64,
+    reopen: Duration,
+    next_open_ns: u64,
+    open_failures: u64,
     up: bool,
     last_byte_ns: Option<u64>,
     buf: [u8; 1024],
 }
 
 impl RtkBridgeCore {
-    pub fn new(link: Box<dyn Link>, cfg: &BridgeConfig) -> Self {
+    /// Opens the link now if it can; a device that is not there yet is retried
+    /// by [`Self::poll`], so a bridge started before its receiver is not an error.
+    pub fn new(cfg: &BridgeConfig) -> Self {
+        let mut core = Self::new_unopened(cfg);
+        let _ = core.ensure_open(monotonic_ns());
+        core
+    }
+
+    /// Wraps an already open link (tests, or a caller that opens links itself).
+    pub fn with_link(link: Box<dyn Link>, cfg: &BridgeConfig) -> Self {
+        let mut core = Self::new_unopened(cfg);
+        core.link = Some(link);
+        core
+    }
+
+    fn new_unopened(cfg: &BridgeConfig) -> Self {
         Self {
-            link,
+            spec: cfg.transport.clone(),
+            link: None,
             decoder: Decoder::new(),
             merger: EpochMerger::new(cfg.merge),
             counters: WireCounters::default(),
             link_timeout_ns: cfg.link_timeout.as_nanos() as u64,
+            reopen: cfg.reopen,
+            next_open_ns: 0,
+            open_failures: 0,
             up: false,
             last_byte_ns: None,
             buf: [0; 1024],
@@ -317,11 +407,38 @@ impl RtkBridgeCore {
     pub fn counters(&self) -> WireCounters {
         self.counters
     }
+    /// Bytes arrived recently (within the link timeout).
     pub fn link_up(&self) -> bool {
         self.up
     }
+    /// Failed attempts to open the device since the last success.
+    pub fn open_failures(&self) -> u64 {
+        self.open_failures
+    }
     pub fn describe_link(&self) -> String {
-        self.link.describe()
+        match &self.link {
+            Some(l) => l.describe(),
+            None => format!("{:?} (not open)", self.spec),
+        }
+    }
+
+    fn ensure_open(&mut self, now: u64) -> Result<(), TransportError> {
+        if self.link.is_some() || now < self.next_open_ns {
+            return Ok(());
+        }
+        match crate::transport::open(&self.spec) {
+            Ok(l) => {
+                tracing::info!(link = %l.describe(), "receiver link open");
+                self.link = Some(l);
+                self.open_failures = 0;
+                Ok(())
+            }
+            Err(e) => {
+                self.open_failures += 1;
+                self.next_open_ns = now + self.reopen.as_nanos() as u64;
+                Err(e)
+            }
+        }
     }
 
     fn go_down(&mut self, reason: LinkDownReason, emit: &mut dyn FnMut(BridgeEvent)) {
@@ -343,14 +460,32 @@ impl RtkBridgeCore {
     }
 
     /// Reads for at most `timeout`, handles whatever arrived, and reports events
-    /// through `emit`.
+    /// through `emit`. Transport errors are returned after the link state is
+    /// updated (a failing serial port is closed and will be reopened), so the
+    /// caller only logs them.
     pub fn poll(
         &mut self,
         timeout: Duration,
         emit: &mut dyn FnMut(BridgeEvent),
     ) -> Result<(), TransportError> {
-        let r = self.link.read_timeout(&mut self.buf, timeout)?;
+        let opened = self.ensure_open(monotonic_ns());
+        let Some(link) = self.link.as_mut() else {
+            std::thread::sleep(timeout);
+            self.finish_poll(monotonic_ns(), emit);
+            return opened;
+        };
+        let r = link.read_timeout(&mut self.buf, timeout);
         let now = monotonic_ns();
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                // A device error (EIO on an unplugged adapter): treat as closed.
+                self.drop_if_plain();
+                self.go_down(LinkDownReason::Closed, emit);
+                self.finish_poll(now, emit);
+                return Err(e);
+            }
+        };
         match r {
             ReadOutcome::Data(n) => {
                 self.counters.bytes += n as u64;
@@ -381,7 +516,14 @@ impl RtkBridgeCore {
                     }
                 }
             }
-            ReadOutcome::Closed => self.go_down(LinkDownReason::Closed, emit),
+            ReadOutcome::Closed => {
+                self.drop_if_plain();
+                self.go_down(LinkDownReason::Closed, emit);
+                if self.link.is_none() {
+                    // Do not spin on a port that hung up: wait out the rest.
+                    self.next_open_ns = now + self.reopen.as_nanos() as u64;
+                }
+            }
             ReadOutcome::Timeout => {
                 if self.up
                     && self
@@ -392,6 +534,18 @@ impl RtkBridgeCore {
                 }
             }
         }
+        self.finish_poll(now, emit);
+        Ok(())
+    }
+
+    /// Serial ports do not reconnect by themselves: close so the next poll reopens.
+    fn drop_if_plain(&mut self) {
+        if matches!(self.spec, TransportSpec::Serial(_)) && self.link.take().is_some() {
+            tracing::warn!("serial port hung up; reopening");
+        }
+    }
+
+    fn finish_poll(&mut self, now: u64, emit: &mut dyn FnMut(BridgeEvent)) {
         if let Some(e) = self.merger.poll(now) {
             self.counters.epochs += 1;
             emit(BridgeEvent::Epoch(e));
@@ -400,18 +554,128 @@ impl RtkBridgeCore {
         self.counters.frames = ds.frames;
         self.counters.garbage_bytes = ds.garbage_bytes;
         self.counters.late_messages = self.merger.stats().late_messages;
-        Ok(())
+    }
+}
+
+/// Turns merged epochs into [`RtkSample`]s: sequence numbers, fix quality
+/// mapping, heading validity, and receiver time unwrapped across UTC midnight.
+#[derive(Debug, Clone)]
+pub struct SampleBuilder {
+    tower_id: u8,
+    receiver_id: u8,
+    heading_accept_float: bool,
+    seq: u64,
+    day_offset_ms: u64,
+    last_tod_ms: Option<u32>,
+}
+
+const DAY_MS: u64 = 86_400_000;
+
+/// Receiver fix quality to the ipc code. PPS counts as an autonomous fix; manual
+/// input and simulator mode are not fixes.
+pub fn ipc_fix(q: FixQuality) -> IpcFix {
+    match q {
+        FixQuality::Autonomous | FixQuality::Pps => IpcFix::Gps,
+        FixQuality::Differential => IpcFix::Dgps,
+        FixQuality::RtkFixed => IpcFix::RtkFixed,
+        FixQuality::RtkFloat => IpcFix::RtkFloat,
+        FixQuality::DeadReckoning => IpcFix::DeadReckoning,
+        FixQuality::NoFix | FixQuality::Manual | FixQuality::Simulation => IpcFix::None,
+    }
+}
+
+impl SampleBuilder {
+    pub fn new(cfg: &BridgeConfig) -> Self {
+        Self {
+            tower_id: cfg.tower_id,
+            receiver_id: cfg.receiver_id,
+            heading_accept_float: cfg.heading_accept_float,
+            seq: 0,
+            day_offset_ms: 0,
+            last_tod_ms: None,
+        }
+    }
+
+    /// Samples built so far.
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// One sample per epoch. An epoch without position gives a sample with fix
+    /// `None` and NaN coordinates, so a lost fix is seen at once, not as staleness.
+    pub fn build(&mut self, e: &Epoch) -> RtkSample {
+        self.seq += 1;
+        let (time_ms, base) = match e.utc_ms_of_day {
+            Some(tod) => {
+                // A step back of more than half a day is midnight, not a glitch.
+                if let Some(last) = self.last_tod_ms
+                    && u64::from(last) > u64::from(tod) + DAY_MS / 2
+                {
+                    self.day_offset_ms += DAY_MS;
+                }
+                self.last_tod_ms = Some(tod);
+                (
+                    self.day_offset_ms + u64::from(tod),
+                    ReceiverTimeBase::UtcTimeOfDayMs,
+                )
+            }
+            None => (0, ReceiverTimeBase::None),
+        };
+        let mut s = RtkSample {
+            seq: self.seq,
+            receive_mono_ns: e.last_rx_ns,
+            receiver_time_ms: time_ms,
+            lat_deg: f64::NAN,
+            lon_deg: f64::NAN,
+            height_m: f64::NAN,
+            heading_deg: f64::NAN,
+            hdop: f32::NAN,
+            heading_std_deg: f32::NAN,
+            tower_id: self.tower_id,
+            receiver_id: self.receiver_id,
+            fix_quality: IpcFix::None.code(),
+            satellites: 0,
+            heading_valid: 0,
+            time_base: base.code(),
+            _reserved: [0; 2],
+        };
+        if let Some(p) = &e.position {
+            s.fix_quality = ipc_fix(p.quality).code();
+            if p.quality.has_position() {
+                s.lat_deg = p.lat_deg;
+                s.lon_deg = p.lon_deg;
+                s.height_m = p.height_m.unwrap_or(f64::NAN);
+            }
+            s.satellites = p.num_sats.unwrap_or(0);
+            s.hdop = p.hdop.map_or(f32::NAN, |h| h as f32);
+        }
+        if let Some(h) = &e.heading {
+            let ok = match h.quality {
+                // HDT has no quality; receivers leave the field empty when invalid.
+                None => true,
+                Some(FixQuality::RtkFixed) => true,
+                Some(FixQuality::RtkFloat) => self.heading_accept_float,
+                Some(_) => false,
+            };
+            if ok && h.heading_deg.is_finite() {
+                s.heading_deg = h.heading_deg.rem_euclid(360.0);
+                s.heading_valid = 1;
+                s.heading_std_deg = h.sd_deg.map_or(f32::NAN, |d| d as f32);
+            }
+        }
+        s
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gnss::epoch::{HeadingFix, PositionFix};
 
     const CFG: &str = r#"
-instance = "rtk-tower0"
-receiver_id = 0
-[receiver]
+instance = "irr"
+tower_id = 0
+[gnss]
 messages = ["gga", "hdt"]
 [transport]
 kind = "serial"
@@ -419,44 +683,146 @@ path = "/dev/ttyUSB0"
 baud = 115200
 "#;
 
+    fn cfg(text: &str) -> Result<BridgeConfig, ConfigError> {
+        RawBridgeConfig::from_toml(text)?.validate(&Overrides::default())
+    }
+
+    fn field_of(r: Result<BridgeConfig, ConfigError>) -> &'static str {
+        match r {
+            Err(ConfigError::Field { field, .. }) => field,
+            other => panic!("expected a field error, got {other:?}"),
+        }
+    }
+
     #[test]
-    fn config_validates_and_names_fields() {
-        let c = RawBridgeConfig::from_toml(CFG).unwrap().validate().unwrap();
+    fn config_defaults_and_overrides() {
+        let c = cfg(CFG).unwrap();
         assert_eq!(c.merge.expected, kinds::GGA | kinds::HDT);
         assert_eq!(c.link_timeout, Duration::from_millis(1000));
-        let bad = CFG.replace("\"hdt\"", "\"hdx\"");
-        match RawBridgeConfig::from_toml(&bad).unwrap().validate() {
-            Err(ConfigError::Field { field, .. }) => assert_eq!(field, "receiver.messages"),
-            other => panic!("{other:?}"),
-        }
-        let bad = CFG.replace("\"gga\", ", "");
-        assert!(matches!(
-            RawBridgeConfig::from_toml(&bad).unwrap().validate(),
-            Err(ConfigError::Field {
-                field: "receiver.messages",
-                ..
+        assert_eq!((c.receiver.as_str(), c.id.as_str()), ("tower0", "tower0"));
+        assert_eq!(c.heartbeat, Duration::from_millis(50));
+        let raw = RawBridgeConfig::from_toml(CFG).unwrap();
+        let c = raw
+            .validate(&Overrides {
+                instance: Some("other".into()),
+                time_scale: Some(10.0),
             })
-        ));
-        let bad = format!("{CFG}\n[timing]\nlink_timeout_ms = 5\n");
+            .unwrap();
+        assert_eq!(c.instance, "other");
+        // Machine-time durations shrink by K; wall ones do not.
+        assert_eq!(c.link_timeout, Duration::from_millis(100));
+        assert_eq!(c.merge.max_wait_ns, 6_000_000);
+        assert_eq!(c.heartbeat, Duration::from_millis(50));
+    }
+
+    #[test]
+    fn config_errors_name_the_field() {
+        assert_eq!(
+            field_of(cfg(&CFG.replace("\"hdt\"", "\"hdx\""))),
+            "gnss.messages"
+        );
+        assert_eq!(
+            field_of(cfg(&CFG.replace("\"gga\", ", ""))),
+            "gnss.messages"
+        );
+        assert_eq!(
+            field_of(cfg(&format!("{CFG}\n[timing]\nlink_timeout_ms = 5\n"))),
+            "timing.link_timeout_ms"
+        );
+        assert_eq!(
+            field_of(cfg(&format!("{CFG}\n[timing]\nheartbeat_wall_ms = 500\n"))),
+            "timing.heartbeat_wall_ms"
+        );
+        assert_eq!(
+            field_of(cfg(&CFG.replace("tower_id = 0", "tower_id = 8"))),
+            "tower_id"
+        );
+        assert_eq!(
+            field_of(cfg(
+                &CFG.replace("tower_id = 0", "tower_id = 0\ntime_scale = 0.5")
+            )),
+            "time_scale"
+        );
+        assert_eq!(
+            field_of(cfg(&CFG.replace("\"irr\"", "\"Irr X\""))),
+            "instance"
+        );
+        assert_eq!(
+            field_of(cfg(&CFG.replace("instance = \"irr\"", ""))),
+            "instance"
+        );
         assert!(matches!(
-            RawBridgeConfig::from_toml(&bad).unwrap().validate(),
-            Err(ConfigError::Field {
-                field: "timing.link_timeout_ms",
-                ..
-            })
-        ));
-        let bad = CFG.replace("receiver_id = 0", "receiver_id = 0\ncolour = 1");
-        assert!(matches!(
-            RawBridgeConfig::from_toml(&bad),
+            cfg(&CFG.replace("tower_id = 0", "tower_id = 0\ncolour = 1")),
             Err(ConfigError::Parse(_))
         ));
-        let bad = CFG.replace("rtk-tower0", "RTK tower");
         assert!(matches!(
-            RawBridgeConfig::from_toml(&bad).unwrap().validate(),
-            Err(ConfigError::Field {
-                field: "instance",
-                ..
-            })
+            cfg(&CFG.replace("baud = 115200", "baud = 12345")),
+            Err(ConfigError::Transport(_))
         ));
+    }
+
+    fn epoch(tod: u32, q: FixQuality, hq: Option<FixQuality>) -> Epoch {
+        Epoch {
+            utc_ms_of_day: Some(tod),
+            position: Some(PositionFix {
+                lat_deg: 34.5,
+                lon_deg: 108.9,
+                height_m: Some(400.0),
+                quality: q,
+                num_sats: Some(21),
+                hdop: Some(0.7),
+                sigma_h_m: None,
+                diff_age_s: None,
+                rx_ns: 5,
+            }),
+            heading: Some(HeadingFix {
+                heading_deg: 361.5,
+                pitch_deg: None,
+                quality: hq,
+                sd_deg: Some(0.1),
+                baseline_m: None,
+                rx_ns: 6,
+            }),
+            velocity: None,
+            seen: kinds::GGA | kinds::HPR,
+            first_rx_ns: 5,
+            last_rx_ns: 6,
+            complete: true,
+        }
+    }
+
+    #[test]
+    fn samples_map_quality_heading_and_time() {
+        let c = cfg(&CFG.replace("tower_id = 0", "tower_id = 3")).unwrap();
+        let mut b = SampleBuilder::new(&c);
+        let s = b.build(&epoch(
+            86_399_900,
+            FixQuality::RtkFixed,
+            Some(FixQuality::RtkFixed),
+        ));
+        assert_eq!((s.seq, s.tower_id, s.satellites), (1, 3, 21));
+        assert_eq!(s.fix_quality, IpcFix::RtkFixed.code());
+        assert_eq!(s.receive_mono_ns, 6);
+        assert_eq!(s.receiver_time_ms, 86_399_900);
+        assert_eq!(s.time_base, ReceiverTimeBase::UtcTimeOfDayMs.code());
+        assert_eq!(s.heading_valid, 1);
+        assert!((s.heading_deg - 1.5).abs() < 1e-9);
+        // Midnight: time keeps counting up.
+        let s = b.build(&epoch(
+            100,
+            FixQuality::RtkFloat,
+            Some(FixQuality::RtkFloat),
+        ));
+        assert_eq!(s.receiver_time_ms, 86_400_100);
+        assert_eq!(s.fix_quality, IpcFix::RtkFloat.code());
+        assert_eq!(s.heading_valid, 0, "float heading rejected by default");
+        // No position: fix None, NaN coordinates, still a sample.
+        let mut e = epoch(200, FixQuality::NoFix, None);
+        e.position.as_mut().unwrap().quality = FixQuality::NoFix;
+        let s = b.build(&e);
+        assert_eq!(s.fix_quality, IpcFix::None.code());
+        assert!(s.lat_deg.is_nan());
+        assert_eq!(s.heading_valid, 1, "HDT heading carries no quality");
+        assert_eq!(s.seq, 3);
     }
 }

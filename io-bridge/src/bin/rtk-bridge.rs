@@ -1,0 +1,175 @@
+//! rtk-bridge: one RTK receiver (serial port, TCP client or allowlisted TCP server
+//! for a 4G DTU) to `RtkSample`s on `fieldctl/<instance>/rtk/<receiver>`.
+//!
+//! Thin glue over `io_bridge::gnss::bridge`: decoding, epoch merging, link
+//! supervision and the sample mapping live there. This file opens the iceoryx2
+//! ports, publishes, heartbeats on `hb/rtk-bridge/<id>` and logs. It has no
+//! actuator, so the safety state does not change what it does.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
+use clap::Parser;
+use fieldctl_ipc::ports::{self, Publisher};
+use fieldctl_ipc::time::monotonic_ns;
+use fieldctl_ipc::{Heartbeat, Names, Role, RtkSample, health};
+use iceoryx2::prelude::SignalHandlingMode;
+use io_bridge::gnss::bridge::{
+    BridgeEvent, Overrides, RawBridgeConfig, RtkBridgeCore, SampleBuilder,
+};
+
+#[derive(Parser, Debug)]
+#[command(about = "RTK receiver bridge (NMEA / Unicore / UBX) to fieldctl RtkSample")]
+struct Args {
+    /// Bridge configuration (TOML, see docs/configuration.md).
+    #[arg(long)]
+    config: std::path::PathBuf,
+    /// iceoryx2 machine-instance prefix (overrides the file).
+    #[arg(long)]
+    instance: Option<String>,
+    /// Time scale K >= 1 (overrides the file).
+    #[arg(long)]
+    time_scale: Option<f64>,
+}
+
+/// Logs the first wire error of every second and counts the rest, so a noisy
+/// line cannot flood the log.
+struct ErrorLog {
+    window_start: Instant,
+    suppressed: u64,
+}
+
+impl ErrorLog {
+    fn log(&mut self, e: &io_bridge::gnss::DecodeError) {
+        if self.window_start.elapsed() >= Duration::from_secs(1) {
+            if self.suppressed > 0 {
+                tracing::warn!(
+                    count = self.suppressed,
+                    "further wire errors in the last second"
+                );
+            }
+            self.window_start = Instant::now();
+            self.suppressed = 0;
+            tracing::warn!(error = %e, "wire error");
+        } else {
+            self.suppressed += 1;
+            tracing::debug!(error = %e, "wire error");
+        }
+    }
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let args = Args::parse();
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("reading {}", args.config.display()))?;
+    let cfg = RawBridgeConfig::from_toml(&text)
+        .and_then(|raw| {
+            raw.validate(&Overrides {
+                instance: args.instance.clone(),
+                time_scale: args.time_scale,
+            })
+        })
+        .with_context(|| format!("config {}", args.config.display()))?;
+
+    let names = Names::for_instance(&cfg.instance)?;
+    let node = ports::open_node(
+        &names,
+        Role::RtkBridge,
+        &cfg.id,
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
+    let topic = names.rtk(&cfg.receiver)?;
+    let out: Publisher<RtkSample> = ports::publisher(&node, &topic)?;
+    let hb: Publisher<Heartbeat> =
+        ports::publisher(&node, &names.heartbeat(Role::RtkBridge, &cfg.id)?)?;
+    tracing::info!(service = topic.name(), tower = cfg.tower_id, k = cfg.time_scale,
+        transport = ?cfg.transport, "rtk-bridge starting");
+
+    let mut core = RtkBridgeCore::new(&cfg);
+    let mut builder = SampleBuilder::new(&cfg);
+    let mut errors = ErrorLog {
+        window_start: Instant::now() - Duration::from_secs(2),
+        suppressed: 0,
+    };
+    let mut hb_seq = 0u64;
+    let mut last_hb = 0u64;
+    let mut last_status = Instant::now();
+    let mut last_open_error = Instant::now() - Duration::from_secs(60);
+    let hb_ns = cfg.heartbeat.as_nanos() as u64;
+    let beat = |seq: u64, health: u32| Heartbeat {
+        seq,
+        mono_ns: monotonic_ns(),
+        health,
+        pid: std::process::id(),
+        instance_id: u32::from(cfg.tower_id),
+        role: Role::RtkBridge.code(),
+        ..Default::default()
+    };
+
+    // `wait(ZERO)` only checks for SIGTERM/SIGINT; the read below is the wait.
+    while node.wait(Duration::ZERO).is_ok() {
+        let r = core.poll(Duration::from_millis(10), &mut |ev| match ev {
+            BridgeEvent::Epoch(e) => {
+                let s = builder.build(&e);
+                if let Err(err) = ports::send(&out, s) {
+                    tracing::warn!(error = ?err, "publishing RtkSample failed");
+                }
+            }
+            BridgeEvent::LinkUp => tracing::info!("receiver data flowing"),
+            BridgeEvent::LinkDown(reason) => {
+                tracing::warn!(?reason, "receiver link lost");
+            }
+            BridgeEvent::WireError(e) => errors.log(&e),
+        });
+        if let Err(e) = r
+            && last_open_error.elapsed() >= Duration::from_secs(5)
+        {
+            tracing::warn!(error = %e, link = %core.describe_link(), "receiver link error");
+            last_open_error = Instant::now();
+        }
+        let now = monotonic_ns();
+        if now.saturating_sub(last_hb) >= hb_ns {
+            hb_seq += 1;
+            last_hb = now;
+            let h = if core.link_up() {
+                health::OK
+            } else {
+                health::DEGRADED
+            };
+            let _ = ports::send(&hb, beat(hb_seq, h));
+        }
+        if last_status.elapsed() >= Duration::from_secs(10) {
+            last_status = Instant::now();
+            let c = core.counters();
+            tracing::info!(
+                samples = builder.seq(),
+                frames = c.frames,
+                bad_checksum = c.bad_checksum,
+                truncated = c.truncated,
+                too_long = c.too_long,
+                bad_field = c.bad_field,
+                garbage_bytes = c.garbage_bytes,
+                late = c.late_messages,
+                link_losses = c.link_losses,
+                "status"
+            );
+        }
+    }
+    let _ = ports::send(&hb, beat(hb_seq + 1, health::STOPPING));
+    let c = core.counters();
+    tracing::info!(
+        samples = builder.seq(),
+        frames = c.frames,
+        errors = c.errors(),
+        link_losses = c.link_losses,
+        "rtk-bridge stopped"
+    );
+    Ok(())
+}

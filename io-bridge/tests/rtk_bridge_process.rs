@@ -1,0 +1,441 @@
+//! `rtk-bridge` as a real process against `rtk-emulator` as a real process, over
+//! a real pty and real TCP sockets, publishing over iceoryx2 to this test's
+//! subscriber. Every test uses its own iceoryx2 instance and temp dir, so they run
+//! in parallel. Timeouts are generous (loaded 2-core CI); nothing here asserts a
+//! timing figure.
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::os::fd::FromRawFd;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::ports::{self, Subscriber};
+use fieldctl_ipc::{FixQuality, Heartbeat, Names, ReceiverTimeBase, Role, RtkSample, health};
+use iceoryx2::prelude::SignalHandlingMode;
+
+const BRIDGE: &str = env!("CARGO_BIN_EXE_rtk-bridge");
+const EMULATOR: &str = env!("CARGO_BIN_EXE_rtk-emulator");
+const WAIT: Duration = Duration::from_secs(30);
+
+/// Kills (SIGKILL) the child if the test ends without stopping it.
+struct Proc {
+    child: Option<Child>,
+    name: &'static str,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, cmd: &mut Command) -> Self {
+        let child = cmd.spawn().unwrap_or_else(|e| panic!("spawn {name}: {e}"));
+        Self {
+            child: Some(child),
+            name,
+        }
+    }
+    fn child(&mut self) -> &mut Child {
+        self.child.as_mut().expect("running")
+    }
+    fn alive(&mut self) -> bool {
+        matches!(self.child().try_wait(), Ok(None))
+    }
+    /// SIGTERM, then wait; returns the exit status and stderr.
+    fn terminate(mut self) -> (std::process::ExitStatus, String) {
+        let mut c = self.child.take().expect("running");
+        // SAFETY: plain kill(2) on our own child's pid.
+        unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGTERM) };
+        let deadline = Instant::now() + WAIT;
+        loop {
+            if let Some(st) = c.try_wait().expect("wait") {
+                let mut err = String::new();
+                if let Some(mut e) = c.stderr.take() {
+                    let _ = std::io::Read::read_to_string(&mut e, &mut err);
+                }
+                return (st, err);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} ignored SIGTERM for {WAIT:?}",
+                self.name
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    fn kill(mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(c) = self.child.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn unique_instance(tag: &str) -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!(
+        "rtkt-{tag}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// Starts the emulator and returns it with its first stdout line (`pty ...`,
+/// `tcp <addr>`, `dial <addr>`).
+fn emulator(args: &[&str]) -> (Proc, String) {
+    let mut p = Proc::spawn(
+        "rtk-emulator",
+        Command::new(EMULATOR)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null()),
+    );
+    let out = p.child().stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(out)
+        .read_line(&mut line)
+        .expect("ready line");
+    assert!(!line.is_empty(), "emulator exited before it was ready");
+    (p, line.trim().to_owned())
+}
+
+fn bridge(dir: &Path, instance: &str, config: &str) -> Proc {
+    let path = dir.join("rtk-bridge.toml");
+    std::fs::write(&path, config).unwrap();
+    Proc::spawn(
+        "rtk-bridge",
+        Command::new(BRIDGE)
+            .arg("--config")
+            .arg(&path)
+            .args(["--instance", instance])
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped()),
+    )
+}
+
+struct Listener {
+    _node: fieldctl_ipc::Node,
+    rtk: Subscriber<RtkSample>,
+    hb: Subscriber<Heartbeat>,
+}
+
+fn listen(instance: &str, receiver: &str) -> Listener {
+    let names = Names::for_instance(instance).unwrap();
+    let node = ports::open_node(&names, Role::Cli, "test", SignalHandlingMode::Disabled).unwrap();
+    let rtk = ports::subscriber(&node, &names.rtk(receiver).unwrap()).unwrap();
+    let hb =
+        ports::subscriber(&node, &names.heartbeat(Role::RtkBridge, receiver).unwrap()).unwrap();
+    Listener {
+        _node: node,
+        rtk,
+        hb,
+    }
+}
+
+/// Collects samples until `pred` holds for `n` of them (or panics after WAIT).
+fn wait_samples(
+    l: &Listener,
+    n: usize,
+    bridge: &mut Proc,
+    pred: impl Fn(&RtkSample) -> bool,
+) -> Vec<RtkSample> {
+    let deadline = Instant::now() + WAIT;
+    let mut got = Vec::new();
+    while got.len() < n {
+        assert!(bridge.alive(), "rtk-bridge died");
+        assert!(
+            Instant::now() < deadline,
+            "only {} matching samples in {WAIT:?}",
+            got.len()
+        );
+        while let Some(s) = l.rtk.receive().unwrap() {
+            if pred(s.payload()) {
+                got.push(*s.payload());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    got
+}
+
+fn near_origin(s: &RtkSample) -> bool {
+    s.fix_quality == FixQuality::RtkFixed.code()
+        && (s.lat_deg - 34.2611).abs() < 1e-6
+        && (s.lon_deg - 108.9422).abs() < 1e-6
+}
+
+fn check_samples(v: &[RtkSample], tower: u8) {
+    for w in v.windows(2) {
+        assert!(w[1].seq > w[0].seq, "seq must increase");
+        assert!(w[1].receiver_time_ms > w[0].receiver_time_ms);
+        assert!(w[1].receive_mono_ns >= w[0].receive_mono_ns);
+    }
+    for s in v {
+        assert_eq!(s.tower_id, tower);
+        assert_eq!(s.time_base, ReceiverTimeBase::UtcTimeOfDayMs.code());
+        assert_eq!(s.satellites, 24);
+        assert_eq!(s.heading_valid, 1);
+        assert!((s.heading_deg - 90.0).abs() < 0.01, "{}", s.heading_deg);
+        assert!(s.receive_mono_ns > 0);
+    }
+}
+
+fn drain_heartbeats(l: &Listener) -> Vec<Heartbeat> {
+    let mut v = Vec::new();
+    while let Some(h) = l.hb.receive().unwrap() {
+        v.push(*h.payload());
+    }
+    v
+}
+
+#[test]
+fn pty_stream_with_wire_faults_and_emulator_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("rtk-tower0");
+    let link_s = link.to_str().unwrap().to_owned();
+    // Every 4th epoch corrupted (checksum), every 6th preceded by noise, every 9th cut.
+    let emu_args = [
+        "--pty",
+        "--pty-link",
+        &link_s,
+        "--messages",
+        "gga,hdt,gst",
+        "--rate-hz",
+        "20",
+        "--corrupt-every",
+        "4",
+        "--noise-every",
+        "6",
+        "--truncate-every",
+        "9",
+    ];
+    let (emu, _) = emulator(&emu_args);
+    let instance = unique_instance("pty");
+    let l = listen(&instance, "tower0");
+    let mut br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 0
+[gnss]
+messages = ["gga", "hdt", "gst"]
+[transport]
+kind = "serial"
+path = "{link_s}"
+baud = 115200
+[timing]
+link_timeout_ms = 500
+reopen_wall_ms = 50
+"#
+        ),
+    );
+    let first = wait_samples(&l, 15, &mut br, near_origin);
+    check_samples(&first, 0);
+    let hbs = drain_heartbeats(&l);
+    assert!(!hbs.is_empty(), "heartbeats");
+    assert!(hbs.iter().all(|h| h.role == Role::RtkBridge.code()));
+    assert!(hbs.iter().any(|h| h.health & health::OK != 0));
+
+    // The receiver disappears: the bridge stays up and reports a degraded link.
+    emu.kill();
+    let deadline = Instant::now() + WAIT;
+    loop {
+        assert!(br.alive(), "rtk-bridge died when the pty closed");
+        let hbs = drain_heartbeats(&l);
+        if hbs.iter().any(|h| h.health & health::DEGRADED != 0) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no degraded heartbeat");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // It comes back on a new pty behind the same path: samples resume.
+    let (_emu2, _) = emulator(&emu_args);
+    let last_seq = first.last().unwrap().seq;
+    let again = wait_samples(&l, 10, &mut br, |s| near_origin(s) && s.seq > last_seq);
+    check_samples(&again, 0);
+
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(
+        log.contains("checksum"),
+        "checksum errors are logged:\n{log}"
+    );
+    assert!(log.contains("receiver link lost"), "{log}");
+    assert!(log.contains("rtk-bridge stopped"), "{log}");
+}
+
+#[test]
+fn tcp_client_reconnects_after_emulator_restart_ubx() {
+    let dir = tempfile::tempdir().unwrap();
+    let (emu, line) = emulator(&[
+        "--tcp-listen",
+        "127.0.0.1:0",
+        "--messages",
+        "nav-pvt,nav-relposned",
+        "--rate-hz",
+        "20",
+    ]);
+    let addr = line.strip_prefix("tcp ").expect("tcp line").to_owned();
+    let instance = unique_instance("tcpc");
+    let l = listen(&instance, "tower2");
+    let mut br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 2
+[gnss]
+messages = ["nav-pvt", "nav-relposned"]
+[transport]
+kind = "tcp-client"
+addr = "{addr}"
+backoff_initial_ms = 20
+backoff_max_ms = 200
+[timing]
+link_timeout_ms = 500
+"#
+        ),
+    );
+    let first = wait_samples(&l, 10, &mut br, near_origin);
+    check_samples(&first, 2);
+    emu.kill();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(br.alive());
+    // Same port again (std listeners set SO_REUSEADDR).
+    let (_emu2, _) = emulator(&[
+        "--tcp-listen",
+        &addr,
+        "--messages",
+        "nav-pvt,nav-relposned",
+        "--rate-hz",
+        "20",
+    ]);
+    let last_seq = first.last().unwrap().seq;
+    let again = wait_samples(&l, 10, &mut br, |s| near_origin(s) && s.seq > last_seq);
+    check_samples(&again, 2);
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+}
+
+/// A TCP stream from a chosen loopback source address (std cannot bind before
+/// connect).
+fn connect_from(src: [u8; 4], dst: SocketAddr) -> std::io::Result<TcpStream> {
+    let SocketAddr::V4(dst) = dst else {
+        panic!("v4 only")
+    };
+    // SAFETY: plain socket calls on a descriptor we own; sockaddr_in is fully
+    // initialised; the fd is handed to TcpStream exactly once.
+    unsafe {
+        let fd = libc::socket(libc::AF_INET, libc::SOCK_STREAM | libc::SOCK_CLOEXEC, 0);
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let stream = TcpStream::from_raw_fd(fd);
+        let mut a: libc::sockaddr_in = std::mem::zeroed();
+        a.sin_family = libc::AF_INET as libc::sa_family_t;
+        a.sin_addr.s_addr = u32::from_ne_bytes(src);
+        let len = std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t;
+        if libc::bind(fd, (&a as *const libc::sockaddr_in).cast(), len) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        a.sin_addr.s_addr = u32::from_ne_bytes(dst.ip().octets());
+        a.sin_port = dst.port().to_be();
+        if libc::connect(fd, (&a as *const libc::sockaddr_in).cast(), len) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(stream)
+    }
+}
+
+#[test]
+fn tcp_server_drops_a_peer_not_on_the_allowlist() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let instance = unique_instance("tcps");
+    let l = listen(&instance, "tower1");
+    let mut br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 1
+[gnss]
+messages = ["gga", "uniheadinga"]
+[transport]
+kind = "tcp-server"
+listen = "127.0.0.1:{port}"
+allowed_peers = ["127.0.0.1"]
+"#
+        ),
+    );
+    // A rogue peer from 127.0.0.2 with a well-formed fix somewhere else.
+    let deadline = Instant::now() + WAIT;
+    let mut rogue = loop {
+        match connect_from([127, 0, 0, 2], addr) {
+            Ok(s) => break s,
+            Err(e) => {
+                assert!(Instant::now() < deadline, "bridge never listened: {e}");
+                assert!(br.alive(), "rtk-bridge died");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    };
+    let gga = b"$GNGGA,092725.00,4717.11399,N,00833.91590,E,4,08,1.01,499.6,M,48.0,M,,*44\r\n";
+    rogue
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let closed_at = Instant::now() + WAIT;
+    let mut closed = false;
+    while Instant::now() < closed_at {
+        if rogue.write_all(gga).is_err() {
+            closed = true;
+            break;
+        }
+        let mut b = [0u8; 16];
+        match std::io::Read::read(&mut rogue, &mut b) {
+            Ok(0) => {
+                closed = true;
+                break;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => {
+                closed = true;
+                break;
+            }
+            _ => {}
+        }
+    }
+    assert!(closed, "the bridge kept a non-allowlisted peer");
+    // The allowed emulator dials in from 127.0.0.1 and its fixes arrive.
+    let (_emu, _) = emulator(&[
+        "--tcp-connect",
+        &addr.to_string(),
+        "--messages",
+        "gga,uniheadinga",
+        "--rate-hz",
+        "20",
+    ]);
+    let got = wait_samples(&l, 10, &mut br, |_| true);
+    assert!(
+        got.iter().all(near_origin),
+        "a sample came from the rogue peer: {got:?}"
+    );
+    check_samples(&got, 1);
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(log.contains("not on the allowlist"), "{log}");
+    assert!(log.contains("127.0.0.2"), "{log}");
+}
