@@ -104,6 +104,8 @@ struct Slot {
     fb: DriveFeedback,
     /// Shutdown: a stop was written (or tried to the end).
     stop_done: bool,
+    /// The last stop write failed all attempts.
+    stop_failed: bool,
 }
 
 /// Counters of the bus engine (the master's wire counters plus per-job outcomes).
@@ -126,6 +128,7 @@ pub struct VfdBus {
     job: Option<Job>,
     rr_write: usize,
     rr_poll: usize,
+    last_was_write: bool,
     shutting_down: bool,
     dirty: bool,
     seq: u64,
@@ -194,6 +197,7 @@ impl VfdBus {
                         ..Default::default()
                     },
                     stop_done: false,
+                    stop_failed: false,
                 }
             })
             .collect();
@@ -204,6 +208,7 @@ impl VfdBus {
             job: None,
             rr_write: 0,
             rr_poll: 0,
+            last_was_write: false,
             shutting_down: false,
             dirty: false,
             seq: 0,
@@ -314,80 +319,128 @@ impl VfdBus {
         u64::MAX
     }
 
+    /// A stop after a run: goes out before anything else, and a first failure does
+    /// not hold it back (a second one does, for a poll period, so a dead drive cannot
+    /// take the whole bus).
+    fn urgent_stop(s: &Slot, now_ns: u64) -> bool {
+        !s.desired.run
+            && s.written.is_some_and(|w| w.run)
+            && (!s.stop_failed || now_ns >= s.skip_until_ns)
+    }
+
     fn pending_write(&self, s: &Slot, now_ns: u64) -> bool {
-        // A stop after a run is never held back by a failed earlier transaction.
-        let stopping = !s.desired.run && s.written.is_none_or(|w| w.run);
-        if now_ns < s.skip_until_ns && !stopping {
+        if Self::urgent_stop(s, now_ns) {
+            return true;
+        }
+        if now_ns < s.skip_until_ns {
             return false;
         }
+        let since = now_ns.saturating_sub(s.last_write_ns);
         match s.written {
             None => true,
-            Some(w) => {
-                w != s.desired
-                    || now_ns.saturating_sub(s.last_write_ns) >= self.timing.refresh_period_ns
-            }
+            Some(w) if w == s.desired => since >= self.timing.refresh_period_ns,
+            // New values or new stamps: at most once per write period, so a kernel
+            // running at 100 Hz cannot starve the status polls.
+            Some(_) => since >= self.timing.write_period_ns,
         }
     }
 
+    fn write_job(&self, i: usize) -> Job {
+        let s = &self.slots[i];
+        let d = s.desired;
+        let ops = if s.spec.map.control_and_setpoint_adjacent() {
+            [Some(Op::WriteBoth), None, None]
+        } else if d.run {
+            [Some(Op::WriteSetpoint), Some(Op::WriteControl), None]
+        } else {
+            // Stop first; the zero setpoint can follow.
+            [Some(Op::WriteControl), Some(Op::WriteSetpoint), None]
+        };
+        Job {
+            drive: i,
+            ops,
+            next: 0,
+            attempt: 0,
+            desired: d,
+            is_write: true,
+        }
+    }
+
+    fn poll_job(&self, i: usize) -> Job {
+        let s = &self.slots[i];
+        let mut ops = [None; MAX_GROUPS];
+        for (g, op) in ops.iter_mut().enumerate().take(s.n_groups) {
+            *op = Some(Op::Read(g as u8));
+        }
+        Job {
+            drive: i,
+            ops,
+            next: 0,
+            attempt: 0,
+            desired: s.desired,
+            is_write: false,
+        }
+    }
+
+    /// Round robin from `start` over the slots matching `want`.
+    fn find(&self, start: usize, want: impl Fn(&Slot) -> bool) -> Option<usize> {
+        let n = self.slots.len();
+        (0..n)
+            .map(|k| (start + k) % n)
+            .find(|&i| want(&self.slots[i]))
+    }
+
+    /// Order: urgent stops; setpoint writes and polls a full period late (taking
+    /// turns); start-up parameters; due polls.
     fn pick_job(&mut self, now_ns: u64) -> Option<Job> {
         let n = self.slots.len();
-        for k in 0..n {
-            let i = (self.rr_write + k) % n;
-            if self.pending_write(&self.slots[i], now_ns) {
-                self.rr_write = (i + 1) % n;
-                let s = &self.slots[i];
-                let d = s.desired;
-                let ops = if s.spec.map.control_and_setpoint_adjacent() {
-                    [Some(Op::WriteBoth), None, None]
-                } else if d.run {
-                    [Some(Op::WriteSetpoint), Some(Op::WriteControl), None]
-                } else {
-                    // Stop first; the zero setpoint can follow.
-                    [Some(Op::WriteControl), Some(Op::WriteSetpoint), None]
-                };
-                return Some(Job {
-                    drive: i,
-                    ops,
-                    next: 0,
-                    attempt: 0,
-                    desired: d,
-                    is_write: true,
-                });
-            }
+        if let Some(i) = self.find(self.rr_write, |s| Self::urgent_stop(s, now_ns)) {
+            self.rr_write = (i + 1) % n;
+            return Some(self.write_job(i));
         }
         if self.shutting_down {
-            return None;
+            let i = self.find(self.rr_write, |s| {
+                !s.stop_done && self.pending_write(s, now_ns)
+            })?;
+            self.rr_write = (i + 1) % n;
+            return Some(self.write_job(i));
         }
-        for (i, s) in self.slots.iter().enumerate() {
-            if s.comm_timeout_pending && now_ns >= s.skip_until_ns {
-                return Some(Job {
-                    drive: i,
-                    ops: [Some(Op::CommTimeout), None, None],
-                    next: 0,
-                    attempt: 0,
-                    desired: s.desired,
-                    is_write: false,
-                });
-            }
-        }
-        for k in 0..n {
-            let i = (self.rr_poll + k) % n;
-            let s = &self.slots[i];
-            if now_ns >= s.next_poll_ns && now_ns >= s.skip_until_ns {
+        let period = self.timing.poll_period_ns;
+        let poll_ok = |s: &Slot| now_ns >= s.skip_until_ns;
+        let overdue = self.find(self.rr_poll, |s| {
+            poll_ok(s) && s.next_poll_ns > 0 && now_ns >= s.next_poll_ns.saturating_add(period)
+        });
+        let write = self.find(self.rr_write, |s| self.pending_write(s, now_ns));
+        // On a saturated bus writes and late polls take turns.
+        let poll_first = self.last_was_write;
+        match (overdue, write) {
+            (Some(i), _) if poll_first || write.is_none() => {
                 self.rr_poll = (i + 1) % n;
-                let mut ops = [None; MAX_GROUPS];
-                for (g, op) in ops.iter_mut().enumerate().take(s.n_groups) {
-                    *op = Some(Op::Read(g as u8));
-                }
-                return Some(Job {
-                    drive: i,
-                    ops,
-                    next: 0,
-                    attempt: 0,
-                    desired: s.desired,
-                    is_write: false,
-                });
+                self.last_was_write = false;
+                return Some(self.poll_job(i));
             }
+            (_, Some(i)) => {
+                self.rr_write = (i + 1) % n;
+                self.last_was_write = true;
+                return Some(self.write_job(i));
+            }
+            _ => {}
+        }
+        self.last_was_write = false;
+        if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
+            let s = &self.slots[i];
+            return Some(Job {
+                drive: i,
+                ops: [Some(Op::CommTimeout), None, None],
+                next: 0,
+                attempt: 0,
+                desired: s.desired,
+                is_write: false,
+            });
+        }
+        if let Some(i) = self.find(self.rr_poll, |s| poll_ok(s) && now_ns >= s.next_poll_ns) {
+            self.rr_poll = (i + 1) % n;
+            return Some(self.poll_job(i));
         }
         None
     }
@@ -566,6 +619,7 @@ impl VfdBus {
             _ if job.is_write => {
                 s.written = Some(job.desired);
                 s.last_write_ns = now_ns;
+                s.stop_failed = false;
                 if matches!(s.exception, Some((fc, _)) if fc == FC_WRITE_SINGLE || fc == FC_WRITE_MULTIPLE)
                 {
                     s.exception = None;
@@ -616,8 +670,11 @@ impl VfdBus {
                 s.fb.online = 0;
             }
         }
-        if self.shutting_down && job.is_write && !job.desired.run {
-            s.stop_done = true;
+        if job.is_write && !job.desired.run {
+            s.stop_failed = true;
+            if self.shutting_down {
+                s.stop_done = true;
+            }
         }
         self.dirty = true;
     }
@@ -794,7 +851,8 @@ mod tests {
         assert!(rig.bus.all_stopped_acked());
         assert_eq!(rig.emu.drive(2).unwrap().comm_timeout_s(), 1.0);
         let c = command(7, rig.now, 1, 40.0);
-        rig.run(30, Some(&c), &safety);
+        // Within one write period (100 ms) of the start-up stop.
+        rig.run(130, Some(&c), &safety);
         let d1 = rig.emu.drive(1).unwrap();
         assert!(
             d1.is_running(),
@@ -843,11 +901,27 @@ mod tests {
         assert!(rig.bus.counters().old_epoch_commands >= 1);
         // Fresh command of the new epoch runs; then it goes stale (no new command).
         let c = command(4, rig.now, 3, 30.0);
-        rig.run(20, Some(&c), &armed(3));
+        rig.run(150, Some(&c), &armed(3));
         assert!(rig.emu.drive(1).unwrap().is_running());
         rig.run(600, Some(&c), &armed(3));
         assert!(!rig.emu.drive(1).unwrap().is_running());
         assert!(!rig.bus.commanding());
+    }
+
+    #[test]
+    fn a_100_hz_kernel_does_not_starve_the_polls() {
+        let mut rig = Rig::new();
+        let safety = armed(1);
+        for k in 0..200u64 {
+            // A new setpoint every 10 ms.
+            let c = command(k + 1, rig.now, 1, 20.0 + (k % 10) as f32);
+            rig.run(10, Some(&c), &safety);
+        }
+        let c = rig.bus.counters();
+        // 2 s: polls every 200 ms per drive, writes at most every 100 ms per drive.
+        assert!(c.polls_done >= 2 * 8, "{c:?}");
+        assert!(c.writes_acked <= 2 * (2000 / 100 + 2), "{c:?}");
+        assert!(c.writes_acked >= 2 * 15, "{c:?}");
     }
 
     #[test]

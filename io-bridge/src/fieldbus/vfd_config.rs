@@ -3,7 +3,8 @@
 //!
 //! Parsed raw ([`RawVfdConfig`], serde, unknown keys rejected) and validated into
 //! [`VfdConfig`]; every error names the key and the allowed range. Durations:
-//! `command_timeout_ms`, `poll_period_ms` and `refresh_period_ms` are machine time
+//! `command_timeout_ms`, `poll_period_ms`, `write_period_ms` and `refresh_period_ms`
+//! are machine time
 //! (divided by the time scale K); `response_timeout_ms` and `heartbeat_ms` are wall
 //! time, because the bus and the IPC run in real time even when the field is sped up.
 
@@ -91,6 +92,11 @@ pub struct RawVfdConfig {
     #[serde(default)]
     pub id: Option<String>,
     pub transport: RawTransport,
+    /// `"rtu"` (serial default: 3.5-character silences from the baud rate) or
+    /// `"stream"` (TCP default: framing by length and CRC only; also for a pty to an
+    /// emulator, which has no line timing).
+    #[serde(default)]
+    pub framing: Option<Framing>,
     /// Wall ms to wait for a reply (default 100, 5..=5000).
     #[serde(default)]
     pub response_timeout_ms: Option<u64>,
@@ -103,6 +109,10 @@ pub struct RawVfdConfig {
     /// Machine ms between status polls of one drive (default 200).
     #[serde(default)]
     pub poll_period_ms: Option<u64>,
+    /// Machine ms between setpoint writes to one drive (default 100); a stop after a
+    /// run is written at once.
+    #[serde(default)]
+    pub write_period_ms: Option<u64>,
     /// Machine ms after which an unchanged setpoint is written again (default 1000).
     #[serde(default)]
     pub refresh_period_ms: Option<u64>,
@@ -110,6 +120,14 @@ pub struct RawVfdConfig {
     #[serde(default)]
     pub heartbeat_ms: Option<u64>,
     pub drive: Vec<RawDrive>,
+}
+
+/// How replies are framed on the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Framing {
+    Rtu,
+    Stream,
 }
 
 /// One validated drive.
@@ -129,6 +147,7 @@ pub struct BusTiming {
     pub retries: u8,
     pub command_timeout_ms: u64,
     pub poll_period_ms: u64,
+    pub write_period_ms: u64,
     pub refresh_period_ms: u64,
     pub heartbeat_ms: u64,
 }
@@ -140,6 +159,7 @@ impl Default for BusTiming {
             retries: 2,
             command_timeout_ms: 500,
             poll_period_ms: 200,
+            write_period_ms: 100,
             refresh_period_ms: 1000,
             heartbeat_ms: 50,
         }
@@ -156,6 +176,7 @@ impl BusTiming {
             retries: self.retries,
             command_timeout_ns: scaled(self.command_timeout_ms),
             poll_period_ns: scaled(self.poll_period_ms),
+            write_period_ns: scaled(self.write_period_ms),
             refresh_period_ns: scaled(self.refresh_period_ms),
         }
     }
@@ -168,6 +189,7 @@ pub struct WallTiming {
     pub retries: u8,
     pub command_timeout_ns: u64,
     pub poll_period_ns: u64,
+    pub write_period_ns: u64,
     pub refresh_period_ns: u64,
 }
 
@@ -352,8 +374,14 @@ impl RawVfdConfig {
             .transport
             .validate()
             .map_err(|e| ConfigError::new(format!("transport.{}", e.field), e.message))?;
-        let baud = match &transport {
-            TransportSpec::Serial(s) => Some(s.baud),
+        let baud = match (&transport, self.framing) {
+            (TransportSpec::Serial(s), None | Some(Framing::Rtu)) => Some(s.baud),
+            (_, Some(Framing::Rtu)) => {
+                return Err(ConfigError::new(
+                    "framing",
+                    "\"rtu\" needs a serial transport; a TCP stream has no line timing (use \"stream\")",
+                ));
+            }
             _ => None,
         };
         let d = BusTiming::default();
@@ -387,6 +415,13 @@ impl RawVfdConfig {
                 self.poll_period_ms,
                 d.poll_period_ms,
                 10,
+                10_000,
+            )?,
+            write_period_ms: range_u64(
+                "write_period_ms",
+                self.write_period_ms,
+                d.write_period_ms,
+                5,
                 10_000,
             )?,
             refresh_period_ms: range_u64(
@@ -502,6 +537,13 @@ comm_timeout_s = 1.5
         assert_eq!(e.field, "transport.baud");
         let e = bad("bus = \"rs485-0\"", "retries = 9\nbus = \"rs485-0\"");
         assert_eq!(e.field, "retries");
+        let e = bad("baud = 19200", "baud = 19200\nframing = \"rs232\"");
+        assert_eq!(e.field, "config");
+        let ok = RawVfdConfig::parse(&GOOD.replace("bus = ", "framing = \"stream\"\nbus = "))
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert_eq!(ok.baud, None);
         let e = bad("slave = 1\n", "slave = 1\nbogus = 3\n");
         assert!(e.message.contains("bogus"), "{e}");
         // The SKI600 map has no built-in comm-loss parameter.
@@ -509,6 +551,21 @@ comm_timeout_s = 1.5
         assert!(e.message.contains("registers.comm_timeout"), "{e}");
         let e = bad("model = \"inovance-md\"", "model = \"acme\"");
         assert_eq!(e.field, "config");
+    }
+
+    #[test]
+    fn shipped_irrigator_config_validates() {
+        let c = RawVfdConfig::parse(include_str!("../../../configs/vfd-irrigator.toml"))
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert_eq!(c.bus, "rs485-0");
+        assert_eq!(c.drives.len(), 6);
+        assert!(
+            c.drives
+                .iter()
+                .all(|d| d.comm_timeout == Some((0x0E04, 10)))
+        );
     }
 
     #[test]
