@@ -67,10 +67,18 @@ pub struct Stack {
 impl Stack {
     /// Writes `stack_toml` into a fresh run dir and starts `supervisor run` on it.
     pub fn start(stack_toml: &str) -> Stack {
+        Self::start_with(stack_toml, &[])
+    }
+
+    /// As [`Self::start`], with more files in the run dir (`{config_dir}` is the run dir).
+    pub fn start_with(stack_toml: &str, files: &[(String, String)]) -> Stack {
         let run_dir = tempfile::Builder::new()
             .prefix("fctl")
             .tempdir()
             .expect("tempdir");
+        for (name, text) in files {
+            std::fs::write(run_dir.path().join(name), text).expect("write config");
+        }
         let cfg = run_dir.path().join("stack.toml");
         std::fs::write(&cfg, stack_toml).expect("write stack");
         let stdout = run_dir.path().join("supervisor.out");
@@ -304,4 +312,17 @@ pub fn arm(stack: &Stack, timeout: Duration) {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// The repository's `configs/` directory.
+pub fn configs_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
+}
+
+/// A TCP port that was free a moment ago (bind to port 0, read, close).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("free port")
 }
