@@ -439,3 +439,77 @@ allowed_peers = ["127.0.0.1"]
     assert!(log.contains("not on the allowlist"), "{log}");
     assert!(log.contains("127.0.0.2"), "{log}");
 }
+
+/// Unicore `$GNHPR` dialect over TCP with scripted quality changes and a silent
+/// receiver: fixed -> float (heading not valid by default) -> silent (link lost,
+/// heartbeat degraded) -> fixed again, all in one bridge run.
+#[test]
+fn quality_changes_and_silence_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_emu, line) = emulator(&[
+        "--tcp-listen",
+        "127.0.0.1:0",
+        "--messages",
+        "gga,hpr",
+        "--rate-hz",
+        "20",
+        "--event",
+        "1.5:quality=float",
+        "--event",
+        "1.5:heading=float",
+        "--event",
+        "3:silent=2",
+        "--event",
+        "3:quality=fixed",
+        "--event",
+        "3:heading=fixed",
+    ]);
+    let addr = line.strip_prefix("tcp ").expect("tcp line").to_owned();
+    let instance = unique_instance("qual");
+    let l = listen(&instance, "tower0");
+    let mut br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 0
+[gnss]
+messages = ["gga", "hpr"]
+[transport]
+kind = "tcp-client"
+addr = "{addr}"
+backoff_initial_ms = 20
+backoff_max_ms = 200
+[timing]
+link_timeout_ms = 400
+"#
+        ),
+    );
+    let fixed = wait_samples(&l, 3, &mut br, near_origin);
+    check_samples(&fixed, 0);
+    let float = wait_samples(&l, 3, &mut br, |s| {
+        s.fix_quality == FixQuality::RtkFloat.code()
+    });
+    for s in &float {
+        assert_eq!(s.heading_valid, 0, "float heading is not valid by default");
+        assert!((s.lat_deg - 34.2611).abs() < 1e-6);
+    }
+    let deadline = Instant::now() + WAIT;
+    loop {
+        assert!(br.alive(), "rtk-bridge died");
+        if drain_heartbeats(&l)
+            .iter()
+            .any(|h| h.health & health::DEGRADED != 0)
+        {
+            break;
+        }
+        assert!(Instant::now() < deadline, "silence not reported");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let last = float.last().unwrap().seq;
+    let back = wait_samples(&l, 3, &mut br, |s| near_origin(s) && s.seq > last);
+    check_samples(&back, 0);
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(log.contains("Silent"), "{log}");
+}
