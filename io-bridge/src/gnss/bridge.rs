@@ -155,6 +155,11 @@ fn ms(
     Ok(Duration::from_millis(v))
 }
 
+/// Smallest wall-clock epoch wait, whatever the time scale.
+pub const MIN_EPOCH_WAIT_WALL: Duration = Duration::from_millis(2);
+/// Smallest wall-clock link timeout, whatever the time scale.
+pub const MIN_LINK_TIMEOUT_WALL: Duration = Duration::from_millis(50);
+
 /// Largest time scale accepted.
 pub const MAX_TIME_SCALE: f64 = 1000.0;
 /// Most towers of one machine (`ipc::MAX_TOWERS`).
@@ -247,20 +252,23 @@ impl RawBridgeConfig {
             ));
         }
         let wall = |d: Duration| Duration::from_secs_f64(d.as_secs_f64() / k);
-        let wait = wall(ms(
+        // At large K the scaled windows would drop below what a loaded host can
+        // schedule; the floors keep an epoch's sentences together and a busy
+        // reader from declaring the link dead.
+        let wait = MIN_EPOCH_WAIT_WALL.max(wall(ms(
             "timing.epoch_wait_ms",
             self.timing.epoch_wait_ms,
             60,
             5,
             1000,
-        )?);
-        let link_timeout = wall(ms(
+        )?));
+        let link_timeout = MIN_LINK_TIMEOUT_WALL.max(wall(ms(
             "timing.link_timeout_ms",
             self.timing.link_timeout_ms,
             1000,
             100,
             60_000,
-        )?);
+        )?));
         let reopen = ms(
             "timing.reopen_wall_ms",
             self.timing.reopen_wall_ms,
@@ -713,6 +721,14 @@ baud = 115200
         assert_eq!(c.link_timeout, Duration::from_millis(100));
         assert_eq!(c.merge.max_wait_ns, 6_000_000);
         assert_eq!(c.heartbeat, Duration::from_millis(50));
+        let c = raw
+            .validate(&Overrides {
+                instance: None,
+                time_scale: Some(1000.0),
+            })
+            .unwrap();
+        assert_eq!(c.link_timeout, MIN_LINK_TIMEOUT_WALL);
+        assert_eq!(c.merge.max_wait_ns, MIN_EPOCH_WAIT_WALL.as_nanos() as u64);
     }
 
     #[test]
