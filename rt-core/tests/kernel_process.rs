@@ -585,3 +585,147 @@ fn bad_config_is_refused_naming_field_and_range() {
         }
     }
 }
+
+#[test]
+fn sprayer_steers_sprays_and_safe_stops() {
+    use fieldctl_ipc::msg::{PumpCommand, SteeringCommand, SteeringStatus, WheelFeedback};
+    let dir = tempfile::tempdir().unwrap();
+    let inst = unique("spr");
+    let cfg = format!(
+        r#"
+instance = "{inst}"
+loop_rate_hz = 100
+machine = "sprayer"
+
+[sprayer]
+controller = "pid"
+row = {{ a = {{ lat_deg = {}, lon_deg = {} }}, b = {{ lat_deg = {}, lon_deg = {} }} }}
+row_spacing_m = 3.0
+rows = 2
+side = "right"
+steer_bus = "can0"
+"#,
+        A.0, A.1, B.0, B.1
+    );
+    let mut k = Kernel::spawn(dir.path(), &cfg, dir.path());
+    let names = Names::for_instance(&inst).unwrap();
+    let node =
+        ports::open_node(&names, Role::Bench, "field", SignalHandlingMode::Disabled).unwrap();
+    let rtk = ports::publisher(&node, &names.rtk_tower(0)).unwrap();
+    let safety = ports::publisher(&node, &names.safety()).unwrap();
+    let steer_status = ports::publisher(&node, &names.steer_status("can0").unwrap()).unwrap();
+    let steer_cmd = ports::subscriber(&node, &names.steer_cmd("can0").unwrap()).unwrap();
+    let pump_cmd = ports::subscriber(&node, &names.pump_cmd()).unwrap();
+    let status = ports::subscriber(&node, &names.kernel_status()).unwrap();
+    let (enu, nav) = NavFrame::from_lla(
+        Lla::from_deg(A.0, A.1, 0.0).unwrap(),
+        Lla::from_deg(B.0, B.1, 0.0).unwrap(),
+    )
+    .unwrap();
+    let mut seq = 0u64;
+    let mut last_steer: Option<SteeringCommand> = None;
+    let mut last_pump: Option<PumpCommand> = None;
+    let mut last_status: Option<KernelStatus> = None;
+    let mut tick = |mode: SafetyMode, epoch: u64, along: f64| {
+        seq += 1;
+        let now = monotonic_ns();
+        let lla = enu.lla_from_enu(&nav.from_nav(along, 0.05)).unwrap();
+        ports::send(
+            &rtk,
+            RtkSample {
+                seq,
+                receive_mono_ns: now,
+                receiver_time_ms: seq * 100,
+                lat_deg: lla.lat_deg(),
+                lon_deg: lla.lon_deg(),
+                heading_deg: 0.0,
+                fix_quality: FixQuality::RtkFixed.code(),
+                heading_valid: 1,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        ports::send(
+            &safety,
+            SafetyState {
+                seq,
+                issued_mono_ns: now,
+                epoch,
+                mode: mode.code(),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        // steering feedback: the wheels are where they were commanded
+        let mut st = SteeringStatus {
+            seq,
+            publish_mono_ns: now,
+            ..Default::default()
+        };
+        for (i, w) in st.wheels.iter_mut().enumerate() {
+            *w = WheelFeedback {
+                ack_mono_ns: now,
+                acked_source_mono_ns: last_steer.map_or(0, |c| c.source_mono_ns),
+                angle_rad: last_steer.map_or(0.0, |c| c.wheels[i].angle_rad),
+                online: 1,
+                ..Default::default()
+            };
+        }
+        ports::send(&steer_status, st).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        if let (Some(c), _) = ports::drain_latest(&steer_cmd).unwrap() {
+            last_steer = Some(c);
+        }
+        if let (Some(c), _) = ports::drain_latest(&pump_cmd).unwrap() {
+            last_pump = Some(c);
+        }
+        if let (Some(c), _) = ports::drain_latest(&status).unwrap() {
+            last_status = Some(c);
+        }
+        (last_steer, last_pump, last_status)
+    };
+    let t0 = Instant::now();
+    let mut along = 1.0;
+    loop {
+        along += 0.01;
+        let (s, p, st) = tick(SafetyMode::Armed, 1, along);
+        let driving = s.is_some_and(|c| c.wheels.iter().all(|w| w.hold == 0 && w.speed_mps > 0.1));
+        let spraying = p.is_some_and(|p| p.on == 1);
+        if driving && spraying && st.is_some_and(|s| s.mode == KernelMode::Running.code()) {
+            let st = st.unwrap();
+            assert_eq!(st.machine, 1);
+            assert_eq!(st.job_state, 2, "spray row: S2");
+            assert!(
+                (st.towers[0].lateral_error_m.abs() - 0.05).abs() < 0.02,
+                "{:?}",
+                st.towers[0]
+            );
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "sprayer never drove: {s:?} {p:?} {st:?}\n{}",
+            k.stderr()
+        );
+    }
+    let t0 = Instant::now();
+    loop {
+        along += 0.01;
+        let (s, p, st) = tick(SafetyMode::SafeStopped, 2, along);
+        let held = s.is_some_and(|c| {
+            c.safety_epoch == 2 && c.wheels.iter().all(|w| w.hold == 1 && w.speed_mps == 0.0)
+        });
+        if held
+            && p.is_some_and(|p| p.on == 0)
+            && st.is_some_and(|s| s.mode == KernelMode::SafeStopped.code())
+        {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "no safe stop: {s:?} {p:?}"
+        );
+    }
+    k.signal(libc::SIGTERM);
+    assert!(k.wait(Duration::from_secs(20)).success(), "{}", k.stderr());
+}

@@ -42,6 +42,7 @@ fn main() -> anyhow::Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let args = Args::parse();
     let ov = Overrides {
@@ -72,6 +73,8 @@ fn main() -> anyhow::Result<()> {
         arena_fallbacks = rep.arena_fallbacks,
         receive_errors = rep.receive_errors,
         send_errors = rep.send_errors,
+        rss_kib = rep.rss_kib,
+        peak_rss_kib = rep.peak_rss_kib,
         "kernel stopped"
     );
     Ok(())

@@ -230,11 +230,40 @@ pub fn hgrm_text(total: &HistSet, counters: &Counters, period_ns: u64) -> String
         counters.loop_allocs.load(Ordering::Relaxed),
         counters.counted_cycles.load(Ordering::Relaxed),
     );
+    s.push_str("# summary (us): kind count p50 p90 p99 p99.9 max saturated\n");
+    for h in &total.hists {
+        let m = h.summary();
+        let us = |v: u64| v as f64 / 1000.0;
+        s.push_str(&format!(
+            "# {} {} {:.1} {:.1} {:.1} {:.1} {:.1} {}\n",
+            h.kind().as_str(),
+            m.count,
+            us(m.p50_ns),
+            us(m.p90_ns),
+            us(m.p99_ns),
+            us(m.p999_ns),
+            us(m.max_ns),
+            m.saturated
+        ));
+    }
+    s.push('\n');
     for h in &total.hists {
         s.push_str(&h.percentile_text());
         s.push('\n');
     }
     s
+}
+
+/// Resident and peak resident memory of this process, KiB (`VmRSS`, `VmHWM`).
+pub fn resident_kib() -> Option<(u64, u64)> {
+    let st = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| {
+        st.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<u64>().ok())
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
 }
 
 #[cfg(test)]

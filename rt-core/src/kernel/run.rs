@@ -73,6 +73,9 @@ pub struct ExitReport {
     pub receive_errors: u64,
     pub send_errors: u64,
     pub rt_notes: Vec<String>,
+    /// Resident / peak resident memory at exit, KiB.
+    pub rss_kib: u64,
+    pub peak_rss_kib: u64,
 }
 
 impl ExitReport {
@@ -181,7 +184,13 @@ pub fn run(cfg: &KernelConfig, ctl: &Control) -> Result<ExitReport, KernelError>
             });
         reporter_stop.store(true, Ordering::Release);
         let _ = reporter.join();
-        result
+        result.map(|mut r| {
+            if let Some((rss, hwm)) = hist::resident_kib() {
+                r.rss_kib = rss;
+                r.peak_rss_kib = hwm;
+            }
+            r
+        })
     })
 }
 
@@ -240,6 +249,7 @@ fn run_loop(
     let mut last_step_seq: u64 = 0;
     let mut last_rt_ms: Option<u64> = None;
     let mut source_ns: u64 = 0;
+    let mut last_steer_ack = 0u64;
     let mut receive_errors = 0u64;
     let mut send_errors = 0u64;
     let mut counted_allocs = 0u64;
@@ -309,14 +319,14 @@ fn run_loop(
         if let Some(sub) = &ports.steer_status {
             match ports::drain_latest(sub) {
                 Ok((Some(s), _)) => {
-                    for w in s.wheels.iter() {
-                        if w.acked_source_mono_ns > 0 && w.ack_mono_ns >= w.acked_source_mono_ns {
-                            // wheels are acknowledged together; record one
-                            if w.ack_mono_ns > inp.last_ack.first().map_or(0, |a| a[0]) {
-                                hs.set().hists[S2A].record(w.ack_mono_ns - w.acked_source_mono_ns);
-                            }
-                            break;
-                        }
+                    // the wheels are acknowledged together: one latency per new ack
+                    let w = &s.wheels[0];
+                    if w.ack_mono_ns > last_steer_ack
+                        && w.acked_source_mono_ns > 0
+                        && w.ack_mono_ns >= w.acked_source_mono_ns
+                    {
+                        last_steer_ack = w.ack_mono_ns;
+                        hs.set().hists[S2A].record(w.ack_mono_ns - w.acked_source_mono_ns);
                     }
                     inp.steer_status = Some(s);
                 }
@@ -650,6 +660,8 @@ fn run_loop(
         receive_errors,
         send_errors,
         rt_notes: Vec::new(),
+        rss_kib: 0,
+        peak_rss_kib: 0,
     })
 }
 
