@@ -1,0 +1,109 @@
+//! Proves that the improved irrigator law's `step` does not allocate, directly and
+//! behind `IrrigatorController` with the sync limit (the kernel's path): a counting
+//! global allocator (thread-local counter) wraps the system allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use rt_core::improved::{ImprovedLaw, ImprovedParams, TowerSample};
+use rt_core::machine::{IrrigatorController, IrrigatorInput};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to `System`; the only addition is a thread-local counter that does
+// not allocate (const-initialised `Cell`).
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocs() -> u64 {
+    ALLOCS.with(|c| c.get())
+}
+
+/// Run `f` and return how many allocations it made on this thread.
+fn count(mut f: impl FnMut()) -> u64 {
+    let before = allocs();
+    f();
+    allocs() - before
+}
+
+#[test]
+fn counter_sees_allocations() {
+    let n = count(|| drop(std::hint::black_box(vec![1u8, 2, 3])));
+    assert!(n >= 1);
+}
+
+/// Closed loop: every tower moves at the ground speed its drive was commanded (a
+/// VFD with an almost instant ramp, which the law's drive model is told).
+#[test]
+fn improved_law_steps_do_not_allocate() {
+    let p = ImprovedParams::seed000(4, 0.01);
+    let mut law = ImprovedLaw::new(p).unwrap();
+    let mut ctl = IrrigatorController::new(ImprovedLaw::new(p).unwrap())
+        .with_sync_limit(0.15)
+        .unwrap();
+    ctl.rearm();
+    let mut a = [TowerSample {
+        valid: true,
+        age: 0.1,
+        ..TowerSample::default()
+    }; 5];
+    for (i, t) in a.iter_mut().enumerate() {
+        t.y = 50.0 * i as f64;
+    }
+    let mut b = a;
+    let mut input = IrrigatorInput {
+        v_s: 0.025,
+        ..IrrigatorInput::default()
+    };
+    for t in b {
+        input.towers.push(t).unwrap();
+    }
+    let dt = 0.1;
+    let n = count(|| {
+        for _ in 0..2000 {
+            let out = law.step(&a, 0.025, dt).unwrap();
+            assert!(out.fault.is_none(), "{:?}", out.fault);
+            a[0].x += 0.5 * (out.speeds[0] + out.speeds[1]) * dt;
+            for (t, v) in a[1..].iter_mut().zip(&out.speeds[2..]) {
+                t.x += v * dt;
+            }
+            for (dst, src) in input.towers.iter_mut().zip(b.iter()) {
+                *dst = *src;
+            }
+            let out = ctl.step(&input, dt);
+            assert!(out.stop.is_none(), "{:?}", out.stop);
+            b[0].x += 0.5 * (out.main_left.speed + out.main_right.speed) * dt;
+            for (i, d) in out.sub.iter().enumerate() {
+                b[i + 1].x += d.speed * dt;
+            }
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations in 4000 steps");
+    assert!(
+        a[0].x > 4.0 && b[0].x > 4.0,
+        "the machine moved: {} {}",
+        a[0].x,
+        b[0].x
+    );
+}
