@@ -188,7 +188,7 @@ fn field_main(
         name,
         progress: !quiet,
     };
-    let out = field::irrigator::run(&cfg, &opts)?;
+    let out = field::run(&cfg, &opts)?;
     let text = out.to_text();
     let js = serde_json::to_string_pretty(&out.to_json())?;
     if let Some(p) = &cfg.report_file {
@@ -200,15 +200,14 @@ fn field_main(
         field::write_atomic(&p, &js)?;
     }
     if let Some(p) = csv {
-        std::fs::write(&p, report::irrigator_csv(&out.series))
-            .with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(&p, out.csv()).with_context(|| format!("writing {}", p.display()))?;
     }
     if json {
         println!("{js}");
     } else {
         print!("{text}");
     }
-    match out.ending {
+    match out.ending() {
         Ending::Completed | Ending::Interrupted => Ok(()),
         Ending::TimeLimit => std::process::exit(2),
     }

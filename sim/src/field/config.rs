@@ -75,6 +75,34 @@ struct RawField {
     #[serde(default)]
     rtk: Vec<RawRtk>,
     vfd: Option<RawVfd>,
+    steer: Option<RawSteer>,
+    imu: Option<RawImu>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSteer {
+    #[serde(default)]
+    pty: Option<String>,
+    #[serde(default)]
+    tcp: Option<String>,
+    /// The wheel nodes halt when no command arrives for this long (machine ms; 0 = never).
+    #[serde(default)]
+    comm_timeout_ms: Option<f64>,
+    /// TPDO (feedback) period, machine ms.
+    #[serde(default)]
+    tpdo_period_ms: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawImu {
+    #[serde(default)]
+    pty: Option<String>,
+    #[serde(default)]
+    tcp: Option<String>,
+    #[serde(default)]
+    slave: Option<u64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -202,6 +230,22 @@ pub struct VfdSpec {
     pub comm_loss_timeout_s: Option<f64>,
 }
 
+/// The emulated slcan adapter with the four CiA 402-style wheel nodes (sprayer).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SteerSpec {
+    pub endpoint: EndpointSpec,
+    /// Machine seconds; 0 = never.
+    pub comm_timeout_s: f64,
+    pub tpdo_period_s: f64,
+}
+
+/// The emulated WT901C485 on its own RS-485 bus (sprayer).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImuSpec {
+    pub endpoint: EndpointSpec,
+    pub slave: u8,
+}
+
 /// A validated field file.
 #[derive(Debug, Clone)]
 pub struct FieldConfig {
@@ -212,7 +256,9 @@ pub struct FieldConfig {
     pub plant_dt_s: f64,
     pub report_file: Option<PathBuf>,
     pub report_json_file: Option<PathBuf>,
-    pub law: IrrigatorVariant,
+    /// Report label of the kernel's law: `paper`/`improved` (irrigator), `pid`/`neuron`
+    /// (sprayer).
+    pub law: String,
     pub end_hold_s: f64,
     pub sensor_link_delay: bool,
     pub gnss_t0: GnssTime,
@@ -220,6 +266,8 @@ pub struct FieldConfig {
     pub site_b: Lla,
     pub rtk: Vec<RtkSpec>,
     pub vfd: Option<VfdSpec>,
+    pub steer: Option<SteerSpec>,
+    pub imu: Option<ImuSpec>,
 }
 
 /// Names accepted in `rtk.messages`: the rtk-bridge's names and their kind bits.
@@ -307,12 +355,6 @@ impl RawField {
             1.0,
             100.0,
         )? / 1e3;
-        let law = match &f.law {
-            Some(s) => IrrigatorVariant::parse("field.law", s).map_err(|_| {
-                invalid("field.law", format!("`{s}` is not one of paper, improved"))
-            })?,
-            None => IrrigatorVariant::Paper,
-        };
         let end_hold_s = range(
             "field.end_hold_s",
             f.end_hold_s.unwrap_or(60.0),
@@ -350,14 +392,41 @@ impl RawField {
         rt_core::geodesy::NavFrame::from_lla(site_a, site_b)
             .map_err(|e| invalid("site", format!("path A -> B: {e}")))?;
 
-        let Machine::Irrigator(irr) = &scenario.machine else {
-            return Err(invalid(
-                "field.scenario",
-                "only irrigator scenarios run in field mode so far",
-            ));
+        let (towers, drives, law) = match &scenario.machine {
+            Machine::Irrigator(irr) => {
+                if self.steer.is_some() || self.imu.is_some() {
+                    return Err(invalid(
+                        if self.steer.is_some() { "steer" } else { "imu" },
+                        "only a sprayer field has steering and an IMU",
+                    ));
+                }
+                let law = match f.law.as_deref() {
+                    None => "paper",
+                    Some(s) => IrrigatorVariant::parse("field.law", s)
+                        .map_err(|_| {
+                            invalid("field.law", format!("`{s}` is not one of paper, improved"))
+                        })?
+                        .as_str(),
+                };
+                (irr.sub_towers + 1, irr.sub_towers + 2, law.to_string())
+            }
+            Machine::Sprayer(_) => {
+                if self.vfd.is_some() {
+                    return Err(invalid("vfd", "a sprayer field has no VFD bus"));
+                }
+                let law = match f.law.as_deref() {
+                    None | Some("neuron") => "neuron",
+                    Some("pid") => "pid",
+                    Some(s) => {
+                        return Err(invalid(
+                            "field.law",
+                            format!("`{s}` is not one of pid, neuron"),
+                        ));
+                    }
+                };
+                (1, 0, law.to_string())
+            }
         };
-        let towers = irr.sub_towers + 1;
-        let drives = irr.sub_towers + 2;
 
         let mut rtk = Vec::new();
         let mut seen = vec![false; towers];
@@ -517,6 +586,42 @@ impl RawField {
             }
         };
 
+        let steer = match &self.steer {
+            None => None,
+            Some(st) => Some(SteerSpec {
+                endpoint: endpoint("steer", &st.pty, &st.tcp)?,
+                comm_timeout_s: range(
+                    "steer.comm_timeout_ms",
+                    st.comm_timeout_ms.unwrap_or(500.0),
+                    0.0,
+                    60_000.0,
+                )? / 1e3,
+                tpdo_period_s: range(
+                    "steer.tpdo_period_ms",
+                    st.tpdo_period_ms.unwrap_or(50.0),
+                    5.0,
+                    1000.0,
+                )? / 1e3,
+            }),
+        };
+        let imu = match &self.imu {
+            None => None,
+            Some(im) => {
+                let slave = im.slave.unwrap_or(0x50);
+                if !(1..=247).contains(&slave) {
+                    return Err(FieldConfigError::Range {
+                        key: "imu.slave".into(),
+                        value: slave.to_string(),
+                        allowed: "1 ..= 247".into(),
+                    });
+                }
+                Some(ImuSpec {
+                    endpoint: endpoint("imu", &im.pty, &im.tcp)?,
+                    slave: slave as u8,
+                })
+            }
+        };
+
         Ok(FieldConfig {
             name,
             scenario_path,
@@ -533,6 +638,8 @@ impl RawField {
             site_b,
             rtk,
             vfd,
+            steer,
+            imu,
         })
     }
 }
@@ -627,5 +734,68 @@ comm_loss_timeout_s = 2.0
         assert!(e.contains("field.scenario"), "{e}");
         let e = err(&BASE.replace("b_lon_deg = 108.94437", "b_lon_deg = 108.9422"));
         assert!(e.contains("site"), "{e}");
+        let e = err(&format!("{BASE}\n[steer]\npty = \"can0\"\n"));
+        assert!(e.contains("`steer`") && e.contains("sprayer"), "{e}");
+        let e = err(&BASE.replace("time_scale = 10", "time_scale = 10\nlaw = \"pid\""));
+        assert!(
+            e.contains("field.law") && e.contains("paper, improved"),
+            "{e}"
+        );
+    }
+
+    const SPRAYER: &str = r#"
+[field]
+scenario = "sprayer-square-hard.toml"
+law = "pid"
+
+[site]
+a_lat_deg = 34.2611
+a_lon_deg = 108.9422
+a_height_m = 400.0
+b_lat_deg = 34.2611
+b_lon_deg = 108.94437
+b_height_m = 400.0
+
+[[rtk]]
+tower = 0
+pty = "rtk0"
+messages = ["nav-pvt"]
+
+[steer]
+pty = "can0"
+
+[imu]
+tcp = "127.0.0.1:0"
+"#;
+
+    #[test]
+    fn shipped_field_configs_validate() {
+        let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let irr = FieldConfig::load(&configs.join("field-irrigator.toml")).unwrap();
+        assert_eq!(irr.rtk.len(), 5);
+        assert_eq!(irr.vfd.unwrap().drives.len(), 6);
+        let spr = FieldConfig::load(&configs.join("field-sprayer.toml")).unwrap();
+        assert!(spr.steer.is_some() && spr.imu.is_some());
+        assert_eq!(spr.rtk.len(), 1);
+    }
+
+    #[test]
+    fn sprayer_file_validates_and_refuses_irrigator_parts() {
+        let c = FieldConfig::from_toml(SPRAYER, &dir()).unwrap();
+        assert_eq!(c.law, "pid");
+        let st = c.steer.unwrap();
+        assert_eq!(st.comm_timeout_s, 0.5);
+        assert_eq!(st.tpdo_period_s, 0.05);
+        assert_eq!(c.imu.unwrap().slave, 0x50);
+        let e = err(&SPRAYER.replace("tower = 0", "tower = 1"));
+        assert!(e.contains("rtk[0].tower") && e.contains("0 ..= 0"), "{e}");
+        let e = err(&format!("{SPRAYER}\n[vfd]\npty = \"v\"\n"));
+        assert!(e.contains("`vfd`"), "{e}");
+        let e = err(&SPRAYER.replace("law = \"pid\"", "law = \"paper\""));
+        assert!(e.contains("pid, neuron"), "{e}");
+        let e = err(&SPRAYER.replace("[imu]\n", "[imu]\nslave = 300\n"));
+        assert!(e.contains("imu.slave") && e.contains("1 ..= 247"), "{e}");
+        let e = err(&SPRAYER.replace("[steer]\n", "[steer]\ncomm_timeout_ms = -1\n"));
+        assert!(e.contains("steer.comm_timeout_ms"), "{e}");
     }
 }

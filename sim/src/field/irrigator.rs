@@ -504,7 +504,8 @@ pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<FieldOutcome, FieldEr
     };
     let report = IrrigatorReport {
         info: IrrigatorRunInfo {
-            variant: cfg.law,
+            variant: crate::scenario::IrrigatorVariant::parse("field.law", &cfg.law)
+                .unwrap_or(crate::scenario::IrrigatorVariant::Paper),
             speed_mps: irr.speed_mps,
             distance_m: irr.distance_m,
             travelled_m: plant.main.x,

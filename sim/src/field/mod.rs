@@ -14,6 +14,9 @@
 //!   drive ramps its output frequency with the scenario's acceleration time, and the
 //!   plant's wheel speed follows the *actual output frequency* through the seed 000
 //!   Table 1 map, times the scenario's slip, soft patches and imbalance.
+//! - Sprayer (`sprayer`): the 4WS plant behind an RTK receiver, an slcan adapter with
+//!   four CiA 402-style wheel nodes (`io_bridge::fieldbus::emulator::SteerNode`) and a
+//!   WT901C485 attitude sensor on its own Modbus bus.
 //! - The run ends when the main tower has covered the scenario distance and the drives
 //!   have stopped (or `end_hold_s` later), or at the scenario's time limit, or on
 //!   SIGTERM/SIGINT; the accuracy report (seed 000 Table 3 shape) is computed from the
@@ -23,6 +26,7 @@ pub mod config;
 pub mod endpoint;
 pub mod irrigator;
 mod signal;
+pub mod sprayer;
 
 pub use config::{FieldConfig, FieldConfigError};
 
@@ -91,4 +95,51 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<(), FieldError> {
     tmp.push(".tmp");
     std::fs::write(&tmp, text).map_err(err)?;
     std::fs::rename(&tmp, path).map_err(err)
+}
+
+/// The result of a field run, per machine.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    Irrigator(Box<irrigator::FieldOutcome>),
+    Sprayer(Box<sprayer::SprayerOutcome>),
+}
+
+impl Outcome {
+    pub fn ending(&self) -> Ending {
+        match self {
+            Outcome::Irrigator(o) => o.ending,
+            Outcome::Sprayer(o) => o.ending,
+        }
+    }
+    pub fn to_text(&self) -> String {
+        match self {
+            Outcome::Irrigator(o) => o.to_text(),
+            Outcome::Sprayer(o) => o.to_text(),
+        }
+    }
+    pub fn to_json(&self) -> serde_json::Value {
+        match self {
+            Outcome::Irrigator(o) => o.to_json(),
+            Outcome::Sprayer(o) => o.to_json(),
+        }
+    }
+    /// CSV time series (irrigator only; empty for the sprayer).
+    pub fn csv(&self) -> String {
+        match self {
+            Outcome::Irrigator(o) => crate::report::irrigator_csv(&o.series),
+            Outcome::Sprayer(_) => String::new(),
+        }
+    }
+}
+
+/// Run the configured machine's field until its experiment ends.
+pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<Outcome, FieldError> {
+    match cfg.scenario.machine {
+        crate::scenario::Machine::Irrigator(_) => {
+            irrigator::run(cfg, opts).map(|o| Outcome::Irrigator(Box::new(o)))
+        }
+        crate::scenario::Machine::Sprayer(_) => {
+            sprayer::run(cfg, opts).map(|o| Outcome::Sprayer(Box::new(o)))
+        }
+    }
 }

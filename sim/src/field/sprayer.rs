@@ -1,0 +1,559 @@
+//! The sprayer field: `crate::sprayer::SprayerPlant` behind an emulated RTK receiver
+//! (ZED-F9P: UBX / NMEA), an slcan adapter with four CiA 402-style wheel nodes and a
+//! WT901C485 on its own RS-485 bus, in scaled wall time.
+//!
+//! Frames: the route frame of `crate::sprayer` (origin at the first row's start, X
+//! along the first row = path A -> B of `[site]`, Y left). CANopen wheel nodes are
+//! front-left, front-right, rear-left, rear-right (`io_bridge::fieldbus::canopen`); the
+//! plant's wheels are LF, LR, RR, RF (`rt_core::kinematics`), mapped physically.
+//!
+//! The plant owns the physics: the wheel nodes decode the commands (NMT, controlword,
+//! target angle and speed) and report the plant's actual angles and speeds in their
+//! TPDOs. A node that is not operational, not enabled, halted, or has had no command
+//! for its comm-loss timeout brakes its wheel and holds its angle. The IMU reports the
+//! chassis yaw relative to the start heading, degrees counter-clockwise (a WT901 in
+//! 6-axis mode), plus the scenario's heading noise, and the yaw rate.
+
+use super::config::{EndpointSpec, FieldConfig};
+use super::endpoint::{Endpoint, wait_any};
+use super::{Ending, FieldError, RunOptions, resolve, signal, write_atomic};
+use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
+use crate::report::{Stats, paper_sprayer};
+use crate::scenario::{FixKind, Machine};
+use crate::sprayer::{SprayerPlant, route};
+use io_bridge::fieldbus::canopen::WHEELS;
+use io_bridge::fieldbus::emulator::{SteerNode, SteerParams, VfdSlave, Wt901Device};
+use io_bridge::gnss::FixQuality;
+use io_bridge::gnss::emulator::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
+use rt_core::geodesy::{Enu, NavFrame, true_deg_from_enu_heading, wrap_pi};
+use rt_core::kinematics::{Pose, WheelCmd};
+use rt_core::metrics::Line;
+use rt_core::route::SegmentKind;
+use serde_json::json;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// CANopen wheel index (FL, FR, RL, RR) -> plant wheel index (LF, LR, RR, RF).
+pub const NODE_TO_PLANT: [usize; WHEELS] = [0, 3, 1, 2];
+
+/// Tracking error of one route segment (true chassis centre, eq 15-16).
+#[derive(Debug, Clone)]
+pub struct FieldSegment {
+    pub kind: SegmentKind,
+    pub stats: Stats,
+}
+
+/// Result of a sprayer field run.
+#[derive(Debug, Clone)]
+pub struct SprayerOutcome {
+    pub title: String,
+    pub ending: Ending,
+    pub law: String,
+    pub completed: bool,
+    pub sim_time_s: f64,
+    pub wall_s: f64,
+    pub time_scale: f64,
+    pub segments: Vec<FieldSegment>,
+    pub segments_reached: usize,
+    pub rtk_epochs: u64,
+    pub can_commands: u64,
+    pub can_bad_lines: u64,
+    pub imu_requests: u64,
+    pub late_steps: u64,
+    pub ground: crate::scenario::GroundKind,
+    pub shape: crate::scenario::FieldShape,
+    pub speed_mps: f64,
+}
+
+fn is_line_change(k: SegmentKind) -> bool {
+    matches!(k, SegmentKind::Translate | SegmentKind::Diagonal)
+}
+
+impl SprayerOutcome {
+    pub fn to_text(&self) -> String {
+        let (table, paper) = paper_sprayer(self.ground, self.shape);
+        let (pp, pa) = if self.law == "pid" {
+            (&paper.pid, paper.pid_avg)
+        } else {
+            (&paper.neuron, paper.neuron_avg)
+        };
+        let mut s = String::new();
+        let _ = writeln!(s, "{}", self.title);
+        let _ = writeln!(
+            s,
+            "sprayer, {} field on {} ground, {:.2} m/s, kernel law `{}` (SIMULATED, not field data); paper: seed 001 Table {table}",
+            self.shape.as_str(),
+            self.ground.as_str(),
+            self.speed_mps,
+            self.law
+        );
+        let _ = writeln!(
+            s,
+            "{} after {:.1} s simulated; segments reached {} of {}",
+            match self.ending {
+                Ending::Completed if self.completed => "route completed",
+                Ending::Completed => "ended",
+                Ending::TimeLimit => "TIME LIMIT reached",
+                Ending::Interrupted => "INTERRUPTED (signal)",
+            },
+            self.sim_time_s,
+            self.segments_reached,
+            self.segments.len()
+        );
+        let _ = writeln!(s, "tracking error (eq 15-16 point-to-line, true pose) / cm");
+        let _ = writeln!(
+            s,
+            "{:<4} {:<10} | {:>8} {:>8} | {:>8} {:>8}",
+            "seg", "kind", "max|d|", "mean|d|", "paper", "paper"
+        );
+        let _ = writeln!(s, "{}", "-".repeat(58));
+        let mut lc = 0;
+        let (mut sum_max, mut sum_mean, mut n) = (0.0, 0.0, 0);
+        for (i, seg) in self.segments.iter().enumerate() {
+            let p = if is_line_change(seg.kind) {
+                lc += 1;
+                pp.get(lc - 1)
+            } else {
+                None
+            };
+            if is_line_change(seg.kind) && seg.stats.count() > 0 {
+                sum_max += seg.stats.max_abs();
+                sum_mean += seg.stats.mean_abs();
+                n += 1;
+            }
+            let _ = writeln!(
+                s,
+                "{:<4} {:<10} | {:>8.2} {:>8.2} | {:>8} {:>8}",
+                i + 1,
+                format!("{:?}", seg.kind),
+                seg.stats.max_abs() * 100.0,
+                seg.stats.mean_abs() * 100.0,
+                p.map_or("-".into(), |p| format!("{:.2}", p.0)),
+                p.map_or("-".into(), |p| format!("{:.2}", p.1)),
+            );
+        }
+        if n > 0 {
+            let _ = writeln!(
+                s,
+                "line-change average | {:>8.2} {:>8.2} | {:>8.2} {:>8.2}",
+                sum_max / n as f64 * 100.0,
+                sum_mean / n as f64 * 100.0,
+                pa.0,
+                pa.1
+            );
+        }
+        let _ = writeln!(
+            s,
+            "field: K = {}, {:.1} s wall, {} late steps; RTK epochs {}, CAN commands {}, bad slcan lines {}, IMU requests {}",
+            self.time_scale,
+            self.wall_s,
+            self.late_steps,
+            self.rtk_epochs,
+            self.can_commands,
+            self.can_bad_lines,
+            self.imu_requests
+        );
+        s
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        json!({
+            "machine": "sprayer",
+            "simulated": true,
+            "law": self.law,
+            "shape": self.shape.as_str(),
+            "ground": self.ground.as_str(),
+            "speed_m_per_s": self.speed_mps,
+            "completed": self.completed,
+            "ending": match self.ending {
+                Ending::Completed => "completed",
+                Ending::TimeLimit => "time_limit",
+                Ending::Interrupted => "interrupted",
+            },
+            "sim_time_s": self.sim_time_s,
+            "segments_reached": self.segments_reached,
+            "segments": self.segments.iter().map(|g| json!({
+                "kind": format!("{:?}", g.kind),
+                "samples": g.stats.count(),
+                "max_abs_m": g.stats.max_abs(),
+                "mean_abs_m": g.stats.mean_abs(),
+            })).collect::<Vec<_>>(),
+            "field": {
+                "time_scale": self.time_scale,
+                "wall_s": self.wall_s,
+                "late_steps": self.late_steps,
+                "rtk_epochs": self.rtk_epochs,
+                "can_commands": self.can_commands,
+                "can_bad_lines": self.can_bad_lines,
+                "imu_requests": self.imu_requests,
+            },
+        })
+    }
+}
+
+/// Run the sprayer field until the route is driven (or time limit / signal).
+pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<SprayerOutcome, FieldError> {
+    let Machine::Sprayer(sc) = &cfg.scenario.machine else {
+        return Err(FieldError::Geo("not a sprayer scenario".into()));
+    };
+    let seed = cfg.scenario.seed;
+    let k_scale = opts.time_scale.unwrap_or(cfg.time_scale);
+    let name = opts.name.clone().unwrap_or_else(|| cfg.name.clone());
+    let run_dir = opts.run_dir.clone().unwrap_or_else(|| {
+        cfg.scenario_path
+            .parent()
+            .map(PathBuf::from)
+            .unwrap_or_default()
+    });
+    std::fs::create_dir_all(&run_dir).map_err(|source| FieldError::Write {
+        path: run_dir.display().to_string(),
+        source,
+    })?;
+    let ready_path = run_dir.join(format!("{name}.ready"));
+    let _ = std::fs::remove_file(&ready_path);
+    signal::install().map_err(FieldError::Signal)?;
+    let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
+    let (enu, nav) = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
+
+    let rt = route(sc).map_err(|e| FieldError::Geo(e.to_string()))?;
+    let segs = rt.segments().to_vec();
+    let lines: Vec<Line> = segs
+        .iter()
+        .map(|s| Line::through((s.start.x, s.start.y), (s.end.x, s.end.y)))
+        .collect::<Result<_, _>>()
+        .map_err(|e| FieldError::Geo(e.to_string()))?;
+    let start = Pose::new(segs[0].start.x, segs[0].start.y, rt.body_heading());
+    let mut plant =
+        SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Geo(e.to_string()))?;
+
+    let open = |what: &str, ep: &EndpointSpec| -> Result<Endpoint, FieldError> {
+        Ok(match ep {
+            EndpointSpec::Pty(p) => Endpoint::pty(what, &resolve(&run_dir, p))?,
+            EndpointSpec::Tcp(a) => Endpoint::tcp(what, a)?,
+        })
+    };
+    let mut rtk = match cfg.rtk.first() {
+        None => None,
+        Some(spec) => {
+            let ep = open("rtk0", &spec.endpoint)?;
+            let rx = RtkReceiver::new(
+                sc.rtk_period_s,
+                sc.position_sigma_m,
+                sc.position_sigma_m * 20.0,
+                sc.heading_sigma_rad,
+                sc.outages.clone(),
+                Stream::new(seed, stream::RTK),
+            );
+            let emu = RtkEmulator::new(EmulatorConfig {
+                outputs: spec.outputs,
+                talker: spec.talker,
+                heading_log: spec.heading_log,
+                attitude_sentence: spec.attitude_sentence,
+                ..EmulatorConfig::default()
+            });
+            let link: Link<Vec<u8>> = Link::new(
+                sc.link.sensor_min_s,
+                sc.link.sensor_max_s,
+                Stream::new(seed, stream::SENSOR_LINK),
+            );
+            Some((ep, rx, emu, link, f64::NEG_INFINITY))
+        }
+    };
+    let mut steer = match &cfg.steer {
+        None => None,
+        Some(s) => {
+            let ep = open("steer", &s.endpoint)?;
+            let node = SteerNode::new(SteerParams {
+                comm_timeout_us: (s.comm_timeout_s * 1e6) as u64,
+                tpdo_period_us: (s.tpdo_period_s * 1e6) as u64,
+                max_angle_rad: sc.steer_limit_rad as f32,
+                ..SteerParams::default()
+            });
+            Some((ep, node, s.comm_timeout_s))
+        }
+    };
+    let mut imu = match &cfg.imu {
+        None => None,
+        Some(s) => {
+            let ep = open("imu", &s.endpoint)?;
+            let mut bus = VfdSlave::new(Vec::new(), None);
+            bus.add_imu(Wt901Device::new(s.slave));
+            Some((ep, bus, s.slave))
+        }
+    };
+
+    let mut ready = String::new();
+    for ep in [
+        rtk.as_ref().map(|r| &r.0),
+        steer.as_ref().map(|r| &r.0),
+        imu.as_ref().map(|r| &r.0),
+    ]
+    .into_iter()
+    .flatten()
+    {
+        let _ = writeln!(ready, "{}", ep.describe());
+    }
+    write_atomic(&ready_path, &ready)?;
+    if opts.progress {
+        eprint!("fieldsim: ready ({}):\n{ready}", ready_path.display());
+    }
+
+    let dt = cfg.plant_dt_s;
+    let dt_us = (dt * 1e6).round() as u64;
+    let stats_every = ((sc.control_period_s / dt).round() as u64).max(1);
+    let mut imu_rng = Stream::new(seed, stream::IMU);
+    let mut imu_next = imu_rng.uniform(0.0, sc.imu_period_s);
+    let mut segments: Vec<FieldSegment> = segs
+        .iter()
+        .map(|s| FieldSegment {
+            kind: s.kind,
+            stats: Stats::default(),
+        })
+        .collect();
+    let mut seg = 0usize;
+    let mut route_done_at: Option<f64> = None;
+    let mut ending = Ending::Completed;
+    let mut last_cmd = [(0u64, f64::NEG_INFINITY); WHEELS];
+    let mut rtk_epochs = 0u64;
+    let mut late_steps = 0u64;
+    let mut input = Vec::with_capacity(4096);
+    let mut output = Vec::with_capacity(8192);
+    let mut fds = Vec::new();
+    let mut epoch_buf = vec![0u8; MAX_EPOCH_BYTES];
+    let mut prev_theta = plant.pose.theta;
+    let mut yaw_rate = 0.0;
+    let mut next_progress = Instant::now() + Duration::from_secs(10);
+
+    let start_wall = Instant::now();
+    let mut k: u64 = 0;
+    loop {
+        if signal::requested() {
+            ending = Ending::Interrupted;
+            break;
+        }
+        let t_now_us = k * dt_us;
+        let deadline = start_wall + Duration::from_secs_f64((k + 1) as f64 * dt / k_scale);
+        loop {
+            let wall_us = (start_wall.elapsed().as_secs_f64() * k_scale * 1e6) as u64;
+            let now_us = wall_us.clamp(t_now_us, t_now_us + dt_us);
+            if let Some((ep, node, _)) = &mut steer {
+                input.clear();
+                ep.service(&mut input);
+                if !input.is_empty() {
+                    output.clear();
+                    node.on_bytes(&input, now_us, &mut output);
+                    ep.send(&output);
+                }
+            }
+            if let Some((ep, bus, _)) = &mut imu {
+                input.clear();
+                ep.service(&mut input);
+                if !input.is_empty() {
+                    output.clear();
+                    bus.on_bytes(&input, now_us, &mut output);
+                    ep.send(&output);
+                }
+            }
+            if let Some(r) = &mut rtk {
+                input.clear();
+                r.0.service(&mut input);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                if (now - deadline).as_secs_f64() > dt / k_scale {
+                    late_steps += 1;
+                }
+                break;
+            }
+            fds.clear();
+            for ep in [
+                rtk.as_ref().map(|r| &r.0),
+                steer.as_ref().map(|r| &r.0),
+                imu.as_ref().map(|r| &r.0),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                ep.fds(&mut fds);
+            }
+            wait_any(&fds, deadline - now);
+            if signal::requested() {
+                break;
+            }
+        }
+        if signal::requested() {
+            ending = Ending::Interrupted;
+            break;
+        }
+
+        k += 1;
+        let t = k as f64 * dt;
+        if let Some((ep, node, comm_timeout)) = &mut steer {
+            output.clear();
+            node.step(k * dt_us, &mut output);
+            ep.send(&output);
+            for (n, &j) in NODE_TO_PLANT.iter().enumerate() {
+                let w = node.wheel(n);
+                if w.commands != last_cmd[n].0 {
+                    last_cmd[n] = (w.commands, t);
+                }
+                let fresh = *comm_timeout <= 0.0 || t - last_cmd[n].1 <= *comm_timeout;
+                let pw = &mut plant.wheels[j];
+                pw.cmd = if w.enabled() && fresh {
+                    WheelCmd {
+                        angle: f64::from(w.target_angle_rad),
+                        speed: f64::from(w.target_speed_mps),
+                    }
+                } else {
+                    // Brake and hold the last commanded angle.
+                    WheelCmd {
+                        angle: pw.cmd.angle,
+                        speed: 0.0,
+                    }
+                };
+            }
+        }
+        plant.step(dt).map_err(|e| FieldError::Geo(e.to_string()))?;
+        let p = plant.pose;
+        yaw_rate = 0.9 * yaw_rate + 0.1 * wrap_pi(p.theta - prev_theta) / dt;
+        prev_theta = p.theta;
+        if let Some((_, node, _)) = &mut steer {
+            for (n, &j) in NODE_TO_PLANT.iter().enumerate() {
+                let w = plant.wheels[j];
+                node.set_actual(n, w.angle as f32, w.speed as f32);
+            }
+        }
+        if let Some((_, bus, slave)) = &mut imu
+            && t + 1e-12 >= imu_next
+        {
+            imu_next += sc.imu_period_s;
+            let h = wrap_pi(p.theta - start.theta + sc.heading_sigma_rad * imu_rng.normal());
+            if let Some(d) = bus.imu_mut(*slave) {
+                d.yaw_deg = h.to_degrees();
+                d.rate_dps = [0.0, 0.0, yaw_rate.to_degrees()];
+            }
+        }
+        if let Some((ep, rx, emu, link, last_nofix)) = &mut rtk {
+            let fix = match rx.poll(t, p.x, p.y, p.theta) {
+                Some(f) => Some(f),
+                None if rx.fix_at(t) == FixKind::None && t - *last_nofix >= rx.period_s - 1e-9 => {
+                    *last_nofix = t;
+                    Some(RtkFix {
+                        t,
+                        x: p.x,
+                        y: p.y,
+                        heading: p.theta,
+                        fix: FixKind::None,
+                    })
+                }
+                None => None,
+            };
+            if let Some(f) = fix {
+                let q = match f.fix {
+                    FixKind::Fixed => FixQuality::RtkFixed,
+                    FixKind::Float => FixQuality::RtkFloat,
+                    FixKind::None => FixQuality::NoFix,
+                };
+                emu.set_quality(q);
+                emu.set_heading_quality(q);
+                let pe = nav.from_nav(f.x, f.y);
+                let lla = enu.lla_from_enu(&Enu::new(pe.e, pe.n, 0.0)).map_err(geo)?;
+                let h_enu = nav.enu_heading(f.heading).map_err(geo)?;
+                // Velocity of the chassis centre from the wheels' mean ground speed.
+                let v = plant.wheels.iter().map(|w| w.speed).sum::<f64>() / 4.0;
+                let truth = Truth {
+                    lat_deg: lla.lat_deg(),
+                    lon_deg: lla.lon_deg(),
+                    height_m: lla.alt,
+                    heading_deg: true_deg_from_enu_heading(h_enu).map_err(geo)?,
+                    pitch_deg: 0.0,
+                    vel_n_mps: v * h_enu.sin(),
+                    vel_e_mps: v * h_enu.cos(),
+                    vel_d_mps: 0.0,
+                };
+                let when = cfg.gnss_t0.plus_ms((f.t * 1e3).round() as u32);
+                if let Ok(n) = emu.epoch(&truth, when, &mut epoch_buf) {
+                    rtk_epochs += 1;
+                    if cfg.sensor_link_delay {
+                        link.send(t, epoch_buf[..n].to_vec());
+                    } else {
+                        ep.send(&epoch_buf[..n]);
+                    }
+                }
+            }
+            while let Some((_, bytes)) = link.recv(t) {
+                ep.send(&bytes);
+            }
+        }
+
+        // Which segment the chassis is on: advance past a segment's end.
+        if route_done_at.is_none() {
+            let s = &segs[seg];
+            let (dx, dy) = (s.end.x - s.start.x, s.end.y - s.start.y);
+            let u = ((p.x - s.start.x) * dx + (p.y - s.start.y) * dy) / (dx * dx + dy * dy);
+            if u >= 1.0 {
+                if seg + 1 < segs.len() {
+                    seg += 1;
+                } else {
+                    route_done_at = Some(t);
+                    if opts.progress {
+                        eprintln!("fieldsim: route driven at t = {t:.1} s");
+                    }
+                }
+            }
+        }
+        let moving = plant.wheels.iter().any(|w| w.speed.abs() > 1e-4);
+        if moving
+            && route_done_at.is_none()
+            && k.is_multiple_of(stats_every)
+            && let Ok(d) = lines[seg].signed_offset((p.x, p.y))
+        {
+            segments[seg].stats.add(d);
+        }
+        if let Some(tf) = route_done_at
+            && (plant.still() || t - tf > cfg.end_hold_s)
+        {
+            break;
+        }
+        if t > sc.time_limit_s {
+            ending = Ending::TimeLimit;
+            break;
+        }
+        if opts.progress && Instant::now() >= next_progress {
+            next_progress += Duration::from_secs(10);
+            eprintln!(
+                "fieldsim: t = {t:.0} s, segment {} of {}, pose ({:.2}, {:.2}) m",
+                seg + 1,
+                segs.len(),
+                p.x,
+                p.y
+            );
+        }
+    }
+    let wall_s = start_wall.elapsed().as_secs_f64();
+    let _ = std::fs::remove_file(&ready_path);
+    let (can_commands, can_bad_lines) = steer.as_ref().map_or((0, 0), |(_, n, _)| {
+        ((0..WHEELS).map(|i| n.wheel(i).commands).sum(), n.bad_lines)
+    });
+    let imu_requests = imu.as_ref().map_or(0, |(_, b, _)| b.stats.requests);
+    Ok(SprayerOutcome {
+        title: format!("{} (field mode, K = {k_scale})", cfg.scenario.name),
+        ending,
+        law: cfg.law.clone(),
+        completed: ending == Ending::Completed && route_done_at.is_some(),
+        sim_time_s: k as f64 * dt,
+        wall_s,
+        time_scale: k_scale,
+        segments,
+        segments_reached: seg + 1,
+        rtk_epochs,
+        can_commands,
+        can_bad_lines,
+        imu_requests,
+        late_steps,
+        ground: sc.ground,
+        shape: sc.shape,
+        speed_mps: sc.speed_mps,
+    })
+}
