@@ -29,15 +29,17 @@ pub const FC_WRITE_MULTIPLE: u8 = 0x10;
 /// CRC-16/MODBUS: polynomial 0x8005 reflected (0xA001), init 0xFFFF, no final xor.
 /// Transmitted low byte first.
 pub fn crc16(data: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in data {
-        crc ^= u16::from(b);
-        for _ in 0..8 {
-            if crc & 1 != 0 {
-                crc = (crc >> 1) ^ 0xA001;
-            } else {
-                crc >>= 1;
-            }
+    data.iter().fold(0xFFFF, |crc, &b| crc16_update(crc, b))
+}
+
+/// One byte more of a running CRC-16/MODBUS (start from 0xFFFF).
+pub fn crc16_update(crc: u16, b: u8) -> u16 {
+    let mut crc = crc ^ u16::from(b);
+    for _ in 0..8 {
+        if crc & 1 != 0 {
+            crc = (crc >> 1) ^ 0xA001;
+        } else {
+            crc >>= 1;
         }
     }
     crc
@@ -823,11 +825,14 @@ impl SlaveCodec {
                     // Unknown function: its length is unknown, so accept the shortest
                     // CRC-valid prefix (how a silence-less stream can still answer
                     // exception 01).
+                    // One running CRC over the prefixes keeps this linear per byte.
+                    let mut crc = crc16(&self.rx[..2]);
                     for n in 4..=self.rx_len {
-                        if crc16(&self.rx[..n - 2]) == crc_in_frame(&self.rx[..n]).unwrap_or(0) {
+                        if crc == u16::from_le_bytes([self.rx[n - 2], self.rx[n - 1]]) {
                             self.take(n);
                             return Some(SlaveRequest::Unsupported { slave, function });
                         }
+                        crc = crc16_update(crc, self.rx[n - 2]);
                     }
                     // Noise that merely looks like a frame start must not hold back a
                     // valid request queued behind it.
