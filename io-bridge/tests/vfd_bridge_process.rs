@@ -367,6 +367,38 @@ fn vfd_bridge_over_pty_runs_stops_and_reports() {
         .device
         .inject(2, FaultInjection::default());
 
+    // CRC errors on every reply of drive 1: retried, then reported offline; drive 2
+    // keeps being served. Clean replies again: back online.
+    served.lock().unwrap().device.inject(
+        1,
+        FaultInjection {
+            corrupt_crc: true,
+            ..Default::default()
+        },
+    );
+    until(
+        "drive 1 offline after CRC errors, drive 2 online",
+        &mut ipc,
+        |i| i.command(3, 20.0),
+        |i| {
+            i.status().is_some_and(|s| {
+                let f = s.active();
+                f[0].online == 0 && f[1].online == 1 && f[1].fault_code == 0
+            })
+        },
+    );
+    served
+        .lock()
+        .unwrap()
+        .device
+        .inject(1, FaultInjection::default());
+    until(
+        "drive 1 online again",
+        &mut ipc,
+        |i| i.command(3, 20.0),
+        |i| i.status().is_some_and(|s| s.active()[0].online == 1),
+    );
+
     // Running again, then SIGTERM: the bridge stops both drives before it exits.
     until(
         "running before SIGTERM",
@@ -379,6 +411,7 @@ fn vfd_bridge_over_pty_runs_stops_and_reports() {
     assert!(st.success(), "vfd-bridge exit status {st}");
     assert!(!drive_state(&served, 1).0);
     assert!(!drive_state(&served, 2).0);
+    // The bridge never sent a corrupt frame.
     let counters = served.lock().unwrap().device.codec_stats();
     assert_eq!(counters.crc_errors, 0, "{counters:?}");
 

@@ -238,6 +238,16 @@ mod tests {
     use super::*;
 
     #[test]
+    fn shipped_sprayer_config_validates() {
+        let c = RawImuConfig::parse(include_str!("../../../configs/imu-sprayer.toml"))
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert_eq!(c.slave, 0x50);
+        assert_eq!(c.baud, Some(9600));
+    }
+
+    #[test]
     fn config_defaults_and_errors() {
         let text = "id = \"imu0\"\n[transport]\nkind = \"serial\"\npath = \"x\"\nbaud = 9600\n";
         let c = RawImuConfig::parse(text).unwrap().validate().unwrap();

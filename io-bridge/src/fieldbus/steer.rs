@@ -714,6 +714,22 @@ mod tests {
     }
 
     #[test]
+    fn shipped_sprayer_config_validates() {
+        let c = RawSteerConfig::parse(include_str!("../../../configs/can-sprayer.toml"))
+            .unwrap()
+            .validate()
+            .unwrap();
+        assert_eq!(c.map.nodes, [1, 2, 3, 4]);
+        assert!(matches!(
+            c.can,
+            CanSpec::Slcan {
+                bitrate: 500_000,
+                ..
+            }
+        ));
+    }
+
+    #[test]
     fn config_validation_names_fields() {
         let e = RawSteerConfig::parse(
             "bus = \"can0\"\n[can]\nkind = \"slcan\"\npath = \"x\"\nbitrate = 33\n",
