@@ -84,6 +84,7 @@ impl Kernel {
         std::fs::write(&cfg, config).unwrap();
         let stderr = cfg.with_extension("stderr");
         let child = Command::new(env!("CARGO_BIN_EXE_fieldctl-kernel"))
+            .current_dir(dir)
             .arg("--config")
             .arg(&cfg)
             .env("FIELDCTL_RUNTIME_DIR", runtime_dir)

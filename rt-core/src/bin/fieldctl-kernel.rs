@@ -24,8 +24,8 @@ struct Args {
     /// Time scale K >= 1 (overrides the file).
     #[arg(long)]
     time_scale: Option<f64>,
-    /// Directory that relative histogram paths resolve against (default: the config
-    /// file's directory).
+    /// Directory that relative histogram paths resolve against (default: the working
+    /// directory).
     #[arg(long)]
     hist_dir: Option<PathBuf>,
 }

@@ -512,23 +512,21 @@ pub struct KernelConfig {
 pub struct Overrides {
     pub instance: Option<String>,
     pub time_scale: Option<f64>,
-    /// Directory relative histogram paths are resolved against (default: the config
-    /// file's directory).
+    /// Directory relative histogram paths are resolved against (default: the working
+    /// directory).
     pub hist_dir: Option<PathBuf>,
 }
 
 impl KernelConfig {
-    /// Read, parse and validate `path`.
+    /// Read, parse and validate `path`. Relative histogram paths resolve against
+    /// `ov.hist_dir`, else the working directory (a supervised kernel runs in its run
+    /// directory, so its histograms land there and never next to the shipped configs).
     pub fn load(path: &Path, ov: &Overrides) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.to_owned(),
             source,
         })?;
-        let base = path
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| PathBuf::from("."));
-        Self::parse(&text, ov, &base)
+        Self::parse(&text, ov, Path::new("."))
     }
 
     /// Parse and validate TOML text; relative histogram paths resolve against
