@@ -301,7 +301,10 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("run");
     let rtk_ms = 300;
-    let mut k = Kernel::spawn(dir.path(), &irrigator_config(&inst, rtk_ms, ""), dir.path());
+    // CPU 1000 does not exist: under the default `warn` policy the kernel runs on and
+    // says so in its heartbeat.
+    let cfg = irrigator_config(&inst, rtk_ms, "[rt]\ncpu = 1000\n");
+    let mut k = Kernel::spawn(dir.path(), &cfg, dir.path());
     let mut f = Field::new(&inst, 2);
     let long = Duration::from_secs(20);
 
@@ -469,6 +472,12 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
     let hb = hb.expect("heartbeat");
     assert_eq!(hb.role, Role::Kernel.code());
     assert_eq!(hb.pid, k.child.id());
+    assert_ne!(
+        hb.health & fieldctl_ipc::msg::health::RT_DEGRADED,
+        0,
+        "{:#x}",
+        hb.health
+    );
     let t0 = Instant::now();
     let snap = loop {
         if let (Some(s), _) = ports::drain_latest(&f.latency).unwrap() {
@@ -570,6 +579,10 @@ fn bad_config_is_refused_naming_field_and_range() {
         (
             irrigator_config(&inst, 440, "[rt]\nsched_fifo_priority = 120\n"),
             ["rt.sched_fifo_priority", "0..=99"],
+        ),
+        (
+            irrigator_config(&inst, 440, "[rt]\ncpu = 1000\ncpu_policy = \"strict\"\n"),
+            ["rt.cpu = 1000 refused", "policy strict"],
         ),
         (
             irrigator_config(&inst, 440, "").replace("rtk_ms = 440", "rtk_ms = 440\nrtk_sec = 1"),
