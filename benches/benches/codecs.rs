@@ -1,7 +1,9 @@
 //! Decode throughput of the wire codecs the bridges run, on frames produced by the
 //! crate's own encoders/emulators (so checksums and layouts are the real ones):
 //! NMEA GGA, Unicore/NovAtel `#HEADINGA`, UBX NAV-PVT (frame through the streaming
-//! decoder, and payload alone), and the streaming decoder over a full mixed epoch.
+//! decoder, and payload alone), the GNSS streaming decoder over a full mixed epoch,
+//! a Modbus RTU FC03 reply of a VFD status poll (CRC-16 checked) and a Modbus
+//! exception reply, and an slcan frame line through the byte-wise slcan decoder.
 //!
 //! Every input is decoded once in setup and checked, so a bench cannot silently
 //! measure an error path. Throughput is reported in bytes of wire data.
@@ -9,6 +11,9 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use io_bridge::fieldbus::can::{CanFrame, CanId};
+use io_bridge::fieldbus::modbus::{self, ModbusError, Request};
+use io_bridge::fieldbus::slcan;
 use io_bridge::gnss::emulator::{EmulatorConfig, GnssTime, RtkEmulator, Truth};
 use io_bridge::gnss::epoch::kinds;
 use io_bridge::gnss::stream::{Decoder, Message, UbxMessage};
@@ -123,5 +128,71 @@ fn gnss(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, gnss);
+/// An RTU reply frame: `body` followed by its CRC-16 (low byte first).
+fn rtu(body: &[u8]) -> Vec<u8> {
+    let mut f = body.to_vec();
+    f.extend_from_slice(&modbus::crc16(body).to_le_bytes());
+    f
+}
+
+fn fieldbus(c: &mut Criterion) {
+    // A VFD status poll: FC03, 4 registers (status word, output frequency 0.01 Hz,
+    // current 0.1 A, fault code) from slave 3.
+    let req = Request::ReadHolding {
+        slave: 3,
+        start: 0x3000,
+        count: 4,
+    };
+    let reply = rtu(&[3, 0x03, 8, 0x00, 0x03, 0x0F, 0xA0, 0x00, 0x2A, 0x00, 0x00]);
+    assert_eq!(
+        modbus::decode_response(&req, &reply).map(|r| r.registers().to_vec()),
+        Ok(vec![0x0003, 0x0FA0, 0x002A, 0x0000])
+    );
+    // Exception reply: illegal data address.
+    let exception = rtu(&[3, 0x83, 0x02]);
+    assert!(matches!(
+        modbus::decode_response(&req, &exception),
+        Err(ModbusError::Exception { .. })
+    ));
+    // slcan: a CiA 402 TPDO1 (0x183) with statusword + position actual value.
+    let frame = CanFrame::data_frame(
+        CanId::standard(0x183).expect("11-bit id"),
+        &[0x37, 0x06, 0x10, 0x27, 0x00, 0x00, 0x00, 0x00],
+    )
+    .expect("8 data bytes");
+    let mut line = [0u8; slcan::MAX_LINE];
+    let n = slcan::encode_frame(&frame, &mut line);
+    let line = line[..n].to_vec();
+    let decode_line = |dec: &mut slcan::Decoder, bytes: &[u8]| {
+        let mut got = None;
+        for &b in bytes {
+            if let Some(ev) = dec.push(b) {
+                got = Some(ev);
+            }
+        }
+        got
+    };
+    assert_eq!(
+        decode_line(&mut slcan::Decoder::new(), &line),
+        Some(Ok(slcan::Event::Frame(frame)))
+    );
+
+    let mut g = short(c);
+    g.throughput(Throughput::Bytes(reply.len() as u64));
+    g.bench_function("modbus_rtu_fc03_reply", |b| {
+        b.iter(|| modbus::decode_response(black_box(&req), black_box(&reply)))
+    });
+    g.throughput(Throughput::Bytes(exception.len() as u64));
+    g.bench_function("modbus_rtu_exception_reply", |b| {
+        b.iter(|| modbus::decode_response(black_box(&req), black_box(&exception)))
+    });
+    g.throughput(Throughput::Bytes(line.len() as u64));
+    let mut dec = slcan::Decoder::new();
+    g.bench_function("slcan_frame", |b| {
+        b.iter(|| decode_line(&mut dec, black_box(&line)))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, gnss, fieldbus);
 criterion_main!(benches);

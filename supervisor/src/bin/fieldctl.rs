@@ -1,5 +1,6 @@
 //! `fieldctl`: the operator CLI. Talks to a running supervisor over its Unix control
-//! socket (no network surface): `status`, `arm`, `stop`, `swap`, `latency`, `shutdown`.
+//! socket (no network surface): `status`, `arm`, `stop`, `swap`, `latency`, `shutdown`;
+//! and `check-host` (local, no supervisor needed).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -70,6 +71,9 @@ enum Cmd {
     },
     /// Stop the machine and end the run.
     Shutdown,
+    /// Check this host for real-time operation (PREEMPT_RT, rtprio/memlock limits,
+    /// governor, isolated CPUs, iceoryx2 root, RemoveIPC); needs no supervisor.
+    CheckHost(supervisor::host_check::CheckHostArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -104,6 +108,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Arm => simple(ask(&Request::Arm, timeout)?),
         Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
+        Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)),
         Cmd::Swap { bridge, exec } => {
             // a swap waits for the replacement; give it more than the reply timeout
             match ask(
