@@ -455,4 +455,11 @@ fn experiment_ends_with_a_report_once_the_distance_is_covered_and_the_drives_sto
     assert!(js["travelled_m"].as_f64().unwrap() >= 0.3);
     assert!(js["samples"].as_u64().unwrap() > 10, "{js}");
     assert_eq!(js["field"]["drives_running_at_end"], false);
+    // Every drive ran at the same frequency: the towers stayed in line (initial offsets
+    // up to 3 cm, slip up to 6 % of the distance driven).
+    let sync = js["max_sync_cm"].as_f64().unwrap();
+    assert!(
+        sync < 10.0,
+        "max sync error {sync} cm: a sub-tower did not follow"
+    );
 }

@@ -311,9 +311,22 @@ pub fn wait_any(fds: &[RawFd], timeout: Duration) {
             revents: 0,
         })
         .collect();
-    let ms = timeout.as_micros().div_ceil(1000).min(1000) as libc::c_int;
-    // SAFETY: the pointer and length describe the live vector.
-    unsafe { libc::poll(pfds.as_mut_ptr(), pfds.len() as libc::nfds_t, ms) };
+    // ppoll: a plant step at large K is well under a millisecond, poll(2)'s resolution.
+    let t = timeout.min(Duration::from_secs(1));
+    let ts = libc::timespec {
+        tv_sec: t.as_secs() as libc::time_t,
+        tv_nsec: t.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: the pointer and length describe the live vector; ts outlives the call; a
+    // null signal mask leaves the mask unchanged.
+    unsafe {
+        libc::ppoll(
+            pfds.as_mut_ptr(),
+            pfds.len() as libc::nfds_t,
+            &ts,
+            std::ptr::null(),
+        )
+    };
 }
 
 impl Drop for Endpoint {

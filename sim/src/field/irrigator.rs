@@ -428,7 +428,9 @@ pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<FieldOutcome, FieldEr
         if moving_since.is_none() && any_motion {
             moving_since = Some(t);
         }
-        let recording = moving_since.is_some() && finished_at.is_none();
+        // Only while the machine moves: a stop (safe stop, waiting for re-arm) would
+        // otherwise freeze its last errors into the statistics.
+        let recording = any_motion && finished_at.is_none();
         if recording && k.is_multiple_of(stats_every) {
             lateral.add(poses[0].y);
             heading.add(wrap_pi(poses[0].heading));
