@@ -49,8 +49,9 @@ enum Cmd {
         /// Ready-file name `<run_dir>/<NAME>.ready` (overrides `field.name`).
         #[arg(long)]
         name: Option<String>,
-        /// iceoryx2 machine-instance prefix (accepted for the process contract; the
-        /// field itself talks only over its device wires).
+        /// iceoryx2 machine-instance prefix: publish the process heartbeat on
+        /// `hb/sim/<name>` every 50 ms (the field talks to the stack only over its
+        /// device wires).
         #[arg(long)]
         instance: Option<String>,
         /// Print the report as JSON instead of a table.
@@ -83,11 +84,15 @@ fn main() -> Result<()> {
             run_dir,
             time_scale,
             name,
-            instance: _,
+            instance,
             json,
             csv,
             quiet,
-        } => return field_main(config, run_dir, time_scale, name, json, csv, quiet),
+        } => {
+            return field_main(
+                config, run_dir, time_scale, name, instance, json, csv, quiet,
+            );
+        }
         Cmd::Run {
             scenario,
             variant,
@@ -165,6 +170,7 @@ fn field_main(
     run_dir: Option<PathBuf>,
     time_scale: Option<f64>,
     name: Option<String>,
+    instance: Option<String>,
     json: bool,
     csv: Option<PathBuf>,
     quiet: bool,
@@ -182,13 +188,41 @@ fn field_main(
             .map(PathBuf::from)
             .unwrap_or_else(|| PathBuf::from("."))
     });
-    let opts = RunOptions {
+    let mut opts = RunOptions {
         run_dir: Some(run_dir.clone()),
         time_scale,
-        name,
+        name: name.clone(),
         progress: !quiet,
+        tick: None,
     };
-    let out = field::run(&cfg, &opts)?;
+    // Heartbeat on hb/sim/<name>. The node keeps our own SIGTERM handling (Disabled).
+    let _node = match &instance {
+        None => None,
+        Some(inst) => {
+            use fieldctl_ipc::{Names, Role, health, ports};
+            use io_bridge::fieldbus::process::Heartbeater;
+            let id = name
+                .unwrap_or_else(|| cfg.name.clone())
+                .to_ascii_lowercase();
+            let names =
+                Names::for_instance(inst).with_context(|| format!("--instance {inst:?}"))?;
+            let node = ports::open_node(
+                &names,
+                Role::Sim,
+                &id,
+                iceoryx2::prelude::SignalHandlingMode::Disabled,
+            )
+            .context("iceoryx2 node")?;
+            let mut hb = Heartbeater::new(&node, &names, Role::Sim, &id, 50)
+                .map_err(|e| anyhow::anyhow!("heartbeat publisher: {e}"))?;
+            hb.tick(health::OK, true);
+            opts.tick = Some(Box::new(move || hb.tick(health::OK, false)));
+            Some(node)
+        }
+    };
+    let out = field::run(&cfg, &mut opts)?;
+    // The heartbeat publisher goes before its node.
+    drop(opts);
     let text = out.to_text();
     let js = serde_json::to_string_pretty(&out.to_json())?;
     if let Some(p) = &cfg.report_file {

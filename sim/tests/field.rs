@@ -71,7 +71,15 @@ comm_timeout_reg = 0x0E04
     p
 }
 
+/// A unique iceoryx2 instance per field process, so parallel tests never share services.
+fn unique_instance() -> String {
+    static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    format!("fieldtest{}-{n}", std::process::id())
+}
+
 struct Field {
+    instance: String,
     child: Child,
     run_dir: PathBuf,
 }
@@ -83,6 +91,7 @@ impl Field {
 
     fn start_with(cfg: PathBuf, k: f64) -> Self {
         let dir = cfg.parent().unwrap();
+        let instance = unique_instance();
         let run_dir = dir.join("run");
         let child = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
             .args(["field", "--config"])
@@ -90,11 +99,16 @@ impl Field {
             .arg("--run-dir")
             .arg(&run_dir)
             .args(["--time-scale", &k.to_string(), "--quiet"])
+            .args(["--instance", &instance])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        Self { child, run_dir }
+        Self {
+            instance,
+            child,
+            run_dir,
+        }
     }
 
     fn wait_ready(&mut self) -> String {
@@ -239,6 +253,31 @@ fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
         .strip_prefix("rtk1 tcp ")
         .expect(lines[1])
         .to_string();
+
+    // The process heartbeat on hb/sim/testfield.
+    {
+        use fieldctl_ipc::{Names, Role, ports};
+        let names = Names::for_instance(&field.instance).unwrap();
+        let node = ports::open_node(
+            &names,
+            Role::Cli,
+            "fieldtest",
+            iceoryx2::prelude::SignalHandlingMode::Disabled,
+        )
+        .unwrap();
+        let sub =
+            ports::subscriber(&node, &names.heartbeat(Role::Sim, "testfield").unwrap()).unwrap();
+        let t0 = Instant::now();
+        let hb = loop {
+            if let (Some(hb), _) = ports::drain_latest(&sub).unwrap() {
+                break hb;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "no heartbeat");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert_eq!(hb.role, Role::Sim as u8);
+        assert_eq!(hb.pid, field.child.id());
+    }
 
     // RTK over the pty: valid checksums, RTK fixed, at point A, not moving yet.
     let mut rtk0 = open_port(&field.run_dir.join("dev/rtk0"));

@@ -139,7 +139,7 @@ struct Tower {
 
 /// Run the irrigator field until the experiment ends. The ready file exists while the
 /// endpoints do.
-pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<FieldOutcome, FieldError> {
+pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, FieldError> {
     let Machine::Irrigator(irr) = &cfg.scenario.machine else {
         return Err(FieldError::Geo("not an irrigator scenario".into()));
     };
@@ -322,6 +322,9 @@ pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<FieldOutcome, FieldEr
                 // Commands to the receiver (none are modelled) are read and dropped.
                 input.clear();
                 t.endpoint.service(&mut input);
+            }
+            if let Some(tick) = opts.tick.as_mut() {
+                tick();
             }
             let now = Instant::now();
             if now >= deadline {

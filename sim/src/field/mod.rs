@@ -52,8 +52,11 @@ pub enum FieldError {
 }
 
 /// Command-line overrides of a field run.
-#[derive(Debug, Clone, Default)]
+#[derive(Default)]
 pub struct RunOptions {
+    /// Called on every pass of the field loop (at least once per plant step), e.g. to
+    /// publish the process heartbeat; it must not block.
+    pub tick: Option<Box<dyn FnMut()>>,
     /// Directory for endpoints, the ready file and reports (default: the config's dir).
     pub run_dir: Option<PathBuf>,
     /// K (overrides `field.time_scale`).
@@ -133,7 +136,7 @@ impl Outcome {
 }
 
 /// Run the configured machine's field until its experiment ends.
-pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<Outcome, FieldError> {
+pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<Outcome, FieldError> {
     match cfg.scenario.machine {
         crate::scenario::Machine::Irrigator(_) => {
             irrigator::run(cfg, opts).map(|o| Outcome::Irrigator(Box::new(o)))

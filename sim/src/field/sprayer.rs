@@ -193,7 +193,7 @@ impl SprayerOutcome {
 }
 
 /// Run the sprayer field until the route is driven (or time limit / signal).
-pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<SprayerOutcome, FieldError> {
+pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, FieldError> {
     let Machine::Sprayer(sc) = &cfg.scenario.machine else {
         return Err(FieldError::Geo("not a sprayer scenario".into()));
     };
@@ -358,6 +358,9 @@ pub fn run(cfg: &FieldConfig, opts: &RunOptions) -> Result<SprayerOutcome, Field
             if let Some(r) = &mut rtk {
                 input.clear();
                 r.0.service(&mut input);
+            }
+            if let Some(tick) = opts.tick.as_mut() {
+                tick();
             }
             let now = Instant::now();
             if now >= deadline {
