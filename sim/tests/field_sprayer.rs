@@ -192,10 +192,10 @@ fn sprayer_field_steers_at_the_rate_limit_and_drives_over_slcan() {
     };
     assert_eq!(ready.lines().count(), 3, "{ready}");
 
-    // IMU: yaw relative to the start heading, about 0 at rest.
+    // IMU: yaw = heading clockwise from north; the first row runs east (A -> B).
     let mut imu = open_port(&run_dir.join("imu0"));
     let yaw = imu_yaw(&mut imu).unwrap();
-    assert!(yaw.abs() < 2.0, "yaw at rest {yaw}");
+    assert!((yaw - 90.0).abs() < 2.0, "yaw at rest {yaw}");
 
     // slcan: bit rate, open, NMT start of all nodes.
     let mut can = open_port(&run_dir.join("can0"));

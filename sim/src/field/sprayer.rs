@@ -10,9 +10,10 @@
 //! The plant owns the physics: the wheel nodes decode the commands (NMT, controlword,
 //! target angle and speed) and report the plant's actual angles and speeds in their
 //! TPDOs. A node that is not operational, not enabled, halted, or has had no command
-//! for its comm-loss timeout brakes its wheel and holds its angle. The IMU reports the
-//! chassis yaw relative to the start heading, degrees counter-clockwise (a WT901 in
-//! 6-axis mode), plus the scenario's heading noise, and the yaw rate.
+//! for its comm-loss timeout brakes its wheel and holds its angle. The IMU, mounted
+//! aligned, reports the chassis heading as yaw in degrees clockwise from north
+//! (-180..180, as `ImuSample::yaw_deg` expects) plus the scenario's heading noise, and
+//! the yaw rate.
 
 use super::config::{EndpointSpec, FieldConfig};
 use super::endpoint::{Endpoint, wait_any};
@@ -431,9 +432,17 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
             && t + 1e-12 >= imu_next
         {
             imu_next += sc.imu_period_s;
-            let h = wrap_pi(p.theta - start.theta + sc.heading_sigma_rad * imu_rng.normal());
+            // An aligned sensor (`ImuSample::yaw_deg`): heading clockwise from north,
+            // -180..180 as the WT901 encodes it; z rate positive counter-clockwise.
+            let h = p.theta + sc.heading_sigma_rad * imu_rng.normal();
+            let north_cw =
+                true_deg_from_enu_heading(nav.enu_heading(h).map_err(geo)?).map_err(geo)?;
             if let Some(d) = bus.imu_mut(*slave) {
-                d.yaw_deg = h.to_degrees();
+                d.yaw_deg = if north_cw > 180.0 {
+                    north_cw - 360.0
+                } else {
+                    north_cw
+                };
                 d.rate_dps = [0.0, 0.0, yaw_rate.to_degrees()];
             }
         }
