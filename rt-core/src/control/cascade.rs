@@ -127,9 +127,29 @@ impl SubTowerCascade {
         sync_errors: &[f64],
         dt: f64,
     ) -> Result<CascadeOutput, StepError> {
+        let mut out = CascadeOutput::default();
+        out.saturated = self.step_each(v_c0, sync_errors, dt, |_, v, corr| {
+            // Capacity is MAX_SUB_TOWERS and n_towers <= MAX_SUB_TOWERS (validated).
+            let _ = out.speeds.push(v);
+            let _ = out.corrections.push(corr);
+        })?;
+        Ok(out)
+    }
+
+    /// [`SubTowerCascade::step`] without building a [`CascadeOutput`]: calls
+    /// `each(i − 1, v_c,i, correction)` for every sub-tower i in order and returns
+    /// whether any speed was clamped. For callers that map the speeds straight into
+    /// their own output (it saves copying two fixed-capacity vectors per step).
+    pub fn step_each(
+        &mut self,
+        v_c0: f64,
+        sync_errors: &[f64],
+        dt: f64,
+        mut each: impl FnMut(usize, f64, f64),
+    ) -> Result<bool, StepError> {
         let p = self.params;
         p.check_inputs(v_c0, sync_errors, dt)?;
-        let mut out = CascadeOutput::default();
+        let mut saturated = false;
         for (i, &e) in sync_errors.iter().enumerate() {
             let old = self.integrals[i];
             let new = (old + e * dt).clamp(-p.max_integral, p.max_integral);
@@ -145,12 +165,10 @@ impl SubTowerCascade {
                 (new, corr, v)
             };
             self.integrals[i] = integral;
-            out.saturated |= sat;
-            // Capacity is MAX_SUB_TOWERS and n_towers <= MAX_SUB_TOWERS (validated).
-            let _ = out.speeds.push(v);
-            let _ = out.corrections.push(corr);
+            saturated |= sat;
+            each(i, v, corr);
         }
-        Ok(out)
+        Ok(saturated)
     }
 
     /// Zero every integral.

@@ -353,36 +353,54 @@ impl IrrigatorLaw for PaperLaw {
         if let Some(reason) = check_input(input, n, self.params.max_sample_age)? {
             return Ok(IrrigatorOutput::stopped(n, reason));
         }
-        let errors = IrrigatorErrors::of(&input.towers);
+        // The output is built in place: it holds fixed-capacity vectors (kilobytes),
+        // and copying them dominated the step for small machines.
+        let mut out = IrrigatorOutput {
+            main_left: DriveCommand::STOP,
+            main_right: DriveCommand::STOP,
+            sub: Vec::new(),
+            errors: IrrigatorErrors::of(&input.towers),
+            stop: None,
+            saturated: false,
+        };
         let path = self.path.step(
             PathInput {
-                e_l: errors.e_l,
-                e_theta: errors.e_theta,
+                e_l: out.errors.e_l,
+                e_theta: out.errors.e_theta,
                 v_s: input.v_s,
             },
             dt,
         )?;
+        out.main_left = drive_command(&self.main_map, path.v_left)?;
+        out.main_right = drive_command(&self.main_map, path.v_right)?;
+        let mut drive_sat = out.main_left.freq.saturated != Saturation::None
+            || out.main_right.freq.saturated != Saturation::None;
         // Inputs are the same finite values and dt the path law accepted, so the
-        // cascade cannot refuse them.
-        let casc = self.cascade.step(path.v0, &errors.sync, dt)?;
-        let main_left = drive_command(&self.main_map, path.v_left)?;
-        let main_right = drive_command(&self.main_map, path.v_right)?;
-        let mut sub = Vec::new();
-        let mut drive_sat = main_left.freq.saturated != Saturation::None
-            || main_right.freq.saturated != Saturation::None;
-        for &v in &casc.speeds {
-            let d = drive_command(&self.sub_map, v)?;
-            drive_sat |= d.freq.saturated != Saturation::None;
-            let _ = sub.push(d);
+        // cascade cannot refuse them, and its speeds are finite, so the drive map
+        // cannot either; a refusal is still passed on, never papered over.
+        let mut map_err = None;
+        let sub_map = &self.sub_map;
+        let sub = &mut out.sub;
+        let casc_sat =
+            self.cascade.step_each(
+                path.v0,
+                &out.errors.sync,
+                dt,
+                |_, v, _| match drive_command(sub_map, v) {
+                    Ok(d) => {
+                        drive_sat |= d.freq.saturated != Saturation::None;
+                        let _ = sub.push(d);
+                    }
+                    Err(e) => {
+                        map_err.get_or_insert(e);
+                    }
+                },
+            )?;
+        if let Some(e) = map_err {
+            return Err(e);
         }
-        Ok(IrrigatorOutput {
-            main_left,
-            main_right,
-            sub,
-            errors,
-            stop: None,
-            saturated: path.saturated || casc.saturated || drive_sat,
-        })
+        out.saturated = path.saturated || casc_sat || drive_sat;
+        Ok(out)
     }
 
     fn reset(&mut self) {
