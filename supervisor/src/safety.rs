@@ -299,6 +299,9 @@ pub struct Monitor {
     worst_latency: Option<Duration>,
     kernel_stop: Option<u32>,
     swap_failed: Option<String>,
+    /// Conditions that keep arming off without being stop causes (e.g. a drive that has
+    /// not answered its first poll yet), by key.
+    pending: BTreeMap<String, String>,
 }
 
 impl Monitor {
@@ -312,6 +315,7 @@ impl Monitor {
             worst_latency: None,
             kernel_stop: None,
             swap_failed: None,
+            pending: BTreeMap::new(),
         }
     }
 
@@ -475,7 +479,22 @@ impl Monitor {
     /// What still keeps the stack from being armable although no stop condition is
     /// active: a process without its first heartbeat since (re)start, or an input that
     /// never delivered.
+    /// Sets (Some) or clears (None) a readiness condition under `key`.
+    pub fn set_pending(&mut self, key: &str, reason: Option<String>) {
+        match reason {
+            Some(r) => {
+                self.pending.insert(key.to_string(), r);
+            }
+            None => {
+                self.pending.remove(key);
+            }
+        }
+    }
+
     pub fn not_ready(&self) -> Option<String> {
+        if let Some(r) = self.pending.values().next() {
+            return Some(r.clone());
+        }
         for (name, p) in &self.procs {
             if !p.exempt && !p.hb_seen {
                 return Some(format!("process {name} has not sent its first heartbeat"));
@@ -694,6 +713,10 @@ mod tests {
         m.heartbeat("rtk0", t(20));
         assert!(m.not_ready().unwrap().contains("rtk/tower0"));
         m.sample("rtk/tower0", t(25), Some(true), t(30));
+        assert_eq!(m.not_ready(), None);
+        m.set_pending("drive#1", Some("drive 1 offline".into()));
+        assert_eq!(m.not_ready().as_deref(), Some("drive 1 offline"));
+        m.set_pending("drive#1", None);
         assert_eq!(m.not_ready(), None);
         // a restarted process needs a new heartbeat; it is not hung while starting up
         m.process_died("rtk0", t(40));

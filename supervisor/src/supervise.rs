@@ -40,6 +40,8 @@ pub const SAFETY_REPUBLISH: Duration = Duration::from_millis(20);
 const STOP_GRACE: Duration = Duration::from_millis(1500);
 /// How often dead iceoryx2 nodes are looked for.
 const NODE_SCAN: Duration = Duration::from_millis(100);
+/// `arm_on_start` arms only after the stack was ready this long without interruption.
+const ARM_SETTLE: Duration = Duration::from_secs(1);
 /// How long `arm_on_start` waits for a clear stack.
 const ARM_WAIT: Duration = Duration::from_secs(60);
 /// How long a make-before-break replacement may take to come up while the old one still
@@ -201,6 +203,8 @@ pub struct Supervisor {
     progress: Option<Duration>,
     last_progress: Instant,
     arm_pending: bool,
+    /// Since when nothing keeps the machine from being armed (for `arm_on_start`).
+    clear_since: Option<Instant>,
     inputs_err: BTreeMap<String, u64>,
 }
 
@@ -329,6 +333,7 @@ impl Supervisor {
             progress: opts.progress,
             last_progress: now,
             arm_pending: cfg.arm_on_start,
+            clear_since: None,
             inputs_err: BTreeMap::new(),
             cfg,
         })
@@ -551,7 +556,14 @@ impl Supervisor {
             self.say(&format!("SAFE STOP: {}", active[0]));
             self.publish_safety(true);
         }
-        if self.arm_pending && !self.latch.state().is_armed() {
+        let clear = active.is_empty() && self.monitor.not_ready().is_none();
+        self.clear_since = if clear {
+            self.clear_since.or(Some(Instant::now()))
+        } else {
+            None
+        };
+        let settled = self.clear_since.is_some_and(|t| t.elapsed() >= ARM_SETTLE);
+        if self.arm_pending && !self.latch.state().is_armed() && (settled || now > ARM_WAIT) {
             match self.try_arm(now) {
                 Ok(()) => {
                     self.arm_pending = false;
@@ -846,20 +858,17 @@ impl Supervisor {
                     .is_some_and(|k| k.mode == KernelMode::Running.code());
                 let mut worst = None::<Duration>;
                 for f in s.active() {
-                    self.monitor
-                        .drive_fault(&format!("{label}#{}", f.drive_id), f.fault_code as u32);
-                    let key = (i, f.drive_id);
-                    if f.ack_mono_ns != 0 && self.last_acks.get(&key) != Some(&f.ack_mono_ns) {
-                        self.last_acks.insert(key, f.ack_mono_ns);
-                        if f.acked_source_mono_ns != 0 && running {
-                            let lat = Duration::from_nanos(
-                                f.ack_mono_ns.saturating_sub(f.acked_source_mono_ns),
-                            );
-                            if let Some(h) = self.hists.get_mut("sensor_to_actuator") {
-                                latency::record(h, lat);
-                            }
-                            worst = Some(worst.map_or(lat, |w| w.max(lat)));
-                        }
+                    let drive = format!("{label}#{}", f.drive_id);
+                    self.monitor.drive_fault(&drive, f.fault_code as u32);
+                    self.monitor.set_pending(
+                        &drive,
+                        (f.online == 0).then(|| format!("drive {drive} offline")),
+                    );
+                    if running
+                        && let Some(lat) =
+                            self.first_ack((i, f.drive_id), f.ack_mono_ns, f.acked_source_mono_ns)
+                    {
+                        worst = Some(worst.map_or(lat, |w| w.max(lat)));
                     }
                 }
                 if worst.is_some() || !running {
@@ -869,17 +878,59 @@ impl Supervisor {
             Data::Steer(s) => {
                 self.monitor
                     .sample(&label, self.clock.of_ns(s.publish_mono_ns), None, now);
+                let running = self
+                    .kernel
+                    .is_some_and(|k| k.mode == KernelMode::Running.code());
+                let mut worst = None::<Duration>;
                 for (w, f) in s.wheels.iter().enumerate() {
-                    self.monitor
-                        .drive_fault(&format!("{label}#{w}"), f.fault_code as u32);
+                    let wheel = format!("{label}#{w}");
+                    self.monitor.drive_fault(&wheel, f.fault_code as u32);
+                    self.monitor.set_pending(
+                        &wheel,
+                        (f.online == 0).then(|| format!("wheel {wheel} offline")),
+                    );
+                    if running
+                        && let Some(lat) =
+                            self.first_ack((i, w as u8), f.ack_mono_ns, f.acked_source_mono_ns)
+                    {
+                        worst = Some(worst.map_or(lat, |w| w.max(lat)));
+                    }
+                }
+                if worst.is_some() || !running {
+                    self.monitor.latency(worst);
                 }
             }
         }
     }
 
+    /// Sensor-to-actuator latency of the *first* acknowledged write that carried a new
+    /// sensor sample. The kernel re-publishes its last command between samples with the
+    /// same source stamp; later writes of it would measure the sensor period instead.
+    fn first_ack(&mut self, key: (usize, u8), ack_ns: u64, source_ns: u64) -> Option<Duration> {
+        if ack_ns == 0 || source_ns == 0 || self.last_acks.get(&key) == Some(&source_ns) {
+            return None;
+        }
+        self.last_acks.insert(key, source_ns);
+        let lat = Duration::from_nanos(ack_ns.saturating_sub(source_ns));
+        if let Some(h) = self.hists.get_mut("sensor_to_actuator") {
+            latency::record(h, lat);
+        }
+        Some(lat)
+    }
+
     fn on_kernel(&mut self, k: KernelStatus, now: Duration) {
         self.monitor
             .sample("kernel/status", self.clock.of_ns(k.mono_ns), None, now);
+        // arming waits until the kernel sees every tower fresh with an RTK fixed solution
+        let unready = k
+            .active_towers()
+            .iter()
+            .enumerate()
+            .find(|(_, t)| t.fresh == 0 || t.fix_quality != FixQuality::RtkFixed.code());
+        self.monitor.set_pending(
+            "kernel/towers",
+            unready.map(|(i, _)| format!("kernel: tower {i} not fresh with an RTK fixed solution")),
+        );
         for (t, tw) in k.active_towers().iter().enumerate().skip(1) {
             if tw.sync_error_m.is_finite() {
                 self.monitor.sync_error(t as u32, tw.sync_error_m as f64);
