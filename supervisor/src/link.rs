@@ -89,6 +89,18 @@ impl Link {
     }
 }
 
+impl Data {
+    /// The publisher's sequence number.
+    pub fn seq(&self) -> u64 {
+        match self {
+            Data::Rtk(s) => s.seq,
+            Data::Imu(s) => s.seq,
+            Data::Drive(s) => s.seq,
+            Data::Steer(s) => s.seq,
+        }
+    }
+}
+
 impl DataSub {
     /// Every pending sample, oldest first (bounded by the subscriber buffer).
     pub fn drain(&self, out: &mut Vec<Data>) {

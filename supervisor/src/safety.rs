@@ -362,6 +362,17 @@ impl Monitor {
         }
     }
 
+    /// The process died and cannot be back within the return window (no restart, or a
+    /// restart backoff longer than the window): the stop condition holds at once.
+    pub fn process_lost(&mut self, name: &str, now: Duration) {
+        let window = self.limits.process_return;
+        if let Some(p) = self.procs.get_mut(name) {
+            p.alive = false;
+            let since = now.saturating_sub(window);
+            p.down_since = Some(p.down_since.map_or(since, |d| d.min(since)));
+        }
+    }
+
     /// A (re)started process; it must heartbeat to count as back.
     pub fn process_started(&mut self, name: &str, now: Duration) {
         if let Some(p) = self.procs.get_mut(name) {
@@ -671,6 +682,22 @@ mod tests {
         m.process_started("rtk0", t(290));
         m.heartbeat("rtk0", t(300));
         assert!(m.active(t(301)).is_empty());
+    }
+
+    #[test]
+    fn a_process_that_cannot_be_back_in_time_trips_at_once() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("rtk0", t(0), true);
+        m.heartbeat("rtk0", t(990));
+        m.process_lost("rtk0", t(1000));
+        assert!(matches!(
+            &m.active(t(1000))[..],
+            [Cause::ProcessDown { .. }]
+        ));
+        // it comes back after all: the condition clears with its first heartbeat
+        m.process_started("rtk0", t(2000));
+        m.heartbeat("rtk0", t(2100));
+        assert!(m.active(t(2101)).is_empty());
     }
 
     #[test]

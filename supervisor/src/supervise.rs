@@ -46,7 +46,7 @@ const ARM_SETTLE: Duration = Duration::from_secs(1);
 const ARM_WAIT: Duration = Duration::from_secs(60);
 /// How long a make-before-break replacement may take to come up while the old one still
 /// serves (it is not responsible for data yet).
-const MBB_START: Duration = Duration::from_secs(3);
+const MBB_START: Duration = Duration::from_secs(5);
 
 static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
 
@@ -174,6 +174,11 @@ struct Swap {
     max_gap: Duration,
     healthy_at: Option<Instant>,
     conn: Option<Conn>,
+    /// Highest `seq` of the old publisher; a sample with a lower one is the new one's
+    /// (every publisher counts from 1).
+    old_seq: u64,
+    /// The replacement published data while the old one still served (make-before-break).
+    new_data_seen: bool,
 }
 
 pub struct Supervisor {
@@ -543,19 +548,11 @@ impl Supervisor {
         let now = self.clock.now();
         self.reap(now);
         self.drain(now);
-        if self.last_scan.elapsed() >= NODE_SCAN {
-            self.last_scan = Instant::now();
-            self.scan_nodes(now);
-        }
         self.judge_hung(now);
         self.advance_swap();
-        self.restarts();
-        let active = self.active(now);
-        if self.latch.update(now, &active) {
-            self.epoch += 1;
-            self.say(&format!("SAFE STOP: {}", active[0]));
-            self.publish_safety(true);
-        }
+        // judge and publish before the slow parts of the tick (dead-node cleanup,
+        // spawning), so a death seen by waitpid stops the machine in this tick
+        let active = self.evaluate(now);
         let clear = active.is_empty() && self.monitor.not_ready().is_none();
         self.clear_since = if clear {
             self.clear_since.or(Some(Instant::now()))
@@ -580,6 +577,12 @@ impl Supervisor {
         while let Some((conn, req)) = self.server.poll() {
             self.handle(conn, req);
         }
+        if self.last_scan.elapsed() >= NODE_SCAN {
+            self.last_scan = Instant::now();
+            self.scan_nodes(now);
+            self.evaluate(self.clock.now());
+        }
+        self.restarts();
         self.progress_line(now);
     }
 
@@ -602,6 +605,18 @@ impl Supervisor {
         self.epoch += 1;
         self.publish_safety(true);
         Ok(())
+    }
+
+    /// Latches a safe stop on the first active cause (publishing it at once) and
+    /// returns the active causes.
+    fn evaluate(&mut self, now: Duration) -> Vec<Cause> {
+        let active = self.active(now);
+        if self.latch.update(now, &active) {
+            self.epoch += 1;
+            self.say(&format!("SAFE STOP: {}", active[0]));
+            self.publish_safety(true);
+        }
+        active
     }
 
     fn active(&self, now: Duration) -> Vec<Cause> {
@@ -663,7 +678,38 @@ impl Supervisor {
                 "{name} exited ({desc}) after {:.3} s",
                 uptime.as_secs_f64()
             ));
+            if self.procs[i].spec.kind == ProcessKind::Sim {
+                self.field_lost(i);
+            }
             self.schedule_restart(i, uptime);
+            // not restarting, or not before the return window closes: waiting for the
+            // window would only delay the stop
+            let back_by = self.procs[i]
+                .restart_at
+                .map(|t| t.saturating_duration_since(Instant::now()));
+            if back_by.is_none_or(|d| d >= self.wall.bridge_return) {
+                self.monitor.process_lost(&name, now);
+            }
+        }
+    }
+
+    /// The field (simulator) died: the devices behind every process that waited for it
+    /// are gone. Its ready file may be stale after a SIGKILL, so remove it; stop those
+    /// processes, they restart (with backoff) once the restarted field is ready again.
+    fn field_lost(&mut self, sim: usize) {
+        for j in 0..self.procs.len() {
+            if j == sim {
+                continue;
+            }
+            let Some(w) = self.procs[j].spec.wait_path.clone() else {
+                continue;
+            };
+            let name = self.procs[j].spec.name.clone();
+            let _ = std::fs::remove_file(self.vars_path(&w, &name));
+            if let Some(r) = &self.procs[j].run {
+                self.say(&format!("{name}: its field is gone, restarting it"));
+                r.signal(libc::SIGTERM);
+            }
         }
     }
 
@@ -690,6 +736,14 @@ impl Supervisor {
                 .restart_at
                 .is_some_and(|t| Instant::now() >= t);
             if !due || self.procs[i].run.is_some() {
+                continue;
+            }
+            // a bridge restarts only when its field is ready (again)
+            if let Some(w) = self.procs[i].spec.wait_path.clone()
+                && !self
+                    .vars_path(&w, &self.procs[i].spec.name.clone())
+                    .exists()
+            {
                 continue;
             }
             self.procs[i].restart_at = None;
@@ -801,6 +855,17 @@ impl Supervisor {
             }
             for d in buf.drain(..) {
                 let at = Instant::now();
+                if let Some(sw) = &mut self.swap
+                    && sw.idx == i
+                    && sw.phase == SwapPhase::NewStarting
+                {
+                    let seq = d.seq();
+                    if sw.old_seq > 0 && seq < sw.old_seq {
+                        sw.new_data_seen = true;
+                    } else {
+                        sw.old_seq = sw.old_seq.max(seq);
+                    }
+                }
                 if let Some(last) = self.procs[i].last_data
                     && let Some(sw) = &mut self.swap
                     && sw.idx == i
@@ -998,6 +1063,8 @@ impl Supervisor {
             max_gap: Duration::ZERO,
             healthy_at: None,
             conn: Some(conn),
+            old_seq: 0,
+            new_data_seen: false,
         };
         self.say(&format!(
             "swap {bridge}: {} to {}",
@@ -1029,7 +1096,14 @@ impl Supervisor {
 
     fn advance_swap(&mut self) {
         let Some(sw) = &mut self.swap else { return };
-        let deadline = self.wall.swap_healthy;
+        // healthy within the budget; its first sample within the input's own staleness
+        // limit when that is longer (a 2 Hz receiver cannot deliver within 440 ms)
+        let stale = self.procs[sw.idx].spec.stale.as_secs_f64() / self.cfg.time_scale;
+        let deadline = if self.procs[sw.idx].data.is_some() {
+            self.wall.swap_healthy.max(Duration::from_secs_f64(stale))
+        } else {
+            self.wall.swap_healthy
+        };
         // the replacement died during the swap
         if let Some(n) = sw.new.as_mut()
             && let Some(st) = n.try_exit()
@@ -1041,7 +1115,9 @@ impl Supervisor {
         }
         match sw.phase {
             SwapPhase::NewStarting => {
-                if sw.healthy_at.is_some() {
+                // with a data topic, the old one serves until the new one delivers too
+                let has_data = self.procs[sw.idx].data.is_some();
+                if sw.healthy_at.is_some() && (sw.new_data_seen || !has_data) {
                     if let Some(o) = &sw.old {
                         o.signal(libc::SIGTERM);
                     }
@@ -1099,7 +1175,7 @@ impl Supervisor {
             && t.elapsed() > deadline
         {
             let msg = format!(
-                "replacement not healthy within {:.1} ms (budget)",
+                "replacement not healthy within {:.1} ms",
                 deadline.as_secs_f64() * 1000.0
             );
             self.finish_swap(false, &msg);

@@ -1,0 +1,229 @@
+//! The shipped irrigator stack (`configs/stack-irrigator.toml` and the configs it names)
+//! with the real processes: `fieldsim field` emulating the receivers and the VFD bus over
+//! real ptys and TCP, five `rtk-bridge`s, one `vfd-bridge`, `fieldctl-kernel`, all
+//! supervised by `supervisor run`. K = 1 and the real 440 ms budget. Reaction times are
+//! measured from the kill to the moment this process received SafeStopped on `safety`.
+//!
+//! Each test gets its own instance, run directory and TCP ports, so tests run in parallel.
+
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::time::monotonic_ns;
+use fieldctl_tests::{SafetyWatch, Stack, arm, configs_dir, free_port, signal, unique_instance};
+use supervisor::control::{Reply, Request};
+
+const BUDGET_MS: f64 = 440.0;
+
+/// The shipped configs, rewritten for a private run: unique instance and TCP ports,
+/// the scenario path made absolute, K and restart policy as given.
+fn stack_files(instance: &str, k: f64, field_restart: bool) -> (String, Vec<(String, String)>) {
+    let dir = configs_dir();
+    let read =
+        |n: &str| std::fs::read_to_string(dir.join(n)).unwrap_or_else(|e| panic!("{n}: {e}"));
+    let ports: Vec<u16> = (0..4).map(|_| free_port()).collect();
+    let mut files = Vec::new();
+    let mut field = read("field-irrigator.toml");
+    let scenario = std::fs::canonicalize(dir.join("../sim/scenarios/irrigator-1.5.toml")).unwrap();
+    field = field.replace(
+        "scenario = \"../sim/scenarios/irrigator-1.5.toml\"",
+        &format!("scenario = \"{}\"", scenario.display()),
+    );
+    for (i, p) in ports.iter().enumerate() {
+        field = field.replace(
+            &format!("127.0.0.1:4710{}", i + 1),
+            &format!("127.0.0.1:{p}"),
+        );
+    }
+    files.push(("field-irrigator.toml".to_string(), field));
+    for i in 0..5 {
+        let name = format!("rtk-irrigator-tower{i}.toml");
+        let mut t = read(&name);
+        if i > 0 {
+            t = t.replace(
+                &format!("127.0.0.1:4710{i}"),
+                &format!("127.0.0.1:{}", ports[i - 1]),
+            );
+        }
+        files.push((name, t));
+    }
+    files.push((
+        "kernel-irrigator-field.toml".into(),
+        read("kernel-irrigator-field.toml"),
+    ));
+    files.push(("vfd-irrigator.toml".into(), read("vfd-irrigator.toml")));
+    let mut stack = read("stack-irrigator.toml")
+        .replace(
+            "instance = \"irrigator\"",
+            &format!("instance = \"{instance}\""),
+        )
+        .replace("time_scale = 10", &format!("time_scale = {k}"))
+        .replace("arm_on_start = true", "arm_on_start = false")
+        .replace("finish_with = \"field\"\n", "");
+    stack.push_str("\n[restart]\ninitial_backoff_ms = 500\nmax_backoff_ms = 1000\n");
+    if field_restart {
+        stack = stack.replace("kind = \"sim\"\n", "kind = \"sim\"\nrestart = true\n");
+    }
+    (stack, files)
+}
+
+fn up(tag: &str, field_restart: bool) -> (Stack, SafetyWatch) {
+    let instance = unique_instance(tag);
+    let (stack, files) = stack_files(&instance, 1.0, field_restart);
+    let stack = Stack::start_with(&stack, &files);
+    let watch = SafetyWatch::start(&instance);
+    stack.wait_for("every process running", Duration::from_secs(120), |s| {
+        s.processes.iter().all(|p| p.state == "running")
+    });
+    arm(&stack, Duration::from_secs(60));
+    (stack, watch)
+}
+
+fn wait_armed(watch: &SafetyWatch, stack: &Stack) {
+    let t0 = Instant::now();
+    while !watch.armed() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "never armed\n{}",
+            stack.output()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn kill_and_measure(stack: &Stack, watch: &SafetyWatch, name: &str) -> f64 {
+    wait_armed(watch, stack);
+    let pid = stack.pid(name);
+    let kill_ns = monotonic_ns();
+    signal(pid, libc::SIGKILL);
+    let stop = watch
+        .wait_stop_after(kill_ns, Duration::from_secs(5))
+        .unwrap_or_else(|| panic!("no safe stop after kill -9 of {name}\n{}", stack.output()));
+    let ms = (stop.rx_ns - kill_ns) as f64 / 1e6;
+    assert!(
+        ms <= BUDGET_MS,
+        "{name}: safe stop after {ms:.1} ms > {BUDGET_MS} ms"
+    );
+    stack.wait_for(&format!("{name} back"), Duration::from_secs(60), |s| {
+        s.processes
+            .iter()
+            .any(|p| p.name == name && p.state == "running" && p.pid != Some(pid))
+            && s.active.is_empty()
+    });
+    arm(stack, Duration::from_secs(60));
+    ms
+}
+
+#[test]
+fn real_stack_kill_9_of_each_process_kind_safe_stops_within_budget() {
+    let (stack, watch) = up("rkill", true);
+    let mut all = Vec::new();
+    for trial in 0..3 {
+        for name in ["kernel", "rtk0", "rtk2", "vfd", "field"] {
+            let ms = kill_and_measure(&stack, &watch, name);
+            println!("real stack trial {trial}: kill -9 {name:<6} -> safe stop after {ms:7.1} ms");
+            all.push(ms);
+        }
+    }
+    all.sort_by(f64::total_cmp);
+    println!(
+        "real stack: {} kills, kill -9 -> safe stop median {:.1} ms, worst {:.1} ms (budget {BUDGET_MS} ms)",
+        all.len(),
+        all[all.len() / 2],
+        all[all.len() - 1]
+    );
+    stack.shutdown();
+}
+
+#[test]
+fn real_stack_repeated_hot_swaps_without_false_stop() {
+    let (stack, watch) = up("rswap", false);
+    let from = watch.events().len();
+    let mut gaps: Vec<(String, f64)> = Vec::new();
+    // towers 1-4 are TCP (make-before-break), tower 0 and the VFD bus serial
+    let order = ["rtk1", "rtk0", "vfd", "rtk3", "rtk2", "rtk4"];
+    for i in 0..20 {
+        let bridge = order[i % order.len()];
+        let r = stack
+            .request(&Request::Swap {
+                bridge: bridge.into(),
+                exec: None,
+            })
+            .expect("swap request");
+        let Reply::Swap(r) = r else {
+            panic!("swap {i}: {r:?}\n{}", stack.output())
+        };
+        assert!(
+            r.ok,
+            "swap {i} of {bridge} failed: {r:?}\n{}",
+            stack.output()
+        );
+        let gap = r.gap_ms.expect("gap");
+        // the field's receivers send at 2 Hz (500 ms apart plus 150-400 ms of 4G delay),
+        // so an RTK topic has gaps over 440 ms without any swap; its limit is the
+        // staleness limit of the stack file (1200 ms), the drive status' is the budget
+        let limit = if bridge.starts_with("rtk") {
+            1200.0
+        } else {
+            BUDGET_MS
+        };
+        assert!(
+            gap <= limit,
+            "swap {i} of {bridge}: gap {gap:.1} ms > {limit} ms"
+        );
+        gaps.push((
+            format!(
+                "{} {}",
+                if bridge.starts_with("rtk") {
+                    "rtk"
+                } else {
+                    "vfd"
+                },
+                r.mode
+            ),
+            gap,
+        ));
+    }
+    let during = watch.events()[from..].to_vec();
+    assert!(
+        during.iter().all(|e| e.armed),
+        "false safe stop during swaps: {during:?}\n{}",
+        stack.output()
+    );
+    assert!(stack.status().safety.is_armed());
+    for mode in [
+        "rtk make-before-break",
+        "rtk break-before-make",
+        "vfd break-before-make",
+    ] {
+        let mut g: Vec<f64> = gaps.iter().filter(|x| x.0 == mode).map(|x| x.1).collect();
+        g.sort_by(f64::total_cmp);
+        println!(
+            "real stack {mode}: {} swaps, gap median {:.1} ms, max {:.1} ms",
+            g.len(),
+            g[g.len() / 2],
+            g[g.len() - 1]
+        );
+    }
+    // a failed swap ends in a safe stop; re-arm only once the known-good bridge is back
+    let t0 = monotonic_ns();
+    let r = stack
+        .request(&Request::Swap {
+            bridge: "vfd".into(),
+            exec: Some("/bin/false".into()),
+        })
+        .unwrap();
+    let Reply::Swap(r) = r else { panic!("{r:?}") };
+    assert!(!r.ok);
+    watch
+        .wait_stop_after(t0, Duration::from_secs(5))
+        .expect("safe stop after failed swap");
+    stack.wait_for("vfd back", Duration::from_secs(60), |s| {
+        s.active.is_empty() && s.processes.iter().all(|p| p.state == "running")
+    });
+    assert!(
+        !stack.status().safety.is_armed(),
+        "the stop must stay latched"
+    );
+    arm(&stack, Duration::from_secs(60));
+    stack.shutdown();
+}
