@@ -2,7 +2,7 @@
 //! heartbeat, the kernel status and latency snapshots, and the bridges' output topics.
 //! Also dead-node detection and stale-resource cleanup via `Node::list`.
 
-use fieldctl_ipc::ports::{self, cleanup_dead_nodes};
+use fieldctl_ipc::ports;
 use fieldctl_ipc::{
     DriveStatus, Heartbeat, ImuSample, IpcError, KernelStatus, LatencySnapshot, Names, Node,
     Publisher, Role, RtkSample, SafetyState, SteeringStatus, Subscriber,
@@ -134,25 +134,70 @@ pub fn drain_all<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
 }
 
 /// Names of dead iceoryx2 nodes of `instance` (their process died without cleaning up),
-/// then removes their stale resources. Returns (dead node names, cleaned count).
+/// after removing their stale resources. Returns (dead node names, cleaned count). Only
+/// nodes of this instance are touched.
 pub fn dead_nodes(instance: &str) -> (Vec<String>, usize) {
     let prefix = format!("fieldctl/{instance}/");
     let mut dead = Vec::new();
+    let mut cleaned = 0;
     let _ = fieldctl_ipc::ports::Node::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = &state
-            && let Some(d) = view.details()
+        if let NodeState::Dead(view) = state
+            && let Some(name) = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().as_str().to_string())
+            && name.starts_with(&prefix)
         {
-            let name = d.name().as_str().to_string();
-            if name.starts_with(&prefix) {
-                dead.push(name);
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
             }
+            dead.push(name);
         }
         CallbackProgression::Continue
     });
-    let cleaned = if dead.is_empty() {
-        0
-    } else {
-        cleanup_dead_nodes()
-    };
     (dead, cleaned)
+}
+
+/// Scans for dead nodes on its own thread: removing a dead node's shared memory can take
+/// hundreds of ms on a loaded machine and must never delay the safety loop.
+pub struct NodeScanner {
+    rx: std::sync::mpsc::Receiver<(Vec<String>, usize)>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl NodeScanner {
+    pub fn start(instance: &str, period: std::time::Duration) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stop2 = stop.clone();
+        let instance = instance.to_string();
+        let thread = std::thread::Builder::new()
+            .name("node-scan".into())
+            .spawn(move || {
+                while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
+                    let found = dead_nodes(&instance);
+                    if (!found.0.is_empty() || found.1 > 0) && tx.send(found).is_err() {
+                        return;
+                    }
+                    std::thread::sleep(period);
+                }
+            })
+            .ok();
+        NodeScanner { rx, stop, thread }
+    }
+
+    /// Every result since the last call.
+    pub fn poll(&self) -> Vec<(Vec<String>, usize)> {
+        self.rx.try_iter().collect()
+    }
+}
+
+impl Drop for NodeScanner {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }

@@ -205,6 +205,7 @@ pub struct Supervisor {
     finished: bool,
     shutdown: bool,
     last_scan: Instant,
+    scanner: link::NodeScanner,
     progress: Option<Duration>,
     last_progress: Instant,
     arm_pending: bool,
@@ -335,6 +336,7 @@ impl Supervisor {
             finished: false,
             shutdown: false,
             last_scan: now,
+            scanner: link::NodeScanner::start(&cfg.instance, NODE_SCAN),
             progress: opts.progress,
             last_progress: now,
             arm_pending: cfg.arm_on_start,
@@ -789,7 +791,12 @@ impl Supervisor {
     }
 
     fn scan_nodes(&mut self, now: Duration) {
-        let (dead, cleaned) = link::dead_nodes(&self.cfg.instance);
+        for (dead, cleaned) in self.scanner.poll() {
+            self.on_dead_nodes(now, dead, cleaned);
+        }
+    }
+
+    fn on_dead_nodes(&mut self, now: Duration, dead: Vec<String>, cleaned: usize) {
         for node in dead {
             // node name fieldctl/<instance>/<role>/<id>
             let mut parts = node.rsplitn(3, '/');
