@@ -23,6 +23,8 @@ pub const MAX_WAIT: Duration = Duration::from_millis(5);
 /// Status is published at least this often even if nothing changed.
 const STATUS_PERIOD_NS: u64 = 100_000_000;
 const WRITE_TIMEOUT: Duration = Duration::from_millis(200);
+/// Longest time spent stopping the drives after SIGTERM.
+const SHUTDOWN_BUDGET_MS: u64 = 1200;
 
 /// What the run ended with.
 #[derive(Debug, Clone, Copy)]
@@ -159,9 +161,11 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     tracing::info!("termination requested: stopping every drive");
     bus.begin_shutdown();
     hb.tick(health_of(&bus, &safety, true), true);
-    // Enough for every drive to use all its attempts, plus margin.
-    let per_drive = cfg.timing.response_timeout_ms * (u64::from(cfg.timing.retries) + 1) * 2;
-    let budget_ns = (per_drive * cfg.drives.len() as u64 + 500) * 1_000_000;
+    // Enough for every drive to use all its attempts, but inside the supervisor's
+    // SIGTERM grace (1.5 s): reachable drives are stopped within milliseconds either
+    // way (round robin), only an unreachable one can use the time.
+    let per_drive = cfg.timing.response_timeout_ms * (u64::from(cfg.timing.retries) + 1);
+    let budget_ns = (per_drive * cfg.drives.len() as u64 + 100).min(SHUTDOWN_BUDGET_MS) * 1_000_000;
     let deadline = monotonic_ns() + budget_ns;
     while !bus.shutdown_complete() && monotonic_ns() < deadline {
         io_step(&mut bus, &mut *link, &mut out, &mut rx);
