@@ -135,8 +135,9 @@ impl CanBus for SlcanBus {
     fn send(&mut self, frame: &CanFrame) -> io::Result<()> {
         let mut line = [0u8; MAX_LINE];
         let n = slcan::encode_frame(frame, &mut line);
+        // One line is < 30 bytes; an adapter that does not take it in 20 ms is stuck.
         self.link
-            .write_all_timeout(&line[..n], Duration::from_millis(100))
+            .write_all_timeout(&line[..n], Duration::from_millis(20))
             .map_err(to_io)?;
         self.stats.frames_tx += 1;
         Ok(())

@@ -22,7 +22,9 @@ use crate::transport::{self, Link, ReadOutcome};
 pub const MAX_WAIT: Duration = Duration::from_millis(5);
 /// Status is published at least this often even if nothing changed.
 const STATUS_PERIOD_NS: u64 = 100_000_000;
-const WRITE_TIMEOUT: Duration = Duration::from_millis(200);
+// A request is a few ms on the wire; a peer that does not take it in 50 ms is stuck,
+// and the loop (heartbeats, safety) must not wait on it longer.
+const WRITE_TIMEOUT: Duration = Duration::from_millis(50);
 /// Longest time spent stopping the drives after SIGTERM.
 const SHUTDOWN_BUDGET_MS: u64 = 1200;
 
