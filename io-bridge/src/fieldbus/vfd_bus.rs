@@ -339,6 +339,9 @@ impl VfdBus {
         match s.written {
             None => true,
             Some(w) if w == s.desired => since >= self.timing.refresh_period_ns,
+            // Computed from a newer sensor sample: out at once (that is the latency the
+            // kernel and the supervisor measure).
+            Some(w) if s.desired.source_mono_ns > w.source_mono_ns => true,
             // New values or new stamps: at most once per write period, so a kernel
             // running at 100 Hz cannot starve the status polls.
             Some(_) => since >= self.timing.write_period_ns,
@@ -627,9 +630,15 @@ impl VfdBus {
                         s.fb.fault_code = 0;
                     }
                 }
-                s.fb.ack_mono_ns = now_ns;
-                s.fb.acked_source_mono_ns = job.desired.source_mono_ns;
-                s.fb.acked_cmd_seq = job.desired.cmd_seq;
+                // The first write carrying a sample's setpoint is its acknowledge; later
+                // writes computed from the same sample do not make it look older.
+                if job.desired.source_mono_ns != s.fb.acked_source_mono_ns
+                    || job.desired.source_mono_ns == 0
+                {
+                    s.fb.ack_mono_ns = now_ns;
+                    s.fb.acked_source_mono_ns = job.desired.source_mono_ns;
+                    s.fb.acked_cmd_seq = job.desired.cmd_seq;
+                }
                 if self.shutting_down && !job.desired.run {
                     s.stop_done = true;
                 }
@@ -912,16 +921,47 @@ mod tests {
     fn a_100_hz_kernel_does_not_starve_the_polls() {
         let mut rig = Rig::new();
         let safety = armed(1);
+        let t0 = rig.now;
         for k in 0..200u64 {
-            // A new setpoint every 10 ms.
-            let c = command(k + 1, rig.now, 1, 20.0 + (k % 10) as f32);
+            // A new setpoint every 10 ms, from a sensor sample of 10 Hz.
+            let mut c = command(k + 1, rig.now, 1, 20.0 + (k % 10) as f32);
+            for d in &mut c.drives[..2] {
+                d.source_mono_ns = t0 + (k / 10) * 100 * MS;
+            }
             rig.run(10, Some(&c), &safety);
         }
         let c = rig.bus.counters();
-        // 2 s: polls every 200 ms per drive, writes at most every 100 ms per drive.
+        // 2 s: polls every 200 ms per drive; writes once per new sample (20) plus at
+        // most every 100 ms per drive for same-sample setpoints.
         assert!(c.polls_done >= 2 * 8, "{c:?}");
-        assert!(c.writes_acked <= 2 * (2000 / 100 + 2), "{c:?}");
+        assert!(c.writes_acked <= 2 * (20 + 2000 / 100 + 2), "{c:?}");
         assert!(c.writes_acked >= 2 * 15, "{c:?}");
+    }
+
+    #[test]
+    fn a_new_sample_is_written_at_once_and_acked_once() {
+        let mut rig = Rig::new();
+        let safety = armed(1);
+        let c = command(1, rig.now, 1, 20.0);
+        rig.run(300, Some(&c), &safety);
+        let first = rig.bus.status(rig.now).active()[0];
+        assert_eq!(first.acked_source_mono_ns, c.drives[0].source_mono_ns);
+        // Same sample, new setpoints for 300 ms: written, but the ack stays the first.
+        for k in 0..30u64 {
+            let mut c2 = command(2 + k, rig.now, 1, 21.0 + k as f32 * 0.1);
+            c2.drives[0].source_mono_ns = c.drives[0].source_mono_ns;
+            c2.drives[1].source_mono_ns = c.drives[1].source_mono_ns;
+            rig.run(10, Some(&c2), &safety);
+        }
+        let same = rig.bus.status(rig.now).active()[0];
+        assert_eq!(same.ack_mono_ns, first.ack_mono_ns);
+        assert!(rig.emu.drive(1).unwrap().setpoint_hz() > 22.0);
+        // A newer sample: written within a few ms, not a write period later.
+        let c3 = command(99, rig.now, 1, 25.0);
+        rig.run(5, Some(&c3), &safety);
+        let f = rig.bus.status(rig.now).active()[0];
+        assert_eq!(f.acked_source_mono_ns, c3.drives[0].source_mono_ns);
+        assert!(f.ack_mono_ns - c3.issued_mono_ns <= 5 * MS, "{f:?}");
     }
 
     #[test]
