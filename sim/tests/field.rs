@@ -403,10 +403,50 @@ fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
         std::thread::sleep(Duration::from_millis(50));
     }
 
+    // Comm-loss stop: slave 3 gets a 0.5 s (machine) timeout (P14.04, 0.1 s units),
+    // runs, then hears nothing: it trips with fault 18 and refuses to run until reset.
+    transact(
+        &mut bus,
+        &Request::WriteSingle {
+            slave: 3,
+            addr: 0x0E04,
+            value: 5,
+        },
+    )
+    .unwrap();
+    transact(
+        &mut bus,
+        &Request::write_multiple(3, 0x2000, &[1, 2000]).unwrap(),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_secs(2)); // 10 s machine at K = 5
+    assert_eq!(
+        read_reg(&mut bus, 3, 0x2102),
+        Ok(18),
+        "comm-loss fault code"
+    );
+    assert_eq!(read_reg(&mut bus, 3, 0x2100), Ok(4), "status: faulted");
+    assert_eq!(
+        transact(
+            &mut bus,
+            &Request::WriteSingle {
+                slave: 3,
+                addr: 0x2000,
+                value: 1,
+            },
+        ),
+        Err(ModbusError::Exception {
+            slave: 3,
+            function: 6,
+            code: ExceptionCode::SERVER_DEVICE_FAILURE
+        })
+    );
+
     let run_dir = field.run_dir.clone();
     let (status, stdout) = field.terminate();
     assert!(status.success(), "{status}");
     assert!(stdout.contains("main tower lateral error / cm"), "{stdout}");
+    assert!(stdout.contains("slave 3 latched fault 18"), "{stdout}");
     assert!(stdout.contains("INTERRUPTED"), "{stdout}");
     assert!(
         !run_dir.join("testfield.ready").exists(),

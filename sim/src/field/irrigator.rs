@@ -40,6 +40,8 @@ pub struct FieldSummary {
     pub bytes_dropped: u64,
     /// Drives still turning when the run ended (end hold expired).
     pub drives_running_at_end: bool,
+    /// Drive faults as they latched: (Modbus slave, fault code, machine time s).
+    pub drive_faults: Vec<(u8, u16, f64)>,
 }
 
 impl FieldSummary {
@@ -70,6 +72,17 @@ impl FieldSummary {
             self.modbus_noise_bytes,
             self.bytes_dropped
         );
+        for (slave, code, t) in &self.drive_faults {
+            let _ = writeln!(
+                s,
+                "field: drive at slave {slave} latched fault {code}{} at t = {t:.1} s",
+                if *code == io_bridge::fieldbus::emulator::COMM_LOSS_FAULT {
+                    " (comm loss: no request within its timeout)"
+                } else {
+                    ""
+                }
+            );
+        }
         if self.drives_running_at_end {
             let _ = writeln!(s, "field: drives were still running when the run ended");
         }
@@ -91,6 +104,7 @@ impl FieldSummary {
             "modbus_noise_bytes": self.modbus_noise_bytes,
             "bytes_dropped": self.bytes_dropped,
             "drives_running_at_end": self.drives_running_at_end,
+            "drive_faults": self.drive_faults.iter().map(|(s, c, t)| json!({"slave": s, "code": c, "t_s": t})).collect::<Vec<_>>(),
         })
     }
 }
@@ -358,6 +372,16 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
             bus.step(k * dt_us);
             for &(drive, slave) in drives.iter() {
                 plant.vfd[drive].cmd_hz = f64::from(bus.output_hz(slave).unwrap_or(0.0));
+                let code = bus.drive(slave).map_or(0, |d| d.fault_code());
+                let known = summary.drive_faults.iter().rev().find(|f| f.0 == slave);
+                if code != 0 && known.is_none_or(|f| f.1 != code) {
+                    summary.drive_faults.push((slave, code, t));
+                    if opts.progress {
+                        eprintln!(
+                            "fieldsim: drive at slave {slave} latched fault {code} at t = {t:.1} s"
+                        );
+                    }
+                }
             }
         }
         for s in &irr.stuck {
