@@ -258,6 +258,12 @@ reopen_wall_ms = 50
         assert!(Instant::now() < deadline, "no degraded heartbeat");
         std::thread::sleep(Duration::from_millis(20));
     }
+    // The bridge has closed the dead pty, so a decoy pty likely takes its freed
+    // /dev/pts number and the stale symlink names a live but silent device. The
+    // bridge must still find the new receiver when the path is re-pointed.
+    std::thread::sleep(Duration::from_millis(100));
+    let _decoy = io_bridge::transport::PtyPair::open().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
     // It comes back on a new pty behind the same path: samples resume.
     let (_emu2, _) = emulator(&emu_args);
     let last_seq = first.last().unwrap().seq;

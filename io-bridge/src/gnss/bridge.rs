@@ -376,6 +376,9 @@ pub struct RtkBridgeCore {
     open_failures: u64,
     up: bool,
     last_byte_ns: Option<u64>,
+    /// Last byte or (re)open, whichever is later: a serial port silent this long
+    /// is reopened.
+    last_activity_ns: u64,
     buf: [u8; 1024],
 }
 
@@ -392,6 +395,7 @@ impl RtkBridgeCore {
     pub fn with_link(link: Box<dyn Link>, cfg: &BridgeConfig) -> Self {
         let mut core = Self::new_unopened(cfg);
         core.link = Some(link);
+        core.last_activity_ns = monotonic_ns();
         core
     }
 
@@ -408,6 +412,7 @@ impl RtkBridgeCore {
             open_failures: 0,
             up: false,
             last_byte_ns: None,
+            last_activity_ns: 0,
             buf: [0; 1024],
         }
     }
@@ -439,6 +444,7 @@ impl RtkBridgeCore {
                 tracing::info!(link = %l.describe(), "receiver link open");
                 self.link = Some(l);
                 self.open_failures = 0;
+                self.last_activity_ns = now;
                 Ok(())
             }
             Err(e) => {
@@ -498,6 +504,7 @@ impl RtkBridgeCore {
             ReadOutcome::Data(n) => {
                 self.counters.bytes += n as u64;
                 self.last_byte_ns = Some(now);
+                self.last_activity_ns = now;
                 if !self.up {
                     self.up = true;
                     emit(BridgeEvent::LinkUp);
@@ -539,6 +546,15 @@ impl RtkBridgeCore {
                         .is_some_and(|t| now.saturating_sub(t) > self.link_timeout_ns)
                 {
                     self.go_down(LinkDownReason::Silent, emit);
+                }
+                // A serial path can be re-pointed (a pty symlink after an emulator
+                // restart, a USB adapter re-enumerated) while the old device stays
+                // open but dead: reopen a port that has been silent too long.
+                if matches!(self.spec, TransportSpec::Serial(_))
+                    && now.saturating_sub(self.last_activity_ns) > self.link_timeout_ns
+                    && self.link.take().is_some()
+                {
+                    tracing::warn!("serial port silent; reopening");
                 }
             }
         }
