@@ -487,3 +487,75 @@ fn vfd_bridge_over_tcp_dtu_survives_a_lost_link() {
     stop.store(true, Ordering::Relaxed);
     emu_thread.join().unwrap();
 }
+
+#[test]
+fn vfd_bridge_reopens_a_serial_port_that_came_back() {
+    // The bus pty is reached through a symlink, as the simulated field publishes it;
+    // the first pty goes away (adapter unplugged) and a new one appears at the path.
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdre");
+    let link_path = dir.path().join("vfd-bus0");
+    let pty = PtyPair::open().unwrap();
+    std::os::unix::fs::symlink(pty.slave_path(), &link_path).unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
+        link_path.display()
+    );
+    let cfg = write_config(dir.path(), &transport, &instance);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(
+        Box::new(pty.into_master_link()),
+        emulator(true),
+        stop.clone(),
+    );
+    let mut ipc = Ipc::new(&instance);
+    let mut bridge = spawn_bridge(&cfg, &instance);
+    ipc.safety(true, 1);
+    until(
+        "online on the first port",
+        &mut ipc,
+        |i| i.command(1, 10.0),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.active().iter().all(|d| d.online == 1))
+        },
+    );
+    // Unplug: the pty (and its held slave side) closes.
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+    drop(Arc::try_unwrap(served).ok().unwrap());
+    until(
+        "offline after the port went away",
+        &mut ipc,
+        |i| i.command(1, 10.0),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.active().iter().all(|d| d.online == 0))
+        },
+    );
+    // Plug in again at the same path.
+    let pty2 = PtyPair::open().unwrap();
+    std::fs::remove_file(&link_path).unwrap();
+    std::os::unix::fs::symlink(pty2.slave_path(), &link_path).unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(
+        Box::new(pty2.into_master_link()),
+        emulator(true),
+        stop.clone(),
+    );
+    until(
+        "online again on the new port",
+        &mut ipc,
+        |i| i.command(1, 10.0),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.active().iter().all(|d| d.online == 1))
+        },
+    );
+    assert!(drive_state(&served, 1).0, "commanded again after reopen");
+    sigterm(&bridge);
+    assert!(wait_exit(&mut bridge).success());
+    assert!(!drive_state(&served, 1).0);
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}

@@ -36,7 +36,13 @@ pub struct RunSummary {
     pub all_stopped: bool,
 }
 
-fn io_step(bus: &mut VfdBus, link: &mut dyn Link, out: &mut [u8; MAX_FRAME], rx: &mut [u8]) {
+/// One bus step; false if the link failed (closed, read or write error).
+fn io_step(
+    bus: &mut VfdBus,
+    link: &mut dyn Link,
+    out: &mut [u8; MAX_FRAME],
+    rx: &mut [u8],
+) -> bool {
     let now = monotonic_ns();
     if let Some(n) = bus.next_request(now, out) {
         // A late reply to an abandoned request must not be taken for this one.
@@ -44,6 +50,8 @@ fn io_step(bus: &mut VfdBus, link: &mut dyn Link, out: &mut [u8; MAX_FRAME], rx:
         if let Err(e) = link.write_all_timeout(&out[..n], WRITE_TIMEOUT) {
             tracing::debug!(error = %e, "write failed");
             bus.link_lost(monotonic_ns());
+            std::thread::sleep(MAX_WAIT);
+            return false;
         }
     }
     let now = monotonic_ns();
@@ -57,11 +65,50 @@ fn io_step(bus: &mut VfdBus, link: &mut dyn Link, out: &mut [u8; MAX_FRAME], rx:
         Ok(ReadOutcome::Closed) => {
             bus.link_lost(monotonic_ns());
             std::thread::sleep(MAX_WAIT);
+            return false;
         }
         Err(e) => {
             tracing::debug!(error = %e, "read failed");
             bus.link_lost(monotonic_ns());
             std::thread::sleep(MAX_WAIT);
+            return false;
+        }
+    }
+    true
+}
+
+/// A serial port that failed (USB adapter unplugged, the emulator's pty gone) is
+/// reopened at its configured path every [`REOPEN_PERIOD_NS`]; managed TCP links
+/// reconnect by themselves.
+struct Reopen {
+    failures_in_row: u32,
+    next_try_ns: u64,
+}
+
+const REOPEN_PERIOD_NS: u64 = 500_000_000;
+
+impl Reopen {
+    fn after_step(&mut self, ok: bool, cfg: &VfdConfig, link: &mut Box<dyn Link>) {
+        if ok {
+            self.failures_in_row = 0;
+            return;
+        }
+        self.failures_in_row += 1;
+        let now = monotonic_ns();
+        if !matches!(cfg.transport, transport::TransportSpec::Serial(_))
+            || self.failures_in_row < 3
+            || now < self.next_try_ns
+        {
+            return;
+        }
+        self.next_try_ns = now + REOPEN_PERIOD_NS;
+        match transport::open(&cfg.transport) {
+            Ok(l) => {
+                tracing::info!(link = %l.describe(), "serial link reopened");
+                *link = l;
+                self.failures_in_row = 0;
+            }
+            Err(e) => tracing::debug!(error = %e, "serial link reopen failed"),
         }
     }
 }
@@ -92,6 +139,10 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         "vfd-bridge running"
     );
 
+    let mut reopen = Reopen {
+        failures_in_row: 0,
+        next_try_ns: 0,
+    };
     let mut safety = SafetyState::default();
     let mut cmd: Option<DriveCommand> = None;
     let mut out = [0u8; MAX_FRAME];
@@ -149,7 +200,8 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
             Err(e) => tracing::warn!(error = ?e, "command receive failed"),
         }
         bus.set_inputs(cmd.as_ref(), &safety, monotonic_ns());
-        io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        reopen.after_step(ok, cfg, &mut link);
         publish(&mut bus, &mut last_publish, false);
         hb.tick(health_of(&bus, &safety, false), false);
         let now = monotonic_ns();
@@ -170,7 +222,8 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     let budget_ns = (per_drive * cfg.drives.len() as u64 + 100).min(SHUTDOWN_BUDGET_MS) * 1_000_000;
     let deadline = monotonic_ns() + budget_ns;
     while !bus.shutdown_complete() && monotonic_ns() < deadline {
-        io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
+        reopen.after_step(ok, cfg, &mut link);
         hb.tick(health_of(&bus, &safety, true), false);
     }
     publish(&mut bus, &mut last_publish, true);
