@@ -93,13 +93,17 @@ pub fn resolve(
     Ok((instance, k))
 }
 
-/// `tracing` to stderr, filter from `RUST_LOG` (default `info`).
+/// `tracing` to stderr, filter from `RUST_LOG` (default `info`), ANSI colours only
+/// when stderr is a terminal.
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // Colours only on a terminal: the supervisor writes our stderr to a log file.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(ansi)
         .try_init();
 }
 
