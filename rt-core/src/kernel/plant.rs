@@ -380,18 +380,20 @@ impl Plant {
             Plant::Irrigator(p) => {
                 let o = &p.out;
                 let n = p.cfg.sub_towers + 1;
+                // A stopped output carries placeholder zeros, not measured errors.
+                let known = |v: f64| if o.stop.is_some() { f32::NAN } else { v as f32 };
                 for i in 0..n.min(st.towers.len()) {
                     let t = &mut st.towers[i];
                     if i == 0 {
-                        t.lateral_error_m = o.errors.e_l as f32;
-                        t.heading_error_rad = o.errors.e_theta as f32;
+                        t.lateral_error_m = known(o.errors.e_l);
+                        t.heading_error_rad = known(o.errors.e_theta);
                         t.sync_error_m = f32::NAN;
                         t.cmd_speed_mps = (0.5 * (o.main_left.speed + o.main_right.speed)) as f32;
                     } else {
                         t.lateral_error_m = f32::NAN;
                         t.heading_error_rad = f32::NAN;
                         t.sync_error_m =
-                            o.errors.sync.get(i - 1).copied().unwrap_or(f64::NAN) as f32;
+                            known(o.errors.sync.get(i - 1).copied().unwrap_or(f64::NAN));
                         t.cmd_speed_mps = o.sub.get(i - 1).map_or(0.0, |d| d.speed) as f32;
                     }
                 }
