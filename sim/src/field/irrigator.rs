@@ -7,7 +7,7 @@
 
 use super::config::{EndpointSpec, FieldConfig, RtkSpec};
 use super::endpoint::{Endpoint, wait_any};
-use super::{Ending, FieldError, RunOptions, resolve, signal, write_atomic};
+use super::{Ending, FieldError, RunOptions, RunSetup, prepare_run, resolve, signal, write_atomic};
 use crate::irrigator::{IrrigatorPlant, IrrigatorRunInfo, TowerPose};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{IrrigatorReport, Stats, TimeRow};
@@ -19,7 +19,6 @@ use io_bridge::gnss::emulator::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Tr
 use rt_core::geodesy::{Enu, EnuFrame, NavFrame, true_deg_from_enu_heading, wrap_pi};
 use serde_json::json;
 use std::fmt::Write as _;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Figures of the field itself (not of the controller).
@@ -158,21 +157,11 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         return Err(FieldError::Geo("not an irrigator scenario".into()));
     };
     let seed = cfg.scenario.seed;
-    let k_scale = opts.time_scale.unwrap_or(cfg.time_scale);
-    let name = opts.name.clone().unwrap_or_else(|| cfg.name.clone());
-    let run_dir = opts.run_dir.clone().unwrap_or_else(|| {
-        cfg.scenario_path
-            .parent()
-            .map(PathBuf::from)
-            .unwrap_or_default()
-    });
-    std::fs::create_dir_all(&run_dir).map_err(|source| FieldError::Write {
-        path: run_dir.display().to_string(),
-        source,
-    })?;
-    let ready_path = run_dir.join(format!("{name}.ready"));
-    let _ = std::fs::remove_file(&ready_path);
-    signal::install().map_err(FieldError::Signal)?;
+    let RunSetup {
+        k_scale,
+        run_dir,
+        ready_path,
+    } = prepare_run(cfg, opts)?;
 
     let (enu, nav) =
         NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(|e| FieldError::Geo(e.to_string()))?;

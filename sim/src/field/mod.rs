@@ -67,6 +67,37 @@ pub struct RunOptions {
     pub progress: bool,
 }
 
+/// What both machines' field runs start from: the time scale, the run directory
+/// (created) and the ready file path (any stale one removed), with signals installed.
+pub(crate) struct RunSetup {
+    pub k_scale: f64,
+    pub run_dir: PathBuf,
+    pub ready_path: PathBuf,
+}
+
+pub(crate) fn prepare_run(cfg: &FieldConfig, opts: &RunOptions) -> Result<RunSetup, FieldError> {
+    let k_scale = opts.time_scale.unwrap_or(cfg.time_scale);
+    let name = opts.name.clone().unwrap_or_else(|| cfg.name.clone());
+    let run_dir = opts.run_dir.clone().unwrap_or_else(|| {
+        cfg.scenario_path
+            .parent()
+            .map(PathBuf::from)
+            .unwrap_or_default()
+    });
+    std::fs::create_dir_all(&run_dir).map_err(|source| FieldError::Write {
+        path: run_dir.display().to_string(),
+        source,
+    })?;
+    let ready_path = run_dir.join(format!("{name}.ready"));
+    let _ = std::fs::remove_file(&ready_path);
+    signal::install().map_err(FieldError::Signal)?;
+    Ok(RunSetup {
+        k_scale,
+        run_dir,
+        ready_path,
+    })
+}
+
 /// How a field run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Ending {

@@ -17,7 +17,7 @@
 
 use super::config::{EndpointSpec, FieldConfig};
 use super::endpoint::{Endpoint, wait_any};
-use super::{Ending, FieldError, RunOptions, resolve, signal, write_atomic};
+use super::{Ending, FieldError, RunOptions, RunSetup, prepare_run, resolve, signal, write_atomic};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{Stats, paper_sprayer};
 use crate::scenario::{FixKind, Machine};
@@ -32,7 +32,6 @@ use rt_core::metrics::Line;
 use rt_core::route::SegmentKind;
 use serde_json::json;
 use std::fmt::Write as _;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// CANopen wheel index (FL, FR, RL, RR) -> plant wheel index (LF, LR, RR, RF).
@@ -199,21 +198,11 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         return Err(FieldError::Geo("not a sprayer scenario".into()));
     };
     let seed = cfg.scenario.seed;
-    let k_scale = opts.time_scale.unwrap_or(cfg.time_scale);
-    let name = opts.name.clone().unwrap_or_else(|| cfg.name.clone());
-    let run_dir = opts.run_dir.clone().unwrap_or_else(|| {
-        cfg.scenario_path
-            .parent()
-            .map(PathBuf::from)
-            .unwrap_or_default()
-    });
-    std::fs::create_dir_all(&run_dir).map_err(|source| FieldError::Write {
-        path: run_dir.display().to_string(),
-        source,
-    })?;
-    let ready_path = run_dir.join(format!("{name}.ready"));
-    let _ = std::fs::remove_file(&ready_path);
-    signal::install().map_err(FieldError::Signal)?;
+    let RunSetup {
+        k_scale,
+        run_dir,
+        ready_path,
+    } = prepare_run(cfg, opts)?;
     let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
     let (enu, nav) = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
 
