@@ -268,7 +268,11 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         Some(s) => {
             let ep = open("imu", &s.endpoint)?;
             let mut bus = VfdSlave::new(Vec::new(), None);
-            bus.add_imu(Wt901Device::new(s.slave));
+            // A WT901 reports its attitude from power-up, so a master's first read,
+            // possibly before the plant's first step, gets the true resting heading.
+            let mut dev = Wt901Device::new(s.slave);
+            dev.yaw_deg = wt901_yaw_deg(&nav, plant.pose.theta).map_err(geo)?;
+            bus.add_imu(dev);
             Some((ep, bus, s.slave))
         }
     };
@@ -424,14 +428,9 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
             // An aligned sensor (`ImuSample::yaw_deg`): heading clockwise from north,
             // -180..180 as the WT901 encodes it; z rate positive counter-clockwise.
             let h = p.theta + sc.heading_sigma_rad * imu_rng.normal();
-            let north_cw =
-                true_deg_from_enu_heading(nav.enu_heading(h).map_err(geo)?).map_err(geo)?;
+            let yaw_deg = wt901_yaw_deg(&nav, h).map_err(geo)?;
             if let Some(d) = bus.imu_mut(*slave) {
-                d.yaw_deg = if north_cw > 180.0 {
-                    north_cw - 360.0
-                } else {
-                    north_cw
-                };
+                d.yaw_deg = yaw_deg;
                 d.rate_dps = [0.0, 0.0, yaw_rate.to_degrees()];
             }
         }
@@ -556,5 +555,16 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         ground: sc.ground,
         shape: sc.shape,
         speed_mps: sc.speed_mps,
+    })
+}
+
+/// WT901 yaw of nav-frame heading `theta_rad`: degrees clockwise from north in
+/// -180..180, as the sensor encodes it (`ImuSample::yaw_deg` of an aligned sensor).
+fn wt901_yaw_deg(nav: &NavFrame, theta_rad: f64) -> Result<f64, rt_core::geodesy::GeoError> {
+    let north_cw = true_deg_from_enu_heading(nav.enu_heading(theta_rad)?)?;
+    Ok(if north_cw > 180.0 {
+        north_cw - 360.0
+    } else {
+        north_cw
     })
 }
