@@ -146,23 +146,38 @@ fn real_stack_kill_9_of_each_process_kind_safe_stops_within_budget() {
     stack.shutdown();
 }
 
-// Ignored in CI for now: on a loaded 2-core machine the debug vfd-bridge misses Modbus
-// reply timeouts, reports a drive `online = 0` and the kernel holds (ActuatorOffline), a
-// real safe stop that fails the "no false stop" assert although no swap caused it. The
-// same 20+ swaps run in CI over the ipc test bridge (supervisor_testbridge.rs). Run with
-// `cargo test -p fieldctl-tests --test stack_field -- --ignored`.
+/// At least 20 hot swaps of real bridges, mixed: RTK towers 1-4 over TCP
+/// (make-before-break), tower 0 on a pty and the vfd-bridge on the RS-485 pty
+/// (break-before-make: the old process stops its drives and exits before the new one
+/// opens the port). No false safe stop, every gap within its limit.
 #[test]
-#[ignore = "vfd-bridge offline under CI load stops the kernel; see comment"]
 fn real_stack_repeated_hot_swaps_without_false_stop() {
     let (stack, watch) = up("rswap", false);
+    // The gap limits are the supervisor's own staleness limits for each input (its
+    // `stale_ms` in configs/stack-irrigator.toml, machine time = wall at K = 1): a gap
+    // beyond them is what it stops on. For the RTK topics that is over the 440 ms
+    // budget ON PURPOSE while the field's receivers send slowly behind a 4G delay (an
+    // RTK topic then has gaps near the sample interval without any swap); the drive
+    // status is the bridge's own output and must come back within the budget.
+    let stack_cfg = supervisor::config::StackConfig::parse(
+        &std::fs::read_to_string(configs_dir().join("stack-irrigator.toml")).unwrap(),
+        configs_dir(),
+    )
+    .expect("shipped stack config");
+    let limit_ms = |bridge: &str| {
+        let stale = stack_cfg.process(bridge).expect("process").stale;
+        let stale_ms = stale.as_secs_f64() * 1000.0;
+        if bridge == "vfd" {
+            stale_ms.min(BUDGET_MS)
+        } else {
+            stale_ms
+        }
+    };
     let from = watch.events().len();
     let mut gaps: Vec<(String, f64)> = Vec::new();
-    // towers 1-4 are TCP (make-before-break), tower 0 serial (break-before-make). The
-    // vfd-bridge is not in this loop: its replacement publishes its first DriveStatus
-    // with every drive `online = 0` (before its first poll) and the kernel holds on
-    // that (ActuatorOffline), a real safe stop; its failed swap is tested below.
-    let order = ["rtk1", "rtk0", "rtk3", "rtk2", "rtk4"];
-    for i in 0..20 {
+    let order = ["rtk1", "vfd", "rtk0", "rtk3", "vfd", "rtk2", "rtk4"];
+    let t_swaps = Instant::now();
+    for i in 0..21 {
         let bridge = order[i % order.len()];
         let r = stack
             .request(&Request::Swap {
@@ -179,27 +194,18 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
             stack.output()
         );
         let gap = r.gap_ms.expect("gap");
-        // The limit is the input's staleness limit in configs/stack-irrigator.toml (the
-        // one the supervisor stops on), over the 440 ms budget ON PURPOSE: the field's
-        // receivers send at 2 Hz (500 ms apart plus 150-400 ms of 4G delay), so an RTK
-        // topic has gaps over 440 ms without any swap.
-        let limit = 1200.0;
+        let limit = limit_ms(bridge);
         assert!(
             gap <= limit,
-            "swap {i} of {bridge}: gap {gap:.1} ms > {limit} ms"
+            "swap {i} of {bridge}: gap {gap:.1} ms > {limit} ms\n{}",
+            stack.output()
         );
-        gaps.push((
-            format!(
-                "{} {}",
-                if bridge.starts_with("rtk") {
-                    "rtk"
-                } else {
-                    "vfd"
-                },
-                r.mode
-            ),
-            gap,
-        ));
+        let kind = if bridge.starts_with("rtk") {
+            "rtk"
+        } else {
+            "vfd"
+        };
+        gaps.push((format!("{kind} {}", r.mode), gap));
     }
     let during = watch.events()[from..].to_vec();
     assert!(
@@ -208,8 +214,18 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
         stack.output()
     );
     assert!(stack.status().safety.is_armed());
-    for mode in ["rtk make-before-break", "rtk break-before-make"] {
+    println!(
+        "real stack: {} swaps in {:.1} s, no safe stop",
+        gaps.len(),
+        t_swaps.elapsed().as_secs_f64()
+    );
+    for mode in [
+        "rtk make-before-break",
+        "rtk break-before-make",
+        "vfd break-before-make",
+    ] {
         let mut g: Vec<f64> = gaps.iter().filter(|x| x.0 == mode).map(|x| x.1).collect();
+        assert!(!g.is_empty(), "no {mode} swap");
         g.sort_by(f64::total_cmp);
         println!(
             "real stack {mode}: {} swaps, gap median {:.1} ms, max {:.1} ms",

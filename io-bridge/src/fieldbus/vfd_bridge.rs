@@ -6,6 +6,9 @@
 //! so commands, safety changes and SIGTERM are seen within a few ms. On
 //! SIGTERM/SIGINT every drive is written its stop command (bounded retries) before
 //! the process exits; a drive that cannot be reached is logged.
+//!
+//! The first `DriveStatus` goes out once every drive's state is known (polled once,
+//! or found offline; see `vfd_bus`), never the all-offline zero value.
 
 use std::time::Duration;
 
@@ -150,6 +153,12 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     let mut last_publish = 0u64;
     let mut last_log = monotonic_ns();
     let publish = |bus: &mut VfdBus, last: &mut u64, force: bool| {
+        // Until every drive was polled once (or found offline) its feedback is the
+        // zero value, "offline": publishing that would stop the kernel after every
+        // restart and swap. The consumers' staleness limits cover the wait.
+        if !bus.all_known() {
+            return;
+        }
         let now = monotonic_ns();
         let st = match bus.take_status(now) {
             Some(s) => Some(s),

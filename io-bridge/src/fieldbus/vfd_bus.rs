@@ -16,9 +16,20 @@
 //! Scheduling, one transaction at a time: pending writes first (round robin), then
 //! the start-up comm-loss parameter writes, then due status polls. A transaction that
 //! fails (timeout, CRC error, malformed reply, exception) is retried up to
-//! `retries` times; then the drive is reported (offline, or the exception code in
-//! `fault_code`) and skipped for one poll period so a dead drive cannot starve the
-//! others.
+//! `retries` times; then the drive is skipped for one poll period so a dead drive
+//! cannot starve the others. An exception is reported at once (the drive answered:
+//! online, the code in `fault_code`). A drive that does not answer is reported
+//! offline only at its `offline_after_failures`-th failed transaction in a row, or
+//! at a failed transaction when its last good reply is older than `offline_after_ms`
+//! (wall): one late reply on a loaded host is a missed transaction, counted and
+//! logged, not a dead drive.
+//!
+//! No feedback before every drive's state is known: [`VfdBus::take_status`] and
+//! [`VfdBus::all_known`] hold the first `DriveStatus` back until each drive has
+//! completed a status poll, answered with an exception or been found offline. A
+//! freshly started bridge (a restart, a hot swap) would otherwise publish the zero
+//! value, `online = 0` for every drive, and the kernel would stop on that; held back,
+//! the consumer's staleness limit on the previous status decides instead.
 //!
 //! `fault_code` in the feedback is the drive's own fault register; when the drive
 //! answers with a Modbus exception and has no fault of its own it is
@@ -106,6 +117,13 @@ struct Slot {
     stop_done: bool,
     /// The last stop write failed all attempts.
     stop_failed: bool,
+    /// A poll completed, an exception came or the drive was found offline: `fb` is
+    /// this drive's state, not the zero value.
+    known: bool,
+    /// Failed transactions since the last reply (any reply, exceptions too).
+    fails_in_row: u8,
+    /// When the last reply came (0: none yet; the bus start counts then).
+    last_good_ns: u64,
 }
 
 /// Counters of the bus engine (the master's wire counters plus per-job outcomes).
@@ -118,6 +136,10 @@ pub struct BusCounters {
     pub polls_done: u64,
     /// Commands dropped because their safety epoch was older than the state held.
     pub old_epoch_commands: u64,
+    /// Failed transactions that did not (yet) make the drive offline.
+    pub missed_transactions: u64,
+    /// Times a drive went from online (or unknown) to offline.
+    pub offline_reports: u64,
 }
 
 /// The bus engine of one `vfd-bridge`.
@@ -136,6 +158,8 @@ pub struct VfdBus {
     last_cmd_seq_counted: u64,
     /// True while the newest command is fresh, armed and of the right epoch.
     commanding: bool,
+    /// First time the engine was asked for a request (origin of "no reply yet").
+    started_ns: u64,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -198,6 +222,9 @@ impl VfdBus {
                     },
                     stop_done: false,
                     stop_failed: false,
+                    known: false,
+                    fails_in_row: 0,
+                    last_good_ns: 0,
                 }
             })
             .collect();
@@ -215,6 +242,7 @@ impl VfdBus {
             counters: BusCounters::default(),
             last_cmd_seq_counted: 0,
             commanding: false,
+            started_ns: 0,
         })
     }
 
@@ -500,6 +528,9 @@ impl VfdBus {
     /// The next request to put on the wire, if the bus is free and something is due.
     /// Returns the frame length written into `out`.
     pub fn next_request(&mut self, now_ns: u64, out: &mut [u8; MAX_FRAME]) -> Option<usize> {
+        if self.started_ns == 0 {
+            self.started_ns = now_ns.max(1);
+        }
         let now_us = now_ns / 1000;
         if !self.master.is_idle() || now_us < self.master.ready_at() {
             return None;
@@ -551,6 +582,12 @@ impl VfdBus {
                 if job.attempt < self.timing.retries {
                     job.attempt += 1;
                     self.counters.retries += 1;
+                    tracing::debug!(
+                        slave = self.slots[job.drive].spec.slave,
+                        attempt = job.attempt + 1,
+                        error = %e,
+                        "retrying request"
+                    );
                     self.job = Some(job);
                     return;
                 }
@@ -560,7 +597,7 @@ impl VfdBus {
         };
         let op = job.ops[job.next];
         let s = &mut self.slots[job.drive];
-        s.fb.online = 1;
+        Self::answered(s, now_ns);
         if let Some(Op::Read(g)) = op {
             let (start, _) = s.groups[usize::from(g)];
             let m = s.spec.map;
@@ -611,6 +648,7 @@ impl VfdBus {
                         })
                     };
                     s.fb.read_mono_ns = now_ns;
+                    s.known = true;
                 }
                 s.read_status = None;
                 s.read_freq = None;
@@ -660,7 +698,8 @@ impl VfdBus {
         match e {
             ModbusError::Exception { function, code, .. } => {
                 // It answered: online, but say what it refused.
-                s.fb.online = 1;
+                Self::answered(s, now_ns);
+                s.known = true;
                 s.exception = Some((function, code.0));
                 if s.fb.fault_code == 0 || s.fb.fault_code & EXCEPTION_FAULT_BASE != 0 {
                     s.fb.fault_code =
@@ -673,10 +712,37 @@ impl VfdBus {
                 tracing::warn!(slave = s.spec.slave, error = %e, "drive refused request");
             }
             _ => {
-                if s.fb.online != 0 {
-                    tracing::warn!(slave = s.spec.slave, error = %e, "drive not answering");
+                s.fails_in_row = s.fails_in_row.saturating_add(1);
+                let since = s.last_good_ns.max(self.started_ns);
+                let silent_ns = now_ns.saturating_sub(since);
+                let attempts = u32::from(self.timing.retries) + 1;
+                if s.fails_in_row >= self.timing.offline_after_failures
+                    || silent_ns > self.timing.offline_after_ns
+                {
+                    if s.fb.online != 0 || !s.known {
+                        self.counters.offline_reports += 1;
+                        tracing::warn!(
+                            slave = s.spec.slave,
+                            error = %e,
+                            failed_in_row = s.fails_in_row,
+                            silent_ms = silent_ns / 1_000_000,
+                            "drive offline"
+                        );
+                    }
+                    s.fb.online = 0;
+                    s.known = true;
+                } else {
+                    self.counters.missed_transactions += 1;
+                    tracing::warn!(
+                        slave = s.spec.slave,
+                        error = %e,
+                        attempts,
+                        failed_in_row = s.fails_in_row,
+                        offline_after = self.timing.offline_after_failures,
+                        silent_ms = silent_ns / 1_000_000,
+                        "missed transaction; drive still reported online"
+                    );
                 }
-                s.fb.online = 0;
             }
         }
         if job.is_write && !job.desired.run {
@@ -688,16 +754,39 @@ impl VfdBus {
         self.dirty = true;
     }
 
-    /// A fresh `DriveStatus` if feedback changed since the last call.
+    /// A reply came from the drive of `s` (a good one or an exception).
+    fn answered(s: &mut Slot, now_ns: u64) {
+        if s.fails_in_row > 0 {
+            tracing::info!(
+                slave = s.spec.slave,
+                failed_in_row = s.fails_in_row,
+                was_offline = s.fb.online == 0,
+                "drive answering again"
+            );
+        }
+        s.fails_in_row = 0;
+        s.last_good_ns = now_ns;
+        s.fb.online = 1;
+    }
+
+    /// Every drive's state is known (see the module doc): feedback may be published.
+    pub fn all_known(&self) -> bool {
+        self.slots.iter().all(|s| s.known)
+    }
+
+    /// A fresh `DriveStatus` if feedback changed since the last call and every
+    /// drive's state is known.
     pub fn take_status(&mut self, now_ns: u64) -> Option<DriveStatus> {
-        if !self.dirty {
+        if !self.dirty || !self.all_known() {
             return None;
         }
         self.dirty = false;
         Some(self.status(now_ns))
     }
 
-    /// The current feedback of every drive (advances `seq`).
+    /// The current feedback of every drive (advances `seq`); a drive whose state is
+    /// not known yet reads as the zero value (`online = 0`), so a publisher checks
+    /// [`Self::all_known`] first.
     pub fn status(&mut self, now_ns: u64) -> DriveStatus {
         self.seq += 1;
         let mut st = DriveStatus {
@@ -712,9 +801,9 @@ impl VfdBus {
         st
     }
 
-    /// Any drive offline.
+    /// Any drive found offline (not counting drives not polled yet).
     pub fn any_offline(&self) -> bool {
-        self.slots.iter().any(|s| s.fb.online == 0)
+        self.slots.iter().any(|s| s.known && s.fb.online == 0)
     }
 
     /// Any drive reports a fault or an exception.
@@ -774,12 +863,33 @@ mod tests {
 
     impl Rig {
         fn new() -> Self {
+            Self::with_timing(BusTiming::default())
+        }
+
+        fn with_timing(t: BusTiming) -> Self {
             let s = specs();
             Self {
-                bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+                bus: VfdBus::new(&s, None, t.wall(1.0)).unwrap(),
                 emu: emulator(&s),
                 now: 1_000 * MS,
             }
+        }
+
+        /// `run` in 1 ms slices, collecting every status the bus lets out.
+        fn run_collect(
+            &mut self,
+            ms: u64,
+            cmd: Option<&DriveCommand>,
+            safety: &SafetyState,
+        ) -> Vec<(u64, DriveStatus)> {
+            let mut v = Vec::new();
+            for _ in 0..ms {
+                self.run(1, cmd, safety);
+                if let Some(st) = self.bus.take_status(self.now) {
+                    v.push((self.now, st));
+                }
+            }
+            v
         }
 
         /// Run the bus for `ms` in 1 ms steps with the emulator answering in-memory.
@@ -1030,6 +1140,136 @@ mod tests {
         rig.run(450, None, &armed(1));
         assert!(rig.bus.counters().wire.crc_errors >= 3);
         assert!(rig.bus.counters().retries >= 2);
+        // One failed transaction (1 + 2 attempts) is not "offline" yet ...
+        assert!(rig.bus.counters().missed_transactions >= 1);
+        assert_eq!(rig.bus.counters().offline_reports, 0);
+        // ... three in a row are (at most ~1.5 s: 3 x 300 ms + 2 skipped poll periods).
+        rig.run(1200, None, &armed(1));
         assert_eq!(rig.bus.status(rig.now).active()[0].online, 0);
+        assert_eq!(rig.bus.counters().offline_reports, 1);
+    }
+
+    #[test]
+    fn no_status_before_every_drive_was_polled() {
+        let mut rig = Rig::new();
+        let safety = armed(1);
+        assert!(!rig.bus.all_known());
+        assert!(!rig.bus.any_offline(), "unpolled drives are not offline");
+        let mut first = None;
+        for ms in 0..200 {
+            rig.run(1, None, &safety);
+            if let Some(st) = rig.bus.take_status(rig.now) {
+                first = Some((ms, st));
+                break;
+            }
+            // Writes acknowledged, polls still running: nothing is published.
+            assert!(!rig.bus.all_known() || rig.bus.take_status(rig.now).is_some());
+        }
+        let (ms, st) = first.expect("a status within 200 ms");
+        assert!(rig.bus.all_known());
+        assert!(
+            rig.bus.counters().polls_done >= 2,
+            "{:?}",
+            rig.bus.counters()
+        );
+        assert!(
+            st.active()
+                .iter()
+                .all(|f| f.online == 1 && f.read_mono_ns > 0)
+        );
+        // Start-up stop writes, comm-loss parameter, then 2 polls of 3 reads: ~10
+        // transactions of a few simulated ms each.
+        assert!(ms < 100, "first status after {ms} ms");
+    }
+
+    #[test]
+    fn a_dead_drive_at_start_is_published_offline_not_held_back_forever() {
+        let mut rig = Rig::new();
+        rig.emu.inject(
+            1,
+            FaultInjection {
+                no_reply: true,
+                ..Default::default()
+            },
+        );
+        let got = rig.run_collect(2000, None, &armed(1));
+        let (t, st) = got.first().expect("a status");
+        let after_ms = (t - 1_000 * MS) / MS;
+        // Third failed transaction: 3 x 300 ms + 2 x 200 ms skipped, plus the start-up.
+        assert!((1000..=1500).contains(&after_ms), "{after_ms} ms");
+        assert_eq!(st.active()[0].online, 0);
+        assert_eq!(st.active()[1].online, 1);
+        assert!(rig.bus.any_offline());
+        assert_eq!(rig.bus.counters().offline_reports, 1);
+    }
+
+    #[test]
+    fn isolated_timeouts_keep_a_drive_online() {
+        let mut rig = Rig::new();
+        let safety = armed(1);
+        let mut statuses = rig.run_collect(300, None, &safety);
+        let c0 = rig.bus.counters();
+        // The drive does not answer for 400 ms (a stalled host), twice; in between it
+        // answers a poll. Each stall fails at most one transaction (3 x 100 ms).
+        for _ in 0..2 {
+            rig.emu.inject(
+                1,
+                FaultInjection {
+                    no_reply: true,
+                    ..Default::default()
+                },
+            );
+            statuses.extend(rig.run_collect(400, None, &safety));
+            rig.emu.inject(1, FaultInjection::default());
+            statuses.extend(rig.run_collect(600, None, &safety));
+        }
+        let c = rig.bus.counters();
+        assert!(c.missed_transactions >= c0.missed_transactions + 2, "{c:?}");
+        assert!(c.retries >= c0.retries + 4, "{c:?}");
+        assert_eq!(c.offline_reports, 0, "{c:?}");
+        assert!(statuses.len() > 10);
+        assert!(
+            statuses
+                .iter()
+                .all(|(_, st)| st.active().iter().all(|f| f.online == 1)),
+            "a drive reported offline"
+        );
+    }
+
+    #[test]
+    fn silence_beyond_the_limit_is_offline_before_the_count() {
+        let mut rig = Rig::with_timing(BusTiming {
+            offline_after_failures: 20,
+            offline_after_ms: 500,
+            ..BusTiming::default()
+        });
+        let safety = armed(1);
+        rig.run(300, None, &safety);
+        assert!(rig.bus.all_known());
+        rig.emu.inject(
+            1,
+            FaultInjection {
+                no_reply: true,
+                ..Default::default()
+            },
+        );
+        let t0 = rig.now;
+        let mut offline_at = None;
+        for _ in 0..3000 {
+            rig.run(1, None, &safety);
+            if rig.bus.status(rig.now).active()[0].online == 0 {
+                offline_at = Some(rig.now);
+                break;
+            }
+        }
+        let ms = (offline_at.expect("offline") - t0) / MS;
+        // The last reply came up to a poll period (200 ms) before the stall; each
+        // failed transaction takes 3 x 100 ms. Offline at the first failure that ends
+        // more than 500 ms after the last reply (the first or the second), long before
+        // 20 failures.
+        assert!((300..=1000).contains(&ms), "{ms} ms");
+        let c = rig.bus.counters();
+        assert!(c.missed_transactions <= 1, "{c:?}");
+        assert_eq!(c.offline_reports, 1, "{c:?}");
     }
 }

@@ -5,8 +5,9 @@
 //! [`VfdConfig`]; every error names the key and the allowed range. Durations:
 //! `command_timeout_ms`, `poll_period_ms`, `write_period_ms` and `refresh_period_ms`
 //! are machine time
-//! (divided by the time scale K); `response_timeout_ms` and `heartbeat_ms` are wall
-//! time, because the bus and the IPC run in real time even when the field is sped up.
+//! (divided by the time scale K); `response_timeout_ms`, `offline_after_ms` and
+//! `heartbeat_ms` are wall time, because the bus and the IPC run in real time even when
+//! the field is sped up.
 
 use serde::Deserialize;
 
@@ -103,6 +104,14 @@ pub struct RawVfdConfig {
     /// Extra attempts after a failed transaction (default 2, 0..=5).
     #[serde(default)]
     pub retries: Option<u8>,
+    /// Consecutive failed transactions (each with its retries) before a drive is
+    /// reported offline (default 3, 1..=20).
+    #[serde(default)]
+    pub offline_after_failures: Option<u8>,
+    /// Wall ms: a failed transaction reports the drive offline at once when its last
+    /// good reply is older than this (default 1000, response_timeout_ms..=60000).
+    #[serde(default)]
+    pub offline_after_ms: Option<u64>,
     /// Machine ms after which a command is stale and the drives stop (default 500).
     #[serde(default)]
     pub command_timeout_ms: Option<u64>,
@@ -145,6 +154,8 @@ pub struct DriveSpec {
 pub struct BusTiming {
     pub response_timeout_ms: u64,
     pub retries: u8,
+    pub offline_after_failures: u8,
+    pub offline_after_ms: u64,
     pub command_timeout_ms: u64,
     pub poll_period_ms: u64,
     pub write_period_ms: u64,
@@ -157,6 +168,8 @@ impl Default for BusTiming {
         Self {
             response_timeout_ms: 100,
             retries: 2,
+            offline_after_failures: 3,
+            offline_after_ms: 1000,
             command_timeout_ms: 500,
             poll_period_ms: 200,
             write_period_ms: 100,
@@ -174,6 +187,8 @@ impl BusTiming {
         WallTiming {
             response_timeout_ns: self.response_timeout_ms * 1_000_000,
             retries: self.retries,
+            offline_after_failures: self.offline_after_failures,
+            offline_after_ns: self.offline_after_ms * 1_000_000,
             command_timeout_ns: scaled(self.command_timeout_ms),
             poll_period_ns: scaled(self.poll_period_ms),
             write_period_ns: scaled(self.write_period_ms),
@@ -187,6 +202,10 @@ impl BusTiming {
 pub struct WallTiming {
     pub response_timeout_ns: u64,
     pub retries: u8,
+    /// Consecutive failed transactions that make a drive offline.
+    pub offline_after_failures: u8,
+    /// Age of the last good reply beyond which one failed transaction does.
+    pub offline_after_ns: u64,
     pub command_timeout_ns: u64,
     pub poll_period_ns: u64,
     pub write_period_ns: u64,
@@ -385,14 +404,15 @@ impl RawVfdConfig {
             _ => None,
         };
         let d = BusTiming::default();
+        let response_timeout_ms = range_u64(
+            "response_timeout_ms",
+            self.response_timeout_ms,
+            d.response_timeout_ms,
+            5,
+            5000,
+        )?;
         let timing = BusTiming {
-            response_timeout_ms: range_u64(
-                "response_timeout_ms",
-                self.response_timeout_ms,
-                d.response_timeout_ms,
-                5,
-                5000,
-            )?,
+            response_timeout_ms,
             retries: {
                 let r = self.retries.unwrap_or(d.retries);
                 if r > 5 {
@@ -403,6 +423,26 @@ impl RawVfdConfig {
                 }
                 r
             },
+            offline_after_failures: {
+                let n = self
+                    .offline_after_failures
+                    .unwrap_or(d.offline_after_failures);
+                if !(1..=20).contains(&n) {
+                    return Err(ConfigError::new(
+                        "offline_after_failures",
+                        format!("{n} is out of range, allowed 1..=20"),
+                    ));
+                }
+                n
+            },
+            // Shorter than one reply timeout would make a single late reply "offline".
+            offline_after_ms: range_u64(
+                "offline_after_ms",
+                self.offline_after_ms,
+                d.offline_after_ms.max(response_timeout_ms),
+                response_timeout_ms,
+                60_000,
+            )?,
             command_timeout_ms: range_u64(
                 "command_timeout_ms",
                 self.command_timeout_ms,
@@ -537,6 +577,18 @@ comm_timeout_s = 1.5
         assert_eq!(e.field, "transport.baud");
         let e = bad("bus = \"rs485-0\"", "retries = 9\nbus = \"rs485-0\"");
         assert_eq!(e.field, "retries");
+        let e = bad(
+            "bus = \"rs485-0\"",
+            "offline_after_failures = 0\nbus = \"rs485-0\"",
+        );
+        assert_eq!(e.field, "offline_after_failures");
+        assert!(e.message.contains("1..=20"), "{e}");
+        let e = bad(
+            "bus = \"rs485-0\"",
+            "response_timeout_ms = 200\noffline_after_ms = 150\nbus = \"rs485-0\"",
+        );
+        assert_eq!(e.field, "offline_after_ms");
+        assert!(e.message.contains("200..=60000"), "{e}");
         let e = bad("baud = 19200", "baud = 19200\nframing = \"rs232\"");
         assert_eq!(e.field, "config");
         let ok = RawVfdConfig::parse(&GOOD.replace("bus = ", "framing = \"stream\"\nbus = "))
