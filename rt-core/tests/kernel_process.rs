@@ -743,3 +743,72 @@ steer_bus = "can0"
     k.signal(libc::SIGTERM);
     assert!(k.wait(Duration::from_secs(20)).success(), "{}", k.stderr());
 }
+
+#[test]
+fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
+    let dir = tempfile::tempdir().unwrap();
+    let inst = unique("end");
+    let cfg = irrigator_config(&inst, 300, "").replace(
+        "set_speed_mps = 0.03\n",
+        "set_speed_mps = 0.03\nend_x_m = 5.0\n",
+    );
+    assert!(cfg.contains("end_x_m"));
+    let k = Kernel::spawn(dir.path(), &cfg, dir.path());
+    let mut f = Field::new(&inst, 2);
+    let long = Duration::from_secs(20);
+    let at = |f: &mut Field, x: f64, epoch: u64| {
+        f.send_safety(SafetyMode::Armed, epoch);
+        f.send_tower(0, x, 0.0);
+        f.send_tower(1, x, 50.0);
+        f.send_drive_status();
+    };
+    let running = |f: &Field| {
+        f.last_cmd.is_some_and(|c| c.active()[0].run == 1)
+            && matches!(f.mode(), Some(KernelMode::Running))
+    };
+    until(
+        &mut f,
+        long,
+        "running short of the end",
+        &k,
+        |f| at(f, 4.9, 1),
+        running,
+    );
+
+    // Past the end: every drive stopped, the job named as done (not a fault).
+    until(
+        &mut f,
+        long,
+        "done at the end",
+        &k,
+        |f| at(f, 5.05, 1),
+        |f| {
+            f.last_cmd.is_some_and(|c| Field::all_stopped(&c))
+                && matches!(f.mode(), Some(KernelMode::Done))
+        },
+    );
+    assert_eq!(
+        f.last_status.unwrap().stop_reason,
+        StopReason::JobDone.code()
+    );
+
+    // Latched: back short of the end (e.g. a position jump) in the same epoch stays stopped.
+    for _ in 0..20 {
+        at(&mut f, 4.0, 1);
+        std::thread::sleep(Duration::from_millis(20));
+        f.drain();
+        assert!(
+            Field::all_stopped(&f.last_cmd.unwrap()),
+            "restarted after the end"
+        );
+    }
+    // An operator re-arm (new epoch) short of the end drives again.
+    until(
+        &mut f,
+        long,
+        "running after re-arm",
+        &k,
+        |f| at(f, 4.0, 2),
+        running,
+    );
+}

@@ -141,6 +141,11 @@ pub struct RawIrrigator {
     /// `rtk_fixed`, `rtk_float`, `dgps` or `gps`.
     #[serde(default = "rtk_fixed")]
     pub min_fix: String,
+    /// End of the run: the main tower's x along A->B, m from A, at which the job is
+    /// done (every drive stopped, `KernelMode::Done`). None: the machine runs until
+    /// stopped.
+    #[serde(default)]
+    pub end_x_m: Option<f64>,
     pub path: RawPath,
     pub drives: Vec<RawDrive>,
 }
@@ -434,6 +439,9 @@ pub struct IrrigatorConfig {
     pub law: IrrigatorLawKind,
     /// Sync-error stop limit, m.
     pub max_sync_m: f64,
+    /// The job is done when the main tower's nav-frame x reaches this (moving in the
+    /// direction of the set speed), m.
+    pub end_x_m: Option<f64>,
     /// Drive id i at index i (all ids 0..=N+1 present).
     pub drives: Vec<DriveSlot>,
     /// Distinct bus names, in first-seen order.
@@ -859,6 +867,10 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         min_fix,
         law,
         max_sync_m: range("irrigator.max_sync_m", r.max_sync_m, 1e-3, 100.0)?,
+        end_x_m: r
+            .end_x_m
+            .map(|x| range("irrigator.end_x_m", x, -100_000.0, 100_000.0))
+            .transpose()?,
         drives,
         buses,
     })

@@ -144,6 +144,8 @@ pub struct Irrigator {
     out: IrrigatorOutput,
     external: Hold,
     min_fix: fieldctl_ipc::msg::FixQuality,
+    /// The main tower reached `end_x_m` (cleared by a re-arm).
+    done: bool,
 }
 
 /// Sprayer adapter.
@@ -206,6 +208,7 @@ impl Plant {
                         detail: 0,
                     },
                     min_fix: c.min_fix,
+                    done: false,
                 })))
             }
             MachineConfig::Sprayer(c) => {
@@ -256,7 +259,10 @@ impl Plant {
     /// Clear every latch and reset the laws (new arming epoch).
     pub fn rearm(&mut self) {
         match self {
-            Plant::Irrigator(p) => p.ctl.rearm(),
+            Plant::Irrigator(p) => {
+                p.ctl.rearm();
+                p.done = false;
+            }
             Plant::Sprayer(p) => {
                 p.ctl.rearm();
                 p.held = false;
@@ -369,9 +375,12 @@ impl Plant {
         }
     }
 
-    /// The route is finished (sprayer).
+    /// The job is finished: the route (sprayer), the run's end along A->B (irrigator).
     pub fn done(&self) -> bool {
-        matches!(self, Plant::Sprayer(p) if p.ctl.cause() == Some(StopCause::Done))
+        match self {
+            Plant::Irrigator(p) => p.done,
+            Plant::Sprayer(p) => p.ctl.cause() == Some(StopCause::Done),
+        }
     }
 
     /// Per-tower errors and commanded speeds into the status.
@@ -486,6 +495,21 @@ impl Irrigator {
                 },
             };
             let _ = input.towers.push(t);
+        }
+        let main = input.towers.first().copied().unwrap_or_default();
+        if let Some(end) = self.cfg.end_x_m
+            && main.valid
+            && (main.x - end) * self.cfg.set_speed_mps.signum() >= 0.0
+        {
+            // A finished run stops like a safe stop, latched, but names the job as done.
+            self.done = true;
+            self.external = Hold {
+                reason: StopReason::JobDone,
+                detail: 0,
+            };
+            self.ctl.stop(MStop::SafeStop);
+            self.out = IrrigatorOutput::stopped(self.cfg.sub_towers, MStop::SafeStop);
+            return Some(self.external);
         }
         self.out = self.ctl.step(&input, dt);
         self.out

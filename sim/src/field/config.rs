@@ -132,6 +132,9 @@ struct RawFieldSection {
     /// Apply the scenario's sensor link delay (4G DTU) to the RTK byte streams.
     #[serde(default)]
     sensor_link_delay: Option<bool>,
+    /// Output rate of every emulated RTK receiver, Hz; overrides the scenario's.
+    #[serde(default)]
+    rtk_rate_hz: Option<f64>,
     /// GPS week and time of week (s) of simulated time 0.
     #[serde(default)]
     gps_week: Option<u16>,
@@ -261,6 +264,9 @@ pub struct FieldConfig {
     pub law: String,
     pub end_hold_s: f64,
     pub sensor_link_delay: bool,
+    /// Epoch period of every emulated RTK receiver, s: the field's `rtk_rate_hz` if
+    /// given, else the scenario's.
+    pub rtk_period_s: Option<f64>,
     pub gnss_t0: GnssTime,
     pub site_a: Lla,
     pub site_b: Lla,
@@ -361,6 +367,10 @@ impl RawField {
             0.0,
             3600.0,
         )?;
+        let rtk_period_s = match f.rtk_rate_hz {
+            Some(hz) => Some(1.0 / range("field.rtk_rate_hz", hz, 0.1, 100.0)?),
+            None => None,
+        };
         let gps_tow_s = range(
             "field.gps_tow_s",
             f.gps_tow_s.unwrap_or(200_000.0),
@@ -633,6 +643,7 @@ impl RawField {
             law,
             end_hold_s,
             sensor_link_delay: f.sensor_link_delay.unwrap_or(true),
+            rtk_period_s,
             gnss_t0,
             site_a,
             site_b,

@@ -188,7 +188,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         let i = spec.tower;
         let endpoint = open(&format!("rtk{i}"), &spec.endpoint)?;
         let rx = RtkReceiver::new(
-            irr.rtk.period_s,
+            cfg.rtk_period_s.unwrap_or(irr.rtk.period_s),
             irr.rtk.position_sigma_m,
             irr.rtk.float_sigma_m,
             irr.rtk.heading_sigma_rad,

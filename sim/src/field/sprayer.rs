@@ -228,7 +228,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         Some(spec) => {
             let ep = open("rtk0", &spec.endpoint)?;
             let rx = RtkReceiver::new(
-                sc.rtk_period_s,
+                cfg.rtk_period_s.unwrap_or(sc.rtk_period_s),
                 sc.position_sigma_m,
                 sc.position_sigma_m * 20.0,
                 sc.heading_sigma_rad,
