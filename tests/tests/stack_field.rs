@@ -59,12 +59,14 @@ fn stack_files(instance: &str, k: f64, field_restart: bool) -> (String, Vec<(Str
     assert!(vfd.contains("comm_timeout_s = 1.0"));
     let vfd = vfd.replace("comm_timeout_s = 1.0", "comm_timeout_s = 10.0");
     files.push(("vfd-irrigator.toml".into(), vfd));
-    let mut stack = read("stack-irrigator.toml")
+    let shipped = read("stack-irrigator.toml");
+    assert!(shipped.contains("\ntime_scale = 5\n"), "shipped K changed");
+    let mut stack = shipped
         .replace(
             "instance = \"irrigator\"",
             &format!("instance = \"{instance}\""),
         )
-        .replace("time_scale = 10", &format!("time_scale = {k}"))
+        .replace("\ntime_scale = 5\n", &format!("\ntime_scale = {k}\n"))
         .replace("arm_on_start = true", "arm_on_start = false")
         .replace("finish_with = \"field\"\n", "");
     stack.push_str("\n[restart]\ninitial_backoff_ms = 500\nmax_backoff_ms = 1000\n");

@@ -224,6 +224,10 @@ pub struct RawDrive {
     pub bus: String,
     /// Modbus slave address 1..=247.
     pub slave: u64,
+    /// Highest frequency this drive may be commanded, Hz (its P0.xx max-frequency
+    /// parameter and the vfd-bridge's `max_hz`); setpoints are clamped to it.
+    #[serde(default)]
+    pub max_hz: Option<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -405,11 +409,13 @@ pub struct RtSettings {
 }
 
 /// One drive on a bus.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct DriveSlot {
     pub id: u8,
     pub bus: String,
     pub slave: u8,
+    /// Setpoint ceiling, Hz.
+    pub max_hz: f64,
 }
 
 /// Which irrigator law runs.
@@ -811,6 +817,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         let f = |name: &str| format!("irrigator.drives[{k}].{name}");
         let id = range_u(&f("id"), d.id, 0, (n_drives - 1) as u64)? as usize;
         let slave = range_u(&f("slave"), d.slave, 1, 247)? as u8;
+        let max_hz = range(&f("max_hz"), d.max_hz.unwrap_or(120.0), 6.0, 400.0)?;
         validate_segment("bus", &d.bus).map_err(|e| {
             invalid(
                 f("bus"),
@@ -839,6 +846,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
             id: id as u8,
             bus: d.bus.clone(),
             slave,
+            max_hz,
         });
     }
     let mut drives = Vec::with_capacity(n_drives);

@@ -312,7 +312,9 @@ impl Plant {
             cmd.drives[n] = match d {
                 Some(d) if !stopped && d.freq.hz > 0.0 => DriveSetpoint {
                     source_mono_ns: source_ns,
-                    freq_hz: d.freq.hz as f32,
+                    // The drive (and its bridge) refuse more than their maximum; a
+                    // clamped setpoint keeps a catching-up tower moving instead.
+                    freq_hz: d.freq.hz.min(slot.max_hz) as f32,
                     drive_id: slot.id,
                     slave_addr: slot.slave,
                     direction: if d.freq.reverse {
