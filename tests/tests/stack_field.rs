@@ -155,12 +155,11 @@ fn real_stack_kill_9_of_each_process_kind_safe_stops_within_budget() {
 #[test]
 fn real_stack_repeated_hot_swaps_without_false_stop() {
     let (stack, watch) = up("rswap", false);
-    // The gap limits are the supervisor's own staleness limits for each input (its
-    // `stale_ms` in configs/stack-irrigator.toml, machine time = wall at K = 1): a gap
-    // beyond them is what it stops on. For the RTK topics that is over the 440 ms
-    // budget ON PURPOSE while the field's receivers send slowly behind a 4G delay (an
-    // RTK topic then has gaps near the sample interval without any swap); the drive
-    // status is the bridge's own output and must come back within the budget.
+    // The gap limit of each input is the supervisor's own staleness limit for it (its
+    // `stale_ms` in configs/stack-irrigator.toml, machine time = wall at K = 1), never
+    // more than the 440 ms budget: the field's receivers send at 20 Hz behind a
+    // 150-400 ms 4G delay (undisturbed gaps up to 300 ms), and the drive status is the
+    // bridge's own output.
     let stack_cfg = supervisor::config::StackConfig::parse(
         &std::fs::read_to_string(configs_dir().join("stack-irrigator.toml")).unwrap(),
         configs_dir(),
@@ -168,12 +167,7 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
     .expect("shipped stack config");
     let limit_ms = |bridge: &str| {
         let stale = stack_cfg.process(bridge).expect("process").stale;
-        let stale_ms = stale.as_secs_f64() * 1000.0;
-        if bridge == "vfd" {
-            stale_ms.min(BUDGET_MS)
-        } else {
-            stale_ms
-        }
+        (stale.as_secs_f64() * 1000.0).min(BUDGET_MS)
     };
     let from = watch.events().len();
     let mut gaps: Vec<(String, f64)> = Vec::new();
