@@ -157,11 +157,11 @@ impl Outcome {
             Outcome::Sprayer(o) => o.to_json(),
         }
     }
-    /// CSV time series (irrigator only; empty for the sprayer).
+    /// CSV time series.
     pub fn csv(&self) -> String {
         match self {
             Outcome::Irrigator(o) => crate::report::irrigator_csv(&o.series),
-            Outcome::Sprayer(_) => String::new(),
+            Outcome::Sprayer(o) => o.to_csv(),
         }
     }
 }

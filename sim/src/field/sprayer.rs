@@ -44,6 +44,26 @@ pub struct FieldSegment {
     pub stats: Stats,
 }
 
+/// One row of the field's time series (every control period of the scenario): true
+/// pose, the segment the report measures against, and per wheel (plant order LF, LR,
+/// RR, RF) the actual and the commanded steering angle and speed as the nodes decoded
+/// them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldRow {
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub theta: f64,
+    pub segment: usize,
+    pub kind: SegmentKind,
+    /// Signed offset of the true pose from that segment's line, m.
+    pub d: f64,
+    pub steer: [f64; 4],
+    pub speed: [f64; 4],
+    pub cmd_steer: [f64; 4],
+    pub cmd_speed: [f64; 4],
+}
+
 /// Result of a sprayer field run.
 #[derive(Debug, Clone)]
 pub struct SprayerOutcome {
@@ -64,6 +84,93 @@ pub struct SprayerOutcome {
     pub ground: crate::scenario::GroundKind,
     pub shape: crate::scenario::FieldShape,
     pub speed_mps: f64,
+    /// Time series (bounded by the scenario's time limit).
+    pub series: Vec<FieldRow>,
+}
+
+/// The route's end counts as reached this close before it (along the last segment), m:
+/// the kernel's route tracker ends up to its `end_tolerance` (2 cm) short on its
+/// *measured* position, which carries the receiver's noise (1 cm).
+pub const ROUTE_END_TOLERANCE_M: f64 = 0.05;
+
+/// A pose is handed to the next segment for being nearer to it only within this
+/// distance of it, m (the kernel's off-route limit): far off the route, only passing
+/// a segment's end moves on.
+pub const SWITCH_RADIUS_M: f64 = 1.0;
+
+/// Which route segment the true chassis centre is on, for the report's per-segment
+/// errors. The kernel's route tracker moves on to the next segment on its *measured*
+/// position, up to its end tolerance before a segment's end, so the true pose may turn
+/// a corner a few centimetres short of it and never pass the end of the segment it
+/// leaves. "Past the end" alone would then measure the next row against the line
+/// change's line (metres of error that are not there). So a pose belongs to the next
+/// segment as soon as it is past the current one's end or nearer to the next segment
+/// (as a finite segment, and within [`SWITCH_RADIUS_M`] of it) than to the current one.
+/// Progress only moves forward.
+#[derive(Debug, Clone)]
+pub struct SegmentFollower {
+    segs: Vec<(rt_core::route::Point, rt_core::route::Point)>,
+    index: usize,
+    done: bool,
+}
+
+impl SegmentFollower {
+    pub fn new(segs: &[rt_core::route::Segment]) -> Self {
+        Self {
+            segs: segs.iter().map(|s| (s.start, s.end)).collect(),
+            index: 0,
+            done: segs.is_empty(),
+        }
+    }
+
+    /// Along-track fraction of (x, y) on segment i (0 at its start, 1 at its end) and
+    /// the distance to the segment (clamped to its ends), m.
+    fn locate(&self, i: usize, x: f64, y: f64) -> (f64, f64) {
+        let (a, b) = self.segs[i];
+        let (dx, dy) = (b.x - a.x, b.y - a.y);
+        let len2 = dx * dx + dy * dy;
+        let u = if len2 > 0.0 {
+            ((x - a.x) * dx + (y - a.y) * dy) / len2
+        } else {
+            1.0
+        };
+        let c = u.clamp(0.0, 1.0);
+        (u, (x - a.x - c * dx).hypot(y - a.y - c * dy))
+    }
+
+    /// Update with the true position; returns the current segment index.
+    pub fn update(&mut self, x: f64, y: f64) -> usize {
+        if self.done || !(x.is_finite() && y.is_finite()) {
+            return self.index;
+        }
+        while self.index + 1 < self.segs.len() {
+            let (u, d) = self.locate(self.index, x, y);
+            let (_, d_next) = self.locate(self.index + 1, x, y);
+            if u >= 1.0 || (d_next < d && d_next <= SWITCH_RADIUS_M) {
+                self.index += 1;
+            } else {
+                break;
+            }
+        }
+        if self.index + 1 == self.segs.len() {
+            let (a, b) = self.segs[self.index];
+            let len = (b.x - a.x).hypot(b.y - a.y);
+            let (u, _) = self.locate(self.index, x, y);
+            if u * len >= len - ROUTE_END_TOLERANCE_M {
+                self.done = true;
+            }
+        }
+        self.index
+    }
+
+    pub fn index(&self) -> usize {
+        self.index
+    }
+
+    /// The last segment's end has been reached.
+    pub fn done(&self) -> bool {
+        self.done
+    }
 }
 
 fn is_line_change(k: SegmentKind) -> bool {
@@ -154,6 +261,35 @@ impl SprayerOutcome {
             self.can_bad_lines,
             self.imu_requests
         );
+        s
+    }
+
+    /// The time series as CSV (angles rad, speeds m/s, wheel order LF, LR, RR, RF).
+    pub fn to_csv(&self) -> String {
+        let mut s = String::from("t_s,x_m,y_m,theta_rad,segment,kind,d_m");
+        for what in ["steer", "speed", "cmd_steer", "cmd_speed"] {
+            for w in ["lf", "lr", "rr", "rf"] {
+                let _ = write!(s, ",{what}_{w}");
+            }
+        }
+        s.push('\n');
+        for r in &self.series {
+            let _ = write!(
+                s,
+                "{},{},{},{},{},{:?},{}",
+                r.t, r.x, r.y, r.theta, r.segment, r.kind, r.d
+            );
+            for v in r
+                .steer
+                .iter()
+                .chain(&r.speed)
+                .chain(&r.cmd_steer)
+                .chain(&r.cmd_speed)
+            {
+                let _ = write!(s, ",{v}");
+            }
+            s.push('\n');
+        }
         s
     }
 
@@ -306,6 +442,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         })
         .collect();
     let mut seg = 0usize;
+    let mut follower = SegmentFollower::new(&segs);
     let mut route_done_at: Option<f64> = None;
     let mut ending = Ending::Completed;
     let mut last_cmd = [(0u64, f64::NEG_INFINITY); WHEELS];
@@ -318,6 +455,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
     let mut prev_theta = plant.pose.theta;
     let mut yaw_rate = 0.0;
     let mut next_progress = Instant::now() + Duration::from_secs(10);
+    let mut series = Vec::new();
 
     let start_wall = Instant::now();
     let mut k: u64 = 0;
@@ -487,29 +625,34 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
             }
         }
 
-        // Which segment the chassis is on: advance past a segment's end.
         if route_done_at.is_none() {
-            let s = &segs[seg];
-            let (dx, dy) = (s.end.x - s.start.x, s.end.y - s.start.y);
-            let u = ((p.x - s.start.x) * dx + (p.y - s.start.y) * dy) / (dx * dx + dy * dy);
-            if u >= 1.0 {
-                if seg + 1 < segs.len() {
-                    seg += 1;
-                } else {
-                    route_done_at = Some(t);
-                    if opts.progress {
-                        eprintln!("fieldsim: route driven at t = {t:.1} s");
-                    }
+            seg = follower.update(p.x, p.y);
+            if follower.done() {
+                route_done_at = Some(t);
+                if opts.progress {
+                    eprintln!("fieldsim: route driven at t = {t:.1} s");
                 }
             }
         }
         let moving = plant.wheels.iter().any(|w| w.speed.abs() > 1e-4);
-        if moving
-            && route_done_at.is_none()
-            && k.is_multiple_of(stats_every)
-            && let Ok(d) = lines[seg].signed_offset((p.x, p.y))
-        {
-            segments[seg].stats.add(d);
+        if k.is_multiple_of(stats_every) {
+            let d = lines[seg].signed_offset((p.x, p.y)).unwrap_or(f64::NAN);
+            if moving && route_done_at.is_none() && d.is_finite() {
+                segments[seg].stats.add(d);
+            }
+            series.push(FieldRow {
+                t,
+                x: p.x,
+                y: p.y,
+                theta: p.theta,
+                segment: seg,
+                kind: segs[seg].kind,
+                d,
+                steer: plant.wheels.map(|w| w.angle),
+                speed: plant.wheels.map(|w| w.speed),
+                cmd_steer: plant.wheels.map(|w| w.cmd.angle),
+                cmd_speed: plant.wheels.map(|w| w.cmd.speed),
+            });
         }
         if let Some(tf) = route_done_at
             && (plant.still() || t - tf > cfg.end_hold_s)
@@ -555,6 +698,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         ground: sc.ground,
         shape: sc.shape,
         speed_mps: sc.speed_mps,
+        series,
     })
 }
 
@@ -567,4 +711,106 @@ fn wt901_yaw_deg(nav: &NavFrame, theta_rad: f64) -> Result<f64, rt_core::geodesy
     } else {
         north_cw
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rt_core::route::{FieldPlan, Point, Route, Side};
+
+    /// The square field of `sprayer-square-hard.toml`: 2 m lead-in, 4 rows of 30 m,
+    /// 6 m apart, to the left.
+    fn square() -> Vec<rt_core::route::Segment> {
+        let mut plan = FieldPlan::rectangle(Point::new(0.0, 0.0), 0.0, 30.0, 6.0, 4, Side::Left);
+        plan.lead_in = 2.0;
+        Route::plan(&plan).unwrap().segments().to_vec()
+    }
+
+    /// Per-segment max |d| of a polyline of true poses, sampled every 1 cm, as the
+    /// field's report measures it.
+    fn max_errors(path: &[(f64, f64)]) -> (Vec<f64>, SegmentFollower) {
+        let segs = square();
+        let lines: Vec<Line> = segs
+            .iter()
+            .map(|s| Line::through((s.start.x, s.start.y), (s.end.x, s.end.y)).unwrap())
+            .collect();
+        let mut f = SegmentFollower::new(&segs);
+        let mut max = vec![0.0f64; segs.len()];
+        for w in path.windows(2) {
+            let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+            let n = ((x1 - x0).hypot(y1 - y0) / 0.01).ceil().max(1.0) as usize;
+            for k in 0..=n {
+                let a = k as f64 / n as f64;
+                let (x, y) = (x0 + a * (x1 - x0), y0 + a * (y1 - y0));
+                let i = f.update(x, y);
+                if f.done() {
+                    break;
+                }
+                let d = lines[i].signed_offset((x, y)).unwrap().abs();
+                max[i] = max[i].max(d);
+            }
+        }
+        (max, f)
+    }
+
+    #[test]
+    fn a_corner_turned_short_of_the_line_change_end_is_measured_on_the_next_row() {
+        // As in a whole-stack run: the row ends 2.7 cm past B, the translation runs
+        // 3 cm right of its line and the kernel's tracker (on measured positions,
+        // 2 cm end tolerance) turns into row 2 at y = 5.97, 3 cm short of the corner,
+        // then drives row 2 (westwards) 3 cm right of it.
+        let path = [
+            (-2.0, 0.0),
+            (30.027, 0.0),
+            (30.03, 0.0),
+            (30.03, 5.97),
+            (25.0, 5.97),
+        ];
+        let (max, f) = max_errors(&path);
+        assert_eq!(f.index(), 3, "on row 2 (segment 4 of 8)");
+        // Segment 3 (translate) is measured against x = 30 only while the machine is
+        // on it: 3 cm, not the 5 m driven along row 2 ("past its end" never happens).
+        assert!(max[2] < 0.05, "translate max |d| {} m", max[2]);
+        assert!(max[3] < 0.05, "row 2 max |d| {} m", max[3]);
+        assert!(max[1] < 0.05, "row 1 max |d| {} m", max[1]);
+    }
+
+    #[test]
+    fn an_offset_mid_segment_stays_on_its_segment_and_progress_never_goes_back() {
+        let segs = square();
+        let mut f = SegmentFollower::new(&segs);
+        assert_eq!(f.update(-1.0, 0.0), 0);
+        assert_eq!(f.update(15.0, 0.3), 1);
+        // Past B and moving sideways 20 cm off the translate line: translate.
+        assert_eq!(f.update(30.2, 0.5), 2);
+        assert_eq!(f.update(29.8, 3.0), 2);
+        // Near the translate's end with 10 cm error, still nearer to it than to row 2.
+        assert_eq!(f.update(30.1, 5.8), 2);
+        // Back towards row 1: progress stays.
+        assert_eq!(f.update(20.0, 0.0), 2);
+        assert!(!f.done());
+        // Non-finite input changes nothing.
+        assert_eq!(f.update(f64::NAN, 0.0), 2);
+    }
+
+    #[test]
+    fn the_route_ends_within_the_tolerance_of_its_last_point() {
+        let segs = square();
+        let last = segs.last().unwrap();
+        let mut f = SegmentFollower::new(&segs);
+        // Drive every segment to its end point.
+        for s in &segs[..segs.len() - 1] {
+            f.update(s.end.x, s.end.y);
+        }
+        assert_eq!(f.index(), segs.len() - 1);
+        let u = last.unit();
+        let short = |m: f64| (last.end.x - u.x * m, last.end.y - u.y * m);
+        let (x, y) = short(0.5);
+        f.update(x, y);
+        assert!(!f.done());
+        // The kernel stops up to its 2 cm tolerance (plus noise) short: done.
+        let (x, y) = short(0.03);
+        f.update(x, y);
+        assert!(f.done());
+    }
 }
