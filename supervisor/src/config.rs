@@ -136,6 +136,10 @@ pub struct RawProcess {
     /// Staleness limit of `data`, ms machine time (default `budget.total_ms`).
     #[serde(default)]
     pub stale_ms: Option<f64>,
+    /// A serial bridge that locks its port and waits for it at start (vfd-bridge): a
+    /// hot swap starts the replacement at once instead of after the old one exited.
+    #[serde(default)]
+    pub port_lock: Option<bool>,
 }
 
 // ---------------------------------------------------------------- validated
@@ -212,6 +216,8 @@ pub struct ProcessSpec {
     pub report_file: Option<String>,
     /// Staleness limit of `data`, machine time.
     pub stale: Duration,
+    /// The process locks its serial port and waits for it (see [`RawProcess`]).
+    pub port_lock: bool,
 }
 
 /// A bridge output the supervisor subscribes to (sample ages, fix, faults, swap gaps).
@@ -564,6 +570,13 @@ impl StackConfig {
             if let Some(r) = &p.report_file {
                 check_placeholders(&f("report_file"), r)?;
             }
+            let port_lock = p.port_lock.unwrap_or(false);
+            if port_lock && transport != Transport::Serial {
+                return Err(invalid(
+                    f("port_lock"),
+                    "only a bridge with transport = \"serial\" locks a port",
+                ));
+            }
             processes.push(ProcessSpec {
                 name: p.name,
                 kind,
@@ -576,6 +589,7 @@ impl StackConfig {
                 data,
                 report_file: p.report_file,
                 stale,
+                port_lock,
             });
         }
         if kernels > 1 {
@@ -796,6 +810,11 @@ data = "rtk/tower0"
             ("\"rtk/tower0\"", "\"gps/tower0\"", "process[1].data"),
             ("\"rtk/tower0\"", "\"rtk/Tower0\"", "process[1].data"),
             ("\"{instance}\"", "\"{instanse}\"", "process[0].args"),
+            (
+                "transport = \"tcp\"\n",
+                "transport = \"tcp\"\nport_lock = true\n",
+                "process[1].port_lock",
+            ),
         ];
         for (from, to, field) in cases {
             let text = GOOD.replacen(from, to, 1);

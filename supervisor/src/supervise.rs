@@ -143,6 +143,9 @@ struct Proc {
     data: Option<DataSub>,
     last_hb: Option<Instant>,
     last_data: Option<Instant>,
+    /// `seq` of the newest data sample (tells a replacement's samples from the old
+    /// publisher's: every publisher counts from 1).
+    last_seq: u64,
     exits: u32,
     /// Set after a failed swap: cleared by the first heartbeat of a healthy process.
     swap_failed: bool,
@@ -177,8 +180,12 @@ struct Swap {
     /// Highest `seq` of the old publisher; a sample with a lower one is the new one's
     /// (every publisher counts from 1).
     old_seq: u64,
-    /// The replacement published data while the old one still served (make-before-break).
+    /// The replacement published data while the old one still served (make-before-break),
+    /// or before the old one was reaped (port_lock).
     new_data_seen: bool,
+    /// Break-before-make with the replacement started first (the bridge waits for its
+    /// serial port).
+    port_lock: bool,
 }
 
 pub struct Supervisor {
@@ -304,6 +311,7 @@ impl Supervisor {
                 data,
                 last_hb: None,
                 last_data: None,
+                last_seq: 0,
                 exits: 0,
                 swap_failed: false,
             });
@@ -862,15 +870,31 @@ impl Supervisor {
             }
             for d in buf.drain(..) {
                 let at = Instant::now();
+                let seq = d.seq();
                 if let Some(sw) = &mut self.swap
                     && sw.idx == i
-                    && sw.phase == SwapPhase::NewStarting
                 {
-                    let seq = d.seq();
-                    if sw.old_seq > 0 && seq < sw.old_seq {
-                        sw.new_data_seen = true;
-                    } else {
-                        sw.old_seq = sw.old_seq.max(seq);
+                    match sw.phase {
+                        SwapPhase::NewStarting => {
+                            if sw.old_seq > 0 && seq < sw.old_seq {
+                                sw.new_data_seen = true;
+                            } else {
+                                sw.old_seq = sw.old_seq.max(seq);
+                            }
+                        }
+                        // break-before-make with port_lock: the replacement is up and
+                        // publishes as soon as the old one released the port, maybe
+                        // before the old one is reaped; a lower seq is its sample
+                        SwapPhase::OldStopping | SwapPhase::NewAfterOld
+                            if !sw.mbb && sw.port_lock =>
+                        {
+                            if sw.old_seq > 0 && seq < sw.old_seq {
+                                sw.new_data_seen = true;
+                            } else {
+                                sw.old_seq = sw.old_seq.max(seq);
+                            }
+                        }
+                        _ => {}
                     }
                 }
                 if let Some(last) = self.procs[i].last_data
@@ -880,10 +904,16 @@ impl Supervisor {
                     sw.max_gap = sw.max_gap.max(at - last);
                 }
                 self.procs[i].last_data = Some(at);
-                let through = self
-                    .swap
-                    .as_ref()
-                    .is_some_and(|sw| sw.idx == i && sw.phase == SwapPhase::AwaitData);
+                self.procs[i].last_seq = seq;
+                let through = self.swap.as_ref().is_some_and(|sw| {
+                    sw.idx == i
+                        && match sw.phase {
+                            SwapPhase::AwaitData => true,
+                            // the old one is reaped; the replacement's first sample
+                            SwapPhase::NewAfterOld => sw.port_lock && sw.new_data_seen,
+                            _ => false,
+                        }
+                });
                 if through {
                     // first sample from the replacement alone: the swap is through
                     self.finish_swap(true, "");
@@ -1070,8 +1100,14 @@ impl Supervisor {
             max_gap: Duration::ZERO,
             healthy_at: None,
             conn: Some(conn),
-            old_seq: 0,
+            // port_lock: the old publisher's newest seq so far
+            old_seq: if self.procs[idx].spec.port_lock {
+                self.procs[idx].last_seq
+            } else {
+                0
+            },
             new_data_seen: false,
+            port_lock: !mbb && self.procs[idx].spec.port_lock,
         };
         self.say(&format!(
             "swap {bridge}: {} to {}",
@@ -1083,6 +1119,21 @@ impl Supervisor {
             sw.new_exec.display()
         ));
         if mbb {
+            match self.spawn_idx(idx, &sw.new_exec.clone()) {
+                Ok(r) => sw.new = Some(r),
+                Err(e) => {
+                    self.swap = Some(sw);
+                    self.finish_swap(false, &e.to_string());
+                    return;
+                }
+            }
+        } else if self.procs[idx].spec.port_lock {
+            // A bridge that waits for its serial port (port_lock) is started while the
+            // old one still serves; the old one is told to stop once the new one
+            // heartbeats (exec and IPC set-up done, waiting for the port), so only
+            // the old one's stop and the new one's port open and first poll are in
+            // the gap. The bus itself stays break-before-make: the serial open is
+            // refused until the old process has exited.
             match self.spawn_idx(idx, &sw.new_exec.clone()) {
                 Ok(r) => sw.new = Some(r),
                 Err(e) => {
@@ -1124,7 +1175,10 @@ impl Supervisor {
             SwapPhase::NewStarting => {
                 // with a data topic, the old one serves until the new one delivers too
                 let has_data = self.procs[sw.idx].data.is_some();
-                if sw.healthy_at.is_some() && (sw.new_data_seen || !has_data) {
+                // break-before-make (port_lock): the new one cannot deliver before the
+                // old one released the port; its heartbeat is the signal
+                let ready = sw.healthy_at.is_some() && (!sw.mbb || sw.new_data_seen || !has_data);
+                if ready {
                     if let Some(o) = &sw.old {
                         o.signal(libc::SIGTERM);
                     }
@@ -1141,6 +1195,9 @@ impl Supervisor {
                     sw.old = None;
                     if sw.mbb {
                         sw.phase = SwapPhase::AwaitData;
+                    } else if sw.new.is_some() {
+                        // started before the old one was told to stop (port_lock)
+                        sw.phase = SwapPhase::NewAfterOld;
                     } else {
                         let exec = sw.new_exec.clone();
                         let idx = sw.idx;
@@ -1166,6 +1223,11 @@ impl Supervisor {
                 }
             }
             SwapPhase::NewAfterOld => {
+                if sw.port_lock && sw.new_data_seen {
+                    // its first sample came while the old one was being reaped
+                    self.finish_swap(true, "");
+                    return;
+                }
                 if sw.healthy_at.is_some() {
                     sw.phase = SwapPhase::AwaitData;
                 }
@@ -1239,8 +1301,9 @@ impl Supervisor {
             }
             self.say(&format!("SAFE STOP: swap of {name} failed: {msg}"));
             match sw.old.take() {
-                // make-before-break: the old bridge never stopped; keep it
-                Some(o) if sw.mbb => self.procs[idx].run = Some(o),
+                // make-before-break, or never told to stop: the old bridge still
+                // serves; keep it
+                Some(o) if sw.mbb || sw.responsible_from.is_none() => self.procs[idx].run = Some(o),
                 Some(o) => {
                     o.stop(Duration::from_millis(200));
                     self.procs[idx].exec = sw.old_exec.clone();

@@ -12,6 +12,7 @@ pub mod drives;
 pub mod emulator;
 pub mod imu;
 pub mod modbus;
+pub mod port_lock;
 pub mod process;
 pub mod slcan;
 pub mod slcan_bus;

@@ -46,6 +46,8 @@ pub enum BridgeError {
     Transport(#[from] crate::transport::TransportError),
     #[error(transparent)]
     Modbus(#[from] super::modbus::ModbusError),
+    #[error(transparent)]
+    PortLock(#[from] super::port_lock::PortLockError),
     #[error("{0}")]
     Other(String),
 }

@@ -9,6 +9,13 @@
 //!
 //! The first `DriveStatus` goes out once every drive's state is known (polled once,
 //! or found offline; see `vfd_bus`), never the all-offline zero value.
+//!
+//! A serial bus is mastered by one process at a time (the serial open locks the
+//! port): at start the bridge waits up to [`PORT_WAIT`] for a previous holder to exit
+//! ([`port_lock::wait_until_free`]), heartbeating with `OK | STALE_INPUT`. So a
+//! hot-swap replacement can be started while the old bridge still serves (the
+//! supervisor's `port_lock`); it takes the bus the moment the old one has released
+//! it. SIGTERM while waiting exits at once (no drive was driven).
 
 use std::time::Duration;
 
@@ -16,6 +23,7 @@ use fieldctl_ipc::{DriveCommand, Names, Role, SafetyState, health, ports, time::
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::modbus::MAX_FRAME;
+use super::port_lock;
 use super::process::{BridgeError, Heartbeater};
 use super::vfd_bus::{BusCounters, VfdBus};
 use super::vfd_config::VfdConfig;
@@ -30,6 +38,9 @@ const STATUS_PERIOD_NS: u64 = 100_000_000;
 const WRITE_TIMEOUT: Duration = Duration::from_millis(50);
 /// Longest time spent stopping the drives after SIGTERM.
 const SHUTDOWN_BUDGET_MS: u64 = 1200;
+/// Longest wait at start for the serial port's previous holder to exit: its stop
+/// (at most [`SHUTDOWN_BUDGET_MS`] after its SIGTERM) or the supervisor's SIGKILL after 1.5 s.
+pub const PORT_WAIT: Duration = Duration::from_secs(3);
 
 /// What the run ended with.
 #[derive(Debug, Clone, Copy)]
@@ -135,6 +146,24 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         &cfg.id,
         cfg.timing.heartbeat_ms,
     )?;
+    if let transport::TransportSpec::Serial(s) = &cfg.transport {
+        // A hot-swap replacement heartbeats while it waits (the supervisor tells the
+        // old bridge to stop on that) and says it is not serving yet.
+        let waiting = health::OK | health::STALE_INPUT;
+        let free = port_lock::wait_until_free(&s.path, PORT_WAIT, || {
+            hb.tick(waiting, false);
+            node.wait(Duration::ZERO).is_ok()
+        })?;
+        if !free {
+            tracing::info!(
+                "termination requested while waiting for the serial port; no drive was driven"
+            );
+            return Ok(RunSummary {
+                counters: BusCounters::default(),
+                all_stopped: true,
+            });
+        }
+    }
     let mut link = transport::open(&cfg.transport)?;
     let mut bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
     tracing::info!(
