@@ -165,6 +165,7 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         }
     }
     let mut link = transport::open(&cfg.transport)?;
+    let link_open_ns = monotonic_ns();
     let mut bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
     tracing::info!(
         bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
@@ -195,6 +196,12 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
             None => None,
         };
         if let Some(s) = st {
+            if *last == 0 {
+                tracing::info!(
+                    after_ms = now.saturating_sub(link_open_ns) / 1_000_000,
+                    "every drive known: first drive status"
+                );
+            }
             *last = now;
             if let Err(e) = ports::send(&status_pub, s) {
                 tracing::warn!(error = ?e, "drive status not sent");

@@ -14,7 +14,8 @@
 //! drive's ramp-down stop command, setpoint 0).
 //!
 //! Scheduling, one transaction at a time: pending writes first (round robin), then
-//! the start-up comm-loss parameter writes, then due status polls. A transaction that
+//! the first poll of each drive not known yet, the start-up comm-loss parameter
+//! writes, then due status polls. A transaction that
 //! fails (timeout, CRC error, malformed reply, exception) is retried up to
 //! `retries` times; then the drive is skipped for one poll period so a dead drive
 //! cannot starve the others. An exception is reported at once (the drive answered:
@@ -422,7 +423,7 @@ impl VfdBus {
     }
 
     /// Order: urgent stops; setpoint writes and polls a full period late (taking
-    /// turns); start-up parameters; due polls.
+    /// turns); first polls of drives not known yet; start-up parameters; due polls.
     fn pick_job(&mut self, now_ns: u64) -> Option<Job> {
         let n = self.slots.len();
         if let Some(i) = self.find(self.rr_write, |s| Self::urgent_stop(s, now_ns)) {
@@ -458,6 +459,14 @@ impl VfdBus {
             _ => {}
         }
         self.last_was_write = false;
+        // Feedback is held back until every drive was polled once (a restart or a hot
+        // swap is a gap in the status): those first polls go before the parameters.
+        if let Some(i) = self.find(self.rr_poll, |s| {
+            !s.known && poll_ok(s) && now_ns >= s.next_poll_ns
+        }) {
+            self.rr_poll = (i + 1) % n;
+            return Some(self.poll_job(i));
+        }
         if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
             let s = &self.slots[i];
             return Some(Job {
