@@ -240,3 +240,144 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
     stop.store(true, Ordering::Relaxed);
     emu.join().unwrap();
 }
+
+/// An emulated slcan adapter + four nodes served on its own thread until `stop`.
+struct Adapter {
+    served: Arc<Mutex<Served<SteerNode>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Adapter {
+    /// A fresh pty with the adapter behind it; `link` (a symlink, like a udev name)
+    /// is pointed at its slave end.
+    fn plug(link: &std::path::Path) -> Adapter {
+        let pty = PtyPair::open().unwrap();
+        let _ = std::fs::remove_file(link);
+        std::os::unix::fs::symlink(pty.slave_path(), link).unwrap();
+        let served = Arc::new(Mutex::new(Served::new(
+            SteerNode::new(SteerParams::default()),
+            Box::new(pty.into_master_link()),
+        )));
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (served, stop) = (served.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let r = served
+                        .lock()
+                        .unwrap()
+                        .poll_io(monotonic_ns() / 1000, Duration::from_millis(2));
+                    if r.is_err() {
+                        std::thread::sleep(Duration::from_millis(2));
+                    }
+                    std::thread::yield_now();
+                }
+            })
+        };
+        Adapter {
+            served,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn wheel(&self, i: usize) -> io_bridge::fieldbus::emulator::WheelState {
+        self.served.lock().unwrap().device.wheel(i)
+    }
+
+    /// Unplug: the thread ends and the pty master (its only owner) closes.
+    fn unplug(mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            t.join().unwrap();
+        }
+    }
+}
+
+impl Drop for Adapter {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!(
+        "t-canre-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    );
+    let link = dir.path().join("ttyCAN0");
+    let first = Adapter::plug(&link);
+    let cfg = dir.path().join("can.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
+            link.display()
+        ),
+    )
+    .unwrap();
+    let names = Names::for_instance(&instance).unwrap();
+    let node = ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
+    let mut ipc = Ipc {
+        safety: ports::publisher(&node, &names.safety()).unwrap(),
+        cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
+        status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
+        _node: node,
+        seq: 0,
+        armed: true,
+        epoch: 1,
+        last: None,
+    };
+    let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn can-bridge");
+    let a = 10f32.to_radians();
+    let online = |i: &Ipc| {
+        i.last
+            .is_some_and(|s| s.wheels.iter().all(|w| w.online == 1))
+    };
+    let offline = |i: &Ipc| {
+        i.last
+            .is_some_and(|s| s.wheels.iter().all(|w| w.online == 0))
+    };
+    until("first adapter: wheels steer", &mut ipc, Some(a), |i| {
+        online(i) && (0..4).all(|w| (first.wheel(w).angle_rad - a).abs() < 2e-3)
+    });
+
+    first.unplug();
+    until("adapter gone: wheels offline", &mut ipc, Some(a), offline);
+    assert!(bridge.try_wait().unwrap().is_none(), "bridge exited");
+
+    // A replacement adapter at the same path: new nodes, started and steered again.
+    let second = Adapter::plug(&link);
+    let b = -8f32.to_radians();
+    until(
+        "second adapter: wheels online and steering",
+        &mut ipc,
+        Some(b),
+        |i| {
+            online(i)
+                && (0..4).all(|w| {
+                    let wh = second.wheel(w);
+                    wh.enabled() && (wh.angle_rad - b).abs() < 2e-3
+                })
+        },
+    );
+
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe { libc::kill(bridge.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(wait_exit(&mut bridge).success());
+    assert!((0..4).all(|i| !second.wheel(i).enabled()));
+}

@@ -115,4 +115,9 @@ pub trait CanBus: Send {
     /// Waits at most `timeout`; `Ok(None)` on timeout.
     fn recv(&mut self, timeout: Duration) -> std::io::Result<Option<CanFrame>>;
     fn describe(&self) -> String;
+    /// The interface is gone (adapter unplugged, pty closed): every further call fails
+    /// or returns nothing, and only reopening it can help.
+    fn is_lost(&self) -> bool {
+        false
+    }
 }

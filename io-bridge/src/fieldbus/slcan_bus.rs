@@ -42,6 +42,8 @@ pub struct SlcanBus {
     rx: [u8; 256],
     rx_len: usize,
     rx_pos: usize,
+    /// The link reported end of file / hang-up.
+    lost: bool,
     pub stats: SlcanStats,
 }
 
@@ -66,6 +68,7 @@ impl SlcanBus {
             rx: [0; 256],
             rx_len: 0,
             rx_pos: 0,
+            lost: false,
             stats: SlcanStats::default(),
         };
         let _ = bus.command(Command::Close, "C", timeout);
@@ -122,7 +125,11 @@ impl SlcanBus {
                     self.rx_len = n;
                     self.rx_pos = 0;
                 }
-                ReadOutcome::Timeout | ReadOutcome::Closed => return Ok(None),
+                ReadOutcome::Timeout => return Ok(None),
+                ReadOutcome::Closed => {
+                    self.lost = true;
+                    return Ok(None);
+                }
             }
             if Instant::now() >= deadline && self.rx_pos >= self.rx_len {
                 return Ok(None);
@@ -165,6 +172,10 @@ impl CanBus for SlcanBus {
 
     fn describe(&self) -> String {
         format!("slcan on {}", self.link.describe())
+    }
+
+    fn is_lost(&self) -> bool {
+        self.lost
     }
 }
 
@@ -220,8 +231,16 @@ mod tests {
         }
         assert!(got.is_some(), "no TPDO1 from the emulated nodes");
         assert!(bus.stats.bad_lines >= 1, "{:?}", bus.stats);
+        assert!(!bus.is_lost());
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         let node = emu.join().unwrap();
+        // The emulator thread owned the master: the adapter is gone now (frames still
+        // buffered come first).
+        let t0 = Instant::now();
+        while !bus.is_lost() && t0.elapsed() < Duration::from_secs(5) {
+            let _ = bus.recv(Duration::from_millis(20)).unwrap();
+        }
+        assert!(bus.is_lost(), "a hung-up link is not reported lost");
         assert!(node.is_open());
         assert_eq!(node.bitrate, Some(6));
         assert!(

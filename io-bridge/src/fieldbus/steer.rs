@@ -457,6 +457,16 @@ impl SteerBus {
         }
     }
 
+    /// A new adapter (or node set) is on the wire: forget the nodes' NMT state so the
+    /// start command goes out at once, and send the command set now.
+    pub fn link_reset(&mut self, now_ns: u64) {
+        for w in &mut self.wheels {
+            w.nmt_state = 0;
+        }
+        self.next_nmt_ns = now_ns;
+        self.next_tx_ns = now_ns;
+    }
+
     fn online(&self, w: &Wheel, now_ns: u64) -> bool {
         w.last_feedback_ns != 0
             && now_ns.saturating_sub(w.last_feedback_ns) <= self.feedback_timeout_ns
@@ -519,6 +529,13 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
     }
 }
 
+/// First retry after a lost adapter, then doubling up to [`REOPEN_MAX`] (wall time).
+const REOPEN_INITIAL: Duration = Duration::from_millis(100);
+const REOPEN_MAX: Duration = Duration::from_secs(2);
+/// Command sets that failed to go out in a row before the adapter counts as lost
+/// (SocketCAN has no hang-up; a downed interface only fails its writes).
+const LOST_AFTER_SEND_FAILURES: u32 = 5;
+
 /// Run the `can-bridge` until SIGTERM/SIGINT; on exit every wheel is halted and its
 /// steering held (the halt set is sent three times).
 pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
@@ -533,9 +550,21 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let safety_sub = ports::subscriber(&node, &names.safety())?;
     let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
     let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
-    let mut can = open_can(&cfg.can)?;
+    let mut can = Some(open_can(&cfg.can)?);
     let mut bus = SteerBus::new(cfg, k);
-    tracing::info!(bus = %cfg.bus, can = %can.describe(), time_scale = k, "can-bridge running");
+    tracing::info!(
+        bus = %cfg.bus,
+        can = %can.as_ref().map_or(String::new(), |c| c.describe()),
+        time_scale = k,
+        "can-bridge running"
+    );
+    // A lost adapter (unplugged USB-CAN, closed pty) is dropped and reopened at its
+    // configured path; meanwhile the wheels' feedback times out, so the status reports
+    // them offline and the kernel holds. Wall time: a property of the hardware.
+    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
+    let mut next_open_ns = 0u64;
+    let mut send_failures_in_row = 0u32;
+    let mut reopens = 0u64;
 
     let mut safety = SafetyState::default();
     let mut cmd: Option<SteeringCommand> = None;
@@ -571,6 +600,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             if ok {
                 bus.frames_sent(monotonic_ns());
             }
+            ok
         };
 
     loop {
@@ -585,26 +615,61 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         }
         let now = monotonic_ns();
         bus.set_inputs(cmd.as_ref(), &safety, now);
-        let n = bus.frames_due(now, &mut frames);
-        if n > 0 {
-            send_all(&mut can, &mut bus, n, &frames);
-        }
-        // Drain feedback for up to 2 ms.
-        let until = monotonic_ns() + 2_000_000;
-        loop {
-            let left = until.saturating_sub(monotonic_ns());
-            match can.recv(Duration::from_nanos(left)) {
-                Ok(Some(f)) => bus.on_frame(&f, monotonic_ns()),
-                Ok(None) => break,
+        if can.is_none() && now >= next_open_ns {
+            match open_can(&cfg.can) {
+                Ok(c) => {
+                    reopens += 1;
+                    tracing::info!(can = %c.describe(), reopens, "CAN adapter reopened");
+                    reopen.reset();
+                    send_failures_in_row = 0;
+                    bus.link_reset(now);
+                    can = Some(c);
+                }
                 Err(e) => {
-                    tracing::debug!(error = %e, "CAN receive failed");
-                    std::thread::sleep(Duration::from_millis(2));
+                    let d = reopen.next_delay();
+                    tracing::debug!(error = %e, retry_in = ?d, "CAN adapter reopen failed");
+                    next_open_ns = now + d.as_nanos() as u64;
+                }
+            }
+        }
+        if let Some(c) = can.as_mut() {
+            let n = bus.frames_due(now, &mut frames);
+            if n > 0 {
+                if send_all(c, &mut bus, n, &frames) {
+                    send_failures_in_row = 0;
+                } else {
+                    send_failures_in_row += 1;
+                }
+            }
+            // Drain feedback for up to 2 ms.
+            let until = monotonic_ns() + 2_000_000;
+            loop {
+                let left = until.saturating_sub(monotonic_ns());
+                match c.recv(Duration::from_nanos(left)) {
+                    Ok(Some(f)) => bus.on_frame(&f, monotonic_ns()),
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "CAN receive failed");
+                        std::thread::sleep(Duration::from_millis(2));
+                        break;
+                    }
+                }
+                if left == 0 {
                     break;
                 }
             }
-            if left == 0 {
-                break;
+            if c.is_lost() || send_failures_in_row >= LOST_AFTER_SEND_FAILURES {
+                tracing::warn!(
+                    can = %c.describe(),
+                    send_failures_in_row,
+                    "CAN adapter lost; wheels go offline until it is reopened"
+                );
+                can = None;
+                next_open_ns = monotonic_ns() + reopen.next_delay().as_nanos() as u64;
             }
+        } else {
+            // Nothing to wait on without an adapter: do not spin.
+            std::thread::sleep(Duration::from_millis(2));
         }
         let now = monotonic_ns();
         if now >= next_status {
@@ -619,10 +684,14 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     tracing::info!("termination requested: halting every wheel, steering held");
     let now = monotonic_ns();
     bus.begin_shutdown(now);
-    for i in 0..3 {
-        let n = bus.frames_due(monotonic_ns() + i * 1_000_000_000, &mut frames);
-        send_all(&mut can, &mut bus, n, &frames);
-        std::thread::sleep(Duration::from_millis(10));
+    if let Some(c) = can.as_mut() {
+        for i in 0..3 {
+            let n = bus.frames_due(monotonic_ns() + i * 1_000_000_000, &mut frames);
+            send_all(c, &mut bus, n, &frames);
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    } else {
+        tracing::warn!("no CAN adapter at exit: the nodes' own command timeout halts them");
     }
     let now = monotonic_ns();
     let _ = ports::send(&status_pub, bus.status(now));
