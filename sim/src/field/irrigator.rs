@@ -154,7 +154,9 @@ struct Tower {
 /// endpoints do.
 pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, FieldError> {
     let Machine::Irrigator(irr) = &cfg.scenario.machine else {
-        return Err(FieldError::Geo("not an irrigator scenario".into()));
+        return Err(FieldError::WrongMachine {
+            expected: "irrigator",
+        });
     };
     let seed = cfg.scenario.seed;
     let RunSetup {

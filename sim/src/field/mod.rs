@@ -41,6 +41,12 @@ pub enum FieldError {
     Endpoint(#[from] endpoint::EndpointError),
     #[error("geodesy: {0}")]
     Geo(String),
+    #[error("the field's scenario is not a {expected} scenario (field.scenario)")]
+    WrongMachine { expected: &'static str },
+    #[error("route of the scenario: {0}")]
+    Route(String),
+    #[error("plant model: {0}")]
+    Plant(String),
     #[error("cannot write {path}: {source}")]
     Write {
         path: String,

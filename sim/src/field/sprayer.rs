@@ -331,7 +331,9 @@ impl SprayerOutcome {
 /// Run the sprayer field until the route is driven (or time limit / signal).
 pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, FieldError> {
     let Machine::Sprayer(sc) = &cfg.scenario.machine else {
-        return Err(FieldError::Geo("not a sprayer scenario".into()));
+        return Err(FieldError::WrongMachine {
+            expected: "sprayer",
+        });
     };
     let seed = cfg.scenario.seed;
     let RunSetup {
@@ -342,16 +344,16 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
     let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
     let (enu, nav) = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
 
-    let rt = route(sc).map_err(|e| FieldError::Geo(e.to_string()))?;
+    let rt = route(sc).map_err(|e| FieldError::Route(e.to_string()))?;
     let segs = rt.segments().to_vec();
     let lines: Vec<Line> = segs
         .iter()
         .map(|s| Line::through((s.start.x, s.start.y), (s.end.x, s.end.y)))
         .collect::<Result<_, _>>()
-        .map_err(|e| FieldError::Geo(e.to_string()))?;
+        .map_err(|e| FieldError::Route(e.to_string()))?;
     let start = Pose::new(segs[0].start.x, segs[0].start.y, rt.body_heading());
     let mut plant =
-        SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Geo(e.to_string()))?;
+        SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Plant(e.to_string()))?;
 
     let open = |what: &str, ep: &EndpointSpec| -> Result<Endpoint, FieldError> {
         Ok(match ep {
@@ -549,7 +551,9 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
                 };
             }
         }
-        plant.step(dt).map_err(|e| FieldError::Geo(e.to_string()))?;
+        plant
+            .step(dt)
+            .map_err(|e| FieldError::Plant(e.to_string()))?;
         let p = plant.pose;
         yaw_rate = 0.9 * yaw_rate + 0.1 * wrap_pi(p.theta - prev_theta) / dt;
         prev_theta = p.theta;
