@@ -411,6 +411,8 @@ pub struct MasterStats {
     pub noise_bytes: u64,
     /// Other malformed responses (bad length, echo mismatch, byte count).
     pub malformed: u64,
+    /// Late replies to timed-out requests, dropped while the bus was held for them.
+    pub late_replies: u64,
 }
 
 // Fixed-size on purpose: no allocation per transaction.
@@ -439,8 +441,25 @@ pub struct Master {
     requests_sent: bool,
     last_crc_error: Option<ModbusError>,
     last_other_error: Option<ModbusError>,
+    /// Requests that timed out whose replies may still come (a slow slave, a host
+    /// that did not read in time). A reply taken after such a timeout (the retry's,
+    /// or the late one, same request) may be followed by the other one; it must not
+    /// be taken for the next request's reply (same slave and function: a status word
+    /// read as the fault register). So after such a reply the bus is held until the
+    /// other reply came or [`LATE_HOLD_TIMEOUTS`] response timeouts passed.
+    late_pending: u8,
+    /// The slave of those requests, and when the last of them timed out (µs).
+    late_slave: u8,
+    late_since_us: u64,
+    /// No new request before this (µs): waiting for a late reply.
+    late_hold_until_us: u64,
     pub stats: MasterStats,
 }
+
+/// How long, in response timeouts, the bus is held for the second reply after a reply
+/// that followed a timeout: the retry went out one timeout after the first request,
+/// so its reply comes about one timeout after the first one.
+pub const LATE_HOLD_TIMEOUTS: u64 = 2;
 
 impl Master {
     pub fn new(link: Link, response_timeout_us: u64) -> Self {
@@ -455,6 +474,10 @@ impl Master {
             requests_sent: false,
             last_crc_error: None,
             last_other_error: None,
+            late_pending: 0,
+            late_slave: 0,
+            late_since_us: 0,
+            late_hold_until_us: 0,
             stats: MasterStats::default(),
         }
     }
@@ -469,12 +492,21 @@ impl Master {
 
     /// Earliest time a new request may be put on the wire.
     pub fn ready_at(&self) -> u64 {
-        match self.link {
+        let line = match self.link {
             Link::Stream => self.tx_end_us,
             Link::Serial(t) => match (self.last_rx_us, self.requests_sent) {
                 (None, false) => 0,
                 (rx, _) => rx.unwrap_or(0).max(self.tx_end_us) + t.t35_us,
             },
+        };
+        line.max(self.late_hold_until_us)
+    }
+
+    /// Time for the rest of a frame whose first bytes came (then it is dropped).
+    fn settle_us(&self) -> u64 {
+        match self.link {
+            Link::Serial(t) => t.t35_us,
+            Link::Stream => 2_000,
         }
     }
 
@@ -493,6 +525,20 @@ impl Master {
             return Err(ModbusError::BusNotIdle);
         }
         let n = req.encode(out)?;
+        let window = LATE_HOLD_TIMEOUTS * self.response_timeout_us;
+        if self.late_pending > 0
+            && (req.slave() != self.late_slave
+                || (self.late_hold_until_us > 0 && now_us >= self.late_hold_until_us)
+                || (self.late_hold_until_us == 0
+                    && now_us >= self.late_since_us.saturating_add(window)))
+        {
+            // Another slave's reply cannot be taken for this one (address check), and
+            // a reply later than the hold is not expected.
+            self.late_pending = 0;
+        }
+        if self.late_pending == 0 {
+            self.late_hold_until_us = 0;
+        }
         // Anything still buffered belongs to an earlier, finished transaction.
         self.rx_len = 0;
         self.last_crc_error = None;
@@ -516,9 +562,16 @@ impl Master {
     /// Feed received bytes. Returns the outcome once the transaction ends.
     pub fn feed(&mut self, bytes: &[u8], now_us: u64) -> Option<Result<Response, ModbusError>> {
         let State::Awaiting { req, .. } = self.state else {
-            // Nobody asked: bytes on an idle bus are noise.
+            // Nobody asked: bytes on an idle bus are noise, or the late reply held for.
             self.stats.noise_bytes += bytes.len() as u64;
             self.last_rx_us = Some(now_us);
+            if self.late_pending > 0 && self.late_hold_until_us > now_us {
+                self.late_pending -= 1;
+                self.stats.late_replies += 1;
+                if self.late_pending == 0 {
+                    self.late_hold_until_us = now_us + self.settle_us();
+                }
+            }
             return None;
         };
         if let (Link::Serial(t), Some(last)) = (self.link, self.last_rx_us)
@@ -533,7 +586,7 @@ impl Master {
             }
         }
         self.last_rx_us = Some(now_us);
-        for &b in bytes {
+        for (i, &b) in bytes.iter().enumerate() {
             if self.rx_len == MAX_FRAME {
                 self.discard(1);
             }
@@ -541,7 +594,20 @@ impl Master {
             self.rx_len += 1;
             if let Some(done) = self.scan(&req) {
                 self.state = State::Idle;
+                let rest = bytes.len() - (i + 1);
+                if self.late_pending > 0 {
+                    if rest > 0 {
+                        // the other reply came in the same chunk
+                        self.late_pending -= 1;
+                        self.stats.late_replies += 1;
+                    }
+                    if self.late_pending > 0 {
+                        self.late_hold_until_us =
+                            now_us + LATE_HOLD_TIMEOUTS * self.response_timeout_us;
+                    }
+                }
                 // Bytes after the accepted frame in this chunk are noise.
+                self.stats.noise_bytes += rest as u64;
                 return Some(done);
             }
         }
@@ -561,7 +627,21 @@ impl Master {
             return Some(done);
         }
         if now_us >= deadline_us {
-            return Some(self.finish_timeout());
+            let slave = match self.state {
+                State::Awaiting { req, .. } => req.slave(),
+                State::Idle => 0,
+            };
+            let r = self.finish_timeout();
+            if matches!(r, Err(ModbusError::Timeout | ModbusError::Truncated { .. })) {
+                if self.late_pending > 0 && self.late_slave == slave {
+                    self.late_pending = self.late_pending.saturating_add(1);
+                } else {
+                    self.late_pending = 1;
+                    self.late_slave = slave;
+                }
+                self.late_since_us = now_us;
+            }
+            return Some(r);
         }
         None
     }
@@ -1175,6 +1255,86 @@ mod tests {
         let r = m.poll(t0 + 10_000 + t.t35_us + 1).unwrap();
         assert!(matches!(r, Err(ModbusError::BadCrc { .. })), "{r:?}");
         assert_eq!(m.stats.crc_errors, 1);
+    }
+
+    fn read(slave: u8, start: u16) -> Request {
+        Request::ReadHolding {
+            slave,
+            start,
+            count: 1,
+        }
+    }
+
+    #[test]
+    fn a_late_reply_is_not_taken_for_the_next_request() {
+        const T: u64 = 100_000;
+        let mut m = Master::new(Link::Stream, T);
+        let mut tx = [0; MAX_FRAME];
+        let (status, fault) = (read(1, 0), read(1, 2));
+        let regs = [7, 0, 0];
+        m.start(&status, 0, &mut tx).unwrap();
+        assert_eq!(m.poll(T), Some(Err(ModbusError::Timeout)));
+        // Retry; the first request's reply comes late (120 ms) and answers it.
+        m.start(&status, T, &mut tx).unwrap();
+        let r = m.feed(&respond(&status, &regs), 120_000).unwrap().unwrap();
+        assert_eq!(r.registers(), &[7]);
+        // The retry's own reply is still coming: the bus is held for it ...
+        assert_eq!(
+            m.start(&fault, 121_000, &mut tx),
+            Err(ModbusError::BusNotIdle)
+        );
+        // ... it comes, is dropped, and the next request gets its own reply: 0, not
+        // the status word 7 (which would read as drive fault 7).
+        assert!(m.feed(&respond(&status, &regs), 220_000).is_none());
+        assert_eq!(m.stats.late_replies, 1);
+        let t = m.ready_at();
+        assert!((220_000..=225_000).contains(&t), "{t}");
+        m.start(&fault, t, &mut tx).unwrap();
+        let r = m.feed(&respond(&fault, &regs), t + 5_000).unwrap().unwrap();
+        assert_eq!(r.registers(), &[0]);
+    }
+
+    #[test]
+    fn a_lost_request_holds_the_bus_at_most_two_timeouts() {
+        const T: u64 = 100_000;
+        let mut m = Master::new(Link::Stream, T);
+        let mut tx = [0; MAX_FRAME];
+        let (a, b) = (read(1, 0), read(1, 1));
+        m.start(&a, 0, &mut tx).unwrap();
+        assert_eq!(m.poll(T), Some(Err(ModbusError::Timeout)));
+        m.start(&a, T, &mut tx).unwrap();
+        m.feed(&respond(&a, &[1, 2]), T + 5_000).unwrap().unwrap();
+        assert_eq!(m.ready_at(), T + 5_000 + 2 * T);
+        // No second reply: the hold ends, and then the bus is free again for good.
+        m.start(&b, T + 5_000 + 2 * T, &mut tx).unwrap();
+        m.feed(&respond(&b, &[1, 2]), 310_000).unwrap().unwrap();
+        assert!(m.ready_at() <= 310_000, "{}", m.ready_at());
+        assert_eq!(m.stats.late_replies, 0);
+    }
+
+    #[test]
+    fn timeouts_of_a_dead_slave_do_not_hold_the_bus_for_the_others() {
+        const T: u64 = 100_000;
+        let mut m = Master::new(Link::Stream, T);
+        let mut tx = [0; MAX_FRAME];
+        let dead = read(1, 0);
+        let mut now = 0;
+        for _ in 0..3 {
+            m.start(&dead, now, &mut tx).unwrap();
+            now += T;
+            assert_eq!(m.poll(now), Some(Err(ModbusError::Timeout)));
+        }
+        let other = read(2, 0);
+        m.start(&other, now, &mut tx).unwrap();
+        m.feed(&respond(&other, &[5]), now + 3_000)
+            .unwrap()
+            .unwrap();
+        assert_eq!(m.ready_at(), now);
+        // The same slave answering its next request long after: no hold either.
+        now += 1_000_000;
+        m.start(&dead, now, &mut tx).unwrap();
+        m.feed(&respond(&dead, &[5]), now + 3_000).unwrap().unwrap();
+        assert_eq!(m.ready_at(), now);
     }
 
     #[test]
