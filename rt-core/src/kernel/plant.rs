@@ -38,6 +38,24 @@ pub mod detail {
     pub const SAFETY: u32 = 0x200;
 }
 
+/// IPC wheel `i` (`SteeringCommand` / `SteeringStatus` order FL, FR, RL, RR) is
+/// rt-core wheel `IPC_TO_MACHINE[i]` (`kinematics` order LF, LR, RR, RF).
+pub const IPC_TO_MACHINE: [usize; 4] = [
+    crate::kinematics::LF,
+    crate::kinematics::RF,
+    crate::kinematics::LR,
+    crate::kinematics::RR,
+];
+
+/// Measured steering angles of a `SteeringStatus` in rt-core wheel order, rad.
+pub fn machine_angles(st: &SteeringStatus) -> [f64; 4] {
+    let mut a = [0.0; 4];
+    for (ipc_i, &m_i) in IPC_TO_MACHINE.iter().enumerate() {
+        a[m_i] = f64::from(st.wheels[ipc_i].angle_rad);
+    }
+    a
+}
+
 /// A machine controller could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum PlantError {
@@ -340,9 +358,7 @@ impl Plant {
         let Some(out) = p.out.as_ref() else {
             return;
         };
-        // rt-core wheel order LF, LR, RR, RF; IPC order FL, FR, RL, RR.
-        const MAP: [usize; 4] = [0, 3, 1, 2];
-        for (ipc_i, &m_i) in MAP.iter().enumerate() {
+        for (ipc_i, &m_i) in IPC_TO_MACHINE.iter().enumerate() {
             let w = out.wheels[m_i];
             let moving = !p.held && out.job.state != JobState::Stop;
             cmd.wheels[ipc_i] = WheelSetpoint {
@@ -575,16 +591,7 @@ impl Sprayer {
             }
             None => (crate::kinematics::Pose::default(), false, 1e9),
         };
-        let steer_angles = inp.steering.map(|st| {
-            // IPC order FL, FR, RL, RR -> rt-core LF, LR, RR, RF
-            let w = &st.wheels;
-            [
-                w[0].angle_rad as f64,
-                w[2].angle_rad as f64,
-                w[3].angle_rad as f64,
-                w[1].angle_rad as f64,
-            ]
-        });
+        let steer_angles = inp.steering.map(machine_angles);
         let out = self.ctl.step(
             &SprayerInput {
                 pose,
@@ -611,5 +618,44 @@ pub fn tower_status_default() -> TowerStatus {
         heading_error_rad: f32::NAN,
         sync_error_m: f32::NAN,
         ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::{FourWs, FourWsParams};
+
+    /// IPC order FL, FR, RL, RR as (front?, left?) of the body frame (x forward, y left).
+    const IPC_CORNERS: [(bool, bool); 4] =
+        [(true, true), (true, false), (false, true), (false, false)];
+
+    #[test]
+    fn ipc_wheels_map_onto_the_chassis_corners_they_name() {
+        let r = FourWs::new(FourWsParams::seed001())
+            .unwrap()
+            .wheel_positions();
+        let mut seen = [false; 4];
+        for (ipc_i, &(front, left)) in IPC_CORNERS.iter().enumerate() {
+            let (x, y) = r[IPC_TO_MACHINE[ipc_i]];
+            assert_eq!((x > 0.0, y > 0.0), (front, left), "IPC wheel {ipc_i}");
+            seen[IPC_TO_MACHINE[ipc_i]] = true;
+        }
+        assert!(seen.iter().all(|&s| s), "a permutation");
+    }
+
+    #[test]
+    fn feedback_is_read_back_through_the_same_map() {
+        let mut st = SteeringStatus::default();
+        for (i, w) in st.wheels.iter_mut().enumerate() {
+            w.angle_rad = 0.1 * (i + 1) as f32;
+        }
+        let a = machine_angles(&st);
+        for (ipc_i, &m_i) in IPC_TO_MACHINE.iter().enumerate() {
+            assert_eq!(a[m_i], f64::from(st.wheels[ipc_i].angle_rad));
+        }
+        // FL is rt-core's LF, FR its RF.
+        assert!((a[crate::kinematics::LF] - 0.1).abs() < 1e-6);
+        assert!((a[crate::kinematics::RF] - 0.2).abs() < 1e-6);
     }
 }

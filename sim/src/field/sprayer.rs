@@ -798,6 +798,22 @@ mod tests {
     }
 
     #[test]
+    fn wheel_nodes_drive_the_plant_wheels_at_the_corners_they_name() {
+        // CANopen nodes FL, FR, RL, RR as (front?, left?) of the body frame.
+        let corners = [(true, true), (true, false), (false, true), (false, false)];
+        let r = rt_core::kinematics::FourWs::new(rt_core::kinematics::FourWsParams::seed001())
+            .unwrap()
+            .wheel_positions();
+        for (n, &(front, left)) in corners.iter().enumerate() {
+            let (x, y) = r[NODE_TO_PLANT[n]];
+            assert_eq!((x > 0.0, y > 0.0), (front, left), "node wheel {n}");
+        }
+        let mut seen = NODE_TO_PLANT;
+        seen.sort_unstable();
+        assert_eq!(seen, [0, 1, 2, 3], "a permutation");
+    }
+
+    #[test]
     fn the_route_ends_within_the_tolerance_of_its_last_point() {
         let segs = square();
         let last = segs.last().unwrap();
