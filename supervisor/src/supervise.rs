@@ -194,6 +194,7 @@ pub struct Supervisor {
     clock: Clock,
     run_dir: PathBuf,
     _lock: InstanceLock,
+    _instance_lock: InstanceLock,
     link: Link,
     procs: Vec<Proc>,
     monitor: Monitor,
@@ -255,7 +256,11 @@ impl Supervisor {
         let run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
         let _ = std::fs::set_permissions(&run_dir, std::fs::Permissions::from_mode(0o700));
         let instance = Instance::new(&cfg.instance).map_err(|e| RunError::Io(e.to_string()))?;
-        // one supervisor per instance; released by the OS also on SIGKILL
+        // One supervisor per instance, whatever its run dir: two would publish `safety`
+        // for one machine and arm it against each other. Plus one per run dir, whose
+        // socket and logs it owns. Both are released by the OS, also on SIGKILL.
+        let instance_lock = InstanceLock::acquire(&instance, Role::Supervisor, "")
+            .map_err(|e| RunError::Io(e.to_string()))?;
         let lock = InstanceLock::acquire_in(&run_dir, &instance, Role::Supervisor, "")
             .map_err(|e| RunError::Io(e.to_string()))?;
         // ready files of an earlier run would let us start bridges before their device exists
@@ -326,6 +331,7 @@ impl Supervisor {
             clock,
             run_dir,
             _lock: lock,
+            _instance_lock: instance_lock,
             link,
             procs,
             monitor,

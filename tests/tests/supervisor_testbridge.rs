@@ -303,3 +303,48 @@ fn bad_stack_configs_are_refused_naming_the_field() {
         }
     }
 }
+
+#[test]
+fn a_second_supervisor_for_the_same_instance_is_refused_whatever_its_run_dir() {
+    let (stack, _watch, instance) = up("twice", 300);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("stack.toml");
+    std::fs::write(&cfg, stack_toml(&instance, 300)).unwrap();
+    let errf = dir.path().join("stderr");
+    let mut second = std::process::Command::new(workspace_bin("supervisor"))
+        .arg("run")
+        .arg(&cfg)
+        .arg("--run-dir")
+        .arg(dir.path().join("other-run"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&errf).unwrap())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = second.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(20) {
+            let _ = second.kill();
+            let _ = second.wait();
+            panic!("a second supervisor for instance {instance} kept running");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let err = std::fs::read_to_string(&errf).unwrap_or_default();
+    assert!(!status.success(), "second supervisor ran: {err}");
+    assert!(
+        err.contains("another supervisor") && err.contains(&instance),
+        "{err}"
+    );
+    // the first one is untouched
+    assert!(
+        stack
+            .status()
+            .processes
+            .iter()
+            .all(|p| p.state == "running")
+    );
+    stack.shutdown();
+}
