@@ -82,6 +82,11 @@ pub struct RawStackSection {
     /// Hard limit on the run, wall-clock seconds (0 = none).
     #[serde(default)]
     pub max_run_s: Option<f64>,
+    /// Unattended runs (a simulated field): end the run, with its report, this many
+    /// wall-clock seconds after a safe stop that nobody re-armed. None: wait for the
+    /// operator (a real machine).
+    #[serde(default)]
+    pub end_after_stop_s: Option<f64>,
 }
 
 #[derive(Debug, Deserialize, Default)]
@@ -281,6 +286,7 @@ pub struct StackConfig {
     pub arm_on_start: bool,
     pub finish_with: Option<String>,
     pub max_run: Option<Duration>,
+    pub end_after_stop: Option<Duration>,
     pub budget: Budget,
     pub restart: RestartPolicy,
     pub socket: Option<PathBuf>,
@@ -368,6 +374,13 @@ impl StackConfig {
                 Some(Duration::from_secs_f64(v))
             }
             Some(v) => return Err(range("stack.max_run_s", v, "1 ..= 86400 s")),
+        };
+        let end_after_stop = match s.end_after_stop_s {
+            None => None,
+            Some(v) if v.is_finite() && (0.0..=86_400.0).contains(&v) => {
+                Some(Duration::from_secs_f64(v))
+            }
+            Some(v) => return Err(range("stack.end_after_stop_s", v, "0 ..= 86400 s")),
         };
 
         let b = raw.budget;
@@ -612,6 +625,7 @@ impl StackConfig {
             arm_on_start: s.arm_on_start,
             finish_with: s.finish_with,
             max_run,
+            end_after_stop,
             budget: Budget {
                 total,
                 bridge_return,

@@ -481,6 +481,18 @@ impl Supervisor {
                 self.say("max_run_s reached: stopping the machine and shutting down");
                 self.shutdown = true;
             }
+            if let Some(after) = self.cfg.end_after_stop
+                && let SafetyState::SafeStopped { cause, since_ms } = self.latch.state()
+                && *cause != Cause::NotArmed
+                && !self.shutdown
+                && self.clock.now() > Duration::from_millis(*since_ms) + after
+            {
+                self.say(&format!(
+                    "safe-stopped for {:.0} s and not re-armed (end_after_stop_s): ending the run",
+                    after.as_secs_f64()
+                ));
+                self.shutdown = true;
+            }
             if self.shutdown || self.finished {
                 break;
             }

@@ -61,6 +61,7 @@ fn stack_files(instance: &str, k: f64, field_restart: bool) -> (String, Vec<(Str
     files.push(("vfd-irrigator.toml".into(), vfd));
     let shipped = read("stack-irrigator.toml");
     assert!(shipped.contains("\ntime_scale = 5\n"), "shipped K changed");
+    assert!(shipped.contains("\nend_after_stop_s = 30\n"));
     let mut stack = shipped
         .replace(
             "instance = \"irrigator\"",
@@ -68,7 +69,9 @@ fn stack_files(instance: &str, k: f64, field_restart: bool) -> (String, Vec<(Str
         )
         .replace("\ntime_scale = 5\n", &format!("\ntime_scale = {k}\n"))
         .replace("arm_on_start = true", "arm_on_start = false")
-        .replace("finish_with = \"field\"\n", "");
+        .replace("finish_with = \"field\"\n", "")
+        // these tests stop the machine on purpose and re-arm it
+        .replace("\nend_after_stop_s = 30\n", "\n");
     stack.push_str("\n[restart]\ninitial_backoff_ms = 500\nmax_backoff_ms = 1000\n");
     // debug binaries of ten processes on a 2-core CI machine: a 250 ms heartbeat gap
     // happens without any fault, so the hung-process deadline is 1 s here (the default

@@ -348,3 +348,50 @@ fn a_second_supervisor_for_the_same_instance_is_refused_whatever_its_run_dir() {
     );
     stack.shutdown();
 }
+
+#[test]
+fn an_unattended_run_ends_with_its_report_after_an_unanswered_safe_stop() {
+    let instance = unique_instance("endstop");
+    let text = stack_toml(&instance, 300).replace(
+        "machine = \"irrigator\"\n",
+        "machine = \"irrigator\"\nfinish_with = \"field\"\nend_after_stop_s = 1\n",
+    );
+    assert!(text.contains("end_after_stop_s"));
+    let mut stack = Stack::start(&text);
+    stack.wait_for("all processes running", Duration::from_secs(60), |s| {
+        s.processes.iter().all(|p| p.state == "running")
+    });
+    arm(&stack, Duration::from_secs(30));
+    // Armed for 2 s: no end while armed.
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        stack.child.try_wait().unwrap().is_none(),
+        "ended while armed"
+    );
+    let r = stack.request(&Request::Stop).expect("stop");
+    assert!(matches!(r, Reply::Ok { .. }), "{r:?}");
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = stack.child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "still running 30 s after the stop\n{}",
+            stack.output()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let waited = t0.elapsed();
+    let out = stack.output();
+    assert!(
+        !status.success(),
+        "a run cut short by a safe stop exits non-zero\n{out}"
+    );
+    assert!(
+        waited >= Duration::from_millis(900),
+        "ended {waited:?} after the stop"
+    );
+    assert!(out.contains("end_after_stop_s"), "{out}");
+    assert!(out.contains("fieldctl run report"), "no report\n{out}");
+}

@@ -99,6 +99,7 @@ fn main() -> anyhow::Result<()> {
                 progress,
                 socket,
             };
+            let expect_finish = cfg.finish_with.is_some();
             let mut sup = Supervisor::new(cfg, &opts).context("starting the supervisor")?;
             if !quiet {
                 println!(
@@ -137,6 +138,10 @@ fn main() -> anyhow::Result<()> {
                 std::fs::write(dir.join(format!("{name}.hgrm")), latency::hgrm(h))?;
             }
             println!("report, .hlog, .hgrm and SVG written to {}", dir.display());
+            if expect_finish && !summary.finished {
+                // a scripted run (the simulated field) that stopped short of its end
+                anyhow::bail!("the run did not complete (see the safety events above)");
+            }
             Ok(())
         }
     }
