@@ -1064,6 +1064,13 @@ impl Supervisor {
         if k.mode == KernelMode::Done.code() && !self.job_done {
             self.job_done = true;
             self.say("kernel: job done");
+            // The job ended the machine's motion; latch that as the stop, so inputs
+            // that wind down after it (a field writing its report) are not reported as
+            // the cause.
+            if self.latch.stop(self.clock.now(), Cause::JobDone) {
+                self.epoch += 1;
+                self.publish_safety(true);
+            }
             if self.cfg.finish_with.is_none() {
                 self.finished = true;
             }

@@ -138,4 +138,14 @@ fn real_sprayer_stack_drives_the_line_change_within_centimetres() {
         out.contains("job done"),
         "kernel did not finish the job\n{out}"
     );
+    // The run's one stop is the job's end, not an input that winds down after it.
+    let events = out
+        .split("--- safety events ---")
+        .nth(1)
+        .expect("events\n{out}");
+    let first_stop = events.lines().find(|l| l.contains("safe stop:"));
+    assert!(
+        first_stop.is_some_and(|l| l.contains("safe stop: job done")),
+        "first stop {first_stop:?}\n{out}"
+    );
 }
