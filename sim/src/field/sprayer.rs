@@ -109,7 +109,7 @@ pub const SWITCH_RADIUS_M: f64 = 1.0;
 /// Progress only moves forward.
 #[derive(Debug, Clone)]
 pub struct SegmentFollower {
-    segs: Vec<(rt_core::route::Point, rt_core::route::Point)>,
+    segs: Vec<rt_core::route::Segment>,
     index: usize,
     done: bool,
 }
@@ -117,7 +117,7 @@ pub struct SegmentFollower {
 impl SegmentFollower {
     pub fn new(segs: &[rt_core::route::Segment]) -> Self {
         Self {
-            segs: segs.iter().map(|s| (s.start, s.end)).collect(),
+            segs: segs.to_vec(),
             index: 0,
             done: segs.is_empty(),
         }
@@ -126,16 +126,21 @@ impl SegmentFollower {
     /// Along-track fraction of (x, y) on segment i (0 at its start, 1 at its end) and
     /// the distance to the segment (clamped to its ends), m.
     fn locate(&self, i: usize, x: f64, y: f64) -> (f64, f64) {
-        let (a, b) = self.segs[i];
-        let (dx, dy) = (b.x - a.x, b.y - a.y);
-        let len2 = dx * dx + dy * dy;
-        let u = if len2 > 0.0 {
-            ((x - a.x) * dx + (y - a.y) * dy) / len2
+        let seg = &self.segs[i];
+        let p = rt_core::route::Point::new(x, y);
+        let len = seg.length();
+        if len <= 0.0 {
+            return (1.0, (p - seg.start).norm());
+        }
+        let (along, cross) = seg.project(p);
+        let dist = if along < 0.0 {
+            (p - seg.start).norm()
+        } else if along > len {
+            (p - seg.end).norm()
         } else {
-            1.0
+            cross.abs()
         };
-        let c = u.clamp(0.0, 1.0);
-        (u, (x - a.x - c * dx).hypot(y - a.y - c * dy))
+        (along / len, dist)
     }
 
     /// Update with the true position; returns the current segment index.
@@ -153,8 +158,7 @@ impl SegmentFollower {
             }
         }
         if self.index + 1 == self.segs.len() {
-            let (a, b) = self.segs[self.index];
-            let len = (b.x - a.x).hypot(b.y - a.y);
+            let len = self.segs[self.index].length();
             let (u, _) = self.locate(self.index, x, y);
             if u * len >= len - ROUTE_END_TOLERANCE_M {
                 self.done = true;
