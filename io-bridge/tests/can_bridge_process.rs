@@ -71,6 +71,39 @@ impl Ipc {
     }
 }
 
+impl Ipc {
+    /// The kernel's and the supervisor's side of the steering bus `steer0`.
+    fn open(instance: &str, armed: bool, epoch: u64) -> Ipc {
+        let names = Names::for_instance(instance).unwrap();
+        let node =
+            ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
+        Ipc {
+            safety: ports::publisher(&node, &names.safety()).unwrap(),
+            cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
+            status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
+            _node: node,
+            seq: 0,
+            armed,
+            epoch,
+            last: None,
+        }
+    }
+}
+
+/// A can-bridge config for bus `steer0` over slcan at `port`.
+fn can_config(dir: &std::path::Path, port: &std::path::Path) -> std::path::PathBuf {
+    let cfg = dir.join("can.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
+            port.display()
+        ),
+    )
+    .unwrap();
+    cfg
+}
+
 fn until(what: &str, ipc: &mut Ipc, angle: Option<f32>, mut done: impl FnMut(&Ipc) -> bool) {
     let t0 = Instant::now();
     loop {
@@ -105,59 +138,17 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
         std::process::id(),
         monotonic_ns() % 1_000_000_000
     );
-    let pty = PtyPair::open().unwrap();
-    let cfg = dir.path().join("can.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
-            pty.slave_path().display()
-        ),
-    )
-    .unwrap();
-
-    let served = Arc::new(Mutex::new(Served::new(
-        SteerNode::new(SteerParams::default()),
-        Box::new(pty.into_master_link()),
-    )));
-    let stop = Arc::new(AtomicBool::new(false));
-    let emu = {
-        let served = served.clone();
-        let stop = stop.clone();
-        std::thread::spawn(move || {
-            while !stop.load(Ordering::Relaxed) {
-                let now_us = monotonic_ns() / 1000;
-                let r = served
-                    .lock()
-                    .unwrap()
-                    .poll_io(now_us, Duration::from_millis(2));
-                if r.is_err() {
-                    std::thread::sleep(Duration::from_millis(2));
-                }
-                std::thread::yield_now();
-            }
-        })
-    };
-
-    let names = Names::for_instance(&instance).unwrap();
-    let node = ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
-    let mut ipc = Ipc {
-        safety: ports::publisher(&node, &names.safety()).unwrap(),
-        cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
-        status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
-        _node: node,
-        seq: 0,
-        armed: false,
-        epoch: 0,
-        last: None,
-    };
+    // The adapter behind a symlink, like a udev name.
+    let adapter = Adapter::plug(&dir.path().join("ttyCAN0"));
+    let cfg = can_config(dir.path(), &dir.path().join("ttyCAN0"));
+    let mut ipc = Ipc::open(&instance, false, 0);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
         .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
         .stdin(Stdio::null())
         .spawn()
         .expect("spawn can-bridge");
 
-    let wheel = |i: usize| served.lock().unwrap().device.wheel(i);
+    let wheel = |i: usize| adapter.wheel(i);
     let target = 12f32.to_radians();
 
     // Not armed: the nodes are started but halted.
@@ -170,7 +161,7 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
                 .is_some_and(|s| s.wheels.iter().all(|w| w.online == 1))
         },
     );
-    assert!(served.lock().unwrap().device.is_open());
+    assert!(adapter.served.lock().unwrap().device.is_open());
     assert!(!wheel(0).enabled());
 
     ipc.armed = true;
@@ -236,9 +227,7 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
     );
     assert!(wait_exit(&mut bridge).success());
     assert!((0..4).all(|i| !wheel(i).enabled()));
-
-    stop.store(true, Ordering::Relaxed);
-    emu.join().unwrap();
+    adapter.unplug();
 }
 
 /// An emulated slcan adapter + four nodes served on its own thread until `stop`.
@@ -314,27 +303,8 @@ fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() 
     );
     let link = dir.path().join("ttyCAN0");
     let first = Adapter::plug(&link);
-    let cfg = dir.path().join("can.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
-            link.display()
-        ),
-    )
-    .unwrap();
-    let names = Names::for_instance(&instance).unwrap();
-    let node = ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
-    let mut ipc = Ipc {
-        safety: ports::publisher(&node, &names.safety()).unwrap(),
-        cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
-        status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
-        _node: node,
-        seq: 0,
-        armed: true,
-        epoch: 1,
-        last: None,
-    };
+    let cfg = can_config(dir.path(), &link);
+    let mut ipc = Ipc::open(&instance, true, 1);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
         .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
         .stdin(Stdio::null())
