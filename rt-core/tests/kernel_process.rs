@@ -748,11 +748,14 @@ steer_bus = "can0"
 fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("end");
-    let cfg = irrigator_config(&inst, 300, "").replace(
-        "set_speed_mps = 0.03\n",
-        "set_speed_mps = 0.03\nend_x_m = 5.0\n",
-    );
-    assert!(cfg.contains("end_x_m"));
+    let cfg = irrigator_config(&inst, 300, "")
+        .replace(
+            "set_speed_mps = 0.03\n",
+            "set_speed_mps = 0.03\nend_x_m = 5.0\n",
+        )
+        // the main tower's left drive may run at most 7 Hz: its setpoint is clamped
+        .replace("slave = 1\n", "slave = 1\nmax_hz = 7.0\n");
+    assert!(cfg.contains("end_x_m") && cfg.contains("max_hz"));
     let k = Kernel::spawn(dir.path(), &cfg, dir.path());
     let mut f = Field::new(&inst, 2);
     let long = Duration::from_secs(20);
@@ -773,6 +776,12 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
         &k,
         |f| at(f, 4.9, 1),
         running,
+    );
+    let c = f.last_cmd.unwrap();
+    assert!(
+        c.active()[0].freq_hz <= 7.0 && c.active()[1].freq_hz > 7.0,
+        "drive 0 not clamped to its max_hz: {:?}",
+        &c.active()[..2]
     );
 
     // Past the end: every drive stopped, the job named as done (not a fault).

@@ -1025,6 +1025,22 @@ slave = 1
         )
         .unwrap_err();
         assert_eq!(field_of(e), "time_scale");
+        let e = parse(&IRRIGATOR.replace("slave = 2", "slave = 2\nmax_hz = 1000")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.drives[1].max_hz");
+        let e = parse(&IRRIGATOR.replace(
+            "set_speed_mps = 0.02",
+            "set_speed_mps = 0.02\nend_x_m = nan",
+        ))
+        .unwrap_err();
+        assert_eq!(field_of(e), "irrigator.end_x_m");
+        let c =
+            parse(&IRRIGATOR.replace("set_speed_mps = 0.02", "set_speed_mps = 0.02\nend_x_m = 40"))
+                .unwrap();
+        let MachineConfig::Irrigator(ic) = &c.machine else {
+            panic!("irrigator")
+        };
+        assert_eq!(ic.end_x_m, Some(40.0));
+        assert!(ic.drives.iter().all(|d| d.max_hz == 120.0));
     }
 
     #[test]
