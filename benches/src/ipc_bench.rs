@@ -283,7 +283,7 @@ unsafe impl Plain for DriveCommand {
         self.seq
     }
 }
-const _: () = assert!(core::mem::size_of::<RtkSample>() == 72);
+const _: () = assert!(core::mem::size_of::<RtkSample>() == 88);
 const _: () = assert!(core::mem::size_of::<DriveSetpoint>() == 16);
 const _: () = assert!(core::mem::size_of::<DriveCommand>() == 32 + 16 * MAX_DRIVES);
 
@@ -304,7 +304,9 @@ fn read_plain<T: Plain>(s: &mut UnixStream, buf: &mut [u8]) -> std::io::Result<T
 fn rtk_sample(seq: u64) -> RtkSample {
     RtkSample {
         seq,
+        epoch_mono_ns: monotonic_ns(),
         receive_mono_ns: monotonic_ns(),
+        publish_mono_ns: monotonic_ns(),
         receiver_time_ms: seq.wrapping_mul(100),
         lat_deg: 34.123_456_789,
         lon_deg: 108.654_321,
@@ -318,7 +320,8 @@ fn rtk_sample(seq: u64) -> RtkSample {
         satellites: 18,
         heading_valid: 1,
         time_base: 0,
-        _reserved: [0; 2],
+        epoch_source: fieldctl_ipc::EpochSource::ReceiverUtc.code(),
+        _reserved: [0; 1],
     }
 }
 
@@ -330,7 +333,7 @@ fn kernel_command(s: &RtkSample) -> DriveCommand {
     let mut drives = [DriveSetpoint::stop(0, 0, 0); MAX_DRIVES];
     for (i, d) in drives.iter_mut().take(2).enumerate() {
         *d = DriveSetpoint {
-            source_mono_ns: s.receive_mono_ns,
+            source_mono_ns: s.epoch_mono_ns,
             freq_hz: 30.0 + (s.heading_deg as f32) * 0.01,
             drive_id: i as u8,
             slave_addr: i as u8 + 1,
@@ -349,8 +352,7 @@ fn kernel_command(s: &RtkSample) -> DriveCommand {
 }
 
 fn check_command(cmd: &DriveCommand, sent: &RtkSample) -> Result<(), BenchError> {
-    if cmd.seq != sent.seq || cmd.count != 2 || cmd.drives[0].source_mono_ns != sent.receive_mono_ns
-    {
+    if cmd.seq != sent.seq || cmd.count != 2 || cmd.drives[0].source_mono_ns != sent.epoch_mono_ns {
         return Err(BenchError::Mismatch {
             mode: "round trip",
             sent: sent.seq,

@@ -32,6 +32,7 @@ fn bridge_configs_validate() {
     let ov = Overrides {
         instance: Some("irrigator".into()),
         time_scale: None,
+        sim_clock: None,
     };
     for i in 0..5 {
         let name = format!("rtk-tower{i}.toml");

@@ -99,6 +99,24 @@ u8_enum! {
 }
 
 u8_enum! {
+    /// How [`RtkSample::epoch_mono_ns`] was obtained (docs/deployment.md, "Clock
+    /// discipline").
+    pub enum EpochSource {
+        /// Not set (a producer that predates epoch stamps); treat the sample as unusable.
+        Unknown = 0,
+        /// The receiver's UTC of the solution, mapped onto CLOCK_MONOTONIC through the
+        /// host's GNSS-disciplined CLOCK_REALTIME.
+        ReceiverUtc = 1,
+        /// The receiver's time of the solution, mapped through the simulated field's
+        /// published clock relation (exact by construction).
+        SimField = 2,
+        /// No usable receiver time: arrival time minus a configured worst-case link
+        /// delay.
+        AssumedDelay = 3,
+    }
+}
+
+u8_enum! {
     /// Drive direction. Forward moves the machine along A->B (irrigator) or forward
     /// (sprayer wheel).
     pub enum Direction {
@@ -215,12 +233,24 @@ u8_enum! {
         StepCompute = 1,
         /// Age of the sensor sample when the kernel used it.
         SampleAge = 2,
-        /// Sensor sample receive time to drive write-acknowledge.
+        /// Sensor sample measurement epoch to drive/steering write acknowledgement (the
+        /// end-to-end figure the budget applies to).
         SensorToActuator = 3,
         /// Bridge: request to response on the field bus.
         BusRoundTrip = 4,
         /// Anything a bench measures.
         Custom = 7,
+        /// Stage 1 of the budget: measurement epoch -> bridge receive (receiver
+        /// output, DTU, 4G link, serial line).
+        StageLink = 8,
+        /// Stage 2: bridge receive -> publish (decode, epoch merge).
+        StageBridge = 9,
+        /// Stage 3: bridge publish -> the kernel cycle that used the sample (IPC and
+        /// the wait for the kernel's next period).
+        StageIpcWait = 10,
+        /// Stage 5: kernel command publish -> the drive's write acknowledgement (bridge
+        /// wait and bus write). Stage 4, the kernel's step, is `StepCompute`.
+        StageBus = 11,
     }
 }
 
@@ -245,14 +275,24 @@ pub mod health {
 /// One RTK receiver fix (one per tower on the irrigator, one on the sprayer).
 ///
 /// Service: [`crate::names::Names::rtk`]. Published by the rtk bridge for every
-/// position/heading solution it decodes.
+/// position/heading solution it decodes whose time it could place (docs/ipc.md).
+///
+/// Three stamps on CLOCK_MONOTONIC split the sample's way to the kernel into stages:
+/// `epoch_mono_ns` (the measurement) -> `receive_mono_ns` (link: receiver, DTU, 4G)
+/// -> `publish_mono_ns` (bridge: decode and epoch merge). Staleness and the 440 ms
+/// budget are counted from `epoch_mono_ns`.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.RtkSample.v1")]
+#[type_name("fieldctl.RtkSample.v2")]
 pub struct RtkSample {
     pub seq: u64,
+    /// The measurement epoch of the solution on this host's CLOCK_MONOTONIC (see
+    /// `epoch_source` for how it was obtained).
+    pub epoch_mono_ns: u64,
     /// When the bridge finished reading the solution from the wire (CLOCK_MONOTONIC).
     pub receive_mono_ns: u64,
+    /// When the bridge published the sample (CLOCK_MONOTONIC).
+    pub publish_mono_ns: u64,
     /// Receiver time of the solution, see `time_base`. Control uses this for dt.
     pub receiver_time_ms: u64,
     /// WGS-84 latitude, degrees, north positive.
@@ -279,7 +319,9 @@ pub struct RtkSample {
     pub heading_valid: u8,
     /// [`ReceiverTimeBase`] code.
     pub time_base: u8,
-    pub _reserved: [u8; 2],
+    /// [`EpochSource`] code.
+    pub epoch_source: u8,
+    pub _reserved: [u8; 1],
 }
 
 /// Attitude sensor sample (sprayer WT901C485 or similar), degrees.
@@ -307,8 +349,9 @@ pub struct ImuSample {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct DriveSetpoint {
-    /// Receive time of the newest sensor sample this setpoint was computed from. The
-    /// drive status echoes it so the kernel can measure sensor-to-actuator latency.
+    /// Measurement epoch (CLOCK_MONOTONIC) of the oldest sensor sample this setpoint
+    /// was computed from. The drive status echoes it so the kernel and the supervisor
+    /// measure sensor-to-actuator latency from the epoch to the write acknowledgement.
     pub source_mono_ns: u64,
     /// Output frequency, Hz, >= 0 (direction is separate).
     pub freq_hz: f32,
@@ -532,7 +575,7 @@ pub struct Heartbeat {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct TowerStatus {
-    /// Age of the newest sample at the kernel cycle (receive time -> now), ms.
+    /// Age of the newest sample at the kernel cycle (measurement epoch -> now), ms.
     pub sample_age_ms: f32,
     /// Main tower: lateral error, m (sprayer: cross-track error). NaN if unknown.
     pub lateral_error_m: f32,
@@ -555,7 +598,7 @@ pub struct TowerStatus {
 /// Service: [`crate::names::Names::kernel_status`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.KernelStatus.v1")]
+#[type_name("fieldctl.KernelStatus.v2")]
 pub struct KernelStatus {
     pub seq: u64,
     pub mono_ns: u64,
@@ -583,6 +626,15 @@ pub struct KernelStatus {
     /// Sprayer job state code (rt-core job FSM), 0 for the irrigator.
     pub job_state: u8,
     pub _reserved: [u8; 3],
+    /// Distance covered of the planned route, m (irrigator: main tower x from A;
+    /// sprayer: along the route). NaN if unknown.
+    pub route_done_m: f32,
+    /// Planned route length, m (NaN if the route has no end, e.g. no `end_x_m`).
+    pub route_total_m: f32,
+    /// Machine ground speed, m/s (irrigator: main tower; sprayer: chassis). NaN if
+    /// unknown.
+    pub speed_mps: f32,
+    pub _reserved2: [u8; 4],
     pub towers: [TowerStatus; MAX_TOWERS],
 }
 
@@ -606,7 +658,9 @@ pub struct HistogramSummary {
     pub _reserved: [u8; 7],
 }
 
-/// Latency percentiles of one process over the last interval (a few seconds).
+/// Latency percentiles of one process: `interval_start_mono_ns` names the window the
+/// summaries cover (the kernel publishes whole-run summaries: the window starts at its
+/// first cycle).
 ///
 /// Service: [`crate::names::Names::latency`]. The full histograms go to `.hlog`.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -666,6 +720,16 @@ impl RtkSample {
     /// Decoded fix quality.
     pub fn fix(&self) -> Result<FixQuality, UnknownCode> {
         FixQuality::try_from(self.fix_quality)
+    }
+
+    /// The measurement epoch on CLOCK_MONOTONIC, `None` for a sample whose producer
+    /// did not place it (unknown source or a zero stamp): such a sample is never fresh.
+    pub fn epoch_ns(&self) -> Option<u64> {
+        match EpochSource::try_from(self.epoch_source) {
+            Ok(EpochSource::Unknown) | Err(_) => None,
+            Ok(_) if self.epoch_mono_ns == 0 => None,
+            Ok(_) => Some(self.epoch_mono_ns),
+        }
     }
 }
 
@@ -741,7 +805,7 @@ mod layout {
 
     #[test]
     fn message_layouts_are_pinned() {
-        check::<RtkSample>("fieldctl.RtkSample.v1", 72);
+        check::<RtkSample>("fieldctl.RtkSample.v2", 88);
         check::<ImuSample>("fieldctl.ImuSample.v1", 72);
         check::<DriveCommand>("fieldctl.DriveCommand.v1", 32 + 16 * 16);
         check::<DriveStatus>("fieldctl.DriveStatus.v1", 24 + 16 * 48);
@@ -751,7 +815,7 @@ mod layout {
         check::<PumpStatus>("fieldctl.PumpStatus.v1", 32);
         check::<SafetyState>("fieldctl.SafetyState.v1", 40);
         check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
-        check::<KernelStatus>("fieldctl.KernelStatus.v1", 72 + 8 * 24);
+        check::<KernelStatus>("fieldctl.KernelStatus.v2", 88 + 8 * 24);
         check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
         assert_eq!(size_of::<DriveSetpoint>(), 16);
         assert_eq!(size_of::<DriveFeedback>(), 48);

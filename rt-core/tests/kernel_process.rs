@@ -188,6 +188,8 @@ impl Field {
         let lla = self.enu.lla_from_enu(&self.nav.from_nav(x, y)).unwrap();
         let s = RtkSample {
             seq: self.seq,
+            epoch_mono_ns: monotonic_ns(),
+            epoch_source: fieldctl_ipc::EpochSource::SimField.code(),
             receive_mono_ns: monotonic_ns(),
             receiver_time_ms: self.seq * 100,
             lat_deg: lla.lat_deg(),
@@ -648,6 +650,8 @@ steer_bus = "can0"
             &rtk,
             RtkSample {
                 seq,
+                epoch_mono_ns: now,
+                epoch_source: fieldctl_ipc::EpochSource::SimField.code(),
                 receive_mono_ns: now,
                 receiver_time_ms: seq * 100,
                 lat_deg: lla.lat_deg(),

@@ -222,7 +222,18 @@ impl<T> Link<T> {
         }
     }
     pub fn send(&mut self, now: f64, msg: T) {
-        let arrival = (now + self.rng.uniform(self.min_s, self.max_s)).max(self.last_arrival);
+        self.send_not_before(now, msg, now);
+    }
+
+    /// Like [`Self::send`], but the message does not arrive before `floor` (a DTU that
+    /// buffers through an outage and flushes at its end).
+    pub fn send_not_before(&mut self, now: f64, msg: T, floor: f64) {
+        let delay = if self.max_s > 0.0 {
+            self.rng.uniform(self.min_s, self.max_s)
+        } else {
+            0.0
+        };
+        let arrival = (now + delay).max(self.last_arrival).max(floor);
         self.last_arrival = arrival;
         self.queue.push_back((arrival, msg));
     }

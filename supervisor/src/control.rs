@@ -55,6 +55,10 @@ pub struct InputStatus {
     pub age_ms: Option<u64>,
     pub fix: Option<String>,
     pub errors: u64,
+    /// RTK inputs: how the epoch was timed (`receiver-utc`, `sim-field`, or
+    /// `ASSUMED-DELAY` for a receiver without usable time).
+    #[serde(default)]
+    pub clock: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -56,14 +56,19 @@ pub fn render(st: &Status) -> String {
         );
     }
     if !st.inputs.is_empty() {
-        let _ = writeln!(s, "\n{:<20} {:>10} {:>8}", "input", "age", "errors");
+        let _ = writeln!(
+            s,
+            "\n{:<20} {:>10} {:>8}  {}",
+            "input", "age", "errors", "epoch clock"
+        );
         for i in &st.inputs {
             let _ = writeln!(
                 s,
-                "{:<20} {:>10} {:>8}",
+                "{:<20} {:>10} {:>8}  {}",
                 i.name,
                 i.age_ms.map_or("-".into(), |x| format!("{x} ms")),
-                i.errors
+                i.errors,
+                i.clock.as_deref().unwrap_or("-")
             );
         }
     }

@@ -19,8 +19,8 @@ use fieldctl_ipc::Instance;
 use fieldctl_ipc::lock::InstanceLock;
 use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_ipc::{
-    FixQuality, Heartbeat, KernelMode, KernelStatus, LatencySnapshot, Role, SafetyMode,
-    SafetyState as WireSafety, StopReason, Subscriber,
+    EpochSource, FixQuality, Heartbeat, KernelMode, KernelStatus, LatencySnapshot, Role,
+    SafetyMode, SafetyState as WireSafety, StopReason, Subscriber,
 };
 
 use crate::config::{DataTopic, ProcessKind, ProcessSpec, StackConfig, Transport, Vars, expand};
@@ -220,6 +220,8 @@ pub struct Supervisor {
     /// Since when nothing keeps the machine from being armed (for `arm_on_start`).
     clear_since: Option<Instant>,
     inputs_err: BTreeMap<String, u64>,
+    /// Newest measurement epoch (supervisor clock) and its clock source, per RTK input.
+    input_epochs: BTreeMap<String, (Duration, &'static str)>,
 }
 
 fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
@@ -356,6 +358,7 @@ impl Supervisor {
             arm_pending: cfg.arm_on_start,
             clear_since: None,
             inputs_err: BTreeMap::new(),
+            input_epochs: BTreeMap::new(),
             cfg,
         })
     }
@@ -956,12 +959,21 @@ impl Supervisor {
             .unwrap_or_default();
         match d {
             Data::Rtk(s) => {
-                let rx = self.clock.of_ns(s.receive_mono_ns);
+                // Staleness counts from the measurement epoch: the DTU's delay is part
+                // of the budget, and a flushed backlog of old fixes is not fresh data.
+                let Some(epoch_ns) = s.epoch_ns() else {
+                    *self.inputs_err.entry(label).or_default() += 1;
+                    return;
+                };
+                let epoch = self.clock.of_ns(epoch_ns);
                 let fixed = s.fix() == Ok(FixQuality::RtkFixed);
-                self.monitor.sample(&label, rx, Some(fixed), now);
+                self.monitor.sample(&label, epoch, Some(fixed), now);
                 if let Some(h) = self.hists.get_mut("rtk_age_at_supervisor") {
-                    latency::record(h, now.saturating_sub(rx));
+                    latency::record(h, now.saturating_sub(epoch));
                 }
+                let source =
+                    EpochSource::try_from(s.epoch_source).map_or("unknown", epoch_source_label);
+                self.input_epochs.insert(label.clone(), (epoch, source));
                 if s.fix().is_err() {
                     *self.inputs_err.entry(label).or_default() += 1;
                 }
@@ -1442,11 +1454,19 @@ impl Supervisor {
             .procs
             .iter()
             .filter_map(|p| p.spec.data.as_ref().map(|d| (p, d.label())))
-            .map(|(p, label)| control::InputStatus {
-                age_ms: p.last_data.map(|t| t.elapsed().as_millis() as u64),
-                fix: None,
-                errors: self.inputs_err.get(&label).copied().unwrap_or(0),
-                name: label,
+            .map(|(p, label)| {
+                let epoch = self.input_epochs.get(&label);
+                control::InputStatus {
+                    // RTK: age of the newest measurement (epoch -> now); others: arrival.
+                    age_ms: match epoch {
+                        Some((e, _)) => Some(now.saturating_sub(*e).as_millis() as u64),
+                        None => p.last_data.map(|t| t.elapsed().as_millis() as u64),
+                    },
+                    fix: None,
+                    errors: self.inputs_err.get(&label).copied().unwrap_or(0),
+                    clock: epoch.map(|(_, s)| (*s).to_string()),
+                    name: label,
+                }
             })
             .collect();
         let towers = self
@@ -1559,6 +1579,16 @@ impl Supervisor {
         }
         println!("{line}");
         let _ = std::io::stdout().flush();
+    }
+}
+
+/// How an input's epochs are timed, as `fieldctl status` shows it.
+pub fn epoch_source_label(e: EpochSource) -> &'static str {
+    match e {
+        EpochSource::ReceiverUtc => "receiver-utc",
+        EpochSource::SimField => "sim-field",
+        EpochSource::AssumedDelay => "ASSUMED-DELAY",
+        EpochSource::Unknown => "unknown",
     }
 }
 

@@ -15,8 +15,9 @@ use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_ipc::{Heartbeat, Names, Role, RtkSample, health};
 use iceoryx2::prelude::SignalHandlingMode;
 use io_bridge::gnss::bridge::{
-    BridgeEvent, Overrides, RawBridgeConfig, RtkBridgeCore, SampleBuilder,
+    BridgeEvent, ClockSpec, Overrides, RawBridgeConfig, RtkBridgeCore, SampleBuilder,
 };
+use io_bridge::gnss::clock::{ClockSource, EpochClock, HostClocks, SimAnchor};
 
 #[derive(Parser, Debug)]
 #[command(about = "RTK receiver bridge (NMEA / Unicore / UBX) to fieldctl RtkSample")]
@@ -30,6 +31,30 @@ struct Args {
     /// Time scale K >= 1 (overrides the file).
     #[arg(long)]
     time_scale: Option<f64>,
+    /// The simulated field's clock file (`clock.source = "sim-field"`; overrides
+    /// `clock.file`).
+    #[arg(long)]
+    sim_clock: Option<std::path::PathBuf>,
+}
+
+/// Opens the epoch clock the config names. The sim-field clock file is written by the
+/// field before its ready file, which the supervisor waits for; a missing file is an
+/// error at start, not a silent fallback to arrival time.
+fn epoch_clock(cfg: &io_bridge::gnss::bridge::BridgeConfig) -> Result<EpochClock> {
+    let source = match &cfg.clock {
+        ClockSpec::HostUtc => ClockSource::HostUtc,
+        ClockSpec::Arrival { assumed_delay } => ClockSource::Arrival {
+            assumed_delay: *assumed_delay,
+        },
+        ClockSpec::SimField { file } => {
+            let text = std::fs::read_to_string(file)
+                .with_context(|| format!("reading the field clock {}", file.display()))?;
+            ClockSource::SimField(
+                SimAnchor::parse(&text).with_context(|| format!("{}", file.display()))?,
+            )
+        }
+    };
+    Ok(EpochClock::new(source, cfg.clock_max_ahead))
 }
 
 /// Logs the first wire error of every second and counts the rest, so a noisy
@@ -76,6 +101,7 @@ fn main() -> Result<()> {
             raw.validate(&Overrides {
                 instance: args.instance.clone(),
                 time_scale: args.time_scale,
+                sim_clock: args.sim_clock.clone(),
             })
         })
         .with_context(|| format!("config {}", args.config.display()))?;
@@ -94,8 +120,15 @@ fn main() -> Result<()> {
     tracing::info!(service = topic.name(), tower = cfg.tower_id, k = cfg.time_scale,
         transport = ?cfg.transport, "rtk-bridge starting");
 
+    let mut clock = epoch_clock(&cfg)?;
+    let source = clock.source().epoch_source();
+    tracing::info!(clock = ?clock.source(), "epoch clock");
     let mut core = RtkBridgeCore::new(&cfg);
     let mut builder = SampleBuilder::new(&cfg);
+    // Refusals are logged once per second at most; health is DEGRADED while the last
+    // refusal is recent (a receiver clock that jumped stays visible in `fieldctl status`).
+    let mut last_refusal_log = Instant::now() - Duration::from_secs(2);
+    let mut last_refusal_ns = 0u64;
     let mut errors = ErrorLog {
         window_start: Instant::now() - Duration::from_secs(2),
         suppressed: 0,
@@ -118,12 +151,24 @@ fn main() -> Result<()> {
     // `wait(ZERO)` only checks for SIGTERM/SIGINT; the read below is the wait.
     while node.wait(Duration::ZERO).is_ok() {
         let r = core.poll(Duration::from_millis(10), &mut |ev| match ev {
-            BridgeEvent::Epoch(e) => {
-                let s = builder.build(&e);
-                if let Err(err) = ports::send(&out, s) {
-                    tracing::warn!(error = ?err, "publishing RtkSample failed");
+            BridgeEvent::Epoch(e) => match clock.place(e.utc_ms_of_day, e.last_rx_ns, HostClocks::now())
+            {
+                Ok(placed) => {
+                    let mut s = builder.build(&e, placed, source);
+                    s.publish_mono_ns = monotonic_ns();
+                    if let Err(err) = ports::send(&out, s) {
+                        tracing::warn!(error = ?err, "publishing RtkSample failed");
+                    }
                 }
-            }
+                Err(why) => {
+                    last_refusal_ns = monotonic_ns();
+                    if last_refusal_log.elapsed() >= Duration::from_secs(1) {
+                        last_refusal_log = Instant::now();
+                        let c = clock.counters();
+                        tracing::warn!(%why, refused = c.refused(), "solution refused, not published");
+                    }
+                }
+            },
             BridgeEvent::LinkUp => tracing::info!("receiver data flowing"),
             BridgeEvent::LinkDown(reason) => {
                 tracing::warn!(?reason, "receiver link lost");
@@ -140,7 +185,11 @@ fn main() -> Result<()> {
         if now.saturating_sub(last_hb) >= hb_ns {
             hb_seq += 1;
             last_hb = now;
-            let h = if core.link_up() {
+            // Refused solutions within the last second: the receiver delivers, the
+            // bridge does not; the supervisor shows it and stops on the staleness.
+            let refusing =
+                last_refusal_ns != 0 && now.saturating_sub(last_refusal_ns) < 1_000_000_000;
+            let h = if core.link_up() && !refusing {
                 health::OK
             } else {
                 health::DEGRADED
@@ -160,6 +209,9 @@ fn main() -> Result<()> {
                 garbage_bytes = c.garbage_bytes,
                 late = c.late_messages,
                 link_losses = c.link_losses,
+                clock_refused_future = clock.counters().future,
+                clock_refused_backwards = clock.counters().backwards,
+                clock_refused_no_time = clock.counters().no_time,
                 "status"
             );
         }
@@ -171,6 +223,7 @@ fn main() -> Result<()> {
         frames = c.frames,
         errors = c.errors(),
         link_losses = c.link_losses,
+        clock_refused = clock.counters().refused(),
         "rtk-bridge stopped"
     );
     Ok(())

@@ -43,6 +43,39 @@ pub struct RawBridgeConfig {
     pub transport: RawTransport,
     #[serde(default)]
     pub timing: RawTiming,
+    #[serde(default)]
+    pub clock: RawClock,
+}
+
+/// How solution times are placed on the host clock (docs/deployment.md, "Clock
+/// discipline").
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawClock {
+    /// `"host-utc"` (default: the host clock is disciplined to GNSS time),
+    /// `"sim-field"` (the simulated field's clock file) or `"arrival"` (no usable
+    /// receiver time: arrival minus `assumed_link_delay_ms`).
+    pub source: Option<String>,
+    /// `sim-field`: the field's clock file (`--sim-clock` overrides).
+    pub file: Option<std::path::PathBuf>,
+    /// `arrival`: worst-case delay from measurement to arrival (machine ms).
+    pub assumed_link_delay_ms: Option<u64>,
+    /// Largest lead of a solution time over the host clock still accepted, the clock
+    /// discipline's error (machine ms, default 50).
+    pub max_ahead_ms: Option<u64>,
+}
+
+/// Validated [`RawClock`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum ClockSpec {
+    HostUtc,
+    SimField {
+        file: std::path::PathBuf,
+    },
+    /// Delay in wall time.
+    Arrival {
+        assumed_delay: Duration,
+    },
 }
 
 /// What the receiver sends.
@@ -111,6 +144,9 @@ pub struct BridgeConfig {
     pub link_timeout: Duration,
     pub reopen: Duration,
     pub heartbeat: Duration,
+    pub clock: ClockSpec,
+    /// Machine time (the sim-field relation scales it by itself).
+    pub clock_max_ahead: Duration,
 }
 
 /// Names accepted in `gnss.messages` and the kind bit each sets.
@@ -170,6 +206,8 @@ pub const MAX_TOWERS: u8 = 8;
 pub struct Overrides {
     pub instance: Option<String>,
     pub time_scale: Option<f64>,
+    /// `--sim-clock`: the simulated field's clock file.
+    pub sim_clock: Option<std::path::PathBuf>,
 }
 
 impl RawBridgeConfig {
@@ -283,7 +321,56 @@ impl RawBridgeConfig {
             10,
             100,
         )?;
+        let clock = match self.clock.source.as_deref().unwrap_or("host-utc") {
+            "host-utc" => {
+                if k != 1.0 {
+                    return Err(field(
+                        "clock.source",
+                        format!(
+                            "\"host-utc\" needs time_scale 1 (K = {k}: a time-scaled field \
+                             runs its own clock, use \"sim-field\")"
+                        ),
+                    ));
+                }
+                ClockSpec::HostUtc
+            }
+            "sim-field" => ClockSpec::SimField {
+                file: ov
+                    .sim_clock
+                    .clone()
+                    .or_else(|| self.clock.file.clone())
+                    .ok_or_else(|| {
+                        field(
+                            "clock.file",
+                            "missing: \"sim-field\" needs the field's clock file \
+                             (set it or pass --sim-clock)",
+                        )
+                    })?,
+            },
+            "arrival" => {
+                let d = self.clock.assumed_link_delay_ms.ok_or_else(|| {
+                    field(
+                        "clock.assumed_link_delay_ms",
+                        "missing: \"arrival\" needs the worst-case link delay",
+                    )
+                })?;
+                ClockSpec::Arrival {
+                    assumed_delay: wall(ms("clock.assumed_link_delay_ms", Some(d), 0, 0, 10_000)?),
+                }
+            }
+            other => {
+                return Err(field(
+                    "clock.source",
+                    format!(
+                        "unknown source {other:?}, allowed \"host-utc\", \"sim-field\", \"arrival\""
+                    ),
+                ));
+            }
+        };
+        let clock_max_ahead = ms("clock.max_ahead_ms", self.clock.max_ahead_ms, 50, 1, 1000)?;
         Ok(BridgeConfig {
+            clock,
+            clock_max_ahead,
             instance,
             tower_id: self.tower_id,
             receiver_id: self.receiver_id.unwrap_or(0),
@@ -627,7 +714,13 @@ impl SampleBuilder {
 
     /// One sample per epoch. An epoch without position gives a sample with fix
     /// `None` and NaN coordinates, so a lost fix is seen at once, not as staleness.
-    pub fn build(&mut self, e: &Epoch) -> RtkSample {
+    /// `placed` is where [`super::clock::EpochClock`] put the solution.
+    pub fn build(
+        &mut self,
+        e: &Epoch,
+        placed: super::clock::Placed,
+        source: fieldctl_ipc::EpochSource,
+    ) -> RtkSample {
         self.seq += 1;
         let (time_ms, base) = match e.utc_ms_of_day {
             Some(tod) => {
@@ -647,7 +740,9 @@ impl SampleBuilder {
         };
         let mut s = RtkSample {
             seq: self.seq,
+            epoch_mono_ns: placed.epoch_mono_ns,
             receive_mono_ns: e.last_rx_ns,
+            publish_mono_ns: 0,
             receiver_time_ms: time_ms,
             lat_deg: f64::NAN,
             lon_deg: f64::NAN,
@@ -661,7 +756,8 @@ impl SampleBuilder {
             satellites: 0,
             heading_valid: 0,
             time_base: base.code(),
-            _reserved: [0; 2],
+            epoch_source: source.code(),
+            _reserved: [0; 1],
         };
         if let Some(p) = &e.position {
             s.fix_quality = ipc_fix(p.quality).code();
@@ -725,11 +821,16 @@ baud = 115200
         assert_eq!(c.link_timeout, Duration::from_millis(1000));
         assert_eq!((c.receiver.as_str(), c.id.as_str()), ("tower0", "tower0"));
         assert_eq!(c.heartbeat, Duration::from_millis(50));
-        let raw = RawBridgeConfig::from_toml(CFG).unwrap();
+        // A time-scaled run needs the field's clock (host-utc is K = 1 only).
+        let raw = RawBridgeConfig::from_toml(&format!(
+            "{CFG}\n[clock]\nsource = \"sim-field\"\nfile = \"field.clock\"\n"
+        ))
+        .unwrap();
         let c = raw
             .validate(&Overrides {
                 instance: Some("other".into()),
                 time_scale: Some(10.0),
+                sim_clock: None,
             })
             .unwrap();
         assert_eq!(c.instance, "other");
@@ -741,6 +842,7 @@ baud = 115200
             .validate(&Overrides {
                 instance: None,
                 time_scale: Some(1000.0),
+                sim_clock: None,
             })
             .unwrap();
         assert_eq!(c.link_timeout, MIN_LINK_TIMEOUT_WALL);
@@ -823,35 +925,105 @@ baud = 115200
         }
     }
 
+    fn bld(b: &mut SampleBuilder, e: &Epoch) -> RtkSample {
+        let placed = crate::gnss::clock::Placed {
+            epoch_mono_ns: 4,
+            utc_ms: None,
+        };
+        b.build(e, placed, fieldctl_ipc::EpochSource::ReceiverUtc)
+    }
+
+    #[test]
+    fn clock_config_sources_and_errors() {
+        assert_eq!(cfg(CFG).unwrap().clock, ClockSpec::HostUtc);
+        let c = cfg(&format!(
+            "{CFG}\n[clock]\nsource = \"arrival\"\nassumed_link_delay_ms = 400\n"
+        ))
+        .unwrap();
+        assert_eq!(
+            c.clock,
+            ClockSpec::Arrival {
+                assumed_delay: Duration::from_millis(400)
+            }
+        );
+        let e = |extra: &str, ov: Overrides| {
+            RawBridgeConfig::from_toml(&format!("{CFG}\n[clock]\n{extra}\n"))
+                .and_then(|r| r.validate(&ov))
+        };
+        assert_eq!(
+            field_of(e("source = \"arrival\"", Overrides::default())),
+            "clock.assumed_link_delay_ms"
+        );
+        assert_eq!(
+            field_of(e("source = \"gps\"", Overrides::default())),
+            "clock.source"
+        );
+        assert_eq!(
+            field_of(e("source = \"sim-field\"", Overrides::default())),
+            "clock.file"
+        );
+        assert_eq!(
+            field_of(e("max_ahead_ms = 0", Overrides::default())),
+            "clock.max_ahead_ms"
+        );
+        // host-utc on a time-scaled field would read every fix as from the future.
+        let k5 = Overrides {
+            time_scale: Some(5.0),
+            ..Overrides::default()
+        };
+        assert_eq!(
+            field_of(e("source = \"host-utc\"", k5.clone())),
+            "clock.source"
+        );
+        let sim = e(
+            "source = \"sim-field\"",
+            Overrides {
+                sim_clock: Some("/run/x/field.clock".into()),
+                ..k5
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            sim.clock,
+            ClockSpec::SimField {
+                file: "/run/x/field.clock".into()
+            }
+        );
+    }
+
     #[test]
     fn samples_map_quality_heading_and_time() {
         let c = cfg(&CFG.replace("tower_id = 0", "tower_id = 3")).unwrap();
         let mut b = SampleBuilder::new(&c);
-        let s = b.build(&epoch(
-            86_399_900,
-            FixQuality::RtkFixed,
-            Some(FixQuality::RtkFixed),
-        ));
+        let s = bld(
+            &mut b,
+            &epoch(86_399_900, FixQuality::RtkFixed, Some(FixQuality::RtkFixed)),
+        );
         assert_eq!((s.seq, s.tower_id, s.satellites), (1, 3, 21));
         assert_eq!(s.fix_quality, IpcFix::RtkFixed.code());
         assert_eq!(s.receive_mono_ns, 6);
+        assert_eq!(s.epoch_mono_ns, 4);
+        assert_eq!(s.epoch_ns(), Some(4));
+        assert_eq!(
+            s.epoch_source,
+            fieldctl_ipc::EpochSource::ReceiverUtc.code()
+        );
         assert_eq!(s.receiver_time_ms, 86_399_900);
         assert_eq!(s.time_base, ReceiverTimeBase::UtcTimeOfDayMs.code());
         assert_eq!(s.heading_valid, 1);
         assert!((s.heading_deg - 1.5).abs() < 1e-9);
         // Midnight: time keeps counting up.
-        let s = b.build(&epoch(
-            100,
-            FixQuality::RtkFloat,
-            Some(FixQuality::RtkFloat),
-        ));
+        let s = bld(
+            &mut b,
+            &epoch(100, FixQuality::RtkFloat, Some(FixQuality::RtkFloat)),
+        );
         assert_eq!(s.receiver_time_ms, 86_400_100);
         assert_eq!(s.fix_quality, IpcFix::RtkFloat.code());
         assert_eq!(s.heading_valid, 0, "float heading rejected by default");
         // No position: fix None, NaN coordinates, still a sample.
         let mut e = epoch(200, FixQuality::NoFix, None);
         e.position.as_mut().unwrap().quality = FixQuality::NoFix;
-        let s = b.build(&e);
+        let s = bld(&mut b, &e);
         assert_eq!(s.fix_quality, IpcFix::None.code());
         assert!(s.lat_deg.is_nan());
         assert_eq!(s.heading_valid, 1, "HDT heading carries no quality");

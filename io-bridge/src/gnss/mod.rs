@@ -11,6 +11,7 @@
 //! [`stream::MAX_ASCII_LINE`] and [`stream::MAX_UBX_PAYLOAD`].
 
 pub mod bridge;
+pub mod clock;
 pub mod emulator;
 pub mod epoch;
 pub mod nmea;

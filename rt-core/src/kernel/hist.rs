@@ -15,12 +15,32 @@ use fieldctl_ipc::msg::{HistogramKind, LatencySnapshot, MAX_HISTOGRAMS, Role};
 
 use super::timing::{LatencyHistogram, TimingError};
 
-/// The histograms the kernel records, in snapshot order.
-pub const KINDS: [HistogramKind; 4] = [
+/// The histograms the kernel records, in snapshot order: the loop's own timing, then
+/// the budget end to end (epoch -> acknowledgement) and its stages (docs/latency.md).
+pub const KINDS: [HistogramKind; N_KINDS] = [
     HistogramKind::WakeLateness,
     HistogramKind::StepCompute,
     HistogramKind::SampleAge,
     HistogramKind::SensorToActuator,
+    HistogramKind::StageLink,
+    HistogramKind::StageBridge,
+    HistogramKind::StageIpcWait,
+    HistogramKind::StageBus,
+];
+/// Histograms per set.
+pub const N_KINDS: usize = 8;
+const _: () = assert!(N_KINDS <= MAX_HISTOGRAMS);
+
+/// `.hlog` tags, in [`KINDS`] order.
+pub const TAGS: [&str; N_KINDS] = [
+    "wake_lateness",
+    "step_compute",
+    "sample_age",
+    "sensor_to_actuator",
+    "stage_link",
+    "stage_bridge",
+    "stage_ipc_wait",
+    "stage_bus",
 ];
 
 /// Index of a kind in [`KINDS`].
@@ -28,27 +48,30 @@ pub const WAKE: usize = 0;
 pub const STEP: usize = 1;
 pub const AGE: usize = 2;
 pub const S2A: usize = 3;
+pub const LINK: usize = 4;
+pub const BRIDGE: usize = 5;
+pub const IPC_WAIT: usize = 6;
+pub const BUS: usize = 7;
 
 /// One interval's histograms.
 #[derive(Debug, Clone)]
 pub struct HistSet {
-    pub hists: [LatencyHistogram; 4],
+    pub hists: [LatencyHistogram; N_KINDS],
     /// When the loop started recording into this set.
     pub start_ns: u64,
 }
 
 impl HistSet {
-    /// Preallocate the four histograms, range 1 ns ..= `highest_ns`.
+    /// Preallocate the histograms, range 1 ns ..= `highest_ns`.
     pub fn new(highest_ns: u64) -> Result<Self, TimingError> {
-        Ok(Self {
-            hists: [
-                LatencyHistogram::new(KINDS[0], highest_ns)?,
-                LatencyHistogram::new(KINDS[1], highest_ns)?,
-                LatencyHistogram::new(KINDS[2], highest_ns)?,
-                LatencyHistogram::new(KINDS[3], highest_ns)?,
-            ],
-            start_ns: 0,
-        })
+        let mut hists = Vec::with_capacity(N_KINDS);
+        for kind in KINDS {
+            hists.push(LatencyHistogram::new(kind, highest_ns)?);
+        }
+        let hists: [LatencyHistogram; N_KINDS] = hists
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("one histogram per kind"));
+        Ok(Self { hists, start_ns: 0 })
     }
 
     fn reset(&mut self) {

@@ -148,9 +148,12 @@ fn receiver_s(s: &RtkSample) -> f64 {
     s.receiver_time_ms as f64 / 1000.0
 }
 
-/// Sample age in machine seconds.
+/// Sample age in machine seconds, from its measurement epoch (infinite if the sample
+/// carries none).
 fn age_s(now_ns: u64, s: &RtkSample, k: f64) -> f64 {
-    now_ns.saturating_sub(s.receive_mono_ns) as f64 * 1e-9 * k
+    s.epoch_ns().map_or(f64::INFINITY, |e| {
+        now_ns.saturating_sub(e) as f64 * 1e-9 * k
+    })
 }
 
 /// Irrigator adapter.
@@ -164,6 +167,11 @@ pub struct Irrigator {
     min_fix: fieldctl_ipc::msg::FixQuality,
     /// The main tower reached `end_x_m` (cleared by a re-arm).
     done: bool,
+    /// Main tower x along A->B, m, and its receiver time, s (NaN until known).
+    main_x: f64,
+    main_t: f64,
+    /// Main tower speed along A->B, m/s, smoothed over about 10 samples.
+    speed: f64,
 }
 
 /// Sprayer adapter.
@@ -227,6 +235,9 @@ impl Plant {
                     },
                     min_fix: c.min_fix,
                     done: false,
+                    main_x: f64::NAN,
+                    main_t: f64::NAN,
+                    speed: f64::NAN,
                 })))
             }
             MachineConfig::Sprayer(c) => {
@@ -405,6 +416,9 @@ impl Plant {
     pub fn fill_status(&self, st: &mut KernelStatus) {
         match self {
             Plant::Irrigator(p) => {
+                st.route_done_m = p.main_x as f32;
+                st.route_total_m = p.cfg.end_x_m.map_or(f32::NAN, |e| e as f32);
+                st.speed_mps = p.speed as f32;
                 let o = &p.out;
                 let n = p.cfg.sub_towers + 1;
                 // A stopped output carries placeholder zeros, not measured errors.
@@ -426,6 +440,13 @@ impl Plant {
                 }
             }
             Plant::Sprayer(p) => {
+                st.route_done_m = f32::NAN;
+                st.route_total_m = f32::NAN;
+                st.speed_mps = match &p.out {
+                    Some(o) if !p.held => libm::hypot(o.twist.vx, o.twist.vy) as f32,
+                    Some(_) => 0.0,
+                    None => f32::NAN,
+                };
                 let t = &mut st.towers[0];
                 match &p.out {
                     Some(o) => {
@@ -515,6 +536,19 @@ impl Irrigator {
             let _ = input.towers.push(t);
         }
         let main = input.towers.first().copied().unwrap_or_default();
+        if main.valid && main.x.is_finite() {
+            let dt_s = input.time - self.main_t;
+            if self.main_x.is_finite() && dt_s > 0.0 && dt_s < 10.0 {
+                let v = (main.x - self.main_x) / dt_s;
+                self.speed = if self.speed.is_finite() {
+                    self.speed + 0.1 * (v - self.speed)
+                } else {
+                    v
+                };
+            }
+            self.main_x = main.x;
+            self.main_t = input.time;
+        }
         if let Some(end) = self.cfg.end_x_m
             && main.valid
             && (main.x - end) * self.cfg.set_speed_mps.signum() >= 0.0

@@ -22,7 +22,7 @@ use iceoryx2::prelude::SignalHandlingMode;
 
 use super::alloc;
 use super::config::{KernelConfig, MachineConfig};
-use super::hist::{self, AGE, Handoff, HistSet, S2A, STEP, WAKE};
+use super::hist::{self, AGE, BRIDGE, BUS, Handoff, HistSet, IPC_WAIT, LINK, S2A, STEP, WAKE};
 use super::plant::{Hold, Plant, PlantError, StepInput, detail, tower_status_default};
 use super::rt::{self, RtError};
 use super::timing::{PeriodicTimer, TimingError};
@@ -194,6 +194,15 @@ pub fn run(cfg: &KernelConfig, ctl: &Control) -> Result<ExitReport, KernelError>
     })
 }
 
+/// Commands remembered for the bus stage: a drive acknowledges within a few bus
+/// cycles, far fewer than this many distinct source epochs.
+const SRC_RING: usize = 32;
+
+/// When the first command computed from `source` was published (bounded search).
+fn issued_of(ring: &[(u64, u64); SRC_RING], source: u64) -> Option<u64> {
+    ring.iter().find(|(s, _)| *s == source).map(|&(_, i)| i)
+}
+
 struct Inputs {
     towers: [Option<RtkSample>; MAX_TOWERS],
     safety: Option<SafetyState>,
@@ -249,6 +258,10 @@ fn run_loop(
     let mut last_step_seq: u64 = 0;
     let mut last_rt_ms: Option<u64> = None;
     let mut source_ns: u64 = 0;
+    // (source epoch, first publish of a command carrying it): the bus stage of an ack.
+    let mut src_ring = [(0u64, 0u64); SRC_RING];
+    let mut src_head = 0usize;
+    let mut used_seq = [0u64; MAX_TOWERS];
     let mut last_steer_ack = 0u64;
     let mut receive_errors = 0u64;
     let mut send_errors = 0u64;
@@ -304,6 +317,10 @@ fn run_loop(
                             {
                                 inp.last_ack[b][id] = f.ack_mono_ns;
                                 hs.set().hists[S2A].record(f.ack_mono_ns - f.acked_source_mono_ns);
+                                if let Some(issued) = issued_of(&src_ring, f.acked_source_mono_ns) {
+                                    hs.set().hists[BUS]
+                                        .record(f.ack_mono_ns.saturating_sub(issued));
+                                }
                             }
                         }
                         inp.drive_status[b] = Some(st);
@@ -327,6 +344,9 @@ fn run_loop(
                     {
                         last_steer_ack = w.ack_mono_ns;
                         hs.set().hists[S2A].record(w.ack_mono_ns - w.acked_source_mono_ns);
+                        if let Some(issued) = issued_of(&src_ring, w.acked_source_mono_ns) {
+                            hs.set().hists[BUS].record(w.ack_mono_ns.saturating_sub(issued));
+                        }
                     }
                     inp.steer_status = Some(s);
                 }
@@ -388,9 +408,12 @@ fn run_loop(
         let mut device_fault = false;
         let mut kernel_hold: Option<Hold> = None;
         for i in 0..n_towers {
+            // Fresh = measured within the limit: counted from the epoch, so the DTU's
+            // delay is inside it and a flushed backlog of old fixes is stale on arrival.
             let (fresh, fix) = match inp.towers[i] {
                 Some(s) => (
-                    now.saturating_sub(s.receive_mono_ns) <= cfg.staleness.rtk_ns,
+                    s.epoch_ns()
+                        .is_some_and(|e| now.saturating_sub(e) <= cfg.staleness.rtk_ns),
                     s.fix_quality,
                 ),
                 None => (false, 0),
@@ -398,9 +421,11 @@ fn run_loop(
             let t = &mut status.towers[i];
             t.fresh = u8::from(fresh);
             t.fix_quality = fix;
-            t.sample_age_ms = inp.towers[i].map_or(f32::INFINITY, |s| {
-                (now.saturating_sub(s.receive_mono_ns) as f64 * 1e-6 * k) as f32
-            });
+            t.sample_age_ms = inp.towers[i]
+                .and_then(|s| s.epoch_ns())
+                .map_or(f32::INFINITY, |e| {
+                    (now.saturating_sub(e) as f64 * 1e-6 * k) as f32
+                });
             if !fresh {
                 stale_input = true;
                 kernel_hold.get_or_insert(Hold {
@@ -509,14 +534,29 @@ fn run_loop(
                 last_step_seq = s0.seq;
                 last_rt_ms = Some(s0.receiver_time_ms);
                 status.plant_time_ms = s0.receiver_time_ms;
+                // The command is as old as the oldest sample it was computed from.
                 source_ns = inp.towers[..n_towers]
                     .iter()
                     .flatten()
-                    .map(|s| s.receive_mono_ns)
-                    .max()
+                    .filter_map(RtkSample::epoch_ns)
+                    .min()
                     .unwrap_or(0);
-                for s in inp.towers[..n_towers].iter().flatten() {
-                    hs.set().hists[AGE].record(now.saturating_sub(s.receive_mono_ns));
+                for (i, s) in inp.towers[..n_towers].iter().enumerate() {
+                    let Some(s) = s else { continue };
+                    let Some(e) = s.epoch_ns() else { continue };
+                    hs.set().hists[AGE].record(now.saturating_sub(e));
+                    // Stages once per sample, at its first use.
+                    if used_seq[i] != s.seq {
+                        used_seq[i] = s.seq;
+                        let set = hs.set();
+                        set.hists[LINK].record(s.receive_mono_ns.saturating_sub(e).max(1));
+                        if s.publish_mono_ns >= s.receive_mono_ns {
+                            set.hists[BRIDGE]
+                                .record((s.publish_mono_ns - s.receive_mono_ns).max(1));
+                            set.hists[IPC_WAIT]
+                                .record(now.saturating_sub(s.publish_mono_ns).max(1));
+                        }
+                    }
                 }
             }
         }
@@ -540,6 +580,10 @@ fn run_loop(
         // -- publish
         seq += 1;
         let issued = monotonic_ns();
+        if source_ns != 0 && src_ring[src_head].0 != source_ns {
+            src_head = (src_head + 1) % SRC_RING;
+            src_ring[src_head] = (source_ns, issued);
+        }
         for (b, bus) in drive_buses.iter().enumerate() {
             let m = &mut drive_msgs[b];
             plant.fill_drive(bus, source_ns, m);
@@ -695,11 +739,14 @@ fn reporter(
     let Ok(mut total) = HistSet::new(cfg.hist.highest_ns) else {
         return;
     };
+    // The published snapshots are of the whole run (window from the first interval's
+    // start), so `fieldctl latency` and the final report read as the run's figures.
+    total.start_ns = 0;
     let mut serializer = V2DeflateSerializer::new();
     let start_wall = std::time::SystemTime::now();
     let start_mono = monotonic_ns();
     let mut writer = match IntervalLogWriterBuilder::new()
-        .add_comment("fieldctl-kernel latency interval log, values in ns; tags: wake_lateness, step_compute, sample_age, sensor_to_actuator")
+        .add_comment("fieldctl-kernel latency interval log, values in ns; tags: wake_lateness, step_compute, sample_age, sensor_to_actuator, stage_link, stage_bridge, stage_ipc_wait, stage_bus")
         .with_start_time(start_wall)
         .begin_log_with(&mut hlog, &mut serializer)
     {
@@ -710,12 +757,7 @@ fn reporter(
         }
     };
     let counters = rd.counters();
-    let tags = [
-        "wake_lateness",
-        "step_compute",
-        "sample_age",
-        "sensor_to_actuator",
-    ];
+    let tags = hist::TAGS;
     let mut seq = 0u64;
     let period = Duration::from_nanos(cfg.hist.snapshot_period_ns);
     let mut next = std::time::Instant::now() + period;
@@ -755,11 +797,14 @@ fn reporter(
         next = std::time::Instant::now() + period;
         if let Some((set, end)) = rd.take(Duration::from_secs(2)) {
             seq += 1;
-            let snap = hist::snapshot(set, end, seq, counters);
+            if total.start_ns == 0 {
+                total.start_ns = set.start_ns;
+            }
+            total.add(set);
+            let snap = hist::snapshot(&total, end, seq, counters);
             if let Some((_, p)) = &publ {
                 let _ = ports::send(p, snap);
             }
-            total.add(set);
             write_interval(set, end, &mut writer);
         }
         if dump {
@@ -775,10 +820,13 @@ fn reporter(
     // SAFETY: `stop` is set only after `run_loop` returned.
     let last = unsafe { rd.final_active() };
     let end = monotonic_ns();
+    if total.start_ns == 0 {
+        total.start_ns = last.start_ns;
+    }
     total.add(last);
     seq += 1;
     if let Some((_, p)) = &publ {
-        let _ = ports::send(p, hist::snapshot(last, end, seq, counters));
+        let _ = ports::send(p, hist::snapshot(&total, end, seq, counters));
     }
     write_interval(last, end, &mut writer);
     drop(writer);

@@ -77,6 +77,26 @@ struct RawField {
     vfd: Option<RawVfd>,
     steer: Option<RawSteer>,
     imu: Option<RawImu>,
+    /// Injected faults of the sensor links and receiver clocks (tests, trials).
+    #[serde(default)]
+    fault: Vec<RawFault>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFault {
+    /// `"outage"`: the DTU buffers every fix from `at_s` for `duration_s`, then flushes
+    /// them at once; `"clock-step"`: the receiver's clock is off by `step_ms` from `at_s`
+    /// on (negative: it went back).
+    kind: String,
+    /// Tower (receiver) it applies to; all when absent.
+    #[serde(default)]
+    tower: Option<u64>,
+    at_s: f64,
+    #[serde(default)]
+    duration_s: Option<f64>,
+    #[serde(default)]
+    step_ms: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -135,7 +155,15 @@ struct RawFieldSection {
     /// Output rate of every emulated RTK receiver, Hz; overrides the scenario's.
     #[serde(default)]
     rtk_rate_hz: Option<f64>,
-    /// GPS week and time of week (s) of simulated time 0.
+    /// `"host"` (default): simulated time 0 is the host's UTC when the field starts,
+    /// so receivers stamp real UTC (at K = 1 the host clock and the field agree);
+    /// `"fixed"`: time 0 is `gps_week` / `gps_tow_s`.
+    #[serde(default)]
+    clock: Option<String>,
+    /// DTU delay range `[min, max]`, machine ms; overrides the scenario's sensor link.
+    #[serde(default)]
+    sensor_delay_ms: Option<[f64; 2]>,
+    /// GPS week and time of week (s) of simulated time 0 (`clock = "fixed"`).
     #[serde(default)]
     gps_week: Option<u16>,
     #[serde(default)]
@@ -268,12 +296,40 @@ pub struct FieldConfig {
     /// given, else the scenario's.
     pub rtk_period_s: Option<f64>,
     pub gnss_t0: GnssTime,
+    /// Take time 0 from the host's UTC at start (`field.clock = "host"`).
+    pub clock_from_host: bool,
+    /// DTU delay range override, s.
+    pub sensor_delay_s: Option<(f64, f64)>,
+    pub faults: Vec<LinkFault>,
     pub site_a: Lla,
     pub site_b: Lla,
     pub rtk: Vec<RtkSpec>,
     pub vfd: Option<VfdSpec>,
     pub steer: Option<SteerSpec>,
     pub imu: Option<ImuSpec>,
+}
+
+/// An injected sensor-link or receiver-clock fault.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FaultKind {
+    /// Fixes sent in `[at_s, at_s + duration_s)` are held and flushed at its end.
+    Outage { duration_s: f64 },
+    /// The receiver's time stamps are off by `step_ms` from `at_s` on.
+    ClockStep { step_ms: f64 },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkFault {
+    /// `None`: every tower.
+    pub tower: Option<usize>,
+    pub at_s: f64,
+    pub kind: FaultKind,
+}
+
+impl LinkFault {
+    pub fn applies(&self, tower: usize) -> bool {
+        self.tower.is_none_or(|t| t == tower)
+    }
 }
 
 /// Names accepted in `rtk.messages`: the rtk-bridge's names and their kind bits.
@@ -388,6 +444,61 @@ impl RawField {
                 value: gnss_t0.gps_week.to_string(),
                 allowed: "0 ..= 9999".into(),
             });
+        }
+
+        let clock_from_host = match f.clock.as_deref().unwrap_or("host") {
+            "host" => true,
+            "fixed" => false,
+            other => {
+                return Err(invalid(
+                    "field.clock",
+                    format!("unknown clock {other:?}, allowed \"host\" or \"fixed\""),
+                ));
+            }
+        };
+        let sensor_delay_s = match f.sensor_delay_ms {
+            None => None,
+            Some([lo, hi]) => {
+                let lo = range("field.sensor_delay_ms[0]", lo, 0.0, 10_000.0)?;
+                let hi = range("field.sensor_delay_ms[1]", hi, lo, 10_000.0)?;
+                Some((lo / 1e3, hi / 1e3))
+            }
+        };
+        let mut faults = Vec::new();
+        for (i, raw) in self.fault.iter().enumerate() {
+            let key = |k: &str| format!("fault[{i}].{k}");
+            let at_s = range(&key("at_s"), raw.at_s, 0.0, 1e6)?;
+            let tower = match raw.tower {
+                None => None,
+                Some(t) => Some(range(&key("tower"), t as f64, 0.0, 7.0)? as usize),
+            };
+            let kind = match raw.kind.as_str() {
+                "outage" => FaultKind::Outage {
+                    duration_s: range(
+                        &key("duration_s"),
+                        raw.duration_s
+                            .ok_or_else(|| invalid(&key("duration_s"), "missing for an outage"))?,
+                        0.001,
+                        3600.0,
+                    )?,
+                },
+                "clock-step" => FaultKind::ClockStep {
+                    step_ms: range(
+                        &key("step_ms"),
+                        raw.step_ms
+                            .ok_or_else(|| invalid(&key("step_ms"), "missing for a clock-step"))?,
+                        -86_400_000.0,
+                        86_400_000.0,
+                    )?,
+                },
+                other => {
+                    return Err(invalid(
+                        &key("kind"),
+                        format!("unknown fault {other:?}, allowed \"outage\" or \"clock-step\""),
+                    ));
+                }
+            };
+            faults.push(LinkFault { tower, at_s, kind });
         }
 
         let s = &self.site;
@@ -645,6 +756,9 @@ impl RawField {
             sensor_link_delay: f.sensor_link_delay.unwrap_or(true),
             rtk_period_s,
             gnss_t0,
+            clock_from_host,
+            sensor_delay_s,
+            faults,
             site_a,
             site_b,
             rtk,

@@ -7,7 +7,10 @@
 
 use super::config::{EndpointSpec, FieldConfig, RtkSpec};
 use super::endpoint::{Endpoint, wait_any};
-use super::{Ending, FieldError, RunOptions, RunSetup, prepare_run, resolve, signal, write_atomic};
+use super::{
+    Ending, FieldClock, FieldError, RunOptions, RunSetup, outage_end, prepare_run, resolve, signal,
+    write_atomic,
+};
 use crate::irrigator::{IrrigatorPlant, IrrigatorRunInfo, TowerPose};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{IrrigatorReport, Stats, TimeRow};
@@ -163,6 +166,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         k_scale,
         run_dir,
         ready_path,
+        clock_path,
     } = prepare_run(cfg, opts)?;
 
     let (enu, nav) =
@@ -209,11 +213,10 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
             baseline_m: irr.antenna_baseline_m,
             ..EmulatorConfig::default()
         });
-        let link = Link::new(
-            irr.link.sensor_min_s,
-            irr.link.sensor_max_s,
-            Stream::new(seed, stream::SENSOR_LINK + i as u64),
-        );
+        let (lo, hi) = cfg
+            .sensor_delay_s
+            .unwrap_or((irr.link.sensor_min_s, irr.link.sensor_max_s));
+        let link = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK + i as u64));
         towers.push(Tower {
             spec: spec.clone(),
             endpoint,
@@ -273,6 +276,8 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
     if let Some((ep, _, _)) = &vfd {
         let _ = writeln!(ready, "{}", ep.describe());
     }
+    // The clock file first: a bridge started on the ready file reads it at once.
+    let clock = FieldClock::start(cfg, k_scale, &clock_path)?;
     write_atomic(&ready_path, &ready)?;
     if opts.progress {
         eprint!("fieldsim: ready ({}):\n{ready}", ready_path.display());
@@ -301,7 +306,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
     let patches = &irr.patches;
     let mut next_progress = Instant::now() + Duration::from_secs(10);
 
-    let start = Instant::now();
+    let start = clock.start;
     let mut k: u64 = 0;
     loop {
         if signal::requested() {
@@ -426,12 +431,13 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
                 tw.emu.set_quality(q);
                 tw.emu.set_heading_quality(q);
                 let truth = truth_of(&enu, &nav, f, speed)?;
-                let when = cfg.gnss_t0.plus_ms((f.t * 1e3).round() as u32);
+                let when = clock.stamp(cfg, i, f.t);
                 if let Ok(n) = tw.emu.epoch(&truth, when, &mut epoch_buf) {
                     tw.epochs += 1;
                     let bytes = epoch_buf[..n].to_vec();
-                    if tw.delay {
-                        tw.link.send(t, bytes);
+                    let held = outage_end(cfg, i, t);
+                    if tw.delay || held.is_some() {
+                        tw.link.send_not_before(t, bytes, held.unwrap_or(t));
                     } else {
                         tw.endpoint.send(&bytes);
                     }

@@ -31,6 +31,11 @@ pub mod sprayer;
 pub use config::{FieldConfig, FieldConfigError};
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use config::FaultKind;
+use io_bridge::gnss::clock::{HostClocks, SimAnchor};
+use io_bridge::gnss::emulator::GnssTime;
 
 /// The field could not run.
 #[derive(Debug, thiserror::Error)]
@@ -79,6 +84,90 @@ pub(crate) struct RunSetup {
     pub k_scale: f64,
     pub run_dir: PathBuf,
     pub ready_path: PathBuf,
+    /// `<run_dir>/<name>.clock`: the field's clock relation for the rtk-bridges.
+    pub clock_path: PathBuf,
+}
+
+/// Unix ms of the GPS epoch 1980-01-06.
+const GPS_EPOCH_UNIX_MS: i64 = 315_964_800_000;
+const WEEK_MS: i64 = 604_800_000;
+
+/// GPS time of a UTC instant (Unix ms) with `leap` GPS - UTC seconds.
+pub fn gnss_time_of_unix_ms(utc_ms: i64, leap: u8) -> GnssTime {
+    let gps = utc_ms - GPS_EPOCH_UNIX_MS + i64::from(leap) * 1000;
+    GnssTime {
+        gps_week: gps.div_euclid(WEEK_MS) as u16,
+        gps_tow_ms: gps.rem_euclid(WEEK_MS) as u32,
+        leap_seconds: leap,
+    }
+}
+
+/// UTC (Unix ms) of a GPS time.
+pub fn unix_ms_of_gnss_time(t: &GnssTime) -> i64 {
+    i64::from(t.gps_week) * WEEK_MS + i64::from(t.gps_tow_ms) - i64::from(t.leap_seconds) * 1000
+        + GPS_EPOCH_UNIX_MS
+}
+
+/// The field's clock: plant time `t` was measured at CLOCK_MONOTONIC
+/// `anchor.mono_ns_t0 + t / K` and is stamped `gnss_t0 + t` by the receivers. The
+/// relation is written to the clock file before the ready file, so a bridge that waits
+/// for the ready file always finds it.
+pub(crate) struct FieldClock {
+    pub start: Instant,
+    pub gnss_t0: GnssTime,
+}
+
+impl FieldClock {
+    pub fn start(cfg: &FieldConfig, k_scale: f64, path: &Path) -> Result<Self, FieldError> {
+        let host = HostClocks::now();
+        let start = Instant::now();
+        let gnss_t0 = if cfg.clock_from_host {
+            gnss_time_of_unix_ms(
+                host.realtime_ns.div_euclid(1_000_000),
+                cfg.gnss_t0.leap_seconds,
+            )
+        } else {
+            cfg.gnss_t0
+        };
+        let anchor = SimAnchor {
+            mono_ns_t0: host.mono_ns,
+            utc_ms_t0: unix_ms_of_gnss_time(&gnss_t0),
+            time_scale: k_scale,
+        };
+        write_atomic(path, &anchor.to_text())?;
+        Ok(Self { start, gnss_t0 })
+    }
+
+    /// The receiver time stamp of a fix of `tower` measured at plant time `t_s`, with
+    /// any injected clock step.
+    pub fn stamp(&self, cfg: &FieldConfig, tower: usize, t_s: f64) -> GnssTime {
+        let step: f64 = cfg
+            .faults
+            .iter()
+            .filter(|f| f.applies(tower) && t_s >= f.at_s)
+            .map(|f| match f.kind {
+                FaultKind::ClockStep { step_ms } => step_ms,
+                FaultKind::Outage { .. } => 0.0,
+            })
+            .sum();
+        let ms = (t_s * 1e3 + step).round().max(0.0);
+        self.gnss_t0.plus_ms(ms as u32)
+    }
+}
+
+/// End of an injected link outage of `tower` that plant time `t_s` falls in: a fix
+/// sent then is held by the DTU until that time.
+pub(crate) fn outage_end(cfg: &FieldConfig, tower: usize, t_s: f64) -> Option<f64> {
+    cfg.faults
+        .iter()
+        .filter(|f| f.applies(tower))
+        .filter_map(|f| match f.kind {
+            FaultKind::Outage { duration_s } if t_s >= f.at_s && t_s < f.at_s + duration_s => {
+                Some(f.at_s + duration_s)
+            }
+            _ => None,
+        })
+        .reduce(f64::max)
 }
 
 pub(crate) fn prepare_run(cfg: &FieldConfig, opts: &RunOptions) -> Result<RunSetup, FieldError> {
@@ -96,11 +185,14 @@ pub(crate) fn prepare_run(cfg: &FieldConfig, opts: &RunOptions) -> Result<RunSet
     })?;
     let ready_path = run_dir.join(format!("{name}.ready"));
     let _ = std::fs::remove_file(&ready_path);
+    let clock_path = run_dir.join(format!("{name}.clock"));
+    let _ = std::fs::remove_file(&clock_path);
     signal::install().map_err(FieldError::Signal)?;
     Ok(RunSetup {
         k_scale,
         run_dir,
         ready_path,
+        clock_path,
     })
 }
 

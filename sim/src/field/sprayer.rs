@@ -17,7 +17,10 @@
 
 use super::config::{EndpointSpec, FieldConfig};
 use super::endpoint::{Endpoint, wait_any};
-use super::{Ending, FieldError, RunOptions, RunSetup, prepare_run, resolve, signal, write_atomic};
+use super::{
+    Ending, FieldClock, FieldError, RunOptions, RunSetup, outage_end, prepare_run, resolve, signal,
+    write_atomic,
+};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{Stats, paper_sprayer};
 use crate::scenario::{FixKind, Machine};
@@ -344,6 +347,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         k_scale,
         run_dir,
         ready_path,
+        clock_path,
     } = prepare_run(cfg, opts)?;
     let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
     let (enu, nav) = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
@@ -384,11 +388,10 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
                 attitude_sentence: spec.attitude_sentence,
                 ..EmulatorConfig::default()
             });
-            let link: Link<Vec<u8>> = Link::new(
-                sc.link.sensor_min_s,
-                sc.link.sensor_max_s,
-                Stream::new(seed, stream::SENSOR_LINK),
-            );
+            let (lo, hi) = cfg
+                .sensor_delay_s
+                .unwrap_or((sc.link.sensor_min_s, sc.link.sensor_max_s));
+            let link: Link<Vec<u8>> = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK));
             Some((ep, rx, emu, link, f64::NEG_INFINITY))
         }
     };
@@ -430,6 +433,8 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
     {
         let _ = writeln!(ready, "{}", ep.describe());
     }
+    // The clock file first: a bridge started on the ready file reads it at once.
+    let clock = FieldClock::start(cfg, k_scale, &clock_path)?;
     write_atomic(&ready_path, &ready)?;
     if opts.progress {
         eprint!("fieldsim: ready ({}):\n{ready}", ready_path.display());
@@ -463,7 +468,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
     let mut next_progress = Instant::now() + Duration::from_secs(10);
     let mut series = Vec::new();
 
-    let start_wall = Instant::now();
+    let start_wall = clock.start;
     let mut k: u64 = 0;
     loop {
         if signal::requested() {
@@ -618,11 +623,12 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
                     vel_e_mps: v * h_enu.cos(),
                     vel_d_mps: 0.0,
                 };
-                let when = cfg.gnss_t0.plus_ms((f.t * 1e3).round() as u32);
+                let when = clock.stamp(cfg, 0, f.t);
                 if let Ok(n) = emu.epoch(&truth, when, &mut epoch_buf) {
                     rtk_epochs += 1;
-                    if cfg.sensor_link_delay {
-                        link.send(t, epoch_buf[..n].to_vec());
+                    let held = outage_end(cfg, 0, t);
+                    if cfg.sensor_link_delay || held.is_some() {
+                        link.send_not_before(t, epoch_buf[..n].to_vec(), held.unwrap_or(t));
                     } else {
                         ep.send(&epoch_buf[..n]);
                     }

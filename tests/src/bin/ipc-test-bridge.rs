@@ -115,7 +115,10 @@ fn main() -> anyhow::Result<()> {
                 let sim_ms = ((now - start) as f64 / 1e6 * a.time_scale) as u64;
                 let s = RtkSample {
                     seq,
+                    epoch_mono_ns: now,
+                    epoch_source: fieldctl_ipc::EpochSource::SimField.code(),
                     receive_mono_ns: now,
+                    publish_mono_ns: now,
                     receiver_time_ms: sim_ms,
                     lat_deg: 40.0,
                     lon_deg: -96.0,
