@@ -5,10 +5,12 @@
 //! - [`names`]: service names `fieldctl/<instance>/...` and their validation;
 //! - [`ports`]: nodes, publishers and subscribers opened with the shared QoS;
 //! - [`lock`]: one process per instance and role;
-//! - [`time`]: CLOCK_MONOTONIC stamps, `time::monotonic_ns`.
+//! - [`time`]: CLOCK_MONOTONIC stamps, `time::monotonic_ns`;
+//! - [`exit`]: how every binary ends (an error is one `error:` line, no backtrace).
 //!
 //! See `docs/ipc.md` for the service table and the rules of the contract.
 
+pub mod exit;
 pub mod lock;
 pub mod msg;
 pub mod names;

@@ -76,7 +76,11 @@ fn emit(text: &str) -> Result<()> {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Field {

@@ -16,6 +16,20 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+/// A TOML error as one line, `line L, column C: <message>` (the parser's own `Display`
+/// quotes the source over several lines).
+fn toml_error(text: &str, e: &toml::de::Error) -> String {
+    let msg = e.message().trim();
+    match e.span().and_then(|s| text.get(..s.start)) {
+        Some(before) => {
+            let line = before.matches('\n').count() + 1;
+            let col = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            format!("TOML error at line {line}, column {col}: {msg}")
+        }
+        None => format!("TOML error: {msg}"),
+    }
+}
+
 /// A validation or parse error; every variant names the field.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ConfigError {
@@ -346,7 +360,8 @@ impl StackConfig {
     }
 
     pub fn parse(text: &str, config_dir: PathBuf) -> Result<Self, ConfigError> {
-        let raw: RawStack = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let raw: RawStack =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(toml_error(text, &e)))?;
         Self::from_raw(raw, config_dir)
     }
 
@@ -727,6 +742,22 @@ pub fn expand(s: &str, v: &Vars<'_>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn toml_errors_are_one_line_with_position() {
+        let e = StackConfig::parse("[stack\nname = 1\n", PathBuf::new()).unwrap_err();
+        let ConfigError::Parse(m) = &e else {
+            panic!("{e:?}")
+        };
+        assert!(!m.contains('\n'), "{m}");
+        assert!(m.starts_with("TOML error at line 1, column 7: "), "{m}");
+        let e = StackConfig::parse("[stack]\nname = \"t\"\n", PathBuf::new()).unwrap_err();
+        let m = e.to_string();
+        assert!(
+            !m.contains('\n') && m.contains("missing field `instance`"),
+            "{m}"
+        );
+    }
 
     const GOOD: &str = r#"
 [stack]

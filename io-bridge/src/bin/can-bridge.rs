@@ -17,7 +17,11 @@ struct Cli {
     common: CommonArgs,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     process::init_tracing();
     let cli = Cli::parse();
     let path = &cli.common.config;

@@ -58,7 +58,11 @@ impl ErrorLog {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         // Colour codes only on a terminal, not in the supervisor's log files.

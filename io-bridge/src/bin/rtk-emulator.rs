@@ -173,7 +173,11 @@ fn gps_now(period_ms: u32, leap: u8) -> GnssTime {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     if !(0.1..=100.0).contains(&args.rate_hz) {
         bail!("--rate-hz {}: allowed 0.1..=100", args.rate_hz);

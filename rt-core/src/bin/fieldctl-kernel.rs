@@ -35,7 +35,11 @@ static CONTROL: Control = Control {
     dump: std::sync::atomic::AtomicBool::new(false),
 };
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -76,7 +76,11 @@ enum Cmd {
     CheckHost(supervisor::host_check::CheckHostArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let socket = cli
         .socket
