@@ -2,22 +2,27 @@
 //!
 //! Each check reads one thing the kernel loop depends on (PREEMPT_RT, the rtprio and
 //! memlock limits, the CPU frequency governor, isolated CPUs, the iceoryx2 root
-//! directory, systemd-logind's `RemoveIPC`) and says `ok` or `warn`, with how to fix a
-//! warning. Every file is read below a filesystem root (normally `/`), so the parsers and
+//! directory, systemd-logind's `RemoveIPC`, the clock discipline) and says `ok`, `warn`
+//! or `fail`, with how to fix a warning. Every file is read below a filesystem root (normally `/`), so the parsers and
 //! the checks run in tests against sample trees; the resource limits come from
 //! `getrlimit(2)` for this process, or from `/proc/<pid>/limits` of a running service.
 //!
-//! Nothing here fails: a file that cannot be read is itself a finding.
+//! The clock check reads the live kernel (`adjtimex(2)`, read only) and, when installed,
+//! `chronyc -c tracking`; the latency budget is counted from the GNSS measurement epoch,
+//! so a clock error that is large against the budget is a `fail`. It is the only check
+//! that can fail; a file that cannot be read is itself a finding, not an error.
 
 use std::fmt;
 use std::fs;
 use std::path::{Path, PathBuf};
 
 /// Verdict of one check.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Status {
     Ok,
     Warn,
+    /// Refused: the stack must not run on this host as it is.
+    Fail,
 }
 
 impl fmt::Display for Status {
@@ -25,6 +30,7 @@ impl fmt::Display for Status {
         f.pad(match self {
             Status::Ok => "ok",
             Status::Warn => "warn",
+            Status::Fail => "fail",
         })
     }
 }
@@ -37,7 +43,7 @@ pub struct Finding {
     pub status: Status,
     /// What was found.
     pub detail: String,
-    /// How to fix it (present for every warning).
+    /// How to fix it (present for every warning and failure).
     pub fix: Option<String>,
 }
 
@@ -76,6 +82,9 @@ pub struct Options {
     /// Read the limits of this running process (`/proc/<pid>/limits`, e.g. the
     /// supervisor service) instead of this process's own `getrlimit`.
     pub pid: Option<u32>,
+    /// Check the live clock discipline against these limits (`None`: not checked, e.g.
+    /// when inspecting a mounted image).
+    pub clock: Option<ClockLimits>,
 }
 
 impl Default for Options {
@@ -86,6 +95,7 @@ impl Default for Options {
             memlock_min_bytes: 256 * 1024 * 1024,
             kernel_cpus: Vec::new(),
             pid: None,
+            clock: None,
         }
     }
 }
@@ -662,6 +672,505 @@ pub fn check_remove_ipc(root: &Path) -> Finding {
     }
 }
 
+// ---------------------------------------------------------------------------------------
+// Clock discipline: the latency budget is counted from the receiver's measurement epoch,
+// so CLOCK_REALTIME must agree with GNSS time (docs/deployment.md, "Clock discipline").
+// ---------------------------------------------------------------------------------------
+
+/// `adjtimex(2)` return values (the clock state) and `status` bits, from
+/// `<linux/timex.h>` (kernel ABI; the same on every architecture).
+pub mod timex {
+    pub const TIME_OK: i32 = 0;
+    pub const TIME_INS: i32 = 1;
+    pub const TIME_DEL: i32 = 2;
+    pub const TIME_OOP: i32 = 3;
+    pub const TIME_WAIT: i32 = 4;
+    pub const TIME_ERROR: i32 = 5;
+
+    pub const STA_PLL: i32 = 0x0001;
+    pub const STA_PPSFREQ: i32 = 0x0002;
+    pub const STA_PPSTIME: i32 = 0x0004;
+    pub const STA_FLL: i32 = 0x0008;
+    pub const STA_INS: i32 = 0x0010;
+    pub const STA_DEL: i32 = 0x0020;
+    pub const STA_UNSYNC: i32 = 0x0040;
+    pub const STA_FREQHOLD: i32 = 0x0080;
+    pub const STA_PPSSIGNAL: i32 = 0x0100;
+    pub const STA_PPSJITTER: i32 = 0x0200;
+    pub const STA_PPSWANDER: i32 = 0x0400;
+    pub const STA_PPSERROR: i32 = 0x0800;
+    pub const STA_CLOCKERR: i32 = 0x1000;
+    pub const STA_NANO: i32 = 0x2000;
+
+    /// The PPS-related bits, by name.
+    pub const PPS_BITS: [(i32, &str); 6] = [
+        (STA_PPSSIGNAL, "PPSSIGNAL"),
+        (STA_PPSFREQ, "PPSFREQ"),
+        (STA_PPSTIME, "PPSTIME"),
+        (STA_PPSJITTER, "PPSJITTER"),
+        (STA_PPSWANDER, "PPSWANDER"),
+        (STA_PPSERROR, "PPSERROR"),
+    ];
+}
+
+/// The kernel's NTP state, as `adjtimex(2)` with `modes = 0` (read only) reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KernelClock {
+    /// Return value of `adjtimex`: `TIME_OK` .. `TIME_ERROR`.
+    pub state: i32,
+    /// `timex.status` bits (`STA_*`).
+    pub status: i32,
+    /// Phase offset still to be corrected, ns (µs in the struct unless `STA_NANO`).
+    pub offset_ns: i64,
+    /// Maximum error bound set by the time daemon and grown by the kernel (500 ppm), µs.
+    pub maxerror_us: i64,
+    /// Estimated error, µs.
+    pub esterror_us: i64,
+    /// Frequency correction, ppm.
+    pub freq_ppm: f64,
+    /// PPS jitter, ns (kernel PPS discipline only).
+    pub pps_jitter_ns: i64,
+    /// PPS calibration intervals / errors / jitter limit exceeded / stability exceeded.
+    pub pps_counts: [i64; 4],
+}
+
+impl KernelClock {
+    /// From a `timex` filled by `adjtimex(2)` and its return value.
+    // `c_long` is `i64` here but `i32` on 32-bit targets
+    #[allow(clippy::useless_conversion)]
+    pub fn from_timex(state: libc::c_int, tx: &libc::timex) -> Self {
+        let nano = tx.status & timex::STA_NANO != 0;
+        let to_ns = |v: i64| if nano { v } else { v.saturating_mul(1000) };
+        KernelClock {
+            state,
+            status: tx.status,
+            offset_ns: to_ns(i64::from(tx.offset)),
+            maxerror_us: i64::from(tx.maxerror),
+            esterror_us: i64::from(tx.esterror),
+            freq_ppm: tx.freq as f64 / 65536.0,
+            pps_jitter_ns: to_ns(i64::from(tx.jitter)),
+            pps_counts: [
+                i64::from(tx.calcnt),
+                i64::from(tx.errcnt),
+                i64::from(tx.jitcnt),
+                i64::from(tx.stbcnt),
+            ],
+        }
+    }
+
+    /// The kernel says the clock is not synchronised.
+    pub fn unsynchronised(&self) -> bool {
+        self.status & timex::STA_UNSYNC != 0
+    }
+
+    /// Error bound of CLOCK_REALTIME, ms: the maximum error plus the offset still to be
+    /// slewed.
+    pub fn error_ms(&self) -> f64 {
+        self.maxerror_us as f64 / 1e3 + (self.offset_ns as f64 / 1e6).abs()
+    }
+
+    /// A leap second is announced (`STA_INS`/`STA_DEL`) or being inserted.
+    pub fn leap(&self) -> Option<&'static str> {
+        match self.state {
+            timex::TIME_OOP => return Some("leap second in progress"),
+            timex::TIME_WAIT => return Some("leap second just occurred"),
+            _ => {}
+        }
+        if self.status & timex::STA_INS != 0 {
+            Some("leap second insertion pending at the end of the UTC day")
+        } else if self.status & timex::STA_DEL != 0 {
+            Some("leap second deletion pending at the end of the UTC day")
+        } else {
+            None
+        }
+    }
+}
+
+/// Read the kernel's NTP state (`adjtimex` with `modes = 0`: changes nothing, needs no
+/// privilege).
+pub fn read_kernel_clock() -> Result<KernelClock, String> {
+    // SAFETY: an all-zero timex is a valid value (modes = 0: read only).
+    let mut tx: libc::timex = unsafe { std::mem::zeroed() };
+    // SAFETY: adjtimex fills the one timex struct we own.
+    let state = unsafe { libc::adjtimex(&mut tx) };
+    if state < 0 {
+        return Err(format!("adjtimex: {}", std::io::Error::last_os_error()));
+    }
+    Ok(KernelClock::from_timex(state, &tx))
+}
+
+/// Clock error limits against the latency budget.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClockLimits {
+    /// Sensor-epoch-to-drive-ack budget, ms.
+    pub budget_ms: f64,
+    /// Above this the clock check warns, ms.
+    pub warn_ms: f64,
+    /// Above this the clock check fails, ms.
+    pub fail_ms: f64,
+}
+
+/// Default budget, ms (`[budget] total_ms`).
+pub const DEFAULT_BUDGET_MS: f64 = 440.0;
+
+impl ClockLimits {
+    /// `warn` above budget / 44 (10 ms of 440 ms, 2.3 %), `fail` above budget / 10
+    /// (44 ms of 440 ms).
+    pub fn for_budget(budget_ms: f64) -> Self {
+        ClockLimits {
+            budget_ms,
+            warn_ms: budget_ms / 44.0,
+            fail_ms: budget_ms / 10.0,
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "warn > {:.1} ms, fail > {:.1} ms of the {:.0} ms budget",
+            self.warn_ms, self.fail_ms, self.budget_ms
+        )
+    }
+
+    fn grade(&self, error_ms: f64) -> Status {
+        if !error_ms.is_finite() || error_ms > self.fail_ms {
+            Status::Fail
+        } else if error_ms > self.warn_ms {
+            Status::Warn
+        } else {
+            Status::Ok
+        }
+    }
+}
+
+const CLOCK_FIX: &str = "discipline the clock to the RTK receiver: chrony with the receiver's NMEA \
+                         and PPS as refclocks (deploy/etc/chrony/conf.d/fieldctl-gnss.conf, \
+                         docs/deployment.md 'Clock discipline'); a receiver without usable time \
+                         needs clock = \"arrival\" in its rtk-bridge config";
+
+fn fmt_ms(ms: f64) -> String {
+    if ms.abs() < 1.0 {
+        format!("{:.3} ms", ms)
+    } else {
+        format!("{:.1} ms", ms)
+    }
+}
+
+/// The kernel's clock state against the limits: `fail` when unsynchronised or the error
+/// bound is above `fail_ms`, `warn` above `warn_ms`, on `TIME_ERROR` (e.g. a PPS
+/// discipline without its signal) and on a pending leap second.
+pub fn evaluate_kernel_clock(k: &KernelClock, lim: &ClockLimits) -> Finding {
+    const CHECK: &str = "clock-sync";
+    let mut parts = Vec::new();
+    parts.push(if k.unsynchronised() {
+        "NOT synchronised (STA_UNSYNC)".to_string()
+    } else {
+        "synchronised".to_string()
+    });
+    parts.push(format!(
+        "max error {}, est. error {}, offset {}, freq {:+.3} ppm",
+        fmt_ms(k.maxerror_us as f64 / 1e3),
+        fmt_ms(k.esterror_us as f64 / 1e3),
+        fmt_ms(k.offset_ns as f64 / 1e6),
+        k.freq_ppm
+    ));
+    let pps: Vec<&str> = timex::PPS_BITS
+        .iter()
+        .filter(|(b, _)| k.status & b != 0)
+        .map(|(_, n)| *n)
+        .collect();
+    if !pps.is_empty() || k.pps_counts.iter().any(|&c| c != 0) {
+        let bits = if pps.is_empty() {
+            "no PPS bits".to_string()
+        } else {
+            pps.join("|")
+        };
+        parts.push(format!(
+            "kernel PPS: {bits}, jitter {}, cal/err/jit/stb {}/{}/{}/{}",
+            fmt_ms(k.pps_jitter_ns as f64 / 1e6),
+            k.pps_counts[0],
+            k.pps_counts[1],
+            k.pps_counts[2],
+            k.pps_counts[3]
+        ));
+    }
+    let mut status = if k.unsynchronised() {
+        Status::Fail
+    } else {
+        lim.grade(k.error_ms())
+    };
+    if k.state == timex::TIME_ERROR && !k.unsynchronised() {
+        parts.push("clock state TIME_ERROR".to_string());
+        status = status.max(Status::Warn);
+    }
+    if let Some(l) = k.leap() {
+        parts.push(l.to_string());
+        status = status.max(Status::Warn);
+    }
+    parts.push(lim.describe());
+    let detail = parts.join("; ");
+    match status {
+        Status::Ok => Finding::ok(CHECK, detail),
+        s => Finding {
+            check: CHECK,
+            status: s,
+            detail,
+            fix: Some(CLOCK_FIX.to_string()),
+        },
+    }
+}
+
+/// Leap status of `chronyc tracking`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ChronyLeap {
+    Normal,
+    InsertSecond,
+    DeleteSecond,
+    NotSynchronised,
+    Other(String),
+}
+
+impl ChronyLeap {
+    fn parse(s: &str) -> Self {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "normal" => ChronyLeap::Normal,
+            "insert second" => ChronyLeap::InsertSecond,
+            "delete second" => ChronyLeap::DeleteSecond,
+            "not synchronised" | "not synchronized" | "unsynchronised" | "unsynchronized" => {
+                ChronyLeap::NotSynchronised
+            }
+            _ => ChronyLeap::Other(s.trim().to_string()),
+        }
+    }
+}
+
+/// One `chronyc -c tracking` line (seconds and ppm as chrony prints them).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChronyTracking {
+    pub ref_id: u32,
+    /// Reference name or address (`NMEA`, `PPS`, `192.0.2.1`); may be empty.
+    pub name: String,
+    pub stratum: u32,
+    /// Time of the last measurement, s since the Unix epoch.
+    pub ref_time_s: f64,
+    /// Current offset of the system clock (chrony's sign: positive = slow), s.
+    pub system_offset_s: f64,
+    pub last_offset_s: f64,
+    pub rms_offset_s: f64,
+    pub freq_ppm: f64,
+    pub residual_freq_ppm: f64,
+    pub skew_ppm: f64,
+    pub root_delay_s: f64,
+    pub root_dispersion_s: f64,
+    pub update_interval_s: f64,
+    pub leap: ChronyLeap,
+}
+
+impl ChronyTracking {
+    /// |system time offset| + RMS offset, ms.
+    pub fn error_ms(&self) -> f64 {
+        (self.system_offset_s.abs() + self.rms_offset_s.abs()) * 1e3
+    }
+}
+
+/// Parse the CSV of `chronyc -c tracking`: RefID (hex), name/IP, stratum, ref time
+/// (epoch s), system time offset, last offset, RMS offset (s), frequency, residual
+/// frequency, skew (ppm), root delay, root dispersion, update interval (s), leap status.
+/// The first non-empty line counts; a name containing commas is tolerated (the other 13
+/// fields are taken from both ends).
+pub fn parse_chrony_tracking(csv: &str) -> Result<ChronyTracking, String> {
+    let line = csv
+        .lines()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .ok_or("empty output")?;
+    let f: Vec<&str> = line.split(',').map(str::trim).collect();
+    if f.len() < 14 {
+        return Err(format!(
+            "{} fields, expected 14 in {line:?} (chronyc -c tracking)",
+            f.len()
+        ));
+    }
+    let n = f.len();
+    let tail = &f[n - 12..];
+    let num = |i: usize, what: &str| -> Result<f64, String> {
+        tail[i]
+            .parse::<f64>()
+            .map_err(|_| format!("bad {what} {:?} in {line:?}", tail[i]))
+    };
+    Ok(ChronyTracking {
+        ref_id: u32::from_str_radix(f[0], 16)
+            .map_err(|_| format!("bad reference ID {:?} in {line:?}", f[0]))?,
+        name: f[1..n - 12].join(","),
+        stratum: tail[0]
+            .parse()
+            .map_err(|_| format!("bad stratum {:?} in {line:?}", tail[0]))?,
+        ref_time_s: num(1, "reference time")?,
+        system_offset_s: num(2, "system time offset")?,
+        last_offset_s: num(3, "last offset")?,
+        rms_offset_s: num(4, "RMS offset")?,
+        freq_ppm: num(5, "frequency")?,
+        residual_freq_ppm: num(6, "residual frequency")?,
+        skew_ppm: num(7, "skew")?,
+        root_delay_s: num(8, "root delay")?,
+        root_dispersion_s: num(9, "root dispersion")?,
+        update_interval_s: num(10, "update interval")?,
+        leap: ChronyLeap::parse(tail[11]),
+    })
+}
+
+/// chrony's tracking against the limits: `fail` / `warn` when |offset| + RMS offset is
+/// above the limits, `warn` when chronyd is not synchronised or a leap second is pending.
+pub fn evaluate_chrony(t: &ChronyTracking, lim: &ClockLimits) -> Finding {
+    const CHECK: &str = "chrony";
+    let name = if t.name.is_empty() {
+        format!("{:08X}", t.ref_id)
+    } else {
+        t.name.clone()
+    };
+    let mut detail = format!(
+        "reference {name} stratum {}, system offset {}, RMS offset {}, root delay {}, \
+         root dispersion {}, leap {}",
+        t.stratum,
+        fmt_ms(t.system_offset_s * 1e3),
+        fmt_ms(t.rms_offset_s * 1e3),
+        fmt_ms(t.root_delay_s * 1e3),
+        fmt_ms(t.root_dispersion_s * 1e3),
+        match &t.leap {
+            ChronyLeap::Normal => "normal",
+            ChronyLeap::InsertSecond => "insert second pending",
+            ChronyLeap::DeleteSecond => "delete second pending",
+            ChronyLeap::NotSynchronised => "not synchronised",
+            ChronyLeap::Other(s) => s.as_str(),
+        }
+    );
+    let status = match t.leap {
+        ChronyLeap::NotSynchronised => Status::Warn,
+        ChronyLeap::InsertSecond | ChronyLeap::DeleteSecond | ChronyLeap::Other(_) => {
+            lim.grade(t.error_ms()).max(Status::Warn)
+        }
+        ChronyLeap::Normal => lim.grade(t.error_ms()),
+    };
+    if t.stratum > 1 && t.leap != ChronyLeap::NotSynchronised {
+        detail.push_str(" (a network server, not a local GNSS refclock)");
+    }
+    detail.push_str(&format!(
+        "; |offset| + RMS {}; {}",
+        fmt_ms(t.error_ms()),
+        lim.describe()
+    ));
+    match status {
+        Status::Ok => Finding::ok(CHECK, detail),
+        s => Finding {
+            check: CHECK,
+            status: s,
+            detail,
+            fix: Some(CLOCK_FIX.to_string()),
+        },
+    }
+}
+
+/// How long `chronyc` may take before it is killed.
+pub const CHRONYC_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// `program` found in a `PATH`-style list of directories.
+pub fn find_in_path(program: &str, path: &std::ffi::OsStr) -> Option<PathBuf> {
+    use std::os::unix::fs::PermissionsExt;
+    std::env::split_paths(path)
+        .map(|d| d.join(program))
+        .find(|p| fs::metadata(p).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0))
+}
+
+/// Run `<chronyc> -n -c tracking`, killed after `timeout`; returns its stdout.
+pub fn run_chronyc(chronyc: &Path, timeout: std::time::Duration) -> Result<String, String> {
+    use std::process::{Command, Stdio};
+    let spawn = || {
+        Command::new(chronyc)
+            .args(["-n", "-c", "tracking"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+    };
+    // a just-written executable can be busy while another thread forks (ETXTBSY)
+    let mut child = {
+        let mut tries = 0;
+        loop {
+            match spawn() {
+                Err(e) if e.raw_os_error() == Some(libc::ETXTBSY) && tries < 20 => {
+                    tries += 1;
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+                r => break r.map_err(|e| format!("cannot run {}: {e}", chronyc.display()))?,
+            }
+        }
+    };
+    let start = std::time::Instant::now();
+    loop {
+        match child.try_wait() {
+            Ok(Some(_)) => break,
+            Ok(None) if start.elapsed() >= timeout => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!(
+                    "{} did not answer within {:.1} s (killed)",
+                    chronyc.display(),
+                    timeout.as_secs_f64()
+                ));
+            }
+            Ok(None) => std::thread::sleep(std::time::Duration::from_millis(20)),
+            Err(e) => return Err(format!("waiting for {}: {e}", chronyc.display())),
+        }
+    }
+    let out = child
+        .wait_with_output()
+        .map_err(|e| format!("reading {}: {e}", chronyc.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        let err = err
+            .lines()
+            .map(str::trim)
+            .find(|l| !l.is_empty())
+            .unwrap_or("");
+        return Err(format!(
+            "{} failed ({}): {err}",
+            chronyc.display(),
+            out.status
+        ));
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// The `chrony` finding: absent is fine (the kernel state is the verdict), a chronyc
+/// that fails or hangs is a warning.
+pub fn check_chrony(chronyc: Option<&Path>, lim: &ClockLimits) -> Finding {
+    const CHECK: &str = "chrony";
+    let Some(chronyc) = chronyc else {
+        return Finding::ok(
+            CHECK,
+            "chronyc not on PATH: no chrony tracking (the kernel state above is the verdict)",
+        );
+    };
+    match run_chronyc(chronyc, CHRONYC_TIMEOUT).and_then(|o| parse_chrony_tracking(&o)) {
+        Ok(t) => evaluate_chrony(&t, lim),
+        Err(e) => Finding::warn(
+            CHECK,
+            e,
+            "start chronyd ('systemctl enable --now chrony') and check 'chronyc tracking'",
+        ),
+    }
+}
+
+/// Both clock findings for this host.
+pub fn check_clock(lim: &ClockLimits) -> Vec<Finding> {
+    let kernel = match read_kernel_clock() {
+        Ok(k) => evaluate_kernel_clock(&k, lim),
+        Err(e) => Finding::warn("clock-sync", e, CLOCK_FIX),
+    };
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let chronyc = find_in_path("chronyc", &path);
+    vec![kernel, check_chrony(chronyc.as_deref(), lim)]
+}
+
 /// Run every check.
 pub fn run(opts: &Options) -> Vec<Finding> {
     let root = opts.root.as_path();
@@ -690,7 +1199,7 @@ pub fn run(opts: &Options) -> Vec<Finding> {
     rt.detail = format!("{} [{who}]", rt.detail);
     let mut ml = evaluate_memlock(limits.memlock, cap_eff, opts.memlock_min_bytes);
     ml.detail = format!("{} [{who}]", ml.detail);
-    vec![
+    let mut out = vec![
         check_preempt_rt(root),
         rt,
         ml,
@@ -698,10 +1207,14 @@ pub fn run(opts: &Options) -> Vec<Finding> {
         check_isolated(root, &opts.kernel_cpus),
         check_iceoryx2_root(root),
         check_remove_ipc(root),
-    ]
+    ];
+    if let Some(lim) = &opts.clock {
+        out.extend(check_clock(lim));
+    }
+    out
 }
 
-/// The report as text: one line per check, a `fix:` line under each warning.
+/// The report as text: one line per check, a `fix:` line under each warning or failure.
 pub fn render(findings: &[Finding]) -> String {
     let mut s = String::new();
     for f in findings {
@@ -710,8 +1223,13 @@ pub fn render(findings: &[Finding]) -> String {
             s.push_str(&format!("{:<20} fix: {fix}\n", ""));
         }
     }
-    let warns = findings.iter().filter(|f| f.status == Status::Warn).count();
-    s.push_str(&format!("{} ok, {warns} warn\n", findings.len() - warns));
+    let count = |st| findings.iter().filter(|f| f.status == st).count();
+    s.push_str(&format!(
+        "{} ok, {} warn, {} fail\n",
+        count(Status::Ok),
+        count(Status::Warn),
+        count(Status::Fail)
+    ));
     s
 }
 
@@ -731,27 +1249,59 @@ pub struct CheckHostArgs {
     /// Lowest acceptable locked-memory limit in MiB.
     #[arg(long, default_value_t = 256)]
     pub memlock_mib: u64,
-    /// Exit with status 1 when any check warns.
+    /// Exit with status 1 when any check warns (a failed check always exits 1).
     #[arg(long)]
     pub strict: bool,
-    /// Filesystem root to inspect (for checking a mounted target image).
+    /// Filesystem root to inspect (for checking a mounted target image; the live clock
+    /// is then not checked).
     #[arg(long, default_value = "/")]
     pub root: PathBuf,
+    /// Latency budget (ms) the clock error is judged against.
+    #[arg(long, default_value_t = DEFAULT_BUDGET_MS, conflicts_with = "stack")]
+    pub budget_ms: f64,
+    /// Take the budget from this stack file's `[budget] total_ms`.
+    #[arg(long)]
+    pub stack: Option<PathBuf>,
 }
 
-/// Run the checks, print the report, return the process exit status.
-pub fn cli(args: &CheckHostArgs) -> i32 {
+/// Run the checks, print the report, return the process exit status: 1 when a check
+/// failed, or warned under `--strict`; an unreadable `--stack` file is an error.
+pub fn cli(args: &CheckHostArgs) -> anyhow::Result<i32> {
+    use anyhow::Context as _;
+    let budget_ms = match &args.stack {
+        Some(p) => {
+            let cfg = crate::config::StackConfig::load(p)
+                .with_context(|| format!("stack file {}", p.display()))?;
+            cfg.budget.total.as_secs_f64() * 1e3
+        }
+        None => args.budget_ms,
+    };
+    if !(budget_ms.is_finite() && budget_ms > 0.0) {
+        anyhow::bail!("--budget-ms {budget_ms}: must be > 0");
+    }
+    let live = args.root == Path::new("/");
     let opts = Options {
         root: args.root.clone(),
         rt_priority: args.rt_priority,
         memlock_min_bytes: args.memlock_mib.saturating_mul(1 << 20),
         kernel_cpus: args.cpu.clone(),
         pid: args.pid,
+        clock: live.then(|| ClockLimits::for_budget(budget_ms)),
     };
     let findings = run(&opts);
     print!("{}", render(&findings));
-    let warned = findings.iter().any(|f| f.status == Status::Warn);
-    i32::from(args.strict && warned)
+    std::io::Write::flush(&mut std::io::stdout())?;
+    Ok(exit_status(&findings, args.strict))
+}
+
+/// 1 when a check failed, or warned under `strict`; else 0.
+pub fn exit_status(findings: &[Finding], strict: bool) -> i32 {
+    let worst = findings
+        .iter()
+        .map(|f| f.status)
+        .max()
+        .unwrap_or(Status::Ok);
+    i32::from(worst == Status::Fail || (strict && worst == Status::Warn))
 }
 
 #[cfg(test)]
@@ -1123,6 +1673,356 @@ Max realtime priority     90                   90
         assert!(text.contains("warn  rtprio"), "{text}");
         assert!(text.contains("fix: run as the fieldctl service"), "{text}");
         let warns = f.iter().filter(|f| f.status == Status::Warn).count();
-        assert!(text.ends_with(&format!("{} ok, {warns} warn\n", 7 - warns)));
+        assert!(text.ends_with(&format!("{} ok, {warns} warn, 0 fail\n", 7 - warns)));
+        assert_eq!(exit_status(&f, false), 0);
+        assert_eq!(exit_status(&f, true), i32::from(warns > 0));
+    }
+
+    fn synced() -> KernelClock {
+        KernelClock {
+            state: timex::TIME_OK,
+            status: timex::STA_PLL | timex::STA_NANO,
+            offset_ns: -12_000,
+            maxerror_us: 1_500,
+            esterror_us: 20,
+            freq_ppm: -6.25,
+            pps_jitter_ns: 0,
+            pps_counts: [0; 4],
+        }
+    }
+
+    #[test]
+    fn clock_limits_follow_the_budget() {
+        let l = ClockLimits::for_budget(440.0);
+        assert!((l.warn_ms - 10.0).abs() < 1e-9 && (l.fail_ms - 44.0).abs() < 1e-9);
+        assert_eq!(l.grade(0.5), Status::Ok);
+        assert_eq!(l.grade(10.0), Status::Ok);
+        assert_eq!(l.grade(10.1), Status::Warn);
+        assert_eq!(l.grade(44.1), Status::Fail);
+        assert_eq!(l.grade(f64::NAN), Status::Fail);
+        let k5 = ClockLimits::for_budget(88.0);
+        assert_eq!(k5.grade(8.9), Status::Fail);
+    }
+
+    #[test]
+    fn kernel_clock_synced_is_ok_with_thresholds_shown() {
+        let lim = ClockLimits::for_budget(440.0);
+        let f = evaluate_kernel_clock(&synced(), &lim);
+        assert_eq!(f.status, Status::Ok, "{f:?}");
+        assert_eq!(f.check, "clock-sync");
+        assert!(
+            f.detail.starts_with("synchronised; max error 1.5 ms"),
+            "{}",
+            f.detail
+        );
+        assert!(f.detail.contains("offset -0.012 ms"), "{}", f.detail);
+        assert!(
+            f.detail
+                .ends_with("warn > 10.0 ms, fail > 44.0 ms of the 440 ms budget"),
+            "{}",
+            f.detail
+        );
+        assert!(!f.detail.contains("PPS"), "{}", f.detail);
+        assert!(f.fix.is_none());
+    }
+
+    #[test]
+    fn kernel_clock_unsynced_fails() {
+        let lim = ClockLimits::for_budget(440.0);
+        // what a host without a time daemon reports: 16 s max error, TIME_ERROR
+        let k = KernelClock {
+            state: timex::TIME_ERROR,
+            status: timex::STA_UNSYNC,
+            maxerror_us: 16_000_000,
+            esterror_us: 16_000_000,
+            ..synced()
+        };
+        let f = evaluate_kernel_clock(&k, &lim);
+        assert_eq!(f.status, Status::Fail);
+        assert!(
+            f.detail.starts_with("NOT synchronised (STA_UNSYNC)"),
+            "{}",
+            f.detail
+        );
+        assert!(f.fix.as_deref().unwrap().contains("chrony"));
+        // unsynchronised fails even with a small (stale) error figure
+        let k = KernelClock {
+            status: timex::STA_UNSYNC,
+            ..synced()
+        };
+        assert_eq!(evaluate_kernel_clock(&k, &lim).status, Status::Fail);
+    }
+
+    #[test]
+    fn kernel_clock_large_error_warns_then_fails() {
+        let lim = ClockLimits::for_budget(440.0);
+        let warn = KernelClock {
+            maxerror_us: 12_000,
+            ..synced()
+        };
+        assert_eq!(evaluate_kernel_clock(&warn, &lim).status, Status::Warn);
+        let fail = KernelClock {
+            maxerror_us: 45_000,
+            ..synced()
+        };
+        assert_eq!(evaluate_kernel_clock(&fail, &lim).status, Status::Fail);
+        // the offset still to be slewed counts on top of the max error
+        let off = KernelClock {
+            maxerror_us: 8_000,
+            offset_ns: -3_000_000,
+            ..synced()
+        };
+        assert_eq!(evaluate_kernel_clock(&off, &lim).status, Status::Warn);
+        // a tighter budget (K = 5: 88 ms) tightens the limits
+        let tight = ClockLimits::for_budget(88.0);
+        assert_eq!(evaluate_kernel_clock(&synced(), &tight).status, Status::Ok);
+        let f = evaluate_kernel_clock(&warn, &tight);
+        assert_eq!(f.status, Status::Fail);
+        assert!(
+            f.detail.contains("fail > 8.8 ms of the 88 ms budget"),
+            "{}",
+            f.detail
+        );
+    }
+
+    #[test]
+    fn kernel_clock_pps_and_leap() {
+        let lim = ClockLimits::for_budget(440.0);
+        let pps = KernelClock {
+            status: timex::STA_PLL
+                | timex::STA_PPSFREQ
+                | timex::STA_PPSTIME
+                | timex::STA_PPSSIGNAL
+                | timex::STA_NANO,
+            maxerror_us: 30,
+            esterror_us: 1,
+            pps_jitter_ns: 850,
+            pps_counts: [12, 0, 1, 0],
+            ..synced()
+        };
+        let f = evaluate_kernel_clock(&pps, &lim);
+        assert_eq!(f.status, Status::Ok, "{f:?}");
+        assert!(
+            f.detail.contains(
+                "kernel PPS: PPSSIGNAL|PPSFREQ|PPSTIME, jitter 0.001 ms, cal/err/jit/stb 12/0/1/0"
+            ),
+            "{}",
+            f.detail
+        );
+        // PPS discipline asked for but the signal is gone: TIME_ERROR
+        let lost = KernelClock {
+            state: timex::TIME_ERROR,
+            status: timex::STA_PLL | timex::STA_PPSTIME | timex::STA_NANO,
+            ..pps
+        };
+        let f = evaluate_kernel_clock(&lost, &lim);
+        assert_eq!(f.status, Status::Warn);
+        assert!(f.detail.contains("TIME_ERROR"), "{}", f.detail);
+        // a leap second announced
+        let leap = KernelClock {
+            state: timex::TIME_INS,
+            status: timex::STA_PLL | timex::STA_INS,
+            ..synced()
+        };
+        let f = evaluate_kernel_clock(&leap, &lim);
+        assert_eq!(f.status, Status::Warn);
+        assert!(
+            f.detail.contains("leap second insertion pending"),
+            "{}",
+            f.detail
+        );
+        let oop = KernelClock {
+            state: timex::TIME_OOP,
+            ..synced()
+        };
+        assert_eq!(evaluate_kernel_clock(&oop, &lim).status, Status::Warn);
+    }
+
+    #[test]
+    fn kernel_clock_from_a_captured_timex() {
+        // SAFETY: all-zero is a valid timex
+        let mut tx: libc::timex = unsafe { std::mem::zeroed() };
+        tx.status = timex::STA_PLL; // microsecond units
+        tx.offset = -250; // µs
+        tx.maxerror = 2_000;
+        tx.esterror = 40;
+        tx.freq = -409_600; // -6.25 ppm in 16.16
+        tx.jitter = 3;
+        tx.calcnt = 4;
+        let k = KernelClock::from_timex(timex::TIME_OK, &tx);
+        assert_eq!(k.offset_ns, -250_000);
+        assert_eq!(k.pps_jitter_ns, 3_000);
+        assert_eq!(k.maxerror_us, 2_000);
+        assert!((k.freq_ppm + 6.25).abs() < 1e-9);
+        assert!((k.error_ms() - 2.25).abs() < 1e-9);
+        assert_eq!(k.pps_counts, [4, 0, 0, 0]);
+        tx.status |= timex::STA_NANO;
+        tx.offset = -250;
+        let k = KernelClock::from_timex(timex::TIME_OK, &tx);
+        assert_eq!(k.offset_ns, -250);
+        // the live read works unprivileged (modes = 0)
+        let live = read_kernel_clock().expect("adjtimex");
+        assert!((timex::TIME_OK..=timex::TIME_ERROR).contains(&live.state));
+    }
+
+    // `chronyc -c tracking` lines in chrony's CSV format
+    const CHRONY_PPS: &str = "50505300,PPS,1,1717171717.123456789,-0.000000412,-0.000000380,0.000000950,-6.262,-0.001,0.021,0.000000001,0.000011047,16.0,Normal\n";
+    const CHRONY_NMEA: &str = "4E4D4541,NMEA,1,1717171717.000000000,0.006500000,0.004100000,0.004800000,-6.262,0.010,0.350,0.000000001,0.001500000,16.0,Normal\n";
+    const CHRONY_NTP: &str = "A29FC87B,162.159.200.123,3,1588789023.380350540,0.000064372,0.000019315,0.000131244,-6.262,-0.001,0.021,0.015039681,0.000811047,1031.0,Normal\n";
+    const CHRONY_UNSYNC: &str = "00000000,,0,0.000000000,0.000000000,0.000000000,0.000000000,0.000,0.000,0.000,1.000000000,1.000000000,0.0,Not synchronised\n";
+
+    #[test]
+    fn chrony_tracking_csv_parses() {
+        let t = parse_chrony_tracking(CHRONY_NTP).unwrap();
+        assert_eq!(t.ref_id, 0xA29F_C87B);
+        assert_eq!(t.name, "162.159.200.123");
+        assert_eq!(t.stratum, 3);
+        assert!((t.ref_time_s - 1_588_789_023.380_350_5).abs() < 1e-3);
+        assert!((t.system_offset_s - 64.372e-6).abs() < 1e-12);
+        assert!((t.last_offset_s - 19.315e-6).abs() < 1e-12);
+        assert!((t.rms_offset_s - 131.244e-6).abs() < 1e-12);
+        assert!((t.freq_ppm + 6.262).abs() < 1e-9);
+        assert!((t.root_delay_s - 0.015_039_681).abs() < 1e-12);
+        assert!((t.update_interval_s - 1031.0).abs() < 1e-9);
+        assert_eq!(t.leap, ChronyLeap::Normal);
+
+        let u = parse_chrony_tracking(CHRONY_UNSYNC).unwrap();
+        assert_eq!((u.ref_id, u.name.as_str(), u.stratum), (0, "", 0));
+        assert_eq!(u.leap, ChronyLeap::NotSynchronised);
+        // CRLF, leading blank line, spaces, other leap spellings
+        let p = parse_chrony_tracking(&format!(
+            "\n{}",
+            CHRONY_PPS.replace(",Normal\n", ", Insert second\r\n")
+        ))
+        .unwrap();
+        assert_eq!(p.name, "PPS");
+        assert_eq!(p.leap, ChronyLeap::InsertSecond);
+        let d = parse_chrony_tracking(&CHRONY_PPS.replace("Normal", "Delete second")).unwrap();
+        assert_eq!(d.leap, ChronyLeap::DeleteSecond);
+        // a name with a comma in it
+        let c = parse_chrony_tracking(&CHRONY_NMEA.replace(",NMEA,", ",GPS,A,")).unwrap();
+        assert_eq!(c.name, "GPS,A");
+        assert_eq!(c.stratum, 1);
+        // refused
+        assert!(parse_chrony_tracking("").is_err());
+        assert!(parse_chrony_tracking("506 Cannot talk to daemon\n").is_err());
+        assert!(parse_chrony_tracking(&CHRONY_NTP.replace("A29FC87B", "xyz")).is_err());
+        let e = parse_chrony_tracking(&CHRONY_NTP.replace(",3,", ",three,")).unwrap_err();
+        assert!(e.contains("stratum"), "{e}");
+        let e = parse_chrony_tracking(&CHRONY_NTP.replace("0.000131244", "n/a")).unwrap_err();
+        assert!(e.contains("RMS offset"), "{e}");
+    }
+
+    #[test]
+    fn chrony_tracking_evaluation() {
+        let lim = ClockLimits::for_budget(440.0);
+        let f = evaluate_chrony(&parse_chrony_tracking(CHRONY_PPS).unwrap(), &lim);
+        assert_eq!(f.status, Status::Ok, "{f:?}");
+        assert!(
+            f.detail
+                .starts_with("reference PPS stratum 1, system offset -0.000 ms"),
+            "{}",
+            f.detail
+        );
+        // NMEA only: 6.5 + 4.8 ms = 11.3 ms > 10 ms
+        let f = evaluate_chrony(&parse_chrony_tracking(CHRONY_NMEA).unwrap(), &lim);
+        assert_eq!(f.status, Status::Warn, "{f:?}");
+        assert!(f.detail.contains("|offset| + RMS 11.3 ms"), "{}", f.detail);
+        let f = evaluate_chrony(&parse_chrony_tracking(CHRONY_NTP).unwrap(), &lim);
+        assert_eq!(f.status, Status::Ok, "{f:?}");
+        assert!(
+            f.detail.contains("not a local GNSS refclock"),
+            "{}",
+            f.detail
+        );
+        let f = evaluate_chrony(&parse_chrony_tracking(CHRONY_UNSYNC).unwrap(), &lim);
+        assert_eq!(f.status, Status::Warn);
+        assert!(f.detail.contains("leap not synchronised"), "{}", f.detail);
+        let leap = parse_chrony_tracking(&CHRONY_PPS.replace("Normal", "Insert second")).unwrap();
+        assert_eq!(evaluate_chrony(&leap, &lim).status, Status::Warn);
+        let mut big = parse_chrony_tracking(CHRONY_PPS).unwrap();
+        big.system_offset_s = -0.050;
+        assert_eq!(evaluate_chrony(&big, &lim).status, Status::Fail);
+    }
+
+    fn script(dir: &Path, name: &str, body: &str) -> PathBuf {
+        use std::os::unix::fs::PermissionsExt;
+        let p = dir.join(name);
+        fs::write(&p, format!("#!/bin/sh\n{body}\n")).unwrap();
+        fs::set_permissions(&p, fs::Permissions::from_mode(0o755)).unwrap();
+        p
+    }
+
+    #[test]
+    fn chronyc_is_found_run_and_killed_when_it_hangs() {
+        let t = tempfile::tempdir().unwrap();
+        let lim = ClockLimits::for_budget(440.0);
+        assert_eq!(find_in_path("chronyc", t.path().as_os_str()), None);
+        let f = check_chrony(None, &lim);
+        assert_eq!(f.status, Status::Ok);
+        assert!(f.detail.starts_with("chronyc not on PATH"), "{}", f.detail);
+
+        let good = script(
+            t.path(),
+            "chronyc",
+            &format!(
+                "[ \"$*\" = \"-n -c tracking\" ] || exit 3\nprintf '%s' '{}'",
+                CHRONY_PPS.trim()
+            ),
+        );
+        let path = std::env::join_paths([Path::new("/nonexistent"), t.path()]).unwrap();
+        assert_eq!(find_in_path("chronyc", &path), Some(good.clone()));
+        let f = check_chrony(Some(&good), &lim);
+        assert_eq!(f.status, Status::Ok, "{f:?}");
+        assert!(f.detail.starts_with("reference PPS"), "{}", f.detail);
+
+        let down = script(
+            t.path(),
+            "chronyc-down",
+            "echo '506 Cannot talk to daemon' >&2; exit 1",
+        );
+        let f = check_chrony(Some(&down), &lim);
+        assert_eq!(f.status, Status::Warn);
+        assert!(
+            f.detail.contains("506 Cannot talk to daemon"),
+            "{}",
+            f.detail
+        );
+
+        let hang = script(t.path(), "chronyc-hang", "exec sleep 30");
+        let start = std::time::Instant::now();
+        let e = run_chronyc(&hang, std::time::Duration::from_millis(200)).unwrap_err();
+        assert!(start.elapsed() < std::time::Duration::from_secs(5));
+        assert!(e.contains("did not answer within 0.2 s"), "{e}");
+    }
+
+    #[test]
+    fn clock_findings_join_the_report_and_fail_the_exit_status() {
+        let lim = ClockLimits::for_budget(440.0);
+        let mut f = vec![
+            Finding::ok("preempt-rt", "x"),
+            evaluate_kernel_clock(&synced(), &lim),
+        ];
+        assert_eq!(exit_status(&f, true), 0);
+        f.push(evaluate_kernel_clock(
+            &KernelClock {
+                status: timex::STA_UNSYNC,
+                ..synced()
+            },
+            &lim,
+        ));
+        assert_eq!(exit_status(&f, false), 1);
+        let text = render(&f);
+        assert!(
+            text.contains("fail  clock-sync     NOT synchronised"),
+            "{text}"
+        );
+        assert!(text.ends_with("2 ok, 0 warn, 1 fail\n"), "{text}");
+        // the live checks run and give two findings
+        let live = check_clock(&lim);
+        assert_eq!(
+            live.iter().map(|f| f.check).collect::<Vec<_>>(),
+            ["clock-sync", "chrony"]
+        );
     }
 }

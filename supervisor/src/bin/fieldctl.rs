@@ -72,7 +72,8 @@ enum Cmd {
     /// Stop the machine and end the run.
     Shutdown,
     /// Check this host for real-time operation (PREEMPT_RT, rtprio/memlock limits,
-    /// governor, isolated CPUs, iceoryx2 root, RemoveIPC); needs no supervisor.
+    /// governor, isolated CPUs, iceoryx2 root, RemoveIPC) and the clock discipline against
+    /// the latency budget; needs no supervisor.
     CheckHost(supervisor::host_check::CheckHostArgs),
 }
 
@@ -112,7 +113,7 @@ fn try_main() -> anyhow::Result<()> {
         Cmd::Arm => simple(ask(&Request::Arm, timeout)?),
         Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
-        Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)),
+        Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),
         Cmd::Swap { bridge, exec } => {
             // a swap waits for the replacement; give it more than the reply timeout
             match ask(
