@@ -116,10 +116,10 @@ fn try_main() -> anyhow::Result<()> {
             let summary = match started {
                 Ok(()) => sup.run()?,
                 Err(e) => {
-                    eprintln!("start-up failed: {e}; stopping the stack");
+                    println!("start-up failed: {e:#}; stopping the stack");
                     let s = sup.abort()?;
                     print!("{}", final_report(&s, budget_ms));
-                    anyhow::bail!("start-up failed: {e}");
+                    anyhow::bail!("start-up failed: {e:#}");
                 }
             };
             let report = final_report(&summary, budget_ms);
