@@ -72,11 +72,16 @@ enum Cmd {
     /// Stop the machine and end the run.
     Shutdown,
     /// Check this host for real-time operation (PREEMPT_RT, rtprio/memlock limits,
-    /// governor, isolated CPUs, iceoryx2 root, RemoveIPC); needs no supervisor.
+    /// governor, isolated CPUs, iceoryx2 root, RemoveIPC) and the clock discipline against
+    /// the latency budget; needs no supervisor.
     CheckHost(supervisor::host_check::CheckHostArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let socket = cli
         .socket
@@ -108,7 +113,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Arm => simple(ask(&Request::Arm, timeout)?),
         Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
-        Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)),
+        Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),
         Cmd::Swap { bridge, exec } => {
             // a swap waits for the replacement; give it more than the reply timeout
             match ask(

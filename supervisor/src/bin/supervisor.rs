@@ -52,7 +52,11 @@ enum Cmd {
     Check { stack: PathBuf },
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    fieldctl_ipc::exit::exit_code(try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Check { stack } => {
@@ -112,10 +116,10 @@ fn main() -> anyhow::Result<()> {
             let summary = match started {
                 Ok(()) => sup.run()?,
                 Err(e) => {
-                    eprintln!("start-up failed: {e}; stopping the stack");
+                    println!("start-up failed: {e:#}; stopping the stack");
                     let s = sup.abort()?;
                     print!("{}", final_report(&s, budget_ms));
-                    anyhow::bail!("start-up failed: {e}");
+                    anyhow::bail!("start-up failed: {e:#}");
                 }
             };
             let report = final_report(&summary, budget_ms);
