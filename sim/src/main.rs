@@ -49,6 +49,9 @@ enum Cmd {
         /// Ready-file name `<run_dir>/<NAME>.ready` (overrides `field.name`).
         #[arg(long)]
         name: Option<String>,
+        /// Irrigator: length of the course, m (overrides the scenario's distance).
+        #[arg(long, value_name = "M")]
+        distance_m: Option<f64>,
         /// iceoryx2 machine-instance prefix: publish the process heartbeat on
         /// `hb/sim/<name>` every 50 ms (the field talks to the stack only over its
         /// device wires).
@@ -88,13 +91,14 @@ fn try_main() -> Result<()> {
             run_dir,
             time_scale,
             name,
+            distance_m,
             instance,
             json,
             csv,
             quiet,
         } => {
             return field_main(
-                config, run_dir, time_scale, name, instance, json, csv, quiet,
+                config, run_dir, time_scale, name, distance_m, instance, json, csv, quiet,
             );
         }
         Cmd::Run {
@@ -174,6 +178,7 @@ fn field_main(
     run_dir: Option<PathBuf>,
     time_scale: Option<f64>,
     name: Option<String>,
+    distance_m: Option<f64>,
     instance: Option<String>,
     json: bool,
     csv: Option<PathBuf>,
@@ -185,7 +190,10 @@ fn field_main(
     {
         bail!("--time-scale {k}: allowed 1 ..= 1000");
     }
-    let cfg = FieldConfig::load(&config)?;
+    let mut cfg = FieldConfig::load(&config)?;
+    if let Some(d) = distance_m {
+        cfg.set_course(d)?;
+    }
     let run_dir = run_dir.unwrap_or_else(|| {
         config
             .parent()

@@ -88,6 +88,10 @@ pub struct RawStackSection {
     pub machine: String,
     #[serde(default)]
     pub time_scale: Option<f64>,
+    /// Length of the simulated course, m: `{course_m}` in process arguments (the
+    /// field's distance and the kernel's end of run). `--course-m` overrides it.
+    #[serde(default)]
+    pub course_m: Option<f64>,
     #[serde(default)]
     pub arm_on_start: bool,
     /// Name of the process whose clean exit ends the run (e.g. the simulator).
@@ -297,6 +301,8 @@ pub struct StackConfig {
     pub machine: Machine,
     /// K: simulated time runs K times faster than wall time (1 on a real machine).
     pub time_scale: f64,
+    /// `{course_m}`, m.
+    pub course_m: Option<f64>,
     pub arm_on_start: bool,
     pub finish_with: Option<String>,
     pub max_run: Option<Duration>,
@@ -383,6 +389,10 @@ impl StackConfig {
         if !time_scale.is_finite() || !(1.0..=100.0).contains(&time_scale) {
             return Err(range("stack.time_scale", time_scale, "1 ..= 100"));
         }
+        let course_m = match s.course_m {
+            None => None,
+            Some(v) => Some(course("stack.course_m", v)?),
+        };
         let max_run = match s.max_run_s {
             None => None,
             Some(v) if v.is_finite() && (1.0..=86_400.0).contains(&v) => {
@@ -533,6 +543,12 @@ impl StackConfig {
             };
             for a in &p.args {
                 check_placeholders(&f("args"), a)?;
+                if a.contains("{course_m}") && s.course_m.is_none() {
+                    return Err(invalid(
+                        f("args"),
+                        "{course_m} is used but stack.course_m is not set",
+                    ));
+                }
             }
             if let Some(w) = &p.wait_path {
                 check_placeholders(&f("wait_path"), w)?;
@@ -637,6 +653,7 @@ impl StackConfig {
             instance: s.instance,
             machine,
             time_scale,
+            course_m,
             arm_on_start: s.arm_on_start,
             finish_with: s.finish_with,
             max_run,
@@ -681,7 +698,17 @@ impl StackConfig {
         &mut self,
         instance: Option<&str>,
         time_scale: Option<f64>,
+        course_m: Option<f64>,
     ) -> Result<(), ConfigError> {
+        if let Some(c) = course_m {
+            if self.course_m.is_none() {
+                return Err(invalid(
+                    "--course-m",
+                    "this stack has no course (no stack.course_m / {course_m})",
+                ));
+            }
+            self.course_m = Some(course("--course-m", c)?);
+        }
         if let Some(i) = instance {
             check_segment("--instance", i)?;
             self.instance = i.to_string();
@@ -700,7 +727,23 @@ impl StackConfig {
     }
 }
 
-const PLACEHOLDERS: [&str; 5] = ["instance", "config_dir", "run_dir", "time_scale", "name"];
+const PLACEHOLDERS: [&str; 6] = [
+    "instance",
+    "config_dir",
+    "run_dir",
+    "time_scale",
+    "name",
+    "course_m",
+];
+
+/// A course length: 0.5 m ..= 10 km.
+fn course(field: &str, v: f64) -> Result<f64, ConfigError> {
+    if v.is_finite() && (0.5..=10_000.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(range(field, v, "0.5 ..= 10000 m"))
+    }
+}
 
 fn check_placeholders(field: &str, s: &str) -> Result<(), ConfigError> {
     let mut rest = s;
@@ -728,6 +771,8 @@ pub struct Vars<'a> {
     pub run_dir: &'a Path,
     pub time_scale: f64,
     pub name: &'a str,
+    /// `{course_m}` (empty when the stack has none; validation refuses that use).
+    pub course_m: Option<f64>,
 }
 
 /// Expands `{instance}`, `{config_dir}`, `{run_dir}`, `{time_scale}` and `{name}`.
@@ -736,6 +781,10 @@ pub fn expand(s: &str, v: &Vars<'_>) -> String {
         .replace("{config_dir}", &v.config_dir.display().to_string())
         .replace("{run_dir}", &v.run_dir.display().to_string())
         .replace("{time_scale}", &v.time_scale.to_string())
+        .replace(
+            "{course_m}",
+            &v.course_m.map_or(String::new(), |c| c.to_string()),
+        )
         .replace("{name}", v.name)
 }
 
@@ -900,10 +949,28 @@ data = "rtk/tower0"
             run_dir: Path::new("run"),
             time_scale: 10.0,
             name: "rtk0",
+            course_m: Some(4.5),
         };
         assert_eq!(
             expand("{run_dir}/{name}.pty@{instance}x{time_scale}", &v),
             "run/rtk0.pty@i7x10"
         );
+        assert_eq!(expand("--end-x-m={course_m}", &v), "--end-x-m=4.5");
+    }
+
+    #[test]
+    fn course_is_validated_and_needed_where_used() {
+        let with = GOOD.replacen("time_scale = 10", "time_scale = 10\ncourse_m = 6", 1);
+        let mut c = parse(&with).unwrap();
+        assert_eq!(c.course_m, Some(6.0));
+        c.override_with(None, None, Some(40.0)).unwrap();
+        assert_eq!(c.course_m, Some(40.0));
+        assert!(c.override_with(None, None, Some(0.1)).is_err());
+        let bad = GOOD.replacen("time_scale = 10", "time_scale = 10\ncourse_m = -1", 1);
+        assert!(parse(&bad).is_err());
+        let used = GOOD.replacen("\"{instance}\"", "\"{course_m}\"", 1);
+        assert!(parse(&used).is_err(), "{{course_m}} without stack.course_m");
+        let mut plain = parse(GOOD).unwrap();
+        assert!(plain.override_with(None, None, Some(40.0)).is_err());
     }
 }

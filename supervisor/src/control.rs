@@ -90,7 +90,16 @@ pub struct KernelView {
     pub heading_error_deg: Option<f64>,
     pub stop_reason: Option<u32>,
     pub mode: String,
+    /// Machine time since the kernel's first sample, s (starts at 0).
     pub plant_time_s: f64,
+    /// Distance covered of the planned course, m.
+    #[serde(default)]
+    pub route_done_m: Option<f64>,
+    #[serde(default)]
+    pub route_total_m: Option<f64>,
+    /// Machine ground speed, m/s.
+    #[serde(default)]
+    pub speed_mps: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

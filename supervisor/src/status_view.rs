@@ -58,8 +58,8 @@ pub fn render(st: &Status) -> String {
     if !st.inputs.is_empty() {
         let _ = writeln!(
             s,
-            "\n{:<20} {:>10} {:>8}  {}",
-            "input", "age", "errors", "epoch clock"
+            "\n{:<20} {:>10} {:>8}  epoch clock",
+            "input", "age", "errors"
         );
         for i in &st.inputs {
             let _ = writeln!(
@@ -131,18 +131,41 @@ pub fn render(st: &Status) -> String {
 
 /// The kernel's last `LatencySnapshot`, one row per histogram.
 pub fn kernel_latency(k: &[HistSummary]) -> String {
+    // (wire kind, label), in the order a sample travels; the stages' distributions are
+    // recorded separately, so their percentiles do not add up to the end-to-end row.
+    const ROWS: [(&str, &str); 8] = [
+        ("WakeLateness", "loop wake-up lateness"),
+        ("StepCompute", "4 kernel step"),
+        ("StageLink", "1 link: epoch -> bridge rx"),
+        ("StageBridge", "2 bridge: rx -> publish"),
+        ("StageIpcWait", "3 IPC + kernel wait"),
+        ("StageBus", "5 bus: command -> drive ack"),
+        ("SampleAge", "sample age at use"),
+        ("SensorToActuator", "END TO END: epoch -> ack"),
+    ];
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "\n{:<28} {:>9} {:>9} {:>9} {:>9} {:>10}",
-        "kernel histogram (ms)", "p50", "p99", "p99.9", "max", "count"
+        "\nkernel histograms, whole run (since the kernel's first cycle), ms\n{:<30} {:>9} {:>9} {:>9} {:>9} {:>10}",
+        "", "p50", "p99", "p99.9", "max", "count"
     );
-    for h in k {
+    let row = |s: &mut String, label: &str, h: &HistSummary| {
         let _ = writeln!(
             s,
-            "{:<28} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>10}",
-            h.kind, h.p50_ms, h.p99_ms, h.p999_ms, h.max_ms, h.count
+            "{:<30} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>10}",
+            label, h.p50_ms, h.p99_ms, h.p999_ms, h.max_ms, h.count
         );
+    };
+    for (kind, label) in ROWS {
+        if let Some(h) = k.iter().find(|h| h.kind == kind) {
+            row(&mut s, label, h);
+        }
+    }
+    for h in k
+        .iter()
+        .filter(|h| ROWS.iter().all(|(kind, _)| *kind != h.kind))
+    {
+        row(&mut s, &h.kind, h);
     }
     s
 }

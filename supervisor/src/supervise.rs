@@ -222,6 +222,8 @@ pub struct Supervisor {
     inputs_err: BTreeMap<String, u64>,
     /// Newest measurement epoch (supervisor clock) and its clock source, per RTK input.
     input_epochs: BTreeMap<String, (Duration, &'static str)>,
+    /// The kernel's first plant time (receiver time), the origin of `plant_time_s`.
+    plant_t0_ms: Option<u64>,
 }
 
 fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
@@ -296,6 +298,7 @@ impl Supervisor {
                 run_dir: &run_dir,
                 time_scale: cfg.time_scale,
                 name: &spec.name,
+                course_m: cfg.course_m,
             };
             let args = spec.args.iter().map(|a| expand(a, &vars)).collect();
             let hb = match &spec.heartbeat {
@@ -359,6 +362,7 @@ impl Supervisor {
             clear_since: None,
             inputs_err: BTreeMap::new(),
             input_epochs: BTreeMap::new(),
+            plant_t0_ms: None,
             cfg,
         })
     }
@@ -380,6 +384,7 @@ impl Supervisor {
                 run_dir: &self.run_dir,
                 time_scale: self.cfg.time_scale,
                 name,
+                course_m: self.cfg.course_m,
             },
         ))
     }
@@ -1051,6 +1056,9 @@ impl Supervisor {
     }
 
     fn on_kernel(&mut self, k: KernelStatus, now: Duration) {
+        if self.plant_t0_ms.is_none() && k.plant_time_ms > 0 {
+            self.plant_t0_ms = Some(k.plant_time_ms);
+        }
         self.monitor
             .sample("kernel/status", self.clock.of_ns(k.mono_ns), None, now);
         // arming waits until the kernel sees every tower fresh with an RTK fixed solution
@@ -1504,7 +1512,12 @@ impl Supervisor {
                 mode: KernelMode::try_from(k.mode)
                     .map(|m| m.as_str().to_string())
                     .unwrap_or_default(),
-                plant_time_s: k.plant_time_ms as f64 / 1000.0,
+                plant_time_s: self
+                    .plant_t0_ms
+                    .map_or(0.0, |t0| k.plant_time_ms.saturating_sub(t0) as f64 / 1000.0),
+                route_done_m: finite(k.route_done_m),
+                route_total_m: finite(k.route_total_m),
+                speed_mps: finite(k.speed_mps),
             }
         });
         Status {
@@ -1552,7 +1565,23 @@ impl Supervisor {
         };
         let mut line = format!("[{:8.3}] {safety}", now.as_secs_f64());
         if let Some(k) = &st.kernel {
-            line += &format!(" | kernel {} plant t={:.1}s", k.mode, k.plant_time_s);
+            line += &format!(" | kernel {}", k.mode);
+            match (k.route_done_m, k.route_total_m) {
+                (Some(d), Some(t)) => line += &format!(" {d:.2}/{t:.1} m"),
+                (Some(d), None) => line += &format!(" {d:.2} m"),
+                _ => {}
+            }
+            if let Some(v) = k.speed_mps {
+                line += &format!(" {:.2} m/min", v * 60.0);
+                if let (Some(d), Some(t)) = (k.route_done_m, k.route_total_m)
+                    && v > 1e-4
+                    && t > d
+                {
+                    // machine time left, shown as wall time
+                    let left = (t - d) / v / st.time_scale;
+                    line += &format!(" {:.0}:{:02.0} left", (left / 60.0).floor(), left % 60.0);
+                }
+            }
             if let Some(e) = k.lateral_error_m {
                 line += &format!(" e_l={:+.1}cm", e * 100.0);
             }
@@ -1582,6 +1611,10 @@ impl Supervisor {
     }
 }
 
+fn finite(v: f32) -> Option<f64> {
+    v.is_finite().then_some(f64::from(v))
+}
+
 /// How an input's epochs are timed, as `fieldctl status` shows it.
 pub fn epoch_source_label(e: EpochSource) -> &'static str {
     match e {
@@ -1605,7 +1638,8 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
     }
     let _ = writeln!(
         out,
-        "--- latency (supervisor view, wall clock; budget {budget_ms:.1} ms) ---"
+        "--- latency, whole run (supervisor view, wall clock; budget {budget_ms:.1} ms; \
+         sensor_to_actuator = measurement epoch -> drive/steering write ack) ---"
     );
     out += &latency::table(&s.histograms);
     if let Some(k) = &s.kernel_latency {

@@ -28,6 +28,9 @@ struct Args {
     /// directory).
     #[arg(long)]
     hist_dir: Option<PathBuf>,
+    /// Irrigator: end the run at this x along A->B, m (overrides `irrigator.end_x_m`).
+    #[arg(long)]
+    end_x_m: Option<f64>,
 }
 
 static CONTROL: Control = Control {
@@ -53,6 +56,7 @@ fn try_main() -> anyhow::Result<()> {
         instance: args.instance,
         time_scale: args.time_scale,
         hist_dir: args.hist_dir,
+        end_x_m: args.end_x_m,
     };
     let cfg = KernelConfig::load(&args.config, &ov)
         .with_context(|| format!("invalid kernel config {}", args.config.display()))?;

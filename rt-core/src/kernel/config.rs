@@ -529,6 +529,8 @@ pub struct Overrides {
     /// Directory relative histogram paths are resolved against (default: the working
     /// directory).
     pub hist_dir: Option<PathBuf>,
+    /// Irrigator: `irrigator.end_x_m` (the course of a simulated run).
+    pub end_x_m: Option<f64>,
 }
 
 impl KernelConfig {
@@ -557,6 +559,18 @@ impl KernelConfig {
         }
         if let Some(k) = ov.time_scale {
             raw.time_scale = k;
+        }
+        if let Some(x) = ov.end_x_m {
+            match raw.irrigator.as_mut() {
+                Some(irr) => irr.end_x_m = Some(x),
+                None => {
+                    return Err(invalid(
+                        "--end-x-m",
+                        x.to_string(),
+                        "only an irrigator has an end of run on the path",
+                    ));
+                }
+            }
         }
         let instance = Instance::new(&raw.instance).map_err(|e| {
             invalid(
@@ -984,9 +998,14 @@ slave = 1
             time_scale: Some(10.0),
             instance: Some("other".into()),
             hist_dir: Some("/run".into()),
+            end_x_m: Some(6.0),
         };
         let c = KernelConfig::parse(IRRIGATOR, &ov, Path::new("/base")).unwrap();
         assert_eq!(c.period_ns, 1_000_000);
+        match &c.machine {
+            MachineConfig::Irrigator(ic) => assert_eq!(ic.end_x_m, Some(6.0)),
+            _ => panic!("irrigator expected"),
+        }
         assert_eq!(c.staleness.rtk_ns, 44_000_000);
         assert_eq!(c.instance.as_str(), "other");
         assert_eq!(c.hist.hlog, PathBuf::from("/run/kernel.hlog"));

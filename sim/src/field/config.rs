@@ -339,6 +339,21 @@ pub use io_bridge::gnss::bridge::MESSAGE_NAMES;
 pub const DEFAULT_NAME: &str = "field";
 
 impl FieldConfig {
+    /// Override the irrigator's course (`fieldsim field --distance-m`), 0.5 ..= 10 000 m.
+    pub fn set_course(&mut self, distance_m: f64) -> Result<(), FieldConfigError> {
+        let d = range("--distance-m", distance_m, 0.5, 10_000.0)?;
+        match &mut self.scenario.machine {
+            Machine::Irrigator(irr) => {
+                irr.distance_m = d;
+                Ok(())
+            }
+            _ => Err(invalid(
+                "--distance-m",
+                "only an irrigator field has a course",
+            )),
+        }
+    }
+
     /// Read and validate a field file; the scenario path is relative to its directory.
     pub fn load(path: &Path) -> Result<Self, FieldConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| FieldConfigError::Read {

@@ -35,6 +35,10 @@ enum Cmd {
         /// Time scale K >= 1 of a simulated field (overrides the file).
         #[arg(long)]
         time_scale: Option<f64>,
+        /// Length of the simulated course, m (overrides `stack.course_m`; e.g. 40 for
+        /// seed 000's whole experiment).
+        #[arg(long)]
+        course_m: Option<f64>,
         /// Directory for logs, ptys, ready files, reports and the control socket.
         #[arg(long)]
         run_dir: Option<PathBuf>,
@@ -80,6 +84,7 @@ fn try_main() -> anyhow::Result<()> {
             config,
             instance,
             time_scale,
+            course_m,
             run_dir,
             socket,
             progress_s,
@@ -88,7 +93,7 @@ fn try_main() -> anyhow::Result<()> {
             let path = config.unwrap_or(stack);
             let mut cfg = StackConfig::load(&path)
                 .with_context(|| format!("stack file {}", path.display()))?;
-            cfg.override_with(instance.as_deref(), time_scale)
+            cfg.override_with(instance.as_deref(), time_scale, course_m)
                 .context("command line")?;
             let budget_ms = cfg.wall().total.as_secs_f64() * 1e3;
             let progress = (!quiet).then(|| {
