@@ -326,3 +326,79 @@ pub fn free_port() -> u16 {
         .map(|a| a.port())
         .expect("free port")
 }
+
+/// The shipped configs, rewritten for a private run: unique instance and TCP ports,
+/// the scenario path made absolute, K and restart policy as given; `field_edit` rewrites
+/// the field file (faults, link delays).
+pub fn irrigator_stack_files(
+    instance: &str,
+    k: f64,
+    field_restart: bool,
+    field_edit: impl Fn(String) -> String,
+) -> (String, Vec<(String, String)>) {
+    let dir = configs_dir();
+    let read =
+        |n: &str| std::fs::read_to_string(dir.join(n)).unwrap_or_else(|e| panic!("{n}: {e}"));
+    let ports: Vec<u16> = (0..4).map(|_| free_port()).collect();
+    let mut files = Vec::new();
+    let mut field = read("field-irrigator.toml");
+    let scenario = std::fs::canonicalize(dir.join("../sim/scenarios/irrigator-1.5.toml")).unwrap();
+    field = field.replace(
+        "scenario = \"../sim/scenarios/irrigator-1.5.toml\"",
+        &format!("scenario = \"{}\"", scenario.display()),
+    );
+    for (i, p) in ports.iter().enumerate() {
+        field = field.replace(
+            &format!("127.0.0.1:4710{}", i + 1),
+            &format!("127.0.0.1:{p}"),
+        );
+    }
+    files.push(("field-irrigator.toml".to_string(), field_edit(field)));
+    for i in 0..5 {
+        let name = format!("rtk-irrigator-tower{i}.toml");
+        let mut t = read(&name);
+        if i > 0 {
+            t = t.replace(
+                &format!("127.0.0.1:4710{i}"),
+                &format!("127.0.0.1:{}", ports[i - 1]),
+            );
+        }
+        files.push((name, t));
+    }
+    // These tests are about processes, not about tracking: the machine creeps at
+    // 0.12 m/min so the sync errors stay far from the 30 cm limit during a test.
+    let kernel = read("kernel-irrigator-field.toml");
+    assert!(kernel.contains("set_speed_mps = 0.025"));
+    let kernel = kernel.replace("set_speed_mps = 0.025", "set_speed_mps = 0.002");
+    files.push(("kernel-irrigator-field.toml".into(), kernel));
+    // A killed vfd-bridge is restarted after the backoff plus a (debug, loaded) start;
+    // the drives' own 1 s comm-loss watchdog would latch fault 18 meanwhile and keep the
+    // machine from re-arming (correctly, the drive faulted). Give the watchdog 10 s.
+    let vfd = read("vfd-irrigator.toml");
+    assert!(vfd.contains("comm_timeout_s = 1.0"));
+    let vfd = vfd.replace("comm_timeout_s = 1.0", "comm_timeout_s = 10.0");
+    files.push(("vfd-irrigator.toml".into(), vfd));
+    let shipped = read("stack-irrigator.toml");
+    assert!(shipped.contains("\ntime_scale = 1\n"), "shipped K changed");
+    assert!(shipped.contains("\nend_after_stop_s = 30\n"));
+    let mut stack = shipped
+        .replace(
+            "instance = \"irrigator\"",
+            &format!("instance = \"{instance}\""),
+        )
+        .replace("\ntime_scale = 1\n", &format!("\ntime_scale = {k}\n"))
+        .replace("arm_on_start = true", "arm_on_start = false")
+        .replace("finish_with = \"field\"\n", "")
+        // these tests stop the machine on purpose and re-arm it
+        .replace("\nend_after_stop_s = 30\n", "\n");
+    stack.push_str("\n[restart]\ninitial_backoff_ms = 500\nmax_backoff_ms = 1000\n");
+    // debug binaries of ten processes on a 2-core CI machine: a 250 ms heartbeat gap
+    // happens without any fault, so the hung-process deadline is 1 s here (the default
+    // 250 ms stays in the shipped file)
+    stack = stack.replace("[budget]\n", "[budget]\nheartbeat_deadline_ms = 1000\n");
+    if field_restart {
+        stack = stack.replace("kind = \"sim\"\n", "kind = \"sim\"\nrestart = true\n");
+    }
+    (stack, files)
+}
+

@@ -167,12 +167,17 @@ pub struct Irrigator {
     min_fix: fieldctl_ipc::msg::FixQuality,
     /// The main tower reached `end_x_m` (cleared by a re-arm).
     done: bool,
-    /// Main tower x along A->B, m, and its receiver time, s (NaN until known).
+    /// Main tower x along A->B, m (NaN until known).
     main_x: f64,
-    main_t: f64,
-    /// Main tower speed along A->B, m/s, smoothed over about 10 samples.
+    /// (receiver time s, x m) of the main tower, one per second, for the speed: over
+    /// 10 s the RTK noise (2 cm) is under 0.2 m/min of a 1.5 m/min machine.
+    track: [(f64, f64); SPEED_WINDOW],
+    track_head: usize,
+    /// Main tower speed along A->B, m/s (NaN until 10 s of track).
     speed: f64,
 }
+
+const SPEED_WINDOW: usize = 11;
 
 /// Sprayer adapter.
 pub struct Sprayer {
@@ -236,7 +241,8 @@ impl Plant {
                     min_fix: c.min_fix,
                     done: false,
                     main_x: f64::NAN,
-                    main_t: f64::NAN,
+                    track: [(f64::NAN, f64::NAN); SPEED_WINDOW],
+                    track_head: 0,
                     speed: f64::NAN,
                 })))
             }
@@ -537,17 +543,18 @@ impl Irrigator {
         }
         let main = input.towers.first().copied().unwrap_or_default();
         if main.valid && main.x.is_finite() {
-            let dt_s = input.time - self.main_t;
-            if self.main_x.is_finite() && dt_s > 0.0 && dt_s < 10.0 {
-                let v = (main.x - self.main_x) / dt_s;
-                self.speed = if self.speed.is_finite() {
-                    self.speed + 0.1 * (v - self.speed)
-                } else {
-                    v
-                };
-            }
             self.main_x = main.x;
-            self.main_t = input.time;
+            let (last_t, _) = self.track[self.track_head];
+            if !(input.time - last_t < 1.0) {
+                self.track_head = (self.track_head + 1) % SPEED_WINDOW;
+                self.track[self.track_head] = (input.time, main.x);
+                let (t_old, x_old) = self.track[(self.track_head + 1) % SPEED_WINDOW];
+                let span = input.time - t_old;
+                // a time jump (re-arm after a long stop) restarts the window
+                if span.is_finite() && span >= 2.0 && span < 3.0 * SPEED_WINDOW as f64 {
+                    self.speed = (main.x - x_old) / span;
+                }
+            }
         }
         if let Some(end) = self.cfg.end_x_m
             && main.valid

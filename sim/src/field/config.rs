@@ -86,8 +86,10 @@ struct RawField {
 #[serde(deny_unknown_fields)]
 struct RawFault {
     /// `"outage"`: the DTU buffers every fix from `at_s` for `duration_s`, then flushes
-    /// them at once; `"clock-step"`: the receiver's clock is off by `step_ms` from `at_s`
-    /// on (negative: it went back).
+    /// them at once; `"delay"`: every fix sent from `at_s` (for `duration_s`, default
+    /// forever) takes `delay_ms`; `"clock-step"`: the receiver's clock is off by
+    /// `step_ms` from `at_s` on (for `duration_s`, default forever; negative: it went
+    /// back).
     kind: String,
     /// Tower (receiver) it applies to; all when absent.
     #[serde(default)]
@@ -97,6 +99,8 @@ struct RawFault {
     duration_s: Option<f64>,
     #[serde(default)]
     step_ms: Option<f64>,
+    #[serde(default)]
+    delay_ms: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -313,8 +317,10 @@ pub struct FieldConfig {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum FaultKind {
     /// Fixes sent in `[at_s, at_s + duration_s)` are held and flushed at its end.
-    Outage { duration_s: f64 },
-    /// The receiver's time stamps are off by `step_ms` from `at_s` on.
+    Outage,
+    /// Fixes sent in the window take `delay_s` on the link.
+    Delay { delay_s: f64 },
+    /// The receiver's time stamps are off by `step_ms` in the window.
     ClockStep { step_ms: f64 },
 }
 
@@ -323,12 +329,15 @@ pub struct LinkFault {
     /// `None`: every tower.
     pub tower: Option<usize>,
     pub at_s: f64,
+    /// Length of the window, s (infinite: to the end of the run).
+    pub duration_s: f64,
     pub kind: FaultKind,
 }
 
 impl LinkFault {
-    pub fn applies(&self, tower: usize) -> bool {
-        self.tower.is_none_or(|t| t == tower)
+    /// The fault acts on `tower` at plant time `t_s`.
+    pub fn active(&self, tower: usize, t_s: f64) -> bool {
+        self.tower.is_none_or(|t| t == tower) && t_s >= self.at_s && t_s < self.at_s + self.duration_s
     }
 }
 
@@ -487,15 +496,24 @@ impl RawField {
                 None => None,
                 Some(t) => Some(range(&key("tower"), t as f64, 0.0, 7.0)? as usize),
             };
+            let duration = |required: bool| -> Result<f64, FieldConfigError> {
+                match raw.duration_s {
+                    Some(d) => range(&key("duration_s"), d, 0.001, 1e6),
+                    None if required => Err(invalid(&key("duration_s"), "missing for an outage")),
+                    None => Ok(f64::INFINITY),
+                }
+            };
+            let duration_s = duration(raw.kind == "outage")?;
             let kind = match raw.kind.as_str() {
-                "outage" => FaultKind::Outage {
-                    duration_s: range(
-                        &key("duration_s"),
-                        raw.duration_s
-                            .ok_or_else(|| invalid(&key("duration_s"), "missing for an outage"))?,
-                        0.001,
-                        3600.0,
-                    )?,
+                "outage" => FaultKind::Outage,
+                "delay" => FaultKind::Delay {
+                    delay_s: range(
+                        &key("delay_ms"),
+                        raw.delay_ms
+                            .ok_or_else(|| invalid(&key("delay_ms"), "missing for a delay"))?,
+                        0.0,
+                        60_000.0,
+                    )? / 1e3,
                 },
                 "clock-step" => FaultKind::ClockStep {
                     step_ms: range(
@@ -509,11 +527,18 @@ impl RawField {
                 other => {
                     return Err(invalid(
                         &key("kind"),
-                        format!("unknown fault {other:?}, allowed \"outage\" or \"clock-step\""),
+                        format!(
+                            "unknown fault {other:?}, allowed \"outage\", \"delay\" or \"clock-step\""
+                        ),
                     ));
                 }
             };
-            faults.push(LinkFault { tower, at_s, kind });
+            faults.push(LinkFault {
+                tower,
+                at_s,
+                duration_s,
+                kind,
+            });
         }
 
         let s = &self.site;

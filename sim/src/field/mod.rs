@@ -144,10 +144,10 @@ impl FieldClock {
         let step: f64 = cfg
             .faults
             .iter()
-            .filter(|f| f.applies(tower) && t_s >= f.at_s)
+            .filter(|f| f.active(tower, t_s))
             .map(|f| match f.kind {
                 FaultKind::ClockStep { step_ms } => step_ms,
-                FaultKind::Outage { .. } => 0.0,
+                _ => 0.0,
             })
             .sum();
         let ms = (t_s * 1e3 + step).round().max(0.0);
@@ -155,17 +155,17 @@ impl FieldClock {
     }
 }
 
-/// End of an injected link outage of `tower` that plant time `t_s` falls in: a fix
-/// sent then is held by the DTU until that time.
+/// The earliest arrival an injected link fault allows for a fix of `tower` sent at
+/// plant time `t_s`: the end of an outage it falls in (the DTU holds it, then flushes),
+/// or the send time plus an injected delay.
 pub(crate) fn outage_end(cfg: &FieldConfig, tower: usize, t_s: f64) -> Option<f64> {
     cfg.faults
         .iter()
-        .filter(|f| f.applies(tower))
+        .filter(|f| f.active(tower, t_s))
         .filter_map(|f| match f.kind {
-            FaultKind::Outage { duration_s } if t_s >= f.at_s && t_s < f.at_s + duration_s => {
-                Some(f.at_s + duration_s)
-            }
-            _ => None,
+            FaultKind::Outage => Some(f.at_s + f.duration_s),
+            FaultKind::Delay { delay_s } => Some(t_s + delay_s),
+            FaultKind::ClockStep { .. } => None,
         })
         .reduce(f64::max)
 }
