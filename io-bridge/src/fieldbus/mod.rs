@@ -14,6 +14,7 @@ pub mod imu;
 pub mod modbus;
 pub mod port_lock;
 pub mod process;
+pub mod safety_watch;
 pub mod slcan;
 pub mod slcan_bus;
 pub mod socketcan;

@@ -13,6 +13,10 @@
 //! `feedback_timeout_ms`. CAN has no write acknowledge: `ack_mono_ns` is when the
 //! frames carrying a command were handed to the adapter without error.
 //!
+//! A held `Armed` that no safety sample has refreshed for `safety_stale_ms` (machine
+//! time) is obeyed as `SafeStopped`: every wheel halts and holds, as on a safety stop,
+//! until a fresh safety sample arrives ([`super::safety_watch`]).
+//!
 //! Angles rad (positive = wheel turned left), speeds m/s; time CLOCK_MONOTONIC ns.
 
 use std::time::Duration;
@@ -30,6 +34,7 @@ use super::canopen::{
     CW_ENABLE_OPERATION, CW_HALT, Feedback, FrameMap, HB_OPERATIONAL, NMT_START, SW_FAULT,
 };
 use super::process::{BridgeError, Heartbeater};
+use super::safety_watch::{self, SafetyWatch};
 use super::vfd_config::{ConfigError, validate_time_scale};
 
 /// `[can]` as written.
@@ -92,6 +97,10 @@ pub struct RawSteerConfig {
     /// Wall ms between heartbeats (default 50, 10..=1000).
     #[serde(default)]
     pub heartbeat_ms: Option<u64>,
+    /// Machine ms without a safety sample after which a held `Armed` counts as
+    /// `SafeStopped` (default 1000, 100..=10000).
+    #[serde(default)]
+    pub safety_stale_ms: Option<u64>,
 }
 
 /// Validated CAN back-end.
@@ -120,6 +129,7 @@ pub struct SteerConfig {
     pub tx_period_ms: u64,
     pub feedback_timeout_ms: u64,
     pub heartbeat_ms: u64,
+    pub safety_stale_ms: u64,
 }
 
 fn ms(field: &str, v: Option<u64>, default: u64, lo: u64, hi: u64) -> Result<u64, ConfigError> {
@@ -256,6 +266,13 @@ impl RawSteerConfig {
                 60_000,
             )?,
             heartbeat_ms: ms("heartbeat_ms", self.heartbeat_ms, 50, 10, 1000)?,
+            safety_stale_ms: ms(
+                "safety_stale_ms",
+                self.safety_stale_ms,
+                safety_watch::DEFAULT_STALE_MS,
+                safety_watch::STALE_MS_MIN,
+                safety_watch::STALE_MS_MAX,
+            )?,
         })
     }
 }
@@ -556,6 +573,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         bus = %cfg.bus,
         can = %can.as_ref().map_or(String::new(), |c| c.describe()),
         time_scale = k,
+        safety_stale_ms = cfg.safety_stale_ms,
         "can-bridge running"
     );
     // A lost adapter (unplugged USB-CAN, closed pty) is dropped and reopened at its
@@ -566,15 +584,21 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let mut send_failures_in_row = 0u32;
     let mut reopens = 0u64;
 
-    let mut safety = SafetyState::default();
+    // What the supervisor last said, and whether it still says it (safety_watch).
+    let mut watch = SafetyWatch::new(safety_watch::wall_limit_ns(cfg.safety_stale_ms, k));
     let mut cmd: Option<SteeringCommand> = None;
     let mut frames = [CanFrame::data_frame(super::can::CanId::Standard(0), &[])
         .unwrap_or_else(|_| unreachable!()); 1 + 2 * MAX_WHEELS];
     let status_period_ns = (cfg.tx_period_ms as f64 * 1e6 / k.max(1.0)) as u64;
     let mut next_status = 0u64;
     let mut send_errors = 0u64;
-    let health_of = |bus: &SteerBus, safety: &SafetyState, stopping: bool, now: u64| {
+    let health_of = |bus: &SteerBus, watch: &SafetyWatch, stopping: bool, now: u64| {
+        let safety = watch.effective();
         let mut h = health::OK;
+        if watch.is_stale() {
+            // The safety input is lost: every wheel is halted and held.
+            h |= health::STALE_INPUT | health::DEGRADED;
+        }
         if bus.any_offline(now) {
             h |= health::DEGRADED;
         }
@@ -608,13 +632,18 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             break;
         }
         if let Ok((Some(s), _)) = ports::drain_latest(&safety_sub) {
-            safety = s;
+            let held = watch.held();
+            if s.mode != held.mode || s.epoch != held.epoch {
+                tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
+            }
+            watch.on_sample(s, monotonic_ns());
         }
         if let Ok((Some(c), _)) = ports::drain_latest(&cmd_sub) {
             cmd = Some(c);
         }
         let now = monotonic_ns();
-        bus.set_inputs(cmd.as_ref(), &safety, now);
+        safety_watch::log_transition(watch.update(now), watch.limit_ns());
+        bus.set_inputs(cmd.as_ref(), &watch.effective(), now);
         if can.is_none() && now >= next_open_ns {
             match open_can(&cfg.can) {
                 Ok(c) => {
@@ -678,7 +707,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
                 tracing::warn!(error = ?e, "steering status not sent");
             }
         }
-        hb.tick(health_of(&bus, &safety, false, now), false);
+        hb.tick(health_of(&bus, &watch, false, now), false);
     }
 
     tracing::info!("termination requested: halting every wheel, steering held");
@@ -695,9 +724,15 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     }
     let now = monotonic_ns();
     let _ = ports::send(&status_pub, bus.status(now));
-    hb.tick(health_of(&bus, &safety, true, now), true);
+    hb.tick(health_of(&bus, &watch, true, now), true);
     if send_errors > 0 {
         tracing::warn!(send_errors, "CAN send errors during the run");
+    }
+    if watch.stale_events() > 0 {
+        tracing::warn!(
+            safety_stale_events = watch.stale_events(),
+            "the safety state went stale during the run"
+        );
     }
     Ok(())
 }
@@ -789,6 +824,7 @@ mod tests {
             .validate()
             .unwrap();
         assert_eq!(c.map.nodes, [1, 2, 3, 4]);
+        assert_eq!(c.safety_stale_ms, 1000);
         assert!(matches!(
             c.can,
             CanSpec::Slcan {
@@ -819,6 +855,15 @@ mod tests {
             .is_err()
         );
         assert_eq!(cfg().map.nodes, [1, 2, 3, 4]);
+        assert_eq!(cfg().safety_stale_ms, 1000);
+        let e = RawSteerConfig::parse(
+            "bus = \"can0\"\nsafety_stale_ms = 99\n[can]\nkind = \"slcan\"\npath = \"x\"\n",
+        )
+        .unwrap()
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "safety_stale_ms");
+        assert!(e.message.contains("100..=10000"), "{e}");
     }
 
     #[test]

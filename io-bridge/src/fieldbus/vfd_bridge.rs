@@ -7,6 +7,11 @@
 //! SIGTERM/SIGINT every drive is written its stop command (bounded retries) before
 //! the process exits; a drive that cannot be reached is logged.
 //!
+//! A held `Armed` safety state that no sample has refreshed for `safety_stale_ms`
+//! (machine time) is obeyed as `SafeStopped`: every drive is written its stop, as on a
+//! safety stop, until a fresh safety sample arrives ([`super::safety_watch`]). One
+//! warning on the change, heartbeat health `STALE_INPUT | DEGRADED` meanwhile.
+//!
 //! The first `DriveStatus` goes out once every drive's state is known (polled once,
 //! or found offline; see `vfd_bus`), never the all-offline zero value.
 //!
@@ -19,12 +24,13 @@
 
 use std::time::Duration;
 
-use fieldctl_ipc::{DriveCommand, Names, Role, SafetyState, health, ports, time::monotonic_ns};
+use fieldctl_ipc::{DriveCommand, Names, Role, health, ports, time::monotonic_ns};
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::modbus::MAX_FRAME;
 use super::port_lock;
 use super::process::{BridgeError, Heartbeater};
+use super::safety_watch::{self, SafetyWatch};
 use super::vfd_bus::{BusCounters, VfdBus};
 use super::vfd_config::VfdConfig;
 use crate::transport::{self, Link, ReadOutcome};
@@ -46,6 +52,8 @@ pub const PORT_WAIT: Duration = Duration::from_secs(3);
 #[derive(Debug, Clone, Copy)]
 pub struct RunSummary {
     pub counters: BusCounters,
+    /// Times the held `Armed` safety state went stale (treated as `SafeStopped`).
+    pub safety_stale_events: u64,
     /// Every drive acknowledged the final stop.
     pub all_stopped: bool,
 }
@@ -160,6 +168,7 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
             );
             return Ok(RunSummary {
                 counters: BusCounters::default(),
+                safety_stale_events: 0,
                 all_stopped: true,
             });
         }
@@ -169,6 +178,7 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     let mut bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
     tracing::info!(
         bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
+        safety_stale_ms = cfg.timing.safety_stale_ms,
         "vfd-bridge running"
     );
 
@@ -176,7 +186,8 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         failures_in_row: 0,
         next_try_ns: 0,
     };
-    let mut safety = SafetyState::default();
+    // What the supervisor last said, and whether it still says it (safety_watch).
+    let mut watch = SafetyWatch::new(safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k));
     let mut cmd: Option<DriveCommand> = None;
     let mut out = [0u8; MAX_FRAME];
     let mut rx = [0u8; 512];
@@ -208,8 +219,13 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
             }
         }
     };
-    let health_of = |bus: &VfdBus, safety: &SafetyState, stopping: bool| {
+    let health_of = |bus: &VfdBus, watch: &SafetyWatch, stopping: bool| {
+        let safety = watch.effective();
         let mut h = health::OK;
+        if watch.is_stale() {
+            // The safety input is lost: every drive is held stopped.
+            h |= health::STALE_INPUT | health::DEGRADED;
+        }
         if bus.any_offline() {
             h |= health::DEGRADED;
         }
@@ -231,10 +247,11 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         }
         match ports::drain_latest(&safety_sub) {
             Ok((Some(s), _)) => {
-                if s.mode != safety.mode || s.epoch != safety.epoch {
+                let held = watch.held();
+                if s.mode != held.mode || s.epoch != held.epoch {
                     tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
                 }
-                safety = s;
+                watch.on_sample(s, monotonic_ns());
             }
             Ok((None, _)) => {}
             Err(e) => tracing::warn!(error = ?e, "safety receive failed"),
@@ -244,22 +261,28 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
             Ok((None, _)) => {}
             Err(e) => tracing::warn!(error = ?e, "command receive failed"),
         }
-        bus.set_inputs(cmd.as_ref(), &safety, monotonic_ns());
+        let now = monotonic_ns();
+        safety_watch::log_transition(watch.update(now), watch.limit_ns());
+        bus.set_inputs(cmd.as_ref(), &watch.effective(), now);
         let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
         reopen.after_step(ok, cfg, &mut link);
         publish(&mut bus, &mut last_publish, false);
-        hb.tick(health_of(&bus, &safety, false), false);
+        hb.tick(health_of(&bus, &watch, false), false);
         let now = monotonic_ns();
         if now - last_log > 10_000_000_000 {
             last_log = now;
             let c = bus.counters();
-            tracing::info!(counters = ?c, "bus counters");
+            tracing::info!(
+                counters = ?c,
+                safety_stale_events = watch.stale_events(),
+                "bus counters"
+            );
         }
     }
 
     tracing::info!("termination requested: stopping every drive");
     bus.begin_shutdown();
-    hb.tick(health_of(&bus, &safety, true), true);
+    hb.tick(health_of(&bus, &watch, true), true);
     // Enough for every drive to use all its attempts, but inside the supervisor's
     // SIGTERM grace (1.5 s): reachable drives are stopped within milliseconds either
     // way (round robin), only an unreachable one can use the time.
@@ -269,7 +292,7 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     while !bus.shutdown_complete() && monotonic_ns() < deadline {
         let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
         reopen.after_step(ok, cfg, &mut link);
-        hb.tick(health_of(&bus, &safety, true), false);
+        hb.tick(health_of(&bus, &watch, true), false);
     }
     publish(&mut bus, &mut last_publish, true);
     let all_stopped = bus.all_stopped_acked();
@@ -281,6 +304,7 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     }
     Ok(RunSummary {
         counters,
+        safety_stale_events: watch.stale_events(),
         all_stopped,
     })
 }

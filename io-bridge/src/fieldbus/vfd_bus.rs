@@ -1037,6 +1037,54 @@ mod tests {
     }
 
     #[test]
+    fn a_stale_safety_state_stops_the_drives_like_a_safety_stop() {
+        use super::super::safety_watch::SafetyWatch;
+        let mut rig = Rig::new();
+        let mut watch = SafetyWatch::new(500 * MS);
+        let sample = |now: u64| SafetyState {
+            issued_mono_ns: now,
+            ..armed(1)
+        };
+        // Armed, samples every 20 ms, fresh commands every 10 ms: running.
+        for k in 0..30u64 {
+            if k % 2 == 0 {
+                watch.on_sample(sample(rig.now), rig.now);
+            }
+            watch.update(rig.now);
+            let c = command(k + 1, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &watch.effective());
+        }
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        // The samples stop; the commands do not.
+        let last = rig.now - 10 * MS;
+        let mut stopped_at = None;
+        for k in 0..150u64 {
+            watch.update(rig.now);
+            let c = command(100 + k, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &watch.effective());
+            let (d1, d2) = (rig.emu.drive(1).unwrap(), rig.emu.drive(2).unwrap());
+            if stopped_at.is_none() && !d1.is_running() && !d2.is_running() {
+                assert_eq!(d1.setpoint_hz(), 0.0);
+                stopped_at = Some(rig.now);
+            }
+            if let Some(t) = stopped_at {
+                assert!(!d1.is_running() && !d2.is_running(), "restarted at {t}");
+            }
+        }
+        let after_ms = (stopped_at.expect("stopped") - last) / MS;
+        // Judged every 10 ms here: past 500 ms, the stop out within one more step.
+        assert!((500..=530).contains(&after_ms), "{after_ms} ms");
+        assert!(!rig.bus.commanding());
+        assert_eq!(watch.stale_events(), 1);
+        // A fresh Armed of the same epoch: the same epoch's commands run again.
+        watch.on_sample(sample(rig.now), rig.now);
+        watch.update(rig.now);
+        let c = command(999, rig.now, 1, 30.0);
+        rig.run(20, Some(&c), &watch.effective());
+        assert!(rig.emu.drive(1).unwrap().is_running());
+    }
+
+    #[test]
     fn a_100_hz_kernel_does_not_starve_the_polls() {
         let mut rig = Rig::new();
         let safety = armed(1);

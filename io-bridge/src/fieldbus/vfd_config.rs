@@ -3,8 +3,8 @@
 //!
 //! Parsed raw ([`RawVfdConfig`], serde, unknown keys rejected) and validated into
 //! [`VfdConfig`]; every error names the key and the allowed range. Durations:
-//! `command_timeout_ms`, `poll_period_ms`, `write_period_ms` and `refresh_period_ms`
-//! are machine time
+//! `command_timeout_ms`, `poll_period_ms`, `write_period_ms`, `refresh_period_ms` and
+//! `safety_stale_ms` are machine time
 //! (divided by the time scale K); `response_timeout_ms`, `offline_after_ms` and
 //! `heartbeat_ms` are wall time, because the bus and the IPC run in real time even when
 //! the field is sped up.
@@ -128,6 +128,10 @@ pub struct RawVfdConfig {
     /// Wall ms between heartbeats (default 50, 10..=1000).
     #[serde(default)]
     pub heartbeat_ms: Option<u64>,
+    /// Machine ms without a safety sample after which a held `Armed` counts as
+    /// `SafeStopped` (default 1000, 100..=10000; see `safety_watch`).
+    #[serde(default)]
+    pub safety_stale_ms: Option<u64>,
     pub drive: Vec<RawDrive>,
 }
 
@@ -161,6 +165,8 @@ pub struct BusTiming {
     pub write_period_ms: u64,
     pub refresh_period_ms: u64,
     pub heartbeat_ms: u64,
+    /// Held `Armed` without a safety sample for longer: treated as `SafeStopped`.
+    pub safety_stale_ms: u64,
 }
 
 impl Default for BusTiming {
@@ -175,6 +181,7 @@ impl Default for BusTiming {
             write_period_ms: 100,
             refresh_period_ms: 1000,
             heartbeat_ms: 50,
+            safety_stale_ms: super::safety_watch::DEFAULT_STALE_MS,
         }
     }
 }
@@ -472,6 +479,13 @@ impl RawVfdConfig {
                 60_000,
             )?,
             heartbeat_ms: range_u64("heartbeat_ms", self.heartbeat_ms, d.heartbeat_ms, 10, 1000)?,
+            safety_stale_ms: range_u64(
+                "safety_stale_ms",
+                self.safety_stale_ms,
+                d.safety_stale_ms,
+                super::safety_watch::STALE_MS_MIN,
+                super::safety_watch::STALE_MS_MAX,
+            )?,
         };
         if self.drive.is_empty() {
             return Err(ConfigError::new(
@@ -589,6 +603,17 @@ comm_timeout_s = 1.5
         );
         assert_eq!(e.field, "offline_after_ms");
         assert!(e.message.contains("200..=60000"), "{e}");
+        let e = bad(
+            "bus = \"rs485-0\"",
+            "safety_stale_ms = 50\nbus = \"rs485-0\"",
+        );
+        assert_eq!(e.field, "safety_stale_ms");
+        assert!(e.message.contains("100..=10000"), "{e}");
+        let e = bad(
+            "bus = \"rs485-0\"",
+            "safety_stale_ms = 20000\nbus = \"rs485-0\"",
+        );
+        assert_eq!(e.field, "safety_stale_ms");
         let e = bad("baud = 19200", "baud = 19200\nframing = \"rs232\"");
         assert_eq!(e.field, "config");
         let ok = RawVfdConfig::parse(&GOOD.replace("bus = ", "framing = \"stream\"\nbus = "))
@@ -613,6 +638,7 @@ comm_timeout_s = 1.5
             .unwrap();
         assert_eq!(c.bus, "rs485-0");
         assert_eq!(c.drives.len(), 6);
+        assert_eq!(c.timing.safety_stale_ms, 1000);
         assert!(
             c.drives
                 .iter()
