@@ -8,13 +8,13 @@
 //! Timeouts are generous (seconds); nothing asserts a latency figure.
 
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fieldctl_ipc::{
-    MAX_WHEELS, Names, Role, SafetyMode, SafetyState, SteeringCommand, SteeringStatus,
-    WheelSetpoint, ports, time::monotonic_ns,
+    Heartbeat, MAX_WHEELS, Names, Role, SafetyMode, SafetyState, SteeringCommand, SteeringStatus,
+    WheelSetpoint, health, ports, time::monotonic_ns,
 };
 use iceoryx2::prelude::SignalHandlingMode;
 use io_bridge::fieldbus::emulator::{Served, SteerNode, SteerParams};
@@ -30,6 +30,8 @@ struct Ipc {
     seq: u64,
     armed: bool,
     epoch: u64,
+    /// Publish the safety state with every tick (false: a silent supervisor).
+    publish_safety: bool,
     last: Option<SteeringStatus>,
 }
 
@@ -48,7 +50,9 @@ impl Ipc {
             },
             ..Default::default()
         };
-        ports::send(&self.safety, s).unwrap();
+        if self.publish_safety {
+            ports::send(&self.safety, s).unwrap();
+        }
         if let Some(a) = angle {
             let w = WheelSetpoint {
                 angle_rad: a,
@@ -85,6 +89,7 @@ impl Ipc {
             seq: 0,
             armed,
             epoch,
+            publish_safety: true,
             last: None,
         }
     }
@@ -92,11 +97,20 @@ impl Ipc {
 
 /// A can-bridge config for bus `steer0` over slcan at `port`.
 fn can_config(dir: &std::path::Path, port: &std::path::Path) -> std::path::PathBuf {
+    can_config_with(dir, port, "")
+}
+
+/// `extra`: more top-level keys (one per line).
+fn can_config_with(
+    dir: &std::path::Path,
+    port: &std::path::Path,
+    extra: &str,
+) -> std::path::PathBuf {
     let cfg = dir.join("can.toml");
     std::fs::write(
         &cfg,
         format!(
-            "bus = \"steer0\"\ncommand_timeout_ms = 300\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
+            "bus = \"steer0\"\ncommand_timeout_ms = 300\n{extra}\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
             port.display()
         ),
     )
@@ -233,6 +247,9 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
 /// An emulated slcan adapter + four nodes served on its own thread until `stop`.
 struct Adapter {
     served: Arc<Mutex<Served<SteerNode>>>,
+    /// When the adapter thread first saw every wheel halted at target speed 0 (0 while
+    /// one is driven): seen within one poll (~2 ms), whoever else waits for the lock.
+    halted_since_ns: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -249,14 +266,23 @@ impl Adapter {
             Box::new(pty.into_master_link()),
         )));
         let stop = Arc::new(AtomicBool::new(false));
+        let halted_since_ns = Arc::new(AtomicU64::new(0));
         let thread = {
-            let (served, stop) = (served.clone(), stop.clone());
+            let (served, stop, since) = (served.clone(), stop.clone(), halted_since_ns.clone());
             std::thread::spawn(move || {
                 while !stop.load(Ordering::Relaxed) {
-                    let r = served
-                        .lock()
-                        .unwrap()
-                        .poll_io(monotonic_ns() / 1000, Duration::from_millis(2));
+                    let mut g = served.lock().unwrap();
+                    let r = g.poll_io(monotonic_ns() / 1000, Duration::from_millis(2));
+                    let halted = (0..MAX_WHEELS).all(|i| {
+                        let w = g.device.wheel(i);
+                        !w.enabled() && w.target_speed_mps == 0.0
+                    });
+                    drop(g);
+                    if !halted {
+                        since.store(0, Ordering::Relaxed);
+                    } else if since.load(Ordering::Relaxed) == 0 {
+                        since.store(monotonic_ns(), Ordering::Relaxed);
+                    }
                     if r.is_err() {
                         std::thread::sleep(Duration::from_millis(2));
                     }
@@ -266,6 +292,7 @@ impl Adapter {
         };
         Adapter {
             served,
+            halted_since_ns,
             stop,
             thread: Some(thread),
         }
@@ -350,4 +377,147 @@ fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() 
     );
     assert!(wait_exit(&mut bridge).success());
     assert!((0..4).all(|i| !second.wheel(i).enabled()));
+}
+
+#[test]
+fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
+    // The safety publisher stays alive but goes silent on Armed while the kernel keeps
+    // sending fresh steering commands of the current epoch: after safety_stale_ms every
+    // wheel must be halted at 0 m/s with its steering held, and stay so.
+    const STALE_MS: u64 = 500;
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!(
+        "t-canstale-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    );
+    let link = dir.path().join("ttyCAN0");
+    let adapter = Adapter::plug(&link);
+    let cfg = can_config_with(dir.path(), &link, &format!("safety_stale_ms = {STALE_MS}"));
+    let mut ipc = Ipc::open(&instance, true, 1);
+    let names = Names::for_instance(&instance).unwrap();
+    let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
+        &ipc._node,
+        &names.heartbeat(Role::CanBridge, "steer0").unwrap(),
+    )
+    .unwrap();
+    let mut last_health = 0u32;
+    let mut health_now = |sub: &ports::Subscriber<Heartbeat>| {
+        if let (Some(h), _) = ports::drain_latest(sub).unwrap() {
+            last_health = h.health;
+        }
+        last_health
+    };
+    let stale_bits = health::STALE_INPUT | health::DEGRADED;
+    let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn can-bridge");
+    let a = 8f32.to_radians();
+    let driving = |ad: &Adapter| {
+        (0..4).all(|i| {
+            let w = ad.wheel(i);
+            w.enabled() && (w.angle_rad - a).abs() < 2e-3 && w.speed_mps > 0.3
+        })
+    };
+    let halted = |ad: &Adapter| {
+        (0..4).all(|i| {
+            let w = ad.wheel(i);
+            !w.enabled() && w.target_speed_mps == 0.0
+        })
+    };
+    until("wheels steer and drive", &mut ipc, Some(a), |_| {
+        driving(&adapter)
+    });
+    // Fresh samples for longer than the limit: still driving.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(2 * STALE_MS) {
+        ipc.tick(Some(a));
+        std::thread::sleep(Duration::from_millis(20));
+        assert!(
+            adapter.wheel(0).enabled(),
+            "halted although safety is fresh"
+        );
+    }
+    assert_eq!(health_now(&hb_sub) & stale_bits, 0);
+
+    assert_eq!(
+        adapter.halted_since_ns.load(Ordering::Relaxed),
+        0,
+        "driving"
+    );
+
+    // The last safety sample goes out with this tick; then commands only.
+    let last_sample_ns = monotonic_ns();
+    ipc.tick(Some(a));
+    ipc.publish_safety = false;
+    let t = Instant::now();
+    let halted_at_ns = loop {
+        ipc.tick(Some(a));
+        let at = adapter.halted_since_ns.load(Ordering::Relaxed);
+        if at != 0 {
+            break at;
+        }
+        assert!(
+            t.elapsed() < Duration::from_millis(STALE_MS) + WAIT,
+            "wheels still driven {:?} after the last safety sample",
+            t.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let after = Duration::from_nanos(halted_at_ns - last_sample_ns);
+    eprintln!("last safety sample -> all wheels halted: {after:?}");
+    assert!(
+        after >= Duration::from_millis(STALE_MS),
+        "halted after {after:?}, before the {STALE_MS} ms limit"
+    );
+    // Stays halted, steering held, while commands (even to another angle) keep coming.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(3 * STALE_MS) {
+        ipc.tick(Some(-a));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        adapter.halted_since_ns.load(Ordering::Relaxed),
+        halted_at_ns,
+        "a wheel was driven without a safety sample"
+    );
+    assert!(halted(&adapter));
+    assert!(
+        (adapter.wheel(0).angle_rad - a).abs() < 2e-3,
+        "steering held"
+    );
+    let hb_t = Instant::now();
+    while health_now(&hb_sub) & stale_bits != stale_bits {
+        assert!(
+            hb_t.elapsed() < WAIT,
+            "heartbeat never flagged the stale safety"
+        );
+        ipc.tick(Some(-a));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // Safety samples again (Armed, same epoch): commands of that epoch drive again.
+    ipc.publish_safety = true;
+    until(
+        "wheels driven again after a fresh Armed",
+        &mut ipc,
+        Some(a),
+        |_| driving(&adapter),
+    );
+    let hb_t = Instant::now();
+    while health_now(&hb_sub) & stale_bits != 0 {
+        assert!(hb_t.elapsed() < WAIT, "stale flags did not clear");
+        ipc.tick(Some(a));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe { libc::kill(bridge.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(wait_exit(&mut bridge).success());
+    assert!((0..4).all(|i| !adapter.wheel(i).enabled()));
 }

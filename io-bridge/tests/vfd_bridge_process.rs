@@ -7,13 +7,13 @@
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fieldctl_ipc::{
-    Direction, DriveCommand, DriveSetpoint, DriveStatus, Names, Role, SafetyMode, SafetyState,
-    ports, time::monotonic_ns,
+    Direction, DriveCommand, DriveSetpoint, DriveStatus, Heartbeat, Names, Role, SafetyMode,
+    SafetyState, health, ports, time::monotonic_ns,
 };
 use iceoryx2::prelude::SignalHandlingMode;
 use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
@@ -57,13 +57,27 @@ fn serve(
     emu: VfdSlave,
     stop: Arc<AtomicBool>,
 ) -> (Arc<Mutex<Served<VfdSlave>>>, std::thread::JoinHandle<()>) {
+    serve_observed(link, emu, stop, |_| {})
+}
+
+/// [`serve`], calling `observe` with the emulator after every poll (under the lock,
+/// so it sees each change within one poll, ~2 ms, whoever else waits for the lock).
+fn serve_observed(
+    link: Box<dyn Link>,
+    emu: VfdSlave,
+    stop: Arc<AtomicBool>,
+    mut observe: impl FnMut(&VfdSlave) + Send + 'static,
+) -> (Arc<Mutex<Served<VfdSlave>>>, std::thread::JoinHandle<()>) {
     let served = Arc::new(Mutex::new(Served::new(emu, link)));
     let s2 = served.clone();
     let h = std::thread::spawn(move || {
         while !stop.load(Ordering::Relaxed) {
             let now_us = monotonic_ns() / 1000;
             // The lock is held only for one bounded poll.
-            let r = s2.lock().unwrap().poll_io(now_us, Duration::from_millis(2));
+            let mut g = s2.lock().unwrap();
+            let r = g.poll_io(now_us, Duration::from_millis(2));
+            observe(&g.device);
+            drop(g);
             if r.is_err() {
                 std::thread::sleep(Duration::from_millis(2));
             }
@@ -74,12 +88,23 @@ fn serve(
 }
 
 fn write_config(dir: &Path, transport: &str, instance_in_file: &str) -> std::path::PathBuf {
+    write_config_with(dir, transport, instance_in_file, "")
+}
+
+/// `extra`: more top-level keys.
+fn write_config_with(
+    dir: &Path,
+    transport: &str,
+    instance_in_file: &str,
+    extra: &str,
+) -> std::path::PathBuf {
     let text = format!(
         r#"
 instance = "{instance_in_file}"
 bus = "bus0"
 command_timeout_ms = 400
 poll_period_ms = 100
+{extra}
 {transport}
 
 [[drive]]
@@ -158,6 +183,11 @@ impl Ipc {
     fn command(&mut self, epoch: u64, hz: f32) {
         let (armed, e) = self.current_safety;
         self.safety(armed, e);
+        self.command_only(epoch, hz);
+    }
+
+    /// A command without re-publishing the safety state (a silent supervisor).
+    fn command_only(&mut self, epoch: u64, hz: f32) {
         self.cmd_seq += 1;
         let now = monotonic_ns();
         let mut c = DriveCommand {
@@ -556,6 +586,161 @@ fn vfd_bridge_reopens_a_serial_port_that_came_back() {
     sigterm(&bridge);
     assert!(wait_exit(&mut bridge).success());
     assert!(!drive_state(&served, 1).0);
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}
+
+#[test]
+fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
+    // The supervisor's safety publisher stays alive (its service and port exist) but
+    // stops publishing while the last state it sent was Armed; the kernel keeps sending
+    // fresh commands of the current epoch. The drives must stop after safety_stale_ms
+    // and stay stopped, until a fresh safety sample comes.
+    const STALE_MS: u64 = 500;
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdstale");
+    let pty = PtyPair::open().unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
+        pty.slave_path().display()
+    );
+    let cfg = write_config_with(
+        dir.path(),
+        &transport,
+        &instance,
+        &format!("safety_stale_ms = {STALE_MS}"),
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    // When the emulator first saw both drives stopped at 0 Hz setpoint (0: running).
+    let stopped_since = Arc::new(AtomicU64::new(0));
+    let (served, emu_thread) = {
+        let stopped_since = stopped_since.clone();
+        serve_observed(
+            Box::new(pty.into_master_link()),
+            emulator(true),
+            stop.clone(),
+            move |emu| {
+                let stopped = [1, 2].iter().all(|&a| {
+                    let d = emu.drive(a).unwrap();
+                    !d.is_running() && d.setpoint_hz() == 0.0
+                });
+                if !stopped {
+                    stopped_since.store(0, Ordering::Relaxed);
+                } else if stopped_since.load(Ordering::Relaxed) == 0 {
+                    stopped_since.store(monotonic_ns(), Ordering::Relaxed);
+                }
+            },
+        )
+    };
+    let mut ipc = Ipc::new(&instance);
+    let names = Names::for_instance(&instance).unwrap();
+    let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
+        &ipc._node,
+        &names.heartbeat(Role::VfdBridge, "bus0").unwrap(),
+    )
+    .unwrap();
+    let mut last_health = 0u32;
+    let mut health_now = |sub: &ports::Subscriber<Heartbeat>| {
+        if let (Some(h), _) = ports::drain_latest(sub).unwrap() {
+            last_health = h.health;
+        }
+        last_health
+    };
+    let mut bridge = spawn_bridge(&cfg, &instance);
+    let stale_bits = health::STALE_INPUT | health::DEGRADED;
+
+    ipc.safety(true, 1);
+    until(
+        "drives running at 20 Hz with safety samples",
+        &mut ipc,
+        |i| i.command(1, 20.0),
+        |_| {
+            let (r1, sp1, _) = drive_state(&served, 1);
+            let (r2, sp2, _) = drive_state(&served, 2);
+            r1 && r2 && (sp1 - 20.0).abs() < 0.01 && (sp2 - 20.0).abs() < 0.01
+        },
+    );
+    // Running on fresh samples for a while (longer than the limit): no stale stop.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(2 * STALE_MS) {
+        ipc.command(1, 20.0);
+        std::thread::sleep(Duration::from_millis(20));
+        assert!(
+            drive_state(&served, 1).0,
+            "stopped although safety is fresh"
+        );
+    }
+    assert_eq!(health_now(&hb_sub) & stale_bits, 0);
+
+    assert_eq!(stopped_since.load(Ordering::Relaxed), 0, "running");
+
+    // The last safety sample; from now on only commands.
+    let last_sample_ns = monotonic_ns();
+    ipc.safety(true, 1);
+    let t = Instant::now();
+    let stopped_at_ns = loop {
+        ipc.command_only(1, 20.0);
+        let at = stopped_since.load(Ordering::Relaxed);
+        if at != 0 {
+            break at;
+        }
+        // Generous: the limit plus seconds for a loaded 2-core host.
+        assert!(
+            t.elapsed() < Duration::from_millis(STALE_MS) + WAIT,
+            "drives still commanded to run {:?} after the last safety sample",
+            t.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let after = Duration::from_nanos(stopped_at_ns - last_sample_ns);
+    eprintln!("last safety sample -> both drives stopped at 0 Hz: {after:?}");
+    // Never before the limit: the bridge cannot have received the sample before it
+    // was sent.
+    assert!(
+        after >= Duration::from_millis(STALE_MS),
+        "stopped after {after:?}, before the {STALE_MS} ms limit"
+    );
+    // Stays stopped while fresh commands of the current epoch keep coming.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(3 * STALE_MS) {
+        ipc.command_only(1, 20.0);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        stopped_since.load(Ordering::Relaxed),
+        stopped_at_ns,
+        "a drive was restarted without a safety sample"
+    );
+    let hb_t = Instant::now();
+    while health_now(&hb_sub) & stale_bits != stale_bits {
+        assert!(
+            hb_t.elapsed() < WAIT,
+            "heartbeat never flagged the stale safety"
+        );
+        ipc.command_only(1, 20.0);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(stopped_since.load(Ordering::Relaxed), stopped_at_ns);
+
+    // Safety samples again (Armed, same epoch): the current epoch's commands drive
+    // again, and the heartbeat flags clear.
+    until(
+        "drives run again on a fresh Armed of the same epoch",
+        &mut ipc,
+        |i| i.command(1, 20.0),
+        |_| drive_state(&served, 1).0 && drive_state(&served, 2).0,
+    );
+    let hb_t = Instant::now();
+    while health_now(&hb_sub) & stale_bits != 0 {
+        assert!(hb_t.elapsed() < WAIT, "stale flags did not clear");
+        ipc.command(1, 20.0);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    sigterm(&bridge);
+    assert!(wait_exit(&mut bridge).success());
+    assert!(!drive_state(&served, 1).0);
+    assert!(!drive_state(&served, 2).0);
     stop.store(true, Ordering::Relaxed);
     emu_thread.join().unwrap();
 }
