@@ -97,20 +97,21 @@ impl Ipc {
 
 /// A can-bridge config for bus `steer0` over slcan at `port`.
 fn can_config(dir: &std::path::Path, port: &std::path::Path) -> std::path::PathBuf {
-    can_config_with(dir, port, "")
+    can_config_with(dir, port, 300, "")
 }
 
 /// `extra`: more top-level keys (one per line).
 fn can_config_with(
     dir: &std::path::Path,
     port: &std::path::Path,
+    command_timeout_ms: u64,
     extra: &str,
 ) -> std::path::PathBuf {
     let cfg = dir.join("can.toml");
     std::fs::write(
         &cfg,
         format!(
-            "bus = \"steer0\"\ncommand_timeout_ms = 300\n{extra}\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
+            "bus = \"steer0\"\ncommand_timeout_ms = {command_timeout_ms}\n{extra}\n[can]\nkind = \"slcan\"\npath = \"{}\"\nbitrate = 500000\n",
             port.display()
         ),
     )
@@ -127,6 +128,19 @@ fn until(what: &str, ipc: &mut Ipc, angle: Option<f32>, mut done: impl FnMut(&Ip
         }
         assert!(t0.elapsed() < WAIT, "timed out waiting for: {what}");
         std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Kills the child if the test panics before it exited, so a failed test leaves no
+/// bridge behind (holding the test's output pipes open).
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
     }
 }
 
@@ -250,6 +264,8 @@ struct Adapter {
     /// When the adapter thread first saw every wheel halted at target speed 0 (0 while
     /// one is driven): seen within one poll (~2 ms), whoever else waits for the lock.
     halted_since_ns: Arc<AtomicU64>,
+    /// Times a wheel went from enabled to not enabled.
+    halts: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -267,12 +283,22 @@ impl Adapter {
         )));
         let stop = Arc::new(AtomicBool::new(false));
         let halted_since_ns = Arc::new(AtomicU64::new(0));
+        let halts = Arc::new(AtomicU64::new(0));
         let thread = {
             let (served, stop, since) = (served.clone(), stop.clone(), halted_since_ns.clone());
+            let halts = halts.clone();
+            let mut was_enabled = [false; MAX_WHEELS];
             std::thread::spawn(move || {
                 while !stop.load(Ordering::Relaxed) {
                     let mut g = served.lock().unwrap();
                     let r = g.poll_io(monotonic_ns() / 1000, Duration::from_millis(2));
+                    for (i, was) in was_enabled.iter_mut().enumerate() {
+                        let enabled = g.device.wheel(i).enabled();
+                        if *was && !enabled {
+                            halts.fetch_add(1, Ordering::Relaxed);
+                        }
+                        *was = enabled;
+                    }
                     let halted = (0..MAX_WHEELS).all(|i| {
                         let w = g.device.wheel(i);
                         !w.enabled() && w.target_speed_mps == 0.0
@@ -293,6 +319,7 @@ impl Adapter {
         Adapter {
             served,
             halted_since_ns,
+            halts,
             stop,
             thread: Some(thread),
         }
@@ -393,7 +420,14 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
     );
     let link = dir.path().join("ttyCAN0");
     let adapter = Adapter::plug(&link);
-    let cfg = can_config_with(dir.path(), &link, &format!("safety_stale_ms = {STALE_MS}"));
+    // Commands time out only well after the safety limit: a halt before that is the
+    // stale safety state's, even if this test's thread is scheduled late.
+    let cfg = can_config_with(
+        dir.path(),
+        &link,
+        4 * STALE_MS,
+        &format!("safety_stale_ms = {STALE_MS}"),
+    );
     let mut ipc = Ipc::open(&instance, true, 1);
     let names = Names::for_instance(&instance).unwrap();
     let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
@@ -409,11 +443,13 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
         last_health
     };
     let stale_bits = health::STALE_INPUT | health::DEGRADED;
-    let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
-        .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("spawn can-bridge");
+    let mut bridge = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+            .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("spawn can-bridge"),
+    );
     let a = 8f32.to_radians();
     let driving = |ad: &Adapter| {
         (0..4).all(|i| {
@@ -431,15 +467,19 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
         driving(&adapter)
     });
     // Fresh samples for longer than the limit: still driving.
+    // (The adapter's counters, not its lock: a test thread waiting for the lock
+    // sends neither commands nor safety samples.)
+    let halts_before = adapter.halts.load(Ordering::Relaxed);
     let t = Instant::now();
     while t.elapsed() < Duration::from_millis(2 * STALE_MS) {
         ipc.tick(Some(a));
         std::thread::sleep(Duration::from_millis(20));
-        assert!(
-            adapter.wheel(0).enabled(),
-            "halted although safety is fresh"
-        );
     }
+    assert_eq!(
+        adapter.halts.load(Ordering::Relaxed),
+        halts_before,
+        "a wheel halted although safety is fresh"
+    );
     assert_eq!(health_now(&hb_sub) & stale_bits, 0);
 
     assert_eq!(
@@ -515,9 +555,9 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
 
     // SAFETY: kill(2) on our own child.
     assert_eq!(
-        unsafe { libc::kill(bridge.id() as libc::pid_t, libc::SIGTERM) },
+        unsafe { libc::kill(bridge.0.id() as libc::pid_t, libc::SIGTERM) },
         0
     );
-    assert!(wait_exit(&mut bridge).success());
+    assert!(wait_exit(&mut bridge.0).success());
     assert!((0..4).all(|i| !adapter.wheel(i).enabled()));
 }

@@ -88,7 +88,7 @@ fn serve_observed(
 }
 
 fn write_config(dir: &Path, transport: &str, instance_in_file: &str) -> std::path::PathBuf {
-    write_config_with(dir, transport, instance_in_file, "")
+    write_config_with(dir, transport, instance_in_file, 400, "")
 }
 
 /// `extra`: more top-level keys.
@@ -96,13 +96,14 @@ fn write_config_with(
     dir: &Path,
     transport: &str,
     instance_in_file: &str,
+    command_timeout_ms: u64,
     extra: &str,
 ) -> std::path::PathBuf {
     let text = format!(
         r#"
 instance = "{instance_in_file}"
 bus = "bus0"
-command_timeout_ms = 400
+command_timeout_ms = {command_timeout_ms}
 poll_period_ms = 100
 {extra}
 {transport}
@@ -243,6 +244,19 @@ fn drive_state(served: &Arc<Mutex<Served<VfdSlave>>>, slave: u8) -> (bool, f32, 
     let s = served.lock().unwrap();
     let d = s.device.drive(slave).unwrap();
     (d.is_running(), d.setpoint_hz(), d.output_hz())
+}
+
+/// Kills the child if the test panics before it exited, so a failed test leaves no
+/// bridge behind (holding the test's output pipes open).
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
 }
 
 fn sigterm(child: &Child) {
@@ -604,22 +618,38 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
         "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
         pty.slave_path().display()
     );
+    // Commands time out only well after the safety limit: a stop before that is the
+    // stale safety state's, even if this test's thread is scheduled late.
     let cfg = write_config_with(
         dir.path(),
         &transport,
         &instance,
+        4 * STALE_MS,
         &format!("safety_stale_ms = {STALE_MS}"),
     );
     let stop = Arc::new(AtomicBool::new(false));
-    // When the emulator first saw both drives stopped at 0 Hz setpoint (0: running).
+    // Seen by the emulator thread, so the test's checks never wait for its lock (a
+    // test thread waiting there sends neither commands nor safety samples): when it
+    // first saw both drives stopped at 0 Hz (0: not both), and how often a drive went
+    // from running to stopped.
     let stopped_since = Arc::new(AtomicU64::new(0));
+    let stops = Arc::new(AtomicU64::new(0));
     let (served, emu_thread) = {
         let stopped_since = stopped_since.clone();
+        let stops = stops.clone();
+        let mut was_running = [false; 2];
         serve_observed(
             Box::new(pty.into_master_link()),
             emulator(true),
             stop.clone(),
             move |emu| {
+                for (i, was) in was_running.iter_mut().enumerate() {
+                    let running = emu.drive(i as u8 + 1).unwrap().is_running();
+                    if *was && !running {
+                        stops.fetch_add(1, Ordering::Relaxed);
+                    }
+                    *was = running;
+                }
                 let stopped = [1, 2].iter().all(|&a| {
                     let d = emu.drive(a).unwrap();
                     !d.is_running() && d.setpoint_hz() == 0.0
@@ -646,7 +676,7 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
         }
         last_health
     };
-    let mut bridge = spawn_bridge(&cfg, &instance);
+    let mut bridge = KillOnDrop(spawn_bridge(&cfg, &instance));
     let stale_bits = health::STALE_INPUT | health::DEGRADED;
 
     ipc.safety(true, 1);
@@ -661,15 +691,17 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
         },
     );
     // Running on fresh samples for a while (longer than the limit): no stale stop.
+    let stops_before = stops.load(Ordering::Relaxed);
     let t = Instant::now();
     while t.elapsed() < Duration::from_millis(2 * STALE_MS) {
         ipc.command(1, 20.0);
         std::thread::sleep(Duration::from_millis(20));
-        assert!(
-            drive_state(&served, 1).0,
-            "stopped although safety is fresh"
-        );
     }
+    assert_eq!(
+        stops.load(Ordering::Relaxed),
+        stops_before,
+        "a drive stopped although safety is fresh"
+    );
     assert_eq!(health_now(&hb_sub) & stale_bits, 0);
 
     assert_eq!(stopped_since.load(Ordering::Relaxed), 0, "running");
@@ -737,8 +769,8 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
         std::thread::sleep(Duration::from_millis(20));
     }
 
-    sigterm(&bridge);
-    assert!(wait_exit(&mut bridge).success());
+    sigterm(&bridge.0);
+    assert!(wait_exit(&mut bridge.0).success());
     assert!(!drive_state(&served, 1).0);
     assert!(!drive_state(&served, 2).0);
     stop.store(true, Ordering::Relaxed);
