@@ -297,14 +297,19 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
     publish(&mut bus, &mut last_publish, true);
     let all_stopped = bus.all_stopped_acked();
     let counters = bus.counters();
+    let safety_stale_events = watch.stale_events();
     if all_stopped {
-        tracing::info!(counters = ?counters, "all drives stopped; exiting");
+        tracing::info!(counters = ?counters, safety_stale_events, "all drives stopped; exiting");
     } else {
-        tracing::error!(counters = ?counters, "not every drive acknowledged the stop");
+        tracing::error!(
+            counters = ?counters,
+            safety_stale_events,
+            "not every drive acknowledged the stop"
+        );
     }
     Ok(RunSummary {
         counters,
-        safety_stale_events: watch.stale_events(),
+        safety_stale_events,
         all_stopped,
     })
 }
