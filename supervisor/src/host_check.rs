@@ -845,7 +845,7 @@ impl ClockLimits {
 const CLOCK_FIX: &str = "discipline the clock to the RTK receiver: chrony with the receiver's NMEA \
                          and PPS as refclocks (deploy/etc/chrony/conf.d/fieldctl-gnss.conf, \
                          docs/deployment.md 'Clock discipline'); a receiver without usable time \
-                         needs clock = \"arrival\" in its rtk-bridge config";
+                         needs [clock] source = \"arrival\" in its rtk-bridge config";
 
 fn fmt_ms(ms: f64) -> String {
     if ms.abs() < 1.0 {

@@ -401,4 +401,3 @@ pub fn irrigator_stack_files(
     }
     (stack, files)
 }
-

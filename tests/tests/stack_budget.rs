@@ -68,11 +68,8 @@ impl Observer {
                     ports::subscriber(&node, &names.rtk_tower(usize::from(t))).expect("rtk sub")
                 })
                 .collect();
-            let cmd = ports::subscriber(
-                &node,
-                &names.drive_cmd("rs485-0").expect("bus name"),
-            )
-            .expect("cmd sub");
+            let cmd = ports::subscriber(&node, &names.drive_cmd("rs485-0").expect("bus name"))
+                .expect("cmd sub");
             let _ = tx.send(());
             while !stop2.load(Ordering::Relaxed) {
                 for (t, sub) in subs.iter().enumerate() {
@@ -254,11 +251,7 @@ fn real_stack_link_and_clock_faults_stop_within_budget_plus_one_period() {
         report.insert(f.what, after_budget_ms);
         // Latched: nothing re-arms by itself while the fault lasts and after it.
         std::thread::sleep(Duration::from_secs(6));
-        assert!(
-            !watch.armed(),
-            "{}: re-armed without an operator",
-            f.what
-        );
+        assert!(!watch.armed(), "{}: re-armed without an operator", f.what);
         // The fault is over: the operator re-arms.
         arm(&stack, Duration::from_secs(15));
         armed_at = monotonic_ns();
@@ -284,7 +277,10 @@ fn real_stack_with_a_link_delay_of_1_5_s_never_arms() {
     let instance = unique_instance("slowlink");
     let (stack_toml, files) = irrigator_stack_files(&instance, 1.0, false, |f| {
         assert!(f.contains("sensor_delay_ms = [80, 250]"));
-        f.replace("sensor_delay_ms = [80, 250]", "sensor_delay_ms = [1500, 1600]")
+        f.replace(
+            "sensor_delay_ms = [80, 250]",
+            "sensor_delay_ms = [1500, 1600]",
+        )
     });
     let stack = Stack::start_with(&stack_toml, &files);
     let watch = SafetyWatch::start(&instance);

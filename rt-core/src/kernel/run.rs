@@ -255,9 +255,10 @@ fn run_loop(
     let mut overrun_since_hb = false;
     let mut armed_epoch: Option<u64> = None;
     let mut was_armed = false;
-    let mut last_step_seq: u64 = 0;
-    let mut last_rt_ms: Option<u64> = None;
+    // Epoch (CLOCK_MONOTONIC) of the newest measurement the last step used.
+    let mut last_step_epoch: Option<u64> = None;
     let mut source_ns: u64 = 0;
+    let mut source_tower = 0usize;
     // (source epoch, first publish of a command carrying it): the bus stage of an ack.
     let mut src_ring = [(0u64, 0u64); SRC_RING];
     let mut src_head = 0usize;
@@ -389,8 +390,9 @@ fn run_loop(
             if armed_epoch != Some(safety_epoch) {
                 plant.rearm();
                 armed_epoch = Some(safety_epoch);
-                last_rt_ms = None;
-                last_step_seq = 0;
+                last_step_epoch = None;
+                // commands of this epoch start from its first step's samples
+                source_ns = 0;
             }
         } else if let Some(why) = safety_why
             && (was_armed || armed_epoch.is_none())
@@ -515,14 +517,21 @@ fn run_loop(
                     plant.hold(h);
                 }
             } else if let Some(s0) = inp.towers[0]
-                && (s0.seq != last_step_seq || last_step_seq == 0)
+                && let Some(newest) = inp.towers[..n_towers]
+                    .iter()
+                    .flatten()
+                    .filter_map(RtkSample::epoch_ns)
+                    .max()
+                && last_step_epoch.is_none_or(|prev| newest > prev)
             {
-                let dt = match last_rt_ms {
-                    Some(prev) if s0.receiver_time_ms > prev => {
-                        (s0.receiver_time_ms - prev) as f64 / 1000.0
-                    }
-                    // first step of an epoch or a receiver-time wrap: one loop period
-                    _ => cfg.machine_period_s,
+                // One step per new measurement, whichever tower brings it, so a command
+                // is never older than the data at hand. dt is the measurement time
+                // between steps: epochs are receiver time mapped onto the host clock (at
+                // K > 1 scaled back to machine time).
+                let dt = match last_step_epoch {
+                    Some(prev) => (newest - prev) as f64 * 1e-9 * k,
+                    // first step of an arm: one loop period
+                    None => cfg.machine_period_s,
                 };
                 let step = StepInput {
                     towers: &inp.towers[..n_towers],
@@ -531,16 +540,15 @@ fn run_loop(
                     steering: steering_fresh.as_ref(),
                 };
                 let _ = plant.step(&step, dt);
-                last_step_seq = s0.seq;
-                last_rt_ms = Some(s0.receiver_time_ms);
+                last_step_epoch = Some(newest);
                 status.plant_time_ms = s0.receiver_time_ms;
                 // The command is as old as the oldest sample it was computed from.
-                source_ns = inp.towers[..n_towers]
+                (source_ns, source_tower) = inp.towers[..n_towers]
                     .iter()
-                    .flatten()
-                    .filter_map(RtkSample::epoch_ns)
+                    .enumerate()
+                    .filter_map(|(i, s)| s.and_then(|s| s.epoch_ns()).map(|e| (e, i)))
                     .min()
-                    .unwrap_or(0);
+                    .unwrap_or((0, 0));
                 for (i, s) in inp.towers[..n_towers].iter().enumerate() {
                     let Some(s) = s else { continue };
                     let Some(e) = s.epoch_ns() else { continue };
@@ -559,6 +567,20 @@ fn run_loop(
                     }
                 }
             }
+        }
+        // Between steps the last command is re-published: it must not outlive its data.
+        // Each tower's newest sample can be fresh while the one the command was computed
+        // from (the oldest it used) has passed the limit.
+        if armed
+            && plant.stop_reason().is_none()
+            && source_ns != 0
+            && monotonic_ns().saturating_sub(source_ns) > cfg.staleness.rtk_ns
+        {
+            stale_input = true;
+            plant.hold(Hold {
+                reason: StopReason::StaleSample,
+                detail: source_tower as u32,
+            });
         }
         let stop = plant.stop_reason();
         let mode = if stopping {

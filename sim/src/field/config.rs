@@ -337,7 +337,9 @@ pub struct LinkFault {
 impl LinkFault {
     /// The fault acts on `tower` at plant time `t_s`.
     pub fn active(&self, tower: usize, t_s: f64) -> bool {
-        self.tower.is_none_or(|t| t == tower) && t_s >= self.at_s && t_s < self.at_s + self.duration_s
+        self.tower.is_none_or(|t| t == tower)
+            && t_s >= self.at_s
+            && t_s < self.at_s + self.duration_s
     }
 }
 
