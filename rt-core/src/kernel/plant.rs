@@ -545,7 +545,7 @@ impl Irrigator {
         if main.valid && main.x.is_finite() {
             self.main_x = main.x;
             let (last_t, _) = self.track[self.track_head];
-            if !(input.time - last_t < 1.0) {
+            if last_t.is_nan() || input.time - last_t >= 1.0 {
                 self.track_head = (self.track_head + 1) % SPEED_WINDOW;
                 self.track[self.track_head] = (input.time, main.x);
                 let (t_old, x_old) = self.track[(self.track_head + 1) % SPEED_WINDOW];
