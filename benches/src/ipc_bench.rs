@@ -1014,8 +1014,8 @@ mod tests {
     fn plain_bytes_round_trip() {
         let s = rtk_sample(42);
         let b = bytes_of(&s);
-        assert_eq!(b.len(), 72);
-        // SAFETY: 72 bytes of an RtkSample.
+        assert_eq!(b.len(), 88);
+        // SAFETY: 88 bytes of an RtkSample.
         let back: RtkSample = unsafe { core::ptr::read_unaligned(b.as_ptr().cast()) };
         assert_eq!(back, s);
     }

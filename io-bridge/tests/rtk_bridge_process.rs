@@ -12,6 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
+use fieldctl_ipc::EpochSource;
 use fieldctl_ipc::ports::{self, Subscriber};
 use fieldctl_ipc::{FixQuality, Heartbeat, Names, ReceiverTimeBase, Role, RtkSample, health};
 use iceoryx2::prelude::SignalHandlingMode;
@@ -186,6 +187,17 @@ fn check_samples(v: &[RtkSample], tower: u8) {
         assert_eq!(s.heading_valid, 1);
         assert!((s.heading_deg - 90.0).abs() < 0.01, "{}", s.heading_deg);
         assert!(s.receive_mono_ns > 0);
+        // The emulator stamps the host's real UTC and the bridge runs the deployment
+        // clock (host-utc): the epoch lands just before the receive, never after it by
+        // more than the clock tolerance.
+        assert_eq!(s.epoch_source, EpochSource::ReceiverUtc.code());
+        assert!(s.publish_mono_ns >= s.receive_mono_ns);
+        let lead_ns = s.epoch_mono_ns as i64 - s.receive_mono_ns as i64;
+        assert!(
+            (-1_000_000_000..=50_000_000).contains(&lead_ns),
+            "epoch {} ms from the receive",
+            lead_ns as f64 / 1e6
+        );
     }
 }
 

@@ -488,8 +488,16 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
         assert!(t0.elapsed() < long, "no latency snapshot");
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert_eq!(snap.count, 4);
+    // loop timing, end to end and the four measured stages of the budget
+    assert_eq!(snap.count, 8);
     assert!(snap.total_cycles > 0);
+    // whole-run summaries: the window starts at the kernel's first interval, and the
+    // stages of samples this test sent were recorded
+    assert!(snap.interval_start_mono_ns > 0 && snap.interval_start_mono_ns < snap.mono_ns);
+    let link = snap
+        .get(fieldctl_ipc::HistogramKind::StageLink)
+        .expect("link stage");
+    assert!(link.count > 0, "{link:?}");
 
     // SIGTERM: clean exit, final stop command, histograms written.
     k.signal(libc::SIGTERM);
