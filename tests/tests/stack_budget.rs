@@ -323,3 +323,98 @@ fn real_stack_with_a_link_delay_of_1_5_s_never_arms() {
     );
     stack.shutdown();
 }
+
+/// The supervisor, the only safety publisher, stops (SIGSTOP) while the machine runs:
+/// the kernel and the vfd-bridge each stop by themselves once the safety state they
+/// hold is older than their limit (400 ms, inside the budget).
+#[test]
+fn real_stack_silent_safety_publisher_stops_kernel_and_vfd_bridge_by_themselves() {
+    use fieldctl_ipc::{Heartbeat, SafetyState, health};
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let instance = unique_instance("silent");
+    let (stack_toml, files) = irrigator_stack_files(&instance, 1.0, false, |f| f);
+    let stack = Stack::start_with(&stack_toml, &files);
+    stack.wait_for("every process running", Duration::from_secs(120), |s| {
+        s.processes.iter().all(|p| p.state == "running")
+    });
+    let names = Names::for_instance(&instance).unwrap();
+    let node = ports::open_node(
+        &names,
+        Role::Cli,
+        "test-silent",
+        SignalHandlingMode::Disabled,
+    )
+    .unwrap();
+    let safety = ports::subscriber(&node, &names.safety()).unwrap();
+    let cmd = ports::subscriber(&node, &names.drive_cmd("rs485-0").unwrap()).unwrap();
+    let hb =
+        ports::subscriber(&node, &names.heartbeat(Role::VfdBridge, "rs485-0").unwrap()).unwrap();
+    arm(&stack, Duration::from_secs(40));
+    // Drive a while, then silence the supervisor.
+    let t_run = Instant::now();
+    let mut running = false;
+    while t_run.elapsed() < Duration::from_secs(20) && !running {
+        while let Ok(Some(c)) = cmd.receive() {
+            let c: DriveCommand = *c.payload();
+            running |= c.active().iter().any(|d| d.run == 1);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(running, "the drives never ran\n{}", stack.output());
+    std::thread::sleep(Duration::from_secs(3));
+    let sup = stack.child.id();
+    fieldctl_tests::signal(sup, libc::SIGSTOP);
+    let mut last_safety = 0u64;
+    let mut kernel_stop = None;
+    let mut bridge_stale = None;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(5) && (kernel_stop.is_none() || bridge_stale.is_none())
+    {
+        let now = monotonic_ns();
+        while let Ok(Some(s)) = safety.receive() {
+            let s: SafetyState = *s.payload();
+            if s.is_armed() {
+                // the supervisor's issue stamp, which both limits count from
+                last_safety = last_safety.max(s.issued_mono_ns);
+            }
+        }
+        while let Ok(Some(c)) = cmd.receive() {
+            let c: DriveCommand = *c.payload();
+            if kernel_stop.is_none() && c.active().iter().all(|d| d.run == 0) {
+                kernel_stop = Some(now);
+            }
+        }
+        while let Ok(Some(h)) = hb.receive() {
+            let h: Heartbeat = *h.payload();
+            if bridge_stale.is_none() && h.health & health::STALE_INPUT != 0 {
+                bridge_stale = Some(now);
+            }
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    fieldctl_tests::signal(sup, libc::SIGCONT);
+    assert!(last_safety > 0, "no safety sample seen before the stop");
+    let k = kernel_stop.expect("the kernel never commanded a stop");
+    let b = bridge_stale.expect("the vfd-bridge never flagged the stale safety state");
+    let ms = |t: u64| (t.saturating_sub(last_safety)) as f64 / 1e6;
+    println!(
+        "silent safety publisher: kernel stop commands {:.1} ms, vfd-bridge stale flag {:.1} ms \
+         after the last safety sample was issued (limit 400 ms; budget 440 ms)",
+        ms(k),
+        ms(b)
+    );
+    // the kernel's stop within its limit + one period; the bridge's heartbeat flag comes
+    // with its next heartbeat (every 50 ms), after it already acts as SafeStopped
+    assert!(ms(k) <= 440.0 + 10.0 + 15.0, "kernel {:.1} ms", ms(k));
+    assert!(ms(b) <= 440.0 + 50.0 + 15.0, "vfd-bridge {:.1} ms", ms(b));
+    assert!(ms(k) >= 399.0 && ms(b) >= 399.0, "stopped before the limit");
+    // The supervisor resumes: the machine stays stopped until an operator re-arms.
+    std::thread::sleep(Duration::from_secs(2));
+    let st = stack.status();
+    assert!(
+        !matches!(st.safety, supervisor::safety::SafetyState::Armed { .. }),
+        "armed again after the silence: {:?}",
+        st.safety
+    );
+    stack.shutdown();
+}

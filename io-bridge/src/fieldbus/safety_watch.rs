@@ -17,8 +17,10 @@
 
 use fieldctl_ipc::{SafetyMode, SafetyState};
 
-/// Default `safety_stale_ms`: the kernel's `[staleness] safety_ms`.
-pub const DEFAULT_STALE_MS: u64 = 1000;
+/// Default `safety_stale_ms`: inside the 440 ms budget (a silent safety publisher must
+/// end in a stop within it), 20 of the supervisor's 20 ms re-publish periods; the
+/// kernel's `[staleness] safety_ms` in the shipped configs.
+pub const DEFAULT_STALE_MS: u64 = 400;
 /// Allowed `safety_stale_ms` (machine ms).
 pub const STALE_MS_MIN: u64 = 100;
 pub const STALE_MS_MAX: u64 = 10_000;

@@ -824,7 +824,10 @@ mod tests {
             .validate()
             .unwrap();
         assert_eq!(c.map.nodes, [1, 2, 3, 4]);
-        assert_eq!(c.safety_stale_ms, 1000);
+        assert_eq!(
+            c.safety_stale_ms, 1000,
+            "the K = 5 sprayer stack keeps 200 ms wall"
+        );
         assert!(matches!(
             c.can,
             CanSpec::Slcan {
@@ -855,7 +858,7 @@ mod tests {
             .is_err()
         );
         assert_eq!(cfg().map.nodes, [1, 2, 3, 4]);
-        assert_eq!(cfg().safety_stale_ms, 1000);
+        assert_eq!(cfg().safety_stale_ms, 400);
         let e = RawSteerConfig::parse(
             "bus = \"can0\"\nsafety_stale_ms = 99\n[can]\nkind = \"slcan\"\npath = \"x\"\n",
         )

@@ -638,7 +638,7 @@ comm_timeout_s = 1.5
             .unwrap();
         assert_eq!(c.bus, "rs485-0");
         assert_eq!(c.drives.len(), 6);
-        assert_eq!(c.timing.safety_stale_ms, 1000);
+        assert_eq!(c.timing.safety_stale_ms, 400);
         assert!(
             c.drives
                 .iter()

@@ -269,7 +269,7 @@ impl Default for RawStaleness {
         Self {
             rtk_ms: 440.0,
             actuator_status_ms: 1000.0,
-            safety_ms: 1000.0,
+            safety_ms: 400.0,
         }
     }
 }

@@ -254,6 +254,7 @@ fn run_loop(
     let mut hb_next = 0u64;
     let mut overrun_since_hb = false;
     let mut armed_epoch: Option<u64> = None;
+    let mut spent_epoch: Option<u64> = None;
     let mut was_armed = false;
     // Epoch (CLOCK_MONOTONIC) of the newest measurement the last step used.
     let mut last_step_epoch: Option<u64> = None;
@@ -360,8 +361,11 @@ fn run_loop(
         let safety_fresh = inp
             .safety
             .is_some_and(|s| now.saturating_sub(s.issued_mono_ns) <= cfg.staleness.safety_ns);
-        let armed = !stopping && safety_fresh && inp.safety.is_some_and(|s| s.is_armed());
+        let offered = !stopping && safety_fresh && inp.safety.is_some_and(|s| s.is_armed());
         let safety_epoch = inp.safety.map_or(0, |s| s.epoch);
+        // An epoch the kernel stopped under (its safety state went stale) never arms it
+        // again: only the operator's re-arm, a new epoch, does.
+        let armed = offered && spent_epoch != Some(safety_epoch);
         let safety_why = if armed {
             None
         } else {
@@ -398,9 +402,8 @@ fn run_loop(
             && (was_armed || armed_epoch.is_none())
         {
             plant.hold(why);
-            // forget the armed epoch so the same epoch cannot re-arm after a stale spell
             if was_armed {
-                armed_epoch = Some(u64::MAX);
+                spent_epoch = armed_epoch;
             }
         }
         was_armed = armed;
@@ -586,7 +589,11 @@ fn run_loop(
         let mode = if stopping {
             KernelMode::Stopping
         } else if !armed {
-            if inp.safety.is_none() {
+            if offered {
+                // the supervisor still says Armed under the spent epoch: this is the
+                // kernel's own stop, reported as such so the supervisor latches it
+                KernelMode::Holding
+            } else if inp.safety.is_none() {
                 KernelMode::Starting
             } else {
                 KernelMode::SafeStopped
