@@ -240,6 +240,40 @@ mod tests {
     }
 
     #[test]
+    fn kernel_table_names_the_window_and_lists_stages_in_path_order() {
+        let h = |kind: &str, p50_ms: f64| HistSummary {
+            kind: kind.into(),
+            count: 10,
+            p50_ms,
+            p99_ms: p50_ms,
+            p999_ms: p50_ms,
+            max_ms: p50_ms,
+        };
+        // wire order as the kernel publishes it, plus a kind this view does not know
+        let k = [
+            h("WakeLateness", 0.1),
+            h("StepCompute", 0.02),
+            h("SampleAge", 200.0),
+            h("SensorToActuator", 260.0),
+            h("StageLink", 170.0),
+            h("StageBridge", 0.02),
+            h("StageIpcWait", 6.0),
+            h("StageBus", 2.8),
+            h("kind42", 1.0),
+        ];
+        let t = kernel_latency(&k);
+        assert!(t.contains("whole run"), "{t}");
+        let pos = |label: &str| t.find(label).unwrap_or_else(|| panic!("{label} in\n{t}"));
+        assert!(pos("1 link") < pos("2 bridge"));
+        assert!(pos("2 bridge") < pos("3 IPC"));
+        assert!(pos("3 IPC") < pos("5 bus"));
+        assert!(pos("5 bus") < pos("END TO END"));
+        assert!(pos("END TO END") < pos("kind42"));
+        let e2e = t.lines().find(|l| l.starts_with("END TO END")).unwrap();
+        assert!(e2e.contains("260.000"), "{e2e}");
+    }
+
+    #[test]
     fn hgrm_table_rejects_garbage() {
         assert!(hgrm_table("x", "hello world\n").is_err());
         assert!(hgrm_table("x", "# only comments\n").is_err());
