@@ -270,6 +270,16 @@ pub mod health {
     pub const DEVICE_FAULT: u32 = 1 << 5;
     /// Process is shutting down.
     pub const STOPPING: u32 = 1 << 6;
+    /// A safety state failed verification (not signed by this run's supervisor, or
+    /// a replayed epoch): someone else publishes on `safety`. The process acts as on
+    /// `SafeStopped` and the supervisor latches a safe stop.
+    pub const FORGED_SAFETY: u32 = 1 << 7;
+    /// Input samples are being refused as implausible for the configured machine
+    /// (height band, position jump, time, DOP/sigma). Refused samples are never
+    /// published.
+    pub const IMPLAUSIBLE_INPUT: u32 = 1 << 8;
+    /// A network input's peer was replaced (a takeover) within the last few seconds.
+    pub const PEER_TAKEOVER: u32 = 1 << 9;
 }
 
 /// One RTK receiver fix (one per tower on the irrigator, one on the sprayer).
@@ -530,7 +540,7 @@ pub struct PumpStatus {
 /// Service: [`crate::names::Names::safety`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.SafetyState.v1")]
+#[type_name("fieldctl.SafetyState.v2")]
 pub struct SafetyState {
     pub seq: u64,
     pub issued_mono_ns: u64,
@@ -549,7 +559,14 @@ pub struct SafetyState {
     pub latched: u8,
     /// [`Role`] code of the issuer.
     pub issuer_role: u8,
-    pub _reserved: [u8; 4],
+    /// +1 on every operator fault reset (`fieldctl reset-faults`). A drive bridge
+    /// resets its drives' comm-loss faults once per new value, only while
+    /// `SafeStopped`.
+    pub fault_reset_seq: u32,
+    /// Ed25519 signature by this run's supervisor over every other byte of the
+    /// message and the instance name (`fieldctl_ipc::auth`). Consumers refuse a state
+    /// that does not verify.
+    pub signature: [u8; 64],
 }
 
 /// Liveness of one process, published at a fixed rate (kernel: every cycle or every
@@ -598,7 +615,7 @@ pub struct TowerStatus {
 /// Service: [`crate::names::Names::kernel_status`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.KernelStatus.v2")]
+#[type_name("fieldctl.KernelStatus.v3")]
 pub struct KernelStatus {
     pub seq: u64,
     pub mono_ns: u64,
@@ -625,7 +642,11 @@ pub struct KernelStatus {
     pub machine: u8,
     /// Sprayer job state code (rt-core job FSM), 0 for the irrigator.
     pub job_state: u8,
-    pub _reserved: [u8; 3],
+    /// Not armed: the [`StopReason`] code that would stop the machine at once if it
+    /// were armed now (a stale input, a drive fault), `None` (0) when ready. The
+    /// supervisor refuses to arm until it is 0.
+    pub pending_reason: u8,
+    pub _reserved: [u8; 2],
     /// Distance covered of the planned route, m (irrigator: main tower x from A;
     /// sprayer: along the route). NaN if unknown.
     pub route_done_m: f32,
@@ -634,7 +655,8 @@ pub struct KernelStatus {
     /// Machine ground speed, m/s (irrigator: main tower; sprayer: chassis). NaN if
     /// unknown.
     pub speed_mps: f32,
-    pub _reserved2: [u8; 4],
+    /// Detail of `pending_reason` (as `stop_detail`).
+    pub pending_detail: u32,
     pub towers: [TowerStatus; MAX_TOWERS],
 }
 
@@ -769,6 +791,63 @@ impl SafetyState {
     }
 }
 
+/// How the kernel encodes `stop_detail` beyond a plain tower/drive index.
+pub mod stop_detail {
+    /// Drive/steering status of bus `b`: `ACTUATOR + b`.
+    pub const ACTUATOR: u32 = 0x100;
+    /// The safety state.
+    pub const SAFETY: u32 = 0x200;
+}
+
+/// A stop reason with its detail, printed for people:
+/// `stale sample (tower 2)`, `drive fault (drive 3, code 0x0012)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StopText {
+    pub reason: u8,
+    pub detail: u32,
+}
+
+impl core::fmt::Display for StopText {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        use stop_detail::{ACTUATOR, SAFETY};
+        let d = self.detail;
+        let Ok(r) = StopReason::try_from(self.reason) else {
+            return write!(f, "unknown stop reason {} (detail {d})", self.reason);
+        };
+        match r {
+            StopReason::None => f.write_str("none"),
+            StopReason::NotArmed => f.write_str("not armed"),
+            StopReason::Operator => f.write_str("operator stop"),
+            StopReason::EmergencyStop => f.write_str("emergency stop"),
+            StopReason::StaleSample => match d {
+                SAFETY => f.write_str("stale sample (safety state)"),
+                ACTUATOR..SAFETY => {
+                    write!(f, "stale sample (actuator status, bus {})", d - ACTUATOR)
+                }
+                _ => write!(f, "stale sample (tower {d})"),
+            },
+            StopReason::FixLost => write!(f, "RTK fix lost (tower {d})"),
+            StopReason::SyncLimit => write!(f, "sync limit (tower {d})"),
+            StopReason::TrackLimit => f.write_str("track limit"),
+            StopReason::LatencyBudget => write!(f, "latency budget ({d} ms)"),
+            StopReason::BridgeLost => write!(f, "bridge lost (role {d})"),
+            StopReason::DriveFault => {
+                write!(
+                    f,
+                    "drive fault (drive {}, code {:#06x})",
+                    d >> 16,
+                    d & 0xffff
+                )
+            }
+            StopReason::KernelLost => f.write_str("kernel lost"),
+            StopReason::JobDone => f.write_str("job done"),
+            StopReason::Shutdown => f.write_str("shutdown"),
+            StopReason::ActuatorOffline => write!(f, "actuator offline (drive/wheel {d})"),
+            StopReason::Other => write!(f, "other (detail {d})"),
+        }
+    }
+}
+
 impl KernelStatus {
     /// The towers in use.
     pub fn active_towers(&self) -> &[TowerStatus] {
@@ -813,9 +892,9 @@ mod layout {
         check::<SteeringStatus>("fieldctl.SteeringStatus.v1", 16 + 4 * 32);
         check::<PumpCommand>("fieldctl.PumpCommand.v1", 40);
         check::<PumpStatus>("fieldctl.PumpStatus.v1", 32);
-        check::<SafetyState>("fieldctl.SafetyState.v1", 40);
+        check::<SafetyState>("fieldctl.SafetyState.v2", 104);
         check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
-        check::<KernelStatus>("fieldctl.KernelStatus.v2", 88 + 8 * 24);
+        check::<KernelStatus>("fieldctl.KernelStatus.v3", 88 + 8 * 24);
         check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
         assert_eq!(size_of::<DriveSetpoint>(), 16);
         assert_eq!(size_of::<DriveFeedback>(), 48);

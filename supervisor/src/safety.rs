@@ -32,7 +32,7 @@ pub enum Cause {
     /// Sensor-to-actuator latency over the budget.
     LatencyOverBudget { latency_ms: u32 },
     /// The kernel itself stopped the machine and says why.
-    KernelStop { code: u32 },
+    KernelStop { code: u32, detail: u32 },
     /// A hot-swapped bridge was not healthy within the budget.
     SwapFailed { bridge: String },
     /// The job finished (simulated run done).
@@ -97,7 +97,14 @@ impl fmt::Display for Cause {
             Cause::LatencyOverBudget { latency_ms } => {
                 write!(f, "sensor-to-actuator latency {latency_ms} ms over budget")
             }
-            Cause::KernelStop { code } => write!(f, "kernel stopped the machine (code {code})"),
+            Cause::KernelStop { code, detail } => write!(
+                f,
+                "kernel stopped the machine: {}",
+                fieldctl_ipc::StopText {
+                    reason: *code as u8,
+                    detail: *detail
+                }
+            ),
             Cause::SwapFailed { bridge } => write!(
                 f,
                 "hot swap of {bridge} failed: replacement not healthy in time"
@@ -297,7 +304,7 @@ pub struct Monitor {
     drive_faults: BTreeMap<String, u32>,
     sync_errors_m: BTreeMap<u32, f64>,
     worst_latency: Option<Duration>,
-    kernel_stop: Option<u32>,
+    kernel_stop: Option<(u32, u32)>,
     swap_failed: Option<String>,
     /// Conditions that keep arming off without being stop causes (e.g. a drive that has
     /// not answered its first poll yet), by key.
@@ -479,7 +486,8 @@ impl Monitor {
         self.worst_latency = worst;
     }
 
-    pub fn kernel_stop(&mut self, code: Option<u32>) {
+    /// The kernel's own stop: (reason code, detail), or None.
+    pub fn kernel_stop(&mut self, code: Option<(u32, u32)>) {
         self.kernel_stop = code;
     }
 
@@ -595,8 +603,8 @@ impl Monitor {
                 latency_ms: ms32(lat),
             });
         }
-        if let Some(code) = self.kernel_stop {
-            out.push(Cause::KernelStop { code });
+        if let Some((code, detail)) = self.kernel_stop {
+            out.push(Cause::KernelStop { code, detail });
         }
         out
     }

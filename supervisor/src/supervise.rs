@@ -239,9 +239,9 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
         Cause::RtkFixLost { lost_ms, .. } => (StopReason::FixLost, *lost_ms),
         Cause::SyncError { tower, .. } => (StopReason::SyncLimit, *tower),
         Cause::LatencyOverBudget { latency_ms } => (StopReason::LatencyBudget, *latency_ms),
-        Cause::KernelStop { code } => (
+        Cause::KernelStop { code, detail } => (
             StopReason::try_from(*code as u8).unwrap_or(StopReason::Other),
-            0,
+            *detail,
         ),
         Cause::SwapFailed { .. } => (StopReason::BridgeLost, 1),
         Cause::JobDone => (StopReason::JobDone, 0),
@@ -1080,7 +1080,18 @@ impl Supervisor {
         // kernel re-arms only when it sees the new epoch
         let holding = k.mode == KernelMode::Holding.code() && k.safety_epoch == self.epoch;
         self.monitor
-            .kernel_stop(holding.then_some(k.stop_reason as u32));
+            .kernel_stop(holding.then_some((u32::from(k.stop_reason), k.stop_detail)));
+        // Not armed: the kernel says what would stop it at once if armed now.
+        let pending = (k.pending_reason != StopReason::None.code()).then(|| {
+            format!(
+                "kernel: would stop at once: {}",
+                fieldctl_ipc::StopText {
+                    reason: k.pending_reason,
+                    detail: k.pending_detail
+                }
+            )
+        });
+        self.monitor.set_pending("kernel/ready", pending);
         if k.mode == KernelMode::Done.code() && !self.job_done {
             self.job_done = true;
             self.say("kernel: job done");

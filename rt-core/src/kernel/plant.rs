@@ -31,12 +31,7 @@ use super::config::{
 };
 
 /// Detail codes of `StopReason::StaleSample` for inputs that are not towers.
-pub mod detail {
-    /// Drive/steering status of bus `b`: `ACTUATOR + b`.
-    pub const ACTUATOR: u32 = 0x100;
-    /// The safety state.
-    pub const SAFETY: u32 = 0x200;
-}
+pub use fieldctl_ipc::stop_detail as detail;
 
 /// IPC wheel `i` (`SteeringCommand` / `SteeringStatus` order FL, FR, RL, RR) is
 /// rt-core wheel `IPC_TO_MACHINE[i]` (`kinematics` order LF, LR, RR, RF).

@@ -668,6 +668,11 @@ fn run_loop(
         status.stop_reason = reason.code();
         status.stop_detail = det;
         status.job_state = plant.job_state();
+        // Not armed: say what would stop the machine at once, so the supervisor waits
+        // for it to clear instead of arming into an immediate stop.
+        let pending = if armed { None } else { kernel_hold };
+        status.pending_reason = pending.map_or(StopReason::None, |h| h.reason).code();
+        status.pending_detail = pending.map_or(0, |h| h.detail);
         if ports::send(&ports.status, status).is_err() {
             send_errors += 1;
         }
