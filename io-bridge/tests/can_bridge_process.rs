@@ -22,8 +22,14 @@ use io_bridge::transport::PtyPair;
 
 const WAIT: Duration = Duration::from_secs(15);
 
+/// The test's stand-in for the supervisor's signing key; the bridge gets its public key.
+fn test_signer(instance: &str) -> fieldctl_ipc::auth::SafetySigner {
+    fieldctl_ipc::auth::SafetySigner::from_seed(instance, [9; 32])
+}
+
 struct Ipc {
     _node: ports::Node,
+    signer: fieldctl_ipc::auth::SafetySigner,
     safety: ports::Publisher<SafetyState>,
     cmd: ports::Publisher<SteeringCommand>,
     status: ports::Subscriber<SteeringStatus>,
@@ -39,7 +45,7 @@ impl Ipc {
     fn tick(&mut self, angle: Option<f32>) {
         self.seq += 1;
         let now = monotonic_ns();
-        let s = SafetyState {
+        let mut s = SafetyState {
             seq: self.seq,
             issued_mono_ns: now,
             epoch: self.epoch,
@@ -50,6 +56,7 @@ impl Ipc {
             },
             ..Default::default()
         };
+        self.signer.sign(&mut s);
         if self.publish_safety {
             ports::send(&self.safety, s).unwrap();
         }
@@ -82,6 +89,7 @@ impl Ipc {
         let node =
             ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
         Ipc {
+            signer: test_signer(instance),
             safety: ports::publisher(&node, &names.safety()).unwrap(),
             cmd: ports::publisher(&node, &names.steer_cmd("steer0").unwrap()).unwrap(),
             status: ports::subscriber(&node, &names.steer_status("steer0").unwrap()).unwrap(),
@@ -171,6 +179,10 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
     let cfg = can_config(dir.path(), &dir.path().join("ttyCAN0"));
     let mut ipc = Ipc::open(&instance, false, 0);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .env(
+            fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+            test_signer("").public_hex(),
+        )
         .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
         .stdin(Stdio::null())
         .spawn()
@@ -360,6 +372,10 @@ fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() 
     let cfg = can_config(dir.path(), &link);
     let mut ipc = Ipc::open(&instance, true, 1);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .env(
+            fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+            test_signer("").public_hex(),
+        )
         .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
         .stdin(Stdio::null())
         .spawn()
@@ -445,6 +461,10 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
     let stale_bits = health::STALE_INPUT | health::DEGRADED;
     let mut bridge = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+            .env(
+                fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+                test_signer("").public_hex(),
+            )
             .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
             .stdin(Stdio::null())
             .spawn()

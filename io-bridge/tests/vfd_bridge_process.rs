@@ -125,8 +125,17 @@ comm_timeout_s = 2.0
     p
 }
 
+/// The test's stand-in for the supervisor's signing key; the bridge gets its public key.
+fn test_signer(instance: &str) -> fieldctl_ipc::auth::SafetySigner {
+    fieldctl_ipc::auth::SafetySigner::from_seed(instance, [9; 32])
+}
+
 fn spawn_bridge(config: &Path, instance: &str) -> Child {
     Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
+        .env(
+            fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+            test_signer("").public_hex(),
+        )
         .args(["--config", config.to_str().unwrap(), "--instance", instance])
         .env("RUST_LOG", "info")
         .stdin(Stdio::null())
@@ -137,6 +146,7 @@ fn spawn_bridge(config: &Path, instance: &str) -> Child {
 struct Ipc {
     _node: ports::Node,
     safety: ports::Publisher<SafetyState>,
+    signer: fieldctl_ipc::auth::SafetySigner,
     cmd: ports::Publisher<DriveCommand>,
     status: ports::Subscriber<DriveStatus>,
     cmd_seq: u64,
@@ -151,6 +161,7 @@ impl Ipc {
         let node =
             ports::open_node(&names, Role::Sim, "test", SignalHandlingMode::Disabled).unwrap();
         Self {
+            signer: test_signer(instance),
             safety: ports::publisher(&node, &names.safety()).unwrap(),
             cmd: ports::publisher(&node, &names.drive_cmd("bus0").unwrap()).unwrap(),
             status: ports::subscriber(&node, &names.drive_status("bus0").unwrap()).unwrap(),
@@ -167,7 +178,7 @@ impl Ipc {
     fn safety(&mut self, armed: bool, epoch: u64) {
         self.current_safety = (armed, epoch);
         self.safety_seq += 1;
-        let s = SafetyState {
+        let mut s = SafetyState {
             seq: self.safety_seq,
             issued_mono_ns: monotonic_ns(),
             epoch,
@@ -178,6 +189,7 @@ impl Ipc {
             },
             ..Default::default()
         };
+        self.signer.sign(&mut s);
         ports::send(&self.safety, s).unwrap();
     }
 

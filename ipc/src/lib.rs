@@ -10,6 +10,7 @@
 //!
 //! See `docs/ipc.md` for the service table and the rules of the contract.
 
+pub mod auth;
 pub mod exit;
 pub mod lock;
 pub mod msg;

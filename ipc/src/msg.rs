@@ -169,6 +169,9 @@ u8_enum! {
         Shutdown = 13,
         /// Drive or steering status shows it is not executing commands (offline).
         ActuatorOffline = 14,
+        /// A safety state that is not this run's supervisor's was seen (a second
+        /// publisher on `safety`, a forged or replayed state).
+        SafetyIntrusion = 15,
         /// Anything else; see detail.
         Other = 255,
     }
@@ -843,6 +846,7 @@ impl core::fmt::Display for StopText {
             StopReason::JobDone => f.write_str("job done"),
             StopReason::Shutdown => f.write_str("shutdown"),
             StopReason::ActuatorOffline => write!(f, "actuator offline (drive/wheel {d})"),
+            StopReason::SafetyIntrusion => f.write_str("safety state not from the supervisor"),
             StopReason::Other => write!(f, "other (detail {d})"),
         }
     }

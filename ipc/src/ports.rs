@@ -14,6 +14,7 @@ use iceoryx2::prelude::{
     CallbackProgression, Config, NodeBuilder, NodeName, ServiceName, SignalHandlingMode,
     ZeroCopySend,
 };
+use iceoryx2::service::port_factory::PortFactory as _;
 
 use crate::msg::Role;
 use crate::names::{NameError, Names, Topic};
@@ -60,11 +61,14 @@ impl Qos {
         max_nodes: 16,
         max_loans: 2,
     };
-    /// The supervisor's safety state.
+    /// The supervisor's safety state: the supervisor creates it (see
+    /// [`sole_publisher`]) and is its only rightful publisher; the second slot exists
+    /// so that an intruder's publisher is seen and named by the supervisor instead of
+    /// failing unseen (its states fail verification anyway, `crate::auth`).
     pub const SAFETY: Qos = Qos {
         history: 1,
         buffer: 4,
-        max_publishers: 4,
+        max_publishers: 2,
         max_subscribers: 16,
         max_nodes: 24,
         max_loans: 2,
@@ -175,6 +179,69 @@ pub fn publisher<T: Debug + ZeroCopySend + 'static>(
             service: topic.name().to_owned(),
             detail: format!("{e:?}"),
         })
+}
+
+/// Port factory of a topic's service.
+pub type Factory<T> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, ()>;
+
+/// The publisher that must be the first and only one of its service: the service is
+/// *created* here (never opened), so a service someone else created first is an error,
+/// and [`SolePublisher::others`] names every other publisher that appears later.
+pub struct SolePublisher<T: Debug + ZeroCopySend + 'static> {
+    factory: Factory<T>,
+    pub publisher: Publisher<T>,
+}
+
+impl<T: Debug + ZeroCopySend + 'static> SolePublisher<T> {
+    /// Other publishers on the service: (their node's pid if known, publisher id).
+    pub fn others(&self) -> Vec<(Option<u32>, String)> {
+        let own = self.publisher.id();
+        let mut v = Vec::new();
+        self.factory.dynamic_config().list_publishers(|p| {
+            if p.publisher_id != own {
+                let pid = p.node_id.pid::<Service>().ok().map(|p| p.value() as u32);
+                v.push((pid, format!("{:?}", p.publisher_id)));
+            }
+            CallbackProgression::Continue
+        });
+        v
+    }
+}
+
+/// Create the topic's service (it must not exist yet) and its first publisher.
+pub fn sole_publisher<T: Debug + ZeroCopySend + 'static>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<SolePublisher<T>, IpcError> {
+    let q = topic.qos();
+    let factory = node
+        .service_builder(&service_name(topic.name())?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(q.history)
+        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(q.max_nodes)
+        .create()
+        .map_err(|e| IpcError::Service {
+            service: topic.name().to_owned(),
+            detail: format!(
+                "{e:?}: it must be created by this process; another live process created it first"
+            ),
+        })?;
+    let publisher = factory
+        .publisher_builder()
+        .max_loaned_samples(q.max_loans)
+        .create()
+        .map_err(|e| IpcError::Port {
+            kind: "publisher",
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
+        })?;
+    Ok(SolePublisher { factory, publisher })
 }
 
 /// Open (or create) the topic's service and a subscriber on it (with history).

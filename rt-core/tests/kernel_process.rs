@@ -88,6 +88,10 @@ impl Kernel {
             .arg("--config")
             .arg(&cfg)
             .env("FIELDCTL_RUNTIME_DIR", runtime_dir)
+            .env(
+                fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+                test_signer("any").public_hex(),
+            )
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -135,7 +139,14 @@ impl Drop for Kernel {
 }
 
 /// The test's side of the machine: publishes what bridges and the supervisor would.
+/// The test's stand-in for the supervisor's key: the kernel is given its public key.
+fn test_signer(instance: &str) -> fieldctl_ipc::auth::SafetySigner {
+    fieldctl_ipc::auth::SafetySigner::from_seed(instance, [9; 32])
+}
+
 struct Field {
+    signer: fieldctl_ipc::auth::SafetySigner,
+    safety_seq: u64,
     nav: NavFrame,
     enu: rt_core::geodesy::EnuFrame,
     rtk: Vec<Publisher<RtkSample>>,
@@ -162,6 +173,8 @@ impl Field {
         )
         .unwrap();
         Field {
+            signer: test_signer(instance),
+            safety_seq: 0,
             nav,
             enu,
             rtk: (0..towers)
@@ -206,8 +219,9 @@ impl Field {
     }
 
     fn send_safety(&mut self, mode: SafetyMode, epoch: u64) {
-        let s = SafetyState {
-            seq: self.seq,
+        self.safety_seq += 1;
+        let mut s = SafetyState {
+            seq: self.safety_seq,
             issued_mono_ns: monotonic_ns(),
             epoch,
             mode: mode.code(),
@@ -220,6 +234,7 @@ impl Field {
             issuer_role: Role::Supervisor.code(),
             ..Default::default()
         };
+        self.signer.sign(&mut s);
         ports::send(&self.safety, s).unwrap();
     }
 
@@ -637,6 +652,7 @@ steer_bus = "can0"
         ports::open_node(&names, Role::Bench, "field", SignalHandlingMode::Disabled).unwrap();
     let rtk = ports::publisher(&node, &names.rtk_tower(0)).unwrap();
     let safety = ports::publisher(&node, &names.safety()).unwrap();
+    let signer = test_signer(&inst);
     let steer_status = ports::publisher(&node, &names.steer_status("can0").unwrap()).unwrap();
     let steer_cmd = ports::subscriber(&node, &names.steer_cmd("can0").unwrap()).unwrap();
     let pump_cmd = ports::subscriber(&node, &names.pump_cmd()).unwrap();
@@ -671,17 +687,15 @@ steer_bus = "can0"
             },
         )
         .unwrap();
-        ports::send(
-            &safety,
-            SafetyState {
-                seq,
-                issued_mono_ns: now,
-                epoch,
-                mode: mode.code(),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let mut st = SafetyState {
+            seq,
+            issued_mono_ns: now,
+            epoch,
+            mode: mode.code(),
+            ..Default::default()
+        };
+        signer.sign(&mut st);
+        ports::send(&safety, st).unwrap();
         // steering feedback: the wheels are where they were commanded
         let mut st = SteeringStatus {
             seq,

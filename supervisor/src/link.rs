@@ -2,10 +2,11 @@
 //! heartbeat, the kernel status and latency snapshots, and the bridges' output topics.
 //! Also dead-node detection and stale-resource cleanup via `Node::list`.
 
+use fieldctl_ipc::auth::SafetySigner;
 use fieldctl_ipc::ports;
 use fieldctl_ipc::{
-    DriveStatus, Heartbeat, ImuSample, IpcError, KernelStatus, LatencySnapshot, Names, Node,
-    Publisher, Role, RtkSample, SafetyState, SteeringStatus, Subscriber,
+    DriveStatus, Heartbeat, ImuSample, IpcError, KernelStatus, LatencySnapshot, Names, Node, Role,
+    RtkSample, SafetyState, SteeringStatus, Subscriber,
 };
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::{CallbackProgression, Config, SignalHandlingMode};
@@ -34,7 +35,8 @@ pub enum Data {
 pub struct Link {
     pub names: Names,
     pub node: Node,
-    safety: Publisher<SafetyState>,
+    safety: ports::SolePublisher<SafetyState>,
+    signer: SafetySigner,
     pub kernel_status: Subscriber<KernelStatus>,
     pub kernel_latency: Subscriber<LatencySnapshot>,
 }
@@ -44,7 +46,9 @@ pub fn role_of(slug: &str) -> Option<Role> {
 }
 
 impl Link {
-    pub fn open(instance: &str) -> Result<Self, IpcError> {
+    /// Opens the supervisor's ports; the `safety` service is created here, before any
+    /// other process of the stack starts.
+    pub fn open(instance: &str, signer: SafetySigner) -> Result<Self, IpcError> {
         let names = Names::for_instance(instance)?;
         // the supervisor installs its own SIGINT/SIGTERM handling
         let node = ports::open_node(
@@ -53,13 +57,14 @@ impl Link {
             "main",
             SignalHandlingMode::Disabled,
         )?;
-        let safety = ports::publisher(&node, &names.safety())?;
+        let safety = ports::sole_publisher(&node, &names.safety())?;
         let kernel_status = ports::subscriber(&node, &names.kernel_status())?;
         let kernel_latency = ports::subscriber(&node, &names.latency(Role::Kernel, "main")?)?;
         Ok(Link {
             names,
             node,
             safety,
+            signer,
             kernel_status,
             kernel_latency,
         })
@@ -84,8 +89,20 @@ impl Link {
         })
     }
 
-    pub fn publish_safety(&self, s: SafetyState) -> bool {
-        ports::send(&self.safety, s).is_ok()
+    /// Signs and publishes `s`.
+    pub fn publish_safety(&self, mut s: SafetyState) -> bool {
+        self.signer.sign(&mut s);
+        ports::send(&self.safety.publisher, s).is_ok()
+    }
+
+    /// The public key the consumers verify with ([`fieldctl_ipc::auth::PUBLIC_KEY_ENV`]).
+    pub fn safety_public_key(&self) -> String {
+        self.signer.public_hex()
+    }
+
+    /// Publishers on `safety` other than ours: (pid if known, publisher id).
+    pub fn safety_intruders(&self) -> Vec<(Option<u32>, String)> {
+        self.safety.others()
     }
 }
 

@@ -35,6 +35,9 @@ pub enum Cause {
     KernelStop { code: u32, detail: u32 },
     /// A hot-swapped bridge was not healthy within the budget.
     SwapFailed { bridge: String },
+    /// A safety state not from this supervisor: a second publisher on `safety`, or
+    /// a process that refused forged states.
+    SafetyIntrusion { what: String },
     /// The job finished (simulated run done).
     JobDone,
     /// The stack is shutting down.
@@ -57,6 +60,7 @@ impl Cause {
             Cause::SwapFailed { .. } => 10,
             Cause::JobDone => 11,
             Cause::Shutdown => 12,
+            Cause::SafetyIntrusion { .. } => 13,
         }
     }
 
@@ -71,6 +75,7 @@ impl Cause {
             (RtkFixLost { input: a, .. }, RtkFixLost { input: b, .. }) => a == b,
             (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
             (SwapFailed { bridge: a }, SwapFailed { bridge: b }) => a == b,
+            (SafetyIntrusion { what: a }, SafetyIntrusion { what: b }) => a == b,
             (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
         }
     }
@@ -109,6 +114,7 @@ impl fmt::Display for Cause {
                 f,
                 "hot swap of {bridge} failed: replacement not healthy in time"
             ),
+            Cause::SafetyIntrusion { what } => write!(f, "safety intrusion: {what}"),
             Cause::JobDone => write!(f, "job done"),
             Cause::Shutdown => write!(f, "shutdown"),
         }
@@ -306,6 +312,8 @@ pub struct Monitor {
     worst_latency: Option<Duration>,
     kernel_stop: Option<(u32, u32)>,
     swap_failed: Option<String>,
+    /// Safety intrusions by key (a second publisher, forged states seen by a process).
+    intrusions: BTreeMap<String, String>,
     /// Conditions that keep arming off without being stop causes (e.g. a drive that has
     /// not answered its first poll yet), by key.
     pending: BTreeMap<String, String>,
@@ -322,6 +330,7 @@ impl Monitor {
             worst_latency: None,
             kernel_stop: None,
             swap_failed: None,
+            intrusions: BTreeMap::new(),
             pending: BTreeMap::new(),
         }
     }
@@ -486,6 +495,23 @@ impl Monitor {
         self.worst_latency = worst;
     }
 
+    /// Sets (Some) or clears (None) a safety intrusion under `key`.
+    pub fn set_intrusion(&mut self, key: &str, what: Option<String>) {
+        match what {
+            Some(w) => {
+                self.intrusions.insert(key.to_string(), w);
+            }
+            None => {
+                self.intrusions.remove(key);
+            }
+        }
+    }
+
+    /// The intrusion under `key`, if active.
+    pub fn intrusion(&self, key: &str) -> Option<String> {
+        self.intrusions.get(key).cloned()
+    }
+
     /// The kernel's own stop: (reason code, detail), or None.
     pub fn kernel_stop(&mut self, code: Option<(u32, u32)>) {
         self.kernel_stop = code;
@@ -531,6 +557,10 @@ impl Monitor {
     pub fn active(&self, now: Duration) -> Vec<Cause> {
         let l = &self.limits;
         let mut out = Vec::new();
+        // first: an intrusion names the stop even when it also made inputs stale
+        for what in self.intrusions.values() {
+            out.push(Cause::SafetyIntrusion { what: what.clone() });
+        }
         if let Some(b) = &self.swap_failed {
             out.push(Cause::SwapFailed { bridge: b.clone() });
         }
@@ -606,6 +636,7 @@ impl Monitor {
         if let Some((code, detail)) = self.kernel_stop {
             out.push(Cause::KernelStop { code, detail });
         }
+
         out
     }
 }

@@ -67,6 +67,8 @@ pub enum RunError {
     #[error("iceoryx2: {0}")]
     Ipc(#[from] fieldctl_ipc::IpcError),
     #[error(transparent)]
+    Auth(#[from] fieldctl_ipc::auth::AuthError),
+    #[error(transparent)]
     Control(#[from] control::ControlError),
     #[error(transparent)]
     Spawn(#[from] process::SpawnError),
@@ -244,6 +246,7 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
             *detail,
         ),
         Cause::SwapFailed { .. } => (StopReason::BridgeLost, 1),
+        Cause::SafetyIntrusion { .. } => (StopReason::SafetyIntrusion, 0),
         Cause::JobDone => (StopReason::JobDone, 0),
         Cause::Shutdown => (StopReason::Shutdown, 0),
     }
@@ -286,7 +289,13 @@ impl Supervisor {
         iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
         // stale resources of an earlier crashed run would block service creation
         let _ = link::dead_nodes(&cfg.instance);
-        let link = Link::open(&cfg.instance)?;
+        // The safety signing key lives in this process only: non-dumpable, so another
+        // process of the same user can neither ptrace it nor read its memory or its
+        // /proc files (prctl(2) PR_SET_DUMPABLE).
+        // SAFETY: prctl with integer arguments has no memory-safety preconditions.
+        unsafe { libc::prctl(libc::PR_SET_DUMPABLE, 0, 0, 0, 0) };
+        let signer = fieldctl_ipc::auth::SafetySigner::generate(&cfg.instance)?;
+        let link = Link::open(&cfg.instance, signer)?;
         let wall = cfg.wall();
         let clock = Clock::new();
         let monitor = Monitor::new(Limits::from(wall));
@@ -405,6 +414,10 @@ impl Supervisor {
             (
                 "FIELDCTL_RUN_DIR".to_string(),
                 self.run_dir.display().to_string(),
+            ),
+            (
+                fieldctl_ipc::auth::PUBLIC_KEY_ENV.to_string(),
+                self.link.safety_public_key(),
             ),
         ];
         Ok(process::spawn(
@@ -828,6 +841,22 @@ impl Supervisor {
         for (dead, cleaned) in self.scanner.poll() {
             self.on_dead_nodes(now, dead, cleaned);
         }
+        // Anyone else publishing on `safety` is an intruder: named, and a stop.
+        let intruders = self.link.safety_intruders();
+        let what = intruders.first().map(|(pid, id)| {
+            let by = pid.map_or_else(|| "an unknown process".to_string(), |p| format!("pid {p}"));
+            format!(
+                "second publisher on safety by {by} ({id}; {} in all)",
+                intruders.len()
+            )
+        });
+        if what.is_some() && what != self.monitor.intrusion("safety-publisher") {
+            self.say(&format!(
+                "INTRUSION: {}",
+                what.as_deref().unwrap_or_default()
+            ));
+        }
+        self.monitor.set_intrusion("safety-publisher", what);
     }
 
     fn on_dead_nodes(&mut self, now: Duration, dead: Vec<String>, cleaned: usize) {
@@ -883,6 +912,20 @@ impl Supervisor {
                     if pids.contains(&h.pid) {
                         self.procs[i].last_hb = Some(Instant::now());
                         self.monitor.heartbeat(&name, now);
+                        let forged =
+                            (h.health & fieldctl_ipc::health::FORGED_SAFETY != 0).then(|| {
+                                format!(
+                                    "{name} refused safety states not signed by this supervisor"
+                                )
+                            });
+                        let key = format!("forged/{name}");
+                        if forged.is_some() && self.monitor.intrusion(&key).is_none() {
+                            self.say(&format!(
+                                "INTRUSION: {}",
+                                forged.as_deref().unwrap_or_default()
+                            ));
+                        }
+                        self.monitor.set_intrusion(&key, forged);
                         if self.procs[i].swap_failed && self.swap.is_none() {
                             self.procs[i].swap_failed = false;
                             self.monitor.swap_failed(None);

@@ -48,6 +48,8 @@ pub enum BridgeError {
     Modbus(#[from] super::modbus::ModbusError),
     #[error(transparent)]
     PortLock(#[from] super::port_lock::PortLockError),
+    #[error(transparent)]
+    Auth(#[from] fieldctl_ipc::auth::AuthError),
     #[error("{0}")]
     Other(String),
 }

@@ -14,8 +14,19 @@
 //! meanwhile) drops the older commands by the existing epoch rule. A sample that is
 //! already older than the limit when it is received (an iceoryx2 history sample of a
 //! publisher that went silent) is held but does not count as fresh.
+//!
+//! Only states signed by this run's supervisor are held ([`SafetyWatch::offer`],
+//! `fieldctl_ipc::auth`). A state that fails verification (a second publisher, a
+//! replay) is refused and counted; the epoch held at that moment is spent (acted on as
+//! `SafeStopped` until the supervisor issues a new one, i.e. an operator re-arms), and
+//! for [`FORGED_HOLD_NS`] after the last one the heartbeat says `FORGED_SAFETY`, on
+//! which the supervisor latches a safe stop.
 
+use fieldctl_ipc::auth::SafetyVerifier;
 use fieldctl_ipc::{SafetyMode, SafetyState};
+
+/// How long after the last refused (forged) safety state a bridge reports it, wall ns.
+pub const FORGED_HOLD_NS: u64 = 2_000_000_000;
 
 /// Default `safety_stale_ms`: inside the 440 ms budget (a silent safety publisher must
 /// end in a stop within it), 20 of the supervisor's 20 ms re-publish periods; the
@@ -48,6 +59,12 @@ pub enum Transition {
 #[derive(Debug, Clone)]
 pub struct SafetyWatch {
     limit_ns: u64,
+    verifier: SafetyVerifier,
+    /// Last refused state: when, and in total.
+    forged_at: Option<u64>,
+    forged_total: u64,
+    /// The epoch held when a forged state came: never obeyed as Armed again.
+    spent_epoch: Option<u64>,
     held: SafetyState,
     /// Receive time of the last sample that was fresh when it came; None: none yet.
     last_fresh_ns: Option<u64>,
@@ -57,9 +74,13 @@ pub struct SafetyWatch {
 
 impl SafetyWatch {
     /// `limit_ns`: wall nanoseconds (see [`wall_limit_ns`]).
-    pub fn new(limit_ns: u64) -> Self {
+    pub fn new(limit_ns: u64, verifier: SafetyVerifier) -> Self {
         Self {
             limit_ns,
+            verifier,
+            forged_at: None,
+            forged_total: 0,
+            spent_epoch: None,
             held: SafetyState::default(),
             last_fresh_ns: None,
             stale: false,
@@ -71,8 +92,47 @@ impl SafetyWatch {
         self.limit_ns
     }
 
-    /// A safety sample was received at `now_ns`.
-    pub fn on_sample(&mut self, s: SafetyState, now_ns: u64) {
+    /// A safety sample was received at `now_ns`: held if it verifies, else refused
+    /// (logged once per episode) and the held epoch spent. Returns whether it was held.
+    pub fn offer(&mut self, s: SafetyState, now_ns: u64) -> bool {
+        match self.verifier.verify(&s) {
+            Ok(()) => {
+                let held = self.held;
+                if s.mode != held.mode || s.epoch != held.epoch {
+                    tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
+                }
+                self.on_sample(s, now_ns);
+                true
+            }
+            Err(e) => {
+                if !self.intruded(now_ns) {
+                    tracing::error!(
+                        error = %e,
+                        held_epoch = self.held.epoch,
+                        refused_before = self.forged_total,
+                        "safety state refused: not signed by this run's supervisor; acting as SafeStopped until it issues a new epoch"
+                    );
+                }
+                self.forged_total += 1;
+                self.forged_at = Some(now_ns);
+                self.spent_epoch = Some(self.held.epoch);
+                false
+            }
+        }
+    }
+
+    /// Whether a forged state came within [`FORGED_HOLD_NS`] of `now_ns`.
+    pub fn intruded(&self, now_ns: u64) -> bool {
+        self.forged_at
+            .is_some_and(|t| now_ns.saturating_sub(t) <= FORGED_HOLD_NS)
+    }
+
+    /// Safety states refused so far.
+    pub fn forged_total(&self) -> u64 {
+        self.forged_total
+    }
+
+    fn on_sample(&mut self, s: SafetyState, now_ns: u64) {
         self.held = s;
         if now_ns.saturating_sub(s.issued_mono_ns) <= self.limit_ns {
             self.last_fresh_ns = Some(now_ns);
@@ -125,9 +185,10 @@ impl SafetyWatch {
         self.stale_events
     }
 
-    /// What the bridge obeys: the held state, or `SafeStopped` (same epoch) while stale.
+    /// What the bridge obeys: the held state, or `SafeStopped` (same epoch) while stale
+    /// or when a forged state came under this epoch.
     pub fn effective(&self) -> SafetyState {
-        if self.stale {
+        if self.stale || self.spent_epoch == Some(self.held.epoch) {
             SafetyState {
                 mode: SafetyMode::SafeStopped as u8,
                 ..self.held
@@ -162,6 +223,10 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
+    fn signer() -> fieldctl_ipc::auth::SafetySigner {
+        fieldctl_ipc::auth::SafetySigner::from_seed("t", [3; 32])
+    }
+
     fn state(armed: bool, epoch: u64, issued: u64) -> SafetyState {
         SafetyState {
             issued_mono_ns: issued,
@@ -177,7 +242,7 @@ mod tests {
 
     #[test]
     fn armed_goes_stale_once_after_the_limit_and_only_a_sample_clears_it() {
-        let mut w = SafetyWatch::new(1000 * MS);
+        let mut w = SafetyWatch::new(1000 * MS, signer().verifier("t"));
         let t0 = 10_000 * MS;
         w.on_sample(state(true, 4, t0), t0);
         assert_eq!(w.update(t0), None);
@@ -219,7 +284,7 @@ mod tests {
 
     #[test]
     fn safe_stopped_never_goes_stale_and_nothing_received_is_safe_stopped() {
-        let mut w = SafetyWatch::new(100 * MS);
+        let mut w = SafetyWatch::new(100 * MS, signer().verifier("t"));
         assert_eq!(w.update(1_000_000 * MS), None);
         assert!(!w.effective().is_armed());
         w.on_sample(state(false, 2, 5 * MS), 5 * MS);
@@ -230,7 +295,7 @@ mod tests {
 
     #[test]
     fn a_sample_already_old_when_received_does_not_count_as_fresh() {
-        let mut w = SafetyWatch::new(1000 * MS);
+        let mut w = SafetyWatch::new(1000 * MS, signer().verifier("t"));
         let now = 50_000 * MS;
         // A history sample of a publisher silent for 3 s: held, but stale at once.
         w.on_sample(state(true, 7, now - 3000 * MS), now);
@@ -247,6 +312,54 @@ mod tests {
             w.update(now + 2001 * MS),
             Some(Transition::Stale { .. })
         ));
+    }
+
+    #[test]
+    fn a_forged_state_is_refused_spends_the_epoch_and_only_a_new_epoch_arms() {
+        let sg = signer();
+        let mut w = SafetyWatch::new(1000 * MS, sg.verifier("t"));
+        let signed = |seq: u64, armed: bool, epoch: u64, t: u64| {
+            let mut s = SafetyState {
+                seq,
+                ..state(armed, epoch, t)
+            };
+            sg.sign(&mut s);
+            s
+        };
+        let t0 = 10_000 * MS;
+        assert!(w.offer(signed(1, true, 3, t0), t0));
+        w.update(t0);
+        assert!(w.effective().is_armed());
+        // someone else's Armed with a higher epoch: refused, and the held epoch is spent
+        let fake = SafetyState {
+            seq: 99,
+            ..state(true, 9, t0)
+        };
+        assert!(!w.offer(fake, t0 + MS));
+        assert!(!w.effective().is_armed());
+        assert_eq!(w.held().epoch, 3);
+        assert!(w.intruded(t0 + MS));
+        assert_eq!(w.forged_total(), 1);
+        // the supervisor still says Armed under epoch 3: not obeyed
+        assert!(w.offer(signed(2, true, 3, t0 + 20 * MS), t0 + 20 * MS));
+        w.update(t0 + 20 * MS);
+        assert!(!w.effective().is_armed());
+        // a fake SafeStopped is not obeyed as a state either (no flip-flopping)
+        let fake_stop = SafetyState {
+            seq: 100,
+            ..state(false, 3, t0)
+        };
+        assert!(!w.offer(fake_stop, t0 + 30 * MS));
+        assert!(w.held().is_armed());
+        // a replay of the genuine sample is refused too
+        assert!(!w.offer(signed(2, true, 3, t0 + 20 * MS), t0 + 40 * MS));
+        // the operator re-arms: a new epoch from the supervisor drives again
+        let t1 = t0 + 3000 * MS;
+        assert!(w.offer(signed(3, false, 4, t1), t1));
+        assert!(w.offer(signed(4, true, 5, t1 + MS), t1 + MS));
+        w.update(t1 + MS);
+        assert!(w.effective().is_armed());
+        assert!(!w.intruded(t1 + MS + FORGED_HOLD_NS));
     }
 
     #[test]

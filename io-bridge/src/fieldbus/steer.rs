@@ -341,7 +341,9 @@ impl SteerBus {
         let usable = cmd.filter(|c| {
             !self.shutting_down
                 && safety.is_armed()
-                && c.safety_epoch >= safety.epoch
+                // only the epoch of the verified state: not an older one, nor one the
+                // supervisor never issued
+                && c.safety_epoch == safety.epoch
                 && now_ns.saturating_sub(c.issued_mono_ns) <= self.command_timeout_ns
         });
         self.commanding = usable.is_some();
@@ -564,6 +566,8 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         SignalHandlingMode::HandleTerminationRequests,
     )?;
     let cmd_sub = ports::subscriber(&node, &names.steer_cmd(&cfg.bus)?)?;
+    // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
+    let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
     let safety_sub = ports::subscriber(&node, &names.safety())?;
     let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
     let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
@@ -585,7 +589,10 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let mut reopens = 0u64;
 
     // What the supervisor last said, and whether it still says it (safety_watch).
-    let mut watch = SafetyWatch::new(safety_watch::wall_limit_ns(cfg.safety_stale_ms, k));
+    let mut watch = SafetyWatch::new(
+        safety_watch::wall_limit_ns(cfg.safety_stale_ms, k),
+        verifier,
+    );
     let mut cmd: Option<SteeringCommand> = None;
     let mut frames = [CanFrame::data_frame(super::can::CanId::Standard(0), &[])
         .unwrap_or_else(|_| unreachable!()); 1 + 2 * MAX_WHEELS];
@@ -604,6 +611,9 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         }
         if safety.is_armed() && !bus.commanding() {
             h |= health::STALE_INPUT;
+        }
+        if watch.intruded(now) {
+            h |= health::FORGED_SAFETY | health::DEGRADED;
         }
         if stopping {
             h |= health::STOPPING;
@@ -631,12 +641,9 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         if node.wait(Duration::ZERO).is_err() {
             break;
         }
-        if let Ok((Some(s), _)) = ports::drain_latest(&safety_sub) {
-            let held = watch.held();
-            if s.mode != held.mode || s.epoch != held.epoch {
-                tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
-            }
-            watch.on_sample(s, monotonic_ns());
+        // every sample is verified, not only the newest
+        while let Ok(Some(s)) = safety_sub.receive() {
+            watch.offer(*s.payload(), monotonic_ns());
         }
         if let Ok((Some(c), _)) = ports::drain_latest(&cmd_sub) {
             cmd = Some(c);

@@ -145,6 +145,8 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         SignalHandlingMode::HandleTerminationRequests,
     )?;
     let cmd_sub = ports::subscriber(&node, &names.drive_cmd(&cfg.bus)?)?;
+    // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
+    let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
     let safety_sub = ports::subscriber(&node, &names.safety())?;
     let status_pub = ports::publisher(&node, &names.drive_status(&cfg.bus)?)?;
     let mut hb = Heartbeater::new(
@@ -187,7 +189,10 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         next_try_ns: 0,
     };
     // What the supervisor last said, and whether it still says it (safety_watch).
-    let mut watch = SafetyWatch::new(safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k));
+    let mut watch = SafetyWatch::new(
+        safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k),
+        verifier,
+    );
     let mut cmd: Option<DriveCommand> = None;
     let mut out = [0u8; MAX_FRAME];
     let mut rx = [0u8; 512];
@@ -235,6 +240,9 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         if safety.is_armed() && !bus.commanding() {
             h |= health::STALE_INPUT;
         }
+        if watch.intruded(monotonic_ns()) {
+            h |= health::FORGED_SAFETY | health::DEGRADED;
+        }
         if stopping {
             h |= health::STOPPING;
         }
@@ -245,16 +253,18 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         if node.wait(Duration::ZERO).is_err() {
             break;
         }
-        match ports::drain_latest(&safety_sub) {
-            Ok((Some(s), _)) => {
-                let held = watch.held();
-                if s.mode != held.mode || s.epoch != held.epoch {
-                    tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
+        // every sample is verified, not only the newest
+        loop {
+            match safety_sub.receive() {
+                Ok(Some(s)) => {
+                    watch.offer(*s.payload(), monotonic_ns());
                 }
-                watch.on_sample(s, monotonic_ns());
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "safety receive failed");
+                    break;
+                }
             }
-            Ok((None, _)) => {}
-            Err(e) => tracing::warn!(error = ?e, "safety receive failed"),
         }
         match ports::drain_latest(&cmd_sub) {
             Ok((Some(c), _)) => cmd = Some(c),

@@ -137,6 +137,9 @@ pub struct BusCounters {
     pub polls_done: u64,
     /// Commands dropped because their safety epoch was older than the state held.
     pub old_epoch_commands: u64,
+    /// Commands dropped because their safety epoch is newer than any the supervisor
+    /// issued (the verified state held): computed under a state it never published.
+    pub unissued_epoch_commands: u64,
     /// Failed transactions that did not (yet) make the drive offline.
     pub missed_transactions: u64,
     /// Times a drive went from online (or unknown) to offline.
@@ -267,10 +270,16 @@ impl VfdBus {
             && let Some(c) = cmd
         {
             let fresh = now_ns.saturating_sub(c.issued_mono_ns) <= self.timing.command_timeout_ns;
-            if c.safety_epoch < safety.epoch {
+            // Only the epoch the (verified) safety state carries: an older one was
+            // stopped since, a newer one the supervisor never issued.
+            if c.safety_epoch != safety.epoch {
                 if c.seq != self.last_cmd_seq_counted {
                     self.last_cmd_seq_counted = c.seq;
-                    self.counters.old_epoch_commands += 1;
+                    if c.safety_epoch < safety.epoch {
+                        self.counters.old_epoch_commands += 1;
+                    } else {
+                        self.counters.unissued_epoch_commands += 1;
+                    }
                 }
             } else if fresh {
                 usable = Some(c);
@@ -1034,21 +1043,34 @@ mod tests {
         rig.run(600, Some(&c), &armed(3));
         assert!(!rig.emu.drive(1).unwrap().is_running());
         assert!(!rig.bus.commanding());
+        // A command under an epoch the supervisor never issued (4 > 3) is not executed.
+        let c = command(5, rig.now, 4, 30.0);
+        rig.run(40, Some(&c), &armed(3));
+        assert!(!rig.emu.drive(1).unwrap().is_running());
+        assert!(rig.bus.counters().unissued_epoch_commands >= 1);
     }
 
     #[test]
     fn a_stale_safety_state_stops_the_drives_like_a_safety_stop() {
         use super::super::safety_watch::SafetyWatch;
         let mut rig = Rig::new();
-        let mut watch = SafetyWatch::new(500 * MS);
-        let sample = |now: u64| SafetyState {
-            issued_mono_ns: now,
-            ..armed(1)
+        let signer = fieldctl_ipc::auth::SafetySigner::from_seed("t", [1; 32]);
+        let mut watch = SafetyWatch::new(500 * MS, signer.verifier("t"));
+        let mut seq = 0;
+        let mut sample = |now: u64| {
+            seq += 1;
+            let mut s = SafetyState {
+                seq,
+                issued_mono_ns: now,
+                ..armed(1)
+            };
+            signer.sign(&mut s);
+            s
         };
         // Armed, samples every 20 ms, fresh commands every 10 ms: running.
         for k in 0..30u64 {
             if k % 2 == 0 {
-                watch.on_sample(sample(rig.now), rig.now);
+                assert!(watch.offer(sample(rig.now), rig.now));
             }
             watch.update(rig.now);
             let c = command(k + 1, rig.now, 1, 30.0);
@@ -1077,7 +1099,7 @@ mod tests {
         assert!(!rig.bus.commanding());
         assert_eq!(watch.stale_events(), 1);
         // A fresh Armed of the same epoch: the same epoch's commands run again.
-        watch.on_sample(sample(rig.now), rig.now);
+        assert!(watch.offer(sample(rig.now), rig.now));
         watch.update(rig.now);
         let c = command(999, rig.now, 1, 30.0);
         rig.run(20, Some(&c), &watch.effective());

@@ -81,6 +81,7 @@ fn try_main() -> anyhow::Result<()> {
         arena_fallbacks = rep.arena_fallbacks,
         receive_errors = rep.receive_errors,
         send_errors = rep.send_errors,
+        forged_safety = rep.forged_safety,
         rss_kib = rep.rss_kib,
         peak_rss_kib = rep.peak_rss_kib,
         "kernel stopped"

@@ -43,6 +43,8 @@ pub enum KernelError {
     Timing(#[from] TimingError),
     #[error(transparent)]
     Plant(#[from] PlantError),
+    #[error(transparent)]
+    Auth(#[from] fieldctl_ipc::auth::AuthError),
     #[error("histogram output {path}: {source}")]
     Output {
         path: PathBuf,
@@ -72,6 +74,8 @@ pub struct ExitReport {
     pub arena_fallbacks: u64,
     pub receive_errors: u64,
     pub send_errors: u64,
+    /// Safety states refused by verification (not signed by the supervisor, replayed).
+    pub forged_safety: u64,
     pub rt_notes: Vec<String>,
     /// Resident / peak resident memory at exit, KiB.
     pub rss_kib: u64,
@@ -151,6 +155,8 @@ pub fn run(cfg: &KernelConfig, ctl: &Control) -> Result<ExitReport, KernelError>
         KERNEL_ID,
         SignalHandlingMode::Disabled,
     )?;
+    // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
+    let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(cfg.instance.as_str())?;
     let ports = open_ports(&node, &names, cfg)?;
     let plant = Plant::new(&cfg.machine, cfg.rtk_max_age_s)?;
 
@@ -177,7 +183,7 @@ pub fn run(cfg: &KernelConfig, ctl: &Control) -> Result<ExitReport, KernelError>
         let result = rt::apply(&cfg.rt)
             .map_err(KernelError::from)
             .and_then(|rep| {
-                run_loop(cfg, ctl, &ports, plant, loop_side, rep.degraded).map(|mut r| {
+                run_loop(cfg, ctl, &ports, plant, verifier, loop_side, rep.degraded).map(|mut r| {
                     r.rt_notes = rep.notes;
                     r
                 })
@@ -215,12 +221,17 @@ struct Inputs {
 /// delivered in the first cycles.
 const WARMUP_CYCLES: u64 = 200;
 
+/// How long after the last forged safety state the kernel reports it (heartbeat
+/// `FORGED_SAFETY`) and refuses to arm, wall ns.
+const FORGED_HOLD_NS: u64 = 2_000_000_000;
+
 #[allow(clippy::too_many_lines)]
 fn run_loop(
     cfg: &KernelConfig,
     ctl: &Control,
     ports: &Ports,
     mut plant: Plant,
+    mut verifier: fieldctl_ipc::auth::SafetyVerifier,
     mut hs: hist::LoopSide<'_>,
     rt_degraded: bool,
 ) -> Result<ExitReport, KernelError> {
@@ -266,6 +277,9 @@ fn run_loop(
     let mut used_seq = [0u64; MAX_TOWERS];
     let mut last_steer_ack = 0u64;
     let mut receive_errors = 0u64;
+    let mut forged_safety = 0u64;
+    // When a safety state last failed verification.
+    let mut forged_at: Option<u64> = None;
     let mut send_errors = 0u64;
     let mut counted_allocs = 0u64;
     let mut counted_cycles = 0u64;
@@ -299,10 +313,31 @@ fn run_loop(
                 Err(_) => receive_errors += 1,
             }
         }
-        match ports::drain_latest(&ports.safety) {
-            Ok((Some(s), _)) => inp.safety = Some(s),
-            Ok((None, _)) => {}
-            Err(_) => receive_errors += 1,
+        // Every safety sample is verified, not only the newest: a forged one must not
+        // hide behind a genuine one in the same cycle.
+        loop {
+            match ports.safety.receive() {
+                Ok(Some(sample)) => {
+                    let st = *sample.payload();
+                    if verifier.verify(&st).is_ok() {
+                        inp.safety = Some(st);
+                    } else {
+                        forged_safety += 1;
+                        forged_at = Some(now);
+                    }
+                }
+                Ok(None) => break,
+                Err(_) => {
+                    receive_errors += 1;
+                    break;
+                }
+            }
+        }
+        // Someone else publishes on `safety`: no driving under the current epoch (only
+        // the operator's re-arm, a new epoch, after the intruder has gone quiet).
+        let intruded = forged_at.is_some_and(|t| now.saturating_sub(t) <= FORGED_HOLD_NS);
+        if intruded {
+            spent_epoch = Some(inp.safety.map_or(0, |s| s.epoch));
         }
         for (b, sub) in ports.drive_status.iter().enumerate() {
             loop {
@@ -372,6 +407,11 @@ fn run_loop(
             Some(if stopping {
                 Hold {
                     reason: StopReason::Shutdown,
+                    detail: 0,
+                }
+            } else if intruded {
+                Hold {
+                    reason: StopReason::SafetyIntrusion,
                     detail: 0,
                 }
             } else if !safety_fresh && inp.safety.is_some() {
@@ -694,6 +734,9 @@ fn run_loop(
             if stopping {
                 h |= health::STOPPING;
             }
+            if intruded {
+                h |= health::FORGED_SAFETY;
+            }
             if stale_input || device_fault {
                 h |= health::DEGRADED;
             }
@@ -737,6 +780,7 @@ fn run_loop(
         arena_fallbacks: alloc::arena_fallbacks() - fallbacks_at_start,
         receive_errors,
         send_errors,
+        forged_safety,
         rt_notes: Vec::new(),
         rss_kib: 0,
         peak_rss_kib: 0,
