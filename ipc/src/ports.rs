@@ -61,8 +61,8 @@ impl Qos {
         max_nodes: 16,
         max_loans: 2,
     };
-    /// The supervisor's safety state: the supervisor creates it (see
-    /// [`sole_publisher`]) and is its only rightful publisher; the second slot exists
+    /// The supervisor's safety state: the supervisor is its first and only rightful
+    /// publisher ([`sole_publisher`]); the second slot exists
     /// so that an intruder's publisher is seen and named by the supervisor instead of
     /// failing unseen (its states fail verification anyway, `crate::auth`).
     pub const SAFETY: Qos = Qos {
@@ -185,9 +185,10 @@ pub fn publisher<T: Debug + ZeroCopySend + 'static>(
 pub type Factory<T> =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, ()>;
 
-/// The publisher that must be the first and only one of its service: the service is
-/// *created* here (never opened), so a service someone else created first is an error,
-/// and [`SolePublisher::others`] names every other publisher that appears later.
+/// The publisher that must be the only one of its service: opening fails if the
+/// service already has a publisher, and [`SolePublisher::others`] names every other
+/// publisher that appears later. (A subscriber may have created the service first,
+/// e.g. a monitoring tool; that is harmless, a publisher is not.)
 pub struct SolePublisher<T: Debug + ZeroCopySend + 'static> {
     factory: Factory<T>,
     pub publisher: Publisher<T>,
@@ -209,29 +210,32 @@ impl<T: Debug + ZeroCopySend + 'static> SolePublisher<T> {
     }
 }
 
-/// Create the topic's service (it must not exist yet) and its first publisher.
+/// Open (or create) the topic's service and its only publisher; refused if anyone
+/// else publishes on it already.
 pub fn sole_publisher<T: Debug + ZeroCopySend + 'static>(
     node: &Node,
     topic: &Topic<T>,
 ) -> Result<SolePublisher<T>, IpcError> {
     let q = topic.qos();
-    let factory = node
-        .service_builder(&service_name(topic.name())?)
-        .publish_subscribe::<T>()
-        .enable_safe_overflow(true)
-        .history_size(q.history)
-        .subscriber_max_buffer_size(q.buffer)
-        .subscriber_max_borrowed_samples(2)
-        .max_publishers(q.max_publishers)
-        .max_subscribers(q.max_subscribers)
-        .max_nodes(q.max_nodes)
-        .create()
-        .map_err(|e| IpcError::Service {
+    let factory = open_service(node, topic)?;
+    let mut before = Vec::new();
+    factory.dynamic_config().list_publishers(|p| {
+        before.push(p.node_id.pid::<Service>().ok().map(|p| p.value() as u32));
+        CallbackProgression::Continue
+    });
+    if !before.is_empty() {
+        let who: Vec<String> = before
+            .iter()
+            .map(|p| p.map_or_else(|| "pid unknown".to_string(), |p| format!("pid {p}")))
+            .collect();
+        return Err(IpcError::Service {
             service: topic.name().to_owned(),
             detail: format!(
-                "{e:?}: it must be created by this process; another live process created it first"
+                "another process already publishes on it ({}); only this process may",
+                who.join(", ")
             ),
-        })?;
+        });
+    }
     let publisher = factory
         .publisher_builder()
         .max_loaned_samples(q.max_loans)
