@@ -49,7 +49,15 @@ pub struct DriveMap {
     pub cmd_run_reverse: u16,
     /// Ramp-down stop (the drive decelerates on its deceleration time).
     pub cmd_stop: u16,
+    /// Fault-reset command, written to the control word (FC06). The drive acts on the
+    /// change to this value (a rising edge of its reset input), so the bridge writes it
+    /// once and then the stop command again.
     pub cmd_fault_reset: u16,
+    /// Fault code the drive latches on loss of communication (its RS-485 timeout).
+    /// The only fault a bridge resets, on an operator's order (`fieldctl reset-faults`):
+    /// its cause, the dead bridge, is gone once a bridge talks to the drive again. Every
+    /// other fault needs a person at the drive.
+    pub comm_loss_fault: u16,
     pub setpoint_reg: u16,
     pub setpoint: SetpointScale,
     pub status_reg: u16,
@@ -86,13 +94,15 @@ impl DriveMap {
             // INVT GD20/GD200A communication appendix: 2000H control (1 fwd, 2 rev,
             // 5 stop, 6 coast, 7 fault reset), 2001H setpoint 0.01 Hz, 2100H state
             // (1 fwd, 2 rev, 3 stopped, 4 fault), 2102H fault code, 3000H running
-            // frequency 0.01 Hz, P14.04 (address 0E04H) comm timeout 0.1 s.
+            // frequency 0.01 Hz, P14.04 (address 0E04H) comm timeout 0.1 s; fault
+            // code 18 (0x0012) "CE", 485 communication fault.
             DriveModel::InvtGd => Self {
                 control_reg: 0x2000,
                 cmd_run_forward: 1,
                 cmd_run_reverse: 2,
                 cmd_stop: 5,
                 cmd_fault_reset: 7,
+                comm_loss_fault: 0x0012,
                 setpoint_reg: 0x2001,
                 setpoint: SetpointScale::Hz { lsb_hz: 0.01 },
                 status_reg: 0x2100,
@@ -107,8 +117,9 @@ impl DriveMap {
                 comm_timeout_lsb_s: 0.1,
                 max_hz,
             },
-            // SKI600-style: same control word and setpoint as the INVT layout; the
-            // comm-loss parameter address is not built in (configure it).
+            // SKI600-style: same control word, setpoint and fault codes as the INVT
+            // layout (comm loss 0x0012); the comm-loss parameter address is not built
+            // in (configure it).
             DriveModel::Ski600 => Self {
                 comm_timeout_reg: None,
                 ..Self::builtin(DriveModel::InvtGd, max_hz)
@@ -117,13 +128,15 @@ impl DriveMap {
             // (1 fwd, 2 rev, 5 coast, 6 decelerate stop, 7 fault reset), 1000H
             // setpoint -10000..10000 = percent of F0-10 in 0.01 %, 3000H state
             // (1 fwd, 2 rev, 3 stopped), 8000H fault code, 1001H running frequency
-            // 0.01 Hz, Fd-04 (FD04H) comm timeout 0.1 s.
+            // 0.01 Hz, Fd-04 (FD04H) comm timeout 0.1 s; Err16 (0x0010)
+            // communication fault.
             DriveModel::InovanceMd => Self {
                 control_reg: 0x2000,
                 cmd_run_forward: 1,
                 cmd_run_reverse: 2,
                 cmd_stop: 6,
                 cmd_fault_reset: 7,
+                comm_loss_fault: 0x0010,
                 setpoint_reg: 0x1000,
                 setpoint: SetpointScale::PercentOfMax {
                     max_hz,
@@ -204,6 +217,11 @@ impl DriveMap {
         Ok((s / self.comm_timeout_lsb_s).round() as u16)
     }
 
+    /// Whether `code` (the fault register) is this drive's comm-loss fault.
+    pub fn is_comm_loss(&self, code: u16) -> bool {
+        code != 0 && code == self.comm_loss_fault
+    }
+
     /// Control word and setpoint are adjacent (one FC16 write carries both).
     pub fn control_and_setpoint_adjacent(&self) -> bool {
         self.setpoint_reg == self.control_reg.wrapping_add(1)
@@ -222,6 +240,9 @@ mod tests {
         assert_eq!(m.decode_output_hz(1234), 12.34);
         assert!(m.control_and_setpoint_adjacent());
         assert_eq!(m.comm_timeout_reg, None);
+        assert!(m.is_comm_loss(0x0012));
+        assert!(!m.is_comm_loss(0) && !m.is_comm_loss(0x0007));
+        assert_eq!((m.control_reg, m.cmd_fault_reset), (0x2000, 7));
         assert!(m.encode_setpoint(50.01).is_err());
         assert!(m.encode_setpoint(-1.0).is_err());
         assert!(m.encode_setpoint(f32::NAN).is_err());
@@ -234,6 +255,7 @@ mod tests {
         assert_eq!(m.encode_setpoint(50.0).unwrap(), 10_000);
         assert!((m.decode_setpoint(5000) - 25.0).abs() < 1e-4);
         assert_eq!(m.cmd_stop, 6);
+        assert!(m.is_comm_loss(0x0010) && !m.is_comm_loss(0x0012));
         assert!(!m.control_and_setpoint_adjacent());
         assert_eq!(m.encode_comm_timeout(1.5).unwrap(), 15);
         assert!(m.encode_comm_timeout(0.0).is_err());

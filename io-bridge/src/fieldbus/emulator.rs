@@ -5,8 +5,9 @@
 //! - [`VfdSlave`]: one RS-485 bus of Modbus RTU VFD slaves (any [`DriveMap`]) plus
 //!   optional WT901C485 attitude sensors. Each drive ramps its output frequency
 //!   linearly (acceleration/deceleration time from 0 to `max_hz`), stops itself on
-//!   communication loss, and takes fault injection (fault code, exception replies, no
-//!   reply, CRC corruption).
+//!   communication loss (latching its map's comm-loss fault), clears that fault on a
+//!   fault-reset command as the drive does, and takes fault injection (fault code,
+//!   exception replies, no reply, CRC corruption).
 //! - [`SteerNode`]: an slcan adapter with four CiA 402-style wheel nodes behind it:
 //!   rate-limited steering (default 90 deg in 2.35 s), first-order wheel-speed lag,
 //!   TPDO feedback at a fixed period.
@@ -19,14 +20,16 @@ use super::modbus::{self, ExceptionCode, RegisterBank, RtuTiming, SlaveCodec, Sl
 use super::slcan::{self, Command, Event};
 use super::wt901;
 
-/// Fault code the emulated drive latches on communication loss (it stands for the
-/// vendor's "CE"/"485 communication fault"; real codes differ per model).
-pub const COMM_LOSS_FAULT: u16 = 18;
+/// Fault code an emulated SKI600 / INVT drive latches on communication loss (the
+/// vendor's "CE", 485 communication fault). Each drive latches its map's
+/// [`DriveMap::comm_loss_fault`]; this is the SKI600 map's.
+pub const COMM_LOSS_FAULT: u16 = 0x0012;
 
 /// Faults to inject into one emulated drive.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct FaultInjection {
     /// Latch this drive fault code (0 = none): the drive coasts to 0 Hz and reports it.
+    /// Its cause persists while injected, so a fault reset does not clear it.
     pub fault_code: u16,
     /// Answer every request with this Modbus exception.
     pub exception: Option<ExceptionCode>,
@@ -70,6 +73,8 @@ pub struct VfdDrive {
     pub inject: FaultInjection,
     /// Writes accepted (control and setpoint), for tests.
     pub writes: u64,
+    /// Fault-reset commands acted on (rising edges of the reset command), for tests.
+    pub resets: u64,
 }
 
 impl VfdDrive {
@@ -86,6 +91,7 @@ impl VfdDrive {
             last_step_us: None,
             inject: FaultInjection::default(),
             writes: 0,
+            resets: 0,
         }
     }
 
@@ -148,7 +154,7 @@ impl VfdDrive {
             && let Some(last) = self.last_request_us
             && now_us.saturating_sub(last) > timeout_us
         {
-            self.fault_code = COMM_LOSS_FAULT;
+            self.fault_code = self.params.map.comm_loss_fault;
         }
         if self.fault_code() != 0 {
             self.run = Run::Stopped;
@@ -175,6 +181,18 @@ impl VfdDrive {
             approach(out, 0.0, down * dt)
         };
         self.output_hz = next;
+    }
+
+    /// The fault-reset command, as the drive acts on it (on the change of the control
+    /// word to the reset value, a rising edge): a latched fault whose cause is gone
+    /// clears. The latched comm-loss fault's cause is gone, since this request came
+    /// over the bus; an injected fault stands for a cause that persists (a motor fault,
+    /// an overcurrent) and stays. A drive without a fault ignores the reset.
+    fn fault_reset(&mut self) {
+        self.resets += 1;
+        if self.fault_code == self.params.map.comm_loss_fault {
+            self.fault_code = 0;
+        }
     }
 
     fn read_reg(&self, addr: u16) -> Result<u16, ExceptionCode> {
@@ -206,7 +224,9 @@ impl VfdDrive {
             } else if value == m.cmd_stop || value == 5 || value == 6 {
                 Some(Run::Stopped)
             } else if value == m.cmd_fault_reset {
-                self.fault_code = 0;
+                if self.control_word != value {
+                    self.fault_reset();
+                }
                 None
             } else {
                 return Err(ExceptionCode::ILLEGAL_DATA_VALUE);
@@ -1063,6 +1083,116 @@ mod tests {
         // Without a timeout configured the other bus keeps running.
         b.step(10_000_000);
         assert!(b.drive(1).unwrap().is_running());
+    }
+
+    /// A comm-loss drive on the bytes of the wire: an INVT-map drive at slave 1 with
+    /// a 0.5 s timeout, run and then left without requests.
+    fn comm_lost_drive() -> VfdSlave {
+        let invt = DriveMap::builtin(DriveModel::InvtGd, 50.0);
+        let mut b = VfdSlave::new(
+            vec![VfdParams {
+                slave: 1,
+                map: invt,
+                accel_s: 1.0,
+                decel_s: 1.0,
+            }],
+            None,
+        );
+        let mut out = Vec::new();
+        // FC06 0x0E04 = 5 (0.5 s), then FC16 [0x2000, 0x2001] = [1 run forward, 3000].
+        let mut frame = vec![0x01, 0x06, 0x0E, 0x04, 0x00, 0x05];
+        frame.extend_from_slice(&modbus::crc16(&frame).to_le_bytes());
+        out.clear();
+        b.on_bytes(&frame, 0, &mut out);
+        assert_eq!(out, frame, "FC06 echo");
+        let req = [
+            0x01, 0x10, 0x20, 0x00, 0x00, 0x02, 0x04, 0x00, 0x01, 0x0B, 0xB8, 0x3C, 0xEC,
+        ];
+        out.clear();
+        b.on_bytes(&req, 0, &mut out);
+        assert_eq!(out, [0x01, 0x10, 0x20, 0x00, 0x00, 0x02, 0x4A, 0x08]);
+        b.step(600_000);
+        assert_eq!(b.drive(1).unwrap().fault_code(), 0x0012);
+        b
+    }
+
+    const READ_FAULT: [u8; 8] = [0x01, 0x03, 0x21, 0x02, 0x00, 0x01, 0x2F, 0xF6];
+    const RESET: [u8; 8] = [0x01, 0x06, 0x20, 0x00, 0x00, 0x07, 0xC3, 0xC8];
+    const STOP: [u8; 8] = [0x01, 0x06, 0x20, 0x00, 0x00, 0x05, 0x42, 0x09];
+    const RUN_3000: [u8; 13] = [
+        0x01, 0x10, 0x20, 0x00, 0x00, 0x02, 0x04, 0x00, 0x01, 0x0B, 0xB8, 0x3C, 0xEC,
+    ];
+
+    #[test]
+    fn fault_reset_clears_a_comm_loss_fault_on_the_wire() {
+        let mut b = comm_lost_drive();
+        let mut out = Vec::new();
+        b.on_bytes(&READ_FAULT, 700_000, &mut out);
+        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x12, 0x38, 0x49], "fault 0x0012");
+        // A faulted drive refuses to run: exception 04 (server device failure).
+        out.clear();
+        b.on_bytes(&RUN_3000, 700_000, &mut out);
+        assert_eq!(out, [0x01, 0x90, 0x04, 0x4D, 0xC3]);
+        // FC06 0x2000 = 7 (fault reset): echoed, and the fault is gone.
+        out.clear();
+        b.on_bytes(&RESET, 710_000, &mut out);
+        assert_eq!(out, RESET);
+        assert_eq!(b.drive(1).unwrap().resets, 1);
+        out.clear();
+        b.on_bytes(&READ_FAULT, 720_000, &mut out);
+        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x00, 0xB8, 0x44], "no fault");
+        // Stop, then run again: accepted.
+        out.clear();
+        b.on_bytes(&STOP, 730_000, &mut out);
+        assert_eq!(out, STOP);
+        out.clear();
+        b.on_bytes(&RUN_3000, 740_000, &mut out);
+        assert_eq!(out, [0x01, 0x10, 0x20, 0x00, 0x00, 0x02, 0x4A, 0x08]);
+        b.step(800_000);
+        assert!(b.drive(1).unwrap().is_running());
+    }
+
+    #[test]
+    fn fault_reset_acts_on_the_edge_and_leaves_a_persisting_fault() {
+        let mut b = comm_lost_drive();
+        let mut out = Vec::new();
+        // The drive also has a fault whose cause persists (injected, e.g. overcurrent).
+        b.inject(
+            1,
+            FaultInjection {
+                fault_code: 0x0007,
+                ..Default::default()
+            },
+        );
+        b.on_bytes(&RESET, 700_000, &mut out);
+        assert_eq!(out, RESET);
+        out.clear();
+        b.on_bytes(&READ_FAULT, 710_000, &mut out);
+        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x07, 0xF9, 0x86], "0x0007 stays");
+        // The cause goes (a person fixed the drive); the comm-loss fault was reset.
+        b.inject(1, FaultInjection::default());
+        out.clear();
+        b.on_bytes(&READ_FAULT, 720_000, &mut out);
+        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x00, 0xB8, 0x44]);
+        // A second comm loss; a reset value held in the control word is no edge.
+        out.clear();
+        b.on_bytes(&RUN_3000, 730_000, &mut out);
+        b.step(1_400_000);
+        assert_eq!(b.drive(1).unwrap().fault_code(), 0x0012);
+        out.clear();
+        b.on_bytes(&RESET, 1_410_000, &mut out);
+        assert_eq!(b.drive(1).unwrap().fault_code(), 0, "reset after the run command");
+        b.step(2_000_000);
+        b.drive_mut(1).unwrap().fault_code = 0x0012;
+        out.clear();
+        b.on_bytes(&RESET, 2_010_000, &mut out);
+        assert_eq!(out, RESET, "accepted");
+        assert_eq!(b.drive(1).unwrap().fault_code(), 0x0012, "7 -> 7 is no edge");
+        assert_eq!(b.drive(1).unwrap().resets, 2);
+        out.clear();
+        b.on_bytes(&STOP, 2_020_000, &mut out);
+        b.on_bytes(&RESET, 2_030_000, &mut out);
+        assert_eq!(b.drive(1).unwrap().fault_code(), 0);
     }
 
     #[test]

@@ -62,6 +62,8 @@ pub struct RawRegisters {
     pub run_reverse: Option<u16>,
     pub stop: Option<u16>,
     pub fault_reset: Option<u16>,
+    /// Fault code of the drive's comm-loss fault (the one an operator reset clears).
+    pub comm_loss_fault: Option<u16>,
     pub setpoint: Option<u16>,
     /// Hz per count of the setpoint register (switches to plain Hz scaling).
     pub setpoint_lsb_hz: Option<f32>,
@@ -310,6 +312,7 @@ impl RawDrive {
             set(&mut map.cmd_run_reverse, r.run_reverse);
             set(&mut map.cmd_stop, r.stop);
             set(&mut map.cmd_fault_reset, r.fault_reset);
+            set(&mut map.comm_loss_fault, r.comm_loss_fault);
             set(&mut map.setpoint_reg, r.setpoint);
             set(&mut map.status_reg, r.status);
             set(&mut map.status_forward, r.status_forward);
