@@ -143,6 +143,8 @@ struct Ipc {
     safety_seq: u64,
     current_safety: (bool, u64),
     last_status: Option<DriveStatus>,
+    /// `fault_reset_seq` of the published safety states.
+    fault_reset_seq: u32,
 }
 
 impl Ipc {
@@ -159,6 +161,7 @@ impl Ipc {
             safety_seq: 0,
             current_safety: (false, 0),
             last_status: None,
+            fault_reset_seq: 0,
         }
     }
 
@@ -176,6 +179,7 @@ impl Ipc {
             } else {
                 SafetyMode::SafeStopped as u8
             },
+            fault_reset_seq: self.fault_reset_seq,
             ..Default::default()
         };
         ports::send(&self.safety, s).unwrap();
@@ -773,6 +777,147 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
     assert!(wait_exit(&mut bridge.0).success());
     assert!(!drive_state(&served, 1).0);
     assert!(!drive_state(&served, 2).0);
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}
+
+/// After a bridge died (kill -9 while armed) the drive with a comm-loss timeout latched
+/// its comm-loss fault (Inovance Err16, 0x0010); the other drive has a fault of its own
+/// (0x0007, cause persisting). The restarted bridge takes its first `fault_reset_seq`
+/// as the baseline, ignores a new value while armed, and on a new value while
+/// safe-stopped resets the comm-loss fault only; the other is logged as needing a
+/// person at the drive.
+#[test]
+fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdreset");
+    let pty = PtyPair::open().unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
+        pty.slave_path().display()
+    );
+    let cfg = write_config(dir.path(), &transport, &instance);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(
+        Box::new(pty.into_master_link()),
+        emulator(true),
+        stop.clone(),
+    );
+    let mut ipc = Ipc::new(&instance);
+    ipc.fault_reset_seq = 3;
+    let mut first = KillOnDrop(spawn_bridge(&cfg, &instance));
+    ipc.safety(true, 1);
+    until(
+        "drives running",
+        &mut ipc,
+        |i| i.command(1, 20.0),
+        |_| {
+            drive_state(&served, 1).0
+                && drive_state(&served, 2).0
+                && served.lock().unwrap().device.drive(2).unwrap().comm_timeout_s() > 1.9
+        },
+    );
+    first.0.kill().unwrap();
+    first.0.wait().unwrap();
+    let resets = |slave: u8| served.lock().unwrap().device.drive(slave).unwrap().resets;
+    let fault = |slave: u8| {
+        served
+            .lock()
+            .unwrap()
+            .device
+            .drive(slave)
+            .unwrap()
+            .fault_code()
+    };
+    // The supervisor safe-stops; drive 2's 2 s comm-loss watchdog latches Err16 (the
+    // serving thread's poll fails while no bridge holds the pty: step it here).
+    until(
+        "comm-loss fault latched",
+        &mut ipc,
+        |i| i.safety(false, 2),
+        |_| {
+            let mut g = served.lock().unwrap();
+            g.device.step(monotonic_ns() / 1000);
+            g.device.drive(2).unwrap().fault_code() == 0x0010
+        },
+    );
+    served.lock().unwrap().device.inject(
+        1,
+        FaultInjection {
+            fault_code: 0x0007,
+            ..Default::default()
+        },
+    );
+    // A new bridge; the order counter moved meanwhile: its first value is no order.
+    ipc.fault_reset_seq = 4;
+    let log = dir.path().join("bridge2.log");
+    let mut second = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
+            .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(&log).unwrap())
+            .stderr(std::fs::File::create(dir.path().join("bridge2.err")).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    until(
+        "restarted bridge reports both faults",
+        &mut ipc,
+        |i| i.safety(false, 2),
+        |i| {
+            i.status()
+                .is_some_and(|s| s.drives[0].fault_code == 7 && s.drives[1].fault_code == 0x10)
+        },
+    );
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(500) {
+        ipc.safety(false, 2);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!((resets(1), resets(2)), (0, 0), "the baseline is no order");
+    // A new value while armed: ignored (an armed drive is never reset).
+    ipc.fault_reset_seq = 5;
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(500) {
+        ipc.safety(true, 3);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!((resets(1), resets(2)), (0, 0), "no reset while armed");
+    assert_eq!(fault(2), 0x0010);
+    // Safe-stopped again, then the operator's order.
+    ipc.safety(false, 4);
+    std::thread::sleep(Duration::from_millis(100));
+    ipc.fault_reset_seq = 6;
+    let t0 = Instant::now();
+    until(
+        "comm-loss fault reset and reported cleared",
+        &mut ipc,
+        |i| i.safety(false, 4),
+        |i| i.status().is_some_and(|s| s.drives[1].fault_code == 0),
+    );
+    eprintln!(
+        "order published -> cleared fault in DriveStatus: {:?}",
+        t0.elapsed()
+    );
+    assert_eq!(resets(2), 1);
+    assert_eq!(resets(1), 0, "a fault that is not comm loss is not reset");
+    assert_eq!(fault(1), 0x0007);
+    assert_eq!(ipc.status().unwrap().drives[0].fault_code, 7);
+    // Once per value: the same value again does nothing.
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(300) {
+        ipc.safety(false, 4);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(resets(2), 1);
+    sigterm(&second.0);
+    assert!(wait_exit(&mut second.0).success());
+    let text = std::fs::read_to_string(&log).unwrap()
+        + &std::fs::read_to_string(dir.path().join("bridge2.err")).unwrap();
+    assert!(text.contains("resetting comm-loss fault"), "{text}");
+    assert!(text.contains("needs a person at the drive"), "{text}");
+    assert!(text.contains("ignored"), "{text}");
     stop.store(true, Ordering::Relaxed);
     emu_thread.join().unwrap();
 }

@@ -12,6 +12,12 @@
 //! safety stop, until a fresh safety sample arrives ([`super::safety_watch`]). One
 //! warning on the change, heartbeat health `STALE_INPUT | DEGRADED` meanwhile.
 //!
+//! An operator's fault reset (`fieldctl reset-faults`) reaches the bridge as a new
+//! `fault_reset_seq` in the safety state; while that state is `SafeStopped` every
+//! drive whose active fault is its map's comm-loss fault gets the map's fault-reset
+//! command ([`VfdBus::on_fault_reset_seq`]). The first value a (re)started bridge sees
+//! is its baseline, not an order. Each reset and each refusal is logged.
+//!
 //! The first `DriveStatus` goes out once every drive's state is known (polled once,
 //! or found offline; see `vfd_bus`), never the all-offline zero value.
 //!
@@ -24,14 +30,16 @@
 
 use std::time::Duration;
 
-use fieldctl_ipc::{DriveCommand, Names, Role, health, ports, time::monotonic_ns};
+use fieldctl_ipc::{
+    DriveCommand, Names, Role, SafetyMode, health, ports, time::monotonic_ns,
+};
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::modbus::MAX_FRAME;
 use super::port_lock;
 use super::process::{BridgeError, Heartbeater};
 use super::safety_watch::{self, SafetyWatch};
-use super::vfd_bus::{BusCounters, VfdBus};
+use super::vfd_bus::{BusCounters, ResetOrder, VfdBus};
 use super::vfd_config::VfdConfig;
 use crate::transport::{self, Link, ReadOutcome};
 
@@ -131,6 +139,36 @@ impl Reopen {
                 self.failures_in_row = 0;
             }
             Err(e) => tracing::debug!(error = %e, "serial link reopen failed"),
+        }
+    }
+}
+
+fn log_reset_order(order: &ResetOrder) {
+    match order {
+        ResetOrder::Baseline(seq) => {
+            tracing::debug!(fault_reset_seq = seq, "fault reset baseline (not an order)")
+        }
+        ResetOrder::Unchanged => {}
+        ResetOrder::WhileArmed(seq) => tracing::warn!(
+            fault_reset_seq = seq,
+            "fault reset order while armed: ignored (drives are reset only while safe-stopped)"
+        ),
+        ResetOrder::Ordered(seq, drives) => {
+            tracing::info!(
+                fault_reset_seq = seq,
+                faulted = drives.len(),
+                "operator fault reset"
+            );
+            for d in drives {
+                let code = format_args!("{:#06x}", d.code);
+                if d.reset {
+                    tracing::info!(drive = d.drive_id, slave = d.slave, code = %code,
+                        "resetting comm-loss fault");
+                } else {
+                    tracing::warn!(drive = d.drive_id, slave = d.slave, code = %code,
+                        "fault not reset: not a comm-loss fault (or the drive is offline); needs a person at the drive");
+                }
+            }
         }
     }
 }
@@ -251,6 +289,8 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
                 if s.mode != held.mode || s.epoch != held.epoch {
                     tracing::info!(armed = s.is_armed(), epoch = s.epoch, "safety state");
                 }
+                let safe_stopped = s.mode == SafetyMode::SafeStopped as u8;
+                log_reset_order(&bus.on_fault_reset_seq(s.fault_reset_seq, safe_stopped));
                 watch.on_sample(s, monotonic_ns());
             }
             Ok((None, _)) => {}

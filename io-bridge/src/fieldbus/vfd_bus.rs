@@ -32,6 +32,15 @@
 //! value, `online = 0` for every drive, and the kernel would stop on that; held back,
 //! the consumer's staleness limit on the previous status decides instead.
 //!
+//! Operator fault reset ([`VfdBus::on_fault_reset_seq`]): a new `fault_reset_seq` in
+//! the safety state (the first value seen is the baseline, not an order) while it is
+//! `SafeStopped` resets every drive whose active fault is its map's comm-loss fault:
+//! one FC06 of the map's fault-reset command to the control word, then the stop again
+//! (at once) and a status poll (at once), so the cleared fault is reported within a
+//! few transactions. Any other fault is left alone (it needs a person at the drive).
+//! Never while armed: an order seen while `Armed` is consumed and ignored, and arming
+//! cancels a reset not yet written.
+//!
 //! `fault_code` in the feedback is the drive's own fault register; when the drive
 //! answers with a Modbus exception and has no fault of its own it is
 //! [`EXCEPTION_FAULT_BASE`]` | function << 8 | exception code` (e.g. `0x9002`: FC16
@@ -78,6 +87,8 @@ impl Desired {
 enum Op {
     /// Comm-loss timeout parameter (start-up).
     CommTimeout,
+    /// FC06 of the map's fault-reset command to the control word (operator order).
+    FaultReset,
     /// FC16 control word + setpoint (adjacent registers).
     WriteBoth,
     WriteSetpoint,
@@ -125,6 +136,33 @@ struct Slot {
     fails_in_row: u8,
     /// When the last reply came (0: none yet; the bus start counts then).
     last_good_ns: u64,
+    /// An operator's fault reset is to be written (comm-loss fault, safe-stopped).
+    reset_pending: bool,
+}
+
+/// What an operator's fault-reset order did to one drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DriveReset {
+    pub drive_id: u8,
+    pub slave: u8,
+    /// The active fault code.
+    pub code: u16,
+    /// Reset written (its comm-loss fault); false: refused, another fault (needs a
+    /// person at the drive) or the drive is offline.
+    pub reset: bool,
+}
+
+/// What a safety sample's `fault_reset_seq` meant ([`VfdBus::on_fault_reset_seq`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ResetOrder {
+    /// The first value this bridge saw: the baseline, not an order.
+    Baseline(u32),
+    /// The same value as before.
+    Unchanged,
+    /// A new value while `Armed`: ignored (never reset a drive while armed).
+    WhileArmed(u32),
+    /// A new value while `SafeStopped`: every faulted drive and what was done.
+    Ordered(u32, Vec<DriveReset>),
 }
 
 /// Counters of the bus engine (the master's wire counters plus per-job outcomes).
@@ -161,6 +199,10 @@ pub struct VfdBus {
     commanding: bool,
     /// First time the engine was asked for a request (origin of "no reply yet").
     started_ns: u64,
+    /// Last `fault_reset_seq` seen (None: no safety sample yet).
+    reset_seq: Option<u32>,
+    /// The safety state of the last [`Self::set_inputs`] is `Armed`.
+    armed: bool,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -226,6 +268,7 @@ impl VfdBus {
                     known: false,
                     fails_in_row: 0,
                     last_good_ns: 0,
+                    reset_pending: false,
                 }
             })
             .collect();
@@ -244,7 +287,46 @@ impl VfdBus {
             last_cmd_seq_counted: 0,
             commanding: false,
             started_ns: 0,
+            reset_seq: None,
+            armed: false,
         })
+    }
+
+    /// A safety sample's `fault_reset_seq`; `safe_stopped`: the sample's mode is
+    /// `SafeStopped`. The first value is the baseline (a restarted bridge does not
+    /// reset on it); each new value while safe-stopped orders a reset of every drive
+    /// whose active fault is its map's comm-loss fault (online, state known).
+    pub fn on_fault_reset_seq(&mut self, seq: u32, safe_stopped: bool) -> ResetOrder {
+        let Some(last) = self.reset_seq.replace(seq) else {
+            return ResetOrder::Baseline(seq);
+        };
+        if last == seq {
+            return ResetOrder::Unchanged;
+        }
+        if !safe_stopped || self.shutting_down {
+            return ResetOrder::WhileArmed(seq);
+        }
+        let mut done = Vec::new();
+        for s in &mut self.slots {
+            let code = s.fb.fault_code;
+            if code == 0 {
+                continue;
+            }
+            let reset = s.known && s.fb.online == 1 && s.spec.map.is_comm_loss(code);
+            s.reset_pending |= reset;
+            done.push(DriveReset {
+                drive_id: s.spec.drive_id,
+                slave: s.spec.slave,
+                code,
+                reset,
+            });
+        }
+        ResetOrder::Ordered(seq, done)
+    }
+
+    /// Fault resets ordered and not yet written.
+    pub fn resets_pending(&self) -> usize {
+        self.slots.iter().filter(|s| s.reset_pending).count()
     }
 
     pub fn counters(&self) -> BusCounters {
@@ -277,7 +359,10 @@ impl VfdBus {
             }
         }
         self.commanding = usable.is_some();
+        self.armed = safety.is_armed();
         for s in &mut self.slots {
+            // never reset a drive while armed
+            s.reset_pending &= !self.armed && !self.shutting_down;
             s.desired = usable
                 .and_then(|c| {
                     c.active()
@@ -439,6 +524,20 @@ impl VfdBus {
         }
         let period = self.timing.poll_period_ns;
         let poll_ok = |s: &Slot| now_ns >= s.skip_until_ns;
+        // An operator's fault reset (safe-stopped only: the drives are stopped, nothing
+        // else is urgent).
+        if !self.armed
+            && let Some(i) = self.find(0, |s| s.reset_pending && poll_ok(s))
+        {
+            return Some(Job {
+                drive: i,
+                ops: [Some(Op::FaultReset), None, None],
+                next: 0,
+                attempt: 0,
+                desired: self.slots[i].desired,
+                is_write: false,
+            });
+        }
         let overdue = self.find(self.rr_poll, |s| {
             poll_ok(s) && s.next_poll_ns > 0 && now_ns >= s.next_poll_ns.saturating_add(period)
         });
@@ -502,6 +601,11 @@ impl VfdBus {
                 let (addr, value) = s.spec.comm_timeout.unwrap_or((0, 0));
                 Request::WriteSingle { slave, addr, value }
             }
+            Op::FaultReset => Request::WriteSingle {
+                slave,
+                addr: m.control_reg,
+                value: m.cmd_fault_reset,
+            },
             Op::WriteBoth => {
                 let mut values = [0u16; super::modbus::MAX_WRITE];
                 values[0] = control;
@@ -636,6 +740,19 @@ impl VfdBus {
                 s.comm_timeout_pending = false;
                 tracing::info!(slave = s.spec.slave, "comm-loss timeout written");
             }
+            Some(Op::FaultReset) => {
+                s.reset_pending = false;
+                // The reset command is an edge: the stop goes out again at once, and a
+                // poll reports what the drive says now.
+                s.written = None;
+                s.next_poll_ns = now_ns;
+                tracing::info!(
+                    drive = s.spec.drive_id,
+                    slave = s.spec.slave,
+                    code = format_args!("{:#06x}", s.fb.fault_code),
+                    "fault reset written (comm-loss fault, operator order)"
+                );
+            }
             Some(Op::Read(_)) => {
                 let m = s.spec.map;
                 if let (Some(st), Some(f), Some(fault)) = (s.read_status, s.read_freq, s.read_fault)
@@ -718,9 +835,18 @@ impl VfdBus {
                     // The drive refuses the parameter; do not insist.
                     s.comm_timeout_pending = false;
                 }
+                if job.ops[0] == Some(Op::FaultReset) {
+                    s.reset_pending = false;
+                    tracing::warn!(slave = s.spec.slave, error = %e, "drive refused the fault reset");
+                }
                 tracing::warn!(slave = s.spec.slave, error = %e, "drive refused request");
             }
             _ => {
+                if job.ops[0] == Some(Op::FaultReset) {
+                    // not insisted on: the operator orders it again
+                    s.reset_pending = false;
+                    tracing::warn!(slave = s.spec.slave, error = %e, "fault reset not written");
+                }
                 s.fails_in_row = s.fails_in_row.saturating_add(1);
                 let since = s.last_good_ns.max(self.started_ns);
                 let silent_ns = now_ns.saturating_sub(since);
@@ -1129,6 +1255,82 @@ mod tests {
         let f = rig.bus.status(rig.now).active()[0];
         assert_eq!(f.acked_source_mono_ns, c3.drives[0].source_mono_ns);
         assert!(f.ack_mono_ns - c3.issued_mono_ns <= 5 * MS, "{f:?}");
+    }
+
+    #[test]
+    fn an_operator_reset_clears_only_comm_loss_faults_and_only_when_safe_stopped() {
+        let mut rig = Rig::new();
+        let c = command(1, rig.now, 1, 30.0);
+        rig.run(300, Some(&c), &armed(1));
+        assert!(rig.emu.drive(2).unwrap().is_running());
+        // The bridge dies: no request for 1.5 s. Drive 2 (Inovance, 1 s comm-loss
+        // timeout) latches Err16 = 0x0010; drive 1 has a fault of its own (0x0007).
+        for _ in 0..1500 {
+            rig.now += MS;
+            rig.emu.step(rig.now / 1000);
+        }
+        assert_eq!(rig.emu.drive(2).unwrap().fault_code(), 0x0010);
+        rig.emu.inject(
+            1,
+            FaultInjection {
+                fault_code: 0x0007,
+                ..Default::default()
+            },
+        );
+        // A restarted bridge: its first value is the baseline, whatever it is.
+        rig.bus = VfdBus::new(&specs(), None, BusTiming::default().wall(1.0)).unwrap();
+        let stopped = SafetyState::default();
+        assert_eq!(rig.bus.on_fault_reset_seq(5, true), ResetOrder::Baseline(5));
+        rig.run(300, None, &stopped);
+        let f = rig.bus.status(rig.now);
+        assert_eq!((f.drives[0].fault_code, f.drives[1].fault_code), (7, 0x10));
+        assert_eq!(rig.bus.on_fault_reset_seq(5, true), ResetOrder::Unchanged);
+        // A new value while armed is never an order.
+        assert_eq!(rig.bus.on_fault_reset_seq(6, false), ResetOrder::WhileArmed(6));
+        assert_eq!(rig.bus.resets_pending(), 0);
+        rig.run(100, None, &stopped);
+        assert_eq!(rig.emu.drive(2).unwrap().resets, 0);
+        // Safe-stopped: the comm-loss fault is reset, the other one refused.
+        let order = rig.bus.on_fault_reset_seq(7, true);
+        let ResetOrder::Ordered(7, v) = order else {
+            panic!("{order:?}")
+        };
+        assert_eq!(
+            v,
+            vec![
+                DriveReset {
+                    drive_id: 0,
+                    slave: 1,
+                    code: 7,
+                    reset: false
+                },
+                DriveReset {
+                    drive_id: 1,
+                    slave: 2,
+                    code: 0x10,
+                    reset: true
+                },
+            ]
+        );
+        let t0 = rig.now;
+        let mut cleared = None;
+        for _ in 0..200 {
+            rig.run(1, None, &stopped);
+            if cleared.is_none() && rig.bus.status(rig.now).drives[1].fault_code == 0 {
+                cleared = Some((rig.now - t0) / MS);
+            }
+        }
+        let ms = cleared.expect("comm-loss fault cleared");
+        assert!(ms <= 20, "reported cleared after {ms} ms");
+        assert_eq!(rig.emu.drive(2).unwrap().resets, 1);
+        assert_eq!(rig.emu.drive(1).unwrap().resets, 0, "never written");
+        assert_eq!(rig.bus.status(rig.now).drives[0].fault_code, 7);
+        // the stop follows the reset command
+        assert_eq!(rig.emu.drive(2).unwrap().control_word(), 6);
+        // and the drive runs again once armed
+        let c = command(2, rig.now, 9, 30.0);
+        rig.run(200, Some(&c), &armed(9));
+        assert!(rig.emu.drive(2).unwrap().is_running());
     }
 
     #[test]
