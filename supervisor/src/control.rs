@@ -26,7 +26,19 @@ pub enum Request {
     Latency,
     /// Stop the machine and end the run.
     Shutdown,
+    /// Operator fault reset (safe-stopped only): +1 on the safety state's
+    /// `fault_reset_seq`, so each drive bridge resets its drives' comm-loss faults;
+    /// the reply comes when every drive faulted at the order reports no fault, or
+    /// names those still faulted after [`RESET_WAIT`]. `arm`: then arm.
+    ResetFaults {
+        #[serde(default)]
+        arm: bool,
+    },
 }
+
+/// How long an operator fault reset waits for the faulted drives to report no fault
+/// (wall): the bridge writes the reset within a few ms and polls the drive at once.
+pub const RESET_WAIT: Duration = Duration::from_secs(3);
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "reply", rename_all = "snake_case")]

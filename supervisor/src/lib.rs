@@ -11,6 +11,7 @@ pub mod host_check;
 pub mod latency;
 pub mod link;
 pub mod process;
+pub mod reset;
 pub mod safety;
 pub mod status_view;
 pub mod supervise;

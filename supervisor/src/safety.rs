@@ -470,6 +470,14 @@ impl Monitor {
         w.limit = limit;
     }
 
+    /// The drives that report a fault now, with their codes.
+    pub fn drive_faults(&self) -> Vec<(String, u32)> {
+        self.drive_faults
+            .iter()
+            .map(|(d, c)| (d.clone(), *c))
+            .collect()
+    }
+
     pub fn drive_fault(&mut self, drive: &str, code: u32) {
         if code == 0 {
             self.drive_faults.remove(drive);

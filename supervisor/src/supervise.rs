@@ -30,7 +30,8 @@ use crate::control::{
 use crate::latency::{self, Set};
 use crate::link::{self, Data, DataSub, Link};
 use crate::process::{self, Backoff, Running};
-use crate::safety::{Cause, Latch, Limits, Monitor, SafetyState};
+use crate::reset::{self, PendingReset, Progress};
+use crate::safety::{ArmError, Cause, Latch, Limits, Monitor, SafetyState};
 
 /// Supervisor loop period (wall clock).
 pub const TICK: Duration = Duration::from_millis(2);
@@ -106,6 +107,9 @@ pub struct Summary {
     pub kernel_latency: Option<Vec<control::HistSummary>>,
     /// The kernel's last counters: cycles, overruns, missed periods.
     pub kernel: Option<KernelView>,
+    /// Why the run ended in failure, if not by a stop the operator can answer (a
+    /// crashed field that is not restarted).
+    pub failure: Option<String>,
 }
 
 /// Converts CLOCK_MONOTONIC ns stamps to supervisor time.
@@ -224,6 +228,10 @@ pub struct Supervisor {
     input_epochs: BTreeMap<String, (Duration, &'static str)>,
     /// The kernel's first plant time (receiver time), the origin of `plant_time_s`.
     plant_t0_ms: Option<u64>,
+    /// +1 on every operator fault reset, published in the safety state.
+    fault_reset_seq: u32,
+    reset: Option<PendingReset>,
+    failure: Option<String>,
 }
 
 fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
@@ -363,6 +371,9 @@ impl Supervisor {
             inputs_err: BTreeMap::new(),
             input_epochs: BTreeMap::new(),
             plant_t0_ms: None,
+            fault_reset_seq: 0,
+            reset: None,
+            failure: None,
             cfg,
         })
     }
@@ -576,6 +587,7 @@ impl Supervisor {
             finished: self.finished,
             run_dir,
             uptime: self.clock.now(),
+            failure: self.failure.take(),
         })
     }
 
@@ -619,7 +631,73 @@ impl Supervisor {
             self.evaluate(self.clock.now());
         }
         self.restarts();
+        self.advance_reset();
         self.progress_line(now);
+    }
+
+    /// An operator fault reset: refused while armed; +1 on `fault_reset_seq` in the
+    /// published state, the reply once the drives faulted now report no fault.
+    fn start_reset(&mut self, mut conn: Conn, arm: bool) {
+        let msg = if self.latch.state().is_armed() {
+            Some("reset-faults refused: the machine is armed (drives are reset only while safe-stopped; `fieldctl stop` first)".to_string())
+        } else if self.reset.is_some() {
+            Some("reset-faults refused: a fault reset is in progress".to_string())
+        } else {
+            None
+        };
+        if let Some(message) = msg {
+            conn.reply(&Reply::Error { message });
+            return;
+        }
+        let faulted = self.monitor.drive_faults();
+        self.fault_reset_seq = self.fault_reset_seq.wrapping_add(1);
+        self.publish_safety(true);
+        let what = faulted
+            .iter()
+            .map(|(d, c)| format!("{d} {c:#06x}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        self.say(&format!(
+            "fault reset {} by operator (drives faulted: {})",
+            self.fault_reset_seq,
+            if what.is_empty() { "none" } else { &what }
+        ));
+        self.reset = Some(PendingReset {
+            conn,
+            arm,
+            faulted,
+            seq: self.fault_reset_seq,
+            started: Instant::now(),
+        });
+        self.advance_reset();
+    }
+
+    fn advance_reset(&mut self) {
+        let Some(p) = &self.reset else { return };
+        let progress = p.progress(&self.monitor.drive_faults(), Instant::now());
+        let reply = match progress {
+            Progress::Waiting => return,
+            Progress::StillFaulted(message) => Reply::Error { message },
+            Progress::Cleared(message) if !p.arm => Reply::Ok { message },
+            Progress::Cleared(message) => match self.try_arm(self.clock.now()) {
+                Ok(()) => {
+                    self.arm_pending = false;
+                    self.say("armed by operator (after a fault reset)");
+                    Reply::Ok {
+                        message: format!("{message}; armed"),
+                    }
+                }
+                Err(e) => Reply::Error {
+                    message: format!("{message}; {e}"),
+                },
+            },
+        };
+        let mut p = self.reset.take().expect("checked");
+        match &reply {
+            Reply::Ok { message } | Reply::Error { message } => self.say(message),
+            _ => {}
+        }
+        p.conn.reply(&reply);
     }
 
     /// Arms if nothing keeps the machine from driving: no active stop cause, every
@@ -637,7 +715,12 @@ impl Supervisor {
         {
             return Err(format!("re-arm refused: {what}"));
         }
-        self.latch.arm(now, &active).map_err(|e| e.to_string())?;
+        self.latch.arm(now, &active).map_err(|e| match &e {
+            ArmError::CausePersists(Cause::DriveFault { .. }) => {
+                format!("{e}; {}", reset::DRIVE_FAULT_HINT)
+            }
+            _ => e.to_string(),
+        })?;
         self.epoch += 1;
         self.publish_safety(true);
         Ok(())
@@ -675,6 +758,7 @@ impl Supervisor {
             epoch: self.epoch,
             ..Default::default()
         };
+        w.fault_reset_seq = self.fault_reset_seq;
         w.issuer_role = Role::Supervisor.code();
         w.issuer_id = std::process::id();
         match self.latch.state() {
@@ -718,6 +802,17 @@ impl Supervisor {
                 self.field_lost(i);
             }
             self.schedule_restart(i, uptime);
+            if self.procs[i].spec.kind == ProcessKind::Sim && self.procs[i].gave_up && !self.shutdown
+            {
+                // The simulated world is gone and does not come back: no device to
+                // drive, nothing to re-arm for. End the run, with a failure.
+                let msg = format!(
+                    "{name} (simulation) exited ({desc}) and is not restarted (restart = false); the run ends"
+                );
+                self.say(&msg);
+                self.failure = Some(msg);
+                self.shutdown = true;
+            }
             // not restarting, or not before the return window closes: waiting for the
             // window would only delay the stop
             let back_by = self.procs[i]
@@ -1429,6 +1524,7 @@ impl Supervisor {
                     message: e.to_string(),
                 }),
             },
+            Request::ResetFaults { arm } => self.start_reset(conn, arm),
             Request::Shutdown => {
                 self.shutdown = true;
                 conn.reply(&Reply::Ok {
@@ -1644,6 +1740,9 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
         out,
         "\n==================== fieldctl run report ===================="
     );
+    if let Some(f) = &s.failure {
+        let _ = writeln!(out, "RUN FAILED: {f}");
+    }
     for (name, text) in &s.reports {
         let _ = writeln!(out, "--- {name} report ---\n{}", text.trim_end());
     }

@@ -1,5 +1,6 @@
 //! `fieldctl`: the operator CLI. Talks to a running supervisor over its Unix control
-//! socket (no network surface): `status`, `arm`, `stop`, `swap`, `latency`, `shutdown`;
+//! socket (no network surface): `status`, `arm [--reset-faults]`, `reset-faults`, `stop`,
+//! `swap`, `latency`, `shutdown`;
 //! and `check-host` (local, no supervisor needed).
 
 use std::path::PathBuf;
@@ -45,7 +46,15 @@ enum Cmd {
         json: bool,
     },
     /// Re-arm after a safe stop (refused while a stop cause persists).
-    Arm,
+    Arm {
+        /// First reset the drives' comm-loss faults (as `reset-faults`), then arm once
+        /// every drive reports no fault.
+        #[arg(long)]
+        reset_faults: bool,
+    },
+    /// Reset the drives' comm-loss faults (left by a failed drive bridge); only while
+    /// safe-stopped. Any other fault needs a person at the drive.
+    ResetFaults,
     /// Safe stop (latched).
     Stop,
     /// Hot-swap a bridge process (same binary, or --exec a new one).
@@ -110,7 +119,17 @@ fn try_main() -> anyhow::Result<()> {
                 None => return Ok(()),
             }
         },
-        Cmd::Arm => simple(ask(&Request::Arm, timeout)?),
+        Cmd::Arm {
+            reset_faults: false,
+        } => simple(ask(&Request::Arm, timeout)?),
+        Cmd::Arm { reset_faults: true } => simple(ask(
+            &Request::ResetFaults { arm: true },
+            timeout.max(control::RESET_WAIT + Duration::from_secs(5)),
+        )?),
+        Cmd::ResetFaults => simple(ask(
+            &Request::ResetFaults { arm: false },
+            timeout.max(control::RESET_WAIT + Duration::from_secs(5)),
+        )?),
         Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
         Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),

@@ -147,6 +147,9 @@ fn try_main() -> anyhow::Result<()> {
                 std::fs::write(dir.join(format!("{name}.hgrm")), latency::hgrm(h))?;
             }
             println!("report, .hlog, .hgrm and SVG written to {}", dir.display());
+            if let Some(f) = &summary.failure {
+                anyhow::bail!("{f}");
+            }
             if expect_finish && !summary.finished {
                 // a scripted run (the simulated field) that stopped short of its end
                 anyhow::bail!("the run did not complete (see the safety events above)");
