@@ -814,7 +814,14 @@ fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
         |_| {
             drive_state(&served, 1).0
                 && drive_state(&served, 2).0
-                && served.lock().unwrap().device.drive(2).unwrap().comm_timeout_s() > 1.9
+                && served
+                    .lock()
+                    .unwrap()
+                    .device
+                    .drive(2)
+                    .unwrap()
+                    .comm_timeout_s()
+                    > 1.9
         },
     );
     first.0.kill().unwrap();

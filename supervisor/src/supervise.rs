@@ -802,7 +802,9 @@ impl Supervisor {
                 self.field_lost(i);
             }
             self.schedule_restart(i, uptime);
-            if self.procs[i].spec.kind == ProcessKind::Sim && self.procs[i].gave_up && !self.shutdown
+            if self.procs[i].spec.kind == ProcessKind::Sim
+                && self.procs[i].gave_up
+                && !self.shutdown
             {
                 // The simulated world is gone and does not come back: no device to
                 // drive, nothing to re-arm for. End the run, with a failure.

@@ -76,7 +76,9 @@ impl Drives {
             }
             if let Some(s) = &self.last
                 && stack.status().safety.is_armed()
-                && s.active().iter().all(|f| f.online == 1 && f.fault_code == 0)
+                && s.active()
+                    .iter()
+                    .all(|f| f.online == 1 && f.fault_code == 0)
                 && s.active().iter().any(|f| f.actual_freq_hz > 0.1)
             {
                 return;
@@ -175,7 +177,11 @@ fn comm_loss_after_a_vfd_bridge_kill_is_reset_by_the_operator_and_the_machine_re
     let t0 = Instant::now();
     let r = stack.request(&Request::ResetFaults { arm: true }).unwrap();
     let (ok, msg) = reply_text(&r);
-    assert!(ok && msg.ends_with("armed"), "arm --reset-faults: {msg}\n{}", stack.output());
+    assert!(
+        ok && msg.ends_with("armed"),
+        "arm --reset-faults: {msg}\n{}",
+        stack.output()
+    );
     println!(
         "arm --reset-faults -> armed {:.0} ms: {msg}",
         t0.elapsed().as_secs_f64() * 1e3

@@ -1128,7 +1128,11 @@ mod tests {
         let mut b = comm_lost_drive();
         let mut out = Vec::new();
         b.on_bytes(&READ_FAULT, 700_000, &mut out);
-        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x12, 0x38, 0x49], "fault 0x0012");
+        assert_eq!(
+            out,
+            [0x01, 0x03, 0x02, 0x00, 0x12, 0x38, 0x49],
+            "fault 0x0012"
+        );
         // A faulted drive refuses to run: exception 04 (server device failure).
         out.clear();
         b.on_bytes(&RUN_3000, 700_000, &mut out);
@@ -1168,7 +1172,11 @@ mod tests {
         assert_eq!(out, RESET);
         out.clear();
         b.on_bytes(&READ_FAULT, 710_000, &mut out);
-        assert_eq!(out, [0x01, 0x03, 0x02, 0x00, 0x07, 0xF9, 0x86], "0x0007 stays");
+        assert_eq!(
+            out,
+            [0x01, 0x03, 0x02, 0x00, 0x07, 0xF9, 0x86],
+            "0x0007 stays"
+        );
         // The cause goes (a person fixed the drive); the comm-loss fault was reset.
         b.inject(1, FaultInjection::default());
         out.clear();
@@ -1181,13 +1189,21 @@ mod tests {
         assert_eq!(b.drive(1).unwrap().fault_code(), 0x0012);
         out.clear();
         b.on_bytes(&RESET, 1_410_000, &mut out);
-        assert_eq!(b.drive(1).unwrap().fault_code(), 0, "reset after the run command");
+        assert_eq!(
+            b.drive(1).unwrap().fault_code(),
+            0,
+            "reset after the run command"
+        );
         b.step(2_000_000);
         b.drive_mut(1).unwrap().fault_code = 0x0012;
         out.clear();
         b.on_bytes(&RESET, 2_010_000, &mut out);
         assert_eq!(out, RESET, "accepted");
-        assert_eq!(b.drive(1).unwrap().fault_code(), 0x0012, "7 -> 7 is no edge");
+        assert_eq!(
+            b.drive(1).unwrap().fault_code(),
+            0x0012,
+            "7 -> 7 is no edge"
+        );
         assert_eq!(b.drive(1).unwrap().resets, 2);
         out.clear();
         b.on_bytes(&STOP, 2_020_000, &mut out);

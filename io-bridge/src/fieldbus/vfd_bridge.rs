@@ -30,9 +30,7 @@
 
 use std::time::Duration;
 
-use fieldctl_ipc::{
-    DriveCommand, Names, Role, SafetyMode, health, ports, time::monotonic_ns,
-};
+use fieldctl_ipc::{DriveCommand, Names, Role, SafetyMode, health, ports, time::monotonic_ns};
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::modbus::MAX_FRAME;

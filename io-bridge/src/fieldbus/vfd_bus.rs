@@ -1286,7 +1286,10 @@ mod tests {
         assert_eq!((f.drives[0].fault_code, f.drives[1].fault_code), (7, 0x10));
         assert_eq!(rig.bus.on_fault_reset_seq(5, true), ResetOrder::Unchanged);
         // A new value while armed is never an order.
-        assert_eq!(rig.bus.on_fault_reset_seq(6, false), ResetOrder::WhileArmed(6));
+        assert_eq!(
+            rig.bus.on_fault_reset_seq(6, false),
+            ResetOrder::WhileArmed(6)
+        );
         assert_eq!(rig.bus.resets_pending(), 0);
         rig.run(100, None, &stopped);
         assert_eq!(rig.emu.drive(2).unwrap().resets, 0);
