@@ -314,6 +314,26 @@ pub fn arm(stack: &Stack, timeout: Duration) {
     }
 }
 
+/// Like [`arm`], as an operator does after a drive bridge died: resets the drives'
+/// comm-loss faults (`fieldctl arm --reset-faults`) and arms, retrying while refused.
+pub fn reset_faults_and_arm(stack: &Stack, timeout: Duration) {
+    let t0 = Instant::now();
+    loop {
+        match stack.request(&Request::ResetFaults { arm: true }) {
+            Ok(Reply::Ok { .. }) => return,
+            other => {
+                if t0.elapsed() > timeout {
+                    panic!(
+                        "could not reset faults and arm: {other:?}\n{}",
+                        stack.output()
+                    );
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The repository's `configs/` directory.
 pub fn configs_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")

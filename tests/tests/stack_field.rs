@@ -10,7 +10,8 @@ use std::time::{Duration, Instant};
 
 use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_tests::{
-    SafetyWatch, Stack, arm, configs_dir, irrigator_stack_files, signal, unique_instance,
+    SafetyWatch, Stack, arm, configs_dir, irrigator_stack_files, reset_faults_and_arm, signal,
+    unique_instance,
 };
 use supervisor::control::{Reply, Request};
 
@@ -59,7 +60,12 @@ fn kill_and_measure(stack: &Stack, watch: &SafetyWatch, name: &str) -> f64 {
             .any(|p| p.name == name && p.state == "running" && p.pid != Some(pid))
             && s.active.is_empty()
     });
-    arm(stack, Duration::from_secs(60));
+    if name == "vfd" {
+        // the drives latched their comm-loss fault while no bridge talked to them
+        reset_faults_and_arm(stack, Duration::from_secs(60));
+    } else {
+        arm(stack, Duration::from_secs(60));
+    }
     ms
 }
 
