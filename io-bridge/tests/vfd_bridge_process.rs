@@ -873,6 +873,10 @@ fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
     let mut second = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
             .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+            .env(
+                fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+                test_signer("").public_hex(),
+            )
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&log).unwrap())

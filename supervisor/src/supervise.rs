@@ -688,10 +688,11 @@ impl Supervisor {
     fn advance_reset(&mut self) {
         let Some(p) = &self.reset else { return };
         let progress = p.progress(&self.monitor.drive_faults(), Instant::now());
+        let (arm, started) = (p.arm, p.started);
         let reply = match progress {
             Progress::Waiting => return,
             Progress::StillFaulted(message) => Reply::Error { message },
-            Progress::Cleared(message) if !p.arm => Reply::Ok { message },
+            Progress::Cleared(message) if !arm => Reply::Ok { message },
             Progress::Cleared(message) => match self.try_arm(self.clock.now()) {
                 Ok(()) => {
                     self.arm_pending = false;
@@ -700,6 +701,9 @@ impl Supervisor {
                         message: format!("{message}; armed"),
                     }
                 }
+                // The kernel and the supervisor see the cleared drives a cycle apart:
+                // arming is retried until the order's deadline.
+                Err(_) if started.elapsed() < control::RESET_WAIT => return,
                 Err(e) => Reply::Error {
                     message: format!("{message}; {e}"),
                 },
