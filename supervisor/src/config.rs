@@ -75,6 +75,8 @@ pub struct RawStack {
     pub restart: RawRestart,
     #[serde(default)]
     pub control: RawControl,
+    #[serde(default)]
+    pub swap: RawSwap,
     #[serde(default, rename = "process")]
     pub processes: Vec<RawProcess>,
 }
@@ -131,6 +133,19 @@ pub struct RawRestart {
 pub struct RawControl {
     pub socket: Option<String>,
     pub mode: Option<u32>,
+    /// Group (name or number) whose members may read: `status`, `latency`.
+    pub viewer_group: Option<String>,
+    /// Group (name or number) whose members may act: `arm`, `stop`, `swap`, `shutdown`
+    /// and every other request (and read).
+    pub operator_group: Option<String>,
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RawSwap {
+    /// Absolute directories a `swap --exec` binary must lie in (after resolving
+    /// symlinks). Default: the directories of the stack's own process execs.
+    pub exec_dirs: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -311,6 +326,11 @@ pub struct StackConfig {
     pub restart: RestartPolicy,
     pub socket: Option<PathBuf>,
     pub socket_mode: u32,
+    /// `[control] viewer_group` / `operator_group`, resolved.
+    pub viewer_group: Option<Group>,
+    pub operator_group: Option<Group>,
+    /// `[swap] exec_dirs`; None: the directories of the processes' execs.
+    pub exec_dirs: Option<Vec<PathBuf>>,
     pub processes: Vec<ProcessSpec>,
     /// Directory of the config file, for `{config_dir}`.
     pub config_dir: PathBuf,
@@ -323,11 +343,67 @@ fn ms(
     lo: f64,
     hi: f64,
 ) -> Result<Duration, ConfigError> {
+    // every figure derived from these (causes, wire details, reports) is whole ms: a
+    // fraction in the file would be silently rounded somewhere, so it is refused
+    if let Some(x) = v
+        && x.is_finite()
+        && x.fract() != 0.0
+    {
+        return Err(invalid(
+            field,
+            format!("{x} must be a whole number of ms"),
+        ));
+    }
     let v = v.unwrap_or(default);
     if !v.is_finite() || v < lo || v > hi {
         return Err(range(field, v, &format!("{lo} ..= {hi} ms")));
     }
     Ok(Duration::from_secs_f64(v / 1000.0))
+}
+
+/// A Unix group of the control socket's access rules.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Group {
+    /// As written in the file.
+    pub name: String,
+    pub gid: u32,
+}
+
+/// Resolves a group name (or a decimal gid) from the system's group database.
+fn group(field: &str, name: &str) -> Result<Group, ConfigError> {
+    if let Ok(gid) = name.parse::<u32>() {
+        return Ok(Group {
+            name: name.to_string(),
+            gid,
+        });
+    }
+    let c = std::ffi::CString::new(name)
+        .map_err(|_| invalid(field, format!("{name:?}: not a group name")))?;
+    let mut buf = vec![0u8; 16 * 1024];
+    // SAFETY: libc::group is plain old data; all-zero is a valid value.
+    let mut grp: libc::group = unsafe { std::mem::zeroed() };
+    let mut result: *mut libc::group = std::ptr::null_mut();
+    // SAFETY: getgrnam_r writes into `grp` and `buf` (its length passed) and sets
+    // `result` to null or to &grp; only gr_gid (a copy) is used, before buf is dropped.
+    let rc = unsafe {
+        libc::getgrnam_r(
+            c.as_ptr(),
+            &mut grp,
+            buf.as_mut_ptr().cast(),
+            buf.len(),
+            &mut result,
+        )
+    };
+    if rc != 0 || result.is_null() {
+        return Err(invalid(
+            field,
+            format!("group {name:?} does not exist on this host"),
+        ));
+    }
+    Ok(Group {
+        name: name.to_string(),
+        gid: grp.gr_gid,
+    })
 }
 
 /// Instance names go into iceoryx2 service names and file names.
@@ -479,7 +555,19 @@ impl StackConfig {
             return Err(range("restart.max_restarts", max_restarts, "0 ..= 10000"));
         }
 
-        let socket_mode = raw.control.mode.unwrap_or(0o600);
+        let viewer_group = match &raw.control.viewer_group {
+            Some(g) => Some(group("control.viewer_group", g)?),
+            None => None,
+        };
+        let operator_group = match &raw.control.operator_group {
+            Some(g) => Some(group("control.operator_group", g)?),
+            None => None,
+        };
+        let grouped = viewer_group.is_some() || operator_group.is_some();
+        let socket_mode = raw
+            .control
+            .mode
+            .unwrap_or(if grouped { 0o660 } else { 0o600 });
         if socket_mode != 0o600 && socket_mode != 0o660 {
             return Err(range(
                 "control.mode",
@@ -487,7 +575,30 @@ impl StackConfig {
                 "0o600 or 0o660",
             ));
         }
+        if grouped && socket_mode != 0o660 {
+            return Err(invalid(
+                "control.mode",
+                "0o600 would lock the viewer/operator group out of the socket: use 0o660",
+            ));
+        }
         let socket = raw.control.socket.map(PathBuf::from);
+        let exec_dirs = match raw.swap.exec_dirs {
+            None => None,
+            Some(dirs) => {
+                let mut out = Vec::with_capacity(dirs.len());
+                for d in dirs {
+                    let p = PathBuf::from(&d);
+                    if !p.is_absolute() {
+                        return Err(invalid(
+                            "swap.exec_dirs",
+                            format!("{d:?}: must be an absolute directory"),
+                        ));
+                    }
+                    out.push(p);
+                }
+                Some(out)
+            }
+        };
 
         if raw.processes.is_empty() {
             return Err(invalid("process", "at least one [[process]] is required"));
@@ -673,6 +784,9 @@ impl StackConfig {
             },
             socket,
             socket_mode,
+            viewer_group,
+            operator_group,
+            exec_dirs,
             processes,
             config_dir,
         })
@@ -923,6 +1037,87 @@ data = "rtk/tower0"
         let e = parse(&GOOD.replace("time_scale = 10", "time_scale = 10\nfinish_with = \"simx\""))
             .unwrap_err();
         assert!(e.to_string().contains("stack.finish_with"), "{e}");
+    }
+
+    #[test]
+    fn fractional_ms_are_refused_naming_the_field() {
+        for (from, to, field) in [
+            ("total_ms = 440", "total_ms = 440.5", "budget.total_ms"),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nbridge_return_ms = 200.25",
+                "budget.bridge_return_ms",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nheartbeat_deadline_ms = 250.5",
+                "budget.heartbeat_deadline_ms",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nrtk_fix_grace_ms = 0.5",
+                "budget.rtk_fix_grace_ms",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nswap_healthy_ms = 300.1",
+                "budget.swap_healthy_ms",
+            ),
+            (
+                "data = \"rtk/tower0\"",
+                "data = \"rtk/tower0\"\nstale_ms = 1200.5",
+                "process[1].stale_ms",
+            ),
+        ] {
+            let e = parse(&GOOD.replacen(from, to, 1)).unwrap_err().to_string();
+            assert!(
+                e.contains(field) && e.contains("must be a whole number of ms"),
+                "{field}: {e}"
+            );
+        }
+        let e = parse(&format!("{GOOD}\n[restart]\ninitial_backoff_ms = 100.5\n"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "`restart.initial_backoff_ms`: 100.5 must be a whole number of ms"
+        );
+        // a whole number written as a float is a whole number
+        let c = parse(&GOOD.replace("total_ms = 440", "total_ms = 440.0")).unwrap();
+        assert_eq!(c.budget.total, Duration::from_millis(440));
+    }
+
+    #[test]
+    fn control_groups_and_exec_dirs() {
+        let c = parse(&format!(
+            "{GOOD}\n[control]\nviewer_group = \"0\"\noperator_group = \"root\"\n[swap]\nexec_dirs = [\"/usr/local/bin\"]\n"
+        ))
+        .unwrap();
+        assert_eq!(c.viewer_group.as_ref().map(|g| g.gid), Some(0));
+        assert_eq!(c.operator_group.as_ref().map(|g| g.gid), Some(0));
+        // groups open the socket to the group by default
+        assert_eq!(c.socket_mode, 0o660);
+        assert_eq!(c.exec_dirs, Some(vec![PathBuf::from("/usr/local/bin")]));
+        let e = parse(&format!(
+            "{GOOD}\n[control]\noperator_group = \"no-such-group-fieldctl\"\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("control.operator_group") && e.contains("does not exist"),
+            "{e}"
+        );
+        let e = parse(&format!(
+            "{GOOD}\n[control]\nviewer_group = \"0\"\nmode = 0o600\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("control.mode"), "{e}");
+        let e = parse(&format!("{GOOD}\n[swap]\nexec_dirs = [\"bin\"]\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("swap.exec_dirs") && e.contains("absolute"), "{e}");
+        assert_eq!(parse(GOOD).unwrap().exec_dirs, None);
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! Operator control over a Unix domain socket: one JSON request line, one JSON reply line.
-//! The socket is created with mode 0600 (or 0660 for an operators' group) and belongs to
-//! the service user; there is no network control surface.
+//! The socket is created with mode 0600 (or 0660 and the viewer group's gid when
+//! `[control] viewer_group` / `operator_group` are set) and belongs to the service user;
+//! there is no network control surface. Every request is authorised by the peer's
+//! kernel-reported credentials (`SO_PEERCRED`, `SO_PEERGROUPS`), see [`Access`].
 
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::fs::PermissionsExt;
@@ -131,6 +133,11 @@ pub struct SwapReport {
     /// From swap start until the replacement was healthy, wall ms.
     pub healthy_after_ms: Option<f64>,
     pub message: String,
+    /// The replacement's binary (symlink-free) and its SHA-256, when `--exec` was given.
+    #[serde(default)]
+    pub exec: Option<String>,
+    #[serde(default)]
+    pub sha256: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -158,9 +165,216 @@ pub fn default_socket(instance: &str) -> PathBuf {
     default_run_dir(instance).join(SOCKET_NAME)
 }
 
+// ------------------------------------------------------------------ authorisation
+
+/// Who is on the other end of a connection, as the kernel reports it at `connect`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Peer {
+    pub pid: i32,
+    pub uid: u32,
+    pub gid: u32,
+    /// Supplementary groups of the connecting process (`SO_PEERGROUPS`; else those of
+    /// its uid from the group database).
+    pub groups: Vec<u32>,
+}
+
+impl Peer {
+    fn in_group(&self, gid: u32) -> bool {
+        self.gid == gid || self.groups.contains(&gid)
+    }
+}
+
+/// What a request needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    /// Read only: `status`, `latency`.
+    View,
+    /// Everything that acts on the machine or the run.
+    Operate,
+}
+
+impl Request {
+    /// Reads are `View`; everything else, including requests added later, is `Operate`.
+    pub fn level(&self) -> Level {
+        match self {
+            Request::Status | Request::Latency => Level::View,
+            _ => Level::Operate,
+        }
+    }
+
+    /// The command's name as the CLI spells it.
+    pub fn name(&self) -> String {
+        serde_json::to_value(self)
+            .ok()
+            .and_then(|v| v.get("cmd").and_then(|c| c.as_str()).map(str::to_string))
+            .unwrap_or_else(|| "request".into())
+    }
+}
+
+/// A group of the access rules: its name as configured and its gid.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AccessGroup {
+    pub name: String,
+    pub gid: u32,
+}
+
+/// Who may do what over the socket. Root and the supervisor's own uid may do everything;
+/// members of `viewer` may read; members of `operator` may read and act. With no groups,
+/// only root and the supervisor's uid.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Access {
+    pub own_uid: u32,
+    pub viewer: Option<AccessGroup>,
+    pub operator: Option<AccessGroup>,
+}
+
+impl Access {
+    /// The rules of a stack file, for this process's uid.
+    pub fn of(cfg: &crate::config::StackConfig) -> Access {
+        let g = |g: &Option<crate::config::Group>| {
+            g.as_ref().map(|g| AccessGroup {
+                name: g.name.clone(),
+                gid: g.gid,
+            })
+        };
+        Access {
+            own_uid: crate::exec_policy::own_uid(),
+            viewer: g(&cfg.viewer_group),
+            operator: g(&cfg.operator_group),
+        }
+    }
+
+    /// The group the socket file gets (viewers must be able to connect), if any.
+    pub fn socket_gid(&self) -> Option<u32> {
+        self.viewer.as_ref().or(self.operator.as_ref()).map(|g| g.gid)
+    }
+
+    /// Ok, or the reply's reason, e.g. `swap needs group fieldctl-op; uid 1001 is not a
+    /// member`.
+    pub fn authorize(&self, peer: &Peer, req: &Request) -> Result<(), String> {
+        if peer.uid == 0 || peer.uid == self.own_uid {
+            return Ok(());
+        }
+        let member = |g: &Option<AccessGroup>| g.as_ref().is_some_and(|g| peer.in_group(g.gid));
+        let ok = match req.level() {
+            Level::View => member(&self.viewer) || member(&self.operator),
+            Level::Operate => member(&self.operator),
+        };
+        if ok {
+            return Ok(());
+        }
+        let cmd = req.name();
+        let needs = match (req.level(), &self.viewer, &self.operator) {
+            (Level::View, Some(v), Some(o)) => format!("group {} or {}", v.name, o.name),
+            (Level::View, Some(g), None) | (_, _, Some(g)) => format!("group {}", g.name),
+            (Level::Operate, _, None) | (Level::View, None, None) => {
+                return Err(format!(
+                    "{cmd} refused: uid {} is neither root nor the supervisor's uid {} \
+                     and no [control] {} is configured",
+                    peer.uid,
+                    self.own_uid,
+                    if req.level() == Level::View {
+                        "viewer_group"
+                    } else {
+                        "operator_group"
+                    }
+                ));
+            }
+        };
+        Err(format!("{cmd} needs {needs}; uid {} is not a member", peer.uid))
+    }
+}
+
+/// `SO_PEERGROUPS` (Linux >= 4.13); the libc crate does not export it for every target.
+#[cfg(not(any(target_arch = "sparc", target_arch = "sparc64")))]
+const SO_PEERGROUPS: libc::c_int = 59;
+#[cfg(any(target_arch = "sparc", target_arch = "sparc64"))]
+const SO_PEERGROUPS: libc::c_int = 0x003d;
+
+/// The credentials of the process that connected `stream` (at connect time).
+pub fn peer_of(stream: &UnixStream) -> std::io::Result<Peer> {
+    use std::os::fd::AsRawFd as _;
+    let fd = stream.as_raw_fd();
+    let mut cred = libc::ucred {
+        pid: 0,
+        uid: u32::MAX,
+        gid: u32::MAX,
+    };
+    let mut len = std::mem::size_of::<libc::ucred>() as libc::socklen_t;
+    // SAFETY: getsockopt writes at most `len` bytes into `cred`, a live local.
+    let rc = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            (&mut cred as *mut libc::ucred).cast(),
+            &mut len,
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    let mut groups = vec![0 as libc::gid_t; 256];
+    let mut glen = (groups.len() * std::mem::size_of::<libc::gid_t>()) as libc::socklen_t;
+    // SAFETY: getsockopt writes at most `glen` bytes into `groups`' buffer.
+    let rc = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            SO_PEERGROUPS,
+            groups.as_mut_ptr().cast(),
+            &mut glen,
+        )
+    };
+    if rc == 0 {
+        groups.truncate(glen as usize / std::mem::size_of::<libc::gid_t>());
+    } else {
+        groups = groups_of_uid(cred.uid, cred.gid);
+    }
+    Ok(Peer {
+        pid: cred.pid,
+        uid: cred.uid,
+        gid: cred.gid,
+        groups,
+    })
+}
+
+/// The groups of `uid` from the user and group databases (`getgrouplist`).
+fn groups_of_uid(uid: u32, gid: u32) -> Vec<u32> {
+    let mut buf = vec![0u8; 16 * 1024];
+    // SAFETY: libc::passwd is plain old data; all-zero is a valid value.
+    let mut pw: libc::passwd = unsafe { std::mem::zeroed() };
+    let mut res: *mut libc::passwd = std::ptr::null_mut();
+    // SAFETY: getpwuid_r fills `pw` with pointers into `buf` (its length passed); pw's
+    // name is used only below, while buf lives.
+    let rc = unsafe { libc::getpwuid_r(uid, &mut pw, buf.as_mut_ptr().cast(), buf.len(), &mut res) };
+    if rc != 0 || res.is_null() {
+        return vec![gid];
+    }
+    let mut n: libc::c_int = 64;
+    loop {
+        let mut groups = vec![0 as libc::gid_t; n as usize];
+        let cap = n;
+        // SAFETY: getgrouplist writes at most `n` gids into `groups` and sets n.
+        let rc = unsafe { libc::getgrouplist(pw.pw_name, gid, groups.as_mut_ptr(), &mut n) };
+        if rc >= 0 {
+            groups.truncate(n as usize);
+            return groups;
+        }
+        if n <= cap {
+            n = cap * 2;
+        }
+        if n > 65_536 {
+            return vec![gid];
+        }
+    }
+}
+
 pub struct Server {
     listener: UnixListener,
     path: PathBuf,
+    access: Access,
+    refused: Vec<String>,
 }
 
 fn sock_err(path: &Path, e: impl std::fmt::Display) -> ControlError {
@@ -172,15 +386,34 @@ fn sock_err(path: &Path, e: impl std::fmt::Display) -> ControlError {
 
 impl Server {
     /// Binds the socket with `mode`; replaces a stale socket file, refuses a live one.
+    /// Only root and this process's uid are let in (see [`Server::bind_with`]).
     pub fn bind(path: &Path, mode: u32) -> Result<Self, ControlError> {
+        Self::bind_with(
+            path,
+            mode,
+            Access {
+                own_uid: crate::exec_policy::own_uid(),
+                viewer: None,
+                operator: None,
+            },
+        )
+    }
+
+    /// Binds the socket with `mode` and the access rules; with a viewer (else operator)
+    /// group the socket and its directory get that group (mode 0660 and 0750), so its
+    /// members can connect. Every request is then authorised by the peer's credentials.
+    pub fn bind_with(path: &Path, mode: u32, access: Access) -> Result<Self, ControlError> {
+        let gid = access.socket_gid();
         if let Some(dir) = path.parent()
             && !dir.as_os_str().is_empty()
         {
             std::fs::create_dir_all(dir).map_err(|e| sock_err(dir, e))?;
-            let _ = std::fs::set_permissions(
-                dir,
-                std::fs::Permissions::from_mode(0o700 | (mode & 0o070)),
-            );
+            // connecting needs search permission on the directory, never write
+            let dmode = 0o700 | if mode & 0o060 != 0 { 0o050 } else { 0 };
+            if let Some(g) = gid {
+                chgrp(dir, g).map_err(|e| sock_err(dir, e))?;
+            }
+            let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(dmode));
         }
         if path.exists() {
             if UnixStream::connect(path).is_ok() {
@@ -188,13 +421,17 @@ impl Server {
             }
             std::fs::remove_file(path).map_err(|e| sock_err(path, e))?;
         }
-        // umask so that the socket never exists with wider permissions, even briefly
+        // umask so that the socket never exists with wider permissions, even briefly:
+        // owner only until it has its group
         // SAFETY: umask has no preconditions; restored right after bind.
-        let old = unsafe { libc::umask(0o177 & !(mode & 0o060) as libc::mode_t) };
+        let old = unsafe { libc::umask(0o177) };
         let bound = UnixListener::bind(path);
         // SAFETY: as above.
         unsafe { libc::umask(old) };
         let listener = bound.map_err(|e| sock_err(path, e))?;
+        if let Some(g) = gid {
+            chgrp(path, g).map_err(|e| sock_err(path, e))?;
+        }
         std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
             .map_err(|e| sock_err(path, e))?;
         listener
@@ -203,6 +440,8 @@ impl Server {
         Ok(Server {
             listener,
             path: path.to_path_buf(),
+            access,
+            refused: Vec::new(),
         })
     }
 
@@ -210,20 +449,54 @@ impl Server {
         &self.path
     }
 
+    /// Log lines of the requests refused since the last call (who, what, why).
+    pub fn take_refused(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.refused)
+    }
+
     /// Accepts one pending connection and reads its request, without blocking when none is
-    /// pending. A malformed request is answered here and skipped.
-    pub fn poll(&self) -> Option<(Conn, Request)> {
+    /// pending. A malformed or unauthorised request is answered here and skipped (the
+    /// refusal is kept for [`Server::take_refused`]).
+    pub fn poll(&mut self) -> Option<(Conn, Request)> {
         loop {
             let (stream, _) = self.listener.accept().ok()?;
             let _ = stream.set_nonblocking(false);
             let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
             let _ = stream.set_write_timeout(Some(Duration::from_millis(500)));
+            let peer = peer_of(&stream);
             let mut line = String::new();
             let mut r = BufReader::new(stream.try_clone().ok()?).take(64 * 1024);
-            let mut conn = Conn { stream };
+            let mut conn = Conn {
+                stream,
+                peer: peer.as_ref().ok().cloned(),
+            };
             match r.read_line(&mut line) {
                 Ok(_) => match serde_json::from_str::<Request>(line.trim()) {
-                    Ok(req) => return Some((conn, req)),
+                    Ok(req) => {
+                        let verdict = match &peer {
+                            Err(e) => Err(format!(
+                                "{} refused: cannot read the peer's credentials: {e}",
+                                req.name()
+                            )),
+                            Ok(p) => self.access.authorize(p, &req),
+                        };
+                        match verdict {
+                            Ok(()) => return Some((conn, req)),
+                            Err(message) => {
+                                self.refused.push(match &peer {
+                                    Ok(p) => format!(
+                                        "control: refused {} from uid {} gid {} (pid {}): {message}",
+                                        req.name(),
+                                        p.uid,
+                                        p.gid,
+                                        p.pid
+                                    ),
+                                    Err(_) => format!("control: {message}"),
+                                });
+                                conn.reply(&Reply::Error { message });
+                            }
+                        }
+                    }
                     Err(e) => conn.reply(&Reply::Error {
                         message: format!("bad request: {e}"),
                     }),
@@ -234,6 +507,24 @@ impl Server {
             }
         }
     }
+}
+
+/// Gives `path` to group `gid` (owner unchanged).
+fn chgrp(path: &Path, gid: u32) -> std::io::Result<()> {
+    let c = std::ffi::CString::new(std::os::unix::ffi::OsStrExt::as_bytes(path.as_os_str()))
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
+    // SAFETY: chown(2) on a NUL-terminated path; uid -1 leaves the owner unchanged.
+    if unsafe { libc::chown(c.as_ptr(), u32::MAX, gid) } != 0 {
+        let e = std::io::Error::last_os_error();
+        return Err(std::io::Error::new(
+            e.kind(),
+            format!(
+                "cannot give it to gid {gid}: {e} (the supervisor's user must be a member of \
+                 that group: SupplementaryGroups= in the unit)"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 impl Drop for Server {
@@ -247,9 +538,16 @@ use std::io::Read as _;
 /// A client connection waiting for its reply.
 pub struct Conn {
     stream: UnixStream,
+    peer: Option<Peer>,
 }
 
 impl Conn {
+    /// Who sent the request.
+    pub fn peer(&self) -> Option<&Peer> {
+        self.peer.as_ref()
+    }
+
+
     pub fn reply(&mut self, r: &Reply) {
         if let Ok(mut s) = serde_json::to_string(r) {
             s.push('\n');
@@ -284,7 +582,7 @@ mod tests {
     fn socket_mode_and_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("sub/x.sock");
-        let server = Server::bind(&path, 0o600).unwrap();
+        let mut server = Server::bind(&path, 0o600).unwrap();
         assert_eq!(std::fs::metadata(&path).unwrap().mode() & 0o777, 0o600);
         // a second supervisor on the same socket is refused
         assert!(matches!(
@@ -347,11 +645,185 @@ mod tests {
         assert!(!path.exists());
     }
 
+    fn access() -> Access {
+        Access {
+            own_uid: 990,
+            viewer: Some(AccessGroup {
+                name: "fieldctl-view".into(),
+                gid: 2001,
+            }),
+            operator: Some(AccessGroup {
+                name: "fieldctl-op".into(),
+                gid: 2002,
+            }),
+        }
+    }
+
+    fn peer(uid: u32, gid: u32, groups: &[u32]) -> Peer {
+        Peer {
+            pid: 4242,
+            uid,
+            gid,
+            groups: groups.to_vec(),
+        }
+    }
+
+    fn swap() -> Request {
+        Request::Swap {
+            bridge: "rtk0".into(),
+            exec: None,
+        }
+    }
+
+    #[test]
+    fn authorisation_by_peer_credentials() {
+        let a = access();
+        // root and the supervisor's own uid: everything
+        for p in [peer(0, 0, &[]), peer(990, 990, &[])] {
+            for r in [Request::Status, Request::Arm, Request::Stop, swap(), Request::Shutdown] {
+                assert_eq!(a.authorize(&p, &r), Ok(()), "{p:?} {r:?}");
+            }
+        }
+        // a viewer (supplementary group) reads, and may not act
+        let viewer = peer(1001, 1001, &[1001, 2001]);
+        assert_eq!(a.authorize(&viewer, &Request::Status), Ok(()));
+        assert_eq!(a.authorize(&viewer, &Request::Latency), Ok(()));
+        assert_eq!(
+            a.authorize(&viewer, &swap()),
+            Err("swap needs group fieldctl-op; uid 1001 is not a member".into())
+        );
+        assert_eq!(
+            a.authorize(&viewer, &Request::Arm),
+            Err("arm needs group fieldctl-op; uid 1001 is not a member".into())
+        );
+        // an operator (here as primary group) reads and acts
+        let op = peer(1002, 2002, &[]);
+        for r in [Request::Status, Request::Arm, Request::Stop, swap(), Request::Shutdown] {
+            assert_eq!(a.authorize(&op, &r), Ok(()), "{r:?}");
+        }
+        // anyone else: not even status
+        let other = peer(1003, 1003, &[1003, 27]);
+        assert_eq!(
+            a.authorize(&other, &Request::Status),
+            Err("status needs group fieldctl-view or fieldctl-op; uid 1003 is not a member".into())
+        );
+        // no groups configured: root and the supervisor's uid only
+        let none = Access {
+            own_uid: 990,
+            viewer: None,
+            operator: None,
+        };
+        assert_eq!(none.authorize(&peer(0, 0, &[]), &swap()), Ok(()));
+        let e = none.authorize(&op, &Request::Status).unwrap_err();
+        assert!(e.contains("status refused: uid 1002") && e.contains("viewer_group"), "{e}");
+        let e = none.authorize(&op, &Request::Stop).unwrap_err();
+        assert!(e.contains("operator_group"), "{e}");
+        assert_eq!(Request::Shutdown.level(), Level::Operate);
+        assert_eq!(swap().name(), "swap");
+    }
+
+    #[test]
+    fn real_socket_reads_the_peers_credentials_and_refuses_with_a_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.sock");
+        let own = crate::exec_policy::own_uid();
+        // a supervisor whose own uid is not ours, with groups we are not in: the test
+        // process (root or not) is then an outsider unless it is root
+        let mut server = Server::bind_with(
+            &path,
+            0o600,
+            Access {
+                own_uid: own.wrapping_add(12345),
+                viewer: None,
+                operator: Some(AccessGroup {
+                    name: "nobody-op".into(),
+                    gid: 4_000_000_000,
+                }),
+            },
+        )
+        .unwrap();
+        let p2 = path.clone();
+        let client = std::thread::spawn(move || {
+            request(&p2, &Request::Stop, Duration::from_secs(5)).unwrap()
+        });
+        let t0 = std::time::Instant::now();
+        let mut got = None;
+        while !client.is_finished() && t0.elapsed() < Duration::from_secs(5) {
+            if let Some((mut c, r)) = server.poll() {
+                let p = c.peer().cloned().unwrap();
+                c.reply(&Reply::Ok {
+                    message: "stopped".into(),
+                });
+                got = Some((p, r));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let reply = client.join().unwrap();
+        // SAFETY: getgid/getpid have no preconditions.
+        let (gid, pid) = unsafe { (libc::getgid(), libc::getpid()) };
+        if own == 0 {
+            // root is always let in, with its real credentials
+            let (p, r) = got.expect("root's request passed");
+            assert_eq!((p.uid, p.gid, p.pid), (0, gid, pid));
+            assert_eq!(r, Request::Stop);
+            assert!(matches!(reply, Reply::Ok { .. }), "{reply:?}");
+        } else {
+            assert!(got.is_none());
+            assert_eq!(
+                reply,
+                Reply::Error {
+                    message: format!("stop needs group nobody-op; uid {own} is not a member")
+                }
+            );
+            let log = server.take_refused();
+            assert!(log[0].contains(&format!("uid {own} gid {gid} (pid {pid})")), "{log:?}");
+        }
+        // the credentials as read from a real connection
+        let s2 = UnixStream::connect(&path).unwrap();
+        let (srv, _) = server.listener.accept().unwrap();
+        let p = peer_of(&srv).unwrap();
+        assert_eq!((p.uid, p.gid, p.pid), (own, gid, pid));
+        // SAFETY: getgroups with size 0 returns the count only.
+        let n = unsafe { libc::getgroups(0, std::ptr::null_mut()) };
+        let mut mine = vec![0 as libc::gid_t; n.max(0) as usize];
+        // SAFETY: writes at most n gids into mine.
+        let n = unsafe { libc::getgroups(n, mine.as_mut_ptr()) };
+        mine.truncate(n.max(0) as usize);
+        for g in &mine {
+            assert!(p.groups.contains(g), "{g} missing in {:?}", p.groups);
+        }
+        drop(s2);
+    }
+
+    #[test]
+    fn group_socket_gets_the_group_and_a_searchable_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("run");
+        let path = sub.join("c.sock");
+        // SAFETY: getgid has no preconditions.
+        let gid = unsafe { libc::getgid() };
+        let a = Access {
+            own_uid: crate::exec_policy::own_uid(),
+            viewer: Some(AccessGroup {
+                name: "mine".into(),
+                gid,
+            }),
+            operator: None,
+        };
+        let _s = Server::bind_with(&path, 0o660, a).unwrap();
+        let m = std::fs::metadata(&path).unwrap();
+        assert_eq!((m.mode() & 0o777, m.gid()), (0o660, gid));
+        let d = std::fs::metadata(&sub).unwrap();
+        // group may search and list, never write (it could replace the socket)
+        assert_eq!((d.mode() & 0o777, d.gid()), (0o750, gid));
+    }
+
     #[test]
     fn group_mode() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("g.sock");
         let _s = Server::bind(&path, 0o660).unwrap();
         assert_eq!(std::fs::metadata(&path).unwrap().mode() & 0o777, 0o660);
+        assert_eq!(std::fs::metadata(dir.path()).unwrap().mode() & 0o777, 0o750);
     }
 }

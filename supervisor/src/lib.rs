@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod control;
+pub mod exec_policy;
 pub mod host_check;
 pub mod latency;
 pub mod link;

@@ -33,8 +33,12 @@ pub enum Cause {
     LatencyOverBudget { latency_ms: u32 },
     /// The kernel itself stopped the machine and says why.
     KernelStop { code: u32, detail: u32 },
-    /// A hot-swapped bridge was not healthy within the budget.
-    SwapFailed { bridge: String },
+    /// A hot swap failed; `reason` says how (measured).
+    SwapFailed {
+        bridge: String,
+        #[serde(default)]
+        reason: String,
+    },
     /// The job finished (simulated run done).
     JobDone,
     /// The stack is shutting down.
@@ -70,7 +74,7 @@ impl Cause {
             (DriveFault { drive: a, .. }, DriveFault { drive: b, .. }) => a == b,
             (RtkFixLost { input: a, .. }, RtkFixLost { input: b, .. }) => a == b,
             (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
-            (SwapFailed { bridge: a }, SwapFailed { bridge: b }) => a == b,
+            (SwapFailed { bridge: a, .. }, SwapFailed { bridge: b, .. }) => a == b,
             (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
         }
     }
@@ -105,10 +109,9 @@ impl fmt::Display for Cause {
                     detail: *detail
                 }
             ),
-            Cause::SwapFailed { bridge } => write!(
-                f,
-                "hot swap of {bridge} failed: replacement not healthy in time"
-            ),
+            Cause::SwapFailed { bridge, reason } => {
+                write!(f, "hot swap of {bridge} failed: {reason}")
+            }
             Cause::JobDone => write!(f, "job done"),
             Cause::Shutdown => write!(f, "shutdown"),
         }
@@ -271,6 +274,9 @@ struct ProcWatch {
     last_heartbeat: Option<Duration>,
     /// When the process was last seen dead or hung; None while healthy.
     down_since: Option<Duration>,
+    /// It cannot be back within the return window (no restart, a longer backoff, or
+    /// hung and killed): the stop condition holds at once.
+    lost: bool,
     /// Liveness is not judged while a swap is in progress (the swap has its own deadline).
     exempt: bool,
     /// The process publishes heartbeats.
@@ -305,7 +311,8 @@ pub struct Monitor {
     sync_errors_m: BTreeMap<u32, f64>,
     worst_latency: Option<Duration>,
     kernel_stop: Option<(u32, u32)>,
-    swap_failed: Option<String>,
+    /// (bridge, reason) of a failed swap.
+    swap_failed: Option<(String, String)>,
     /// Conditions that keep arming off without being stop causes (e.g. a drive that has
     /// not answered its first poll yet), by key.
     pending: BTreeMap<String, String>,
@@ -339,6 +346,7 @@ impl Monitor {
                 alive: true,
                 last_heartbeat: heartbeats.then_some(now),
                 down_since: None,
+                lost: false,
                 exempt: false,
                 hb_expected: heartbeats,
                 hb_seen: !heartbeats,
@@ -372,11 +380,22 @@ impl Monitor {
     /// The process died and cannot be back within the return window (no restart, or a
     /// restart backoff longer than the window): the stop condition holds at once.
     pub fn process_lost(&mut self, name: &str, now: Duration) {
-        let window = self.limits.process_return;
         if let Some(p) = self.procs.get_mut(name) {
             p.alive = false;
-            let since = now.saturating_sub(window);
+            p.down_since.get_or_insert(now);
+            p.lost = true;
+        }
+    }
+
+    /// A hung process (heartbeat deadline missed while the OS says it runs) is being
+    /// killed: down since its last heartbeat, and not back within the window.
+    pub fn process_hung(&mut self, name: &str, now: Duration) {
+        if let Some(p) = self.procs.get_mut(name) {
+            let seen = if p.hb_seen { p.last_heartbeat } else { None };
+            let since = seen.unwrap_or(p.started_at).min(now);
+            p.alive = false;
             p.down_since = Some(p.down_since.map_or(since, |d| d.min(since)));
+            p.lost = true;
         }
     }
 
@@ -395,6 +414,7 @@ impl Monitor {
             p.hb_seen = true;
             if p.alive {
                 p.down_since = None;
+                p.lost = false;
             }
         }
     }
@@ -406,6 +426,7 @@ impl Monitor {
         {
             p.alive = true;
             p.down_since = None;
+            p.lost = false;
         }
     }
 
@@ -418,6 +439,7 @@ impl Monitor {
                     p.last_heartbeat = Some(now);
                 }
                 p.down_since = None;
+                p.lost = false;
                 p.alive = true;
             }
         }
@@ -491,8 +513,9 @@ impl Monitor {
         self.kernel_stop = code;
     }
 
-    pub fn swap_failed(&mut self, bridge: Option<String>) {
-        self.swap_failed = bridge;
+    /// A failed swap of `bridge` with its reason (or None: cleared).
+    pub fn swap_failed(&mut self, failed: Option<(String, String)>) {
+        self.swap_failed = failed;
     }
 
     /// What still keeps the stack from being armable although no stop condition is
@@ -531,8 +554,11 @@ impl Monitor {
     pub fn active(&self, now: Duration) -> Vec<Cause> {
         let l = &self.limits;
         let mut out = Vec::new();
-        if let Some(b) = &self.swap_failed {
-            out.push(Cause::SwapFailed { bridge: b.clone() });
+        if let Some((b, r)) = &self.swap_failed {
+            out.push(Cause::SwapFailed {
+                bridge: b.clone(),
+                reason: r.clone(),
+            });
         }
         for (name, p) in &self.procs {
             if p.exempt {
@@ -540,8 +566,17 @@ impl Monitor {
             }
             let hb_due = p.last_heartbeat.map(|t| t + l.heartbeat_deadline);
             let down = match (p.down_since, hb_due) {
-                // dead: it may come back (restart) within the allowed time
-                (Some(d), _) => Some(now.saturating_sub(d)).filter(|d| *d >= l.process_return),
+                // dead: it may come back (restart) within the allowed time; the figure
+                // is the time since it was last seen alive (its last heartbeat, else
+                // when it was seen dead), not the window
+                (Some(d), _) if p.lost || now.saturating_sub(d) >= l.process_return => {
+                    let alive_at = match p.last_heartbeat {
+                        Some(h) if p.hb_expected => h.min(d),
+                        _ => d,
+                    };
+                    Some(now.saturating_sub(alive_at))
+                }
+                (Some(_), _) => None,
                 // alive but silent past its deadline (hung, SIGSTOP): stop at once
                 (None, Some(h)) if p.hb_seen && now > h => {
                     p.last_heartbeat.map(|t| now.saturating_sub(t))
@@ -682,9 +717,13 @@ mod tests {
         m.process_died("rtk0", t(60));
         assert!(m.active(t(279)).is_empty());
         let a = m.active(t(281));
-        assert!(
-            matches!(&a[..], [Cause::ProcessDown { process, .. }] if process == "rtk0"),
-            "{a:?}"
+        // silent since its heartbeat at 50: 231 ms
+        assert_eq!(
+            a,
+            vec![Cause::ProcessDown {
+                process: "rtk0".into(),
+                down_ms: 231
+            }]
         );
         // restarted and heartbeating again: clear
         m.process_started("rtk0", t(290));
@@ -698,10 +737,14 @@ mod tests {
         m.watch_process("rtk0", t(0), true);
         m.heartbeat("rtk0", t(990));
         m.process_lost("rtk0", t(1000));
-        assert!(matches!(
-            &m.active(t(1000))[..],
-            [Cause::ProcessDown { .. }]
-        ));
+        // the measured time since its last heartbeat, not the 220 ms window
+        assert_eq!(
+            m.active(t(1003)),
+            vec![Cause::ProcessDown {
+                process: "rtk0".into(),
+                down_ms: 13
+            }]
+        );
         // it comes back after all: the condition clears with its first heartbeat
         m.process_started("rtk0", t(2000));
         m.heartbeat("rtk0", t(2100));
@@ -733,6 +776,16 @@ mod tests {
             vec![Cause::ProcessDown {
                 process: "kernel".into(),
                 down_ms: 101
+            }]
+        );
+        // killed: still down since its last heartbeat, at once
+        m.process_hung("kernel", t(1102));
+        m.process_died("kernel", t(1104));
+        assert_eq!(
+            m.active(t(1110)),
+            vec![Cause::ProcessDown {
+                process: "kernel".into(),
+                down_ms: 110
             }]
         );
     }

@@ -72,6 +72,9 @@ pub enum RunError {
     Spawn(#[from] process::SpawnError),
     #[error("{0}")]
     Io(String),
+    /// A stack exec refused by [`crate::exec_policy`]; nothing was started.
+    #[error("{0}")]
+    Exec(String),
     #[error("process {name}: waited {waited_s:.1} s for {path} to appear")]
     WaitPath {
         name: String,
@@ -186,6 +189,16 @@ struct Swap {
     /// Break-before-make with the replacement started first (the bridge waits for its
     /// serial port).
     port_lock: bool,
+    /// SHA-256 of `new_exec`, as checked before the swap started.
+    sha256: Option<String>,
+}
+
+/// A swap whose binary is being checked and hashed off the loop thread (a large binary
+/// takes tens of ms to hash; the loop ticks every 2 ms).
+struct PendingSwap {
+    conn: Conn,
+    bridge: String,
+    check: std::thread::JoinHandle<Result<(PathBuf, String), String>>,
 }
 
 pub struct Supervisor {
@@ -204,6 +217,9 @@ pub struct Supervisor {
     last_safety_pub: Option<Instant>,
     server: Server,
     swap: Option<Swap>,
+    pending_swap: Option<PendingSwap>,
+    /// Where `swap --exec` binaries may come from (`[swap] exec_dirs` or its default).
+    exec_dirs: Vec<PathBuf>,
     swaps: Vec<SwapReport>,
     hists: Set,
     kernel: Option<KernelStatus>,
@@ -251,6 +267,10 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
 
 impl Supervisor {
     pub fn new(cfg: StackConfig, opts: &RunOptions) -> Result<Self, RunError> {
+        // every exec is checked before anything exists or runs: a refused one starts
+        // nothing (not half the stack)
+        let execs = crate::exec_policy::check_stack(&cfg).map_err(RunError::Exec)?;
+        let exec_dirs = crate::exec_policy::exec_dirs(&cfg);
         let run_dir = opts
             .run_dir
             .clone()
@@ -280,7 +300,7 @@ impl Supervisor {
             .clone()
             .or_else(|| cfg.socket.as_ref().map(|s| run_dir.join(s)))
             .unwrap_or_else(|| run_dir.join(control::SOCKET_NAME));
-        let server = Server::bind(&socket, cfg.socket_mode)?;
+        let server = Server::bind_with(&socket, cfg.socket_mode, control::Access::of(&cfg))?;
         // iceoryx2 warns about its missing config file on first use; keep its log for
         // real errors unless IOX2_LOG_LEVEL says otherwise
         iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
@@ -291,7 +311,7 @@ impl Supervisor {
         let clock = Clock::new();
         let monitor = Monitor::new(Limits::from(wall));
         let mut procs = Vec::with_capacity(cfg.processes.len());
-        for spec in &cfg.processes {
+        for (spec, exec) in cfg.processes.iter().zip(execs) {
             let vars = Vars {
                 instance: &cfg.instance,
                 config_dir: &cfg.config_dir,
@@ -310,7 +330,7 @@ impl Supervisor {
                 None => None,
             };
             procs.push(Proc {
-                exec: process::resolve_exec(&spec.exec),
+                exec,
                 spec: spec.clone(),
                 args,
                 run: None,
@@ -346,6 +366,8 @@ impl Supervisor {
             last_safety_pub: None,
             server,
             swap: None,
+            pending_swap: None,
+            exec_dirs,
             swaps: Vec::new(),
             hists,
             kernel: None,
@@ -471,6 +493,14 @@ impl Supervisor {
             let t = self.clock.now().as_secs_f64();
             println!("[{t:8.3}] {msg}");
         }
+    }
+
+    /// Security-relevant events (refused requests, accepted swap binaries): printed also
+    /// with `--quiet`.
+    fn audit(&self, msg: &str) {
+        let t = self.clock.now().as_secs_f64();
+        println!("[{t:8.3}] {msg}");
+        let _ = std::io::stdout().flush();
     }
 
     /// Runs until the job is done, a shutdown request or a signal.
@@ -613,6 +643,10 @@ impl Supervisor {
         while let Some((conn, req)) = self.server.poll() {
             self.handle(conn, req);
         }
+        for line in self.server.take_refused() {
+            self.audit(&line);
+        }
+        self.poll_pending_swap();
         if self.last_scan.elapsed() >= NODE_SCAN {
             self.last_scan = Instant::now();
             self.scan_nodes(now);
@@ -814,12 +848,13 @@ impl Supervisor {
                 // a stopped or hung process still looks alive to the OS: kill it so it
                 // gets reaped and restarted
                 self.say(&format!(
-                    "{name} missed its heartbeat deadline: killing pid {}",
+                    "{name} missed its heartbeat deadline: killing pid {} (SIGKILL)",
                     r.pid()
                 ));
-                r.signal(libc::SIGCONT);
+                // SIGKILL alone ends a stopped process too; a SIGCONT first would let
+                // it run (and write a stale frame) before the kill lands
                 r.signal(libc::SIGKILL);
-                self.monitor.process_died(&name, now);
+                self.monitor.process_hung(&name, now);
             }
         }
     }
@@ -1111,35 +1146,122 @@ impl Supervisor {
 
     // ------------------------------------------------------------------ hot swap
 
-    fn start_swap(&mut self, conn: Conn, bridge: &str, exec: Option<String>) {
-        let mut conn = conn;
+    /// The process a swap request names, if it can be swapped now.
+    fn swap_target(&self, bridge: &str) -> Result<usize, String> {
         let Some(idx) = self.procs.iter().position(|p| p.spec.name == bridge) else {
-            conn.reply(&Reply::Error {
-                message: format!("no process named {bridge:?}"),
-            });
-            return;
+            return Err(format!("no process named {bridge:?}"));
         };
         if self.procs[idx].spec.kind != ProcessKind::Bridge {
-            conn.reply(&Reply::Error {
-                message: format!("{bridge} is not a bridge; only bridges are hot-swapped"),
-            });
+            return Err(format!(
+                "{bridge} is not a bridge; only bridges are hot-swapped"
+            ));
+        }
+        if self.swap.is_some() || self.pending_swap.is_some() {
+            return Err("a swap is already in progress".into());
+        }
+        if self.procs[idx].run.is_none() {
+            return Err(format!("{bridge} is not running"));
+        }
+        Ok(idx)
+    }
+
+    /// A swap request: the binary (`--exec`, else the bridge's own) is checked
+    /// ([`crate::exec_policy`]) and hashed on a helper thread; the swap itself starts in
+    /// [`Self::poll_pending_swap`].
+    fn start_swap(&mut self, conn: Conn, bridge: &str, exec: Option<String>) {
+        let mut conn = conn;
+        let idx = match self.swap_target(bridge) {
+            Ok(i) => i,
+            Err(message) => {
+                conn.reply(&Reply::Error { message });
+                return;
+            }
+        };
+        let current = self.procs[idx].exec.display().to_string();
+        let dirs = self.exec_dirs.clone();
+        let check = std::thread::spawn(move || {
+            use crate::exec_policy as ep;
+            let path = match &exec {
+                Some(e) => ep::check_swap_exec(e, &dirs),
+                None => ep::check_exec(&current),
+            }
+            .map_err(|e| e.to_string())?;
+            let sha = ep::sha256_file(&path).map_err(|e| {
+                format!("exec {}: cannot read it for its SHA-256: {e}", path.display())
+            })?;
+            Ok((path, sha))
+        });
+        self.pending_swap = Some(PendingSwap {
+            conn,
+            bridge: bridge.to_string(),
+            check,
+        });
+    }
+
+    /// Starts the swap whose binary check finished, or answers its refusal.
+    fn poll_pending_swap(&mut self) {
+        if !self
+            .pending_swap
+            .as_ref()
+            .is_some_and(|p| p.check.is_finished())
+        {
             return;
         }
-        if self.swap.is_some() {
-            conn.reply(&Reply::Error {
-                message: "a swap is already in progress".into(),
-            });
+        let Some(p) = self.pending_swap.take() else {
             return;
-        }
+        };
+        let mut conn = p.conn;
+        let who = conn.peer().map_or("unknown peer".into(), |c| {
+            format!("uid {} pid {}", c.uid, c.pid)
+        });
+        let verdict = p
+            .check
+            .join()
+            .unwrap_or_else(|_| Err("the exec check panicked".into()));
+        let (path, sha) = match verdict {
+            Ok(v) => v,
+            Err(reason) => {
+                self.audit(&format!(
+                    "swap {} refused (requested by {who}): {reason}",
+                    p.bridge
+                ));
+                conn.reply(&Reply::Error {
+                    message: format!("swap {} refused: {reason}", p.bridge),
+                });
+                return;
+            }
+        };
+        let idx = match self.swap_target(&p.bridge) {
+            Ok(i) => i,
+            Err(message) => {
+                conn.reply(&Reply::Error { message });
+                return;
+            }
+        };
+        self.audit(&format!(
+            "swap {}: exec {} sha256 {sha} (requested by {who})",
+            p.bridge,
+            path.display()
+        ));
+        self.begin_swap(conn, idx, path, sha);
+    }
+
+    fn begin_swap(
+        &mut self,
+        conn: Conn,
+        idx: usize,
+        new_exec: PathBuf,
+        sha256: String,
+    ) {
+        let bridge = self.procs[idx].spec.name.clone();
+        let bridge = bridge.as_str();
         let Some(old) = self.procs[idx].run.take() else {
+            let mut conn = conn;
             conn.reply(&Reply::Error {
                 message: format!("{bridge} is not running"),
             });
             return;
         };
-        let new_exec = exec
-            .map(|e| process::resolve_exec(&e))
-            .unwrap_or_else(|| self.procs[idx].exec.clone());
         let mbb = self.procs[idx].spec.transport == Transport::Tcp;
         let now = self.clock.now();
         self.monitor.set_exempt(bridge, true, now);
@@ -1164,6 +1286,7 @@ impl Supervisor {
             },
             new_data_seen: false,
             port_lock: !mbb && self.procs[idx].spec.port_lock,
+            sha256: Some(sha256),
         };
         self.say(&format!(
             "swap {bridge}: {} to {}",
@@ -1222,7 +1345,11 @@ impl Supervisor {
         if let Some(n) = sw.new.as_mut()
             && let Some(st) = n.try_exit()
         {
-            let msg = format!("replacement exited ({})", process::describe(&st));
+            let msg = format!(
+                "replacement exited with {} after {} ms",
+                exit_text(&st),
+                n.started.elapsed().as_millis()
+            );
             sw.new = None;
             self.finish_swap(false, &msg);
             return;
@@ -1241,7 +1368,22 @@ impl Supervisor {
                     sw.responsible_from = Some(Instant::now());
                     sw.phase = SwapPhase::OldStopping;
                 } else if sw.started.elapsed() > MBB_START {
-                    self.finish_swap(false, "replacement not healthy while the old bridge served");
+                    let msg = match sw.healthy_at {
+                        None => format!(
+                            "replacement sent no healthy heartbeat in {} ms while the old \
+                             bridge served (limit {} ms)",
+                            sw.started.elapsed().as_millis(),
+                            MBB_START.as_millis()
+                        ),
+                        Some(h) => format!(
+                            "replacement healthy after {} ms but published no data in {} ms \
+                             while the old bridge served (limit {} ms)",
+                            (h - sw.started).as_millis(),
+                            sw.started.elapsed().as_millis(),
+                            MBB_START.as_millis()
+                        ),
+                    };
+                    self.finish_swap(false, &msg);
                     return;
                 }
             }
@@ -1299,10 +1441,25 @@ impl Supervisor {
         if let Some(t) = sw.responsible_from
             && t.elapsed() > deadline
         {
-            let msg = format!(
-                "replacement not healthy within {:.1} ms",
-                deadline.as_secs_f64() * 1000.0
-            );
+            let took = t.elapsed().as_millis();
+            let limit = format!("{:.1} ms", deadline.as_secs_f64() * 1000.0);
+            let msg = if sw.old.is_some() {
+                format!("old process still running {took} ms after SIGTERM (deadline {limit})")
+            } else if sw.new.is_none() {
+                format!("no replacement running {took} ms after the old one stopped (deadline {limit})")
+            } else {
+                match sw.healthy_at {
+                    None => format!(
+                        "replacement sent no healthy heartbeat in {took} ms after taking over \
+                         (deadline {limit})"
+                    ),
+                    Some(h) => format!(
+                        "replacement healthy after {} ms but published no data in {took} ms \
+                         after taking over (deadline {limit})",
+                        (h - sw.started).as_millis()
+                    ),
+                }
+            };
             self.finish_swap(false, &msg);
         }
     }
@@ -1336,6 +1493,8 @@ impl Supervisor {
                 .healthy_at
                 .map(|t| (t - sw.started).as_secs_f64() * 1000.0),
             message: if ok { "ok".into() } else { msg.to_string() },
+            exec: Some(sw.new_exec.display().to_string()),
+            sha256: sw.sha256.clone(),
         };
         if ok {
             self.procs[idx].run = sw.new.take();
@@ -1349,7 +1508,7 @@ impl Supervisor {
                 n.stop(Duration::from_millis(200));
             }
             self.procs[idx].swap_failed = true;
-            self.monitor.swap_failed(Some(name.clone()));
+            self.monitor.swap_failed(Some((name.clone(), msg.to_string())));
             let active = self.monitor.active(now);
             if self.latch.update(now, &active) {
                 self.epoch += 1;
@@ -1619,6 +1778,16 @@ impl Supervisor {
         }
         println!("{line}");
         let _ = std::io::stdout().flush();
+    }
+}
+
+/// "status 1" or "signal 9", as a swap's failure cause says it.
+fn exit_text(st: &std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt as _;
+    match (st.code(), st.signal()) {
+        (Some(c), _) => format!("status {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "an unknown status".into(),
     }
 }
 

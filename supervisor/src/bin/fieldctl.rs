@@ -115,6 +115,14 @@ fn try_main() -> anyhow::Result<()> {
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
         Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),
         Cmd::Swap { bridge, exec } => {
+            // the supervisor runs elsewhere: a relative path means this shell's directory
+            let exec = exec.map(|e| {
+                if e.contains('/') && !e.starts_with('/') {
+                    std::path::absolute(&e).map_or(e, |p| p.display().to_string())
+                } else {
+                    e
+                }
+            });
             // a swap waits for the replacement; give it more than the reply timeout
             match ask(
                 &Request::Swap { bridge, exec },
@@ -129,6 +137,9 @@ fn try_main() -> anyhow::Result<()> {
                         r.gap_ms.map_or("-".into(), |g| format!("{g:.1}")),
                         r.healthy_after_ms.map_or("-".into(), |g| format!("{g:.1}")),
                     );
+                    if let (Some(e), Some(h)) = (&r.exec, &r.sha256) {
+                        println!("exec {e} sha256 {h}");
+                    }
                     if !r.ok {
                         bail!("swap failed: {}", r.message);
                     }

@@ -77,6 +77,37 @@ fn try_main() -> anyhow::Result<()> {
                 w.total.as_secs_f64() * 1e3,
                 cfg.processes.len()
             );
+            // the checks `run` makes before it starts anything
+            let execs = supervisor::exec_policy::check_stack(&cfg)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("stack file {}", stack.display()))?;
+            for (p, e) in cfg.processes.iter().zip(&execs) {
+                println!("  {:<10} exec {}", p.name, e.display());
+            }
+            let dirs = supervisor::exec_policy::exec_dirs(&cfg);
+            println!(
+                "swap --exec from: {}{}",
+                dirs.iter()
+                    .map(|d| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                if cfg.exec_dirs.is_none() {
+                    " (default: the execs' directories)"
+                } else {
+                    ""
+                }
+            );
+            let g = |g: &Option<supervisor::config::Group>| {
+                g.as_ref()
+                    .map_or("-".to_string(), |g| format!("{} (gid {})", g.name, g.gid))
+            };
+            println!(
+                "control socket: mode 0{:o}; root and uid {} always; viewer_group {}; operator_group {}",
+                cfg.socket_mode,
+                supervisor::exec_policy::own_uid(),
+                g(&cfg.viewer_group),
+                g(&cfg.operator_group)
+            );
             Ok(())
         }
         Cmd::Run {
