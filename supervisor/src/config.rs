@@ -349,10 +349,7 @@ fn ms(
         && x.is_finite()
         && x.fract() != 0.0
     {
-        return Err(invalid(
-            field,
-            format!("{x} must be a whole number of ms"),
-        ));
+        return Err(invalid(field, format!("{x} must be a whole number of ms")));
     }
     let v = v.unwrap_or(default);
     if !v.is_finite() || v < lo || v > hi {
@@ -1116,7 +1113,10 @@ data = "rtk/tower0"
         let e = parse(&format!("{GOOD}\n[swap]\nexec_dirs = [\"bin\"]\n"))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("swap.exec_dirs") && e.contains("absolute"), "{e}");
+        assert!(
+            e.contains("swap.exec_dirs") && e.contains("absolute"),
+            "{e}"
+        );
         assert_eq!(parse(GOOD).unwrap().exec_dirs, None);
     }
 

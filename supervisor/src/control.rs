@@ -246,7 +246,10 @@ impl Access {
 
     /// The group the socket file gets (viewers must be able to connect), if any.
     pub fn socket_gid(&self) -> Option<u32> {
-        self.viewer.as_ref().or(self.operator.as_ref()).map(|g| g.gid)
+        self.viewer
+            .as_ref()
+            .or(self.operator.as_ref())
+            .map(|g| g.gid)
     }
 
     /// Ok, or the reply's reason, e.g. `swap needs group fieldctl-op; uid 1001 is not a
@@ -281,7 +284,10 @@ impl Access {
                 ));
             }
         };
-        Err(format!("{cmd} needs {needs}; uid {} is not a member", peer.uid))
+        Err(format!(
+            "{cmd} needs {needs}; uid {} is not a member",
+            peer.uid
+        ))
     }
 }
 
@@ -347,7 +353,8 @@ fn groups_of_uid(uid: u32, gid: u32) -> Vec<u32> {
     let mut res: *mut libc::passwd = std::ptr::null_mut();
     // SAFETY: getpwuid_r fills `pw` with pointers into `buf` (its length passed); pw's
     // name is used only below, while buf lives.
-    let rc = unsafe { libc::getpwuid_r(uid, &mut pw, buf.as_mut_ptr().cast(), buf.len(), &mut res) };
+    let rc =
+        unsafe { libc::getpwuid_r(uid, &mut pw, buf.as_mut_ptr().cast(), buf.len(), &mut res) };
     if rc != 0 || res.is_null() {
         return vec![gid];
     }
@@ -547,7 +554,6 @@ impl Conn {
         self.peer.as_ref()
     }
 
-
     pub fn reply(&mut self, r: &Reply) {
         if let Ok(mut s) = serde_json::to_string(r) {
             s.push('\n');
@@ -680,7 +686,13 @@ mod tests {
         let a = access();
         // root and the supervisor's own uid: everything
         for p in [peer(0, 0, &[]), peer(990, 990, &[])] {
-            for r in [Request::Status, Request::Arm, Request::Stop, swap(), Request::Shutdown] {
+            for r in [
+                Request::Status,
+                Request::Arm,
+                Request::Stop,
+                swap(),
+                Request::Shutdown,
+            ] {
                 assert_eq!(a.authorize(&p, &r), Ok(()), "{p:?} {r:?}");
             }
         }
@@ -698,7 +710,13 @@ mod tests {
         );
         // an operator (here as primary group) reads and acts
         let op = peer(1002, 2002, &[]);
-        for r in [Request::Status, Request::Arm, Request::Stop, swap(), Request::Shutdown] {
+        for r in [
+            Request::Status,
+            Request::Arm,
+            Request::Stop,
+            swap(),
+            Request::Shutdown,
+        ] {
             assert_eq!(a.authorize(&op, &r), Ok(()), "{r:?}");
         }
         // anyone else: not even status
@@ -715,7 +733,10 @@ mod tests {
         };
         assert_eq!(none.authorize(&peer(0, 0, &[]), &swap()), Ok(()));
         let e = none.authorize(&op, &Request::Status).unwrap_err();
-        assert!(e.contains("status refused: uid 1002") && e.contains("viewer_group"), "{e}");
+        assert!(
+            e.contains("status refused: uid 1002") && e.contains("viewer_group"),
+            "{e}"
+        );
         let e = none.authorize(&op, &Request::Stop).unwrap_err();
         assert!(e.contains("operator_group"), "{e}");
         assert_eq!(Request::Shutdown.level(), Level::Operate);
@@ -776,7 +797,10 @@ mod tests {
                 }
             );
             let log = server.take_refused();
-            assert!(log[0].contains(&format!("uid {own} gid {gid} (pid {pid})")), "{log:?}");
+            assert!(
+                log[0].contains(&format!("uid {own} gid {gid} (pid {pid})")),
+                "{log:?}"
+            );
         }
         // the credentials as read from a real connection
         let s2 = UnixStream::connect(&path).unwrap();

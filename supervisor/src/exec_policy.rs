@@ -50,7 +50,9 @@ pub enum ExecError {
         by: &'static str,
         mode: u32,
     },
-    #[error("exec {path}: {what} {at} belongs to uid {owner}, not root or the supervisor's uid {uid}")]
+    #[error(
+        "exec {path}: {what} {at} belongs to uid {owner}, not root or the supervisor's uid {uid}"
+    )]
     Owner {
         path: String,
         what: &'static str,
@@ -314,7 +316,10 @@ mod tests {
         std::fs::create_dir_all(&base).unwrap();
         chmod(&base, 0o755);
         let base = std::fs::canonicalize(base).unwrap();
-        let d = tempfile::Builder::new().prefix("ep").tempdir_in(&base).unwrap();
+        let d = tempfile::Builder::new()
+            .prefix("ep")
+            .tempdir_in(&base)
+            .unwrap();
         chmod(d.path(), 0o755);
         d
     }
@@ -330,7 +335,10 @@ mod tests {
     fn file_checks_name_the_reason() {
         let d = safe_dir();
         let e = check_exec(&d.path().display().to_string()).unwrap_err();
-        assert_eq!(e.to_string(), format!("exec {}: is a directory", d.path().display()));
+        assert_eq!(
+            e.to_string(),
+            format!("exec {}: is a directory", d.path().display())
+        );
         let f = script(d.path(), "plain", 0o644);
         let e = check_exec(&f.display().to_string()).unwrap_err();
         assert_eq!(
@@ -339,11 +347,21 @@ mod tests {
         );
         let missing = d.path().join("missing");
         let e = check_exec(&missing.display().to_string()).unwrap_err();
-        assert_eq!(e.to_string(), format!("exec {}: not found", missing.display()));
+        assert_eq!(
+            e.to_string(),
+            format!("exec {}: not found", missing.display())
+        );
         let e = check_exec("no-such-program-anywhere-fieldctl").unwrap_err();
-        assert_eq!(e.to_string(), "exec no-such-program-anywhere-fieldctl: not found");
+        assert_eq!(
+            e.to_string(),
+            "exec no-such-program-anywhere-fieldctl: not found"
+        );
         let e = check_exec("/dev/null").unwrap_err();
-        assert!(e.to_string().contains("not a regular file (character device)"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("not a regular file (character device)"),
+            "{e}"
+        );
         let good = script(d.path(), "good", 0o755);
         assert_eq!(
             check_exec(&good.display().to_string()).unwrap(),
@@ -366,8 +384,10 @@ mod tests {
         let f = script(&sub, "x", 0o755);
         let e = check_exec(&f.display().to_string()).unwrap_err();
         assert!(
-            e.to_string()
-                .contains(&format!("directory {} is writable by group and others", sub.display())),
+            e.to_string().contains(&format!(
+                "directory {} is writable by group and others",
+                sub.display()
+            )),
             "{e}"
         );
         // /tmp is world-writable (sticky or not): nothing below it is trusted
@@ -375,7 +395,10 @@ mod tests {
         chmod(t.path(), 0o755);
         let f = script(t.path(), "x", 0o755);
         let e = check_exec(&f.display().to_string()).unwrap_err();
-        assert!(e.to_string().contains("directory /tmp is writable by"), "{e}");
+        assert!(
+            e.to_string().contains("directory /tmp is writable by"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -389,7 +412,10 @@ mod tests {
         let e = check_swap_exec(&g.display().to_string(), &dirs).unwrap_err();
         assert!(e.to_string().contains("not in [swap] exec_dirs"), "{e}");
         let e = check_swap_exec("./bridge2", &dirs).unwrap_err();
-        assert_eq!(e.to_string(), "exec ./bridge2: not an absolute path or a bare program name");
+        assert_eq!(
+            e.to_string(),
+            "exec ./bridge2: not an absolute path or a bare program name"
+        );
         // a symlink inside an exec dir to a binary outside is judged by its target
         let link = d.path().join("link");
         std::os::unix::fs::symlink(&g, &link).unwrap();

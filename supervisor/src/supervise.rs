@@ -1187,7 +1187,10 @@ impl Supervisor {
             }
             .map_err(|e| e.to_string())?;
             let sha = ep::sha256_file(&path).map_err(|e| {
-                format!("exec {}: cannot read it for its SHA-256: {e}", path.display())
+                format!(
+                    "exec {}: cannot read it for its SHA-256: {e}",
+                    path.display()
+                )
             })?;
             Ok((path, sha))
         });
@@ -1246,13 +1249,7 @@ impl Supervisor {
         self.begin_swap(conn, idx, path, sha);
     }
 
-    fn begin_swap(
-        &mut self,
-        conn: Conn,
-        idx: usize,
-        new_exec: PathBuf,
-        sha256: String,
-    ) {
+    fn begin_swap(&mut self, conn: Conn, idx: usize, new_exec: PathBuf, sha256: String) {
         let bridge = self.procs[idx].spec.name.clone();
         let bridge = bridge.as_str();
         let Some(old) = self.procs[idx].run.take() else {
@@ -1346,9 +1343,9 @@ impl Supervisor {
             && let Some(st) = n.try_exit()
         {
             let msg = format!(
-                "replacement exited with {} after {} ms",
+                "replacement exited with {} after {:.1} ms",
                 exit_text(&st),
-                n.started.elapsed().as_millis()
+                n.started.elapsed().as_secs_f64() * 1000.0
             );
             sw.new = None;
             self.finish_swap(false, &msg);
@@ -1446,7 +1443,9 @@ impl Supervisor {
             let msg = if sw.old.is_some() {
                 format!("old process still running {took} ms after SIGTERM (deadline {limit})")
             } else if sw.new.is_none() {
-                format!("no replacement running {took} ms after the old one stopped (deadline {limit})")
+                format!(
+                    "no replacement running {took} ms after the old one stopped (deadline {limit})"
+                )
             } else {
                 match sw.healthy_at {
                     None => format!(
@@ -1508,7 +1507,8 @@ impl Supervisor {
                 n.stop(Duration::from_millis(200));
             }
             self.procs[idx].swap_failed = true;
-            self.monitor.swap_failed(Some((name.clone(), msg.to_string())));
+            self.monitor
+                .swap_failed(Some((name.clone(), msg.to_string())));
             let active = self.monitor.active(now);
             if self.latch.update(now, &active) {
                 self.epoch += 1;

@@ -19,6 +19,8 @@ const BUDGET_MS: f64 = 440.0;
 fn up(tag: &str, field_restart: bool) -> (Stack, SafetyWatch) {
     let instance = unique_instance(tag);
     let (stack, files) = irrigator_stack_files(&instance, 1.0, field_restart, |f| f);
+    // the failed-swap check swaps to /bin/false: allow that directory's binaries
+    let stack = format!("{stack}\n[swap]\nexec_dirs = [\"/usr/bin\", \"/bin\"]\n");
     let stack = Stack::start_with(&stack, &files);
     let watch = SafetyWatch::start(&instance);
     stack.wait_for("every process running", Duration::from_secs(120), |s| {
@@ -176,6 +178,12 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
         .unwrap();
     let Reply::Swap(r) = r else { panic!("{r:?}") };
     assert!(!r.ok);
+    assert!(
+        r.message
+            .starts_with("replacement exited with status 1 after "),
+        "{}",
+        r.message
+    );
     watch
         .wait_stop_after(t0, Duration::from_secs(5))
         .expect("safe stop after failed swap");

@@ -6,9 +6,13 @@
 
 use std::time::{Duration, Instant};
 
+use std::os::unix::fs::PermissionsExt as _;
+use std::path::{Path, PathBuf};
+
 use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_tests::{SafetyWatch, Stack, arm, signal, unique_instance, workspace_bin};
 use supervisor::control::{Reply, Request};
+use supervisor::safety::{Cause, SafetyState};
 
 const BUDGET_MS: f64 = 440.0;
 
@@ -71,13 +75,52 @@ data = "drive/bus0"
 
 fn up(tag: &str, backoff_ms: u32) -> (Stack, SafetyWatch, String) {
     let instance = unique_instance(tag);
-    let stack = Stack::start(&stack_toml(&instance, backoff_ms));
-    let watch = SafetyWatch::start(&instance);
+    let text = stack_toml(&instance, backoff_ms);
+    let (stack, watch) = up_text(&instance, &text);
+    (stack, watch, instance)
+}
+
+fn up_text(instance: &str, text: &str) -> (Stack, SafetyWatch) {
+    let stack = Stack::start(text);
+    let watch = SafetyWatch::start(instance);
     stack.wait_for("all processes running", Duration::from_secs(60), |s| {
         s.processes.iter().all(|p| p.state == "running")
     });
     arm(&stack, Duration::from_secs(30));
-    (stack, watch, instance)
+    (stack, watch)
+}
+
+fn chmod(p: &Path, mode: u32) {
+    std::fs::set_permissions(p, std::fs::Permissions::from_mode(mode)).unwrap();
+}
+
+/// A fresh directory the exec policy trusts: under the target dir (owned by the user
+/// running the tests, root or not, mode 0755 all the way up), unlike /tmp.
+fn trusted_dir(tag: &str) -> PathBuf {
+    let base = Path::new(env!("CARGO_TARGET_TMPDIR")).join("swap-execs");
+    std::fs::create_dir_all(&base).unwrap();
+    chmod(&base, 0o755);
+    let d = std::fs::canonicalize(&base)
+        .unwrap()
+        .join(unique_instance(tag));
+    std::fs::create_dir(&d).unwrap();
+    chmod(&d, 0o755);
+    d
+}
+
+fn script(dir: &Path, name: &str, body: &str, mode: u32) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, body).unwrap();
+    chmod(&p, mode);
+    p
+}
+
+/// The latched cause, if safe-stopped.
+fn latched(stack: &Stack) -> Option<Cause> {
+    match stack.status().safety {
+        SafetyState::SafeStopped { cause, .. } => Some(cause),
+        SafetyState::Armed { .. } => None,
+    }
 }
 
 #[test]
@@ -179,13 +222,16 @@ fn repeated_hot_swaps_have_no_false_stop_and_no_gap_over_budget() {
 
 #[test]
 fn failed_swap_safe_stops_and_rearm_waits_for_the_cause_to_clear() {
-    let (stack, watch, _) = up("fail", 1500);
-    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("fail");
+    let dir = trusted_dir("fail");
+    let text = format!(
+        "{}\n[swap]\nexec_dirs = [\"{}\", \"/usr/bin\", \"/bin\"]\n",
+        stack_toml(&instance, 1500),
+        dir.display()
+    );
+    let (stack, watch) = up_text(&instance, &text);
     // a replacement that runs but never heartbeats nor publishes
-    let silent = dir.path().join("silent-bridge");
-    std::fs::write(&silent, "#!/bin/sh\nexec sleep 30\n").unwrap();
-    use std::os::unix::fs::PermissionsExt as _;
-    std::fs::set_permissions(&silent, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let silent = script(&dir, "silent-bridge", "#!/bin/sh\nexec sleep 30\n", 0o755);
     for (bridge, exec) in [
         ("rtk0", silent.display().to_string()),
         ("vfd", silent.display().to_string()),
@@ -210,6 +256,44 @@ fn failed_swap_safe_stops_and_rearm_waits_for_the_cause_to_clear() {
         );
         let st = stack.status();
         assert!(!st.safety.is_armed());
+        // the cause says what happened, measured, and the status shows that same text
+        // (a break-before-make swap may latch the input's staleness first)
+        let failed = format!("hot swap of {bridge} failed: {}", r.message);
+        match &st.safety {
+            SafetyState::SafeStopped {
+                cause: c @ Cause::SwapFailed { .. },
+                ..
+            } => assert_eq!(c.to_string(), failed),
+            other => assert!(exec != "/bin/false", "{other:?}"),
+        }
+        for c in &st.active {
+            assert!(!c.to_string().contains("not healthy in time"), "{c}");
+        }
+        assert!(
+            stack
+                .output()
+                .contains(&format!("swap of {bridge} failed: {}", r.message)),
+            "{}",
+            stack.output()
+        );
+        if exec == "/bin/false" {
+            // exits at once: "replacement exited with status 1 after N ms"
+            let rest = r
+                .message
+                .strip_prefix("replacement exited with status 1 after ")
+                .and_then(|m| m.strip_suffix(" ms"))
+                .unwrap_or_else(|| panic!("{}", r.message));
+            let ms: f64 = rest.parse().unwrap();
+            assert!(ms < 1000.0, "{}", r.message);
+            assert_eq!(r.exec.as_deref(), Some("/usr/bin/false"));
+        } else {
+            assert!(
+                r.message
+                    .starts_with("replacement sent no healthy heartbeat in "),
+                "{}",
+                r.message
+            );
+        }
         // the known-good bridge serves again (mbb kept the old one; bbm restarts it)
         stack.wait_for("bridge healthy again", Duration::from_secs(30), |s| {
             s.processes.iter().all(|p| p.state == "running") && s.active.is_empty()
@@ -225,6 +309,17 @@ fn failed_swap_safe_stops_and_rearm_waits_for_the_cause_to_clear() {
     watch
         .wait_stop_after(t0, Duration::from_secs(5))
         .expect("safe stop");
+    // the 1.5 s backoff is longer than the 220 ms return window: the stop is at once,
+    // and its figure is the measured time since vfd's last heartbeat (50 ms period),
+    // not the window
+    match latched(&stack) {
+        Some(Cause::ProcessDown { process, down_ms }) => {
+            assert_eq!(process, "vfd");
+            assert!(down_ms < 200, "down_ms {down_ms}: the window, not measured");
+            println!("kill -9 vfd: latched 'process vfd down for {down_ms} ms'");
+        }
+        other => panic!("{other:?}"),
+    }
     match stack.request(&Request::Arm).unwrap() {
         Reply::Error { message } => {
             assert!(
@@ -268,6 +363,10 @@ fn bad_stack_configs_are_refused_naming_the_field() {
             "process[3].transport",
         ),
         (good.replace("[budget]", "[budget]\nlatency = 3"), "latency"),
+        (
+            good.replace("total_ms = 440", "total_ms = 440.5"),
+            "`budget.total_ms`: 440.5 must be a whole number of ms",
+        ),
         (
             good.replace(
                 "\"{instance}\", \"--role\", \"sim\"",
@@ -394,4 +493,252 @@ fn an_unattended_run_ends_with_its_report_after_an_unanswered_safe_stop() {
     );
     assert!(out.contains("end_after_stop_s"), "{out}");
     assert!(out.contains("fieldctl run report"), "no report\n{out}");
+}
+
+#[test]
+fn swap_exec_outside_the_policy_is_refused_and_an_accepted_one_is_logged_with_its_sha256() {
+    let instance = unique_instance("xpol");
+    let dir = trusted_dir("xpol");
+    let text = format!(
+        "{}\n[swap]\nexec_dirs = [\"{}\"]\n",
+        stack_toml(&instance, 300),
+        dir.display()
+    );
+    let (stack, watch) = up_text(&instance, &text);
+    let before = stack.pid("rtk0");
+    let from = watch.events().len();
+    let marker = dir.join("evil.ran");
+    let evil = format!("#!/bin/sh\ntouch {}\nexit 0\n", marker.display());
+    // a script in a world-writable directory (what ran as root in the run dir)
+    let tmp = tempfile::tempdir().unwrap();
+    chmod(tmp.path(), 0o755);
+    let in_tmp = script(tmp.path(), "evil", &evil, 0o755);
+    // inside exec_dirs, but in a directory anyone may write
+    let open = dir.join("open");
+    std::fs::create_dir(&open).unwrap();
+    chmod(&open, 0o777);
+    let in_open = script(&open, "evil", &evil, 0o755);
+    let group_writable = script(&dir, "gw", &evil, 0o775);
+    let plain = script(&dir, "plain", &evil, 0o644);
+    let cases = [
+        (in_tmp.clone(), "not in [swap] exec_dirs".to_string()),
+        (
+            in_open,
+            format!(
+                "directory {} is writable by group and others (mode 0777)",
+                open.display()
+            ),
+        ),
+        (
+            group_writable,
+            "is writable by group (mode 0775)".to_string(),
+        ),
+        (
+            plain.clone(),
+            format!("exec {}: not executable (mode 0644)", plain.display()),
+        ),
+        (
+            dir.clone(),
+            format!("exec {}: is a directory", dir.display()),
+        ),
+        (dir.join("missing"), "not found".to_string()),
+    ];
+    for (exec, why) in &cases {
+        let r = stack
+            .request(&Request::Swap {
+                bridge: "rtk0".into(),
+                exec: Some(exec.display().to_string()),
+            })
+            .unwrap();
+        let Reply::Error { message } = r else {
+            panic!("swap to {} not refused: {r:?}", exec.display())
+        };
+        assert!(
+            message.starts_with("swap rtk0 refused: exec ") && message.contains(why.as_str()),
+            "{}: {message}",
+            exec.display()
+        );
+        println!("refused: {message}");
+    }
+    let out = stack.output();
+    assert!(
+        out.contains("swap rtk0 refused (requested by uid "),
+        "refusals are logged\n{out}"
+    );
+    // nothing ran, the old bridge serves on, the machine stayed armed
+    assert!(!marker.exists(), "a refused binary ran");
+    let st = stack.status();
+    assert_eq!(stack.pid("rtk0"), before);
+    assert!(st.processes.iter().all(|p| p.state == "running"), "{st:?}");
+    assert!(st.safety.is_armed(), "{:?}", st.safety);
+    assert!(watch.events()[from..].iter().all(|e| e.armed));
+
+    // a binary from exec_dirs, root/own-uid owned and not writable: swapped, path and
+    // SHA-256 logged and reported
+    let good = script(
+        &dir,
+        "rtk-bridge-v2",
+        &format!("#!/bin/sh\nexec {} \"$@\"\n", bridge()),
+        0o755,
+    );
+    let sha = supervisor::exec_policy::sha256_file(&good).unwrap();
+    let r = stack
+        .request(&Request::Swap {
+            bridge: "rtk0".into(),
+            exec: Some(good.display().to_string()),
+        })
+        .unwrap();
+    let Reply::Swap(r) = r else {
+        panic!("{r:?}\n{}", stack.output())
+    };
+    assert!(r.ok, "{r:?}\n{}", stack.output());
+    assert_eq!(r.exec.as_deref(), Some(good.display().to_string().as_str()));
+    assert_eq!(r.sha256.as_deref(), Some(sha.as_str()));
+    let line = format!(
+        "swap rtk0: exec {} sha256 {sha} (requested by uid ",
+        good.display()
+    );
+    assert!(stack.output().contains(&line), "{line}\n{}", stack.output());
+    let st = stack.status();
+    let p = st.processes.iter().find(|p| p.name == "rtk0").unwrap();
+    assert_eq!(p.exec, good.display().to_string());
+    assert_ne!(p.pid, Some(before));
+    assert!(st.safety.is_armed());
+    println!("accepted: {line}...");
+    stack.shutdown();
+}
+
+#[test]
+fn a_hung_bridge_is_killed_with_sigkill_alone_and_never_resumes() {
+    let instance = unique_instance("hung");
+    // rtk0 marks a SIGCONT; it runs SCHED_FIFO on CPU 0 and the supervisor's loop is
+    // pinned there too, so a SIGCONT before the SIGKILL would let it run at once
+    let text = stack_toml(&instance, 300).replace(
+        "\"--data\", \"rtk/tower0\"]",
+        "\"--data\", \"rtk/tower0\", \"--resume-marker\", \"{run_dir}/{name}.resumed\", \"--rt-cpu\", \"0\"]",
+    );
+    assert!(text.contains("--resume-marker"));
+    let (stack, watch) = up_text(&instance, &text);
+    // SAFETY: sched_setaffinity on our own child (its main thread runs the loop).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(0, &mut set);
+        libc::sched_setaffinity(
+            stack.child.id() as libc::pid_t,
+            std::mem::size_of::<libc::cpu_set_t>(),
+            &set,
+        );
+    }
+    let pid = stack.pid("rtk0");
+    let t0 = monotonic_ns();
+    signal(pid, libc::SIGSTOP);
+    let stop = watch
+        .wait_stop_after(t0, Duration::from_secs(5))
+        .expect("safe stop after SIGSTOP");
+    let ms = (stop.rx_ns - t0) as f64 / 1e6;
+    stack.wait_for("rtk0 restarted", Duration::from_secs(30), |s| {
+        s.processes
+            .iter()
+            .any(|p| p.name == "rtk0" && p.state == "running" && p.pid != Some(pid))
+    });
+    let marker = stack.run_dir.path().join("rtk0.resumed");
+    assert!(
+        !marker.exists(),
+        "the stopped bridge was resumed (SIGCONT) before it was killed\n{}",
+        stack.output()
+    );
+    let out = stack.output();
+    assert!(
+        out.contains(&format!("killing pid {pid} (SIGKILL)"))
+            && out.contains("rtk0 exited (signal 9)"),
+        "{out}"
+    );
+    // the stop's figure is the time since its last heartbeat (deadline 250 ms)
+    match latched(&stack) {
+        Some(Cause::ProcessDown { process, down_ms }) => {
+            assert_eq!(process, "rtk0");
+            assert!((250..450).contains(&down_ms), "down_ms {down_ms}");
+            println!(
+                "SIGSTOP rtk0: safe stop received after {ms:.1} ms, latched 'process rtk0 down for {down_ms} ms', killed by SIGKILL alone, no resume"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    stack.shutdown();
+}
+
+#[test]
+fn check_and_run_refuse_bad_execs_and_run_starts_nothing() {
+    let sup = workspace_bin("supervisor");
+    let dir = trusted_dir("badexec");
+    let marker = dir.join("field.started");
+    // the first process would leave a marker if it were ever started
+    let first = script(
+        &dir,
+        "field-wrapper",
+        &format!(
+            "#!/bin/sh\ntouch {}\nexec {} \"$@\"\n",
+            marker.display(),
+            bridge()
+        ),
+        0o755,
+    );
+    let plain = script(&dir, "plain", "#!/bin/sh\n", 0o644);
+    let b = bridge();
+    for (exec, why) in [
+        (
+            dir.clone(),
+            format!("process vfd: exec {}: is a directory", dir.display()),
+        ),
+        (
+            plain.clone(),
+            format!(
+                "process vfd: exec {}: not executable (mode 0644)",
+                plain.display()
+            ),
+        ),
+        (
+            dir.join("missing"),
+            format!(
+                "process vfd: exec {}: not found",
+                dir.join("missing").display()
+            ),
+        ),
+    ] {
+        let text = stack_toml(&unique_instance("badexec"), 300);
+        // the vfd process (the last one) gets the bad exec, the field (first) the wrapper
+        let (head, tail) = text.split_at(text.find("name = \"vfd\"").unwrap());
+        let text = format!(
+            "{}{}",
+            head.replacen(
+                &format!("exec = \"{b}\""),
+                &format!("exec = \"{}\"", first.display()),
+                1
+            ),
+            tail.replacen(
+                &format!("exec = \"{b}\""),
+                &format!("exec = \"{}\"", exec.display()),
+                1
+            )
+        );
+        let cfg = dir.join("stack.toml");
+        std::fs::write(&cfg, &text).unwrap();
+        for sub in ["check", "run"] {
+            let mut cmd = std::process::Command::new(&sup);
+            cmd.arg(sub).arg(&cfg);
+            if sub == "run" {
+                cmd.arg("--run-dir").arg(dir.join("run"));
+            }
+            let out = cmd.output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{sub} accepted {}", exec.display());
+            assert!(err.contains(&why), "{sub}: {err}");
+            assert!(
+                !err.contains("Permission denied"),
+                "{sub}: a directory is not a permission problem: {err}"
+            );
+            println!("{sub}: {}", err.trim());
+        }
+        assert!(!marker.exists(), "run started a process before refusing");
+    }
 }

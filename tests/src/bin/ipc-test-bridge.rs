@@ -38,12 +38,52 @@ struct Args {
     /// Touch this file when the ports are open.
     #[arg(long)]
     ready_file: Option<std::path::PathBuf>,
+    /// Create this file (from the signal handler, before anything else runs) when the
+    /// process receives SIGCONT: shows whether a stopped bridge was resumed.
+    #[arg(long)]
+    resume_marker: Option<std::path::PathBuf>,
+    /// Run the main thread SCHED_FIFO priority 1 pinned to this CPU (best effort): a
+    /// resumed process then runs at once, before its resumer's next system call.
+    #[arg(long)]
+    rt_cpu: Option<usize>,
+}
+
+static RESUME_MARKER: std::sync::OnceLock<std::ffi::CString> = std::sync::OnceLock::new();
+
+extern "C" fn on_sigcont(_: libc::c_int) {
+    if let Some(p) = RESUME_MARKER.get() {
+        // SAFETY: open(2) and close(2) are async-signal-safe; the path is a static C string.
+        unsafe {
+            let fd = libc::open(p.as_ptr(), libc::O_CREAT | libc::O_WRONLY, 0o644);
+            if fd >= 0 {
+                libc::close(fd);
+            }
+        }
+    }
+}
+
+fn rt_pin(cpu: usize) {
+    // SAFETY: plain syscalls on this thread with initialised arguments.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            eprintln!("rt-cpu: sched_setaffinity failed");
+        }
+        let param = libc::sched_param { sched_priority: 1 };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
+            eprintln!("rt-cpu: SCHED_FIFO refused");
+        }
+    }
 }
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     if a.mode == "exit" {
         bail!("asked to fail (--mode exit)");
+    }
+    if let Some(cpu) = a.rt_cpu {
+        rt_pin(cpu);
     }
     let names = Names::for_instance(&a.instance)?;
     let role = Role::ALL
@@ -57,6 +97,10 @@ fn main() -> anyhow::Result<()> {
         &a.id,
         SignalHandlingMode::HandleTerminationRequests,
     )?;
+    if let Some(m) = &a.resume_marker {
+        use std::os::unix::ffi::OsStrExt as _;
+        let _ = RESUME_MARKER.set(std::ffi::CString::new(m.as_os_str().as_bytes())?);
+    }
     let hb = ports::publisher(&node, &names.heartbeat(role, &a.id)?)?;
     let safety = ports::subscriber(&node, &names.safety())?;
     enum Out {
@@ -86,6 +130,13 @@ fn main() -> anyhow::Result<()> {
     let mut armed = SafetyState::default();
     let start = monotonic_ns();
     while node.wait(period).is_ok() {
+        if RESUME_MARKER.get().is_some() {
+            // (again) after iceoryx2's wait, which installs its own handlers lazily
+            // SAFETY: the handler only makes async-signal-safe calls.
+            unsafe {
+                libc::signal(libc::SIGCONT, on_sigcont as *const () as libc::sighandler_t);
+            }
+        }
         if let Ok((Some(s), _)) = drain_latest(&safety) {
             armed = s;
         }
