@@ -326,9 +326,10 @@ pub struct StackConfig {
     pub restart: RestartPolicy,
     pub socket: Option<PathBuf>,
     pub socket_mode: u32,
-    /// `[control] viewer_group` / `operator_group`, resolved.
-    pub viewer_group: Option<Group>,
-    pub operator_group: Option<Group>,
+    /// `[control] viewer_group` / `operator_group` as written (a name or a gid); resolved
+    /// on the host that runs the stack ([`resolve_group`]: `supervisor check` and `run`).
+    pub viewer_group: Option<String>,
+    pub operator_group: Option<String>,
     /// `[swap] exec_dirs`; None: the directories of the processes' execs.
     pub exec_dirs: Option<Vec<PathBuf>>,
     pub processes: Vec<ProcessSpec>,
@@ -367,7 +368,7 @@ pub struct Group {
 }
 
 /// Resolves a group name (or a decimal gid) from the system's group database.
-fn group(field: &str, name: &str) -> Result<Group, ConfigError> {
+pub fn resolve_group(field: &str, name: &str) -> Result<Group, ConfigError> {
     if let Ok(gid) = name.parse::<u32>() {
         return Ok(Group {
             name: name.to_string(),
@@ -552,14 +553,18 @@ impl StackConfig {
             return Err(range("restart.max_restarts", max_restarts, "0 ..= 10000"));
         }
 
-        let viewer_group = match &raw.control.viewer_group {
-            Some(g) => Some(group("control.viewer_group", g)?),
-            None => None,
-        };
-        let operator_group = match &raw.control.operator_group {
-            Some(g) => Some(group("control.operator_group", g)?),
-            None => None,
-        };
+        for (field, g) in [
+            ("control.viewer_group", &raw.control.viewer_group),
+            ("control.operator_group", &raw.control.operator_group),
+        ] {
+            if let Some(g) = g
+                && (g.is_empty() || g.contains([':', '/', '\n']) || g.len() > 32)
+            {
+                return Err(invalid(field, format!("{g:?}: not a group name or gid")));
+            }
+        }
+        let viewer_group = raw.control.viewer_group.clone();
+        let operator_group = raw.control.operator_group.clone();
         let grouped = viewer_group.is_some() || operator_group.is_some();
         let socket_mode = raw
             .control
@@ -1090,16 +1095,23 @@ data = "rtk/tower0"
             "{GOOD}\n[control]\nviewer_group = \"0\"\noperator_group = \"root\"\n[swap]\nexec_dirs = [\"/usr/local/bin\"]\n"
         ))
         .unwrap();
-        assert_eq!(c.viewer_group.as_ref().map(|g| g.gid), Some(0));
-        assert_eq!(c.operator_group.as_ref().map(|g| g.gid), Some(0));
+        assert_eq!(c.viewer_group.as_deref(), Some("0"));
+        assert_eq!(
+            resolve_group(
+                "control.operator_group",
+                c.operator_group.as_deref().unwrap()
+            ),
+            Ok(Group {
+                name: "root".into(),
+                gid: 0
+            })
+        );
         // groups open the socket to the group by default
         assert_eq!(c.socket_mode, 0o660);
         assert_eq!(c.exec_dirs, Some(vec![PathBuf::from("/usr/local/bin")]));
-        let e = parse(&format!(
-            "{GOOD}\n[control]\noperator_group = \"no-such-group-fieldctl\"\n"
-        ))
-        .unwrap_err()
-        .to_string();
+        let e = resolve_group("control.operator_group", "no-such-group-fieldctl")
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("control.operator_group") && e.contains("does not exist"),
             "{e}"

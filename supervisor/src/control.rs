@@ -229,19 +229,24 @@ pub struct Access {
 }
 
 impl Access {
-    /// The rules of a stack file, for this process's uid.
-    pub fn of(cfg: &crate::config::StackConfig) -> Access {
-        let g = |g: &Option<crate::config::Group>| {
-            g.as_ref().map(|g| AccessGroup {
-                name: g.name.clone(),
-                gid: g.gid,
-            })
+    /// The rules of a stack file, for this process's uid; its groups are looked up in
+    /// this host's group database (a missing group is an error naming the key).
+    pub fn of(cfg: &crate::config::StackConfig) -> Result<Access, crate::config::ConfigError> {
+        let g = |field: &str, g: &Option<String>| -> Result<_, crate::config::ConfigError> {
+            g.as_deref()
+                .map(|name| {
+                    crate::config::resolve_group(field, name).map(|g| AccessGroup {
+                        name: g.name,
+                        gid: g.gid,
+                    })
+                })
+                .transpose()
         };
-        Access {
+        Ok(Access {
             own_uid: crate::exec_policy::own_uid(),
-            viewer: g(&cfg.viewer_group),
-            operator: g(&cfg.operator_group),
-        }
+            viewer: g("control.viewer_group", &cfg.viewer_group)?,
+            operator: g("control.operator_group", &cfg.operator_group)?,
+        })
     }
 
     /// The group the socket file gets (viewers must be able to connect), if any.

@@ -270,6 +270,7 @@ impl Supervisor {
         // every exec is checked before anything exists or runs: a refused one starts
         // nothing (not half the stack)
         let execs = crate::exec_policy::check_stack(&cfg).map_err(RunError::Exec)?;
+        let access = control::Access::of(&cfg).map_err(|e| RunError::Exec(e.to_string()))?;
         let exec_dirs = crate::exec_policy::exec_dirs(&cfg);
         let run_dir = opts
             .run_dir
@@ -300,7 +301,7 @@ impl Supervisor {
             .clone()
             .or_else(|| cfg.socket.as_ref().map(|s| run_dir.join(s)))
             .unwrap_or_else(|| run_dir.join(control::SOCKET_NAME));
-        let server = Server::bind_with(&socket, cfg.socket_mode, control::Access::of(&cfg))?;
+        let server = Server::bind_with(&socket, cfg.socket_mode, access)?;
         // iceoryx2 warns about its missing config file on first use; keep its log for
         // real errors unless IOX2_LOG_LEVEL says otherwise
         iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);

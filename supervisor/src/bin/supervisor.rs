@@ -97,16 +97,18 @@ fn try_main() -> anyhow::Result<()> {
                     ""
                 }
             );
-            let g = |g: &Option<supervisor::config::Group>| {
+            let access = supervisor::control::Access::of(&cfg)
+                .with_context(|| format!("stack file {}", stack.display()))?;
+            let g = |g: &Option<supervisor::control::AccessGroup>| {
                 g.as_ref()
                     .map_or("-".to_string(), |g| format!("{} (gid {})", g.name, g.gid))
             };
             println!(
                 "control socket: mode 0{:o}; root and uid {} always; viewer_group {}; operator_group {}",
                 cfg.socket_mode,
-                supervisor::exec_policy::own_uid(),
-                g(&cfg.viewer_group),
-                g(&cfg.operator_group)
+                access.own_uid,
+                g(&access.viewer),
+                g(&access.operator)
             );
             Ok(())
         }
