@@ -100,6 +100,11 @@ pub trait Link: Send {
     }
     /// Whether the link currently has a peer (always true for serial ports).
     fn is_connected(&self) -> bool;
+    /// Connection counters of a managed link (TCP client or server); `None` for
+    /// links that do not manage peers (serial ports, ptys, a plain TCP stream).
+    fn link_stats(&self) -> Option<LinkStats> {
+        None
+    }
     /// Human-readable description for logs ("serial /dev/ttyUSB0", "tcp 10.0.0.5:502").
     fn describe(&self) -> String;
 }
@@ -608,6 +613,12 @@ pub struct LinkStats {
     pub disconnects: u64,
     /// Failed connect attempts (client) or refused peers (server).
     pub failures: u64,
+    /// Server: connections from an allowed address refused because the current
+    /// peer was still delivering (within `takeover_after`).
+    pub busy_refusals: u64,
+    /// Server: connections from an allowed address that replaced a current peer
+    /// silent for longer than `takeover_after`.
+    pub takeovers: u64,
 }
 
 /// TCP client that reconnects with back-off after the device goes away.
@@ -724,6 +735,9 @@ impl Link for TcpClientLink {
     fn is_connected(&self) -> bool {
         self.link.is_some()
     }
+    fn link_stats(&self) -> Option<LinkStats> {
+        Some(self.stats)
+    }
     fn describe(&self) -> String {
         format!("tcp client to {}", self.addr)
     }
@@ -767,21 +781,57 @@ impl std::str::FromStr for PeerRule {
     }
 }
 
+/// What the current peer's socket holds when a newcomer arrives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PeerState {
+    /// Unread bytes: it is delivering.
+    Pending,
+    /// Nothing unread: judged by the time of its last delivery.
+    Idle,
+    /// EOF or an error: it has left.
+    Gone,
+}
+
+/// Default of `takeover_after` ([`TcpServerLink::bind`], `transport.takeover_after_ms`).
+pub const DEFAULT_TAKEOVER_AFTER: Duration = Duration::from_millis(2000);
+
 /// TCP server for a DTU that dials in. Only peers matching `allowed` are kept;
-/// any other connection is logged and closed at once. One active peer: a new
-/// allowed connection replaces the old one (a DTU that re-dials after a radio
-/// drop often leaves a half-open socket behind).
+/// any other connection is logged and closed at once.
+///
+/// One active peer, and the server keeps it while it delivers: an allowed address
+/// is not an identity (anyone on that address, or spoofing it on an unprotected
+/// network, can dial in), so a second connection from an allowed address is
+/// refused and closed at once while the current peer has delivered bytes within
+/// `takeover_after`. Only when the current peer has been silent longer than that
+/// does a newcomer take over (logged and counted as a takeover): that is the DTU
+/// re-dialling after a radio drop, whose old socket is often left half-open. The
+/// price is that a DTU that re-dials within `takeover_after` of its last byte is
+/// refused once and gets in on its next attempt.
 pub struct TcpServerLink {
     listener: TcpListener,
     local: SocketAddr,
     allowed: Vec<PeerRule>,
     link: Option<TcpLink>,
+    /// When the current peer last delivered bytes (or was accepted).
+    last_delivery: Instant,
+    takeover_after: Duration,
     stats: LinkStats,
     last_rejected: Option<SocketAddr>,
 }
 
 impl TcpServerLink {
+    /// Binds with the default `takeover_after` ([`DEFAULT_TAKEOVER_AFTER`]).
     pub fn bind(addr: &str, allowed: Vec<PeerRule>) -> Result<Self, TransportError> {
+        Self::bind_with(addr, allowed, DEFAULT_TAKEOVER_AFTER)
+    }
+
+    /// Binds; a newcomer from an allowed address replaces the current peer only
+    /// after that peer has been silent for `takeover_after` (wall time).
+    pub fn bind_with(
+        addr: &str,
+        allowed: Vec<PeerRule>,
+        takeover_after: Duration,
+    ) -> Result<Self, TransportError> {
         let addrs = resolve(addr)?;
         let listener = TcpListener::bind(&addrs[..]).map_err(|source| TransportError::Listen {
             addr: addr.to_owned(),
@@ -794,6 +844,8 @@ impl TcpServerLink {
             local,
             allowed,
             link: None,
+            last_delivery: Instant::now(),
+            takeover_after,
             stats: LinkStats::default(),
             last_rejected: None,
         })
@@ -811,29 +863,82 @@ impl TcpServerLink {
     pub fn peer(&self) -> Option<SocketAddr> {
         self.link.as_ref().map(TcpLink::peer)
     }
+    pub fn takeover_after(&self) -> Duration {
+        self.takeover_after
+    }
 
-    /// Accepts every pending connection, keeping the newest allowed one.
+    fn refuse(stream: TcpStream) {
+        let _ = stream.shutdown(std::net::Shutdown::Both);
+        drop(stream);
+    }
+
+    /// Accepts every pending connection: keeps the current peer while it delivers,
+    /// lets an allowed newcomer take over from a silent one, drops the rest.
     fn accept_pending(&mut self) -> Result<(), TransportError> {
         loop {
             match self.listener.accept() {
                 Ok((stream, peer)) => {
-                    if self.allowed.iter().any(|r| r.matches(peer)) {
-                        if let Some(old) = self.link.take() {
-                            tracing::warn!(old = %old.peer(), new = %peer,
-                                "tcp server: new allowed peer replaces the current one");
-                            self.stats.disconnects += 1;
-                        }
-                        tracing::info!(%peer, local = %self.local, "tcp server accepted peer");
-                        self.link = Some(TcpLink::new(stream)?);
-                        self.stats.connects += 1;
-                    } else {
+                    if !self.allowed.iter().any(|r| r.matches(peer)) {
                         tracing::warn!(%peer, local = %self.local,
                             "tcp server: peer not on the allowlist, connection dropped");
                         self.stats.failures += 1;
                         self.last_rejected = Some(peer);
-                        let _ = stream.shutdown(std::net::Shutdown::Both);
-                        drop(stream);
+                        Self::refuse(stream);
+                        continue;
                     }
+                    let silent = self.last_delivery.elapsed();
+                    // What the current socket holds unread: bytes are a delivery too
+                    // (the bridge may not have read for a while); an EOF or an error
+                    // means the current peer is already gone.
+                    let mut probe = [0u8; 1];
+                    let current_state =
+                        self.link.as_ref().map(|l| match l.stream.peek(&mut probe) {
+                            Ok(0) => PeerState::Gone,
+                            Ok(_) => PeerState::Pending,
+                            Err(e) if is_retry_error(&e) => PeerState::Idle,
+                            Err(_) => PeerState::Gone,
+                        });
+                    if current_state == Some(PeerState::Gone)
+                        && let Some(old) = self.link.take()
+                    {
+                        tracing::warn!(peer = %old.peer(), "tcp server lost its peer");
+                        self.stats.disconnects += 1;
+                    }
+                    if let Some(current) = &self.link {
+                        if current_state == Some(PeerState::Pending)
+                            || silent <= self.takeover_after
+                        {
+                            self.stats.busy_refusals += 1;
+                            self.last_rejected = Some(peer);
+                            tracing::warn!(current = %current.peer(), new = %peer,
+                                local = %self.local,
+                                silent_ms = silent.as_millis() as u64,
+                                takeover_after_ms = self.takeover_after.as_millis() as u64,
+                                refused = self.stats.busy_refusals,
+                                "tcp server: allowed address, but the current peer is delivering; \
+                                 new connection refused");
+                            Self::refuse(stream);
+                            continue;
+                        }
+                        self.stats.takeovers += 1;
+                        self.stats.disconnects += 1;
+                        tracing::warn!(old = %current.peer(), new = %peer, local = %self.local,
+                            silent_ms = silent.as_millis() as u64,
+                            takeovers = self.stats.takeovers,
+                            "tcp server: peer takeover, the current peer was silent");
+                    }
+                    let link = match TcpLink::new(stream) {
+                        Ok(l) => l,
+                        // The newcomer reset before we could set it up: keep going.
+                        Err(e) => {
+                            tracing::debug!(%peer, error = %e, "tcp server: accepted peer gone");
+                            continue;
+                        }
+                    };
+                    tracing::info!(%peer, local = %self.local, "tcp server accepted peer");
+                    self.link = Some(link);
+                    self.last_delivery = Instant::now();
+                    self.stats.connects += 1;
                 }
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(()),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
@@ -901,6 +1006,10 @@ impl Link for TcpServerLink {
                 self.stats.disconnects += 1;
                 Ok(ReadOutcome::Closed)
             }
+            ReadOutcome::Data(n) => {
+                self.last_delivery = Instant::now();
+                Ok(ReadOutcome::Data(n))
+            }
             other => Ok(other),
         }
     }
@@ -916,6 +1025,9 @@ impl Link for TcpServerLink {
     }
     fn is_connected(&self) -> bool {
         self.link.is_some()
+    }
+    fn link_stats(&self) -> Option<LinkStats> {
+        Some(self.stats)
     }
     fn describe(&self) -> String {
         format!("tcp server on {}", self.local)
@@ -960,6 +1072,10 @@ pub enum RawTransport {
         listen: String,
         /// IPs or IP:ports allowed to connect; must not be empty.
         allowed_peers: Vec<String>,
+        /// A new allowed connection replaces the current peer only after that peer
+        /// has been silent this long (wall ms, default 2000).
+        #[serde(default)]
+        takeover_after_ms: Option<u64>,
     },
 }
 
@@ -983,6 +1099,8 @@ pub enum TransportSpec {
     TcpServer {
         listen: String,
         allowed: Vec<PeerRule>,
+        /// Wall time.
+        takeover_after: Duration,
     },
 }
 
@@ -1092,6 +1210,7 @@ impl RawTransport {
             RawTransport::TcpServer {
                 listen,
                 allowed_peers,
+                takeover_after_ms,
             } => {
                 if listen
                     .rsplit_once(':')
@@ -1118,9 +1237,20 @@ impl RawTransport {
                         field: "allowed_peers",
                         message,
                     })?;
+                // Below 100 ms a DTU's normal gaps (one epoch per 100-1000 ms, 4G
+                // jitter) would count as silence and any allowed dialler could take
+                // over; above a minute a dead half-open socket blocks the re-dial too long.
+                let takeover_after = ms_in(
+                    "takeover_after_ms",
+                    *takeover_after_ms,
+                    DEFAULT_TAKEOVER_AFTER.as_millis() as u64,
+                    100,
+                    60_000,
+                )?;
                 Ok(TransportSpec::TcpServer {
                     listen: listen.clone(),
                     allowed,
+                    takeover_after,
                 })
             }
         }
@@ -1138,9 +1268,15 @@ pub fn open(spec: &TransportSpec) -> Result<Box<dyn Link>, TransportError> {
             connect_timeout,
             backoff,
         } => Box::new(TcpClientLink::new(addr.clone(), *connect_timeout, *backoff)),
-        TransportSpec::TcpServer { listen, allowed } => {
-            Box::new(TcpServerLink::bind(listen, allowed.clone())?)
-        }
+        TransportSpec::TcpServer {
+            listen,
+            allowed,
+            takeover_after,
+        } => Box::new(TcpServerLink::bind_with(
+            listen,
+            allowed.clone(),
+            *takeover_after,
+        )?),
     })
 }
 

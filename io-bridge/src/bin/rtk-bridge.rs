@@ -18,6 +18,7 @@ use io_bridge::gnss::bridge::{
     BridgeEvent, ClockSpec, Overrides, RawBridgeConfig, RtkBridgeCore, SampleBuilder,
 };
 use io_bridge::gnss::clock::{ClockSource, EpochClock, HostClocks, SimAnchor};
+use io_bridge::gnss::plausible::{Accepted, Implausible, Plausibility, VerdictLine, VerdictLog};
 
 #[derive(Parser, Debug)]
 #[command(about = "RTK receiver bridge (NMEA / Unicore / UBX) to fieldctl RtkSample")]
@@ -83,6 +84,35 @@ impl ErrorLog {
     }
 }
 
+/// How long a refusal (clock or plausibility) keeps the heartbeat `DEGRADED`.
+const REFUSAL_HEALTH_NS: u64 = 1_000_000_000;
+/// How long a peer takeover stays on the heartbeat (`PEER_TAKEOVER`), so an operator
+/// polling `fieldctl status` sees it.
+const TAKEOVER_HEALTH_NS: u64 = 5_000_000_000;
+
+/// One log line per change of the plausibility verdict (never per sample).
+fn log_verdict(line: Option<VerdictLine>, why: Option<Implausible>, plaus: &Plausibility) {
+    let c = plaus.counters();
+    match line {
+        Some(VerdictLine::Refusing(kind)) => match why {
+            Some(why) => tracing::warn!(%why, ?kind, refused = c.refused(),
+                "implausible solution refused, not published"),
+            None => tracing::warn!(
+                ?kind,
+                refused = c.refused(),
+                "implausible solutions refused, not published"
+            ),
+        },
+        Some(VerdictLine::Plausible) => {
+            tracing::info!(
+                refused = c.refused(),
+                "solutions plausible again, publishing"
+            )
+        }
+        None => {}
+    }
+}
+
 fn main() -> std::process::ExitCode {
     fieldctl_ipc::exit::exit_code(try_main())
 }
@@ -129,6 +159,16 @@ fn try_main() -> Result<()> {
     tracing::info!(clock = ?clock.source(), "epoch clock");
     let mut core = RtkBridgeCore::new(&cfg);
     let mut builder = SampleBuilder::new(&cfg);
+    // Plausibility before validity: a well-formed solution that cannot be true for
+    // this machine is refused and counted, never published. While refusals go on the
+    // heartbeat says IMPLAUSIBLE_INPUT | DEGRADED, and the missing samples make the
+    // input stale for the kernel and the supervisor, which stop the machine.
+    let mut plaus = Plausibility::new(cfg.plausibility);
+    let mut verdicts = VerdictLog::default();
+    let mut last_why: Option<Implausible> = None;
+    let mut last_implausible_ns = 0u64;
+    let mut seen_takeovers = 0u64;
+    let mut last_takeover_ns = 0u64;
     // Refusals are logged once per second at most; health is DEGRADED while the last
     // refusal is recent (a receiver clock that jumped stays visible in `fieldctl status`).
     let mut last_refusal_log = Instant::now() - Duration::from_secs(2);
@@ -157,13 +197,32 @@ fn try_main() -> Result<()> {
         let r = core.poll(Duration::from_millis(10), &mut |ev| match ev {
             BridgeEvent::Epoch(e) => match clock.place(e.utc_ms_of_day, e.last_rx_ns, HostClocks::now())
             {
-                Ok(placed) => {
-                    let mut s = builder.build(&e, placed, source);
-                    s.publish_mono_ns = monotonic_ns();
-                    if let Err(err) = ports::send(&out, s) {
-                        tracing::warn!(error = ?err, "publishing RtkSample failed");
+                Ok(placed) => match plaus.check(&e, placed.utc_ms, e.last_rx_ns) {
+                    Ok(accepted) => {
+                        if let Accepted::Reanchored {
+                            jump_m,
+                            refused_for_ms,
+                        } = accepted
+                        {
+                            tracing::warn!(jump_m, refused_for_ms,
+                                reanchors = plaus.counters().reanchors,
+                                "refused solutions agreed with each other for the re-anchor \
+                                 window: re-anchored on the receiver's new position");
+                        }
+                        log_verdict(verdicts.note(monotonic_ns(), None), None, &plaus);
+                        let mut s = builder.build(&e, placed, source);
+                        s.publish_mono_ns = monotonic_ns();
+                        if let Err(err) = ports::send(&out, s) {
+                            tracing::warn!(error = ?err, "publishing RtkSample failed");
+                        }
                     }
-                }
+                    Err(why) => {
+                        last_implausible_ns = monotonic_ns();
+                        last_why = Some(why);
+                        let line = verdicts.note(last_implausible_ns, Some(why.kind()));
+                        log_verdict(line, Some(why), &plaus);
+                    }
+                },
                 Err(why) => {
                     last_refusal_ns = monotonic_ns();
                     if last_refusal_log.elapsed() >= Duration::from_secs(1) {
@@ -191,13 +250,28 @@ fn try_main() -> Result<()> {
             last_hb = now;
             // Refused solutions within the last second: the receiver delivers, the
             // bridge does not; the supervisor shows it and stops on the staleness.
-            let refusing =
-                last_refusal_ns != 0 && now.saturating_sub(last_refusal_ns) < 1_000_000_000;
-            let h = if core.link_up() && !refusing {
+            let recent = |t: u64, window: u64| t != 0 && now.saturating_sub(t) < window;
+            let refusing = recent(last_refusal_ns, REFUSAL_HEALTH_NS);
+            let implausible = recent(last_implausible_ns, REFUSAL_HEALTH_NS);
+            if let Some(ls) = core.link_stats()
+                && ls.takeovers > seen_takeovers
+            {
+                seen_takeovers = ls.takeovers;
+                last_takeover_ns = now;
+            }
+            let mut h = if core.link_up() && !refusing && !implausible {
                 health::OK
             } else {
                 health::DEGRADED
             };
+            if implausible {
+                h |= health::IMPLAUSIBLE_INPUT;
+            }
+            if recent(last_takeover_ns, TAKEOVER_HEALTH_NS) {
+                h |= health::PEER_TAKEOVER;
+            }
+            // A verdict change inside the last second is logged once it is over.
+            log_verdict(verdicts.flush(now), last_why, &plaus);
             let _ = ports::send(&hb, beat(hb_seq, h));
         }
         if last_status.elapsed() >= Duration::from_secs(10) {
@@ -216,6 +290,15 @@ fn try_main() -> Result<()> {
                 clock_refused_future = clock.counters().future,
                 clock_refused_backwards = clock.counters().backwards,
                 clock_refused_no_time = clock.counters().no_time,
+                implausible_height = plaus.counters().height,
+                implausible_jump = plaus.counters().jump,
+                implausible_time = plaus.counters().time,
+                implausible_hdop = plaus.counters().hdop,
+                implausible_sigma = plaus.counters().sigma,
+                implausible_non_finite = plaus.counters().non_finite,
+                reanchors = plaus.counters().reanchors,
+                peer_busy_refusals = core.link_stats().map_or(0, |l| l.busy_refusals),
+                peer_takeovers = seen_takeovers,
                 "status"
             );
         }
@@ -228,6 +311,10 @@ fn try_main() -> Result<()> {
         errors = c.errors(),
         link_losses = c.link_losses,
         clock_refused = clock.counters().refused(),
+        implausible = plaus.counters().refused(),
+        reanchors = plaus.counters().reanchors,
+        peer_busy_refusals = core.link_stats().map_or(0, |l| l.busy_refusals),
+        peer_takeovers = core.link_stats().map_or(seen_takeovers, |l| l.takeovers),
         "rtk-bridge stopped"
     );
     Ok(())

@@ -12,6 +12,7 @@ use fieldctl_ipc::{FixQuality as IpcFix, ReceiverTimeBase, RtkSample};
 use serde::Deserialize;
 
 use super::epoch::{Epoch, EpochMerger, MergeConfig, kinds};
+use super::plausible::{PlausibilityConfig, RawPlausibility};
 use super::stream::Decoder;
 use super::{DecodeError, FixQuality};
 use crate::transport::{Link, RawTransport, ReadOutcome, TransportError, TransportSpec};
@@ -45,6 +46,10 @@ pub struct RawBridgeConfig {
     pub timing: RawTiming,
     #[serde(default)]
     pub clock: RawClock,
+    /// What a solution must satisfy to be published (docs/configuration.md,
+    /// "Plausibility").
+    #[serde(default)]
+    pub plausibility: RawPlausibility,
 }
 
 /// How solution times are placed on the host clock (docs/deployment.md, "Clock
@@ -147,6 +152,7 @@ pub struct BridgeConfig {
     pub clock: ClockSpec,
     /// Machine time (the sim-field relation scales it by itself).
     pub clock_max_ahead: Duration,
+    pub plausibility: PlausibilityConfig,
 }
 
 /// Names accepted in `gnss.messages` and the kind bit each sets.
@@ -368,7 +374,12 @@ impl RawBridgeConfig {
             }
         };
         let clock_max_ahead = ms("clock.max_ahead_ms", self.clock.max_ahead_ms, 50, 1, 1000)?;
+        let plausibility = self
+            .plausibility
+            .validate(k)
+            .map_err(|e| field(e.field, e.message))?;
         Ok(BridgeConfig {
+            plausibility,
             clock,
             clock_max_ahead,
             instance,
@@ -514,6 +525,11 @@ impl RtkBridgeCore {
     /// Failed attempts to open the device since the last success.
     pub fn open_failures(&self) -> u64 {
         self.open_failures
+    }
+    /// Connection counters of a managed TCP link (peers accepted, refused, taken
+    /// over); `None` for a serial port or while no link is open.
+    pub fn link_stats(&self) -> Option<crate::transport::LinkStats> {
+        self.link.as_ref().and_then(|l| l.link_stats())
     }
     pub fn describe_link(&self) -> String {
         match &self.link {

@@ -15,6 +15,7 @@ pub mod clock;
 pub mod emulator;
 pub mod epoch;
 pub mod nmea;
+pub mod plausible;
 pub mod stream;
 pub mod ubx;
 pub mod unicore;
