@@ -531,3 +531,443 @@ link_timeout_ms = 400
     assert!(st.success(), "exit {st:?}\n{log}");
     assert!(log.contains("Silent"), "{log}");
 }
+
+// ------------------------------------------------------------ peers and plausibility
+
+/// A "DTU" written by the test itself: real receiver bytes (GGA + HDT from the
+/// library's emulator, correct checksums) stamped with the host's UTC now, sent over
+/// a real TCP socket, so the test chooses every fix (an intruder 1 deg north, an
+/// altitude of 1e20 m, a 100 km jump).
+struct Dtu {
+    s: TcpStream,
+    emu: io_bridge::gnss::emulator::RtkEmulator,
+}
+
+const LAT0: f64 = 34.2611;
+const LON0: f64 = 108.9422;
+
+fn gnss_now() -> io_bridge::gnss::emulator::GnssTime {
+    let unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock after 1970")
+        .as_millis() as u64;
+    // GPS epoch 1980-01-06 is 315964800 s after the Unix epoch; 18 leap seconds.
+    let gps_ms = unix_ms - 315_964_800_000 + 18_000;
+    io_bridge::gnss::emulator::GnssTime {
+        gps_week: (gps_ms / 604_800_000) as u16,
+        gps_tow_ms: (gps_ms % 604_800_000) as u32,
+        leap_seconds: 18,
+    }
+}
+
+impl Dtu {
+    /// Dials the bridge from 127.0.0.1, retrying until it listens.
+    fn dial(addr: SocketAddr, bridge: &mut Proc) -> Self {
+        let deadline = Instant::now() + WAIT;
+        let s = loop {
+            match connect_from([127, 0, 0, 1], addr) {
+                Ok(s) => break s,
+                Err(e) => {
+                    assert!(Instant::now() < deadline, "bridge never listened: {e}");
+                    assert!(bridge.alive(), "rtk-bridge died");
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            }
+        };
+        s.set_nodelay(true).unwrap();
+        s.set_write_timeout(Some(Duration::from_millis(500)))
+            .unwrap();
+        use io_bridge::gnss::emulator::{EmulatorConfig, RtkEmulator};
+        use io_bridge::gnss::epoch::kinds;
+        let emu = RtkEmulator::new(EmulatorConfig {
+            outputs: kinds::GGA | kinds::HDT,
+            ..EmulatorConfig::default()
+        });
+        Self { s, emu }
+    }
+    fn local(&self) -> SocketAddr {
+        self.s.local_addr().unwrap()
+    }
+    /// One epoch at the given pose, time = now. Err once the bridge closed it.
+    fn send(&mut self, lat: f64, lon: f64, height: f64) -> std::io::Result<()> {
+        let truth = io_bridge::gnss::emulator::Truth {
+            lat_deg: lat,
+            lon_deg: lon,
+            height_m: height,
+            heading_deg: 90.0,
+            pitch_deg: 0.0,
+            vel_n_mps: 0.0,
+            vel_e_mps: 0.0,
+            vel_d_mps: 0.0,
+        };
+        let mut buf = [0u8; io_bridge::gnss::emulator::MAX_EPOCH_BYTES];
+        let n = self
+            .emu
+            .epoch(&truth, gnss_now(), &mut buf)
+            .expect("encodable epoch");
+        self.s.write_all(&buf[..n])
+    }
+    /// Whether the bridge has closed this connection (EOF or reset on read).
+    fn closed_by_peer(&mut self) -> bool {
+        self.s
+            .set_read_timeout(Some(Duration::from_millis(50)))
+            .unwrap();
+        let mut b = [0u8; 16];
+        match std::io::Read::read(&mut self.s, &mut b) {
+            Ok(0) => true,
+            Ok(_) => false,
+            Err(e) => !matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ),
+        }
+    }
+}
+
+fn free_port() -> u16 {
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+fn server_bridge(dir: &Path, instance: &str, port: u16, extra: &str) -> Proc {
+    bridge(
+        dir,
+        instance,
+        &format!(
+            r#"
+tower_id = 1
+[gnss]
+messages = ["gga", "hdt"]
+[transport]
+kind = "tcp-server"
+listen = "127.0.0.1:{port}"
+allowed_peers = ["127.0.0.1"]
+takeover_after_ms = 1000
+{extra}
+"#
+        ),
+    )
+}
+
+/// Drains published samples.
+fn drain_samples(l: &Listener) -> Vec<RtkSample> {
+    let mut v = Vec::new();
+    while let Some(s) = l.rtk.receive().unwrap() {
+        v.push(*s.payload());
+    }
+    v
+}
+
+/// Streams `dtu` at 20 Hz for `d`, collecting samples and heartbeats meanwhile.
+fn stream_for(
+    dtu: &mut Dtu,
+    pose: (f64, f64, f64),
+    d: Duration,
+    l: &Listener,
+    br: &mut Proc,
+    samples: &mut Vec<RtkSample>,
+    hbs: &mut Vec<Heartbeat>,
+) {
+    let end = Instant::now() + d;
+    while Instant::now() < end {
+        assert!(br.alive(), "rtk-bridge died");
+        dtu.send(pose.0, pose.1, pose.2)
+            .expect("the bridge keeps this peer");
+        std::thread::sleep(Duration::from_millis(50));
+        samples.extend(drain_samples(l));
+        hbs.extend(drain_heartbeats(l));
+    }
+}
+
+#[test]
+fn tcp_server_refuses_a_second_allowed_connection_while_the_first_streams() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let instance = unique_instance("peer");
+    let l = listen(&instance, "tower1");
+    let mut br = server_bridge(dir.path(), &instance, port, "");
+    let mut first = Dtu::dial(addr, &mut br);
+    let (mut samples, mut hbs) = (Vec::new(), Vec::new());
+    let origin = (LAT0, LON0, 400.0);
+    let deadline = Instant::now() + WAIT;
+    while samples.iter().filter(|s| near_origin(s)).count() < 10 {
+        assert!(
+            Instant::now() < deadline,
+            "first peer's fixes never published"
+        );
+        stream_for(
+            &mut first,
+            origin,
+            Duration::from_millis(100),
+            &l,
+            &mut br,
+            &mut samples,
+            &mut hbs,
+        );
+    }
+    let before = samples.last().unwrap().seq;
+    // The intruder: same allowed address, its own socket, 20 epochs 1 deg further
+    // north, interleaved with the first peer's.
+    let mut intruder = Dtu::dial(addr, &mut br);
+    let intruder_addr = intruder.local();
+    let mut intruder_sent = 0;
+    for _ in 0..20 {
+        if intruder.send(LAT0 + 1.0, LON0, 400.0).is_ok() {
+            intruder_sent += 1;
+        }
+        stream_for(
+            &mut first,
+            origin,
+            Duration::from_millis(50),
+            &l,
+            &mut br,
+            &mut samples,
+            &mut hbs,
+        );
+    }
+    stream_for(
+        &mut first,
+        origin,
+        Duration::from_millis(500),
+        &l,
+        &mut br,
+        &mut samples,
+        &mut hbs,
+    );
+    assert!(
+        intruder.closed_by_peer(),
+        "the bridge kept the second connection"
+    );
+    let after: Vec<_> = samples.iter().filter(|s| s.seq > before).collect();
+    assert!(
+        after.iter().filter(|s| near_origin(s)).count() >= 10,
+        "the first peer's fixes stopped being published: {} after the intruder",
+        after.len()
+    );
+    assert!(
+        samples
+            .iter()
+            .all(|s| (s.lat_deg - LAT0).abs() < 0.01 || s.lat_deg.is_nan()),
+        "an intruder fix was published ({intruder_sent} sent)"
+    );
+    check_samples(&samples, 1);
+    assert!(
+        hbs.iter().all(|h| h.health & health::PEER_TAKEOVER == 0),
+        "no takeover happened"
+    );
+    let first_addr = first.local();
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(log.contains("new connection refused"), "{log}");
+    assert!(
+        log.contains(&first_addr.to_string()),
+        "current peer named:\n{log}"
+    );
+    assert!(
+        log.contains(&intruder_addr.to_string()),
+        "new peer named:\n{log}"
+    );
+    assert!(log.contains("peer_busy_refusals=1"), "counted:\n{log}");
+    assert!(!log.contains("takeover,"), "{log}");
+}
+
+#[test]
+fn tcp_server_newcomer_takes_over_after_the_peer_is_silent_and_heartbeat_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let instance = unique_instance("takeover");
+    let l = listen(&instance, "tower1");
+    let mut br = server_bridge(dir.path(), &instance, port, "");
+    let mut first = Dtu::dial(addr, &mut br);
+    let (mut samples, mut hbs) = (Vec::new(), Vec::new());
+    let deadline = Instant::now() + WAIT;
+    while samples.iter().filter(|s| near_origin(s)).count() < 5 {
+        assert!(
+            Instant::now() < deadline,
+            "first peer's fixes never published"
+        );
+        stream_for(
+            &mut first,
+            (LAT0, LON0, 400.0),
+            Duration::from_millis(100),
+            &l,
+            &mut br,
+            &mut samples,
+            &mut hbs,
+        );
+    }
+    assert!(hbs.iter().all(|h| h.health & health::PEER_TAKEOVER == 0));
+    // The first DTU goes silent with its socket left open (a radio drop), past
+    // takeover_after_ms = 1000; then the re-dial comes, 1 m east of the first fix.
+    std::thread::sleep(Duration::from_millis(1300));
+    let first_addr = first.local();
+    let mut second = Dtu::dial(addr, &mut br);
+    let second_addr = second.local();
+    let lon2 = LON0 + 1.0 / 92_000.0;
+    let from_second = |s: &RtkSample| (s.lon_deg - lon2).abs() < 1e-7;
+    let (mut got, mut hbs2) = (Vec::new(), Vec::new());
+    let deadline = Instant::now() + WAIT;
+    while got.iter().filter(|s| from_second(s)).count() < 5
+        || !hbs2
+            .iter()
+            .any(|h: &Heartbeat| h.health & health::PEER_TAKEOVER != 0)
+    {
+        assert!(
+            Instant::now() < deadline,
+            "no takeover seen: {} samples",
+            got.len()
+        );
+        stream_for(
+            &mut second,
+            (LAT0, lon2, 400.0),
+            Duration::from_millis(100),
+            &l,
+            &mut br,
+            &mut got,
+            &mut hbs2,
+        );
+    }
+    let tk = hbs2
+        .iter()
+        .find(|h| h.health & health::PEER_TAKEOVER != 0)
+        .unwrap();
+    assert!(
+        tk.health & health::OK != 0,
+        "a takeover is reported, the link works"
+    );
+    assert!(first.closed_by_peer(), "the old socket is closed");
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(log.contains("peer takeover"), "{log}");
+    assert!(log.contains(&format!("old={first_addr}")), "{log}");
+    assert!(log.contains(&format!("new={second_addr}")), "{log}");
+    assert!(log.contains("peer_takeovers=1"), "{log}");
+}
+
+#[test]
+fn implausible_fixes_are_not_published_and_are_counted_and_flagged() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let instance = unique_instance("plaus");
+    let l = listen(&instance, "tower1");
+    let mut br = server_bridge(dir.path(), &instance, port, "");
+    let mut dtu = Dtu::dial(addr, &mut br);
+    let origin = (LAT0, LON0, 400.0);
+    let (mut samples, mut hbs) = (Vec::new(), Vec::new());
+    let deadline = Instant::now() + WAIT;
+    while samples.iter().filter(|s| near_origin(s)).count() < 10 {
+        assert!(Instant::now() < deadline, "fixes never published");
+        stream_for(
+            &mut dtu,
+            origin,
+            Duration::from_millis(100),
+            &l,
+            &mut br,
+            &mut samples,
+            &mut hbs,
+        );
+    }
+    assert!(
+        hbs.iter()
+            .all(|h| h.health & health::IMPLAUSIBLE_INPUT == 0)
+    );
+    // One fix at 1e20 m with fix 4, one 100 km north (0.9 deg) with fix 4.
+    dtu.send(LAT0, LON0, 1e20).unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    dtu.send(LAT0 + 0.9, LON0, 400.0).unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    // A receiver that stays "teleported" for 1.5 s: nothing of it is published, so
+    // the input goes stale for the kernel and the supervisor (440 ms).
+    let before = samples.len();
+    stream_for(
+        &mut dtu,
+        (LAT0 + 0.9, LON0, 400.0),
+        Duration::from_millis(1500),
+        &l,
+        &mut br,
+        &mut samples,
+        &mut hbs,
+    );
+    let during = samples.len() - before;
+    // The normal stream resumes publishing.
+    let deadline = Instant::now() + WAIT;
+    let mut resumed = 0;
+    while resumed < 10 {
+        assert!(Instant::now() < deadline, "publishing never resumed");
+        let n = samples.len();
+        stream_for(
+            &mut dtu,
+            origin,
+            Duration::from_millis(100),
+            &l,
+            &mut br,
+            &mut samples,
+            &mut hbs,
+        );
+        resumed += samples[n..].iter().filter(|s| near_origin(s)).count();
+    }
+    // Wait for the heartbeat to clear.
+    std::thread::sleep(Duration::from_millis(1200));
+    stream_for(
+        &mut dtu,
+        origin,
+        Duration::from_millis(300),
+        &l,
+        &mut br,
+        &mut samples,
+        &mut hbs,
+    );
+    for s in &samples {
+        assert!(
+            s.height_m.abs() < 1e4 || s.height_m.is_nan(),
+            "published height {}",
+            s.height_m
+        );
+        assert!(
+            (s.lat_deg - LAT0).abs() < 1e-6,
+            "published lat {}",
+            s.lat_deg
+        );
+    }
+    assert!(during <= 2, "{during} samples published while teleported");
+    check_samples(&samples, 1);
+    let flagged: Vec<_> = hbs
+        .iter()
+        .filter(|h| h.health & health::IMPLAUSIBLE_INPUT != 0)
+        .collect();
+    assert!(
+        !flagged.is_empty(),
+        "heartbeat never said IMPLAUSIBLE_INPUT"
+    );
+    assert!(
+        flagged
+            .iter()
+            .all(|h| h.health & health::DEGRADED != 0 && h.health & health::OK == 0)
+    );
+    let last = hbs.last().unwrap();
+    assert_eq!(
+        last.health & health::IMPLAUSIBLE_INPUT,
+        0,
+        "flag clears: {:#x}",
+        last.health
+    );
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert!(log.contains("implausible solution refused"), "{log}");
+    assert!(log.contains("solutions plausible again"), "{log}");
+    // One refusal of the height, 1 + ~30 of the jump; logged once per change of verdict.
+    let refused_lines = log.matches("implausible solution").count();
+    assert!(refused_lines <= 3, "{refused_lines} refusal lines:\n{log}");
+    let total: u64 = log
+        .lines()
+        .find(|l| l.contains("rtk-bridge stopped"))
+        .and_then(|l| l.split("implausible=").nth(1))
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("exit line counts refusals");
+    assert!(total >= 20, "counted {total}:\n{log}");
+    assert!(log.contains("reanchors=0"), "{log}");
+}
