@@ -61,6 +61,9 @@ pub struct ProcStatus {
     pub restarts: u32,
     pub heartbeat_age_ms: Option<u64>,
     pub exec: String,
+    /// Health bits of the newest heartbeat (`fieldctl_ipc::health`).
+    #[serde(default)]
+    pub health: Option<u32>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -7,6 +7,34 @@ use crate::control::{HistSummary, Status};
 use crate::latency::LatencyError;
 use crate::safety::SafetyState;
 
+/// Names of the heartbeat health bits set in `bits` (`fieldctl_ipc::health`), comma
+/// separated; bits this view does not know are shown in hex.
+pub fn health_names(bits: u32) -> String {
+    use fieldctl_ipc::health as h;
+    const NAMES: [(u32, &str); 10] = [
+        (h::OK, "ok"),
+        (h::DEGRADED, "degraded"),
+        (h::RT_DEGRADED, "rt-degraded"),
+        (h::OVERRUN, "overrun"),
+        (h::STALE_INPUT, "stale-input"),
+        (h::DEVICE_FAULT, "device-fault"),
+        (h::STOPPING, "stopping"),
+        (h::FORGED_SAFETY, "forged-safety"),
+        (h::IMPLAUSIBLE_INPUT, "implausible-input"),
+        (h::PEER_TAKEOVER, "peer-takeover"),
+    ];
+    let mut out: Vec<String> = NAMES
+        .iter()
+        .filter(|(b, _)| bits & b != 0)
+        .map(|(_, n)| (*n).to_string())
+        .collect();
+    let known = NAMES.iter().fold(0, |a, (b, _)| a | b);
+    if bits & !known != 0 {
+        out.push(format!("{:#x}", bits & !known));
+    }
+    out.join(", ")
+}
+
 /// The `fieldctl status` screen.
 pub fn render(st: &Status) -> String {
     let mut s = String::new();
@@ -54,6 +82,12 @@ pub fn render(st: &Status) -> String {
             p.heartbeat_age_ms.map_or("-".into(), |x| format!("{x} ms")),
             p.exec
         );
+        // Anything besides OK on the newest heartbeat, by name, on its own line so
+        // the table stays as it is (an input refusing implausible fixes, a peer
+        // takeover, a degraded link...).
+        if let Some(h) = p.health.filter(|h| h & !fieldctl_ipc::health::OK != 0) {
+            let _ = writeln!(s, "{:<14} health: {}", "", health_names(h));
+        }
     }
     if !st.inputs.is_empty() {
         let _ = writeln!(
@@ -271,6 +305,62 @@ mod tests {
         assert!(pos("END TO END") < pos("kind42"));
         let e2e = t.lines().find(|l| l.starts_with("END TO END")).unwrap();
         assert!(e2e.contains("260.000"), "{e2e}");
+    }
+
+    #[test]
+    fn health_bits_are_named_and_shown_under_their_process() {
+        use fieldctl_ipc::health as h;
+        assert_eq!(
+            health_names(h::DEGRADED | h::IMPLAUSIBLE_INPUT),
+            "degraded, implausible-input"
+        );
+        assert_eq!(health_names(h::OK | h::PEER_TAKEOVER), "ok, peer-takeover");
+        assert_eq!(health_names(1 << 20), "0x100000");
+        let proc = |name: &str, health| crate::control::ProcStatus {
+            name: name.into(),
+            kind: "bridge".into(),
+            pid: Some(7),
+            state: "running".into(),
+            restarts: 0,
+            heartbeat_age_ms: Some(10),
+            exec: "rtk-bridge".into(),
+            health,
+        };
+        let st = Status {
+            name: "t".into(),
+            instance: "i".into(),
+            machine: "irrigator".into(),
+            time_scale: 1.0,
+            budget_ms: 440.0,
+            uptime_ms: 1,
+            safety: SafetyState::SafeStopped {
+                cause: crate::safety::Cause::NotArmed,
+                since_ms: 0,
+            },
+            active: vec![],
+            processes: vec![
+                proc("rtk0", Some(h::OK)),
+                proc("rtk1", Some(h::DEGRADED | h::IMPLAUSIBLE_INPUT)),
+                proc("rtk2", Some(h::OK | h::PEER_TAKEOVER)),
+            ],
+            inputs: vec![],
+            towers: vec![],
+            kernel: None,
+            swaps: vec![],
+            kernel_latency: None,
+        };
+        let t = render(&st);
+        let lines: Vec<&str> = t.lines().collect();
+        let at = |name: &str| lines.iter().position(|l| l.starts_with(name)).unwrap();
+        assert!(!lines[at("rtk0") + 1].contains("health"), "{t}");
+        assert!(
+            lines[at("rtk1") + 1].contains("health: degraded, implausible-input"),
+            "{t}"
+        );
+        assert!(
+            lines[at("rtk2") + 1].contains("health: ok, peer-takeover"),
+            "{t}"
+        );
     }
 
     #[test]

@@ -151,6 +151,8 @@ struct Proc {
     hb: Option<Subscriber<Heartbeat>>,
     data: Option<DataSub>,
     last_hb: Option<Instant>,
+    /// Health bits of the newest heartbeat (`fieldctl status` names them).
+    last_health: Option<u32>,
     last_data: Option<Instant>,
     /// `seq` of the newest data sample (tells a replacement's samples from the old
     /// publisher's: every publisher counts from 1).
@@ -358,6 +360,7 @@ impl Supervisor {
                 hb,
                 data,
                 last_hb: None,
+                last_health: None,
                 last_data: None,
                 last_seq: 0,
                 exits: 0,
@@ -1048,6 +1051,7 @@ impl Supervisor {
                     }
                     if pids.contains(&h.pid) {
                         self.procs[i].last_hb = Some(Instant::now());
+                        self.procs[i].last_health = Some(h.health);
                         self.monitor.heartbeat(&name, now);
                         let forged =
                             (h.health & fieldctl_ipc::health::FORGED_SAFETY != 0).then(|| {
@@ -1770,6 +1774,7 @@ impl Supervisor {
                     },
                     restarts: p.backoff.restarts,
                     heartbeat_age_ms: p.last_hb.map(|t| t.elapsed().as_millis() as u64),
+                    health: p.last_health,
                     exec: p.exec.display().to_string(),
                 }
             })
