@@ -1331,6 +1331,25 @@ mod tests {
             toml::from_str("kind = \"tcp-server\"\nlisten = \"0.0.0.0:4001\"\nallowed_peers = []")
                 .unwrap();
         assert_eq!(open.validate().unwrap_err().field, "allowed_peers");
+        let server = |extra: &str| {
+            toml::from_str::<RawTransport>(&format!(
+                "kind = \"tcp-server\"\nlisten = \"0.0.0.0:4001\"\nallowed_peers = [\"10.0.0.7\"]\n{extra}"
+            ))
+            .unwrap()
+            .validate()
+        };
+        match server("").unwrap() {
+            TransportSpec::TcpServer { takeover_after, .. } => {
+                assert_eq!(takeover_after, DEFAULT_TAKEOVER_AFTER)
+            }
+            other => panic!("wrong spec {other:?}"),
+        }
+        for bad in ["takeover_after_ms = 50", "takeover_after_ms = 60001"] {
+            let e = server(bad).unwrap_err();
+            assert_eq!(e.field, "takeover_after_ms");
+            assert!(e.to_string().contains("transport.takeover_after_ms"), "{e}");
+            assert!(e.message.contains("100..=60000"), "{e}");
+        }
         let unknown =
             toml::from_str::<RawTransport>("kind = \"tcp-client\"\naddr = \"a:1\"\nretry = 3");
         assert!(unknown.is_err());

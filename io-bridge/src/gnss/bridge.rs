@@ -837,6 +837,10 @@ baud = 115200
         assert_eq!(c.link_timeout, Duration::from_millis(1000));
         assert_eq!((c.receiver.as_str(), c.id.as_str()), ("tower0", "tower0"));
         assert_eq!(c.heartbeat, Duration::from_millis(50));
+        assert_eq!(
+            c.plausibility,
+            crate::gnss::plausible::PlausibilityConfig::default()
+        );
         // A time-scaled run needs the field's clock (host-utc is K = 1 only).
         let raw = RawBridgeConfig::from_toml(&format!(
             "{CFG}\n[clock]\nsource = \"sim-field\"\nfile = \"field.clock\"\n"
@@ -863,6 +867,42 @@ baud = 115200
             .unwrap();
         assert_eq!(c.link_timeout, MIN_LINK_TIMEOUT_WALL);
         assert_eq!(c.merge.max_wait_ns, MIN_EPOCH_WAIT_WALL.as_nanos() as u64);
+    }
+
+    /// Every shipped rtk config validates and leaves `[plausibility]` at the defaults,
+    /// which fit the simulated fields (ellipsoidal height 400 m, < 1 m/s) and real ones.
+    #[test]
+    fn shipped_rtk_configs_validate_with_default_plausibility() {
+        let shipped = [
+            include_str!("../../../configs/rtk-irrigator-tower0.toml"),
+            include_str!("../../../configs/rtk-irrigator-tower1.toml"),
+            include_str!("../../../configs/rtk-irrigator-tower2.toml"),
+            include_str!("../../../configs/rtk-irrigator-tower3.toml"),
+            include_str!("../../../configs/rtk-irrigator-tower4.toml"),
+            include_str!("../../../configs/rtk-sprayer.toml"),
+            include_str!("../../../deploy/etc/fieldctl/rtk-tower0.toml"),
+            include_str!("../../../deploy/etc/fieldctl/rtk-tower1.toml"),
+            include_str!("../../../deploy/etc/fieldctl/rtk-tower2.toml"),
+            include_str!("../../../deploy/etc/fieldctl/rtk-tower3.toml"),
+            include_str!("../../../deploy/etc/fieldctl/rtk-tower4.toml"),
+        ];
+        for text in shipped {
+            let c = RawBridgeConfig::from_toml(text)
+                .and_then(|r| {
+                    r.validate(&Overrides {
+                        instance: Some("irr".into()),
+                        sim_clock: Some("field.clock".into()),
+                        ..Overrides::default()
+                    })
+                })
+                .unwrap_or_else(|e| panic!("{e}\n{text}"));
+            let p = c.plausibility;
+            assert!(p.height_min_m < 400.0 && 400.0 < p.height_max_m);
+            assert!(p.max_speed_mps >= 1.0);
+            if let TransportSpec::TcpServer { takeover_after, .. } = c.transport {
+                assert_eq!(takeover_after, crate::transport::DEFAULT_TAKEOVER_AFTER);
+            }
+        }
     }
 
     #[test]
@@ -901,6 +941,14 @@ baud = 115200
             field_of(cfg(&CFG.replace("instance = \"irr\"", ""))),
             "instance"
         );
+        assert_eq!(
+            field_of(cfg(&format!("{CFG}\n[plausibility]\nmax_speed_mps = 0\n"))),
+            "plausibility.max_speed_mps"
+        );
+        assert!(matches!(
+            cfg(&format!("{CFG}\n[plausibility]\nmax_speed = 1\n")),
+            Err(ConfigError::Parse(_))
+        ));
         assert!(matches!(
             cfg(&CFG.replace("tower_id = 0", "tower_id = 0\ncolour = 1")),
             Err(ConfigError::Parse(_))
