@@ -601,8 +601,8 @@ impl Plausibility {
         let dt_s = dt_ms * 1e-3;
         let distance_m = distance_m(la, loa, lb, lob);
         let allowed_m = cfg.max_speed_mps * dt_s + cfg.jump_margin_m;
-        // `!(<=)` so a NaN distance (cannot happen with finite inputs) is refused too.
-        if !(distance_m <= allowed_m) {
+        // A NaN distance (cannot happen with finite inputs) is refused too.
+        if distance_m.is_nan() || distance_m > allowed_m {
             return Err(Implausible::Jump {
                 distance_m,
                 allowed_m,
