@@ -33,7 +33,8 @@
 //!    fractions of the ground speed need proportionally more authority at higher speed.
 //! 5. **Faults.** A tower without a valid, fresh sample, a tower whose estimated speed
 //!    stays below `stuck_ratio` of its modelled speed for `stuck_time` (a stuck drive), or
-//!    a sample further than `max_innovation` from its prediction (the drive does not do
+//!    samples whose normalised innovation squared exceeds a chi-square quantile of the
+//!    estimated measurement noise, singly or summed over a persistence window (the drive does not do
 //!    what the model says), or an estimated sync error beyond `max_sync` stops every
 //!    drive (0 Hz) with the reason.
 //!
@@ -56,6 +57,8 @@ const TOWERS: usize = MAX_SUB_TOWERS + 1;
 const DRIVES: usize = MAX_SUB_TOWERS + 2;
 /// History length of the per-tower prediction (ticks).
 const HIST: usize = 64;
+/// Longest NIS persistence window (samples).
+pub const MAX_NIS_WINDOW: usize = 64;
 
 /// Parameters of [`ImprovedLaw`], SI.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -90,8 +93,25 @@ pub struct ImprovedParams {
     pub max_bias: f64,
     /// Oldest usable sample, s.
     pub max_age: f64,
-    /// Largest accepted |sample - prediction| along the path, m.
-    pub max_innovation: f64,
+    /// Prior per-axis standard deviation of an RTK fixed position, m: the measurement
+    /// noise assumed until the innovations have estimated it.
+    pub noise_sigma: f64,
+    /// Bounds of the estimated measurement noise σ, m (the estimate is clamped).
+    pub noise_sigma_min: f64,
+    pub noise_sigma_max: f64,
+    /// Time constant of the running innovation-variance estimate, s.
+    pub noise_tau: f64,
+    /// Process part of S: the drive model's speed is uncertain by this fraction of the
+    /// set speed (soft ground, slip) ...
+    pub speed_sigma_frac: f64,
+    /// ... over this horizon (about the bias estimate's settling time), s. S gains
+    /// (speed_sigma_frac · |m_k| · speed_horizon_s)².
+    pub speed_horizon_s: f64,
+    /// NIS persistence window, samples, 1..=[`MAX_NIS_WINDOW`].
+    pub nis_window: usize,
+    /// False-alarm probability of the NIS tests per window (and of the single-sample
+    /// gross test per sample) under the estimated noise, (0, 0.01].
+    pub nis_p: f64,
     /// Estimated |sync error| that stops the machine, m.
     pub max_sync: f64,
     /// A drive is stuck when its estimated speed is below this fraction of its model...
@@ -121,7 +141,14 @@ impl ImprovedParams {
             max_lateral_int: 5.0,
             max_bias: 0.08,
             max_age: 1.5,
-            max_innovation: 0.08,
+            noise_sigma: 0.02,
+            noise_sigma_min: 0.005,
+            noise_sigma_max: 0.06,
+            noise_tau: 120.0,
+            speed_sigma_frac: 0.1,
+            speed_horizon_s: 5.0,
+            nis_window: 10,
+            nis_p: 1e-9,
             max_sync: 0.30,
             stuck_ratio: 0.3,
             stuck_time: 10.0,
@@ -150,12 +177,59 @@ impl ImprovedParams {
         chk("max_lateral_int", self.max_lateral_int, 0.0, 1e6)?;
         chk("max_bias", self.max_bias, 0.0, 10.0)?;
         chk("max_age", self.max_age, 1e-3, 60.0)?;
-        chk("max_innovation", self.max_innovation, 1e-3, 100.0)?;
+        chk("noise_sigma_min", self.noise_sigma_min, 1e-4, 1.0)?;
+        chk(
+            "noise_sigma_max",
+            self.noise_sigma_max,
+            self.noise_sigma_min,
+            1.0,
+        )?;
+        chk(
+            "noise_sigma",
+            self.noise_sigma,
+            self.noise_sigma_min,
+            self.noise_sigma_max,
+        )?;
+        chk("noise_tau", self.noise_tau, 1.0, 3600.0)?;
+        chk("speed_sigma_frac", self.speed_sigma_frac, 0.0, 10.0)?;
+        chk("speed_horizon_s", self.speed_horizon_s, 0.0, 600.0)?;
+        chk(
+            "nis_window",
+            self.nis_window as f64,
+            1.0,
+            MAX_NIS_WINDOW as f64,
+        )?;
+        chk("nis_p", self.nis_p, 1e-15, 0.01)?;
         chk("max_sync", self.max_sync, 1e-3, 100.0)?;
         chk("stuck_ratio", self.stuck_ratio, 0.0, 1.0)?;
         chk("stuck_time", self.stuck_time, 1e-3, 3600.0)?;
         Ok(())
     }
+}
+
+/// Chi-square 1-dof quantile at upper-tail probability 1e-3.
+const CHI2_1_P1E3: f64 = 10.828;
+
+/// Upper-tail standard normal quantile z with P(Z > z) = p, p in (0, 0.5]
+/// (Abramowitz & Stegun 26.2.23, |error| < 4.5e-4).
+fn normal_upper_quantile(p: f64) -> f64 {
+    let t = libm::sqrt(-2.0 * libm::log(p));
+    t - (2.515517 + 0.802853 * t + 0.010328 * t * t)
+        / (1.0 + 1.432788 * t + 0.189269 * t * t + 0.001308 * t * t * t)
+}
+
+/// Chi-square quantile with `k` degrees of freedom at upper-tail probability `p`: the
+/// exact z² for k = 1 (two-sided normal tail), Wilson-Hilferty for k ≥ 2.
+pub fn chi2_quantile(k: usize, p: f64) -> f64 {
+    if k <= 1 {
+        let z = normal_upper_quantile(p / 2.0);
+        return z * z;
+    }
+    let k = k as f64;
+    let z = normal_upper_quantile(p);
+    let c = 2.0 / (9.0 * k);
+    let b = 1.0 - c + z * libm::sqrt(c);
+    k * b * b * b
 }
 
 fn chk(field: &'static str, value: f64, min: f64, max: f64) -> Result<(), ParamError> {
@@ -180,8 +254,16 @@ pub use crate::machine::TowerSample;
 pub enum ImprovedFault {
     /// A tower's pose is unusable.
     Tower { index: usize, reason: TowerFault },
-    /// A sample disagrees with the drive model by more than `max_innovation`, m.
-    ModelMismatch { index: usize, innovation: f64 },
+    /// Tower `index`'s samples disagree with the drive model beyond the noise: the
+    /// normalised innovation squared (single sample, or summed over the persistence
+    /// window) exceeded its chi-square quantile. `innovation` is the last sample's, m;
+    /// `nis` the statistic that tripped and `limit` its quantile.
+    ModelMismatch {
+        index: usize,
+        innovation: f64,
+        nis: f64,
+        limit: f64,
+    },
     /// A drive does not move the tower as commanded.
     DriveStuck { drive: usize },
     /// Estimated sync error beyond the limit, m.
@@ -235,6 +317,17 @@ pub struct ImprovedLaw {
     omega: f64,
     /// ∫ e_l dt, m·s.
     lat_int: f64,
+    /// Running estimate of the innovation variance S per tower, m².
+    s_hat: [f64; TOWERS],
+    /// Ring of the last NIS values per tower and their sum.
+    nis_ring: [[f64; MAX_NIS_WINDOW]; TOWERS],
+    nis_sum: [f64; TOWERS],
+    nis_head: [usize; TOWERS],
+    /// Samples seen per tower (saturating).
+    n_samples: [u32; TOWERS],
+    /// Chi-square quantiles: single sample (1 dof) and window (`nis_window` dof).
+    gate_one: f64,
+    gate_window: f64,
 }
 
 impl ImprovedLaw {
@@ -264,7 +357,31 @@ impl ImprovedLaw {
             initialised: false,
             omega: 0.0,
             lat_int: 0.0,
+            s_hat: [Self::s_prior(&p); TOWERS],
+            nis_ring: [[0.0; MAX_NIS_WINDOW]; TOWERS],
+            nis_sum: [0.0; TOWERS],
+            nis_head: [0; TOWERS],
+            n_samples: [0; TOWERS],
+            gate_one: chi2_quantile(1, p.nis_p),
+            gate_window: chi2_quantile(p.nis_window, p.nis_p),
         })
+    }
+
+    /// Innovation variance S = H P Hᵀ + R of the prior noise: with the α-β observer at
+    /// steady state (P = α R / (1 - α) of the one-step prediction, H = 1) this is
+    /// R / (1 - α).
+    fn s_prior(p: &ImprovedParams) -> f64 {
+        p.noise_sigma * p.noise_sigma / (1.0 - p.alpha.min(0.99))
+    }
+
+    /// Estimated per-axis measurement noise σ of tower k, m (from its innovations).
+    pub fn noise_sigma(&self, k: usize) -> f64 {
+        libm::sqrt(self.s_hat[k] * (1.0 - self.p.alpha.min(0.99)))
+    }
+
+    /// Chi-square quantiles of the single-sample and the windowed NIS test.
+    pub fn nis_limits(&self) -> (f64, f64) {
+        (self.gate_one, self.gate_window)
     }
 
     pub fn params(&self) -> &ImprovedParams {
@@ -298,6 +415,15 @@ impl ImprovedLaw {
             initialised: false,
             omega: 0.0,
             lat_int: 0.0,
+            // The receivers' noise is not a property of the motion: the estimate
+            // survives a re-arm; the persistence windows start empty.
+            s_hat: self.s_hat,
+            nis_ring: [[0.0; MAX_NIS_WINDOW]; TOWERS],
+            nis_sum: [0.0; TOWERS],
+            nis_head: [0; TOWERS],
+            n_samples: [0; TOWERS],
+            gate_one: self.gate_one,
+            gate_window: self.gate_window,
         };
     }
 
@@ -446,18 +572,58 @@ impl ImprovedLaw {
                 let gap = (epoch - self.last_epoch[k]).clamp(1e-3, 5.0);
                 self.last_epoch[k] = epoch;
                 let innov = t.x - self.x_at(k, epoch);
-                if libm::fabs(innov) > self.p.max_innovation {
-                    // The tower is not where its drive model puts it: a stuck or
-                    // spinning drive (or a jump of the receiver). Never drive on it.
+                // Normalised innovation squared against the estimated innovation
+                // variance S (docs/control.md, "The drive-model gate").
+                // Process part from the set speed (not the tower's own command, which a
+                // stuck tower's catching-up would inflate).
+                let q = self.p.speed_sigma_frac * libm::fabs(v_s) * self.p.speed_horizon_s;
+                let nis = innov * innov / (self.s_hat[k] + q * q);
+                let w = self.p.nis_window;
+                let h = self.nis_head[k];
+                self.nis_sum[k] += nis - self.nis_ring[k][h];
+                self.nis_ring[k][h] = nis;
+                self.nis_head[k] = (h + 1) % w;
+                self.n_samples[k] = self.n_samples[k].saturating_add(1);
+                // The windowed sum is recomputed now and then so rounding cannot drift.
+                if h == 0 {
+                    self.nis_sum[k] = self.nis_ring[k][..w].iter().sum();
+                }
+                let trip = if nis > self.gate_one {
+                    Some((nis, self.gate_one))
+                } else if self.n_samples[k] as usize >= w && self.nis_sum[k] > self.gate_window {
+                    Some((self.nis_sum[k], self.gate_window))
+                } else {
+                    None
+                };
+                if let Some((stat, limit)) = trip {
+                    // The tower is not where its drive model puts it, beyond what the
+                    // measurement noise explains: a stuck or spinning drive (or a jump
+                    // of the receiver). Never drive on it.
                     self.halt();
                     return Ok(self.stopped(
                         ImprovedFault::ModelMismatch {
                             index: k,
                             innovation: innov,
+                            nis: stat,
+                            limit,
                         },
                         0.0,
                         0.0,
                     ));
+                }
+                // Running innovation variance (exponentially weighted over `noise_tau`,
+                // clamped to the σ bounds). A sample the single-sample test calls
+                // unlikely (p < 1e-3) does not feed it, so a fault cannot widen its own
+                // gate quickly.
+                if nis < CHI2_1_P1E3 {
+                    let a = (gap / self.p.noise_tau).min(1.0);
+                    let q = 1.0 - self.p.alpha.min(0.99);
+                    let (lo, hi) = (
+                        self.p.noise_sigma_min * self.p.noise_sigma_min / q,
+                        self.p.noise_sigma_max * self.p.noise_sigma_max / q,
+                    );
+                    self.s_hat[k] =
+                        (self.s_hat[k] + a * (innov * innov - self.s_hat[k])).clamp(lo, hi);
                 }
                 self.xh[k] += self.p.alpha * innov;
                 // Shift the stored history too so later innovations are consistent.
@@ -607,6 +773,18 @@ impl IrrigatorLaw for ImprovedLaw {
 
     fn reset(&mut self) {
         ImprovedLaw::reset(self);
+    }
+
+    /// The law stops on its estimated sync error (`max_sync`); the controller's check
+    /// of the raw measured difference x_i - x_0 is a backstop, widened by the
+    /// single-sample gate's z times the estimated σ of that difference, so that noise
+    /// alone (p = `nis_p` per sample) cannot trip it.
+    fn measured_sync_margin(&self, index: usize) -> f64 {
+        if index == 0 || index > self.p.n_towers {
+            return 0.0;
+        }
+        let (s0, si) = (self.noise_sigma(0), self.noise_sigma(index));
+        libm::sqrt(self.gate_one) * libm::sqrt(s0 * s0 + si * si)
     }
 }
 

@@ -15,3 +15,4 @@ pub mod report;
 pub mod scenario;
 pub mod sprayer;
 pub mod svg;
+pub mod sweep;

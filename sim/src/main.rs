@@ -67,6 +67,44 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Run a matrix of irrigator variants of a base scenario over seeds; one line per
+    /// cell: completion rate, true max |sync| range, stop causes (docs/simulator.md,
+    /// "Sweeps").
+    Sweep {
+        /// Base irrigator scenario TOML (everything the matrix does not set).
+        #[arg(long, default_value = "sim/scenarios/irrigator-1.5.toml")]
+        base: PathBuf,
+        /// Towers including the main tower (sub-towers = towers - 1), comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "2,7,13,16")]
+        towers: Vec<usize>,
+        /// Tower spacing, m.
+        #[arg(long, value_delimiter = ',', default_value = "40,60")]
+        spacing: Vec<f64>,
+        /// Set speed, m/min.
+        #[arg(long, value_delimiter = ',', default_value = "0.5,1.2,3.0")]
+        speed: Vec<f64>,
+        /// RTK fixed position noise per axis, cm.
+        #[arg(long, value_delimiter = ',', default_value = "1.4,2.0")]
+        noise_cm: Vec<f64>,
+        /// Link delay range min-max, s (sensor and command links), comma separated ranges.
+        #[arg(long, value_delimiter = ',', default_value = "0.05-0.4")]
+        delay: Vec<String>,
+        /// Control laws.
+        #[arg(long, value_delimiter = ',', default_value = "paper,improved")]
+        law: Vec<String>,
+        /// Seeds per cell (seed, seed + 1, ...).
+        #[arg(long, default_value_t = 10)]
+        seeds: usize,
+        /// First seed (default: the base scenario's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Run length, m.
+        #[arg(long, default_value_t = 40.0)]
+        distance_m: f64,
+        /// Worker threads.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+    },
 }
 
 /// Write the report to stdout; a closed pipe (`fieldsim ... | head`) is not an error.
@@ -86,6 +124,24 @@ fn main() -> std::process::ExitCode {
 fn try_main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Sweep {
+            base,
+            towers,
+            spacing,
+            speed,
+            noise_cm,
+            delay,
+            law,
+            seeds,
+            seed,
+            distance_m,
+            jobs,
+        } => {
+            return sweep_main(
+                &base, &towers, &spacing, &speed, &noise_cm, &delay, &law, seeds, seed, distance_m,
+                jobs,
+            );
+        }
         Cmd::Field {
             config,
             run_dir,
@@ -170,6 +226,105 @@ fn try_main() -> Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn sweep_main(
+    base: &std::path::Path,
+    towers: &[usize],
+    spacing: &[f64],
+    speed: &[f64],
+    noise_cm: &[f64],
+    delay: &[String],
+    law: &[String],
+    seeds: usize,
+    seed: Option<u64>,
+    distance_m: f64,
+    jobs: usize,
+) -> Result<()> {
+    use fieldctl_sim::sweep::{self, Cell};
+    let sc = Scenario::load(base)?;
+    let Machine::Irrigator(irr) = &sc.machine else {
+        bail!("--base {}: not an irrigator scenario", base.display());
+    };
+    if !(distance_m.is_finite() && (0.1..=10_000.0).contains(&distance_m)) {
+        bail!("--distance-m {distance_m}: allowed 0.1 ..= 10000");
+    }
+    let mut delays = Vec::new();
+    for d in delay {
+        let (a, b) = d
+            .split_once('-')
+            .with_context(|| format!("--delay {d}: expected MIN-MAX, s"))?;
+        let (a, b): (f64, f64) = (a.trim().parse()?, b.trim().parse()?);
+        if !(a.is_finite() && b.is_finite() && 0.0 <= a && a <= b && b <= 5.0) {
+            bail!("--delay {d}: need 0 <= MIN <= MAX <= 5 s");
+        }
+        delays.push((a, b));
+    }
+    let mut cells = Vec::new();
+    for &t in towers {
+        if !(2..=65).contains(&t) {
+            bail!("--towers {t}: allowed 2 ..= 65 (main tower + 1..=64 sub-towers)");
+        }
+        for &l in spacing {
+            for &v in speed {
+                for &nz in noise_cm {
+                    for &(d0, d1) in &delays {
+                        for name in law {
+                            cells.push(Cell {
+                                sub_towers: t - 1,
+                                spacing_m: l,
+                                speed_m_per_min: v,
+                                noise_m: nz / 100.0,
+                                delay_min_s: d0,
+                                delay_max_s: d1,
+                                law: IrrigatorVariant::parse("--law", name)?,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let seed0 = seed.unwrap_or(sc.seed);
+    emit(&format!(
+        "sweep of {} ({} cells x {seeds} seeds from {seed0}, {distance_m} m)\n{}\n",
+        base.display(),
+        cells.len(),
+        sweep::HEADER
+    ))?;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(vec![None; cells.len()]);
+    let printed = std::sync::Mutex::new(0usize);
+    std::thread::scope(|s| -> Result<()> {
+        let mut handles = Vec::new();
+        for _ in 0..jobs.clamp(1, 64) {
+            handles.push(s.spawn(|| -> Result<()> {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(cell) = cells.get(i) else {
+                        return Ok(());
+                    };
+                    let r = sweep::run_cell(irr, cell, distance_m, seed0, seeds)?;
+                    let mut res = results.lock().expect("sweep results");
+                    res[i] = Some(r);
+                    // Print in matrix order as cells complete.
+                    let mut p = printed.lock().expect("sweep printer");
+                    while *p < res.len() {
+                        let Some(r) = &res[*p] else { break };
+                        emit(&format!("{}\n", sweep::row(&cells[*p], r)))?;
+                        *p += 1;
+                    }
+                }
+            }));
+        }
+        for h in handles {
+            h.join()
+                .map_err(|_| anyhow::anyhow!("sweep worker panicked"))??;
+        }
+        Ok(())
+    })?;
     Ok(())
 }
 

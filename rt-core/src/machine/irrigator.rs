@@ -214,6 +214,14 @@ pub trait IrrigatorLaw {
     fn step(&mut self, input: &IrrigatorInput, dt: f64) -> Result<IrrigatorOutput, StepError>;
     /// Forget all state.
     fn reset(&mut self);
+    /// Extra margin, m, the controller's *measured* sync limit allows sub-tower `index`
+    /// (1-based) beyond its limit. A law that checks the limit on its own filtered
+    /// estimate (`crate::improved`) returns a noise-derived margin, so the raw check
+    /// stays a backstop that measurement noise cannot trip; the default is none.
+    fn measured_sync_margin(&self, index: usize) -> f64 {
+        let _ = index;
+        0.0
+    }
 }
 
 #[cfg(feature = "std")]
@@ -226,6 +234,9 @@ impl<L: IrrigatorLaw + ?Sized> IrrigatorLaw for std::boxed::Box<L> {
     }
     fn reset(&mut self) {
         (**self).reset()
+    }
+    fn measured_sync_margin(&self, index: usize) -> f64 {
+        (**self).measured_sync_margin(index)
     }
 }
 
@@ -449,7 +460,13 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
         for (index, t) in input.towers.iter().enumerate().skip(1) {
             let e_s = t.x - main.x;
             // invalid or non-finite samples are the law's to refuse
-            if t.valid && e_s.is_finite() && libm::fabs(e_s) > limit {
+            let margin = self.law.measured_sync_margin(index);
+            let margin = if margin.is_finite() && margin > 0.0 {
+                margin
+            } else {
+                0.0
+            };
+            if t.valid && e_s.is_finite() && libm::fabs(e_s) > limit + margin {
                 return Some(StopReason::SyncLimit { index, e_s });
             }
         }

@@ -1,0 +1,180 @@
+//! Scenario sweeps: one base irrigator scenario, varied programmatically over a matrix
+//! of machine size, spacing, speed, RTK noise, link delay and control law, each cell run
+//! over N seeds. `fieldsim sweep` prints one line per cell (docs/simulator.md, "Sweeps").
+//!
+//! A variant keeps everything of the base scenario that the matrix does not set: gains,
+//! drive ramps, slip walk, imbalance, outages, the sync limit. The per-sub-tower lists
+//! are re-fitted to the variant's tower count: initial offsets repeat the base pattern,
+//! a soft patch or a stuck drive on a tower the variant does not have moves to its
+//! outermost sub-tower. The time limit is recomputed from the variant's distance and
+//! speed (2 × nominal + 120 s) unless the sweep sets one.
+
+use crate::irrigator;
+use crate::law::LawError;
+use crate::scenario::{IrrigatorScenario, IrrigatorVariant};
+use std::collections::BTreeMap;
+
+/// One cell of the matrix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cell {
+    pub sub_towers: usize,
+    pub spacing_m: f64,
+    pub speed_m_per_min: f64,
+    /// RTK fixed position noise per axis, m.
+    pub noise_m: f64,
+    /// Link delay range (sensor and command links), s.
+    pub delay_min_s: f64,
+    pub delay_max_s: f64,
+    pub law: IrrigatorVariant,
+}
+
+/// The base scenario varied into `cell`, over `distance_m`.
+pub fn variant(base: &IrrigatorScenario, cell: &Cell, distance_m: f64) -> IrrigatorScenario {
+    let mut sc = base.clone();
+    let n = cell.sub_towers;
+    sc.sub_towers = n;
+    sc.spacing_m = cell.spacing_m;
+    sc.speed_mps = cell.speed_m_per_min / 60.0;
+    sc.distance_m = distance_m;
+    sc.time_limit_s = 2.0 * distance_m / sc.speed_mps + 120.0;
+    sc.rtk.position_sigma_m = cell.noise_m;
+    sc.link.sensor_min_s = cell.delay_min_s;
+    sc.link.sensor_max_s = cell.delay_max_s;
+    sc.link.command_min_s = cell.delay_min_s;
+    sc.link.command_max_s = cell.delay_max_s;
+    sc.variant = cell.law;
+    let pattern = if base.initial_offset_m.is_empty() {
+        vec![0.0]
+    } else {
+        base.initial_offset_m.clone()
+    };
+    sc.initial_offset_m = (0..n).map(|i| pattern[i % pattern.len()]).collect();
+    for p in &mut sc.patches {
+        p.tower = p.tower.min(n);
+    }
+    for s in &mut sc.stuck {
+        s.tower = s.tower.min(n);
+    }
+    for o in &mut sc.outages {
+        o.tower = o.tower.min(n);
+    }
+    sc
+}
+
+/// What a cell's seeds gave.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CellResult {
+    pub seeds: usize,
+    pub completed: usize,
+    /// Largest true max |e_s,i| over the seeds, m (as the report counts it).
+    pub max_sync_m: f64,
+    /// Smallest per-seed true max |e_s,i|, m.
+    pub min_max_sync_m: f64,
+    /// Stop cause (its kind, without figures) → count.
+    pub causes: BTreeMap<String, usize>,
+    /// Earliest and latest stop time over the stopped seeds, s.
+    pub stop_times_s: Option<(f64, f64)>,
+}
+
+/// The kind of a stop reason, without its figures: `Supervision(ModelMismatch { .. })`
+/// → `ModelMismatch`, `SyncLimit { index: 3, .. }` → `SyncLimit`, `tower 2: stale` kept.
+pub fn cause_kind(reason: &str) -> String {
+    let r = reason.strip_prefix("Supervision(").unwrap_or(reason);
+    let end = r.find([' ', '{', '(', ')']).unwrap_or(r.len());
+    if r.starts_with("tower ") {
+        return r.to_string();
+    }
+    r[..end].to_string()
+}
+
+/// Run `cell` for seeds `seed0 .. seed0 + seeds`.
+pub fn run_cell(
+    base: &IrrigatorScenario,
+    cell: &Cell,
+    distance_m: f64,
+    seed0: u64,
+    seeds: usize,
+) -> Result<CellResult, LawError> {
+    let sc = variant(base, cell, distance_m);
+    let mut r = CellResult {
+        seeds,
+        min_max_sync_m: f64::INFINITY,
+        ..CellResult::default()
+    };
+    for s in 0..seeds as u64 {
+        let run = irrigator::run(&sc, seed0 + s, cell.law)?;
+        let rep = &run.report;
+        let m = rep.max_sync();
+        r.max_sync_m = r.max_sync_m.max(m);
+        r.min_max_sync_m = r.min_max_sync_m.min(m);
+        if rep.info.completed {
+            r.completed += 1;
+        } else {
+            let why = rep.info.stop_reason.as_deref().unwrap_or("unknown");
+            *r.causes.entry(cause_kind(why)).or_default() += 1;
+            if let Some(t) = rep.info.stop_time_s {
+                let (lo, hi) = r.stop_times_s.unwrap_or((t, t));
+                r.stop_times_s = Some((lo.min(t), hi.max(t)));
+            }
+        }
+    }
+    if seeds == 0 {
+        r.min_max_sync_m = 0.0;
+    }
+    Ok(r)
+}
+
+/// Header of [`row`].
+pub const HEADER: &str = "towers spacing_m speed_m_min noise_cm delay_s        law       done  max|sync|_cm          stops";
+
+/// One table line for a cell.
+pub fn row(cell: &Cell, r: &CellResult) -> String {
+    let causes = if r.causes.is_empty() {
+        "-".to_string()
+    } else {
+        r.causes
+            .iter()
+            .map(|(k, v)| format!("{k}×{v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let times = match r.stop_times_s {
+        Some((a, b)) => format!(" at {a:.0}-{b:.0} s"),
+        None => String::new(),
+    };
+    format!(
+        "{:>6} {:>9.0} {:>11.1} {:>8.1} {:>4.2}-{:<4.2} {:>10} {:>4}/{:<4} {:>5.1}-{:<6.1}  {}{}",
+        cell.sub_towers + 1,
+        cell.spacing_m,
+        cell.speed_m_per_min,
+        cell.noise_m * 100.0,
+        cell.delay_min_s,
+        cell.delay_max_s,
+        cell.law.as_str(),
+        r.completed,
+        r.seeds,
+        r.min_max_sync_m * 100.0,
+        r.max_sync_m * 100.0,
+        causes,
+        times
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cause_kinds_drop_the_figures() {
+        assert_eq!(
+            cause_kind("Supervision(ModelMismatch { index: 3, innovation: 0.08 })"),
+            "ModelMismatch"
+        );
+        assert_eq!(
+            cause_kind("SyncLimit { index: 2, e_s: 0.151 }"),
+            "SyncLimit"
+        );
+        assert_eq!(cause_kind("tower 2: stale"), "tower 2: stale");
+        assert_eq!(cause_kind("time limit 300 s reached"), "time");
+    }
+}
