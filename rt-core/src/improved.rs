@@ -970,6 +970,131 @@ mod tests {
     }
 
     #[test]
+    fn chi_square_quantiles_match_the_tables() {
+        // Tabulated: chi2(1) 10.828 at 1e-3, 23.928 at 1e-6; chi2(10) 29.588 at 1e-3,
+        // 47.05 (approx.) at 1e-6.
+        assert!((chi2_quantile(1, 1e-3) - 10.828).abs() < 0.05);
+        assert!((chi2_quantile(1, 1e-6) - 23.928).abs() < 0.1);
+        assert!((chi2_quantile(10, 1e-3) - 29.588).abs() < 0.3);
+        assert!((chi2_quantile(10, 1e-6) - 47.05).abs() < 1.0);
+        assert!(chi2_quantile(10, 1e-9) > chi2_quantile(10, 1e-6));
+    }
+
+    /// Deterministic standard normal samples (LCG + Box-Muller).
+    struct Gauss(u64);
+    impl Gauss {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+        fn next(&mut self) -> f64 {
+            let (u, v) = (self.uniform(), self.uniform());
+            libm::sqrt(-2.0 * libm::log(u)) * libm::cos(core::f64::consts::TAU * v)
+        }
+    }
+
+    /// Towers that move exactly as the drive model says, sampled at 2 Hz with
+    /// `sigma` per-axis noise; `jump` adds a one-off offset to tower 2 at sample 2000.
+    fn noisy_run(sigma: f64, samples: usize, jump: f64) -> Option<(usize, ImprovedFault)> {
+        noisy_law(sigma, samples, jump).0
+    }
+
+    fn noisy_law(
+        sigma: f64,
+        samples: usize,
+        jump: f64,
+    ) -> (Option<(usize, ImprovedFault)>, ImprovedLaw) {
+        let mut law = ImprovedLaw::new(ImprovedParams::seed000(4, 0.01)).unwrap();
+        let mut g = Gauss(7);
+        let dt = 0.1;
+        let mut truth = [0.0f64; 5];
+        let mut speeds = [0.0f64; 6];
+        let mut s = samples_at(&truth, 0.0);
+        for k in 0..samples * 5 {
+            for i in 0..5 {
+                let v = if i == 0 {
+                    0.5 * (speeds[0] + speeds[1])
+                } else {
+                    speeds[i + 1]
+                };
+                truth[i] += v * dt;
+            }
+            if k % 5 == 0 {
+                s = samples_at(&truth, 0.0);
+                for t in s.iter_mut() {
+                    t.x += sigma * g.next();
+                }
+                if k / 5 == 2000 {
+                    s[2].x += jump;
+                }
+            } else {
+                for t in s.iter_mut() {
+                    t.age += dt;
+                }
+            }
+            let out = law.step(&s, V, dt).unwrap();
+            if let Some(f) = out.fault {
+                return (Some((k / 5, f)), law);
+            }
+            for d in 0..6 {
+                speeds[d] = law.map.command_speed(&out.freq[d]).unwrap();
+            }
+        }
+        (None, law)
+    }
+
+    fn samples_at(xs: &[f64; 5], age: f64) -> [TowerSample; 5] {
+        samples(xs, age)
+    }
+
+    #[test]
+    fn ordinary_noise_never_trips_the_gate_but_a_receiver_jump_does() {
+        // 2 cm per axis: the innovation σ is ~2.1 cm, so a fixed 8 cm gate (3.8 σ) trips
+        // about once in 7000 samples; here are 5 × 6000.
+        assert_eq!(noisy_run(0.02, 6000, 0.0), None);
+        assert_eq!(noisy_run(0.014, 6000, 0.0), None);
+        // A 40 cm jump of one receiver is a mismatch at once.
+        match noisy_run(0.02, 2100, 0.4) {
+            Some((
+                2000,
+                ImprovedFault::ModelMismatch {
+                    index: 2,
+                    nis,
+                    limit,
+                    ..
+                },
+            )) => {
+                assert!(nis > limit)
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_noise_estimate_follows_the_receivers_within_its_bounds() {
+        let (fault, law) = noisy_law(0.01, 4000, 0.0);
+        assert_eq!(fault, None);
+        for k in 0..5 {
+            let sg = law.noise_sigma(k);
+            assert!(sg > 0.007 && sg < 0.014, "tower {k}: σ̂ = {sg}");
+        }
+        let p = ImprovedParams {
+            noise_sigma_max: 0.001,
+            ..ImprovedParams::seed000(4, 0.01)
+        };
+        assert!(matches!(
+            ImprovedLaw::new(p),
+            Err(ParamError {
+                field: "noise_sigma_max",
+                ..
+            })
+        ));
+    }
+
+    #[test]
     fn runs_behind_the_common_interface_and_latch() {
         use crate::machine::{IrrigatorController, IrrigatorInput, StopReason};
         let law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();

@@ -1,0 +1,94 @@
+//! The improved law under ordinary RTK noise (issue 12, item 3): noise never stops it,
+//! a stuck drive, a dead receiver and a runaway sync error still do, a soft patch does
+//! not. Variants are built from the shipped 1.5 m/min scenario with `sweep::variant`.
+
+use fieldctl_sim::irrigator::run;
+use fieldctl_sim::scenario::{IrrigatorScenario, IrrigatorVariant, Machine, Scenario};
+use fieldctl_sim::sweep::{self, Cell};
+
+fn base(extra_before_sensor: &str) -> (IrrigatorScenario, u64) {
+    let path = format!(
+        "{}/scenarios/irrigator-1.5.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let text = std::fs::read_to_string(path).unwrap().replace(
+        "[irrigator.sensor]",
+        &format!("{extra_before_sensor}\n[irrigator.sensor]"),
+    );
+    let sc = Scenario::from_toml(&text).unwrap();
+    match sc.machine {
+        Machine::Irrigator(i) => (i, sc.seed),
+        _ => panic!("not an irrigator scenario"),
+    }
+}
+
+/// The issue's case: 7 towers at 45 m, 1.2 m/min, 2 cm per axis, 0.05-0.38 s links.
+fn seven_towers(speed_m_per_min: f64) -> Cell {
+    Cell {
+        sub_towers: 6,
+        spacing_m: 45.0,
+        speed_m_per_min,
+        noise_m: 0.02,
+        delay_min_s: 0.05,
+        delay_max_s: 0.38,
+        law: IrrigatorVariant::Improved,
+    }
+}
+
+#[test]
+fn improved_law_completes_seven_towers_at_2cm_noise() {
+    // The fixed 8 cm innovation gate stopped every one of these seeds on ModelMismatch
+    // within 20 m (22-627 s).
+    let (b, seed) = base("");
+    let r = sweep::run_cell(&b, &seven_towers(1.2), 20.0, seed, 3).unwrap();
+    assert_eq!(r.completed, 3, "{:?}", r.causes);
+    assert!(r.max_sync_m < 0.08, "true max sync {} m", r.max_sync_m);
+}
+
+#[test]
+fn stuck_drive_under_2cm_noise_is_caught_within_seconds() {
+    let (b, seed) = base("[[irrigator.disturbance.stuck]]\ntower = 3\nat_s = 200.0\n");
+    let sc = sweep::variant(&b, &seven_towers(1.2), 40.0);
+    for s in seed..seed + 2 {
+        let r = run(&sc, s, IrrigatorVariant::Improved).unwrap().report;
+        let why = r.info.stop_reason.as_deref().unwrap_or("completed");
+        assert!(
+            ["ModelMismatch", "DriveStuck", "SyncLimit"]
+                .iter()
+                .any(|k| why.contains(k)),
+            "{why}"
+        );
+        let t = r.info.stop_time_s.unwrap();
+        assert!(t > 200.0 && t < 210.0, "stopped at {t} s: {why}");
+        // Measured 11-16 cm at the decision for 2 cm noise at 1.2 m/min.
+        assert!(r.max_sync() < 0.18, "{} m at the stop", r.max_sync());
+    }
+}
+
+#[test]
+fn dead_receiver_under_2cm_noise_stops_the_machine() {
+    let (b, seed) = base("");
+    let mut sc = sweep::variant(&b, &seven_towers(1.2), 20.0);
+    sc.outages.push(fieldctl_sim::scenario::Outage {
+        tower: 2,
+        from_s: 300.0,
+        to_s: 1e5,
+        fix: fieldctl_sim::scenario::FixKind::None,
+    });
+    let r = run(&sc, seed, IrrigatorVariant::Improved).unwrap().report;
+    let why = r.info.stop_reason.as_deref().unwrap();
+    assert!(why.starts_with("tower 2"), "{why}");
+    let t = r.info.stop_time_s.unwrap();
+    assert!(t > 300.0 && t < 302.5, "stopped at {t} s");
+}
+
+#[test]
+fn soft_patch_is_ridden_through_at_3_m_min_and_2cm_noise() {
+    // The outermost sub-tower loses 30 % of its speed for 6 m (20-26 m) at the top
+    // speed: the drive model is wrong for a while, the bias estimate takes it up.
+    let (mut b, seed) = base("");
+    b.patches[0].speed_factor = 0.7;
+    let r = sweep::run_cell(&b, &seven_towers(3.0), 30.0, seed, 2).unwrap();
+    assert_eq!(r.completed, 2, "{:?}", r.causes);
+    assert!(r.max_sync_m < 0.25, "true max sync {} m", r.max_sync_m);
+}
