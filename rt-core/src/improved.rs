@@ -1095,6 +1095,20 @@ mod tests {
     }
 
     #[test]
+    fn measured_sync_backstop_is_widened_by_the_estimated_noise() {
+        let (fault, law) = noisy_law(0.02, 3000, 0.0);
+        assert_eq!(fault, None);
+        // z (6.1 at p = 1e-9) · √2 · σ̂ (~2 cm): a raw 2 cm-per-axis difference cannot
+        // reach the measured limit plus this; a lost estimator still can.
+        for i in 1..=4 {
+            let m = IrrigatorLaw::measured_sync_margin(&law, i);
+            assert!(m > 0.10 && m < 0.30, "sub-tower {i}: margin {m}");
+        }
+        assert_eq!(IrrigatorLaw::measured_sync_margin(&law, 0), 0.0);
+        assert_eq!(IrrigatorLaw::measured_sync_margin(&law, 5), 0.0);
+    }
+
+    #[test]
     fn runs_behind_the_common_interface_and_latch() {
         use crate::machine::{IrrigatorController, IrrigatorInput, StopReason};
         let law = ImprovedLaw::new(ImprovedParams::seed000(4, 10.0)).unwrap();

@@ -165,6 +165,47 @@ mod tests {
     use super::*;
 
     #[test]
+    fn variants_refit_the_per_tower_lists() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scenarios/irrigator-1.5.toml"
+        ))
+        .unwrap();
+        let crate::scenario::Machine::Irrigator(b) =
+            crate::scenario::Scenario::from_toml(&text).unwrap().machine
+        else {
+            panic!("not an irrigator")
+        };
+        let cell = Cell {
+            sub_towers: 1,
+            spacing_m: 60.0,
+            speed_m_per_min: 3.0,
+            noise_m: 0.02,
+            delay_min_s: 0.05,
+            delay_max_s: 0.4,
+            law: IrrigatorVariant::Improved,
+        };
+        let v = variant(&b, &cell, 10.0);
+        assert_eq!(v.sub_towers, 1);
+        assert_eq!(v.initial_offset_m, vec![b.initial_offset_m[0]]);
+        assert_eq!(v.patches[0].tower, 1, "the patch moves to the outer tower");
+        assert_eq!(v.rtk.position_sigma_m, 0.02);
+        assert_eq!((v.link.sensor_max_s, v.link.command_min_s), (0.4, 0.05));
+        assert!((v.speed_mps - 0.05).abs() < 1e-12);
+        assert!((v.time_limit_s - (2.0 * 10.0 / 0.05 + 120.0)).abs() < 1e-9);
+        let v = variant(
+            &b,
+            &Cell {
+                sub_towers: 9,
+                ..cell
+            },
+            10.0,
+        );
+        assert_eq!(v.initial_offset_m.len(), 9);
+        assert_eq!(v.initial_offset_m[4], b.initial_offset_m[0]);
+    }
+
+    #[test]
     fn cause_kinds_drop_the_figures() {
         assert_eq!(
             cause_kind("Supervision(ModelMismatch { index: 3, innovation: 0.08 })"),
