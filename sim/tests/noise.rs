@@ -60,8 +60,9 @@ fn stuck_drive_under_2cm_noise_is_caught_within_seconds() {
         );
         let t = r.info.stop_time_s.unwrap();
         assert!(t > 200.0 && t < 210.0, "stopped at {t} s: {why}");
-        // Measured 11-16 cm at the decision for 2 cm noise at 1.2 m/min.
-        assert!(r.max_sync() < 0.18, "{} m at the stop", r.max_sync());
+        // Measured 11-16 cm at the decision for 2 cm noise at 1.2 m/min; with the
+        // ramp-down counted (reports until standstill) still inside the field limit.
+        assert!(r.max_sync() <= 0.30, "{} m", r.max_sync());
     }
 }
 
