@@ -18,7 +18,8 @@
 
 use crate::law::{self, LawError, Obs};
 use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, VfdRamp, stream};
-use crate::report::{IrrigatorReport, Stats, TimeRow};
+use crate::record::{Progress, Recorder, Sinks};
+use crate::report::{IrrigatorReport, Stats, TimeRow, write_irrigator_row};
 use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant};
 
 /// True state of one tower.
@@ -148,14 +149,33 @@ impl IrrigatorPlant {
 #[derive(Debug, Clone)]
 pub struct IrrigatorRun {
     pub report: IrrigatorReport,
+    /// The time series, decimated to at most the sinks' `plot_rows` rows (the whole
+    /// series went to the CSV sink, if any), the final state last.
     pub series: Vec<TimeRow>,
+    /// Rows recorded over the run (= rows written to the CSV sink).
+    pub rows_recorded: u64,
+    /// Most rows held in memory at any time.
+    pub max_rows_retained: usize,
 }
 
-/// Run the scenario with a control variant (overrides the file's variant).
+/// Run the scenario with a control variant (overrides the file's variant), keeping
+/// a bounded series and no CSV.
 pub fn run(
     sc: &IrrigatorScenario,
     seed: u64,
     variant: IrrigatorVariant,
+) -> Result<IrrigatorRun, LawError> {
+    run_with(sc, seed, variant, Sinks::default())
+}
+
+/// [`run`] with the rows streamed to `sinks.csv` (without header, see
+/// [`crate::report::irrigator_csv_header`]) and progress on stderr. Memory is bounded
+/// whatever the run length.
+pub fn run_with(
+    sc: &IrrigatorScenario,
+    seed: u64,
+    variant: IrrigatorVariant,
+    sinks: Sinks<'_>,
 ) -> Result<IrrigatorRun, LawError> {
     let n = sc.sub_towers;
     let towers = n + 1;
@@ -203,7 +223,9 @@ pub fn run(
     let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
     let ctl_dt = steps_per_tick as f64 * dt;
     let mut stats = IrrigatorStats::new(n);
-    let mut series = Vec::new();
+    let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
+    let mut max_retained = 0usize;
+    let mut progress = Progress::new(sinks.progress_every);
     let mut stop_reason: Option<String> = None;
     let mut stop_time: Option<f64> = None;
     let mut stopped_at_x: Option<f64> = None;
@@ -309,21 +331,28 @@ pub fn run(
                 stats.add(e_l, e_th, &poses);
             }
             if ticks % 5 == 1 || finished {
-                series.push(TimeRow {
-                    t,
-                    x: poses.iter().map(|p| p.x).collect(),
-                    y: poses.iter().map(|p| p.y).collect(),
-                    e_l,
-                    e_theta: e_th,
-                    e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-                    cmd_hz: hz.clone(),
-                    out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-                });
+                series.record(
+                    TimeRow {
+                        t,
+                        x: poses.iter().map(|p| p.x).collect(),
+                        y: poses.iter().map(|p| p.y).collect(),
+                        e_l,
+                        e_theta: e_th,
+                        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+                        cmd_hz: hz.clone(),
+                        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+                    },
+                    |r, w| write_irrigator_row(w, r),
+                );
+                max_retained = max_retained.max(series.retained());
             }
             if plant.main.x >= sc.distance_m && !finished {
                 finished = true;
             }
         }
+        progress.tick(t, || {
+            format!("irrigator x0 = {:.1} / {} m", plant.main.x, sc.distance_m)
+        });
         let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
             && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
         if (finished || stop_reason.is_some()) && all_still {
@@ -339,16 +368,25 @@ pub fn run(
     }
     let final_t = k as f64 * dt;
     let poses = plant.poses();
-    series.push(TimeRow {
-        t: final_t,
-        x: poses.iter().map(|p| p.x).collect(),
-        y: poses.iter().map(|p| p.y).collect(),
-        e_l: poses[0].y,
-        e_theta: wrap(poses[0].heading),
-        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-        cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
-        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-    });
+    series.record(
+        TimeRow {
+            t: final_t,
+            x: poses.iter().map(|p| p.x).collect(),
+            y: poses.iter().map(|p| p.y).collect(),
+            e_l: poses[0].y,
+            e_theta: wrap(poses[0].heading),
+            e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+            cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
+            out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+        },
+        |r, w| write_irrigator_row(w, r),
+    );
+    max_retained = max_retained.max(series.retained());
+    let rows_recorded = series.rows();
+    let (series, csv_error) = series.finish();
+    if let Some(e) = csv_error {
+        return Err(LawError::Io(e.to_string()));
+    }
     let report = stats.finish(IrrigatorRunInfo {
         variant,
         speed_mps: sc.speed_mps,
@@ -362,7 +400,12 @@ pub fn run(
         stopped_at_x_m: stopped_at_x,
         final_x_m: poses.iter().map(|p| p.x).collect(),
     });
-    Ok(IrrigatorRun { report, series })
+    Ok(IrrigatorRun {
+        report,
+        series,
+        rows_recorded,
+        max_rows_retained: max_retained,
+    })
 }
 
 fn wrap(a: f64) -> f64 {

@@ -14,6 +14,8 @@ use crate::scenario::{IrrigatorScenario, IrrigatorVariant};
 pub enum LawError {
     #[error("controller parameters rejected: {0}")]
     Params(String),
+    #[error("writing the time series: {0}")]
+    Io(String),
 }
 
 /// The newest sample the controller holds for one tower.

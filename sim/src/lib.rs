@@ -11,6 +11,7 @@ pub mod field;
 pub mod irrigator;
 pub mod law;
 pub mod models;
+pub mod record;
 pub mod report;
 pub mod scenario;
 pub mod sprayer;

@@ -3,9 +3,11 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use fieldctl_sim::record::Sinks;
 use fieldctl_sim::scenario::{IrrigatorVariant, Machine, Scenario};
 use fieldctl_sim::sprayer::SprayerLawKind;
 use fieldctl_sim::{irrigator, report, sprayer, svg};
+use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -33,6 +35,9 @@ enum Cmd {
         /// Write an SVG plot of trajectories and errors.
         #[arg(long, value_name = "FILE")]
         svg: Option<PathBuf>,
+        /// No progress lines on stderr (a long run prints one every 5 s of wall time).
+        #[arg(long)]
+        quiet: bool,
     },
     /// Run the emulated field: the plant in scaled wall time behind device emulators on
     /// ptys / TCP, until the configured experiment ends; prints the accuracy report.
@@ -107,15 +112,44 @@ fn try_main() -> Result<()> {
             json,
             csv,
             svg: svg_path,
+            quiet,
         } => {
             let sc = Scenario::load(&scenario)?;
+            // The CSV is written as the run goes (bounded memory, docs/simulator.md).
+            let mut csv_out = match &csv {
+                Some(p) => Some(std::io::BufWriter::new(
+                    std::fs::File::create(p)
+                        .with_context(|| format!("creating {}", p.display()))?,
+                )),
+                None => None,
+            };
+            let progress_every = (!quiet).then(|| std::time::Duration::from_secs(5));
+            let csv_ctx = || {
+                format!(
+                    "writing {}",
+                    csv.as_ref()
+                        .map_or(String::new(), |p| p.display().to_string())
+                )
+            };
             match &sc.machine {
                 Machine::Irrigator(irr) => {
                     let v = match variant.as_deref() {
                         Some(s) => IrrigatorVariant::parse("--variant", s)?,
                         None => irr.variant,
                     };
-                    let run = irrigator::run(irr, sc.seed, v)?;
+                    if let Some(w) = csv_out.as_mut() {
+                        w.write_all(
+                            report::irrigator_csv_header(irr.sub_towers + 1, irr.sub_towers + 2)
+                                .as_bytes(),
+                        )
+                        .with_context(csv_ctx)?;
+                    }
+                    let sinks = Sinks {
+                        csv: csv_out.as_mut().map(|w| w as &mut dyn Write),
+                        progress_every,
+                        ..Sinks::default()
+                    };
+                    let run = irrigator::run_with(irr, sc.seed, v, sinks).with_context(csv_ctx)?;
                     if json {
                         emit(&format!(
                             "{}\n",
@@ -123,10 +157,6 @@ fn try_main() -> Result<()> {
                         ))?;
                     } else {
                         emit(&run.report.to_text(&sc.name))?;
-                    }
-                    if let Some(p) = csv {
-                        std::fs::write(&p, report::irrigator_csv(&run.series))
-                            .with_context(|| format!("writing {}", p.display()))?;
                     }
                     if let Some(p) = svg_path {
                         std::fs::write(&p, svg::irrigator_svg(&sc.name, &run.series))
@@ -139,8 +169,20 @@ fn try_main() -> Result<()> {
                             "--variant applies to irrigator scenarios only (a sprayer run compares pid and neuron)"
                         );
                     }
-                    let pid = sprayer::run(spr, sc.seed, SprayerLawKind::Pid)?;
-                    let neuron = sprayer::run(spr, sc.seed, SprayerLawKind::Neuron)?;
+                    if let Some(w) = csv_out.as_mut() {
+                        w.write_all(report::SPRAYER_CSV_HEADER.as_bytes())
+                            .with_context(csv_ctx)?;
+                    }
+                    let mut one = |law| {
+                        let sinks = Sinks {
+                            csv: csv_out.as_mut().map(|w| w as &mut dyn Write),
+                            progress_every,
+                            ..Sinks::default()
+                        };
+                        sprayer::run_with(spr, sc.seed, law, sinks).with_context(csv_ctx)
+                    };
+                    let pid = one(SprayerLawKind::Pid)?;
+                    let neuron = one(SprayerLawKind::Neuron)?;
                     let rep = report::SprayerReport {
                         ground: spr.ground,
                         shape: spr.shape,
@@ -158,10 +200,6 @@ fn try_main() -> Result<()> {
                         emit(&rep.to_text(&sc.name))?;
                     }
                     let runs = [&rep.pid, &rep.neuron];
-                    if let Some(p) = csv {
-                        std::fs::write(&p, report::sprayer_csv(&runs))
-                            .with_context(|| format!("writing {}", p.display()))?;
-                    }
                     if let Some(p) = svg_path {
                         std::fs::write(&p, svg::sprayer_svg(&sc.name, &runs))
                             .with_context(|| format!("writing {}", p.display()))?;

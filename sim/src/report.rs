@@ -247,38 +247,48 @@ impl IrrigatorReport {
     }
 }
 
-/// CSV of an irrigator time series.
-pub fn irrigator_csv(series: &[TimeRow]) -> String {
-    let mut s = String::new();
-    let Some(first) = series.first() else {
-        return s;
-    };
-    let n = first.x.len();
-    s.push_str("t_s,e_l_m,e_theta_rad");
-    for i in 0..n {
+/// CSV header of an irrigator time series for `towers` towers and `drives` drives.
+pub fn irrigator_csv_header(towers: usize, drives: usize) -> String {
+    let mut s = String::from("t_s,e_l_m,e_theta_rad");
+    for i in 0..towers {
         let _ = write!(s, ",x{i}_m,y{i}_m");
     }
-    for i in 1..n {
+    for i in 1..towers {
         let _ = write!(s, ",e_s{i}_m");
     }
-    for k in 0..first.cmd_hz.len() {
+    for k in 0..drives {
         let _ = write!(s, ",cmd{k}_hz,out{k}_hz");
     }
     s.push('\n');
-    for r in series {
-        let _ = write!(s, "{},{},{}", r.t, r.e_l, r.e_theta);
-        for i in 0..n {
-            let _ = write!(s, ",{},{}", r.x[i], r.y[i]);
-        }
-        for e in &r.e_s {
-            let _ = write!(s, ",{e}");
-        }
-        for k in 0..r.cmd_hz.len() {
-            let _ = write!(s, ",{},{}", r.cmd_hz[k], r.out_hz[k]);
-        }
-        s.push('\n');
-    }
     s
+}
+
+/// One CSV line of an irrigator time series (see [`irrigator_csv_header`]).
+pub fn write_irrigator_row(w: &mut dyn std::io::Write, r: &TimeRow) -> std::io::Result<()> {
+    write!(w, "{},{},{}", r.t, r.e_l, r.e_theta)?;
+    for (x, y) in r.x.iter().zip(&r.y) {
+        write!(w, ",{x},{y}")?;
+    }
+    for e in &r.e_s {
+        write!(w, ",{e}")?;
+    }
+    for (c, o) in r.cmd_hz.iter().zip(&r.out_hz) {
+        write!(w, ",{c},{o}")?;
+    }
+    writeln!(w)
+}
+
+/// CSV of an irrigator time series held in memory (header and every row).
+pub fn irrigator_csv(series: &[TimeRow]) -> String {
+    let Some(first) = series.first() else {
+        return String::new();
+    };
+    let mut out = irrigator_csv_header(first.x.len(), first.cmd_hz.len()).into_bytes();
+    for r in series {
+        // writing into a Vec cannot fail
+        let _ = write_irrigator_row(&mut out, r);
+    }
+    String::from_utf8(out).unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -549,35 +559,46 @@ impl SprayerReport {
     }
 }
 
-/// CSV of both sprayer runs (column `law`).
+/// CSV header of the sprayer time series (column `law`).
+pub const SPRAYER_CSV_HEADER: &str = "law,t_s,x_m,y_m,theta_rad,segment,kind,state,pump,d_m,steer_lf_rad,steer_lr_rad,steer_rr_rad,steer_rf_rad,speed_lf_mps,speed_lr_mps,speed_rr_mps,speed_rf_mps\n";
+
+/// One CSV line of a sprayer run (see [`SPRAYER_CSV_HEADER`]).
+pub fn write_sprayer_row(
+    w: &mut dyn std::io::Write,
+    law: crate::sprayer::SprayerLawKind,
+    row: &crate::sprayer::SprayerRow,
+) -> std::io::Result<()> {
+    write!(
+        w,
+        "{},{},{},{},{},{},{:?},{:?},{},{}",
+        law_name(law),
+        row.t,
+        row.x,
+        row.y,
+        row.theta,
+        row.segment,
+        row.kind,
+        row.state,
+        u8::from(row.pump),
+        row.d
+    )?;
+    for a in row.steer {
+        write!(w, ",{a}")?;
+    }
+    for v in row.speed {
+        write!(w, ",{v}")?;
+    }
+    writeln!(w)
+}
+
+/// CSV of both sprayer runs' kept series (column `law`).
 pub fn sprayer_csv(runs: &[&SprayerRun]) -> String {
-    let mut s = String::from(
-        "law,t_s,x_m,y_m,theta_rad,segment,kind,state,pump,d_m,steer_lf_rad,steer_lr_rad,steer_rr_rad,steer_rf_rad,speed_lf_mps,speed_lr_mps,speed_rr_mps,speed_rf_mps\n",
-    );
+    let mut out = SPRAYER_CSV_HEADER.as_bytes().to_vec();
     for r in runs {
         for row in &r.series {
-            let _ = write!(
-                s,
-                "{},{},{},{},{},{},{:?},{:?},{},{}",
-                law_name(r.law),
-                row.t,
-                row.x,
-                row.y,
-                row.theta,
-                row.segment,
-                row.kind,
-                row.state,
-                u8::from(row.pump),
-                row.d
-            );
-            for a in row.steer {
-                let _ = write!(s, ",{a}");
-            }
-            for v in row.speed {
-                let _ = write!(s, ",{v}");
-            }
-            s.push('\n');
+            // writing into a Vec cannot fail
+            let _ = write_sprayer_row(&mut out, r.law, row);
         }
     }
-    s
+    String::from_utf8(out).unwrap_or_default()
 }

@@ -25,7 +25,8 @@
 //! segment the controller is on, collected per route segment.
 
 use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, stream};
-use crate::report::Stats;
+use crate::record::{Progress, Recorder, Sinks};
+use crate::report::{Stats, write_sprayer_row};
 use crate::scenario::{FieldShape, FixKind, SlipWalk, SprayerScenario};
 use rt_core::control::{NeuronGains, NeuronParams, PaperGains, PidGains};
 use rt_core::job::JobState;
@@ -44,6 +45,8 @@ pub enum SprayerError {
     Config(String),
     #[error("sprayer plant: {0}")]
     Plant(String),
+    #[error("writing the time series: {0}")]
+    Io(String),
 }
 
 /// Which law steers (both run on the same plant and seed for Tables 4-5).
@@ -257,7 +260,11 @@ pub struct SprayerRun {
     pub stop_time_s: Option<f64>,
     pub sim_time_s: f64,
     pub segments: Vec<SegmentStats>,
+    /// The time series, decimated to at most the sinks' `plot_rows` rows (the whole
+    /// series went to the CSV sink, if any), the final state last.
     pub series: Vec<SprayerRow>,
+    /// Rows recorded over the run (= rows written to the CSV sink).
+    pub rows_recorded: u64,
     /// Ticks with the pump on while the controller was on a line change.
     pub pump_on_in_line_change: u64,
     /// Ticks the controller held the wheels because the steering had not arrived.
@@ -305,11 +312,22 @@ impl SprayerRun {
     }
 }
 
-/// Run the scenario with one law.
+/// Run the scenario with one law, keeping a bounded series and no CSV.
 pub fn run(
     sc: &SprayerScenario,
     seed: u64,
     law: SprayerLawKind,
+) -> Result<SprayerRun, SprayerError> {
+    run_with(sc, seed, law, Sinks::default())
+}
+
+/// [`run`] with the rows streamed to `sinks.csv` (without header, see
+/// [`crate::report::SPRAYER_CSV_HEADER`]) and progress on stderr; bounded memory.
+pub fn run_with(
+    sc: &SprayerScenario,
+    seed: u64,
+    law: SprayerLawKind,
+    sinks: Sinks<'_>,
 ) -> Result<SprayerRun, SprayerError> {
     let route = route(sc)?;
     let segs: Vec<_> = route.segments().to_vec();
@@ -366,7 +384,8 @@ pub fn run(
             ticks: 0,
         })
         .collect();
-    let mut series = Vec::new();
+    let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
+    let mut progress = Progress::new(sinks.progress_every);
     let mut pump_on_in_line_change = 0;
     let mut waiting_ticks = 0;
     let mut ran = false;
@@ -443,21 +462,32 @@ pub fn run(
                 stop_reason = ctl.cause().map(|c| format!("{c:?}"));
             }
             if ticks % 2 == 1 || state == JobState::Stop {
-                series.push(SprayerRow {
-                    t,
-                    x: p.x,
-                    y: p.y,
-                    theta: p.theta,
-                    segment: seg,
-                    kind: segs[seg].kind,
-                    state,
-                    pump: out.pump,
-                    d,
-                    steer: plant.wheels.map(|w| w.angle),
-                    speed: plant.wheels.map(|w| w.speed),
-                });
+                series.record(
+                    SprayerRow {
+                        t,
+                        x: p.x,
+                        y: p.y,
+                        theta: p.theta,
+                        segment: seg,
+                        kind: segs[seg].kind,
+                        state,
+                        pump: out.pump,
+                        d,
+                        steer: plant.wheels.map(|w| w.angle),
+                        speed: plant.wheels.map(|w| w.speed),
+                    },
+                    |r, w| write_sprayer_row(w, law, r),
+                );
             }
         }
+        progress.tick(t, || {
+            format!(
+                "sprayer law {}, segment {} of {}",
+                law_name(law),
+                ctl.segment_index() + 1,
+                segs.len()
+            )
+        });
         if state == JobState::Stop && plant.still() {
             break;
         }
@@ -470,6 +500,11 @@ pub fn run(
         }
     }
     let completed = stop_reason.as_deref() == Some("Done");
+    let rows_recorded = series.rows();
+    let (series, csv_error) = series.finish();
+    if let Some(e) = csv_error {
+        return Err(SprayerError::Io(e.to_string()));
+    }
     Ok(SprayerRun {
         law,
         completed,
@@ -479,6 +514,7 @@ pub fn run(
         sim_time_s: k as f64 * dt,
         segments,
         series,
+        rows_recorded,
         pump_on_in_line_change,
         waiting_ticks,
         route: segs

@@ -150,3 +150,53 @@ fn stuck_drive_stops_either_law_before_the_field_limit() {
         assert!(e3 <= 0.30, "{v}: ended {e3} m out of line");
     }
 }
+
+#[test]
+fn long_run_keeps_a_bounded_series_and_streams_every_csv_row() {
+    use fieldctl_sim::irrigator::run_with;
+    use fieldctl_sim::record::Sinks;
+    use fieldctl_sim::report::irrigator_csv_header;
+    let (sc, seed) = irrigator(&scenario_text("0.5"));
+    // Everything kept (the old behaviour), as the reference.
+    let whole = run_with(
+        &sc,
+        seed,
+        IrrigatorVariant::Paper,
+        Sinks {
+            plot_rows: usize::MAX,
+            ..Sinks::default()
+        },
+    )
+    .unwrap();
+    let rows = whole.series.len() as u64;
+    assert_eq!(whole.rows_recorded, rows);
+    assert!(rows > 5_000, "{rows} rows: not a long run");
+    // Streamed: at most 64 rows in memory, every row in the CSV.
+    let mut csv = irrigator_csv_header(sc.sub_towers + 1, sc.sub_towers + 2).into_bytes();
+    let r = run_with(
+        &sc,
+        seed,
+        IrrigatorVariant::Paper,
+        Sinks {
+            csv: Some(&mut csv),
+            plot_rows: 64,
+            ..Sinks::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        r.max_rows_retained <= 64,
+        "{} rows held",
+        r.max_rows_retained
+    );
+    assert!(r.series.len() <= 64 && r.series.len() >= 32);
+    assert_eq!(r.rows_recorded, rows);
+    let csv = String::from_utf8(csv).unwrap();
+    assert_eq!(csv.lines().count() as u64, rows + 1);
+    assert_eq!(csv, irrigator_csv(&whole.series));
+    // The decimated series spans the run and ends on the final state.
+    assert_eq!(r.series.first(), whole.series.first());
+    assert_eq!(r.series.last(), whole.series.last());
+    // Statistics stream: the report does not depend on what is kept.
+    assert_eq!(r.report.to_json(), whole.report.to_json());
+}
