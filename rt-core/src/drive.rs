@@ -119,6 +119,139 @@ impl DriveParams {
     }
 }
 
+impl DriveParams {
+    /// A drive given by a measured table of (frequency Hz, ground speed m/min) points,
+    /// like seed 000 Table 1 through its reducer and wheel: 2..=8 points, strictly
+    /// increasing in both, speeds > 0; interpolated linearly, and from the first point
+    /// linearly down to 0 at 0 Hz. The drive runs from the first point's frequency up
+    /// to `max_hz` (which must lie within the table; 0 = the table's last point).
+    /// Errors name `table` (index of the offending point) or `max_hz`.
+    pub fn from_table(points: &[(f64, f64)], max_hz: f64) -> Result<Self, DriveError> {
+        if !(2..=MAX_BREAKPOINTS).contains(&points.len()) {
+            return Err(DriveError::OutOfRange {
+                field: "table",
+                value: points.len() as f64,
+                min: 2.0,
+                max: MAX_BREAKPOINTS as f64,
+            });
+        }
+        let mut bp = [Breakpoint { hz: 0.0, rpm: 0.0 }; MAX_BREAKPOINTS];
+        for (i, &(hz, mpm)) in points.iter().enumerate() {
+            if !hz.is_finite() || !mpm.is_finite() {
+                return Err(DriveError::NonFinite { field: "table" });
+            }
+            if hz <= 0.0 || mpm <= 0.0 || (i > 0 && (hz <= bp[i - 1].hz || mpm <= bp[i - 1].rpm)) {
+                return Err(DriveError::NotMonotonic { index: i });
+            }
+            // Wheel of diameter 1/π m on a 1:1 reducer: 1 "r/min" = 1 m/min.
+            bp[i] = Breakpoint { hz, rpm: mpm };
+        }
+        let (lo, hi) = (points[0].0, points[points.len() - 1].0);
+        let f_max = if max_hz == 0.0 { hi } else { max_hz };
+        range("max_hz", f_max, lo, hi)?;
+        if f_max <= lo {
+            return Err(DriveError::OutOfRange {
+                field: "max_hz",
+                value: f_max,
+                min: lo,
+                max: hi,
+            });
+        }
+        let v_min = rpm_to_mps(points[0].1, 1.0, 1.0 / PI);
+        Ok(Self {
+            points: bp,
+            n_points: points.len(),
+            reducer_ratio: 1.0,
+            wheel_diameter_m: 1.0 / PI,
+            f_min_hz: lo,
+            f_max_hz: f_max,
+            stop_speed_mps: 0.5 * v_min,
+            allow_reverse: true,
+        })
+    }
+
+    /// A drive given by its gear train: motor r/min per Hz, reducer ratio (motor turns
+    /// per wheel turn) and wheel diameter, so v = hz · rpm_per_hz / ratio · π d / 60
+    /// m/s, run from min(6 Hz, max_hz / 2) to `max_hz`. Errors name
+    /// `motor_rpm_per_hz`, `ratio`, `wheel_diameter_m` or `max_hz`.
+    pub fn from_gear(
+        motor_rpm_per_hz: f64,
+        ratio: f64,
+        wheel_diameter_m: f64,
+        max_hz: f64,
+    ) -> Result<Self, DriveError> {
+        range("motor_rpm_per_hz", motor_rpm_per_hz, 1e-3, 1000.0)?;
+        range("ratio", ratio, 1e-3, 10_000.0)?;
+        range("wheel_diameter_m", wheel_diameter_m, 1e-3, 10.0)?;
+        range("max_hz", max_hz, 1.0, 400.0)?;
+        let f_min = (0.5 * max_hz).min(6.0);
+        let mut points = [Breakpoint { hz: 0.0, rpm: 0.0 }; MAX_BREAKPOINTS];
+        points[0] = Breakpoint {
+            hz: f_min,
+            rpm: f_min * motor_rpm_per_hz,
+        };
+        points[1] = Breakpoint {
+            hz: max_hz,
+            rpm: max_hz * motor_rpm_per_hz,
+        };
+        let v_min = rpm_to_mps(points[0].rpm, ratio, wheel_diameter_m);
+        Ok(Self {
+            points,
+            n_points: 2,
+            reducer_ratio: ratio,
+            wheel_diameter_m,
+            f_min_hz: f_min,
+            f_max_hz: max_hz,
+            stop_speed_mps: 0.5 * v_min,
+            allow_reverse: true,
+        })
+    }
+
+    /// These parameters with the highest run frequency set to `max_hz` (the VFD's
+    /// maximum-frequency parameter), capped at the curve's last point: above f_min,
+    /// at most 400 Hz. Error names `max_hz`.
+    pub fn with_max_hz(mut self, max_hz: f64) -> Result<Self, DriveError> {
+        range("max_hz", max_hz, 0.0, 400.0)?;
+        let last = self.points[self.n_points.clamp(1, MAX_BREAKPOINTS) - 1].hz;
+        let f = max_hz.min(last);
+        if f <= self.f_min_hz {
+            return Err(DriveError::OutOfRange {
+                field: "max_hz",
+                value: max_hz,
+                min: self.f_min_hz,
+                max: 400.0,
+            });
+        }
+        self.f_max_hz = f;
+        Ok(self)
+    }
+
+    /// Whether two drives have the same curve, reducer and wheel (their frequency
+    /// limits may differ).
+    pub fn same_curve(&self, other: &Self) -> bool {
+        let n = self.n_points.min(MAX_BREAKPOINTS);
+        self.n_points == other.n_points
+            && self.points[..n] == other.points[..n]
+            && self.reducer_ratio == other.reducer_ratio
+            && self.wheel_diameter_m == other.wheel_diameter_m
+    }
+}
+
+/// Fraction of each drive's top speed kept free for correction when planning the set
+/// speed ([`plan_speed_limit`]).
+pub const PLAN_HEADROOM: f64 = 0.1;
+
+/// Highest set speed (m/s) that leaves every drive `headroom` (a fraction in [0, 1))
+/// of its top speed v(f_max) to correct with: min over the drives of
+/// v_max · (1 − headroom). This is how the drives' limits enter planning: the main
+/// tower is never asked for a speed some tower cannot follow with margin.
+pub fn plan_speed_limit(maps: &[DriveMap], headroom: f64) -> f64 {
+    let h = headroom.clamp(0.0, 0.99);
+    maps.iter()
+        .map(|m| m.speed_range().1 * (1.0 - h))
+        .fold(f64::INFINITY, f64::min)
+}
+
 fn rpm_to_mps(gear_rpm: f64, ratio: f64, d: f64) -> f64 {
     PI * d * gear_rpm / (60.0 * ratio)
 }

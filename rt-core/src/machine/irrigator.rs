@@ -320,21 +320,60 @@ pub struct PaperLaw {
     params: IrrigatorParams,
     path: PathLaw,
     cascade: SubTowerCascade,
-    main_map: DriveMap,
-    sub_map: DriveMap,
+    /// Main tower left, right.
+    main_maps: [DriveMap; 2],
+    /// Sub-tower i at index i − 1.
+    sub_maps: Vec<DriveMap, MAX_SUB_TOWERS>,
 }
 
 impl PaperLaw {
     /// Build from parameters; every field is validated.
     pub fn new(params: IrrigatorParams) -> Result<Self, ConfigError> {
         params.validate()?;
+        let main = DriveMap::new(params.main_drive)?;
+        let sub = DriveMap::new(params.sub_drive)?;
+        let mut sub_maps = Vec::new();
+        for _ in 0..params.cascade.n_towers {
+            // n_towers <= MAX_SUB_TOWERS (validated)
+            let _ = sub_maps.push(sub);
+        }
         Ok(Self {
             params,
             path: PathLaw::new(params.path)?,
             cascade: SubTowerCascade::new(params.cascade)?,
-            main_map: DriveMap::new(params.main_drive)?,
-            sub_map: DriveMap::new(params.sub_drive)?,
+            main_maps: [main, main],
+            sub_maps,
         })
+    }
+
+    /// Give every drive its own map (from config): main tower left and right, and
+    /// sub-tower i at `subs[i − 1]` (exactly N of them).
+    pub fn with_drives(
+        mut self,
+        main_left: DriveParams,
+        main_right: DriveParams,
+        subs: &[DriveParams],
+    ) -> Result<Self, ConfigError> {
+        if subs.len() != self.params.cascade.n_towers {
+            return Err(ConfigError::Param(ParamError {
+                field: "drives",
+                value: subs.len() as f64,
+                min: self.params.cascade.n_towers as f64,
+                max: self.params.cascade.n_towers as f64,
+            }));
+        }
+        self.main_maps = [DriveMap::new(main_left)?, DriveMap::new(main_right)?];
+        self.sub_maps.clear();
+        for p in subs {
+            let _ = self.sub_maps.push(DriveMap::new(*p)?);
+        }
+        Ok(self)
+    }
+
+    /// The drive maps in drive-id order (0 main left, 1 main right, 1 + i sub-tower
+    /// i), e.g. for [`crate::drive::plan_speed_limit`].
+    pub fn drive_maps(&self) -> impl Iterator<Item = &DriveMap> {
+        self.main_maps.iter().chain(self.sub_maps.iter())
     }
 
     /// The parameters in use.
@@ -371,22 +410,22 @@ impl IrrigatorLaw for PaperLaw {
             },
             dt,
         )?;
-        out.main_left = drive_command(&self.main_map, path.v_left)?;
-        out.main_right = drive_command(&self.main_map, path.v_right)?;
+        out.main_left = drive_command(&self.main_maps[0], path.v_left)?;
+        out.main_right = drive_command(&self.main_maps[1], path.v_right)?;
         let mut drive_sat = out.main_left.freq.saturated != Saturation::None
             || out.main_right.freq.saturated != Saturation::None;
         // Inputs are the same finite values and dt the path law accepted, so the
         // cascade cannot refuse them, and its speeds are finite, so the drive map
         // cannot either; a refusal is still passed on, never papered over.
         let mut map_err = None;
-        let sub_map = &self.sub_map;
+        let sub_maps = &self.sub_maps;
         let sub = &mut out.sub;
         let casc_sat =
             self.cascade.step_each(
                 path.v0,
                 &out.errors.sync,
                 dt,
-                |_, v, _| match drive_command(sub_map, v) {
+                |i, v, _| match drive_command(&sub_maps[i], v) {
                     Ok(d) => {
                         drive_sat |= d.freq.saturated != Saturation::None;
                         let _ = sub.push(d);
@@ -417,6 +456,7 @@ pub struct IrrigatorController<L: IrrigatorLaw> {
     law: L,
     latched: Option<StopReason>,
     max_sync: Option<f64>,
+    max_speed: Option<f64>,
 }
 
 impl<L: IrrigatorLaw> IrrigatorController<L> {
@@ -426,7 +466,23 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
             law,
             latched: Some(StopReason::NotArmed),
             max_sync: None,
+            max_speed: None,
         }
+    }
+
+    /// Plan with the drives' limits: the law is never given a set speed |v_s| above
+    /// `limit` m/s (e.g. [`crate::drive::plan_speed_limit`] of the drive maps), so the
+    /// whole machine runs slower rather than one tower saturating at its `max_hz` and
+    /// falling out of line. `limit` in [1e-6, 100] m/s.
+    pub fn with_speed_limit(mut self, limit: f64) -> Result<Self, ParamError> {
+        check_param("max_speed", limit, 1e-6, 100.0)?;
+        self.max_speed = Some(limit);
+        Ok(self)
+    }
+
+    /// The planning speed limit, m/s, if any.
+    pub fn speed_limit(&self) -> Option<f64> {
+        self.max_speed
     }
 
     /// Also stop (latched) when any sub-tower's *measured* sync error |x_i − x_0|
@@ -476,7 +532,15 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
             self.latched = Some(reason);
             return IrrigatorOutput::stopped(n, reason);
         }
-        match self.law.step(input, dt) {
+        let stepped = match self.max_speed {
+            Some(lim) if libm::fabs(input.v_s) > lim => {
+                let mut limited = input.clone();
+                limited.v_s = if input.v_s < 0.0 { -lim } else { lim };
+                self.law.step(&limited, dt)
+            }
+            _ => self.law.step(input, dt),
+        };
+        match stepped {
             Ok(out) => {
                 if let Some(reason) = out.stop {
                     self.latched = Some(reason);
