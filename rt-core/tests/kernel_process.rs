@@ -779,7 +779,7 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
             "set_speed_mps = 0.03\n",
             "set_speed_mps = 0.03\nend_x_m = 5.0\n",
         )
-        // the main tower's left drive may run at most 7 Hz: its setpoint is clamped
+        // the main tower's left drive may run at most 7 Hz: the law plans with it
         .replace("slave = 1\n", "slave = 1\nmax_hz = 7.0\n");
     assert!(cfg.contains("end_x_m") && cfg.contains("max_hz"));
     let k = Kernel::spawn(dir.path(), &cfg, dir.path());
@@ -804,10 +804,14 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
         running,
     );
     let c = f.last_cmd.unwrap();
+    // The whole machine is slowed to what drive 0 can follow with headroom (not
+    // drive 0 clamped while the others run on at the set speed).
     assert!(
-        c.active()[0].freq_hz <= 7.0 && c.active()[1].freq_hz > 7.0,
-        "drive 0 not clamped to its max_hz: {:?}",
-        &c.active()[..2]
+        c.active()[..3]
+            .iter()
+            .all(|d| d.freq_hz > 0.0 && d.freq_hz <= 7.0),
+        "not planned within drive 0's max_hz: {:?}",
+        &c.active()[..3]
     );
 
     // Past the end: every drive stopped, the job named as done (not a fault).

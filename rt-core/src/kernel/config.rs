@@ -14,6 +14,7 @@ use fieldctl_ipc::msg::{FixQuality, MAX_DRIVES, MAX_TOWERS};
 use fieldctl_ipc::names::{Instance, validate_segment};
 
 use crate::control::{CascadeParams, PathParams};
+use crate::drive::{DriveError, DriveParams};
 use crate::geodesy::Lla;
 
 /// Why a configuration was refused.
@@ -225,9 +226,28 @@ pub struct RawDrive {
     /// Modbus slave address 1..=247.
     pub slave: u64,
     /// Highest frequency this drive may be commanded, Hz (its P0.xx max-frequency
-    /// parameter and the vfd-bridge's `max_hz`); setpoints are clamped to it.
+    /// parameter and the vfd-bridge's `max_hz`); it is the top of the drive's map,
+    /// so the law plans with it (setpoints are still clamped to it).
     #[serde(default)]
     pub max_hz: Option<f64>,
+    /// Speed <-> frequency map by gear train (exclusive with `table`; default: seed
+    /// 000 Table 1).
+    #[serde(default)]
+    pub gear: Option<RawGear>,
+    /// Speed <-> frequency map as `[[hz, m_per_min], ...]` points (exclusive with
+    /// `gear`).
+    #[serde(default)]
+    pub table: Option<Vec<[f64; 2]>>,
+}
+
+/// `gear = { motor_rpm_per_hz, ratio, wheel_diameter_m }`: speed = hz · rpm_per_hz /
+/// ratio · π d / 60 m/s.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawGear {
+    pub motor_rpm_per_hz: f64,
+    pub ratio: f64,
+    pub wheel_diameter_m: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -414,8 +434,11 @@ pub struct DriveSlot {
     pub id: u8,
     pub bus: String,
     pub slave: u8,
-    /// Setpoint ceiling, Hz.
+    /// Setpoint ceiling, Hz (the top of `map`).
     pub max_hz: f64,
+    /// The drive's speed <-> frequency map (validated; `f_max_hz` is `max_hz` or the
+    /// top of the map's curve, whichever is lower).
+    pub map: DriveParams,
 }
 
 /// Which irrigator law runs.
@@ -832,6 +855,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         let id = range_u(&f("id"), d.id, 0, (n_drives - 1) as u64)? as usize;
         let slave = range_u(&f("slave"), d.slave, 1, 247)? as u8;
         let max_hz = range(&f("max_hz"), d.max_hz.unwrap_or(120.0), 6.0, 400.0)?;
+        let map = drive_map(&f, d, max_hz)?;
         validate_segment("bus", &d.bus).map_err(|e| {
             invalid(
                 f("bus"),
@@ -860,7 +884,8 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
             id: id as u8,
             bus: d.bus.clone(),
             slave,
-            max_hz,
+            max_hz: map.f_max_hz,
+            map,
         });
     }
     let mut drives = Vec::with_capacity(n_drives);
@@ -879,6 +904,17 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
             }
         }
     }
+    if matches!(law, IrrigatorLawKind::Improved { .. })
+        && let Some(d) = drives[1..]
+            .iter()
+            .find(|d| !d.map.same_curve(&drives[0].map))
+    {
+        return Err(invalid(
+            format!("irrigator.drives[id = {}]", d.id),
+            "a map unlike drive 0's",
+            "one speed/frequency curve for every drive with controller = \"improved\" (max_hz may differ); per-drive curves need controller = \"paper\"",
+        ));
+    }
     Ok(IrrigatorConfig {
         sub_towers: n,
         set_speed_mps: v_s,
@@ -896,6 +932,66 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         drives,
         buses,
     })
+}
+
+/// The map of one drive: `gear`, `table` or the default (seed 000 Table 1), topped at
+/// `max_hz`. Errors name the key (`irrigator.drives[k].table[i]`, `.gear.ratio`, ...).
+fn drive_map(
+    f: &dyn Fn(&str) -> String,
+    d: &RawDrive,
+    max_hz: f64,
+) -> Result<DriveParams, ConfigError> {
+    let named = |prefix: &str, e: DriveError| match e {
+        DriveError::NonFinite { field } => {
+            invalid(f(&field_key(prefix, field)), "NaN/inf", "finite")
+        }
+        DriveError::OutOfRange {
+            field,
+            value,
+            min,
+            max,
+        } => invalid(
+            f(&field_key(prefix, field)),
+            value,
+            if field == "max_hz" {
+                format!("above the map's lowest run frequency {min} Hz, at most {max} Hz")
+            } else {
+                format!("[{min}, {max}]")
+            },
+        ),
+        DriveError::NotMonotonic { index } => invalid(
+            f(&format!("table[{index}]")),
+            d.table
+                .as_ref()
+                .and_then(|t| t.get(index))
+                .map_or("-".to_string(), |p| format!("[{}, {}]", p[0], p[1])),
+            "hz and m_per_min > 0, each strictly above the point before",
+        ),
+    };
+    match (&d.gear, &d.table) {
+        (Some(_), Some(_)) => Err(invalid(f("gear"), "gear and table", "either gear or table")),
+        (Some(g), None) => {
+            DriveParams::from_gear(g.motor_rpm_per_hz, g.ratio, g.wheel_diameter_m, max_hz)
+                .map_err(|e| named("gear", e))
+        }
+        (None, Some(t)) => {
+            let pts: Vec<(f64, f64)> = t.iter().map(|p| (p[0], p[1])).collect();
+            // Without max_hz the table's last point is the top.
+            DriveParams::from_table(&pts, d.max_hz.unwrap_or(0.0)).map_err(|e| named("table", e))
+        }
+        (None, None) => DriveParams::seed000()
+            .with_max_hz(max_hz)
+            .map_err(|e| named("", e)),
+    }
+}
+
+fn field_key(prefix: &str, field: &str) -> String {
+    match field {
+        "max_hz" => "max_hz".to_string(),
+        "table" => "table".to_string(),
+        _ if prefix.is_empty() => field.to_string(),
+        _ => format!("{prefix}.{field}"),
+    }
 }
 
 fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
@@ -981,6 +1077,82 @@ slave = 1
             ConfigError::Invalid { field, .. } => field,
             other => panic!("expected Invalid, got {other}"),
         }
+    }
+
+    #[test]
+    fn drive_maps_come_from_config_and_errors_name_the_key() {
+        use crate::drive::DriveMap;
+        let irr = |text: &str| match parse(text).map(|c| c.machine) {
+            Ok(MachineConfig::Irrigator(ic)) => Ok(ic),
+            Ok(_) => panic!("irrigator"),
+            Err(e) => Err(e),
+        };
+        // Default: Table 1 to 120 Hz for every drive (the shipped configs).
+        let ic = irr(IRRIGATOR).unwrap();
+        assert!(ic.drives.iter().all(|d| d.map == DriveParams::seed000()));
+        // A gear train and a table, each with its max_hz.
+        let ic = irr(&IRRIGATOR
+            .replace(
+                "slave = 3\n",
+                "slave = 3\nmax_hz = 60\ngear = { motor_rpm_per_hz = 29.0, ratio = 3000.0, wheel_diameter_m = 1.2 }\n",
+            )
+            .replace(
+                "bus = \"bus1\"\nslave = 1\n",
+                "bus = \"bus1\"\nslave = 1\nmax_hz = 80\ntable = [[6, 0.5], [60, 3.6], [120, 7.3]]\n",
+            ))
+        .unwrap();
+        let gear = DriveMap::new(ic.drives[2].map).unwrap();
+        let want = 50.0 * 29.0 / 3000.0 * core::f64::consts::PI * 1.2 / 60.0;
+        assert!((gear.freq_to_speed(50.0).unwrap() - want).abs() < 1e-12);
+        assert_eq!(ic.drives[2].max_hz, 60.0);
+        let table = DriveMap::new(ic.drives[3].map).unwrap();
+        assert!((table.freq_to_speed(60.0).unwrap() - 3.6 / 60.0).abs() < 1e-12);
+        assert_eq!(table.params().f_max_hz, 80.0);
+        assert_eq!(ic.drives[3].max_hz, 80.0);
+        // Errors name the key.
+        let bad = |from: &str, to: &str| field_of(irr(&IRRIGATOR.replace(from, to)).unwrap_err());
+        assert_eq!(
+            bad("slave = 3\n", "slave = 3\ntable = [[6, 0.5], [60, 0.4]]\n"),
+            "irrigator.drives[2].table[1]"
+        );
+        assert_eq!(
+            bad(
+                "slave = 3\n",
+                "slave = 3\nmax_hz = 200\ntable = [[6, 0.5], [60, 3.6]]\n"
+            ),
+            "irrigator.drives[2].max_hz"
+        );
+        assert_eq!(
+            bad(
+                "slave = 3\n",
+                "slave = 3\nmax_hz = 50\ngear = { motor_rpm_per_hz = 29.0, ratio = -1.0, wheel_diameter_m = 1.2 }\n"
+            ),
+            "irrigator.drives[2].gear.ratio"
+        );
+        assert_eq!(
+            bad(
+                "slave = 3\n",
+                "slave = 3\ntable = [[6, 0.5], [60, 3.6]]\ngear = { motor_rpm_per_hz = 29.0, ratio = 1.0, wheel_diameter_m = 1.2 }\n"
+            ),
+            "irrigator.drives[2].gear"
+        );
+        assert_eq!(
+            bad("slave = 3\n", "slave = 3\nmax_hz = 6\n"),
+            "irrigator.drives[2].max_hz"
+        );
+        // The improved law converts with one curve: per-drive curves are refused.
+        let improved = IRRIGATOR.replace(
+            "set_speed_mps = 0.02",
+            "set_speed_mps = 0.02\ncontroller = \"improved\"",
+        );
+        assert!(irr(&improved.replace("slave = 3\n", "slave = 3\nmax_hz = 60\n")).is_ok());
+        assert_eq!(
+            field_of(
+                irr(&improved.replace("slave = 3\n", "slave = 3\ntable = [[6, 0.5], [60, 3.6]]\n"))
+                    .unwrap_err()
+            ),
+            "irrigator.drives[id = 2]"
+        );
     }
 
     #[test]

@@ -203,7 +203,13 @@ impl Plant {
                         p.path = c.path;
                         p.cascade = c.cascade;
                         p.max_sample_age = max_age_s;
-                        Box::new(PaperLaw::new(p)?)
+                        // Each drive's own map (config `gear` / `table` / `max_hz`).
+                        let subs: std::vec::Vec<_> = c.drives[2..].iter().map(|d| d.map).collect();
+                        Box::new(PaperLaw::new(p)?.with_drives(
+                            c.drives[0].map,
+                            c.drives[1].map,
+                            &subs,
+                        )?)
                     }
                     IrrigatorLawKind::Improved {
                         ramp_up_hz_per_s,
@@ -214,13 +220,26 @@ impl Plant {
                         p.ramp_up_hz_per_s = ramp_up_hz_per_s;
                         p.ramp_down_hz_per_s = ramp_down_hz_per_s;
                         p.max_age = max_age_s;
+                        // One curve for every drive (config refuses others); the
+                        // lowest max_hz enters through the speed limit below.
+                        p.drive = c.drives[2].map;
                         Box::new(ImprovedLaw::new(p).map_err(|e| {
                             PlantError::Config(crate::machine::ConfigError::Param(e))
                         })?)
                     }
                 };
+                // Plan with the drives' limits: the set speed never asks a tower for
+                // more than its map's top speed less the correction headroom.
+                let maps = c
+                    .drives
+                    .iter()
+                    .map(|d| crate::drive::DriveMap::new(d.map))
+                    .collect::<Result<std::vec::Vec<_>, _>>()
+                    .map_err(|e| PlantError::Config(e.into()))?;
+                let limit = crate::drive::plan_speed_limit(&maps, crate::drive::PLAN_HEADROOM);
                 let ctl = IrrigatorController::new(law)
                     .with_sync_limit(c.max_sync_m)
+                    .and_then(|c| c.with_speed_limit(limit))
                     .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
