@@ -48,7 +48,9 @@ pub struct IrrigatorPlant {
     pub wheel_speed: Vec<f64>,
     /// Drives whose wheels are stuck.
     pub stuck: Vec<bool>,
-    map: rt_core::drive::DriveMap,
+    /// Each drive's map (`IrrigatorScenario::drive_maps`): the VFD cannot exceed its
+    /// `max_hz`.
+    maps: Vec<rt_core::drive::DriveMap>,
 }
 
 impl IrrigatorPlant {
@@ -83,7 +85,7 @@ impl IrrigatorPlant {
             fixed_factor,
             wheel_speed: vec![0.0; drives],
             stuck: vec![false; drives],
-            map: law::drive_map(),
+            maps: law::drive_maps(sc),
         }
     }
 
@@ -108,7 +110,7 @@ impl IrrigatorPlant {
             self.slip[k].step(dt);
             let tower = k.saturating_sub(1);
             let hz = self.vfd[k].out_hz;
-            let v = self.map.freq_to_speed(hz).unwrap_or(0.0);
+            let v = self.maps[k].freq_to_speed(hz).unwrap_or(0.0);
             self.wheel_speed[k] = if self.stuck[k] {
                 0.0
             } else {

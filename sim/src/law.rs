@@ -70,6 +70,14 @@ pub fn drive_map() -> DriveMap {
     DriveMap::new(DriveParams::seed000()).expect("seed 000 drive table is valid")
 }
 
+/// Each drive's map of a scenario (drive id order), validated at load.
+pub fn drive_maps(sc: &IrrigatorScenario) -> Vec<DriveMap> {
+    sc.drive_maps
+        .iter()
+        .map(|p| DriveMap::new(*p).unwrap_or_else(|_| drive_map()))
+        .collect()
+}
+
 fn gains(sc: &IrrigatorScenario) -> IrrigatorGains {
     IrrigatorGains::from_paper_units(
         sc.k_l,
@@ -113,7 +121,12 @@ pub fn irrigator_law(
                 max_sample_age: sc.stale_after_s,
                 ..IrrigatorParams::paper()
             };
-            Box::new(PaperLaw::new(p).map_err(params_err)?)
+            let d = &sc.drive_maps;
+            Box::new(
+                PaperLaw::new(p)
+                    .and_then(|l| l.with_drives(d[0], d[1], &d[2..]))
+                    .map_err(params_err)?,
+            )
         }
         IrrigatorVariant::Improved => {
             let mut p = ImprovedParams::seed000(sc.sub_towers, sc.drive.accel_s.max(1e-3));
@@ -122,11 +135,16 @@ pub fn irrigator_law(
             p.ramp_down_hz_per_s = sc.drive.base_hz / sc.drive.decel_s.max(1e-3);
             p.max_age = sc.stale_after_s;
             p.max_sync = sc.max_sync_m;
+            // One curve for all drives (Table 1); each max_hz enters via the limit.
+            p.drive = sc.drive_maps[2];
             Box::new(ImprovedLaw::new(p).map_err(params_err)?)
         }
     };
+    // Plan with the drives' limits, as the kernel does (docs/control.md).
+    let limit = rt_core::drive::plan_speed_limit(&drive_maps(sc), rt_core::drive::PLAN_HEADROOM);
     let mut ctl = IrrigatorController::new(law)
         .with_sync_limit(sc.max_sync_m)
+        .and_then(|c| c.with_speed_limit(limit))
         .map_err(params_err)?;
     // The simulated operator arms once every tower has a fix (see `irrigator::run`).
     ctl.rearm();

@@ -125,6 +125,20 @@ struct RawDrive {
     accel_time_s: f64,
     decel_time_s: f64,
     ramp_base_hz: f64,
+    /// Every drive's highest run frequency, Hz (default: Table 1's 120 Hz).
+    #[serde(default)]
+    max_hz: Option<f64>,
+    /// Per-drive max_hz overrides.
+    #[serde(default)]
+    limit: Vec<RawDriveLimit>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDriveLimit {
+    /// Drive id: 0 main left, 1 main right, 1 + i sub-tower i.
+    drive: u64,
+    max_hz: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -354,6 +368,9 @@ pub struct IrrigatorScenario {
     /// Measured |e_s,i| beyond which the controller stops the machine, m.
     pub max_sync_m: f64,
     pub drive: DriveRamp,
+    /// Speed <-> frequency map of each drive (Table 1 to its `max_hz`), drive id order:
+    /// 0 main left, 1 main right, 1 + i sub-tower i. The plant and the law use the same.
+    pub drive_maps: Vec<rt_core::drive::DriveParams>,
     pub slip: SlipWalk,
     /// Main tower left/right imbalance: right wheels run (1 + m/2), left (1 - m/2).
     pub main_imbalance: f64,
@@ -699,6 +716,29 @@ impl RawIrrigator {
             decel_s: range("irrigator.drive.decel_time_s", d.decel_time_s, 0.0, 600.0)?,
             base_hz: range("irrigator.drive.ramp_base_hz", d.ramp_base_hz, 10.0, 400.0)?,
         };
+        let drive_max = |key: &str, hz: f64| {
+            let hz = range(key, hz, 6.0, 400.0)?;
+            rt_core::drive::DriveParams::seed000()
+                .with_max_hz(hz)
+                .map_err(|_| ScenarioError::Range {
+                    key: key.to_string(),
+                    value: format!("{hz}"),
+                    allowed: "above 6 Hz (Table 1's lowest), at most 400".to_string(),
+                })
+        };
+        let all = drive_max("irrigator.drive.max_hz", d.max_hz.unwrap_or(120.0))?;
+        let mut drive_maps = vec![all; sub_towers + 2];
+        for (k, l) in d.limit.iter().enumerate() {
+            let key = format!("irrigator.drive.limit[{k}]");
+            let id = l.drive as usize;
+            range_u(
+                &format!("{key}.drive"),
+                l.drive,
+                0,
+                (drive_maps.len() - 1) as u64,
+            )?;
+            drive_maps[id] = drive_max(&format!("{key}.max_hz"), l.max_hz)?;
+        }
 
         let dist = &self.disturbance;
         let slip = slip(
@@ -818,6 +858,7 @@ impl RawIrrigator {
             stale_after_s,
             max_sync_m,
             drive,
+            drive_maps,
             slip,
             main_imbalance,
             initial_offset_m,

@@ -200,3 +200,41 @@ fn long_run_keeps_a_bounded_series_and_streams_every_csv_row() {
     // Statistics stream: the report does not depend on what is kept.
     assert_eq!(r.report.to_json(), whole.report.to_json());
 }
+
+#[test]
+fn a_drive_limit_from_the_scenario_slows_the_machine_and_keeps_it_in_line() {
+    // Sub-tower 2's VFD stops at 30 Hz (about 1.08 m/min on Table 1), below the set
+    // 1.5 m/min: the law plans with it, so the whole machine runs at about 0.97 m/min
+    // and the run completes in line instead of sub-tower 2 falling behind.
+    let base = scenario_text("1.5");
+    let text = base.replace(
+        "ramp_base_hz = 50.0",
+        "ramp_base_hz = 50.0\n\n[[irrigator.drive.limit]]\ndrive = 3\nmax_hz = 30.0",
+    );
+    assert_ne!(text, base);
+    let (sc, seed) = irrigator(&text);
+    let (free, _) = irrigator(&base);
+    for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        let r = run(&sc, seed, v).unwrap().report;
+        let f = run(&free, seed, v).unwrap().report;
+        assert!(r.info.completed, "{v}: {:?}", r.info.stop_reason);
+        assert!(r.max_sync() <= 0.15, "{v}: max sync {} m", r.max_sync());
+        // 40 m at <= 0.97 m/min instead of 1.5 m/min.
+        assert!(
+            r.info.sim_time_s > 1.4 * f.info.sim_time_s,
+            "{v}: {} s vs {} s",
+            r.info.sim_time_s,
+            f.info.sim_time_s
+        );
+    }
+    // Errors name the key.
+    let bad = base.replace(
+        "ramp_base_hz = 50.0",
+        "ramp_base_hz = 50.0\n\n[[irrigator.drive.limit]]\ndrive = 9\nmax_hz = 30.0",
+    );
+    let e = Scenario::from_toml(&bad).unwrap_err().to_string();
+    assert!(e.contains("irrigator.drive.limit[0].drive"), "{e}");
+    let bad = base.replace("ramp_base_hz = 50.0", "ramp_base_hz = 50.0\nmax_hz = 6.0");
+    let e = Scenario::from_toml(&bad).unwrap_err().to_string();
+    assert!(e.contains("irrigator.drive.max_hz"), "{e}");
+}
