@@ -5,7 +5,11 @@
 //! A program is run only if it
 //! - exists and is a regular file with an execute bit the supervisor may use;
 //! - is owned, like every directory from it up to `/` (after resolving symlinks), by
-//!   root or by the supervisor's own uid, and none of them is writable by group or others.
+//!   root or by the supervisor's own uid, and none of them is writable by group or others
+//!   unless it is *sticky* (`/tmp`, mode 1777): in a sticky directory only an entry's
+//!   owner (here: root or us, checked one level down) can rename or remove it, so the
+//!   trusted path below it cannot be swapped by another user. The file itself must never
+//!   be writable by group or others.
 //!   So only root (or the service user itself, which could run the program anyway) can
 //!   have put it there or can replace it; a program another local user wrote never runs
 //!   with the supervisor's identity.
@@ -181,7 +185,9 @@ pub fn check_owners(canon: &Path, uid: u32) -> Result<(), ExecError> {
                 uid,
             });
         }
-        if mode & 0o022 != 0 {
+        // A sticky directory protects the (trusted, checked above) entry below it.
+        let sticky_dir = what == "directory" && mode & 0o1000 != 0;
+        if mode & 0o022 != 0 && !sticky_dir {
             return Err(ExecError::Writable {
                 path: p,
                 what,
@@ -390,15 +396,32 @@ mod tests {
             )),
             "{e}"
         );
-        // /tmp is world-writable (sticky or not): nothing below it is trusted
-        let t = tempfile::tempdir().unwrap();
-        chmod(t.path(), 0o755);
-        let f = script(t.path(), "x", 0o755);
+        // a sticky world-writable directory (like /tmp) keeps a trusted entry below it
+        // ours: accepted; without the sticky bit it is refused
+        let sticky = d.path().join("sticky");
+        std::fs::create_dir(&sticky).unwrap();
+        let inner = sticky.join("ours");
+        std::fs::create_dir(&inner).unwrap();
+        chmod(&inner, 0o755);
+        let f = script(&inner, "x", 0o755);
+        chmod(&sticky, 0o1777);
+        assert!(check_exec(&f.display().to_string()).is_ok());
+        chmod(&sticky, 0o0777);
         let e = check_exec(&f.display().to_string()).unwrap_err();
         assert!(
-            e.to_string().contains("directory /tmp is writable by"),
+            e.to_string().contains(&format!(
+                "directory {} is writable by group and others",
+                sticky.display()
+            )),
             "{e}"
         );
+        chmod(&sticky, 0o755);
+        // a file directly in a sticky directory must itself not be writable
+        let t = tempfile::tempdir().unwrap();
+        chmod(t.path(), 0o755);
+        let f = script(t.path(), "x", 0o757);
+        let e = check_exec(&f.display().to_string()).unwrap_err();
+        assert!(e.to_string().contains("writable by others"), "{e}");
     }
 
     #[test]
