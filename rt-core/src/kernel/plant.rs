@@ -115,7 +115,7 @@ fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
         MStop::SafeStop => external,
         MStop::Tower { index, fault } => tower_hold(*index, *fault),
         MStop::Step(e) => map_step_error(e),
-        MStop::SyncLimit { index, .. } => Hold {
+        MStop::SyncLimit { index, .. } | MStop::StandstillSync { index, .. } => Hold {
             reason: StopReason::SyncLimit,
             detail: *index as u32,
         },

@@ -151,6 +151,17 @@ pub enum StopReason {
         /// The measured e_s,i, m.
         e_s: f64,
     },
+    /// A sub-tower's sync error *at standstill*, predicted from the towers' measured
+    /// speeds and the drives' configured stop, would exceed the limit less the margin
+    /// ([`IrrigatorController::with_standstill`], `super::standstill`).
+    StandstillSync {
+        /// Sub-tower index i (1-based).
+        index: usize,
+        /// The measured e_s,i when the stop was decided, m.
+        e_s: f64,
+        /// The predicted e_s,i at standstill, m.
+        e_stop: f64,
+    },
     /// A law's own supervision tripped (the improved law's drive-model, stuck-drive
     /// and sync-limit checks, `crate::improved`).
     Supervision(crate::improved::ImprovedFault),
@@ -417,6 +428,7 @@ pub struct IrrigatorController<L: IrrigatorLaw> {
     law: L,
     latched: Option<StopReason>,
     max_sync: Option<f64>,
+    standstill: Option<super::standstill::StandstillGuard>,
 }
 
 impl<L: IrrigatorLaw> IrrigatorController<L> {
@@ -426,6 +438,7 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
             law,
             latched: Some(StopReason::NotArmed),
             max_sync: None,
+            standstill: None,
         }
     }
 
@@ -438,6 +451,22 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
         check_param("max_sync", limit, 1e-3, 100.0)?;
         self.max_sync = Some(limit);
         Ok(self)
+    }
+
+    /// Also stop (latched) when the sync error predicted *at standstill* (current
+    /// measured speeds, the drives' configured stop) would exceed the model's limit
+    /// less its margin: the stop is decided while it can still end inside the limit.
+    pub fn with_standstill(
+        mut self,
+        model: super::standstill::StandstillModel,
+    ) -> Result<Self, ParamError> {
+        self.standstill = Some(super::standstill::StandstillGuard::new(model)?);
+        Ok(self)
+    }
+
+    /// The standstill guard, if configured (its last prediction, for metrics).
+    pub fn standstill(&self) -> Option<&super::standstill::StandstillGuard> {
+        self.standstill.as_ref()
     }
 
     fn sync_violation(&self, input: &IrrigatorInput) -> Option<StopReason> {
@@ -476,6 +505,10 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
             self.latched = Some(reason);
             return IrrigatorOutput::stopped(n, reason);
         }
+        if let Some(reason) = self.standstill.as_mut().and_then(|g| g.step(input)) {
+            self.latched = Some(reason);
+            return IrrigatorOutput::stopped(n, reason);
+        }
         match self.law.step(input, dt) {
             Ok(out) => {
                 if let Some(reason) = out.stop {
@@ -494,12 +527,18 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
     /// Operator re-arm: clear the latch and reset the law's state.
     pub fn rearm(&mut self) {
         self.law.reset();
+        if let Some(g) = self.standstill.as_mut() {
+            g.reset();
+        }
         self.latched = None;
     }
 
     /// Back to the state of `new`: law state forgotten, held stopped (`NotArmed`).
     pub fn reset(&mut self) {
         self.law.reset();
+        if let Some(g) = self.standstill.as_mut() {
+            g.reset();
+        }
         self.latched = Some(StopReason::NotArmed);
     }
 

@@ -12,6 +12,7 @@
 
 pub mod irrigator;
 pub mod sprayer;
+pub mod standstill;
 
 pub use irrigator::{
     DriveCommand, IrrigatorController, IrrigatorErrors, IrrigatorInput, IrrigatorLaw,

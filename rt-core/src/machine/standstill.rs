@@ -1,0 +1,319 @@
+//! Stops that account for the stop: the sync error at *standstill*, predicted from the
+//! towers' measured speeds and the drives' configured stop (issue 12 item 1).
+//!
+//! A stop decided at a measured sync error e_now does not end there: after the decision
+//! the command still has to reach the drives (`stop_delay_s`), and then every VFD ramps
+//! its output frequency down at `decel_hz_per_s` (its normal ramp-down, or the quick stop
+//! a VFD offers). A tower moving at ground speed v (through the drive map at frequency
+//! f(v)) covers
+//!
+//! ```text
+//! d(v) = v · (stop_delay_s + t_stop / 2),   t_stop = f(v) / decel_hz_per_s
+//! ```
+//!
+//! before it stands still (the map is close to proportional, so the linear frequency
+//! ramp is a near-linear speed ramp). A stuck tower (v = 0) covers nothing. The
+//! predicted sync error of sub-tower i at standstill is
+//!
+//! ```text
+//! e_stop,i = (x_i + d(v_i)) − (x_0 + d(v_0))
+//! ```
+//!
+//! with each x extrapolated from its sample's measurement time to now. Speeds come from
+//! an exponentially weighted least-squares line through each tower's fixes (time
+//! constant `speed_tau_s`), so the estimate does not need a fixed sample rate. The
+//! controller trips when |e_stop,i| > `limit_m` − `margin_m`; the margin covers the
+//! measurement noise of the prediction and the estimator's lag.
+//!
+//! [`worst_case`] is the configuration check: a neighbour stuck at full speed v_max,
+//! detected after `detect_s`, must still stand still inside the limit:
+//! v_max · (detect_s + stop_delay_s + t_stop(v_max) / 2) ≤ limit_m − margin_m.
+
+use crate::control::{MAX_SUB_TOWERS, ParamError, check_param};
+use crate::drive::{DriveMap, DriveParams};
+use crate::kinematics::MAX_TOWERS;
+
+use super::irrigator::{IrrigatorInput, StopReason};
+
+/// How the drives stop and what the stop must achieve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StandstillModel {
+    /// True |sync| that must hold at standstill, m (the field limit, 0.30 m).
+    pub limit_m: f64,
+    /// Taken off the limit for measurement noise and estimator lag, m.
+    pub margin_m: f64,
+    /// From the stop decision until the drives begin to decelerate, s (command link,
+    /// bus cycle).
+    pub stop_delay_s: f64,
+    /// Deceleration of the stop the drives will be given, Hz/s (normal ramp-down or
+    /// quick stop).
+    pub decel_hz_per_s: f64,
+    /// Time constant of the speed estimate, s.
+    pub speed_tau_s: f64,
+    /// Drive map of the towers (speed -> frequency).
+    pub drive: DriveParams,
+}
+
+impl StandstillModel {
+    /// The field limit of 0.30 m with a 0.08 m margin, 0.4 s stop delay, 3 s speed
+    /// estimate, seed 000 drives; `decel_hz_per_s` from the drive configuration.
+    pub fn field(decel_hz_per_s: f64) -> Self {
+        Self {
+            limit_m: 0.30,
+            margin_m: 0.08,
+            stop_delay_s: 0.4,
+            decel_hz_per_s,
+            speed_tau_s: 3.0,
+            drive: DriveParams::seed000(),
+        }
+    }
+
+    /// Check every field.
+    pub fn validate(&self) -> Result<DriveMap, ParamError> {
+        check_param("standstill.limit_m", self.limit_m, 1e-3, 100.0)?;
+        check_param("standstill.margin_m", self.margin_m, 0.0, self.limit_m)?;
+        check_param("standstill.stop_delay_s", self.stop_delay_s, 0.0, 60.0)?;
+        check_param(
+            "standstill.decel_hz_per_s",
+            self.decel_hz_per_s,
+            1e-3,
+            1.0e6,
+        )?;
+        check_param("standstill.speed_tau_s", self.speed_tau_s, 0.05, 600.0)?;
+        DriveMap::new(self.drive).map_err(|_| ParamError {
+            field: "standstill.drive",
+            value: f64::NAN,
+            min: f64::NAN,
+            max: f64::NAN,
+        })
+    }
+
+    /// Distance a tower moving at `v` m/s covers until it stands still, m (signed).
+    pub fn stopping_distance(&self, map: &DriveMap, v: f64) -> f64 {
+        if !v.is_finite() {
+            return 0.0;
+        }
+        let f = map.speed_to_freq(v).map(|c| c.hz).unwrap_or(0.0);
+        // a request below the drive's stop speed is already a stop
+        let t_stop = f / self.decel_hz_per_s;
+        v * (self.stop_delay_s + 0.5 * t_stop)
+    }
+}
+
+/// Worst-case sync error at standstill for a neighbour stuck at full speed `v_max`
+/// m/s, detected `detect_s` after it stalled: v_max · (detect_s + stop_delay_s +
+/// t_stop / 2), m. The configuration is acceptable when this is ≤ limit − margin.
+pub fn worst_case(model: &StandstillModel, map: &DriveMap, v_max: f64, detect_s: f64) -> f64 {
+    let v = libm::fabs(v_max);
+    v * detect_s + model.stopping_distance(map, v)
+}
+
+/// Fastest speed whose [`worst_case`] fits in limit − margin, m/s (bisection).
+pub fn max_speed(model: &StandstillModel, map: &DriveMap, detect_s: f64) -> f64 {
+    let budget = model.limit_m - model.margin_m;
+    let (mut lo, mut hi) = (0.0, map.freq_to_speed(1.0e6).unwrap_or(1.0));
+    if worst_case(model, map, hi, detect_s) <= budget {
+        return hi;
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if worst_case(model, map, mid, detect_s) <= budget {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
+}
+
+/// Exponentially weighted least-squares line through one tower's fixes. Times are
+/// kept relative to the newest sample, positions relative to the first.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct SpeedEstimate {
+    t_last: f64,
+    x_ref: f64,
+    x_last: f64,
+    s0: f64,
+    st: f64,
+    sx: f64,
+    stt: f64,
+    stx: f64,
+    started: bool,
+}
+
+impl SpeedEstimate {
+    fn add(&mut self, t: f64, x: f64, tau: f64) {
+        if !self.started {
+            *self = Self {
+                t_last: t,
+                x_ref: x,
+                x_last: x,
+                s0: 1.0,
+                started: true,
+                ..Self::default()
+            };
+            return;
+        }
+        let d = t - self.t_last;
+        if d <= 1e-6 {
+            return; // the same fix again
+        }
+        // shift the time origin to t, then decay the old samples
+        self.stx -= d * self.sx;
+        self.stt += -2.0 * d * self.st + d * d * self.s0;
+        self.st -= d * self.s0;
+        let w = libm::exp(-d / tau);
+        self.s0 *= w;
+        self.st *= w;
+        self.sx *= w;
+        self.stt *= w;
+        self.stx *= w;
+        let xr = x - self.x_ref;
+        self.s0 += 1.0;
+        self.sx += xr;
+        self.t_last = t;
+        self.x_last = x;
+    }
+
+    /// Slope, m/s (0 until two distinct samples).
+    fn speed(&self) -> f64 {
+        let den = self.s0 * self.stt - self.st * self.st;
+        if !self.started || den <= 1e-12 {
+            return 0.0;
+        }
+        (self.s0 * self.stx - self.st * self.sx) / den
+    }
+}
+
+/// The prediction of one step for the worst sub-tower.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Prediction {
+    /// Sub-tower index (1-based).
+    pub index: usize,
+    /// Measured e_s,i now, m.
+    pub e_s: f64,
+    /// Predicted e_s,i at standstill, m.
+    pub e_stop: f64,
+}
+
+/// Per-tower speed estimates and the standstill prediction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StandstillGuard {
+    model: StandstillModel,
+    map: DriveMap,
+    est: heapless::Vec<SpeedEstimate, MAX_TOWERS>,
+    last: Option<Prediction>,
+}
+
+impl StandstillGuard {
+    /// Validate the model.
+    pub fn new(model: StandstillModel) -> Result<Self, ParamError> {
+        let map = model.validate()?;
+        Ok(Self {
+            model,
+            map,
+            est: heapless::Vec::new(),
+            last: None,
+        })
+    }
+
+    /// The model in use.
+    pub fn model(&self) -> &StandstillModel {
+        &self.model
+    }
+
+    /// The last step's worst prediction.
+    pub fn last(&self) -> Option<Prediction> {
+        self.last
+    }
+
+    /// Forget the speed estimates.
+    pub fn reset(&mut self) {
+        self.est.clear();
+        self.last = None;
+    }
+
+    /// Take this step's samples; a stop when the predicted standstill sync error of
+    /// some sub-tower is beyond limit − margin. Invalid towers are the law's to refuse.
+    pub fn step(&mut self, input: &IrrigatorInput) -> Option<StopReason> {
+        let n = input.towers.len().min(MAX_SUB_TOWERS + 1);
+        if self.est.len() != n {
+            self.est.clear();
+            for _ in 0..n {
+                let _ = self.est.push(SpeedEstimate::default());
+            }
+        }
+        let mut ok = true;
+        for (k, t) in input.towers.iter().take(n).enumerate() {
+            if t.valid && t.x.is_finite() && t.age.is_finite() {
+                self.est[k].add(input.time - t.age, t.x, self.model.speed_tau_s);
+            } else {
+                ok = false;
+            }
+        }
+        if !ok || n < 2 {
+            return None;
+        }
+        let now = input.time;
+        let stand = |e: &SpeedEstimate| {
+            let v = e.speed();
+            e.x_last + v * (now - e.t_last) + self.model.stopping_distance(&self.map, v)
+        };
+        let x0 = input.towers[0].x;
+        let s0 = stand(&self.est[0]);
+        let mut worst = Prediction::default();
+        for i in 1..n {
+            let e_stop = stand(&self.est[i]) - s0;
+            if i == 1 || libm::fabs(e_stop) > libm::fabs(worst.e_stop) {
+                worst = Prediction {
+                    index: i,
+                    e_s: input.towers[i].x - x0,
+                    e_stop,
+                };
+            }
+        }
+        self.last = Some(worst);
+        if libm::fabs(worst.e_stop) > self.model.limit_m - self.model.margin_m {
+            Some(StopReason::StandstillSync {
+                index: worst.index,
+                e_s: worst.e_s,
+                e_stop: worst.e_stop,
+            })
+        } else {
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn speed_estimate_recovers_a_line() {
+        let mut e = SpeedEstimate::default();
+        for k in 0..40 {
+            let t = 100.0 + k as f64 * 0.5;
+            e.add(t, 7.0 + 0.05 * t, 3.0);
+        }
+        assert!((e.speed() - 0.05).abs() < 1e-9, "{}", e.speed());
+    }
+
+    #[test]
+    fn worst_case_of_seed000_drives() {
+        let map = DriveMap::new(DriveParams::seed000()).unwrap();
+        // 10 s per 50 Hz: 3 m/min coasts ~0.41 m, 1.5 m/min ~0.10 m.
+        let ramp = StandstillModel::field(5.0);
+        let d3 = ramp.stopping_distance(&map, 0.05) - 0.05 * ramp.stop_delay_s;
+        let d15 = ramp.stopping_distance(&map, 0.025) - 0.025 * ramp.stop_delay_s;
+        assert!((0.38..0.44).contains(&d3), "{d3}");
+        assert!((0.09..0.12).contains(&d15), "{d15}");
+        assert!(worst_case(&ramp, &map, 0.05, 2.0) > 0.22);
+        // quick stop 2 s per 50 Hz fits at 3 m/min
+        let quick = StandstillModel::field(25.0);
+        assert!(worst_case(&quick, &map, 0.05, 2.0) < 0.22);
+        let vmax = max_speed(&ramp, &map, 2.0);
+        assert!(worst_case(&ramp, &map, vmax, 2.0) <= 0.22 + 1e-9);
+        assert!((0.025..0.05).contains(&vmax), "{vmax}");
+    }
+}
