@@ -19,7 +19,7 @@
 use crate::law::{self, LawError, Obs};
 use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, VfdRamp, stream};
 use crate::report::{IrrigatorReport, Stats, TimeRow};
-use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant};
+use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant, SafeStop};
 
 /// True state of one tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -188,7 +188,7 @@ pub fn run(
         })
         .collect();
     // Command messages per tower: (left, right) for the main tower, (hz, _) for a sub-tower.
-    let mut down: Vec<Link<(f64, f64)>> = (0..towers)
+    let mut down: Vec<Link<(f64, f64, bool)>> = (0..towers)
         .map(|i| {
             Link::new(
                 sc.link.command_min_s,
@@ -214,18 +214,24 @@ pub fn run(
     let mut hz = vec![0.0; n + 2];
     let mut armed = false;
     let mut armed_at = 0.0;
+    let mut standstill_at: Option<f64> = None;
+    // Worst true |e_s,i| per sub-tower from the stop decision to standstill.
+    let mut after_stop_max = vec![0.0f64; n];
 
     loop {
         k += 1;
         let t = k as f64 * dt;
         // Commands that arrived.
         for (i, link) in down.iter_mut().enumerate() {
-            while let Some((_, (a, b))) = link.recv(t) {
+            while let Some((_, (a, b, quick))) = link.recv(t) {
                 if i == 0 {
                     plant.vfd[0].cmd_hz = a;
                     plant.vfd[1].cmd_hz = b;
+                    plant.vfd[0].quick = quick;
+                    plant.vfd[1].quick = quick;
                 } else {
                     plant.vfd[i + 1].cmd_hz = a;
+                    plant.vfd[i + 1].quick = quick;
                 }
             }
         }
@@ -298,15 +304,25 @@ pub fn run(
                 _ => {}
             }
             hz.copy_from_slice(&out.drive_hz);
-            down[0].send(t, (hz[0], hz[1]));
+            // A stop decided by the controller is a safe stop: the drives get the
+            // scenario's safe-stop deceleration (the quick stop where the ramp cannot
+            // meet the field limit, `IrrigatorScenario::safe_stop`).
+            let quick = stop_reason.is_some() && sc.safe_stop == SafeStop::Quick;
+            down[0].send(t, (hz[0], hz[1], quick));
             for i in 1..towers {
-                down[i].send(t, (hz[i + 1], 0.0));
+                down[i].send(t, (hz[i + 1], 0.0, quick));
             }
-            // Truth errors (eq 13) while the run is on.
+            // Truth errors (eq 13) from arming until the machine stands still: the
+            // ramp-down after a stop or the end of the course is counted.
             let e_l = poses[0].y;
             let e_th = wrap(poses[0].heading);
-            if armed && !finished && stop_reason.is_none() {
+            if armed && standstill_at.is_none() {
                 stats.add(e_l, e_th, &poses);
+                if stop_reason.is_some() {
+                    for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
+                        *m = f64::max(*m, (p.x - poses[0].x).abs());
+                    }
+                }
             }
             if ticks % 5 == 1 || finished {
                 series.push(TimeRow {
@@ -327,6 +343,15 @@ pub fn run(
         let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
             && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
         if (finished || stop_reason.is_some()) && all_still {
+            standstill_at = Some(t);
+            // the standstill pose is counted too
+            let poses = plant.poses();
+            stats.add(poses[0].y, wrap(poses[0].heading), &poses);
+            if stop_reason.is_some() {
+                for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
+                    *m = f64::max(*m, (p.x - poses[0].x).abs());
+                }
+            }
             break;
         }
         if t > sc.time_limit_s {
@@ -361,6 +386,10 @@ pub fn run(
         stop_time_s: stop_time,
         stopped_at_x_m: stopped_at_x,
         final_x_m: poses.iter().map(|p| p.x).collect(),
+        standstill_s: standstill_at,
+        final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+        after_stop_max_sync_m: after_stop_max.iter().copied().fold(0.0, f64::max),
+        safe_stop: sc.safe_stop,
     });
     Ok(IrrigatorRun { report, series })
 }
@@ -390,6 +419,14 @@ pub struct IrrigatorRunInfo {
     pub stop_time_s: Option<f64>,
     pub stopped_at_x_m: Option<f64>,
     pub final_x_m: Vec<f64>,
+    /// When every drive stood still after the stop or the end of the course, s.
+    pub standstill_s: Option<f64>,
+    /// True e_s,i at the end of the run (standstill), m.
+    pub final_sync_m: Vec<f64>,
+    /// Worst true |e_s,i| from the stop decision to standstill, m (0 without a stop).
+    pub after_stop_max_sync_m: f64,
+    /// The deceleration the drives were given on a safe stop.
+    pub safe_stop: SafeStop,
 }
 
 struct IrrigatorStats {

@@ -125,6 +125,8 @@ pub fn irrigator_law(
     };
     let mut ctl = IrrigatorController::new(law)
         .with_sync_limit(sc.max_sync_m)
+        .map_err(params_err)?
+        .with_standstill(sc.stop_check().model(sc.safe_stop))
         .map_err(params_err)?;
     // The simulated operator arms once every tower has a fix (see `irrigator::run`).
     ctl.rearm();

@@ -84,6 +84,8 @@ pub struct VfdRamp {
     pub out_hz: f64,
     /// Signed commanded frequency, Hz.
     pub cmd_hz: f64,
+    /// Quick stop commanded: ramp down at the quick-stop rate (`DriveRamp::quick_s`).
+    pub quick: bool,
 }
 
 impl VfdRamp {
@@ -92,6 +94,7 @@ impl VfdRamp {
             p,
             out_hz: 0.0,
             cmd_hz: 0.0,
+            quick: false,
         }
     }
     pub fn step(&mut self, dt: f64) {
@@ -100,8 +103,12 @@ impl VfdRamp {
         } else {
             f64::INFINITY
         };
-        let down = if self.p.decel_s > 0.0 {
-            self.p.base_hz / self.p.decel_s * dt
+        let decel_s = match self.p.quick_s {
+            Some(q) if self.quick => q,
+            _ => self.p.decel_s,
+        };
+        let down = if decel_s > 0.0 {
+            self.p.base_hz / decel_s * dt
         } else {
             f64::INFINITY
         };
@@ -257,6 +264,7 @@ mod tests {
             accel_s: 10.0,
             decel_s: 5.0,
             base_hz: 50.0,
+            quick_s: None,
         });
         v.cmd_hz = 40.0;
         for _ in 0..20 {

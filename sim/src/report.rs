@@ -130,6 +130,22 @@ impl IrrigatorReport {
         self.sync.iter().map(|s| s.max_abs()).fold(0.0, f64::max)
     }
 
+    /// Worst true |e_s,i| at the end of the run (standstill), m.
+    pub fn final_sync(&self) -> f64 {
+        self.info
+            .final_sync_m
+            .iter()
+            .map(|e| e.abs())
+            .fold(0.0, f64::max)
+    }
+
+    fn safe_stop_name(&self) -> &'static str {
+        match self.info.safe_stop {
+            crate::scenario::SafeStop::Ramp => "ramp",
+            crate::scenario::SafeStop::Quick => "quick",
+        }
+    }
+
     fn rows(&self) -> Vec<(String, [f64; 3])> {
         let mut rows = vec![
             (
@@ -173,6 +189,10 @@ impl IrrigatorReport {
             self.info.travelled_m,
             self.info.sim_time_s
         );
+        let standstill = match self.info.standstill_s {
+            Some(t) => format!("{t:.1} s"),
+            None => "- (not reached)".to_string(),
+        };
         match &self.info.stop_reason {
             Some(r) => {
                 let _ = writeln!(
@@ -181,9 +201,22 @@ impl IrrigatorReport {
                     self.info.stop_time_s.unwrap_or(0.0),
                     self.info.stopped_at_x_m.unwrap_or(self.info.travelled_m)
                 );
+                let _ = writeln!(
+                    s,
+                    "stop decided at t = {:.1} s ({r}), {} stop, standstill at t = {standstill}, max |sync| until standstill {:.2} cm (after the decision {:.2} cm, at standstill {:.2} cm)",
+                    self.info.stop_time_s.unwrap_or(0.0),
+                    self.safe_stop_name(),
+                    self.max_sync() * 100.0,
+                    self.info.after_stop_max_sync_m * 100.0,
+                    self.final_sync() * 100.0
+                );
             }
             None => {
-                let _ = writeln!(s, "run completed");
+                let _ = writeln!(
+                    s,
+                    "run completed, standstill at t = {standstill}, max |sync| until standstill {:.2} cm",
+                    self.max_sync() * 100.0
+                );
             }
         }
         let _ = writeln!(
@@ -240,6 +273,10 @@ impl IrrigatorReport {
             "completed": self.info.completed,
             "stop_reason": self.info.stop_reason,
             "stop_time_s": self.info.stop_time_s,
+            "standstill_s": self.info.standstill_s,
+            "safe_stop": self.safe_stop_name(),
+            "after_stop_max_sync_cm": self.info.after_stop_max_sync_m * 100.0,
+            "standstill_max_sync_cm": self.final_sync() * 100.0,
             "samples": self.lateral.count(),
             "max_sync_cm": self.max_sync() * 100.0,
             "table3": rows,

@@ -24,6 +24,18 @@ pub enum ScenarioError {
         value: String,
         allowed: String,
     },
+    /// A stuck drive at this speed cannot be stopped inside the field limit with the
+    /// configured stop (issue 12 item 1).
+    #[error(
+        "scenario keys {keys}: at {speed_m_per_min} m/min a stuck neighbour would stand still at {worst_case_m:.3} m of sync, over the {budget_m:.3} m allowed (field limit less margin); allowed: {allowed}"
+    )]
+    StopTooLong {
+        keys: String,
+        speed_m_per_min: f64,
+        worst_case_m: f64,
+        budget_m: f64,
+        allowed: String,
+    },
     /// A combination of keys is inconsistent.
     #[error("scenario key `{key}`: {reason}")]
     Invalid { key: String, reason: String },
@@ -117,6 +129,12 @@ struct RawIrrController {
     stale_after_s: f64,
     /// Measured |sync error| that stops the machine, m (any law).
     max_sync_m: f64,
+    /// True |sync| that must hold at standstill, m (default 0.30, the field limit).
+    #[serde(default)]
+    field_limit_m: Option<f64>,
+    /// Taken off `field_limit_m` for noise and estimator lag, m (default 0.08).
+    #[serde(default)]
+    stop_margin_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -125,6 +143,9 @@ struct RawDrive {
     accel_time_s: f64,
     decel_time_s: f64,
     ramp_base_hz: f64,
+    /// The VFD's quick-stop deceleration time `ramp_base_hz` -> 0, s (optional).
+    #[serde(default)]
+    quick_stop_time_s: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -353,6 +374,12 @@ pub struct IrrigatorScenario {
     pub stale_after_s: f64,
     /// Measured |e_s,i| beyond which the controller stops the machine, m.
     pub max_sync_m: f64,
+    /// True |sync| that must hold at standstill, m.
+    pub field_limit_m: f64,
+    /// Taken off the field limit by the standstill prediction, m.
+    pub stop_margin_m: f64,
+    /// How a safe stop brings the drives down (chosen at validation).
+    pub safe_stop: SafeStop,
     pub drive: DriveRamp,
     pub slip: SlipWalk,
     /// Main tower left/right imbalance: right wheels run (1 + m/2), left (1 - m/2).
@@ -366,12 +393,50 @@ pub struct IrrigatorScenario {
     pub link: LinkModel,
 }
 
+impl IrrigatorScenario {
+    /// The standstill check of this scenario's stop (validated at load).
+    pub fn stop_check(&self) -> StopCheck {
+        StopCheck {
+            speed_mps: self.speed_mps,
+            drive: self.drive,
+            field_limit_m: self.field_limit_m,
+            stop_margin_m: self.stop_margin_m,
+            control_period_s: self.control_period_s,
+            rtk_period_s: self.rtk.period_s,
+            sensor_max_s: self.link.sensor_max_s,
+            command_max_s: self.link.command_max_s,
+        }
+    }
+}
+
 /// Linear output-frequency ramp of a VFD: `ramp_base_hz` is reached from 0 in `accel_s`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriveRamp {
     pub accel_s: f64,
     pub decel_s: f64,
     pub base_hz: f64,
+    /// Quick-stop deceleration time `base_hz` -> 0, s, if the VFD offers one.
+    pub quick_s: Option<f64>,
+}
+
+/// The deceleration every drive is given on a safe stop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SafeStop {
+    /// The normal ramp-down (`decel_time_s`): it meets the field limit at this speed.
+    Ramp,
+    /// The VFD quick stop (`quick_stop_time_s`): the ramp cannot meet the limit.
+    Quick,
+}
+
+impl DriveRamp {
+    /// Deceleration of a safe stop of this kind, Hz/s.
+    pub fn stop_hz_per_s(&self, kind: SafeStop) -> f64 {
+        let t = match kind {
+            SafeStop::Ramp => self.decel_s,
+            SafeStop::Quick => self.quick_s.unwrap_or(self.decel_s),
+        };
+        self.base_hz / t.max(1e-3)
+    }
 }
 
 /// Bounded random walk (Ornstein-Uhlenbeck, clamped) of a multiplicative speed factor.
@@ -698,6 +763,10 @@ impl RawIrrigator {
             accel_s: range("irrigator.drive.accel_time_s", d.accel_time_s, 0.0, 600.0)?,
             decel_s: range("irrigator.drive.decel_time_s", d.decel_time_s, 0.0, 600.0)?,
             base_hz: range("irrigator.drive.ramp_base_hz", d.ramp_base_hz, 10.0, 400.0)?,
+            quick_s: match d.quick_stop_time_s {
+                Some(q) => Some(range("irrigator.drive.quick_stop_time_s", q, 0.1, 600.0)?),
+                None => None,
+            },
         };
 
         let dist = &self.disturbance;
@@ -799,6 +868,29 @@ impl RawIrrigator {
             });
         }
         let link = self.link.validate("irrigator.link")?;
+        let field_limit_m = range(
+            "irrigator.controller.field_limit_m",
+            c.field_limit_m.unwrap_or(0.30),
+            0.05,
+            2.0,
+        )?;
+        let stop_margin_m = range(
+            "irrigator.controller.stop_margin_m",
+            c.stop_margin_m.unwrap_or(0.08),
+            0.0,
+            field_limit_m * 0.9,
+        )?;
+        let stop = StopCheck {
+            speed_mps: speed_mpm / 60.0,
+            drive,
+            field_limit_m,
+            stop_margin_m,
+            control_period_s,
+            rtk_period_s: 1.0 / rtk_rate,
+            sensor_max_s: link.sensor_max_s,
+            command_max_s: link.command_max_s,
+        };
+        let safe_stop = stop.choose()?;
 
         Ok(IrrigatorScenario {
             distance_m,
@@ -817,6 +909,9 @@ impl RawIrrigator {
             k_i,
             stale_after_s,
             max_sync_m,
+            field_limit_m,
+            stop_margin_m,
+            safe_stop,
             drive,
             slip,
             main_imbalance,
@@ -1014,6 +1109,94 @@ impl RawSprayer {
             .to_radians(),
             outages,
             link: self.link.validate("sprayer.link")?,
+        })
+    }
+}
+
+/// The configuration check of issue 12 item 1: a neighbour stuck at full speed must
+/// still stand still inside `field_limit_m` (see `rt_core::machine::standstill`).
+#[derive(Debug, Clone, Copy)]
+pub struct StopCheck {
+    pub speed_mps: f64,
+    pub drive: DriveRamp,
+    pub field_limit_m: f64,
+    pub stop_margin_m: f64,
+    pub control_period_s: f64,
+    pub rtk_period_s: f64,
+    pub sensor_max_s: f64,
+    pub command_max_s: f64,
+}
+
+/// Time constant of the standstill prediction's speed estimate, s.
+pub const STOP_SPEED_TAU_S: f64 = 2.0;
+
+impl StopCheck {
+    /// The standstill model of a safe stop of `kind`.
+    pub fn model(&self, kind: SafeStop) -> rt_core::machine::standstill::StandstillModel {
+        rt_core::machine::standstill::StandstillModel {
+            limit_m: self.field_limit_m,
+            margin_m: self.stop_margin_m,
+            stop_delay_s: self.command_max_s + self.control_period_s,
+            decel_hz_per_s: self.drive.stop_hz_per_s(kind),
+            speed_tau_s: STOP_SPEED_TAU_S,
+            drive: rt_core::drive::DriveParams::seed000(),
+        }
+    }
+
+    /// From the stall to the stop decision, worst case, s: one fix period, the sensor
+    /// link, and the speed estimate's time constant.
+    pub fn detect_s(&self) -> f64 {
+        self.rtk_period_s + self.sensor_max_s + STOP_SPEED_TAU_S
+    }
+
+    /// Worst-case true |sync| at standstill for a stop of `kind`, m.
+    pub fn worst_case(&self, kind: SafeStop) -> f64 {
+        let m = self.model(kind);
+        let map = crate::law::drive_map();
+        rt_core::machine::standstill::worst_case(&m, &map, self.speed_mps, self.detect_s())
+    }
+
+    /// The ramp if it meets the limit, else the quick stop if configured and it does;
+    /// else an error naming the keys and the fastest speed each stop allows.
+    pub fn choose(&self) -> Result<SafeStop, ScenarioError> {
+        let budget = self.field_limit_m - self.stop_margin_m;
+        if self.worst_case(SafeStop::Ramp) <= budget {
+            return Ok(SafeStop::Ramp);
+        }
+        if self.drive.quick_s.is_some() && self.worst_case(SafeStop::Quick) <= budget {
+            return Ok(SafeStop::Quick);
+        }
+        let map = crate::law::drive_map();
+        let vmax = |k| {
+            rt_core::machine::standstill::max_speed(&self.model(k), &map, self.detect_s()) * 60.0
+        };
+        let mut allowed = format!(
+            "with decel_time_s = {} s at most {:.2} m/min",
+            self.drive.decel_s,
+            vmax(SafeStop::Ramp)
+        );
+        match self.drive.quick_s {
+            Some(q) => {
+                let _ = std::fmt::Write::write_fmt(
+                    &mut allowed,
+                    format_args!(
+                        ", with quick_stop_time_s = {q} s at most {:.2} m/min",
+                        vmax(SafeStop::Quick)
+                    ),
+                );
+            }
+            None => allowed.push_str(", or set irrigator.drive.quick_stop_time_s"),
+        }
+        Err(ScenarioError::StopTooLong {
+            keys: "irrigator.run.speed_m_per_min × irrigator.drive.decel_time_s / quick_stop_time_s (irrigator.drive.ramp_base_hz, irrigator.controller.field_limit_m, stop_margin_m, irrigator.link.*)".to_string(),
+            speed_m_per_min: self.speed_mps * 60.0,
+            worst_case_m: self.worst_case(SafeStop::Ramp).min(if self.drive.quick_s.is_some() {
+                self.worst_case(SafeStop::Quick)
+            } else {
+                f64::INFINITY
+            }),
+            budget_m: budget,
+            allowed,
         })
     }
 }

@@ -132,8 +132,12 @@ fn stuck_drive_stops_either_law_before_the_field_limit() {
         let expected: &[&str] = match v {
             // The paper's law has no detection of its own: the controller's sync
             // limit (rt_core::machine::IrrigatorController::with_sync_limit) stops it.
-            IrrigatorVariant::Paper => &["SyncLimit { index: 3"],
-            IrrigatorVariant::Improved => &["DriveStuck", "SyncLimit", "ModelMismatch"],
+            // limit (rt_core::machine::IrrigatorController::with_sync_limit) or its
+            // predicted-standstill check (`with_standstill`) stops it.
+            IrrigatorVariant::Paper => &["SyncLimit { index: 3", "StandstillSync { index: 3"],
+            IrrigatorVariant::Improved => {
+                &["DriveStuck", "SyncLimit", "ModelMismatch", "StandstillSync"]
+            }
         };
         assert!(expected.iter().any(|e| why.contains(e)), "{v}: {why}");
         assert!(info.stop_time_s.unwrap() > 200.0);

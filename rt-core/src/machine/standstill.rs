@@ -19,9 +19,11 @@
 //! e_stop,i = (x_i + d(v_i)) − (x_0 + d(v_0))
 //! ```
 //!
-//! with each x extrapolated from its sample's measurement time to now. Speeds come from
-//! an exponentially weighted least-squares line through each tower's fixes (time
-//! constant `speed_tau_s`), so the estimate does not need a fixed sample rate. The
+//! with each x extrapolated from its sample's measurement time to now. Positions and
+//! speeds come from an exponentially weighted least-squares line through each tower's
+//! fixes (time constant `speed_tau_s`), so the estimate does not need a fixed sample
+//! rate; until the fixes span two time constants the raw sample and zero speed are
+//! used (the measured limit covers the start). The
 //! controller trips when |e_stop,i| > `limit_m` − `margin_m`; the margin covers the
 //! measurement noise of the prediction and the estimator's lag.
 //!
@@ -131,6 +133,7 @@ pub fn max_speed(model: &StandstillModel, map: &DriveMap, detect_s: f64) -> f64 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct SpeedEstimate {
     t_last: f64,
+    t_first: f64,
     x_ref: f64,
     x_last: f64,
     s0: f64,
@@ -146,6 +149,7 @@ impl SpeedEstimate {
         if !self.started {
             *self = Self {
                 t_last: t,
+                t_first: t,
                 x_ref: x,
                 x_last: x,
                 s0: 1.0,
@@ -175,10 +179,21 @@ impl SpeedEstimate {
         self.x_last = x;
     }
 
-    /// Slope, m/s (0 until two distinct samples).
-    fn speed(&self) -> f64 {
+    /// Smoothed position at the newest sample (the line's intercept), m; the raw
+    /// sample until the estimate is ready.
+    fn position(&self, tau: f64) -> f64 {
         let den = self.s0 * self.stt - self.st * self.st;
-        if !self.started || den <= 1e-12 {
+        if !self.started || den <= 1e-12 || self.t_last - self.t_first < 2.0 * tau {
+            return self.x_last;
+        }
+        self.x_ref + (self.sx * self.stt - self.st * self.stx) / den
+    }
+
+    /// Slope, m/s; 0 until the samples span two time constants (a slope through a
+    /// few noisy fixes is noise, and the measured limit covers the start).
+    fn speed(&self, tau: f64) -> f64 {
+        let den = self.s0 * self.stt - self.st * self.st;
+        if !self.started || den <= 1e-12 || self.t_last - self.t_first < 2.0 * tau {
             return 0.0;
         }
         (self.s0 * self.stx - self.st * self.sx) / den
@@ -256,8 +271,10 @@ impl StandstillGuard {
         }
         let now = input.time;
         let stand = |e: &SpeedEstimate| {
-            let v = e.speed();
-            e.x_last + v * (now - e.t_last) + self.model.stopping_distance(&self.map, v)
+            let v = e.speed(self.model.speed_tau_s);
+            e.position(self.model.speed_tau_s)
+                + v * (now - e.t_last)
+                + self.model.stopping_distance(&self.map, v)
         };
         let x0 = input.towers[0].x;
         let s0 = stand(&self.est[0]);
@@ -296,7 +313,8 @@ mod tests {
             let t = 100.0 + k as f64 * 0.5;
             e.add(t, 7.0 + 0.05 * t, 3.0);
         }
-        assert!((e.speed() - 0.05).abs() < 1e-9, "{}", e.speed());
+        assert!((e.speed(3.0) - 0.05).abs() < 1e-9, "{}", e.speed(3.0));
+        assert!((e.position(3.0) - (7.0 + 0.05 * 119.5)).abs() < 1e-9);
     }
 
     #[test]

@@ -178,6 +178,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         accel_s: 0.0,
         decel_s: 0.0,
         base_hz: irr.drive.base_hz,
+        quick_s: None,
     };
     let mut plant = IrrigatorPlant::new(&plant_sc, seed);
     let n_towers = irr.sub_towers + 1;
@@ -542,6 +543,11 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
             stop_time_s: stop_reason.as_ref().map(|_| sim_time_s),
             stopped_at_x_m: stop_reason.as_ref().map(|_| plant.main.x),
             final_x_m: poses.iter().map(|p| p.x).collect(),
+            // field mode ends on the course or a signal, not on a decided stop
+            standstill_s: None,
+            final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+            after_stop_max_sync_m: 0.0,
+            safe_stop: irr.safe_stop,
         },
         lateral,
         heading,

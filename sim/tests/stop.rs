@@ -1,0 +1,222 @@
+//! Issue 12 items 1-2: stops that account for the stop, reports until standstill.
+//!
+//! A stuck drive on any tower, at the top of the accepted speed range, must leave the
+//! true sync error inside the 0.30 m field limit once every drive stands still; the
+//! report's figures include the ramp-down; a speed × stop time that cannot meet the
+//! limit is refused naming the keys.
+
+use fieldctl_sim::irrigator::{IrrigatorRun, run};
+use fieldctl_sim::scenario::{
+    IrrigatorScenario, IrrigatorVariant, Machine, SafeStop, Scenario, ScenarioError,
+};
+
+fn shipped() -> String {
+    let path = format!(
+        "{}/scenarios/irrigator-1.5.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    std::fs::read_to_string(path).unwrap()
+}
+
+fn parse(text: &str) -> Result<(IrrigatorScenario, u64), ScenarioError> {
+    let sc = Scenario::from_toml(text)?;
+    match sc.machine {
+        Machine::Irrigator(i) => Ok((i, sc.seed)),
+        _ => panic!("not an irrigator scenario"),
+    }
+}
+
+/// The shipped machine at `mpm` m/min with `tower`'s drive stuck at `at_s`.
+fn stuck(mpm: f64, tower: usize, at_s: f64) -> String {
+    shipped()
+        .replace("speed_m_per_min = 1.5", &format!("speed_m_per_min = {mpm}"))
+        .replace(
+            "[irrigator.sensor]",
+            &format!(
+                "[[irrigator.disturbance.stuck]]\ntower = {tower}\nat_s = {at_s}\n\n[irrigator.sensor]"
+            ),
+        )
+}
+
+/// Worst true |e_s,i| over the recorded series after the stop decision.
+fn series_max_after_stop(r: &IrrigatorRun) -> f64 {
+    let t0 = r.report.info.stop_time_s.unwrap();
+    r.series
+        .iter()
+        .filter(|row| row.t >= t0)
+        .flat_map(|row| row.e_s.iter().map(|e| e.abs()))
+        .fold(0.0, f64::max)
+}
+
+fn check_stuck(mpm: f64, tower: usize, at_s: f64, seed_offset: u64) {
+    let (sc, seed) = parse(&stuck(mpm, tower, at_s)).unwrap();
+    for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        let r = run(&sc, seed + seed_offset, v).unwrap();
+        let info = &r.report.info;
+        assert!(!info.completed, "{mpm} m/min tower {tower} {v}: drove on");
+        let t_stop = info.stop_time_s.unwrap();
+        assert!(
+            t_stop > at_s,
+            "{v}: stopped at {t_stop} s before the stall: {:?}",
+            info.stop_reason
+        );
+        let t_still = info.standstill_s.expect("stood still");
+        assert!(
+            t_still > t_stop,
+            "{v}: standstill {t_still} s, stop {t_stop} s"
+        );
+        // the truth at standstill, every sub-tower
+        let last = r.series.last().unwrap();
+        assert!(last.out_hz.iter().all(|&h| h == 0.0), "{v}: still driving");
+        let end = last.e_s.iter().map(|e| e.abs()).fold(0.0, f64::max);
+        assert!(
+            end <= 0.30,
+            "{mpm} m/min, tower {tower} stuck, {v}: {end} m at standstill ({:?})",
+            info.stop_reason
+        );
+        assert!((end - r.report.final_sync()).abs() < 1e-12);
+        // item 2: the report's max counts the ramp-down
+        let after = series_max_after_stop(&r);
+        assert!(
+            r.report.max_sync() >= after - 1e-12,
+            "{v}: report max {} < series max after the stop {after}",
+            r.report.max_sync()
+        );
+        assert!(r.report.max_sync() >= end - 1e-12);
+        assert!(r.report.max_sync() <= 0.30, "{v}: {}", r.report.max_sync());
+        let text = r.report.to_text("stuck");
+        assert!(text.contains("stop decided at t = "), "{text}");
+        assert!(text.contains("standstill at t = "), "{text}");
+    }
+}
+
+#[test]
+fn stuck_sub_tower_at_top_speed_stands_still_inside_the_field_limit() {
+    let (sc, _) = parse(&stuck(3.0, 3, 120.0)).unwrap();
+    // the 10 s ramp coasts ~0.41 m at 3 m/min: the quick stop is chosen
+    assert_eq!(sc.safe_stop, SafeStop::Quick);
+    check_stuck(3.0, 3, 12.0, 0);
+}
+
+#[test]
+fn stuck_main_tower_and_outer_sub_tower_at_top_speed() {
+    // main tower stuck: every sub-tower runs ahead; outermost sub-tower: behind
+    check_stuck(3.0, 0, 12.0, 1);
+    check_stuck(3.0, 4, 12.0, 2);
+    check_stuck(3.0, 1, 12.0, 3);
+}
+
+#[test]
+fn stuck_drive_at_the_shipped_speed_uses_the_ramp() {
+    let (sc, _) = parse(&stuck(1.5, 3, 120.0)).unwrap();
+    assert_eq!(sc.safe_stop, SafeStop::Ramp);
+    check_stuck(1.5, 3, 120.0, 0);
+}
+
+#[test]
+fn report_max_includes_the_ramp_down() {
+    // A ramp stop at 1.5 m/min: the machine coasts ~0.1 m after the decision, so the
+    // worst error comes after it; the report must count it.
+    let (sc, seed) = parse(&stuck(1.5, 2, 100.0)).unwrap();
+    let r = run(&sc, seed, IrrigatorVariant::Paper).unwrap();
+    let info = &r.report.info;
+    let t_stop = info.stop_time_s.unwrap();
+    let before = r
+        .series
+        .iter()
+        .filter(|row| row.t < t_stop)
+        .flat_map(|row| row.e_s.iter().map(|e| e.abs()))
+        .fold(0.0, f64::max);
+    let after = series_max_after_stop(&r);
+    assert!(after > before + 0.02, "before {before}, after {after}");
+    assert!(r.report.max_sync() >= after - 1e-12);
+    assert!(info.after_stop_max_sync_m >= after - 1e-12);
+    let j = r.report.to_json();
+    assert!(j["standstill_s"].as_f64().unwrap() > t_stop);
+}
+
+#[test]
+fn impossible_speed_and_stop_time_is_refused_naming_the_keys() {
+    // 3 m/min with only the 10 s ramp: a stuck neighbour coasts ~0.41 m
+    let text = shipped()
+        .replace("speed_m_per_min = 1.5", "speed_m_per_min = 3.0")
+        .replace("quick_stop_time_s = 1.0", "");
+    let err = parse(&text).unwrap_err();
+    match &err {
+        ScenarioError::StopTooLong {
+            keys,
+            worst_case_m,
+            budget_m,
+            allowed,
+            ..
+        } => {
+            assert!(keys.contains("irrigator.run.speed_m_per_min"), "{keys}");
+            assert!(keys.contains("irrigator.drive.decel_time_s"), "{keys}");
+            assert!(worst_case_m > budget_m);
+            assert!(allowed.contains("quick_stop_time_s"), "{allowed}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let msg = err.to_string();
+    assert!(msg.contains("speed_m_per_min"), "{msg}");
+    // a quick stop too slow for the speed is refused as well
+    let slow = shipped()
+        .replace("speed_m_per_min = 1.5", "speed_m_per_min = 3.0")
+        .replace("quick_stop_time_s = 1.0", "quick_stop_time_s = 8.0");
+    assert!(matches!(
+        parse(&slow),
+        Err(ScenarioError::StopTooLong { .. })
+    ));
+    // and the shipped file at its own speed is accepted
+    assert!(parse(&shipped()).is_ok());
+}
+
+/// Mini-sweep of issue 12 item 1: stuck sub-tower (the middle one) at 1.2, 2.0 and
+/// 3.0 m/min on machines of 2, 5 and 7 towers, 5 seeds, both laws; prints the true
+/// max |sync| until standstill per case. `cargo test -p fieldctl-sim --release --test
+/// stop -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn stuck_drive_sweep() {
+    let mut worst_all: f64 = 0.0;
+    for towers in [2usize, 5, 7] {
+        let n = towers - 1;
+        let offsets: Vec<String> = (0..n)
+            .map(|i| format!("{:.2}", 0.01 * (i % 3) as f64))
+            .collect();
+        for mpm in [1.2, 2.0, 3.0] {
+            for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+                let mut worst: f64 = 0.0;
+                let mut best: f64 = f64::INFINITY;
+                let mut kinds = Vec::new();
+                for s in 0..5u64 {
+                    let text = stuck(mpm, n.div_ceil(2), 120.0 + 17.0 * s as f64)
+                        .replace("sub_towers = 4", &format!("sub_towers = {n}"))
+                        .replace(
+                            "initial_offset_m = [0.02, -0.01, 0.03, -0.02]",
+                            &format!("initial_offset_m = [{}]", offsets.join(", ")),
+                        )
+                        .replace(
+                            "tower = 4                    # soft patch",
+                            &format!("tower = {n}                    # soft patch"),
+                        );
+                    let (sc, seed) = parse(&text).unwrap();
+                    let r = run(&sc, seed + s, v).unwrap();
+                    let m = r.report.max_sync();
+                    worst = worst.max(m);
+                    best = best.min(m);
+                    kinds.push(format!("{:?}", sc.safe_stop));
+                }
+                kinds.dedup();
+                println!(
+                    "towers {towers} {mpm:.1} m/min {v:<8} stop {:<6} true max |sync| until standstill {:.1}-{:.1} cm",
+                    kinds.join("/"),
+                    best * 100.0,
+                    worst * 100.0
+                );
+                worst_all = worst_all.max(worst);
+            }
+        }
+    }
+    assert!(worst_all <= 0.30, "{worst_all}");
+}
