@@ -171,8 +171,9 @@ fn impossible_speed_and_stop_time_is_refused_naming_the_keys() {
     assert!(parse(&shipped()).is_ok());
 }
 
-/// Mini-sweep of issue 12 item 1: stuck sub-tower (the middle one) at 1.2, 2.0 and
-/// 3.0 m/min on machines of 2, 5 and 7 towers, 5 seeds, both laws; prints the true
+/// Mini-sweep of issue 12 item 1: stuck main tower, middle and outermost sub-tower
+/// (from 12-20 s) at
+/// 1.2, 2.0 and 3.0 m/min on machines of 2, 5 and 7 towers, 5 seeds, both laws; prints the true
 /// max |sync| until standstill per case. `cargo test -p fieldctl-sim --release --test
 /// stop -- --ignored --nocapture`.
 #[test]
@@ -185,36 +186,54 @@ fn stuck_drive_sweep() {
             .map(|i| format!("{:.2}", 0.01 * (i % 3) as f64))
             .collect();
         for mpm in [1.2, 2.0, 3.0] {
-            for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
-                let mut worst: f64 = 0.0;
-                let mut best: f64 = f64::INFINITY;
-                let mut kinds = Vec::new();
-                for s in 0..5u64 {
-                    let text = stuck(mpm, n.div_ceil(2), 120.0 + 17.0 * s as f64)
-                        .replace("sub_towers = 4", &format!("sub_towers = {n}"))
-                        .replace(
-                            "initial_offset_m = [0.02, -0.01, 0.03, -0.02]",
-                            &format!("initial_offset_m = [{}]", offsets.join(", ")),
-                        )
-                        .replace(
-                            "tower = 4                    # soft patch",
-                            &format!("tower = {n}                    # soft patch"),
-                        );
-                    let (sc, seed) = parse(&text).unwrap();
-                    let r = run(&sc, seed + s, v).unwrap();
-                    let m = r.report.max_sync();
-                    worst = worst.max(m);
-                    best = best.min(m);
-                    kinds.push(format!("{:?}", sc.safe_stop));
+            let mut which = vec![0, n.div_ceil(2), n];
+            which.dedup();
+            for stuck_tower in which {
+                for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+                    let mut worst: f64 = 0.0;
+                    let mut best: f64 = f64::INFINITY;
+                    let mut kinds = Vec::new();
+                    let mut causes = Vec::new();
+                    let mut end_max: f64 = 0.0;
+                    let mut early = 0;
+                    for s in 0..5u64 {
+                        let at_s = 12.0 + 2.0 * s as f64;
+                        let text = stuck(mpm, stuck_tower, at_s)
+                            .replace("sub_towers = 4", &format!("sub_towers = {n}"))
+                            .replace(
+                                "initial_offset_m = [0.02, -0.01, 0.03, -0.02]",
+                                &format!("initial_offset_m = [{}]", offsets.join(", ")),
+                            )
+                            .replace(
+                                "tower = 4                    # soft patch",
+                                &format!("tower = {n}                    # soft patch"),
+                            );
+                        let (sc, seed) = parse(&text).unwrap();
+                        let r = run(&sc, seed + s, v).unwrap();
+                        let m = r.report.max_sync();
+                        worst = worst.max(m);
+                        best = best.min(m);
+                        end_max = end_max.max(r.report.final_sync());
+                        kinds.push(format!("{:?}", sc.safe_stop));
+                        if r.report.info.stop_time_s.is_none_or(|t| t < at_s) {
+                            early += 1;
+                        }
+                        let why = r.report.info.stop_reason.clone().unwrap_or_default();
+                        causes.push(why.split([' ', '(', '{']).next().unwrap_or("").to_string());
+                    }
+                    kinds.dedup();
+                    causes.sort();
+                    causes.dedup();
+                    println!(
+                        "towers {towers} {mpm:.1} m/min tower {stuck_tower} stuck {v:<8} stop {:<6} true max |sync| until standstill {:.1}-{:.1} cm, at standstill <= {:.1} cm, causes {}, stopped before the stall {early}/5",
+                        kinds.join("/"),
+                        best * 100.0,
+                        worst * 100.0,
+                        end_max * 100.0,
+                        causes.join(" ")
+                    );
+                    worst_all = worst_all.max(worst);
                 }
-                kinds.dedup();
-                println!(
-                    "towers {towers} {mpm:.1} m/min {v:<8} stop {:<6} true max |sync| until standstill {:.1}-{:.1} cm",
-                    kinds.join("/"),
-                    best * 100.0,
-                    worst * 100.0
-                );
-                worst_all = worst_all.max(worst);
             }
         }
     }
