@@ -60,3 +60,54 @@ fn without_a_limit_the_paper_law_drives_on_and_bad_limits_are_refused() {
             .is_err()
     );
 }
+
+/// `with_standstill`: a stuck sub-tower at 3 m/min is stopped on the sync error
+/// predicted at standstill (the other towers still coast the ramp), long before the
+/// measured error reaches the limit; uniform motion never trips it.
+#[test]
+fn predicted_standstill_trips_on_a_stuck_tower_before_the_measured_limit() {
+    use rt_core::machine::standstill::StandstillModel;
+    let law = PaperLaw::new(IrrigatorParams::paper()).unwrap();
+    // the 10 s per 50 Hz ramp: a tower at 3 m/min coasts ~0.41 m
+    let mut ctl = IrrigatorController::new(law)
+        .with_sync_limit(0.30)
+        .unwrap()
+        .with_standstill(StandstillModel::field(5.0))
+        .unwrap();
+    ctl.rearm();
+    let v = 0.05;
+    let stall = 30.0;
+    let mut tripped = None;
+    for k in 0..400 {
+        let t = k as f64 * 0.1;
+        // fixes at 5 Hz, 0.1 s old when they are first used
+        let epoch = (t / 0.2).floor() * 0.2;
+        let mut inp = input(&[0.0; 5]);
+        inp.time = t + 0.1;
+        for (i, s) in inp.towers.iter_mut().enumerate() {
+            let moving_until = if i == 3 { epoch.min(stall) } else { epoch };
+            s.x = v * moving_until;
+            s.age = inp.time - epoch;
+        }
+        let out = ctl.step(&inp, 0.1);
+        if let Some(r) = out.stop {
+            tripped = Some((t, r));
+            break;
+        }
+    }
+    let (t, r) = tripped.expect("the stuck tower was never caught");
+    assert!(t > stall, "tripped at {t} s on uniform motion: {r:?}");
+    match r {
+        StopReason::StandstillSync { index, e_s, e_stop } => {
+            assert_eq!(index, 3);
+            // a prediction without the coast would wait for a measured 0.22 m
+            assert!(
+                e_s.abs() < 0.15,
+                "measured {e_s} m: the coast was not predicted"
+            );
+            assert!(e_stop < -0.22, "predicted {e_stop} m");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(t < stall + 3.0, "caught {} s after the stall", t - stall);
+}

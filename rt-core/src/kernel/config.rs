@@ -445,6 +445,10 @@ pub struct IrrigatorConfig {
     pub law: IrrigatorLawKind,
     /// Sync-error stop limit, m.
     pub max_sync_m: f64,
+    /// Deceleration of a safe stop (the VFD ramp-down), Hz/s: the controller decides
+    /// stops on the sync error predicted at standstill under it
+    /// (`machine::standstill`).
+    pub stop_decel_hz_per_s: f64,
     /// The job is done when the main tower's nav-frame x reaches this (moving in the
     /// direction of the set speed), m.
     pub end_x_m: Option<f64>,
@@ -889,6 +893,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         min_fix,
         law,
         max_sync_m: range("irrigator.max_sync_m", r.max_sync_m, 1e-3, 100.0)?,
+        stop_decel_hz_per_s: base / dec,
         end_x_m: r
             .end_x_m
             .map(|x| range("irrigator.end_x_m", x, -100_000.0, 100_000.0))

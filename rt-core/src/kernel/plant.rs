@@ -221,6 +221,11 @@ impl Plant {
                 };
                 let ctl = IrrigatorController::new(law)
                     .with_sync_limit(c.max_sync_m)
+                    .and_then(|ctl| {
+                        ctl.with_standstill(crate::machine::standstill::StandstillModel::field(
+                            c.stop_decel_hz_per_s,
+                        ))
+                    })
                     .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
