@@ -83,6 +83,7 @@ fn predicted_standstill_trips_on_a_stuck_tower_before_the_measured_limit() {
         // fixes at 5 Hz, 0.1 s old when they are first used
         let epoch = (t / 0.2).floor() * 0.2;
         let mut inp = input(&[0.0; 5]);
+        inp.v_s = v; // the towers move as commanded
         inp.time = t + 0.1;
         for (i, s) in inp.towers.iter_mut().enumerate() {
             let moving_until = if i == 3 { epoch.min(stall) } else { epoch };

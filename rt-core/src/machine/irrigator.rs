@@ -515,6 +515,9 @@ impl<L: IrrigatorLaw> IrrigatorController<L> {
                     self.latched = Some(reason);
                     return IrrigatorOutput::stopped(n, reason);
                 }
+                if let Some(g) = self.standstill.as_mut() {
+                    g.commanded(&out);
+                }
                 out
             }
             Err(e) => {

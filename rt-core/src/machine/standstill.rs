@@ -27,6 +27,10 @@
 //! controller trips when |e_stop,i| > `limit_m` − `margin_m`; the margin covers the
 //! measurement noise of the prediction and the estimator's lag.
 //!
+//! A tower's estimated coast is clipped to the coast of its last command (it cannot
+//! coast faster than it was driven; the clip removes the upward half of the speed
+//! noise); a stuck tower's estimate is near zero whatever its command.
+//!
 //! [`worst_case`] is the configuration check: a neighbour stuck at full speed v_max,
 //! detected after `detect_s`, must still stand still inside the limit:
 //! v_max · (detect_s + stop_delay_s + t_stop(v_max) / 2) ≤ limit_m − margin_m.
@@ -217,6 +221,9 @@ pub struct StandstillGuard {
     model: StandstillModel,
     map: DriveMap,
     est: heapless::Vec<SpeedEstimate, MAX_TOWERS>,
+    /// Ground speed of each tower's last command through the drive map, m/s
+    /// (main tower: mean of its two wheel sets); empty until the first command.
+    cmd: heapless::Vec<f64, MAX_TOWERS>,
     last: Option<Prediction>,
 }
 
@@ -228,6 +235,7 @@ impl StandstillGuard {
             model,
             map,
             est: heapless::Vec::new(),
+            cmd: heapless::Vec::new(),
             last: None,
         })
     }
@@ -245,7 +253,20 @@ impl StandstillGuard {
     /// Forget the speed estimates.
     pub fn reset(&mut self) {
         self.est.clear();
+        self.cmd.clear();
         self.last = None;
+    }
+
+    /// The drives' commands of this step: a tower does not coast faster than it was
+    /// commanded, so an estimated speed above the command (noise) is clipped to it.
+    pub fn commanded(&mut self, out: &super::irrigator::IrrigatorOutput) {
+        self.cmd.clear();
+        let speed = |c: &crate::drive::FreqCommand| self.map.command_speed(c).unwrap_or(0.0);
+        let v0 = 0.5 * (speed(&out.main_left.freq) + speed(&out.main_right.freq));
+        let _ = self.cmd.push(v0);
+        for d in &out.sub {
+            let _ = self.cmd.push(speed(&d.freq));
+        }
     }
 
     /// Take this step's samples; a stop when the predicted standstill sync error of
@@ -270,17 +291,28 @@ impl StandstillGuard {
             return None;
         }
         let now = input.time;
-        let stand = |e: &SpeedEstimate| {
+        let cmd = &self.cmd;
+        let stand = |k: usize| {
+            let e = &self.est[k];
             let v = e.speed(self.model.speed_tau_s);
-            e.position(self.model.speed_tau_s)
-                + v * (now - e.t_last)
-                + self.model.stopping_distance(&self.map, v)
+            let mut coast = self.model.stopping_distance(&self.map, v);
+            if let Some(&vc) = cmd.get(k) {
+                let dc = self.model.stopping_distance(&self.map, vc);
+                coast = if coast * dc <= 0.0 {
+                    0.0 // moving against its command: it stops, it does not coast on
+                } else if libm::fabs(coast) > libm::fabs(dc) {
+                    dc
+                } else {
+                    coast
+                };
+            }
+            e.position(self.model.speed_tau_s) + v * (now - e.t_last) + coast
         };
         let x0 = input.towers[0].x;
-        let s0 = stand(&self.est[0]);
+        let s0 = stand(0);
         let mut worst = Prediction::default();
         for i in 1..n {
-            let e_stop = stand(&self.est[i]) - s0;
+            let e_stop = stand(i) - s0;
             if i == 1 || libm::fabs(e_stop) > libm::fabs(worst.e_stop) {
                 worst = Prediction {
                     index: i,
