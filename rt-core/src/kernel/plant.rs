@@ -115,7 +115,7 @@ fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
         MStop::SafeStop => external,
         MStop::Tower { index, fault } => tower_hold(*index, *fault),
         MStop::Step(e) => map_step_error(e),
-        MStop::SyncLimit { index, .. } => Hold {
+        MStop::SyncLimit { index, .. } | MStop::StandstillSync { index, .. } => Hold {
             reason: StopReason::SyncLimit,
             detail: *index as u32,
         },
@@ -221,6 +221,11 @@ impl Plant {
                 };
                 let ctl = IrrigatorController::new(law)
                     .with_sync_limit(c.max_sync_m)
+                    .and_then(|ctl| {
+                        ctl.with_standstill(crate::machine::standstill::StandstillModel::field(
+                            c.stop_decel_hz_per_s,
+                        ))
+                    })
                     .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
