@@ -115,7 +115,7 @@ fn map_irrigator_stop(s: &MStop, external: Hold) -> Hold {
         MStop::SafeStop => external,
         MStop::Tower { index, fault } => tower_hold(*index, *fault),
         MStop::Step(e) => map_step_error(e),
-        MStop::SyncLimit { index, .. } => Hold {
+        MStop::SyncLimit { index, .. } | MStop::StandstillSync { index, .. } => Hold {
             reason: StopReason::SyncLimit,
             detail: *index as u32,
         },
@@ -239,7 +239,19 @@ impl Plant {
                 let limit = crate::drive::plan_speed_limit(&maps, crate::drive::PLAN_HEADROOM);
                 let ctl = IrrigatorController::new(law)
                     .with_sync_limit(c.max_sync_m)
-                    .and_then(|c| c.with_speed_limit(limit))
+                    .and_then(|ctl| ctl.with_speed_limit(limit))
+                    .and_then(|ctl| {
+                        // The prediction maps speed to frequency through the configured
+                        // curve (sub-tower 1's, as the improved law), over the curve's
+                        // whole range: a lower max_hz must not shorten the coast.
+                        let d = c.drives[2].map;
+                        ctl.with_standstill(crate::machine::standstill::StandstillModel {
+                            drive: d.with_max_hz(400.0).unwrap_or(d),
+                            ..crate::machine::standstill::StandstillModel::field(
+                                c.stop_decel_hz_per_s,
+                            )
+                        })
+                    })
                     .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
