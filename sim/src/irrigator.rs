@@ -18,8 +18,9 @@
 
 use crate::law::{self, LawError, Obs};
 use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, VfdRamp, stream};
-use crate::report::{IrrigatorReport, Stats, TimeRow};
-use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant};
+use crate::record::{Progress, Recorder, Sinks};
+use crate::report::{IrrigatorReport, Stats, TimeRow, write_irrigator_row};
+use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant, SafeStop};
 
 /// True state of one tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,7 +48,9 @@ pub struct IrrigatorPlant {
     pub wheel_speed: Vec<f64>,
     /// Drives whose wheels are stuck.
     pub stuck: Vec<bool>,
-    map: rt_core::drive::DriveMap,
+    /// Each drive's map (`IrrigatorScenario::drive_maps`): the VFD cannot exceed its
+    /// `max_hz`.
+    maps: Vec<rt_core::drive::DriveMap>,
 }
 
 impl IrrigatorPlant {
@@ -82,7 +85,7 @@ impl IrrigatorPlant {
             fixed_factor,
             wheel_speed: vec![0.0; drives],
             stuck: vec![false; drives],
-            map: law::drive_map(),
+            maps: law::drive_maps(sc),
         }
     }
 
@@ -107,7 +110,7 @@ impl IrrigatorPlant {
             self.slip[k].step(dt);
             let tower = k.saturating_sub(1);
             let hz = self.vfd[k].out_hz;
-            let v = self.map.freq_to_speed(hz).unwrap_or(0.0);
+            let v = self.maps[k].freq_to_speed(hz).unwrap_or(0.0);
             self.wheel_speed[k] = if self.stuck[k] {
                 0.0
             } else {
@@ -148,14 +151,33 @@ impl IrrigatorPlant {
 #[derive(Debug, Clone)]
 pub struct IrrigatorRun {
     pub report: IrrigatorReport,
+    /// The time series, decimated to at most the sinks' `plot_rows` rows (the whole
+    /// series went to the CSV sink, if any), the final state last.
     pub series: Vec<TimeRow>,
+    /// Rows recorded over the run (= rows written to the CSV sink).
+    pub rows_recorded: u64,
+    /// Most rows held in memory at any time.
+    pub max_rows_retained: usize,
 }
 
-/// Run the scenario with a control variant (overrides the file's variant).
+/// Run the scenario with a control variant (overrides the file's variant), keeping
+/// a bounded series and no CSV.
 pub fn run(
     sc: &IrrigatorScenario,
     seed: u64,
     variant: IrrigatorVariant,
+) -> Result<IrrigatorRun, LawError> {
+    run_with(sc, seed, variant, Sinks::default())
+}
+
+/// [`run`] with the rows streamed to `sinks.csv` (without header, see
+/// [`crate::report::irrigator_csv_header`]) and progress on stderr. Memory is bounded
+/// whatever the run length.
+pub fn run_with(
+    sc: &IrrigatorScenario,
+    seed: u64,
+    variant: IrrigatorVariant,
+    sinks: Sinks<'_>,
 ) -> Result<IrrigatorRun, LawError> {
     let n = sc.sub_towers;
     let towers = n + 1;
@@ -188,7 +210,7 @@ pub fn run(
         })
         .collect();
     // Command messages per tower: (left, right) for the main tower, (hz, _) for a sub-tower.
-    let mut down: Vec<Link<(f64, f64)>> = (0..towers)
+    let mut down: Vec<Link<(f64, f64, bool)>> = (0..towers)
         .map(|i| {
             Link::new(
                 sc.link.command_min_s,
@@ -203,7 +225,9 @@ pub fn run(
     let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
     let ctl_dt = steps_per_tick as f64 * dt;
     let mut stats = IrrigatorStats::new(n);
-    let mut series = Vec::new();
+    let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
+    let mut max_retained = 0usize;
+    let mut progress = Progress::new(sinks.progress_every);
     let mut stop_reason: Option<String> = None;
     let mut stop_time: Option<f64> = None;
     let mut stopped_at_x: Option<f64> = None;
@@ -214,18 +238,24 @@ pub fn run(
     let mut hz = vec![0.0; n + 2];
     let mut armed = false;
     let mut armed_at = 0.0;
+    let mut standstill_at: Option<f64> = None;
+    // Worst true |e_s,i| per sub-tower from the stop decision to standstill.
+    let mut after_stop_max = vec![0.0f64; n];
 
     loop {
         k += 1;
         let t = k as f64 * dt;
         // Commands that arrived.
         for (i, link) in down.iter_mut().enumerate() {
-            while let Some((_, (a, b))) = link.recv(t) {
+            while let Some((_, (a, b, quick))) = link.recv(t) {
                 if i == 0 {
                     plant.vfd[0].cmd_hz = a;
                     plant.vfd[1].cmd_hz = b;
+                    plant.vfd[0].quick = quick;
+                    plant.vfd[1].quick = quick;
                 } else {
                     plant.vfd[i + 1].cmd_hz = a;
+                    plant.vfd[i + 1].quick = quick;
                 }
             }
         }
@@ -298,35 +328,61 @@ pub fn run(
                 _ => {}
             }
             hz.copy_from_slice(&out.drive_hz);
-            down[0].send(t, (hz[0], hz[1]));
+            // A stop decided by the controller is a safe stop: the drives get the
+            // scenario's safe-stop deceleration (the quick stop where the ramp cannot
+            // meet the field limit, `IrrigatorScenario::safe_stop`).
+            let quick = stop_reason.is_some() && sc.safe_stop == SafeStop::Quick;
+            down[0].send(t, (hz[0], hz[1], quick));
             for i in 1..towers {
-                down[i].send(t, (hz[i + 1], 0.0));
+                down[i].send(t, (hz[i + 1], 0.0, quick));
             }
-            // Truth errors (eq 13) while the run is on.
+            // Truth errors (eq 13) from arming until the machine stands still: the
+            // ramp-down after a stop or the end of the course is counted.
             let e_l = poses[0].y;
             let e_th = wrap(poses[0].heading);
-            if armed && !finished && stop_reason.is_none() {
+            if armed && standstill_at.is_none() {
                 stats.add(e_l, e_th, &poses);
+                if stop_reason.is_some() {
+                    for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
+                        *m = f64::max(*m, (p.x - poses[0].x).abs());
+                    }
+                }
             }
             if ticks % 5 == 1 || finished {
-                series.push(TimeRow {
-                    t,
-                    x: poses.iter().map(|p| p.x).collect(),
-                    y: poses.iter().map(|p| p.y).collect(),
-                    e_l,
-                    e_theta: e_th,
-                    e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-                    cmd_hz: hz.clone(),
-                    out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-                });
+                series.record(
+                    TimeRow {
+                        t,
+                        x: poses.iter().map(|p| p.x).collect(),
+                        y: poses.iter().map(|p| p.y).collect(),
+                        e_l,
+                        e_theta: e_th,
+                        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+                        cmd_hz: hz.clone(),
+                        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+                    },
+                    |r, w| write_irrigator_row(w, r),
+                );
+                max_retained = max_retained.max(series.retained());
             }
             if plant.main.x >= sc.distance_m && !finished {
                 finished = true;
             }
         }
+        progress.tick(t, || {
+            format!("irrigator x0 = {:.1} / {} m", plant.main.x, sc.distance_m)
+        });
         let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
             && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
         if (finished || stop_reason.is_some()) && all_still {
+            standstill_at = Some(t);
+            // the standstill pose is counted too
+            let poses = plant.poses();
+            stats.add(poses[0].y, wrap(poses[0].heading), &poses);
+            if stop_reason.is_some() {
+                for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
+                    *m = f64::max(*m, (p.x - poses[0].x).abs());
+                }
+            }
             break;
         }
         if t > sc.time_limit_s {
@@ -339,16 +395,25 @@ pub fn run(
     }
     let final_t = k as f64 * dt;
     let poses = plant.poses();
-    series.push(TimeRow {
-        t: final_t,
-        x: poses.iter().map(|p| p.x).collect(),
-        y: poses.iter().map(|p| p.y).collect(),
-        e_l: poses[0].y,
-        e_theta: wrap(poses[0].heading),
-        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-        cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
-        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-    });
+    series.record(
+        TimeRow {
+            t: final_t,
+            x: poses.iter().map(|p| p.x).collect(),
+            y: poses.iter().map(|p| p.y).collect(),
+            e_l: poses[0].y,
+            e_theta: wrap(poses[0].heading),
+            e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+            cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
+            out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+        },
+        |r, w| write_irrigator_row(w, r),
+    );
+    max_retained = max_retained.max(series.retained());
+    let rows_recorded = series.rows();
+    let (series, csv_error) = series.finish();
+    if let Some(e) = csv_error {
+        return Err(LawError::Io(e.to_string()));
+    }
     let report = stats.finish(IrrigatorRunInfo {
         variant,
         speed_mps: sc.speed_mps,
@@ -361,8 +426,17 @@ pub fn run(
         stop_time_s: stop_time,
         stopped_at_x_m: stopped_at_x,
         final_x_m: poses.iter().map(|p| p.x).collect(),
+        standstill_s: standstill_at,
+        final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+        after_stop_max_sync_m: after_stop_max.iter().copied().fold(0.0, f64::max),
+        safe_stop: sc.safe_stop,
     });
-    Ok(IrrigatorRun { report, series })
+    Ok(IrrigatorRun {
+        report,
+        series,
+        rows_recorded,
+        max_rows_retained: max_retained,
+    })
 }
 
 fn wrap(a: f64) -> f64 {
@@ -390,6 +464,14 @@ pub struct IrrigatorRunInfo {
     pub stop_time_s: Option<f64>,
     pub stopped_at_x_m: Option<f64>,
     pub final_x_m: Vec<f64>,
+    /// When every drive stood still after the stop or the end of the course, s.
+    pub standstill_s: Option<f64>,
+    /// True e_s,i at the end of the run (standstill), m.
+    pub final_sync_m: Vec<f64>,
+    /// Worst true |e_s,i| from the stop decision to standstill, m (0 without a stop).
+    pub after_stop_max_sync_m: f64,
+    /// The deceleration the drives were given on a safe stop.
+    pub safe_stop: SafeStop,
 }
 
 struct IrrigatorStats {

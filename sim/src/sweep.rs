@@ -6,12 +6,14 @@
 //! drive ramps, slip walk, imbalance, outages, the sync limit. The per-sub-tower lists
 //! are re-fitted to the variant's tower count: initial offsets repeat the base pattern,
 //! a soft patch or a stuck drive on a tower the variant does not have moves to its
-//! outermost sub-tower. The time limit is recomputed from the variant's distance and
-//! speed (2 × nominal + 120 s) unless the sweep sets one.
+//! outermost sub-tower; the per-drive maps are cut or extended (added sub-towers take
+//! the base's first sub-tower map). The time limit is recomputed from the variant's distance and
+//! speed (2 × nominal + 120 s) unless the sweep sets one. The safe stop (ramp or quick
+//! stop) is chosen again for the variant's speed and links, as the loader does.
 
 use crate::irrigator;
 use crate::law::LawError;
-use crate::scenario::{IrrigatorScenario, IrrigatorVariant};
+use crate::scenario::{IrrigatorScenario, IrrigatorVariant, SafeStop};
 use std::collections::BTreeMap;
 
 /// One cell of the matrix.
@@ -43,12 +45,31 @@ pub fn variant(base: &IrrigatorScenario, cell: &Cell, distance_m: f64) -> Irriga
     sc.link.command_min_s = cell.delay_min_s;
     sc.link.command_max_s = cell.delay_max_s;
     sc.variant = cell.law;
+    // The safe stop depends on the speed and the links: choose it again as the loader
+    // does (ramp if it meets the field limit, else the quick stop). A variant the loader
+    // would refuse runs on the quickest stop it has.
+    let quickest = if sc.drive.quick_s.is_some() {
+        SafeStop::Quick
+    } else {
+        SafeStop::Ramp
+    };
+    sc.safe_stop = sc.stop_check().choose().unwrap_or(quickest);
     let pattern = if base.initial_offset_m.is_empty() {
         vec![0.0]
     } else {
         base.initial_offset_m.clone()
     };
     sc.initial_offset_m = (0..n).map(|i| pattern[i % pattern.len()]).collect();
+    // One drive map per drive (main left/right, then the sub-towers): drives the
+    // variant does not have are dropped, added sub-towers take the base's first
+    // sub-tower map.
+    let fill = base
+        .drive_maps
+        .get(2)
+        .or(base.drive_maps.last())
+        .copied()
+        .unwrap_or_else(rt_core::drive::DriveParams::seed000);
+    sc.drive_maps.resize(n + 2, fill);
     for p in &mut sc.patches {
         p.tower = p.tower.min(n);
     }

@@ -132,8 +132,12 @@ fn stuck_drive_stops_either_law_before_the_field_limit() {
         let expected: &[&str] = match v {
             // The paper's law has no detection of its own: the controller's sync
             // limit (rt_core::machine::IrrigatorController::with_sync_limit) stops it.
-            IrrigatorVariant::Paper => &["SyncLimit { index: 3"],
-            IrrigatorVariant::Improved => &["DriveStuck", "SyncLimit", "ModelMismatch"],
+            // limit (rt_core::machine::IrrigatorController::with_sync_limit) or its
+            // predicted-standstill check (`with_standstill`) stops it.
+            IrrigatorVariant::Paper => &["SyncLimit { index: 3", "StandstillSync { index: 3"],
+            IrrigatorVariant::Improved => {
+                &["DriveStuck", "SyncLimit", "ModelMismatch", "StandstillSync"]
+            }
         };
         assert!(expected.iter().any(|e| why.contains(e)), "{v}: {why}");
         assert!(info.stop_time_s.unwrap() > 200.0);
@@ -149,4 +153,92 @@ fn stuck_drive_stops_either_law_before_the_field_limit() {
         let e3 = last.e_s[2].abs();
         assert!(e3 <= 0.30, "{v}: ended {e3} m out of line");
     }
+}
+
+#[test]
+fn long_run_keeps_a_bounded_series_and_streams_every_csv_row() {
+    use fieldctl_sim::irrigator::run_with;
+    use fieldctl_sim::record::Sinks;
+    use fieldctl_sim::report::irrigator_csv_header;
+    let (sc, seed) = irrigator(&scenario_text("0.5"));
+    // Everything kept (the old behaviour), as the reference.
+    let whole = run_with(
+        &sc,
+        seed,
+        IrrigatorVariant::Paper,
+        Sinks {
+            plot_rows: usize::MAX,
+            ..Sinks::default()
+        },
+    )
+    .unwrap();
+    let rows = whole.series.len() as u64;
+    assert_eq!(whole.rows_recorded, rows);
+    assert!(rows > 5_000, "{rows} rows: not a long run");
+    // Streamed: at most 64 rows in memory, every row in the CSV.
+    let mut csv = irrigator_csv_header(sc.sub_towers + 1, sc.sub_towers + 2).into_bytes();
+    let r = run_with(
+        &sc,
+        seed,
+        IrrigatorVariant::Paper,
+        Sinks {
+            csv: Some(&mut csv),
+            plot_rows: 64,
+            ..Sinks::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        r.max_rows_retained <= 64,
+        "{} rows held",
+        r.max_rows_retained
+    );
+    assert!(r.series.len() <= 64 && r.series.len() >= 32);
+    assert_eq!(r.rows_recorded, rows);
+    let csv = String::from_utf8(csv).unwrap();
+    assert_eq!(csv.lines().count() as u64, rows + 1);
+    assert_eq!(csv, irrigator_csv(&whole.series));
+    // The decimated series spans the run and ends on the final state.
+    assert_eq!(r.series.first(), whole.series.first());
+    assert_eq!(r.series.last(), whole.series.last());
+    // Statistics stream: the report does not depend on what is kept.
+    assert_eq!(r.report.to_json(), whole.report.to_json());
+}
+
+#[test]
+fn a_drive_limit_from_the_scenario_slows_the_machine_and_keeps_it_in_line() {
+    // Sub-tower 2's VFD stops at 30 Hz (about 1.08 m/min on Table 1), below the set
+    // 1.5 m/min: the law plans with it, so the whole machine runs at about 0.97 m/min
+    // and the run completes in line instead of sub-tower 2 falling behind.
+    let base = scenario_text("1.5");
+    let text = base.replace(
+        "ramp_base_hz = 50.0",
+        "ramp_base_hz = 50.0\n\n[[irrigator.drive.limit]]\ndrive = 3\nmax_hz = 30.0",
+    );
+    assert_ne!(text, base);
+    let (sc, seed) = irrigator(&text);
+    let (free, _) = irrigator(&base);
+    for v in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        let r = run(&sc, seed, v).unwrap().report;
+        let f = run(&free, seed, v).unwrap().report;
+        assert!(r.info.completed, "{v}: {:?}", r.info.stop_reason);
+        assert!(r.max_sync() <= 0.15, "{v}: max sync {} m", r.max_sync());
+        // 40 m at <= 0.97 m/min instead of 1.5 m/min.
+        assert!(
+            r.info.sim_time_s > 1.4 * f.info.sim_time_s,
+            "{v}: {} s vs {} s",
+            r.info.sim_time_s,
+            f.info.sim_time_s
+        );
+    }
+    // Errors name the key.
+    let bad = base.replace(
+        "ramp_base_hz = 50.0",
+        "ramp_base_hz = 50.0\n\n[[irrigator.drive.limit]]\ndrive = 9\nmax_hz = 30.0",
+    );
+    let e = Scenario::from_toml(&bad).unwrap_err().to_string();
+    assert!(e.contains("irrigator.drive.limit[0].drive"), "{e}");
+    let bad = base.replace("ramp_base_hz = 50.0", "ramp_base_hz = 50.0\nmax_hz = 6.0");
+    let e = Scenario::from_toml(&bad).unwrap_err().to_string();
+    assert!(e.contains("irrigator.drive.max_hz"), "{e}");
 }
