@@ -609,7 +609,32 @@ pub struct TowerStatus {
     pub fix_quality: u8,
     /// 1 if the sample is fresh (younger than the staleness limit).
     pub fresh: u8,
-    pub _reserved: [u8; 2],
+    /// Sub-tower i: the sync error predicted at *standstill* if every drive were
+    /// stopped now (the kernel's standstill guard), mm, saturated at ±32 767;
+    /// [`STOP_SYNC_UNKNOWN`] for tower 0, the sprayer, or no prediction.
+    pub stop_sync_mm: i16,
+}
+
+/// [`TowerStatus::stop_sync_mm`] when there is no prediction.
+pub const STOP_SYNC_UNKNOWN: i16 = i16::MIN;
+
+impl TowerStatus {
+    /// The predicted sync error at standstill, m, if known.
+    pub fn stop_sync_m(&self) -> Option<f64> {
+        (self.stop_sync_mm != STOP_SYNC_UNKNOWN).then(|| f64::from(self.stop_sync_mm) / 1000.0)
+    }
+
+    /// Encode a predicted sync error at standstill (m; NaN or None: unknown).
+    pub fn encode_stop_sync(m: Option<f64>) -> i16 {
+        match m {
+            Some(v) if v.is_finite() => {
+                let mm = (v * 1000.0).round();
+                // i16::MIN is the unknown marker: saturate one above it
+                mm.clamp(-32_767.0, 32_767.0) as i16
+            }
+            _ => STOP_SYNC_UNKNOWN,
+        }
+    }
 }
 
 /// The kernel's state, published every cycle (history 1), read by the supervisor
@@ -618,7 +643,7 @@ pub struct TowerStatus {
 /// Service: [`crate::names::Names::kernel_status`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.KernelStatus.v3")]
+#[type_name("fieldctl.KernelStatus.v4")]
 pub struct KernelStatus {
     pub seq: u64,
     pub mono_ns: u64,
@@ -898,7 +923,7 @@ mod layout {
         check::<PumpStatus>("fieldctl.PumpStatus.v1", 32);
         check::<SafetyState>("fieldctl.SafetyState.v2", 104);
         check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
-        check::<KernelStatus>("fieldctl.KernelStatus.v3", 88 + 8 * 24);
+        check::<KernelStatus>("fieldctl.KernelStatus.v4", 88 + 8 * 24);
         check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
         assert_eq!(size_of::<DriveSetpoint>(), 16);
         assert_eq!(size_of::<DriveFeedback>(), 48);

@@ -117,6 +117,7 @@ pub struct RawBudget {
     pub heartbeat_deadline_ms: Option<f64>,
     pub rtk_fix_grace_ms: Option<f64>,
     pub sync_limit_m: Option<f64>,
+    pub sync_stop_margin_m: Option<f64>,
     pub swap_healthy_ms: Option<f64>,
 }
 
@@ -227,6 +228,9 @@ pub struct Budget {
     pub rtk_fix_grace: Duration,
     /// |sync error| of any tower beyond this is a safe stop, metres.
     pub sync_limit_m: f64,
+    /// The kernel's predicted sync error at standstill beyond `sync_limit_m` less this
+    /// is a safe stop, metres.
+    pub sync_stop_margin_m: f64,
     /// A swapped-in bridge must be healthy within this, else safe stop. <= total.
     pub swap_healthy: Duration,
 }
@@ -518,6 +522,14 @@ impl StackConfig {
         if !sync_limit_m.is_finite() || !(0.01..=2.0).contains(&sync_limit_m) {
             return Err(range("budget.sync_limit_m", sync_limit_m, "0.01 ..= 2.0 m"));
         }
+        let sync_stop_margin_m = b.sync_stop_margin_m.unwrap_or(0.04);
+        if !sync_stop_margin_m.is_finite() || !(0.0..sync_limit_m).contains(&sync_stop_margin_m) {
+            return Err(range(
+                "budget.sync_stop_margin_m",
+                sync_stop_margin_m,
+                &format!("0 ..< budget.sync_limit_m ({sync_limit_m}) m"),
+            ));
+        }
         let swap_healthy = ms(
             "budget.swap_healthy_ms",
             b.swap_healthy_ms,
@@ -777,6 +789,7 @@ impl StackConfig {
                 heartbeat_deadline,
                 rtk_fix_grace,
                 sync_limit_m,
+                sync_stop_margin_m,
                 swap_healthy,
             },
             restart: RestartPolicy {
@@ -805,6 +818,7 @@ impl StackConfig {
             heartbeat_deadline: b.heartbeat_deadline,
             rtk_fix_grace: d(b.rtk_fix_grace),
             sync_limit_m: b.sync_limit_m,
+            sync_stop_margin_m: b.sync_stop_margin_m,
             swap_healthy: d(b.swap_healthy),
         }
     }
@@ -988,6 +1002,11 @@ data = "rtk/tower0"
                 "total_ms = 440",
                 "total_ms = 440\nsync_limit_m = -1",
                 "budget.sync_limit_m",
+            ),
+            (
+                "total_ms = 440",
+                "total_ms = 440\nsync_limit_m = 0.30\nsync_stop_margin_m = 0.30",
+                "budget.sync_stop_margin_m",
             ),
             (
                 "total_ms = 440",

@@ -29,6 +29,9 @@ pub enum Cause {
     RtkFixLost { input: String, lost_ms: u32 },
     /// A sub-tower's sync error beyond the field limit.
     SyncError { tower: u32, error_mm: i32 },
+    /// A sub-tower's sync error predicted at standstill (the kernel's standstill guard:
+    /// if every drive stopped now) beyond the field limit less the stop margin.
+    SyncAtStandstill { tower: u32, predicted_mm: i32 },
     /// Sensor-to-actuator latency over the budget.
     LatencyOverBudget { latency_ms: u32 },
     /// The kernel itself stopped the machine and says why.
@@ -65,6 +68,7 @@ impl Cause {
             Cause::JobDone => 11,
             Cause::Shutdown => 12,
             Cause::SafetyIntrusion { .. } => 13,
+            Cause::SyncAtStandstill { .. } => 14,
         }
     }
 
@@ -78,6 +82,7 @@ impl Cause {
             (DriveFault { drive: a, .. }, DriveFault { drive: b, .. }) => a == b,
             (RtkFixLost { input: a, .. }, RtkFixLost { input: b, .. }) => a == b,
             (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
+            (SyncAtStandstill { tower: a, .. }, SyncAtStandstill { tower: b, .. }) => a == b,
             (SwapFailed { bridge: a, .. }, SwapFailed { bridge: b, .. }) => a == b,
             (SafetyIntrusion { what: a }, SafetyIntrusion { what: b }) => a == b,
             (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
@@ -103,6 +108,13 @@ impl fmt::Display for Cause {
             Cause::SyncError { tower, error_mm } => {
                 write!(f, "tower {tower} sync error {error_mm} mm beyond limit")
             }
+            Cause::SyncAtStandstill {
+                tower,
+                predicted_mm,
+            } => write!(
+                f,
+                "tower {tower} would stand still at {predicted_mm} mm of sync error, beyond the field limit less the stop margin"
+            ),
             Cause::LatencyOverBudget { latency_ms } => {
                 write!(f, "sensor-to-actuator latency {latency_ms} ms over budget")
             }
@@ -253,6 +265,8 @@ pub struct Limits {
     pub heartbeat_deadline: Duration,
     pub rtk_fix_grace: Duration,
     pub sync_limit_m: f64,
+    /// Predicted sync at standstill trips at `sync_limit_m` less this, m.
+    pub sync_stop_margin_m: f64,
     /// A (re)started process must send its first heartbeat within this, else it is
     /// killed and restarted. Not scaled by K.
     pub startup_grace: Duration,
@@ -269,6 +283,7 @@ impl From<crate::config::Budget> for Limits {
             heartbeat_deadline: b.heartbeat_deadline,
             rtk_fix_grace: b.rtk_fix_grace,
             sync_limit_m: b.sync_limit_m,
+            sync_stop_margin_m: b.sync_stop_margin_m,
             startup_grace: STARTUP_GRACE,
         }
     }
@@ -315,6 +330,8 @@ pub struct Monitor {
     inputs: BTreeMap<String, InputWatch>,
     drive_faults: BTreeMap<String, u32>,
     sync_errors_m: BTreeMap<u32, f64>,
+    /// Predicted sync error at standstill per tower, m (only while the kernel has one).
+    stop_sync_m: BTreeMap<u32, f64>,
     worst_latency: Option<Duration>,
     kernel_stop: Option<(u32, u32)>,
     /// (bridge, reason) of a failed swap.
@@ -334,6 +351,7 @@ impl Monitor {
             inputs: BTreeMap::new(),
             drive_faults: BTreeMap::new(),
             sync_errors_m: BTreeMap::new(),
+            stop_sync_m: BTreeMap::new(),
             worst_latency: None,
             kernel_stop: None,
             swap_failed: None,
@@ -521,6 +539,19 @@ impl Monitor {
         self.sync_errors_m.insert(tower, error_m);
     }
 
+    /// The kernel's predicted sync error at standstill of `tower` (None: no prediction
+    /// now, e.g. while stopped; a stale figure must not hold a stop after it).
+    pub fn sync_at_standstill(&mut self, tower: u32, predicted_m: Option<f64>) {
+        match predicted_m {
+            Some(v) => {
+                self.stop_sync_m.insert(tower, v);
+            }
+            None => {
+                self.stop_sync_m.remove(&tower);
+            }
+        }
+    }
+
     pub fn latency(&mut self, worst: Option<Duration>) {
         self.worst_latency = worst;
     }
@@ -669,6 +700,19 @@ impl Monitor {
                 });
             }
         }
+        let stop_limit = l.sync_limit_m - l.sync_stop_margin_m;
+        for (tower, e) in &self.stop_sync_m {
+            if !e.is_finite() || e.abs() > stop_limit {
+                out.push(Cause::SyncAtStandstill {
+                    tower: *tower,
+                    predicted_mm: if e.is_finite() {
+                        (e * 1000.0).round() as i32
+                    } else {
+                        i32::MAX
+                    },
+                });
+            }
+        }
         if let Some(lat) = self.worst_latency
             && lat > l.budget
         {
@@ -699,6 +743,7 @@ mod tests {
             heartbeat_deadline: t(100),
             rtk_fix_grace: t(2000),
             sync_limit_m: 0.30,
+            sync_stop_margin_m: 0.04,
             startup_grace: t(1000),
         }
     }
@@ -912,6 +957,31 @@ mod tests {
             &m.active(t(0))[..],
             [Cause::SyncError { tower: 2, .. }]
         ));
+    }
+
+    #[test]
+    fn field_limit_acts_on_the_predicted_standstill() {
+        let mut m = Monitor::new(limits());
+        // measured well inside, but the coast would carry tower 3 to 27 cm
+        m.sync_error(3, 0.12);
+        m.sync_at_standstill(3, Some(0.25));
+        assert!(m.active(t(0)).is_empty(), "0.25 is inside 0.30 - 0.04");
+        m.sync_at_standstill(3, Some(-0.27));
+        assert_eq!(
+            m.active(t(0)),
+            vec![Cause::SyncAtStandstill {
+                tower: 3,
+                predicted_mm: -270
+            }]
+        );
+        assert!(
+            m.active(t(0))[0].to_string().contains("-270 mm"),
+            "{}",
+            m.active(t(0))[0]
+        );
+        // no prediction (machine stopped): the figure of before does not persist
+        m.sync_at_standstill(3, None);
+        assert!(m.active(t(0)).is_empty());
     }
 
     #[test]

@@ -265,7 +265,9 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
         Cause::StaleInput { age_ms, .. } => (StopReason::StaleSample, *age_ms),
         Cause::DriveFault { code, .. } => (StopReason::DriveFault, *code),
         Cause::RtkFixLost { lost_ms, .. } => (StopReason::FixLost, *lost_ms),
-        Cause::SyncError { tower, .. } => (StopReason::SyncLimit, *tower),
+        Cause::SyncError { tower, .. } | Cause::SyncAtStandstill { tower, .. } => {
+            (StopReason::SyncLimit, *tower)
+        }
         Cause::LatencyOverBudget { latency_ms } => (StopReason::LatencyBudget, *latency_ms),
         Cause::KernelStop { code, detail } => (
             StopReason::try_from(*code as u8).unwrap_or(StopReason::Other),
@@ -1259,6 +1261,7 @@ impl Supervisor {
             if tw.sync_error_m.is_finite() {
                 self.monitor.sync_error(t as u32, tw.sync_error_m as f64);
             }
+            self.monitor.sync_at_standstill(t as u32, tw.stop_sync_m());
         }
         // a Holding reported under an older epoch is the stop we already latched; the
         // kernel re-arms only when it sees the new epoch

@@ -41,6 +41,18 @@ pub enum ConfigError {
         /// The allowed range or set.
         allowed: String,
     },
+    /// Speed × stop time that cannot keep a stuck neighbour inside the field limit at
+    /// standstill (issue 12 item 1).
+    #[error(
+        "config keys {keys}: at {speed_m_per_min:.2} m/min a stuck neighbour would stand still at {worst_case_m:.3} m of sync, over the {budget_m:.3} m allowed (field limit less margin); allowed: {allowed}"
+    )]
+    StopTooLong {
+        keys: String,
+        speed_m_per_min: f64,
+        worst_case_m: f64,
+        budget_m: f64,
+        allowed: String,
+    },
 }
 
 fn invalid(
@@ -139,6 +151,13 @@ pub struct RawIrrigator {
     /// Measured |x_i - x_0| that stops the machine (latched), m.
     #[serde(default = "default_max_sync")]
     pub max_sync_m: f64,
+    /// True |sync| that must hold at standstill after a stop, m.
+    #[serde(default = "default_max_sync")]
+    pub field_limit_m: f64,
+    /// Taken off `field_limit_m` for noise and estimator lag: the predicted sync at
+    /// standstill stops the machine beyond `field_limit_m - stop_margin_m`, m.
+    #[serde(default = "default_stop_margin")]
+    pub stop_margin_m: f64,
     /// `rtk_fixed`, `rtk_float`, `dgps` or `gps`.
     #[serde(default = "rtk_fixed")]
     pub min_fix: String,
@@ -166,8 +185,11 @@ fn default_yaw() -> f64 {
 fn default_max_sync() -> f64 {
     0.30
 }
+fn default_stop_margin() -> f64 {
+    0.08
+}
 
-#[derive(Debug, Clone, Copy, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawVfd {
     /// Frequency the ramp times refer to, Hz.
@@ -176,6 +198,17 @@ pub struct RawVfd {
     pub accel_time_s: f64,
     /// Deceleration time `ramp_base_hz` -> 0, s.
     pub decel_time_s: f64,
+    /// How the drives stop on a safe stop: `ramp` (`decel_time_s`) or `quick` (the
+    /// VFD's quick stop, `quick_stop_time_s`). Must match the vfd-bridge's `safe_stop`.
+    #[serde(default = "ramp")]
+    pub safe_stop: String,
+    /// Quick-stop time `ramp_base_hz` -> 0, s (the drive's quick-stop deceleration).
+    #[serde(default)]
+    pub quick_stop_time_s: Option<f64>,
+}
+
+fn ramp() -> String {
+    "ramp".into()
 }
 
 impl Default for RawVfd {
@@ -184,6 +217,8 @@ impl Default for RawVfd {
             ramp_base_hz: 50.0,
             accel_time_s: 10.0,
             decel_time_s: 10.0,
+            safe_stop: ramp(),
+            quick_stop_time_s: None,
         }
     }
 }
@@ -468,10 +503,16 @@ pub struct IrrigatorConfig {
     pub law: IrrigatorLawKind,
     /// Sync-error stop limit, m.
     pub max_sync_m: f64,
-    /// Deceleration of a safe stop (the VFD ramp-down), Hz/s: the controller decides
-    /// stops on the sync error predicted at standstill under it
+    /// Deceleration of a safe stop (the VFD ramp-down or its quick stop), Hz/s: the
+    /// controller decides stops on the sync error predicted at standstill under it
     /// (`machine::standstill`).
     pub stop_decel_hz_per_s: f64,
+    /// Which stop `stop_decel_hz_per_s` is.
+    pub safe_stop: SafeStopKind,
+    /// True |sync| that must hold at standstill, m.
+    pub field_limit_m: f64,
+    /// Margin off `field_limit_m` for the predicted standstill, m.
+    pub stop_margin_m: f64,
     /// The job is done when the main tower's nav-frame x reaches this (moving in the
     /// direction of the set speed), m.
     pub end_x_m: Option<f64>,
@@ -479,6 +520,90 @@ pub struct IrrigatorConfig {
     pub drives: Vec<DriveSlot>,
     /// Distinct bus names, in first-seen order.
     pub buses: Vec<String>,
+}
+
+/// How the drives stop on a safe stop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SafeStopKind {
+    /// The normal ramp-down (`irrigator.vfd.decel_time_s`).
+    Ramp,
+    /// The VFD's quick stop (`irrigator.vfd.quick_stop_time_s`).
+    Quick,
+}
+
+/// Time constant of the standstill guard's speed estimate, s.
+pub const STOP_SPEED_TAU_S: f64 = 3.0;
+/// From the stop decision until the drives begin to decelerate, s (command path and
+/// bus cycle, generous).
+pub const STOP_DELAY_S: f64 = 0.4;
+
+impl IrrigatorConfig {
+    /// The standstill model of the configured safe stop, with the map of `drive`
+    /// over its curve's whole range (a lower max_hz must not shorten the coast).
+    pub fn standstill_model(&self, drive: usize) -> crate::machine::standstill::StandstillModel {
+        let d = self.drives[drive.min(self.drives.len() - 1)].map;
+        crate::machine::standstill::StandstillModel {
+            limit_m: self.field_limit_m,
+            margin_m: self.stop_margin_m,
+            stop_delay_s: STOP_DELAY_S,
+            decel_hz_per_s: self.stop_decel_hz_per_s,
+            speed_tau_s: STOP_SPEED_TAU_S,
+            drive: d.with_max_hz(400.0).unwrap_or(d),
+        }
+    }
+
+    /// The configuration check of the standstill guard: a neighbour stuck while the
+    /// machine runs at the set speed, detected after the worst sample age plus the
+    /// speed estimate's time constant, must stand still inside
+    /// `field_limit_m - stop_margin_m` on every drive's map. Returns the worst case, m.
+    pub fn check_standstill(&self, rtk_stale_ms: f64) -> Result<f64, ConfigError> {
+        let v = libm::fabs(self.set_speed_mps);
+        let detect_s = rtk_stale_ms / 1000.0 + STOP_SPEED_TAU_S;
+        let budget = self.field_limit_m - self.stop_margin_m;
+        let mut worst = 0.0f64;
+        let mut vmax = f64::INFINITY;
+        for k in 0..self.drives.len() {
+            let m = self.standstill_model(k);
+            let map = m
+                .validate()
+                .map_err(|e| invalid(format!("irrigator.drives[id = {k}]"), e, "a valid map"))?;
+            worst = worst.max(crate::machine::standstill::worst_case(
+                &m, &map, v, detect_s,
+            ));
+            vmax = vmax.min(crate::machine::standstill::max_speed(&m, &map, detect_s));
+        }
+        if worst <= budget {
+            return Ok(worst);
+        }
+        let (keys, stop) = match self.safe_stop {
+            SafeStopKind::Ramp => (
+                "irrigator.set_speed_mps × irrigator.vfd.decel_time_s",
+                "the ramp-down (irrigator.vfd.decel_time_s)",
+            ),
+            SafeStopKind::Quick => (
+                "irrigator.set_speed_mps × irrigator.vfd.quick_stop_time_s",
+                "the quick stop (irrigator.vfd.quick_stop_time_s)",
+            ),
+        };
+        Err(ConfigError::StopTooLong {
+            keys: format!(
+                "{keys} (irrigator.vfd.ramp_base_hz, irrigator.field_limit_m, irrigator.stop_margin_m, staleness.rtk_ms)"
+            ),
+            speed_m_per_min: v * 60.0,
+            worst_case_m: worst,
+            budget_m: budget,
+            allowed: format!(
+                "with {stop} at most {:.3} m/s ({:.2} m/min){}",
+                vmax,
+                vmax * 60.0,
+                match self.safe_stop {
+                    SafeStopKind::Ramp =>
+                        ", or a shorter decel_time_s, or safe_stop = \"quick\" with quick_stop_time_s",
+                    SafeStopKind::Quick => ", or a shorter quick_stop_time_s",
+                }
+            ),
+        })
+    }
 }
 
 /// Sprayer steering law.
@@ -677,6 +802,9 @@ impl KernelConfig {
             60_000.0,
         )?;
         let saf_ms = range("staleness.safety_ms", s.safety_ms, 1.0, 60_000.0)?;
+        if let MachineConfig::Irrigator(ir) = &machine {
+            ir.check_standstill(rtk_ms)?;
+        }
         let wall = |ms: f64| (ms * 1e6 / k).round() as u64;
         let staleness = Staleness {
             rtk_ns: wall(rtk_ms),
@@ -793,6 +921,37 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         r.vfd.decel_time_s,
         0.01,
         600.0,
+    )?;
+    let (safe_stop, stop_decel) = match r.vfd.safe_stop.as_str() {
+        "ramp" => (SafeStopKind::Ramp, base / dec),
+        "quick" => {
+            let Some(q) = r.vfd.quick_stop_time_s else {
+                return Err(invalid(
+                    "irrigator.vfd.quick_stop_time_s",
+                    "missing",
+                    "the drive's quick-stop time (s per ramp_base_hz) when safe_stop = \"quick\"",
+                ));
+            };
+            let q = range("irrigator.vfd.quick_stop_time_s", q, 0.01, dec)?;
+            (SafeStopKind::Quick, base / q)
+        }
+        other => {
+            return Err(invalid(
+                "irrigator.vfd.safe_stop",
+                other,
+                "one of \"ramp\", \"quick\"",
+            ));
+        }
+    };
+    if let Some(q) = r.vfd.quick_stop_time_s {
+        range("irrigator.vfd.quick_stop_time_s", q, 0.01, dec)?;
+    }
+    let field_limit_m = range("irrigator.field_limit_m", r.field_limit_m, 0.01, 100.0)?;
+    let stop_margin_m = range(
+        "irrigator.stop_margin_m",
+        r.stop_margin_m,
+        0.0,
+        field_limit_m * 0.9,
     )?;
     let law = match r.controller.as_str() {
         "paper" => IrrigatorLawKind::Paper,
@@ -929,7 +1088,10 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         min_fix,
         law,
         max_sync_m: range("irrigator.max_sync_m", r.max_sync_m, 1e-3, 100.0)?,
-        stop_decel_hz_per_s: base / dec,
+        stop_decel_hz_per_s: stop_decel,
+        safe_stop,
+        field_limit_m,
+        stop_margin_m,
         end_x_m: r
             .end_x_m
             .map(|x| range("irrigator.end_x_m", x, -100_000.0, 100_000.0))
@@ -1237,6 +1399,76 @@ slave = 1
         };
         assert_eq!(ic.end_x_m, Some(40.0));
         assert!(ic.drives.iter().all(|d| d.max_hz == 120.0));
+    }
+
+    #[test]
+    fn impossible_speed_and_stop_time_is_refused_naming_the_keys() {
+        let with = |speed: &str, vfd: &str| {
+            parse(&IRRIGATOR.replace(
+                "set_speed_mps = 0.02",
+                &format!("set_speed_mps = {speed}\nvfd = {{ {vfd} }}"),
+            ))
+        };
+        let ramp10 = "ramp_base_hz = 50, accel_time_s = 10, decel_time_s = 10";
+        // 1.5 m/min on a 10 s ramp fits (worst case ~0.20 m of 0.22 m)
+        let c = with("0.025", ramp10).unwrap();
+        let MachineConfig::Irrigator(i) = &c.machine else {
+            panic!()
+        };
+        let w = i.check_standstill(440.0).unwrap();
+        assert!((0.15..=0.22).contains(&w), "{w}");
+        assert_eq!(i.safe_stop, SafeStopKind::Ramp);
+        assert!((i.stop_decel_hz_per_s - 5.0).abs() < 1e-12);
+        // 2 m/min on the same ramp does not
+        let e = with("0.0333", ramp10).unwrap_err();
+        let ConfigError::StopTooLong {
+            keys,
+            worst_case_m,
+            budget_m,
+            allowed,
+            ..
+        } = &e
+        else {
+            panic!("expected StopTooLong, got {e}")
+        };
+        assert!(keys.contains("irrigator.set_speed_mps"), "{keys}");
+        assert!(keys.contains("irrigator.vfd.decel_time_s"), "{keys}");
+        assert!(*worst_case_m > *budget_m, "{e}");
+        assert!((budget_m - 0.22).abs() < 1e-12);
+        assert!(allowed.contains("safe_stop = \"quick\""), "{allowed}");
+        // the same speed either way (B->A) is refused too
+        assert!(matches!(
+            with("-0.0333", ramp10),
+            Err(ConfigError::StopTooLong { .. })
+        ));
+        // the drives' quick stop makes it fit, and is what the guard then predicts with
+        let quick = format!("{ramp10}, safe_stop = \"quick\", quick_stop_time_s = 2");
+        let c = with("0.0333", &quick).unwrap();
+        let MachineConfig::Irrigator(i) = &c.machine else {
+            panic!()
+        };
+        assert_eq!(i.safe_stop, SafeStopKind::Quick);
+        assert!((i.standstill_model(2).decel_hz_per_s - 25.0).abs() < 1e-12);
+        // a quick stop that is not quick enough is refused, naming its key
+        let slow = format!("{ramp10}, safe_stop = \"quick\", quick_stop_time_s = 9");
+        match with("0.05", &slow) {
+            Err(ConfigError::StopTooLong { keys, .. }) => {
+                assert!(keys.contains("quick_stop_time_s"), "{keys}")
+            }
+            other => panic!("{other:?}"),
+        }
+        // quick without its time, and an unknown stop, name the key
+        let e = with("0.02", &format!("{ramp10}, safe_stop = \"quick\"")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.vfd.quick_stop_time_s");
+        let e = with("0.02", &format!("{ramp10}, safe_stop = \"coast\"")).unwrap_err();
+        assert_eq!(field_of(e), "irrigator.vfd.safe_stop");
+        // a wider margin tightens the check
+        let e = parse(&IRRIGATOR.replace(
+            "set_speed_mps = 0.02",
+            "set_speed_mps = 0.025\nstop_margin_m = 0.15",
+        ))
+        .unwrap_err();
+        assert!(matches!(e, ConfigError::StopTooLong { .. }), "{e}");
     }
 
     #[test]

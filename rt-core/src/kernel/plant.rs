@@ -242,15 +242,8 @@ impl Plant {
                     .and_then(|ctl| ctl.with_speed_limit(limit))
                     .and_then(|ctl| {
                         // The prediction maps speed to frequency through the configured
-                        // curve (sub-tower 1's, as the improved law), over the curve's
-                        // whole range: a lower max_hz must not shorten the coast.
-                        let d = c.drives[2].map;
-                        ctl.with_standstill(crate::machine::standstill::StandstillModel {
-                            drive: d.with_max_hz(400.0).unwrap_or(d),
-                            ..crate::machine::standstill::StandstillModel::field(
-                                c.stop_decel_hz_per_s,
-                            )
-                        })
+                        // curve (sub-tower 1's, as the improved law).
+                        ctl.with_standstill(c.standstill_model(2))
                     })
                     .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
@@ -461,12 +454,21 @@ impl Plant {
                         t.lateral_error_m = known(o.errors.e_l);
                         t.heading_error_rad = known(o.errors.e_theta);
                         t.sync_error_m = f32::NAN;
+                        t.stop_sync_mm = fieldctl_ipc::msg::STOP_SYNC_UNKNOWN;
                         t.cmd_speed_mps = (0.5 * (o.main_left.speed + o.main_right.speed)) as f32;
                     } else {
                         t.lateral_error_m = f32::NAN;
                         t.heading_error_rad = f32::NAN;
                         t.sync_error_m =
                             known(o.errors.sync.get(i - 1).copied().unwrap_or(f64::NAN));
+                        // What the supervisor's field limit watches; the guard does not
+                        // step while the controller holds a stop, so none is shown then.
+                        t.stop_sync_mm = TowerStatus::encode_stop_sync(
+                            p.ctl
+                                .standstill()
+                                .filter(|_| o.stop.is_none())
+                                .and_then(|g| g.predicted(i)),
+                        );
                         t.cmd_speed_mps = o.sub.get(i - 1).map_or(0.0, |d| d.speed) as f32;
                     }
                 }
@@ -497,6 +499,7 @@ impl Plant {
                     }
                 }
                 t.sync_error_m = f32::NAN;
+                t.stop_sync_mm = fieldctl_ipc::msg::STOP_SYNC_UNKNOWN;
             }
         }
     }
@@ -684,6 +687,7 @@ pub fn tower_status_default() -> TowerStatus {
         lateral_error_m: f32::NAN,
         heading_error_rad: f32::NAN,
         sync_error_m: f32::NAN,
+        stop_sync_mm: fieldctl_ipc::msg::STOP_SYNC_UNKNOWN,
         ..Default::default()
     }
 }

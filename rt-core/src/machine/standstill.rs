@@ -224,6 +224,9 @@ pub struct StandstillGuard {
     /// Ground speed of each tower's last command through the drive map, m/s
     /// (main tower: mean of its two wheel sets); empty until the first command.
     cmd: heapless::Vec<f64, MAX_TOWERS>,
+    /// Predicted e_s,i at standstill of every tower of the last step (index 0, the main
+    /// tower, is 0), m; empty when the last step had an invalid tower.
+    pred: heapless::Vec<f64, MAX_TOWERS>,
     last: Option<Prediction>,
 }
 
@@ -236,6 +239,7 @@ impl StandstillGuard {
             map,
             est: heapless::Vec::new(),
             cmd: heapless::Vec::new(),
+            pred: heapless::Vec::new(),
             last: None,
         })
     }
@@ -250,10 +254,21 @@ impl StandstillGuard {
         self.last
     }
 
+    /// The last step's predicted sync error at standstill of tower `i` (1-based
+    /// sub-tower index), m; None for the main tower, an unknown tower, or after a step
+    /// with an invalid tower.
+    pub fn predicted(&self, i: usize) -> Option<f64> {
+        if i == 0 {
+            return None;
+        }
+        self.pred.get(i).copied()
+    }
+
     /// Forget the speed estimates.
     pub fn reset(&mut self) {
         self.est.clear();
         self.cmd.clear();
+        self.pred.clear();
         self.last = None;
     }
 
@@ -287,6 +302,7 @@ impl StandstillGuard {
                 ok = false;
             }
         }
+        self.pred.clear();
         if !ok || n < 2 {
             return None;
         }
@@ -311,8 +327,11 @@ impl StandstillGuard {
         let x0 = input.towers[0].x;
         let s0 = stand(0);
         let mut worst = Prediction::default();
+        let mut pred = heapless::Vec::<f64, MAX_TOWERS>::new();
+        let _ = pred.push(0.0);
         for i in 1..n {
             let e_stop = stand(i) - s0;
+            let _ = pred.push(e_stop);
             if i == 1 || libm::fabs(e_stop) > libm::fabs(worst.e_stop) {
                 worst = Prediction {
                     index: i,
@@ -321,6 +340,7 @@ impl StandstillGuard {
                 };
             }
         }
+        self.pred = pred;
         self.last = Some(worst);
         if libm::fabs(worst.e_stop) > self.model.limit_m - self.model.margin_m {
             Some(StopReason::StandstillSync {
@@ -347,6 +367,48 @@ mod tests {
         }
         assert!((e.speed(3.0) - 0.05).abs() < 1e-9, "{}", e.speed(3.0));
         assert!((e.position(3.0) - (7.0 + 0.05 * 119.5)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn per_tower_predictions_follow_the_worst_and_clear_on_a_bad_step() {
+        use super::super::irrigator::TowerSample;
+        let mut g = StandstillGuard::new(StandstillModel::field(5.0)).unwrap();
+        let tower = |x: f64, valid: bool| TowerSample {
+            x,
+            y: 0.0,
+            heading_error: 0.0,
+            valid,
+            age: 0.0,
+        };
+        // main tower and sub-tower 1 at 1.5 m/min, sub-tower 2 stuck at x = 1.0
+        let step = |g: &mut StandstillGuard, t: f64, valid2: bool| {
+            let mut towers = heapless::Vec::new();
+            let _ = towers.push(tower(1.0 + 0.025 * t, true));
+            let _ = towers.push(tower(1.0 + 0.025 * t, true));
+            let _ = towers.push(tower(1.0, valid2));
+            g.step(&IrrigatorInput {
+                time: t,
+                v_s: 0.025,
+                towers,
+            })
+        };
+        for k in 0..=100 {
+            let _ = step(&mut g, k as f64 * 0.1, true);
+        }
+        assert_eq!(g.predicted(0), None, "the main tower has no sync error");
+        let p1 = g.predicted(1).unwrap();
+        let p2 = g.predicted(2).unwrap();
+        assert!(p1.abs() < 0.01, "moving with the main tower: {p1}");
+        // stuck: 25 cm behind now, and the main tower still coasts ~10 cm
+        assert!(p2 < -0.30, "{p2}");
+        assert_eq!(g.last().map(|w| (w.index, w.e_stop)), Some((2, p2)));
+        assert_eq!(g.predicted(3), None);
+        let _ = step(&mut g, 10.1, false);
+        assert_eq!(
+            g.predicted(2),
+            None,
+            "a step with an invalid tower predicts nothing"
+        );
     }
 
     #[test]
