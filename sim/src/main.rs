@@ -97,6 +97,10 @@ enum Cmd {
         /// Control laws.
         #[arg(long, value_delimiter = ',', default_value = "paper,improved")]
         law: Vec<String>,
+        /// Stuck drive (stalls at 20 s): none, main, middle, outer, comma separated.
+        /// A stuck cell counts the seeds caught inside the 30 cm field limit ("c").
+        #[arg(long, value_delimiter = ',', default_value = "none")]
+        stuck: Vec<String>,
         /// Seeds per cell (seed, seed + 1, ...).
         #[arg(long, default_value_t = 10)]
         seeds: usize,
@@ -137,14 +141,15 @@ fn try_main() -> Result<()> {
             noise_cm,
             delay,
             law,
+            stuck,
             seeds,
             seed,
             distance_m,
             jobs,
         } => {
             return sweep_main(
-                &base, &towers, &spacing, &speed, &noise_cm, &delay, &law, seeds, seed, distance_m,
-                jobs,
+                &base, &towers, &spacing, &speed, &noise_cm, &delay, &law, &stuck, seeds, seed,
+                distance_m, jobs,
             );
         }
         Cmd::Field {
@@ -276,12 +281,17 @@ fn sweep_main(
     noise_cm: &[f64],
     delay: &[String],
     law: &[String],
+    stuck: &[String],
     seeds: usize,
     seed: Option<u64>,
     distance_m: f64,
     jobs: usize,
 ) -> Result<()> {
-    use fieldctl_sim::sweep::{self, Cell};
+    use fieldctl_sim::sweep::{self, Cell, StuckTower};
+    let stuck = stuck
+        .iter()
+        .map(|s| StuckTower::parse(s).map_err(|e| anyhow::anyhow!("--stuck {e}")))
+        .collect::<Result<Vec<_>>>()?;
     let sc = Scenario::load(base)?;
     let Machine::Irrigator(irr) = &sc.machine else {
         bail!("--base {}: not an irrigator scenario", base.display());
@@ -310,15 +320,18 @@ fn sweep_main(
                 for &nz in noise_cm {
                     for &(d0, d1) in &delays {
                         for name in law {
-                            cells.push(Cell {
-                                sub_towers: t - 1,
-                                spacing_m: l,
-                                speed_m_per_min: v,
-                                noise_m: nz / 100.0,
-                                delay_min_s: d0,
-                                delay_max_s: d1,
-                                law: IrrigatorVariant::parse("--law", name)?,
-                            });
+                            for &w in &stuck {
+                                cells.push(Cell {
+                                    sub_towers: t - 1,
+                                    spacing_m: l,
+                                    speed_m_per_min: v,
+                                    noise_m: nz / 100.0,
+                                    delay_min_s: d0,
+                                    delay_max_s: d1,
+                                    law: IrrigatorVariant::parse("--law", name)?,
+                                    stuck: w,
+                                });
+                            }
                         }
                     }
                 }

@@ -13,7 +13,7 @@
 
 use crate::irrigator;
 use crate::law::LawError;
-use crate::scenario::{IrrigatorScenario, IrrigatorVariant, SafeStop};
+use crate::scenario::{IrrigatorScenario, IrrigatorVariant, SafeStop, Stuck};
 use std::collections::BTreeMap;
 
 /// One cell of the matrix.
@@ -28,6 +28,56 @@ pub struct Cell {
     pub delay_min_s: f64,
     pub delay_max_s: f64,
     pub law: IrrigatorVariant,
+    /// A drive that stalls at [`STUCK_AT_S`] (issue 12 item 1), replacing the base's
+    /// stuck drives; None keeps the base's.
+    pub stuck: Option<StuckTower>,
+}
+
+/// When a sweep's stuck drive stalls, s (after the start-up transient).
+pub const STUCK_AT_S: f64 = 20.0;
+
+/// The true |sync| a stuck-drive cell must stay inside until standstill, m.
+pub const FIELD_LIMIT_M: f64 = 0.30;
+
+/// Which tower's drive stalls in a stuck-drive cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StuckTower {
+    /// The main tower (tower 0).
+    Main,
+    /// The middle sub-tower, ⌈N/2⌉.
+    Middle,
+    /// The outermost sub-tower, N.
+    Outer,
+}
+
+impl StuckTower {
+    /// `none` → None, `main`, `middle`, `outer`.
+    pub fn parse(s: &str) -> Result<Option<Self>, String> {
+        match s {
+            "none" => Ok(None),
+            "main" => Ok(Some(Self::Main)),
+            "middle" => Ok(Some(Self::Middle)),
+            "outer" => Ok(Some(Self::Outer)),
+            o => Err(format!("{o:?}: one of none, main, middle, outer")),
+        }
+    }
+
+    /// The tower index on a machine of `n` sub-towers.
+    pub fn tower(self, n: usize) -> usize {
+        match self {
+            Self::Main => 0,
+            Self::Middle => n.div_ceil(2),
+            Self::Outer => n,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Main => "main",
+            Self::Middle => "middle",
+            Self::Outer => "outer",
+        }
+    }
 }
 
 /// The base scenario varied into `cell`, over `distance_m`.
@@ -76,6 +126,12 @@ pub fn variant(base: &IrrigatorScenario, cell: &Cell, distance_m: f64) -> Irriga
     for s in &mut sc.stuck {
         s.tower = s.tower.min(n);
     }
+    if let Some(w) = cell.stuck {
+        sc.stuck = vec![Stuck {
+            tower: w.tower(n),
+            at_s: STUCK_AT_S,
+        }];
+    }
     for o in &mut sc.outages {
         o.tower = o.tower.min(n);
     }
@@ -87,6 +143,8 @@ pub fn variant(base: &IrrigatorScenario, cell: &Cell, distance_m: f64) -> Irriga
 pub struct CellResult {
     pub seeds: usize,
     pub completed: usize,
+    /// Stuck-drive cells: seeds that stopped and stood still inside [`FIELD_LIMIT_M`].
+    pub caught: usize,
     /// Largest true max |e_s,i| over the seeds, m (as the report counts it).
     pub max_sync_m: f64,
     /// Smallest per-seed true max |e_s,i|, m.
@@ -131,6 +189,9 @@ pub fn run_cell(
         if rep.info.completed {
             r.completed += 1;
         } else {
+            if m <= FIELD_LIMIT_M {
+                r.caught += 1;
+            }
             let why = rep.info.stop_reason.as_deref().unwrap_or("unknown");
             *r.causes.entry(cause_kind(why)).or_default() += 1;
             if let Some(t) = rep.info.stop_time_s {
@@ -146,7 +207,7 @@ pub fn run_cell(
 }
 
 /// Header of [`row`].
-pub const HEADER: &str = "towers spacing_m speed_m_min noise_cm delay_s        law       done  max|sync|_cm          stops";
+pub const HEADER: &str = "towers spacing_m speed_m_min noise_cm delay_s        law  stuck       done  max|sync|_cm          stops";
 
 /// One table line for a cell.
 pub fn row(cell: &Cell, r: &CellResult) -> String {
@@ -163,8 +224,13 @@ pub fn row(cell: &Cell, r: &CellResult) -> String {
         Some((a, b)) => format!(" at {a:.0}-{b:.0} s"),
         None => String::new(),
     };
+    // a stuck-drive cell succeeds when it is caught inside the field limit
+    let (done, stuck) = match cell.stuck {
+        Some(w) => (format!("{:>4}/{:<4}c", r.caught, r.seeds), w.as_str()),
+        None => (format!("{:>4}/{:<4} ", r.completed, r.seeds), "-"),
+    };
     format!(
-        "{:>6} {:>9.0} {:>11.1} {:>8.1} {:>4.2}-{:<4.2} {:>10} {:>4}/{:<4} {:>5.1}-{:<6.1}  {}{}",
+        "{:>6} {:>9.0} {:>11.1} {:>8.1} {:>4.2}-{:<4.2} {:>10} {:>6} {} {:>5.1}-{:<6.1}  {}{}",
         cell.sub_towers + 1,
         cell.spacing_m,
         cell.speed_m_per_min,
@@ -172,8 +238,8 @@ pub fn row(cell: &Cell, r: &CellResult) -> String {
         cell.delay_min_s,
         cell.delay_max_s,
         cell.law.as_str(),
-        r.completed,
-        r.seeds,
+        stuck,
+        done,
         r.min_max_sync_m * 100.0,
         r.max_sync_m * 100.0,
         causes,
@@ -205,6 +271,7 @@ mod tests {
             delay_min_s: 0.05,
             delay_max_s: 0.4,
             law: IrrigatorVariant::Improved,
+            stuck: None,
         };
         let v = variant(&b, &cell, 10.0);
         assert_eq!(v.sub_towers, 1);
@@ -224,6 +291,28 @@ mod tests {
         );
         assert_eq!(v.initial_offset_m.len(), 9);
         assert_eq!(v.initial_offset_m[4], b.initial_offset_m[0]);
+        for (w, tower) in [
+            (StuckTower::Main, 0),
+            (StuckTower::Middle, 5),
+            (StuckTower::Outer, 9),
+        ] {
+            let v = variant(
+                &b,
+                &Cell {
+                    sub_towers: 9,
+                    stuck: Some(w),
+                    ..cell
+                },
+                10.0,
+            );
+            assert_eq!(
+                v.stuck,
+                vec![Stuck {
+                    tower,
+                    at_s: STUCK_AT_S
+                }]
+            );
+        }
     }
 
     #[test]

@@ -32,6 +32,37 @@ fn seven_towers(speed_m_per_min: f64) -> Cell {
         delay_min_s: 0.05,
         delay_max_s: 0.38,
         law: IrrigatorVariant::Improved,
+        stuck: None,
+    }
+}
+
+/// A slice of the sweep's stuck-drive matrix (issue 12 item 1 under item 3's noise):
+/// the main tower or the outermost sub-tower stalls at 20 s at the top speed, both
+/// laws, 2 seeds; every seed must stop and stand still inside the 30 cm field limit
+/// (a stop decided on the measured error alone ends at 56-63 cm at 3 m/min).
+#[test]
+fn sweep_slice_stuck_drives_are_caught_inside_the_field_limit() {
+    use fieldctl_sim::sweep::StuckTower;
+    let (b, seed) = base("");
+    for law in [IrrigatorVariant::Paper, IrrigatorVariant::Improved] {
+        for w in [StuckTower::Main, StuckTower::Outer] {
+            let cell = Cell {
+                law,
+                stuck: Some(w),
+                ..seven_towers(3.0)
+            };
+            let r = sweep::run_cell(&b, &cell, 20.0, seed, 2).unwrap();
+            let line = sweep::row(&cell, &r);
+            assert_eq!(r.completed, 0, "a stuck drive must stop the run: {line}");
+            assert_eq!(r.caught, 2, "{line}");
+            assert!(r.max_sync_m <= sweep::FIELD_LIMIT_M, "{line}");
+            let (first, _) = r.stop_times_s.unwrap();
+            assert!(
+                first > sweep::STUCK_AT_S,
+                "stopped before the stall: {line}"
+            );
+            assert!(line.contains(" 2/2   c"), "{line}");
+        }
     }
 }
 

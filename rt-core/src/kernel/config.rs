@@ -1472,6 +1472,26 @@ slave = 1
     }
 
     #[test]
+    fn every_shipped_kernel_config_loads_and_meets_the_field_limit() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            if !(name.starts_with("kernel-") && name.ends_with(".toml")) {
+                continue;
+            }
+            let c = KernelConfig::load(&p, &Overrides::default())
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            if let MachineConfig::Irrigator(i) = &c.machine {
+                assert!(i.check_standstill(440.0).unwrap() <= 0.22, "{name}");
+            }
+            n += 1;
+        }
+        assert!(n >= 4, "{n} kernel configs");
+    }
+
+    #[test]
     fn irrigator_law_choice() {
         let c = parse(&IRRIGATOR.replace(
             "set_speed_mps = 0.02",

@@ -299,6 +299,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
     };
     let mut moving_since: Option<f64> = None;
     let mut finished_at: Option<f64> = None;
+    let mut standstill_at: Option<f64> = None;
     let mut ending = Ending::Completed;
     let mut input = Vec::with_capacity(4096);
     let mut output = Vec::with_capacity(4096);
@@ -482,6 +483,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
                     .as_ref()
                     .is_none_or(|(_, b, _)| b.drives().iter().all(|d| d.output_hz() == 0.0));
             if still {
+                standstill_at = Some(t);
                 break;
             }
             if t - tf > cfg.end_hold_s {
@@ -543,8 +545,9 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
             stop_time_s: stop_reason.as_ref().map(|_| sim_time_s),
             stopped_at_x_m: stop_reason.as_ref().map(|_| plant.main.x),
             final_x_m: poses.iter().map(|p| p.x).collect(),
-            // field mode ends on the course or a signal, not on a decided stop
-            standstill_s: None,
+            // the drives all at 0 Hz after the course (None: a signal or the time limit
+            // ended the run first)
+            standstill_s: standstill_at,
             final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
             after_stop_max_sync_m: 0.0,
             safe_stop: irr.safe_stop,
