@@ -39,7 +39,7 @@ machine = "irrigator"
 [irrigator]
 sub_towers = 1
 track_width_m = 2.9
-set_speed_mps = 0.03
+set_speed_mps = 0.025
 
 [irrigator.path]
 a = {{ lat_deg = {}, lon_deg = {} }}
@@ -381,6 +381,11 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
         "{:?}",
         st.towers[0]
     );
+    // KernelStatus.v4: the sub-tower's sync predicted at standstill (both towers move
+    // alike, so it stays near the measured -0.2 m); none for the main tower
+    let e_stop = st.towers[1].stop_sync_m().expect("a prediction while running");
+    assert!((e_stop + 0.2).abs() < 0.1, "{:?}", st.towers[1]);
+    assert_eq!(st.towers[0].stop_sync_m(), None);
 
     // Sub-tower 1 goes silent: stop with the reason, soon after the staleness limit.
     let t_last = Instant::now();
@@ -776,8 +781,8 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
     let inst = unique("end");
     let cfg = irrigator_config(&inst, 300, "")
         .replace(
-            "set_speed_mps = 0.03\n",
-            "set_speed_mps = 0.03\nend_x_m = 5.0\n",
+            "set_speed_mps = 0.025\n",
+            "set_speed_mps = 0.025\nend_x_m = 5.0\n",
         )
         // the main tower's left drive may run at most 7 Hz: the law plans with it
         .replace("slave = 1\n", "slave = 1\nmax_hz = 7.0\n");

@@ -1473,12 +1473,15 @@ slave = 1
 
     #[test]
     fn every_shipped_kernel_config_loads_and_meets_the_field_limit() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let mut n = 0;
-        for e in std::fs::read_dir(&dir).unwrap() {
-            let p = e.unwrap().path();
+        let files = std::fs::read_dir(root.join("configs"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .chain([root.join("deploy/etc/fieldctl/kernel.toml")]);
+        for p in files {
             let name = p.file_name().unwrap().to_string_lossy().to_string();
-            if !(name.starts_with("kernel-") && name.ends_with(".toml")) {
+            if !(name.starts_with("kernel") && name.ends_with(".toml")) {
                 continue;
             }
             let c = KernelConfig::load(&p, &Overrides::default())
@@ -1488,7 +1491,7 @@ slave = 1
             }
             n += 1;
         }
-        assert!(n >= 4, "{n} kernel configs");
+        assert!(n >= 5, "{n} kernel configs");
     }
 
     #[test]
