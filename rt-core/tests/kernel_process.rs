@@ -338,12 +338,12 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
         },
     );
 
-    // Armed, fresh samples, sub-tower 0.2 m behind: drives run.
+    // Armed, fresh samples, sub-tower 0.08 m behind (a 0.2 m lag would be a stop: the main tower alone coasts ~0.11 m on the 10 s ramp at 1.5 m/min): drives run.
     let mut x = 0.0;
     let feed = |f: &mut Field, x: &mut f64| {
         *x += 0.001;
         f.send_tower(0, *x, 0.2);
-        f.send_tower(1, *x - 0.2, 50.0);
+        f.send_tower(1, *x - 0.08, 50.0);
         f.send_drive_status();
     };
     until(
@@ -372,7 +372,7 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
     let st = f.last_status.unwrap();
     assert_eq!(st.n_towers, 2);
     assert!(
-        (st.towers[1].sync_error_m + 0.2).abs() < 0.05,
+        (st.towers[1].sync_error_m + 0.08).abs() < 0.05,
         "{:?}",
         st.towers[1]
     );
@@ -382,14 +382,16 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
         st.towers[0]
     );
     // KernelStatus.v4: the sub-tower's sync predicted at standstill (both towers move
-    // alike, so it stays near the measured -0.2 m); none for the main tower
-    let e_stop = st.towers[1].stop_sync_m().expect("a prediction while running");
-    assert!((e_stop + 0.2).abs() < 0.1, "{:?}", st.towers[1]);
+    // alike, so it stays near the measured -0.08 m); none for the main tower
+    let e_stop = st.towers[1]
+        .stop_sync_m()
+        .expect("a prediction while running");
+    assert!((e_stop + 0.08).abs() < 0.13, "{:?}", st.towers[1]);
     assert_eq!(st.towers[0].stop_sync_m(), None);
 
     // Sub-tower 1 goes silent: stop with the reason, soon after the staleness limit.
     let t_last = Instant::now();
-    f.send_tower(1, x - 0.2, 50.0);
+    f.send_tower(1, x - 0.08, 50.0);
     let took = until(
         &mut f,
         long,

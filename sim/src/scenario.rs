@@ -1181,6 +1181,8 @@ impl StopCheck {
             decel_hz_per_s: self.drive.stop_hz_per_s(kind),
             speed_tau_s: STOP_SPEED_TAU_S,
             drive: rt_core::drive::DriveParams::seed000(),
+            ramp_up_hz_per_s: self.drive.base_hz / self.drive.accel_s,
+            ramp_down_hz_per_s: self.drive.base_hz / self.drive.decel_s,
         }
     }
 

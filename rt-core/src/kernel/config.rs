@@ -509,6 +509,8 @@ pub struct IrrigatorConfig {
     pub stop_decel_hz_per_s: f64,
     /// Which stop `stop_decel_hz_per_s` is.
     pub safe_stop: SafeStopKind,
+    /// The drives' running ramps (acceleration, deceleration), Hz/s.
+    pub run_ramps_hz_per_s: (f64, f64),
     /// True |sync| that must hold at standstill, m.
     pub field_limit_m: f64,
     /// Margin off `field_limit_m` for the predicted standstill, m.
@@ -549,6 +551,8 @@ impl IrrigatorConfig {
             decel_hz_per_s: self.stop_decel_hz_per_s,
             speed_tau_s: STOP_SPEED_TAU_S,
             drive: d.with_max_hz(400.0).unwrap_or(d),
+            ramp_up_hz_per_s: self.run_ramps_hz_per_s.0,
+            ramp_down_hz_per_s: self.run_ramps_hz_per_s.1,
         }
     }
 
@@ -1090,6 +1094,7 @@ fn validate_irrigator(r: &RawIrrigator) -> Result<IrrigatorConfig, ConfigError> 
         max_sync_m: range("irrigator.max_sync_m", r.max_sync_m, 1e-3, 100.0)?,
         stop_decel_hz_per_s: stop_decel,
         safe_stop,
+        run_ramps_hz_per_s: (base / acc, base / dec),
         field_limit_m,
         stop_margin_m,
         end_x_m: r

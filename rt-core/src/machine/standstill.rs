@@ -58,6 +58,11 @@ pub struct StandstillModel {
     pub speed_tau_s: f64,
     /// Drive map of the towers (speed -> frequency).
     pub drive: DriveParams,
+    /// The drives' running ramps, Hz/s (acceleration, deceleration): the output
+    /// frequency follows a command only at these rates, so a tower whose command just
+    /// dropped still runs at its earlier output and coasts from there.
+    pub ramp_up_hz_per_s: f64,
+    pub ramp_down_hz_per_s: f64,
 }
 
 impl StandstillModel {
@@ -71,6 +76,8 @@ impl StandstillModel {
             decel_hz_per_s,
             speed_tau_s: 3.0,
             drive: DriveParams::seed000(),
+            ramp_up_hz_per_s: 5.0,
+            ramp_down_hz_per_s: 5.0,
         }
     }
 
@@ -86,6 +93,18 @@ impl StandstillModel {
             1.0e6,
         )?;
         check_param("standstill.speed_tau_s", self.speed_tau_s, 0.05, 600.0)?;
+        check_param(
+            "standstill.ramp_up_hz_per_s",
+            self.ramp_up_hz_per_s,
+            1e-3,
+            1.0e6,
+        )?;
+        check_param(
+            "standstill.ramp_down_hz_per_s",
+            self.ramp_down_hz_per_s,
+            1e-3,
+            1.0e6,
+        )?;
         DriveMap::new(self.drive).map_err(|_| ParamError {
             field: "standstill.drive",
             value: f64::NAN,
@@ -221,9 +240,14 @@ pub struct StandstillGuard {
     model: StandstillModel,
     map: DriveMap,
     est: heapless::Vec<SpeedEstimate, MAX_TOWERS>,
-    /// Ground speed of each tower's last command through the drive map, m/s
-    /// (main tower: mean of its two wheel sets); empty until the first command.
+    /// Each tower's drive output frequency as its ramps let it follow the commands,
+    /// signed Hz (main tower: mean of its two wheel sets), and its ground speed through
+    /// the map, m/s; empty until the first command.
+    out_hz: heapless::Vec<f64, MAX_TOWERS>,
     cmd: heapless::Vec<f64, MAX_TOWERS>,
+    /// Time of the last step and of the last ramp update, s.
+    now: f64,
+    t_cmd: Option<f64>,
     /// Predicted e_s,i at standstill of every tower of the last step (index 0, the main
     /// tower, is 0), m; empty when the last step had an invalid tower.
     pred: heapless::Vec<f64, MAX_TOWERS>,
@@ -238,7 +262,10 @@ impl StandstillGuard {
             model,
             map,
             est: heapless::Vec::new(),
+            out_hz: heapless::Vec::new(),
             cmd: heapless::Vec::new(),
+            now: 0.0,
+            t_cmd: None,
             pred: heapless::Vec::new(),
             last: None,
         })
@@ -267,26 +294,57 @@ impl StandstillGuard {
     /// Forget the speed estimates.
     pub fn reset(&mut self) {
         self.est.clear();
+        self.out_hz.clear();
         self.cmd.clear();
+        self.t_cmd = None;
         self.pred.clear();
         self.last = None;
     }
 
-    /// The drives' commands of this step: a tower does not coast faster than it was
-    /// commanded, so an estimated speed above the command (noise) is clipped to it.
+    /// The drives' commands of this step. A tower does not coast faster than its drive
+    /// runs, so an estimated speed above it (noise) is clipped to it; the drive's
+    /// output is modelled through its ramps (a command that just dropped leaves the
+    /// output high for a while, and the coast with it).
     pub fn commanded(&mut self, out: &super::irrigator::IrrigatorOutput) {
+        let dt = match self.t_cmd {
+            Some(t) if self.now > t => self.now - t,
+            Some(_) => 0.0,
+            None => 0.0,
+        };
+        self.t_cmd = Some(self.now);
+        let n = out.sub.len() + 1;
+        if self.out_hz.len() != n {
+            // first command (or a new machine size): the drives start from standstill
+            self.out_hz.clear();
+            for _ in 0..n {
+                let _ = self.out_hz.push(0.0);
+            }
+        }
+        let (up, down) = (self.model.ramp_up_hz_per_s, self.model.ramp_down_hz_per_s);
+        let follow = |f_out: f64, f_cmd: f64| {
+            let rate = if f_out * f_cmd >= 0.0 && libm::fabs(f_cmd) > libm::fabs(f_out) {
+                up
+            } else {
+                down
+            };
+            let step = rate * dt;
+            f_out + (f_cmd - f_out).clamp(-step, step)
+        };
+        let main = 0.5 * (out.main_left.freq.signed_hz() + out.main_right.freq.signed_hz());
+        self.out_hz[0] = follow(self.out_hz[0], main);
+        for (k, d) in out.sub.iter().enumerate() {
+            self.out_hz[k + 1] = follow(self.out_hz[k + 1], d.freq.signed_hz());
+        }
         self.cmd.clear();
-        let speed = |c: &crate::drive::FreqCommand| self.map.command_speed(c).unwrap_or(0.0);
-        let v0 = 0.5 * (speed(&out.main_left.freq) + speed(&out.main_right.freq));
-        let _ = self.cmd.push(v0);
-        for d in &out.sub {
-            let _ = self.cmd.push(speed(&d.freq));
+        for &f in &self.out_hz {
+            let _ = self.cmd.push(self.map.freq_to_speed(f).unwrap_or(0.0));
         }
     }
 
     /// Take this step's samples; a stop when the predicted standstill sync error of
     /// some sub-tower is beyond limit − margin. Invalid towers are the law's to refuse.
     pub fn step(&mut self, input: &IrrigatorInput) -> Option<StopReason> {
+        self.now = input.time;
         let n = input.towers.len().min(MAX_SUB_TOWERS + 1);
         if self.est.len() != n {
             self.est.clear();
@@ -308,29 +366,48 @@ impl StandstillGuard {
         }
         let now = input.time;
         let cmd = &self.cmd;
+        // Where tower k stands still, (least, most) coast: the most is its drive's
+        // output (a tower does not coast faster than its drive runs, which clips the
+        // upward half of the estimate's noise), the least the speed estimate if lower
+        // (a stuck tower's drive still runs). The estimate lags a stall by about
+        // `speed_tau_s`, so each sync error takes the pair that makes it worst.
         let stand = |k: usize| {
             let e = &self.est[k];
             let v = e.speed(self.model.speed_tau_s);
-            let mut coast = self.model.stopping_distance(&self.map, v);
-            if let Some(&vc) = cmd.get(k) {
-                let dc = self.model.stopping_distance(&self.map, vc);
-                coast = if coast * dc <= 0.0 {
-                    0.0 // moving against its command: it stops, it does not coast on
-                } else if libm::fabs(coast) > libm::fabs(dc) {
-                    dc
-                } else {
-                    coast
-                };
-            }
-            e.position(self.model.speed_tau_s) + v * (now - e.t_last) + coast
+            let here = e.position(self.model.speed_tau_s) + v * (now - e.t_last);
+            let coast = self.model.stopping_distance(&self.map, v);
+            let (lo, hi) = match cmd.get(k) {
+                Some(&vc) => {
+                    let dc = self.model.stopping_distance(&self.map, vc);
+                    if coast * dc <= 0.0 {
+                        // moving against its command (or one of them zero): it stops,
+                        // it does not coast on
+                        (0.0, dc)
+                    } else if libm::fabs(coast) > libm::fabs(dc) {
+                        (dc, dc)
+                    } else {
+                        (coast, dc)
+                    }
+                }
+                None => (coast, coast),
+            };
+            let (lo, hi) = if lo <= hi { (lo, hi) } else { (hi, lo) };
+            (here + lo, here + hi)
         };
         let x0 = input.towers[0].x;
-        let s0 = stand(0);
+        let (s0_lo, s0_hi) = stand(0);
         let mut worst = Prediction::default();
         let mut pred = heapless::Vec::<f64, MAX_TOWERS>::new();
         let _ = pred.push(0.0);
         for i in 1..n {
-            let e_stop = stand(i) - s0;
+            let (lo, hi) = stand(i);
+            let ahead = hi - s0_lo;
+            let behind = lo - s0_hi;
+            let e_stop = if libm::fabs(ahead) >= libm::fabs(behind) {
+                ahead
+            } else {
+                behind
+            };
             let _ = pred.push(e_stop);
             if i == 1 || libm::fabs(e_stop) > libm::fabs(worst.e_stop) {
                 worst = Prediction {
@@ -409,6 +486,50 @@ mod tests {
             None,
             "a step with an invalid tower predicts nothing"
         );
+    }
+
+    #[test]
+    fn a_dropped_command_still_coasts_from_the_ramped_output() {
+        use super::super::irrigator::{DriveCommand, IrrigatorOutput, StopReason as R};
+        let map = DriveMap::new(DriveParams::seed000()).unwrap();
+        let mut g = StandstillGuard::new(StandstillModel::field(5.0)).unwrap();
+        let cmd = |hz: f64| DriveCommand {
+            speed: map.freq_to_speed(hz).unwrap(),
+            freq: crate::drive::FreqCommand {
+                hz,
+                ..crate::drive::FreqCommand::STOP
+            },
+        };
+        let out = |main: f64, sub: f64| {
+            let mut o = IrrigatorOutput::stopped(1, R::NotArmed);
+            o.stop = None;
+            o.main_left = cmd(main);
+            o.main_right = cmd(main);
+            o.sub[0] = cmd(sub);
+            o
+        };
+        // 0.1 s steps at 60 Hz for 20 s: the output has ramped (5 Hz/s) to 60 Hz
+        for k in 0..200 {
+            g.now = k as f64 * 0.1;
+            g.commanded(&out(30.0, 60.0));
+        }
+        assert!((g.out_hz[1] - 60.0).abs() < 1e-9, "{:?}", g.out_hz);
+        assert!((g.out_hz[0] - 30.0).abs() < 1e-9, "{:?}", g.out_hz);
+        // the sub-tower's command drops to 30 Hz: one second later its drive still
+        // runs at 55 Hz, and the clip follows the drive, not the command
+        for k in 200..210 {
+            g.now = k as f64 * 0.1;
+            g.commanded(&out(30.0, 30.0));
+        }
+        assert!((g.out_hz[1] - 55.0).abs() < 1e-6, "{:?}", g.out_hz);
+        assert!((g.cmd[1] - map.freq_to_speed(55.0).unwrap()).abs() < 1e-12);
+        // and from standstill a command is reached only at the ramp-up rate
+        g.reset();
+        g.now = 0.0;
+        g.commanded(&out(30.0, 30.0));
+        g.now = 2.0;
+        g.commanded(&out(30.0, 30.0));
+        assert!((g.out_hz[1] - 10.0).abs() < 1e-9, "{:?}", g.out_hz);
     }
 
     #[test]
