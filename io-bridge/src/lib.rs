@@ -8,5 +8,7 @@
 pub mod gnss;
 // RS-485 / CAN path: Modbus RTU, slcan, SocketCAN, drive register maps, WT901C485.
 pub mod fieldbus;
+// Health from delivery: dropped/refused share over a window, throttled logs.
+pub mod health;
 // Serial, TCP (client with back-off, server with allowlist), pty pairs.
 pub mod transport;

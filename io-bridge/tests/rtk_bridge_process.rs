@@ -971,3 +971,105 @@ fn implausible_fixes_are_not_published_and_are_counted_and_flagged() {
     assert!(total >= 20, "counted {total}:\n{log}");
     assert!(log.contains("reanchors=0"), "{log}");
 }
+
+/// A UBX NAV-PVT for `now` (iTOW of the GPS time now) whose UTC fields stay at
+/// 12:00:00 whatever the time: pyubx2-made streams do this with validTime set.
+fn pvt_frame(now: io_bridge::gnss::emulator::GnssTime) -> Vec<u8> {
+    use io_bridge::gnss::ubx::{CarrSoln, NavPvt, encode_frame};
+    let mut p = NavPvt {
+        itow_ms: now.gps_tow_ms,
+        year: 2026,
+        month: 12,
+        day: 18,
+        hour: 12,
+        min: 0,
+        sec: 0,
+        valid: 0x07,
+        fix_type: 3,
+        num_sv: 24,
+        lat_1e7_deg: (LAT0 * 1e7).round() as i32,
+        lon_1e7_deg: (LON0 * 1e7).round() as i32,
+        height_mm: 400_000,
+        hmsl_mm: 400_000,
+        h_acc_mm: 14,
+        v_acc_mm: 20,
+        p_dop_0_01: 90,
+        ..NavPvt::default()
+    };
+    p.set_solution(true, true, CarrSoln::Fixed);
+    let mut out = vec![0u8; 128];
+    let n = encode_frame(0x01, 0x07, &p.encode_payload(), &mut out).unwrap();
+    out.truncate(n);
+    out
+}
+
+#[test]
+fn ubx_epochs_match_by_itow_and_drops_show_in_the_heartbeat() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let instance = unique_instance("itow");
+    let l = listen(&instance, "tower1");
+    let mut br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 1
+[gnss]
+messages = ["nav-pvt"]
+[transport]
+kind = "tcp-server"
+listen = "127.0.0.1:{port}"
+allowed_peers = ["127.0.0.1"]
+"#
+        ),
+    );
+    let mut dtu = Dtu::dial(addr, &mut br);
+    let (mut samples, mut hbs) = (Vec::new(), Vec::new());
+    // 60 epochs at 20 Hz, UTC fields standing still: one sample per iTOW
+    let mut sent = 0;
+    for _ in 0..60 {
+        assert!(br.alive(), "rtk-bridge died");
+        dtu.s.write_all(&pvt_frame(gnss_now())).unwrap();
+        sent += 1;
+        std::thread::sleep(Duration::from_millis(50));
+        samples.extend(drain_samples(&l));
+        hbs.extend(drain_heartbeats(&l));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    samples.extend(drain_samples(&l));
+    hbs.extend(drain_heartbeats(&l));
+    let published = samples.iter().filter(|s| near_origin(s)).count();
+    assert!(
+        published * 10 >= sent * 9,
+        "{published} of {sent} epochs published"
+    );
+    assert!(
+        hbs.iter().all(|h| h.health & health::DROPPING_INPUT == 0),
+        "an in-order stream is not dropping"
+    );
+    // Now every epoch is sent twice: half the messages are late for an epoch already
+    // published. The heartbeat says so (and DEGRADED), and the log says it once.
+    let mut flagged = None;
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while flagged.is_none() && Instant::now() < deadline {
+        let f = pvt_frame(gnss_now());
+        dtu.s.write_all(&f).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        dtu.s.write_all(&f).unwrap();
+        std::thread::sleep(Duration::from_millis(45));
+        flagged = drain_heartbeats(&l)
+            .into_iter()
+            .find(|h| h.health & health::DROPPING_INPUT != 0);
+    }
+    let h = flagged.expect("heartbeat never said DROPPING_INPUT");
+    assert!(h.health & health::DEGRADED != 0 && h.health & health::OK == 0);
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert_eq!(
+        log.matches("dropping receiver messages").count(),
+        1,
+        "one throttled warning\n{log}"
+    );
+}

@@ -283,6 +283,10 @@ pub mod health {
     pub const IMPLAUSIBLE_INPUT: u32 = 1 << 8;
     /// A network input's peer was replaced (a takeover) within the last few seconds.
     pub const PEER_TAKEOVER: u32 = 1 << 9;
+    /// The device delivers, the bridge drops or the device refuses: over the last
+    /// window (5 s) more than 5 % (and at least 3) of what was offered was dropped
+    /// (late or unmatched messages, exception replies). Comes with `DEGRADED`.
+    pub const DROPPING_INPUT: u32 = 1 << 10;
 }
 
 /// One RTK receiver fix (one per tower on the irrigator, one on the sprayer).

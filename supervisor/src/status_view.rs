@@ -11,7 +11,7 @@ use crate::safety::SafetyState;
 /// separated; bits this view does not know are shown in hex.
 pub fn health_names(bits: u32) -> String {
     use fieldctl_ipc::health as h;
-    const NAMES: [(u32, &str); 10] = [
+    const NAMES: [(u32, &str); 11] = [
         (h::OK, "ok"),
         (h::DEGRADED, "degraded"),
         (h::RT_DEGRADED, "rt-degraded"),
@@ -21,6 +21,7 @@ pub fn health_names(bits: u32) -> String {
         (h::STOPPING, "stopping"),
         (h::FORGED_SAFETY, "forged-safety"),
         (h::IMPLAUSIBLE_INPUT, "implausible-input"),
+        (h::DROPPING_INPUT, "dropping-input"),
         (h::PEER_TAKEOVER, "peer-takeover"),
     ];
     let mut out: Vec<String> = NAMES

@@ -177,6 +177,10 @@ fn try_main() -> Result<()> {
         window_start: Instant::now() - Duration::from_secs(2),
         suppressed: 0,
     };
+    // Health from delivery: messages the merger had to drop (late for an epoch it
+    // already emitted) against the messages decoded, over 5 s.
+    let mut drops = io_bridge::health::DropWindow::default();
+    let mut drop_log = io_bridge::health::LogThrottle::new(10_000_000_000);
     let mut hb_seq = 0u64;
     let mut last_hb = 0u64;
     let mut last_status = Instant::now();
@@ -259,11 +263,30 @@ fn try_main() -> Result<()> {
                 seen_takeovers = ls.takeovers;
                 last_takeover_ns = now;
             }
-            let mut h = if core.link_up() && !refusing && !implausible {
+            let c = core.counters();
+            let delivery = drops.observe(now, c.frames, c.late_messages);
+            if delivery.degraded
+                && let Some(held) = drop_log.hit(now)
+            {
+                tracing::warn!(
+                    dropped = delivery.dropped,
+                    offered = delivery.offered,
+                    held_back = held,
+                    "dropping receiver messages: {} of {} in the last 5 s came late for an \
+                     epoch already published (check the receiver's message set and \
+                     [timing] epoch_wait_ms)",
+                    delivery.dropped,
+                    delivery.offered
+                );
+            }
+            let mut h = if core.link_up() && !refusing && !implausible && !delivery.degraded {
                 health::OK
             } else {
                 health::DEGRADED
             };
+            if delivery.degraded {
+                h |= health::DROPPING_INPUT;
+            }
             if implausible {
                 h |= health::IMPLAUSIBLE_INPUT;
             }

@@ -3,8 +3,13 @@
 //!
 //! Epochs are keyed by UTC milliseconds of the day. Messages with GPS time
 //! (Unicore/NovAtel logs, UBX iTOW) are converted with the GPS-UTC leap seconds,
-//! learned from NAV-PVT (which carries both) or the `#UNIHEADINGA` header, and
-//! otherwise taken from the configuration. Messages without any time (HDT, VTG)
+//! learned from the `#UNIHEADINGA` header or from NAV-PVT (which carries both), and
+//! otherwise taken from the configuration. UBX messages are always matched by iTOW,
+//! as u-blox specifies for the messages of one navigation epoch: NAV-PVT's UTC fields
+//! are a result of the solution, not its key (a receiver whose UTC fields stand
+//! still while iTOW advances still gives one epoch per iTOW). A leap second learned
+//! from NAV-PVT is taken only when it is whole, within ±2 s of the configured value
+//! and the same over [`LEAP_CONFIRM`] epochs in a row. Messages without any time (HDT, VTG)
 //! belong to the epoch that is open when they arrive, or, if none is, to the
 //! next one that opens within [`MergeConfig::keyless_window_ns`].
 //!
@@ -22,6 +27,8 @@ use super::stream::{Message, UbxMessage};
 use super::unicore::Log;
 
 const DAY_MS: i64 = 86_400_000;
+/// Consecutive NAV-PVTs that must agree before their GPS-UTC offset is taken.
+pub const LEAP_CONFIRM: u8 = 3;
 /// Two keys within this many ms are the same epoch (GGA carries 10 ms steps).
 const SAME_EPOCH_MS: i64 = 5;
 
@@ -125,6 +132,9 @@ pub struct MergeStats {
     pub incomplete: u64,
     pub late_messages: u64,
     pub orphan_keyless: u64,
+    /// NAV-PVTs whose UTC fields disagree with iTOW − leap seconds by more than
+    /// whole seconds, or by an implausible offset (their UTC is ignored).
+    pub utc_mismatch: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -146,6 +156,8 @@ pub struct EpochMerger {
     last_emitted_key: Option<i64>,
     pending_keyless: Option<(Part, u64)>,
     leap_ms: i64,
+    /// A GPS-UTC offset seen in NAV-PVT and how many epochs in a row agreed, ms.
+    leap_candidate: Option<(i64, u8)>,
     stats: MergeStats,
 }
 
@@ -164,6 +176,7 @@ impl EpochMerger {
             last_emitted_key: None,
             pending_keyless: None,
             leap_ms: i64::from(cfg.default_leap_seconds) * 1000,
+            leap_candidate: None,
             stats: MergeStats::default(),
         }
     }
@@ -179,6 +192,31 @@ impl EpochMerger {
 
     fn gps_to_key(&self, tow_ms: u32) -> i64 {
         (i64::from(tow_ms) - self.leap_ms).rem_euclid(DAY_MS)
+    }
+
+    /// The GPS-UTC offset from a NAV-PVT with valid time: taken when whole, near the
+    /// configured value and stable over [`LEAP_CONFIRM`] epochs; else counted.
+    fn learn_leap(&mut self, v: &super::ubx::NavPvt) {
+        let utc = i64::from(v.hour) * 3_600_000
+            + i64::from(v.min) * 60_000
+            + i64::from(v.sec) * 1000
+            + (f64::from(v.nano_ns) / 1e6).round() as i64;
+        let diff = key_diff(i64::from(v.itow_ms) % DAY_MS, utc.rem_euclid(DAY_MS));
+        let whole = (diff as f64 / 1000.0).round() as i64 * 1000;
+        let near = (whole - i64::from(self.cfg.default_leap_seconds) * 1000).abs() <= 2000;
+        if (diff - whole).abs() > 20 || !near {
+            self.stats.utc_mismatch += 1;
+            self.leap_candidate = None;
+            return;
+        }
+        let n = match self.leap_candidate {
+            Some((c, n)) if c == whole => n.saturating_add(1),
+            _ => 1,
+        };
+        self.leap_candidate = Some((whole, n));
+        if n >= LEAP_CONFIRM {
+            self.leap_ms = whole;
+        }
     }
 
     /// Turns a message into an epoch part, or `None` if it carries nothing we merge.
@@ -283,21 +321,9 @@ impl EpochMerger {
             Message::Ubx(UbxMessage::NavPvt(v)) => {
                 p.kind = kinds::NAV_PVT;
                 if v.valid & 0b10 != 0 {
-                    let utc = i64::from(v.hour) * 3_600_000
-                        + i64::from(v.min) * 60_000
-                        + i64::from(v.sec) * 1000
-                        + (i64::from(v.nano_ns) as f64 / 1e6).round() as i64;
-                    let utc = utc.rem_euclid(DAY_MS);
-                    // Learn GPS-UTC from the two clocks of the same epoch, in whole seconds.
-                    let leap = key_diff(i64::from(v.itow_ms) % DAY_MS, utc);
-                    let leap_s = (leap as f64 / 1000.0).round() as i64;
-                    if (0..=60).contains(&leap_s) {
-                        self.leap_ms = leap_s * 1000;
-                    }
-                    p.key = Some(utc);
-                } else {
-                    p.key = Some(self.gps_to_key(v.itow_ms));
+                    self.learn_leap(v);
                 }
+                p.key = Some(self.gps_to_key(v.itow_ms));
                 let q = v.fix_quality();
                 if q != FixQuality::NoFix {
                     p.position = Some(PositionFix {
@@ -565,6 +591,70 @@ mod tests {
         assert_eq!(e.heading.unwrap().quality, Some(FixQuality::RtkFixed));
         // One second later the same heading would be a different epoch.
         assert_eq!(m.leap_seconds(), 18);
+    }
+
+    fn pvt(itow_ms: u32, utc_s: u32) -> Message {
+        let mut p = crate::gnss::ubx::NavPvt {
+            itow_ms,
+            hour: (utc_s / 3600) as u8,
+            min: (utc_s / 60 % 60) as u8,
+            sec: (utc_s % 60) as u8,
+            valid: 0x07,
+            fix_type: 3,
+            num_sv: 20,
+            lat_1e7_deg: 340_000_000,
+            lon_1e7_deg: 1_080_000_000,
+            ..Default::default()
+        };
+        p.set_solution(true, true, crate::gnss::ubx::CarrSoln::Fixed);
+        Message::Ubx(UbxMessage::NavPvt(p))
+    }
+
+    #[test]
+    fn ubx_epochs_are_matched_by_itow_even_when_utc_stands_still() {
+        // The pyubx2 stream: validTime set, UTC fields constant, iTOW +100 ms.
+        let mut m = EpochMerger::new(MergeConfig {
+            expected: kinds::NAV_PVT,
+            ..MergeConfig::default()
+        });
+        let mut emitted = Vec::new();
+        for k in 0..50u32 {
+            let msg = pvt(100_000_000 + 100 * k, 36_000);
+            for e in m.push(&msg, u64::from(k) * 100 * MS).into_iter().flatten() {
+                emitted.push(e.utc_ms_of_day.unwrap());
+            }
+        }
+        assert_eq!(emitted.len(), 50, "one epoch per iTOW");
+        assert_eq!(m.stats().late_messages, 0);
+        // keys follow iTOW - 18 s, 100 ms apart
+        assert_eq!(emitted[0], ((100_000_000 - 18_000) % DAY_MS) as u32);
+        assert!(emitted.windows(2).all(|w| w[1] - w[0] == 100));
+        assert!(m.stats().utc_mismatch > 0, "the standing UTC is counted");
+        assert_eq!(m.leap_seconds(), 18);
+    }
+
+    #[test]
+    fn a_stable_whole_leap_second_from_nav_pvt_is_learned() {
+        let mut m = EpochMerger::new(MergeConfig {
+            expected: kinds::NAV_PVT,
+            default_leap_seconds: 17,
+            ..MergeConfig::default()
+        });
+        // GPS tow 100 018 s with UTC 100 000 s of the week: 18 s, three times in a row
+        for k in 0..3u32 {
+            m.push(
+                &pvt(100_018_000 + 1000 * k, (100_000 + k) % 86_400),
+                u64::from(k) * MS,
+            );
+            if k < 2 {
+                assert_eq!(m.leap_seconds(), 17, "not yet confirmed");
+            }
+        }
+        assert_eq!(m.leap_seconds(), 18);
+        // a NAV-PVT 7 s off is not a leap second: counted and ignored
+        m.push(&pvt(100_030_000, (100_000 + 5) % 86_400), 5 * MS);
+        assert_eq!(m.leap_seconds(), 18);
+        assert_eq!(m.stats().utc_mismatch, 1);
     }
 
     #[test]
