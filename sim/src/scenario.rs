@@ -276,6 +276,9 @@ struct RawSprController {
     eta_i: f64,
     eta_d: f64,
     stale_after_s: f64,
+    /// The lever arm the controller compensates, m (default: the sensor's true mount).
+    antenna_x_m: Option<f64>,
+    antenna_y_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -305,6 +308,12 @@ struct RawSprSensor {
     position_sigma_m: f64,
     imu_rate_hz: f64,
     heading_sigma_deg: f64,
+    /// RTK antenna mount on the body, x forward / y left of the chassis centre, m (the
+    /// plant reports this point).
+    #[serde(default)]
+    antenna_x_m: f64,
+    #[serde(default)]
+    antenna_y_m: f64,
     #[serde(default)]
     outage: Vec<RawSprOutage>,
 }
@@ -590,6 +599,10 @@ pub struct SprayerScenario {
     pub position_sigma_m: f64,
     pub imu_period_s: f64,
     pub heading_sigma_rad: f64,
+    /// True antenna mount (body x forward, y left of the chassis centre), m.
+    pub antenna_offset_m: [f64; 2],
+    /// The lever arm the controller is configured with, m.
+    pub controller_antenna_offset_m: [f64; 2],
     pub outages: Vec<Outage>,
     pub link: LinkModel,
 }
@@ -1040,6 +1053,16 @@ impl RawSprayer {
             }
         };
         let s = &self.sensor;
+        let antenna = [
+            lever("sprayer.sensor.antenna_x_m", s.antenna_x_m)?,
+            lever("sprayer.sensor.antenna_y_m", s.antenna_y_m)?,
+        ];
+        range(
+            "sprayer.sensor.antenna_x_m/antenna_y_m (lever arm length)",
+            antenna[0].hypot(antenna[1]),
+            0.0,
+            10.0,
+        )?;
         let rtk_rate = range("sprayer.sensor.rtk_rate_hz", s.rtk_rate_hz, 0.5, 100.0)?;
         let imu_rate = range("sprayer.sensor.imu_rate_hz", s.imu_rate_hz, 0.5, 500.0)?;
         let mut outages = Vec::new();
@@ -1148,10 +1171,20 @@ impl RawSprayer {
                 10.0,
             )?
             .to_radians(),
+            antenna_offset_m: antenna,
+            controller_antenna_offset_m: [
+                lever("sprayer.controller.antenna_x_m", c.antenna_x_m.unwrap_or(antenna[0]))?,
+                lever("sprayer.controller.antenna_y_m", c.antenna_y_m.unwrap_or(antenna[1]))?,
+            ],
             outages,
             link: self.link.validate("sprayer.link")?,
         })
     }
+}
+
+/// A lever-arm component, m: finite, within ±10 m.
+fn lever(key: &str, v: f64) -> Result<f64, ScenarioError> {
+    range(key, v, -10.0, 10.0)
 }
 
 /// The configuration check of issue 12 item 1: a neighbour stuck at full speed must

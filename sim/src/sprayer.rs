@@ -99,6 +99,8 @@ pub fn controller_params(sc: &SprayerScenario, law: SprayerLawKind) -> SprayerPa
     p.row_speed = sc.speed_mps;
     p.line_change_speed = sc.translate_speed_mps;
     p.max_sample_age = sc.stale_after_s;
+    p.steer_rate = sc.steer_rate_rad_s;
+    p.antenna_offset = sc.controller_antenna_offset_m;
     let g = PidGains::from_per_sample(sc.kp, sc.ki, sc.kd, PaperGains::SPRAYER_SAMPLE_PERIOD);
     p.lateral_pid.gains = g;
     p.heading_pid.gains = g;
@@ -269,6 +271,9 @@ pub struct SprayerRun {
     pub pump_on_in_line_change: u64,
     /// Ticks the controller held the wheels because the steering had not arrived.
     pub waiting_ticks: u64,
+    /// Of those, ticks held within a segment (not the turn on the spot at a corner):
+    /// stop-and-go.
+    pub mid_segment_wait_ticks: u64,
     /// Route segments (start, end) for plots.
     pub route: Vec<((f64, f64), (f64, f64))>,
 }
@@ -388,6 +393,7 @@ pub fn run_with(
     let mut progress = Progress::new(sinks.progress_every);
     let mut pump_on_in_line_change = 0;
     let mut waiting_ticks = 0;
+    let mut mid_segment_wait_ticks = 0;
     let mut ran = false;
     let mut stop_reason = None;
     let mut stop_time = None;
@@ -404,7 +410,11 @@ pub fn run_with(
         }
         plant.step(dt)?;
         let p = plant.pose;
-        if let Some(fix) = rtk.poll(t, p.x, p.y, p.theta) {
+        // The receiver measures its antenna, at the lever arm from the centre.
+        let (sa, ca) = p.theta.sin_cos();
+        let [lx, ly] = sc.antenna_offset_m;
+        let (ax, ay) = (p.x + ca * lx - sa * ly, p.y + sa * lx + ca * ly);
+        if let Some(fix) = rtk.poll(t, ax, ay, p.theta) {
             up_rtk.send(fix.t, fix);
         }
         if t + 1e-12 >= imu_next {
@@ -443,6 +453,9 @@ pub fn run_with(
             }
             if out.waiting_for_steering {
                 waiting_ticks += 1;
+                if !out.corner_turn {
+                    mid_segment_wait_ticks += 1;
+                }
             }
             let seg = ctl.segment_index();
             let d = lines[seg].signed_offset((p.x, p.y)).unwrap_or(f64::NAN);
@@ -517,6 +530,7 @@ pub fn run_with(
         rows_recorded,
         pump_on_in_line_change,
         waiting_ticks,
+        mid_segment_wait_ticks,
         route: segs
             .iter()
             .map(|s| ((s.start.x, s.start.y), (s.end.x, s.end.y)))

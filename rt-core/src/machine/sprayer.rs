@@ -16,15 +16,27 @@
 //! * heading: e_ψ = wrap(ψ − θ) (rad) → yaw rate ω (rad/s), CCW positive, so a body
 //!   turned left (θ > ψ) is turned back right.
 //!
+//! Position: the RTK antenna sits at `antenna_offset` l = (l_x forward, l_y left) from
+//! the chassis centre; the controller reduces the measured antenna position p_a to the
+//! centre with the measured heading, p_c = p_a − R(θ)·l, before anything else.
+//!
 //! Motion: along the segment at the row speed (S1, S2) or the line-change speed (S3),
 //! slowed to `approach_gain · remaining` (not below `creep_speed`) near the segment's
-//! end. The frame velocity v·û + u_d·n̂ is rotated into the body frame by the measured
-//! heading θ (the role of eq 8's projection u_x = u_v cos θ, u_y = u_v sin θ), and
-//! with ω goes through the 4WS inverse kinematics (seed 001 eq 2-3) choosing the
-//! wheel angles nearest the present ones. When the measured steering angles are given
-//! and any wheel is further than `steer_tolerance` from its command (e.g. right after
-//! the wheels are turned to 90° for a translation), every wheel speed is held at 0
-//! until the steering has arrived.
+//! end. The corrections are bounded relative to that speed: |u_d| ≤ v·tan(max_crab)
+//! and |ω|·r ≤ v·tan(max_crab) (r the wheels' distance from the centre), so the angle
+//! a correction asks of the wheels does not grow as v falls. The frame velocity
+//! v·û + u_d·n̂ is rotated into the body frame by the measured heading θ (the role of
+//! eq 8's projection u_x = u_v cos θ, u_y = u_v sin θ), and with ω goes through the 4WS
+//! inverse kinematics (seed 001 eq 2-3) choosing the wheel angles nearest the present
+//! ones. Within a segment each wheel's angle command moves by at most
+//! `steer_rate · dt` per step (the actuator's rate: the wheels can follow), and its
+//! speed is the wanted speed's component along the angle actually commanded. At a
+//! segment change (the corner's 60-90° turn) and after a (re)start the angles jump to
+//! their new value and, when the measured steering angles are given, every wheel
+//! speed is held at 0 until every wheel is within `steer_tolerance` of its command:
+//! the turn on the spot at the corner. Within a segment the wheels are held only if a
+//! wheel falls more than `steer_tolerance + steer_rate · dt` behind (a steering
+//! fault, not a normal run). See docs/control.md.
 //!
 //! Safety: a stale or invalid position, leaving the route, a fault in the input or a
 //! malformed input stop the job (FSM `Stop`, pump off, wheel speeds 0, angles held),
@@ -80,6 +92,15 @@ pub struct SprayerParams {
     pub max_sample_age: f64,
     /// Largest steering error at which wheels may turn, rad, in [1e-3, 1].
     pub steer_tolerance: f64,
+    /// Steering actuator rate: largest angle command change per second within a
+    /// segment, rad/s, in [0.01, 20].
+    pub steer_rate: f64,
+    /// Largest angle of a correction against the along-track speed, rad, in
+    /// [0.01, 1.4]: |u_d| ≤ v·tan(max_crab), |ω|·r ≤ v·tan(max_crab).
+    pub max_crab: f64,
+    /// RTK antenna position on the body (x forward, y left) from the chassis centre,
+    /// m, each finite and |l| ≤ 10 m.
+    pub antenna_offset: [f64; 2],
 }
 
 impl SprayerParams {
@@ -107,6 +128,11 @@ impl SprayerParams {
             tracker: TrackerParams::default(),
             max_sample_age: 0.44,
             steer_tolerance: 3f64.to_radians(),
+            // Fig. 6: 90° in about 2.35 s
+            steer_rate: 38.3f64.to_radians(),
+            // the row speed's correction ratio: 0.3 m/s against 0.7 m/s
+            max_crab: libm::atan(0.3 / 0.7),
+            antenna_offset: [0.0, 0.0],
         }
     }
 
@@ -117,6 +143,16 @@ impl SprayerParams {
         check_param("creep_speed", self.creep_speed, 1e-3, 5.0)?;
         check_param("max_sample_age", self.max_sample_age, 1e-3, 10.0)?;
         check_param("steer_tolerance", self.steer_tolerance, 1e-3, 1.0)?;
+        check_param("steer_rate", self.steer_rate, 0.01, 20.0)?;
+        check_param("max_crab", self.max_crab, 0.01, 1.4)?;
+        check_param("antenna_offset.x", self.antenna_offset[0], -10.0, 10.0)?;
+        check_param("antenna_offset.y", self.antenna_offset[1], -10.0, 10.0)?;
+        check_param(
+            "antenna_offset",
+            libm::hypot(self.antenna_offset[0], self.antenna_offset[1]),
+            0.0,
+            10.0,
+        )?;
         Ok(())
     }
 }
@@ -124,7 +160,9 @@ impl SprayerParams {
 /// Input of one sprayer step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SprayerInput {
-    /// Measured pose in the route frame (antenna reduced to the chassis centre).
+    /// Measured pose in the route frame: the RTK antenna's position and the body
+    /// heading (the controller reduces it to the chassis centre with
+    /// `antenna_offset`).
     pub pose: Pose,
     /// The position has a usable RTK fix.
     pub valid: bool,
@@ -166,6 +204,9 @@ pub struct SprayerOutput {
     pub errors: SprayerErrors,
     /// Wheels are held because the steering has not reached its command.
     pub waiting_for_steering: bool,
+    /// The hold is the planned turn on the spot at a corner (segment change, start);
+    /// `waiting_for_steering && !corner_turn` is a hold within a segment.
+    pub corner_turn: bool,
     /// The input was refused this step (the job is stopped with a `Controller` fault).
     pub refused: Option<StepError>,
 }
@@ -228,6 +269,11 @@ pub struct SprayerController {
     laws: Laws,
     chassis: FourWs,
     wheels: [WheelCmd; 4],
+    /// The wheels have reached their angles on the current segment (cleared by a
+    /// segment change and a (re)start: the next angles may jump).
+    settled: bool,
+    /// Largest distance of a wheel from the chassis centre, m.
+    wheel_radius: f64,
 }
 
 impl SprayerController {
@@ -252,6 +298,8 @@ impl SprayerController {
             laws,
             chassis: FourWs::new(params.chassis)?,
             wheels: [WheelCmd::default(); 4],
+            settled: false,
+            wheel_radius: 0.5 * libm::hypot(params.chassis.track_m, params.chassis.wheelbase_m),
         })
     }
 
@@ -308,8 +356,16 @@ impl SprayerController {
             job,
             errors,
             waiting_for_steering: false,
+            corner_turn: false,
             refused,
         }
+    }
+
+    /// The chassis centre from the antenna's measured position: p_c = p_a − R(θ)·l.
+    fn centre(&self, pose: &Pose) -> Point {
+        let [lx, ly] = self.params.antenna_offset;
+        let (s, c) = libm::sincos(pose.theta);
+        Point::new(pose.x - (c * lx - s * ly), pose.y - (s * lx + c * ly))
     }
 
     /// One control step. Never drives on a refused input: that stops the job.
@@ -325,7 +381,7 @@ impl SprayerController {
         let progress = if position_valid && self.fsm.state() != JobState::Stop {
             // finite position checked above, so the tracker accepts it
             self.tracker
-                .update(&self.route, Point::new(input.pose.x, input.pose.y))
+                .update(&self.route, self.centre(&input.pose))
                 .ok()
         } else {
             None
@@ -363,6 +419,10 @@ impl SprayerController {
         if p.advanced || job.changed {
             self.laws.reset_lateral();
         }
+        if p.advanced || !running {
+            // a corner (or a start): the wheels turn on the spot to the new angles
+            self.settled = false;
+        }
         let (u_d, omega) = match self.laws.step(-p.cross, -heading_err, dt) {
             Ok(x) => x,
             Err(e) => {
@@ -380,11 +440,16 @@ impl SprayerController {
         } else {
             nominal
         };
+        // Corrections bounded against the along-track speed: the wheel angle they ask
+        // for stays within max_crab of the segment's course whatever v is.
+        let lim = v * libm::tan(self.params.max_crab);
+        let u_d = u_d.clamp(-lim, lim);
+        let omega = omega.clamp(-lim / self.wheel_radius, lim / self.wheel_radius);
         let u = seg.unit();
         let n = Point::new(-u.y, u.x);
         let vel = u * v + n * u_d;
         let twist = frame_to_body(input.pose.theta, vel.x, vel.y, omega);
-        let wheels = match self.chassis.inverse_near(&twist, &self.wheels) {
+        let mut wheels = match self.chassis.inverse_near(&twist, &self.wheels) {
             Ok(w) => w,
             Err(_) => {
                 let e = StepError::NonFinite {
@@ -396,18 +461,40 @@ impl SprayerController {
                 return self.held(job, errors, Some(e));
             }
         };
+        let step = self.params.steer_rate * dt;
+        if self.settled {
+            // Within a segment: each angle command moves at the actuator's rate at
+            // most (both angles are in range, so is every angle between them), and
+            // the wheel rolls at the wanted speed's component along that angle.
+            for (w, prev) in wheels.iter_mut().zip(self.wheels.iter()) {
+                let d = w.angle - prev.angle;
+                if libm::fabs(d) > step {
+                    let a = prev.angle + d.clamp(-step, step);
+                    w.speed *= libm::cos(w.angle - a);
+                    w.angle = a;
+                }
+            }
+        }
         self.wheels = wheels;
+        let tolerance = if self.settled {
+            // one step of the rate is in flight when the measurement is taken
+            self.params.steer_tolerance + step
+        } else {
+            self.params.steer_tolerance
+        };
         let waiting = input.steer_angles.is_some_and(|m| {
             m.iter()
                 .zip(wheels.iter())
-                .any(|(a, w)| libm::fabs(wrap_pi(w.angle - a)) > self.params.steer_tolerance)
+                .any(|(a, w)| libm::fabs(wrap_pi(w.angle - a)) > tolerance)
         });
         if waiting {
             // standing still: no spraying either
             let mut out = self.held(job, errors, None);
             out.waiting_for_steering = true;
+            out.corner_turn = !self.settled;
             return out;
         }
+        self.settled = true;
         SprayerOutput {
             wheels,
             twist,
@@ -415,6 +502,7 @@ impl SprayerController {
             job,
             errors,
             waiting_for_steering: false,
+            corner_turn: false,
             refused: None,
         }
     }
@@ -424,6 +512,7 @@ impl SprayerController {
     pub fn rearm(&mut self) {
         self.fsm.reset();
         self.laws.reset();
+        self.settled = false;
     }
 
     /// Start the route again from its first segment (also re-arms).
