@@ -457,7 +457,7 @@ impl SprayerReport {
         for r in [&self.pid, &self.neuron] {
             let _ = writeln!(
                 s,
-                "  law {:<6}: {} after {:.1} s simulated ({}), pump on in line changes: {} ticks, wheels held for steering: {:.1} s",
+                "  law {:<6}: {} after {:.1} s simulated ({}), pump on in line changes: {} ticks, wheels held for steering: {:.1} s ({:.1} s within segments)",
                 law_name(r.law),
                 if r.completed {
                     "route completed"
@@ -467,7 +467,8 @@ impl SprayerReport {
                 r.sim_time_s,
                 r.stop_reason.as_deref().unwrap_or("-"),
                 r.pump_on_in_line_change,
-                r.waiting_ticks as f64 * self.control_period_s
+                r.waiting_ticks as f64 * self.control_period_s,
+                r.mid_segment_wait_ticks as f64 * self.control_period_s
             );
         }
         let _ = writeln!(
@@ -574,6 +575,7 @@ impl SprayerReport {
                 "sim_time_s": r.sim_time_s,
                 "pump_on_in_line_change_ticks": r.pump_on_in_line_change,
                 "steering_wait_ticks": r.waiting_ticks,
+                "steering_wait_mid_segment_ticks": r.mid_segment_wait_ticks,
                 "line_changes": paths,
                 "average": {"max_abs_cm": cm(m), "mean_abs_cm": cm(a),
                             "paper": {"max_abs_cm": pa.0, "mean_abs_cm": pa.1}},

@@ -15,7 +15,8 @@ use fieldctl_ipc::names::{Instance, validate_segment};
 
 use crate::control::{CascadeParams, PathParams};
 use crate::drive::{DriveError, DriveParams};
-use crate::geodesy::Lla;
+use crate::geodesy::{EnuFrame, Lla};
+use crate::route::{FieldPlan, Point, Route, RouteError, Side};
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -261,6 +262,30 @@ pub struct RawSprayer {
     pub rows: u64,
     /// `left` or `right` of A->B.
     pub side: String,
+    /// `rectangle` (default) or `oblique` (seed 001 Fig. 1a / 1b).
+    #[serde(default = "default_shape")]
+    pub shape: String,
+    /// Length of the first row from A towards B, m (default |AB|).
+    pub row_length_m: Option<f64>,
+    /// Headland edge angles from the perpendicular to the rows, deg (oblique only).
+    #[serde(default)]
+    pub start_edge_deg: f64,
+    #[serde(default)]
+    pub end_edge_deg: f64,
+    /// `translation` or `diagonal` (default: the shape's, checked against it).
+    pub line_change: Option<String>,
+    /// Every other row in reverse with the body heading held (the planner's only mode).
+    #[serde(default = "yes")]
+    pub reverse_rows: bool,
+    /// Lead-in before A with the pump off, m.
+    #[serde(default)]
+    pub lead_in_m: f64,
+    /// RTK antenna on the body from the chassis centre.
+    #[serde(default)]
+    pub antenna: RawAntenna,
+    /// Steering actuator rate (angle commands within a segment), deg/s.
+    #[serde(default = "default_steer_rate")]
+    pub steer_rate_deg_per_s: f64,
     #[serde(default = "default_row_speed")]
     pub row_speed_mps: f64,
     /// Steering bus (service segment).
@@ -271,6 +296,25 @@ pub struct RawSprayer {
 
 fn default_row_speed() -> f64 {
     0.7
+}
+fn default_shape() -> String {
+    "rectangle".to_string()
+}
+fn yes() -> bool {
+    true
+}
+fn default_steer_rate() -> f64 {
+    38.3
+}
+
+/// `antenna = { x_m, y_m }`: body x forward, y left of the chassis centre, m.
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawAntenna {
+    #[serde(default)]
+    pub x_m: f64,
+    #[serde(default)]
+    pub y_m: f64,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize)]
@@ -497,9 +541,41 @@ pub struct SprayerConfig {
     pub row_spacing_m: f64,
     pub rows: usize,
     pub left: bool,
+    /// First row length, m (|AB| unless `row_length_m` is given).
+    pub row_length_m: Option<f64>,
+    /// Start / end headland edge angles from the perpendicular, rad (0 = rectangle).
+    pub start_edge_rad: f64,
+    pub end_edge_rad: f64,
+    /// Lead-in before A, m (0 = none).
+    pub lead_in_m: f64,
+    /// RTK antenna (body x forward, y left) from the chassis centre, m.
+    pub antenna_offset_m: [f64; 2],
+    /// Steering actuator rate, rad/s.
+    pub steer_rate_rad_s: f64,
     pub row_speed_mps: f64,
     pub steer_bus: String,
     pub min_fix: FixQuality,
+}
+
+impl SprayerConfig {
+    /// The local ENU frame at A and the planned route in it (seed 001 Fig. 1, the
+    /// planner of [`crate::route`]).
+    pub fn route(&self) -> Result<(EnuFrame, Route), RouteError> {
+        let enu = EnuFrame::new(self.row_a);
+        let b = enu.enu_from_lla(&self.row_b);
+        let mut plan = FieldPlan::rectangle(
+            Point::new(0.0, 0.0),
+            libm::atan2(b.n, b.e),
+            self.row_length_m.unwrap_or(libm::hypot(b.e, b.n)),
+            self.row_spacing_m,
+            self.rows,
+            if self.left { Side::Left } else { Side::Right },
+        );
+        plan.start_edge_angle = self.start_edge_rad;
+        plan.end_edge_angle = self.end_edge_rad;
+        plan.lead_in = self.lead_in_m;
+        Ok((enu, Route::plan(&plan)?))
+    }
 }
 
 /// Machine profile.
@@ -1024,17 +1100,131 @@ fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
             format!("1..=32 chars of [a-z0-9_-] ({})", e.reason),
         )
     })?;
-    Ok(SprayerConfig {
+    // Field shape and line changes (seed 001 Fig. 1): the planner changes lines across
+    // a square edge by translation and along an oblique edge diagonally.
+    let edge = |key: &str, deg: f64| range(key, deg, -68.0, 68.0).map(f64::to_radians);
+    let start_edge_rad = edge("sprayer.start_edge_deg", r.start_edge_deg)?;
+    let end_edge_rad = edge("sprayer.end_edge_deg", r.end_edge_deg)?;
+    let oblique = match r.shape.as_str() {
+        "rectangle" => {
+            for (key, v) in [
+                ("sprayer.start_edge_deg", r.start_edge_deg),
+                ("sprayer.end_edge_deg", r.end_edge_deg),
+            ] {
+                if v != 0.0 {
+                    return Err(invalid(key, v, "0 when shape = \"rectangle\""));
+                }
+            }
+            false
+        }
+        "oblique" => {
+            if r.start_edge_deg == 0.0 && r.end_edge_deg == 0.0 {
+                return Err(invalid(
+                    "sprayer.end_edge_deg",
+                    r.end_edge_deg,
+                    "[-68, 68], not 0 with start_edge_deg also 0 when shape = \"oblique\"",
+                ));
+            }
+            true
+        }
+        other => {
+            return Err(invalid(
+                "sprayer.shape",
+                other,
+                "one of \"rectangle\", \"oblique\"",
+            ));
+        }
+    };
+    match (r.line_change.as_deref(), oblique) {
+        (None, _) | (Some("translation"), false) | (Some("diagonal"), true) => {}
+        (Some(v @ ("translation" | "diagonal")), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                if oblique {
+                    "\"diagonal\" when shape = \"oblique\" (lines change along the oblique edge)"
+                } else {
+                    "\"translation\" when shape = \"rectangle\""
+                },
+            ));
+        }
+        (Some(v), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                "one of \"translation\", \"diagonal\"",
+            ));
+        }
+    }
+    if !r.reverse_rows {
+        return Err(invalid(
+            "sprayer.reverse_rows",
+            false,
+            "true (the body heading is held: every other row is driven in reverse)",
+        ));
+    }
+    let row_length_m = r
+        .row_length_m
+        .map(|v| range("sprayer.row_length_m", v, 1.0, 1e5))
+        .transpose()?;
+    let antenna_offset_m = [
+        range("sprayer.antenna.x_m", r.antenna.x_m, -10.0, 10.0)?,
+        range("sprayer.antenna.y_m", r.antenna.y_m, -10.0, 10.0)?,
+    ];
+    range(
+        "sprayer.antenna",
+        libm::hypot(antenna_offset_m[0], antenna_offset_m[1]),
+        0.0,
+        10.0,
+    )
+    .map_err(|_| {
+        invalid(
+            "sprayer.antenna",
+            format!("({}, {})", antenna_offset_m[0], antenna_offset_m[1]),
+            "a lever arm of at most 10 m",
+        )
+    })?;
+    let cfg = SprayerConfig {
         law,
         row_a: a,
         row_b: b,
         row_spacing_m: range("sprayer.row_spacing_m", r.row_spacing_m, 0.1, 1000.0)?,
         rows: range_u("sprayer.rows", r.rows, 1, 100)? as usize,
         left,
+        row_length_m,
+        start_edge_rad,
+        end_edge_rad,
+        lead_in_m: range("sprayer.lead_in_m", r.lead_in_m, 0.0, 1000.0)?,
+        antenna_offset_m,
+        steer_rate_rad_s: range(
+            "sprayer.steer_rate_deg_per_s",
+            r.steer_rate_deg_per_s,
+            1.0,
+            720.0,
+        )?
+        .to_radians(),
         row_speed_mps: range("sprayer.row_speed_mps", r.row_speed_mps, 0.01, 5.0)?,
         steer_bus: r.steer_bus.clone(),
         min_fix: min_fix("sprayer.min_fix", &r.min_fix)?,
-    })
+    };
+    // Plan now: a field the planner cannot lay out is refused at load.
+    cfg.route().map_err(|e| match e {
+        RouteError::RowTooShort { row, length } => invalid(
+            "sprayer.start_edge_deg/end_edge_deg",
+            format!("{} / {}", r.start_edge_deg, r.end_edge_deg),
+            format!(
+                "edges that leave every row at least 1 m long (row {row} would be {length:.2} m with sprayer.rows = {} and sprayer.row_spacing_m = {})",
+                cfg.rows, cfg.row_spacing_m
+            ),
+        ),
+        RouteError::Param(p) => invalid(
+            format!("sprayer ({})", p.field),
+            p.value,
+            format!("[{}, {}]", p.min, p.max),
+        ),
+        other => invalid("sprayer.rows", cfg.rows, other.to_string()),
+    })?;
+    Ok(cfg)
 }
 
 #[cfg(test)]

@@ -24,7 +24,6 @@ use crate::machine::{
     SprayerController, SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams,
     StopReason as MStop, TowerSample,
 };
-use crate::route::{FieldPlan, Point, Route, Side};
 
 use super::config::{
     IrrigatorConfig, IrrigatorLawKind, MachineConfig, SprayerConfig, SprayerLaw, fix_meets,
@@ -273,25 +272,16 @@ impl Plant {
                 })))
             }
             MachineConfig::Sprayer(c) => {
-                let enu = EnuFrame::new(c.row_a);
-                let b = enu.enu_from_lla(&c.row_b);
-                let heading = libm::atan2(b.n, b.e);
-                let length = libm::hypot(b.e, b.n);
-                let plan = FieldPlan::rectangle(
-                    Point::new(0.0, 0.0),
-                    heading,
-                    length,
-                    c.row_spacing_m,
-                    c.rows,
-                    if c.left { Side::Left } else { Side::Right },
-                );
-                let route = Route::plan(&plan)?;
+                // Every route the planner makes: shape, edges, lead-in (config).
+                let (enu, route) = c.route()?;
                 let mut p = SprayerParams::paper(match c.law {
                     SprayerLaw::Pid => SprayerLawKind::Pid,
                     SprayerLaw::Neuron => SprayerLawKind::Neuron,
                 });
                 p.row_speed = c.row_speed_mps;
                 p.max_sample_age = max_age_s;
+                p.steer_rate = c.steer_rate_rad_s;
+                p.antenna_offset = c.antenna_offset_m;
                 let mut ctl = SprayerController::new(p, route)?;
                 ctl.safe_stop();
                 Ok(Plant::Sprayer(Box::new(Sprayer {
