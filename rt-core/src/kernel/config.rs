@@ -1263,6 +1263,174 @@ bus = "bus1"
 slave = 1
 "#;
 
+    pub(crate) const SPRAYER: &str = r#"
+instance = "spr-test"
+loop_rate_hz = 100
+machine = "sprayer"
+
+[sprayer]
+controller = "neuron"
+row = { a = { lat_deg = 34.2960, lon_deg = 108.0640 }, b = { lat_deg = 34.2962, lon_deg = 108.0640 } }
+row_spacing_m = 3.0
+rows = 4
+side = "right"
+steer_bus = "can0"
+"#;
+
+    fn sprayer_cfg(text: &str) -> Result<SprayerConfig, ConfigError> {
+        match parse(text)?.machine {
+            MachineConfig::Sprayer(c) => Ok(c),
+            _ => panic!("sprayer"),
+        }
+    }
+
+    /// Drive `route` with the kernel's controller on an ideal plant (the wheels reach
+    /// their commands at once, the chassis moves by the commanded twist), measuring
+    /// the antenna at `mount`; returns (done, ticks, worst true |cross-track| of the
+    /// chassis centre).
+    fn drive_ideal(cfg: &SprayerConfig, route: Route, mount: [f64; 2]) -> (bool, usize, f64) {
+        use crate::kinematics::{Pose, advance_body};
+        use crate::machine::{SprayerController, SprayerInput, SprayerLawKind, SprayerParams};
+        let mut p = SprayerParams::paper(SprayerLawKind::Neuron);
+        p.antenna_offset = cfg.antenna_offset_m;
+        p.steer_rate = cfg.steer_rate_rad_s;
+        let segs: std::vec::Vec<_> = route.segments().to_vec();
+        let first = segs[0];
+        let mut pose = Pose::new(first.start.x, first.start.y, route.body_heading());
+        let mut ctl = SprayerController::new(p, route).unwrap();
+        let mut angles = [0.0; 4];
+        let mut worst: f64 = 0.0;
+        for k in 0..200_000 {
+            let [lx, ly] = mount;
+            let (sn, cs) = libm::sincos(pose.theta);
+            let antenna = Pose::new(
+                pose.x + cs * lx - sn * ly,
+                pose.y + sn * lx + cs * ly,
+                pose.theta,
+            );
+            let out = ctl.step(
+                &SprayerInput {
+                    pose: antenna,
+                    valid: true,
+                    age: 0.0,
+                    run: true,
+                    fault: None,
+                    steer_angles: Some(angles),
+                },
+                0.1,
+            );
+            assert!(!out.waiting_for_steering || out.corner_turn, "held mid-segment at {k}");
+            if out.job.state == crate::job::JobState::Stop {
+                return (ctl.cause() == Some(crate::job::StopCause::Done), k, worst);
+            }
+            let (_, d) = segs[out.errors.segment].project(Point::new(pose.x, pose.y));
+            worst = worst.max(d.abs());
+            angles = out.wheels.map(|w| w.angle);
+            pose = advance_body(&pose, &out.twist, 0.1).unwrap();
+        }
+        (false, 200_000, worst)
+    }
+
+    #[test]
+    fn sprayer_routes_come_from_config_and_run_to_completion() {
+        use crate::route::{Direction, SegmentKind};
+        // Today's rectangular config is still valid: translations, no lead-in.
+        let c = sprayer_cfg(SPRAYER).unwrap();
+        assert_eq!((c.start_edge_rad, c.end_edge_rad, c.lead_in_m), (0.0, 0.0, 0.0));
+        assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
+        assert!((c.steer_rate_rad_s - 38.3f64.to_radians()).abs() < 1e-12);
+        let (_, r) = c.route().unwrap();
+        let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
+        use SegmentKind::*;
+        assert_eq!(kinds, [Spray, Translate, Spray, Translate, Spray, Translate, Spray]);
+        let (done, _, worst) = drive_ideal(&c, r, [0.0, 0.0]);
+        assert!(done && worst < 0.05, "rectangle: done {done}, worst {worst}");
+
+        // Oblique field, diagonal line changes, lead-in, explicit row length, reverse
+        // rows, a 0.8 m / 0.3 m lever arm.
+        let text = SPRAYER.replace(
+            "steer_bus = \"can0\"\n",
+            "steer_bus = \"can0\"\nshape = \"oblique\"\nstart_edge_deg = 30\nend_edge_deg = 30\n\
+             line_change = \"diagonal\"\nreverse_rows = true\nlead_in_m = 2.5\nrow_length_m = 15\n\
+             antenna = { x_m = 0.8, y_m = 0.3 }\nsteer_rate_deg_per_s = 40\n",
+        );
+        let c = sprayer_cfg(&text).unwrap();
+        assert_eq!(c.antenna_offset_m, [0.8, 0.3]);
+        let (_, r) = c.route().unwrap();
+        let s = r.segments();
+        assert_eq!(s.len(), 8);
+        assert_eq!(s[0].kind, Transit);
+        assert!((s[0].length() - 2.5).abs() < 1e-9);
+        assert!((s[1].length() - 15.0).abs() < 1e-6);
+        assert_eq!(
+            s.iter().filter(|s| s.kind == Diagonal).count(),
+            3,
+            "every line change along the 30° edges"
+        );
+        assert_eq!(s[3].direction, Direction::Reverse);
+        assert_eq!(s[5].direction, Direction::Forward);
+        assert_eq!(s[7].direction, Direction::Reverse);
+        let (done, _, worst) = drive_ideal(&c, r.clone(), [0.8, 0.3]);
+        assert!(done && worst < 0.05, "oblique: done {done}, worst {worst}");
+        // Without the lever arm the controller steers the antenna onto the line: the
+        // centre runs 0.3 m beside the rows (and 0.8 m along them beside the changes).
+        let wrong = SprayerConfig {
+            antenna_offset_m: [0.0, 0.0],
+            ..c.clone()
+        };
+        let (_, _, w_wrong) = drive_ideal(&wrong, r, [0.8, 0.3]);
+        assert!(w_wrong > 0.25, "uncompensated lever arm: worst {w_wrong} m");
+
+        // One oblique edge: diagonal at the end edge, translation at the start edge.
+        let text = SPRAYER.replace(
+            "steer_bus = \"can0\"\n",
+            "steer_bus = \"can0\"\nshape = \"oblique\"\nend_edge_deg = -20\n",
+        );
+        let (_, r) = sprayer_cfg(&text).unwrap().route().unwrap();
+        let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
+        assert_eq!(kinds, [Spray, Diagonal, Spray, Translate, Spray, Diagonal, Spray]);
+        assert_eq!(r.segments()[1].direction, Direction::Reverse);
+    }
+
+    #[test]
+    fn sprayer_route_errors_name_the_key() {
+        let bad = |extra: &str| {
+            field_of(
+                sprayer_cfg(&SPRAYER.replace(
+                    "steer_bus = \"can0\"\n",
+                    &format!("steer_bus = \"can0\"\n{extra}\n"),
+                ))
+                .unwrap_err(),
+            )
+        };
+        assert_eq!(bad("shape = \"round\""), "sprayer.shape");
+        assert_eq!(bad("end_edge_deg = 10"), "sprayer.end_edge_deg");
+        assert_eq!(bad("shape = \"oblique\""), "sprayer.end_edge_deg");
+        assert_eq!(
+            bad("shape = \"oblique\"\nstart_edge_deg = 70"),
+            "sprayer.start_edge_deg"
+        );
+        assert_eq!(
+            bad("shape = \"oblique\"\nend_edge_deg = 20\nline_change = \"translation\""),
+            "sprayer.line_change"
+        );
+        assert_eq!(bad("line_change = \"diagonal\""), "sprayer.line_change");
+        assert_eq!(bad("line_change = \"hop\""), "sprayer.line_change");
+        assert_eq!(bad("reverse_rows = false"), "sprayer.reverse_rows");
+        assert_eq!(bad("lead_in_m = -1"), "sprayer.lead_in_m");
+        assert_eq!(bad("row_length_m = 0.5"), "sprayer.row_length_m");
+        assert_eq!(bad("antenna = { x_m = 11.0 }"), "sprayer.antenna.x_m");
+        assert_eq!(bad("antenna = { x_m = nan }"), "sprayer.antenna.x_m");
+        assert_eq!(bad("antenna = { x_m = 8.0, y_m = 8.0 }"), "sprayer.antenna");
+        assert_eq!(bad("steer_rate_deg_per_s = 0"), "sprayer.steer_rate_deg_per_s");
+        // edges that cross inside the field: 22.2 m rows, 4 rows 3 m apart, an end
+        // edge at -68° runs back 7.4 m per row: row 3 would be shorter than 1 m
+        assert_eq!(
+            bad("shape = \"oblique\"\nend_edge_deg = -68"),
+            "sprayer.start_edge_deg/end_edge_deg"
+        );
+    }
+
     fn parse(text: &str) -> Result<KernelConfig, ConfigError> {
         KernelConfig::parse(text, &Overrides::default(), Path::new("/base"))
     }
