@@ -1173,8 +1173,14 @@ impl RawSprayer {
             .to_radians(),
             antenna_offset_m: antenna,
             controller_antenna_offset_m: [
-                lever("sprayer.controller.antenna_x_m", c.antenna_x_m.unwrap_or(antenna[0]))?,
-                lever("sprayer.controller.antenna_y_m", c.antenna_y_m.unwrap_or(antenna[1]))?,
+                lever(
+                    "sprayer.controller.antenna_x_m",
+                    c.antenna_x_m.unwrap_or(antenna[0]),
+                )?,
+                lever(
+                    "sprayer.controller.antenna_y_m",
+                    c.antenna_y_m.unwrap_or(antenna[1]),
+                )?,
             ],
             outages,
             link: self.link.validate("sprayer.link")?,

@@ -1299,6 +1299,7 @@ steer_bus = "can0"
         let mut pose = Pose::new(first.start.x, first.start.y, route.body_heading());
         let mut ctl = SprayerController::new(p, route).unwrap();
         let mut angles = [0.0; 4];
+        let mut last: Option<(usize, [f64; 4])> = None;
         let mut worst: f64 = 0.0;
         for k in 0..200_000 {
             let [lx, ly] = mount;
@@ -1319,9 +1320,23 @@ steer_bus = "can0"
                 },
                 0.1,
             );
-            assert!(!out.waiting_for_steering || out.corner_turn, "held mid-segment at {k}");
+            assert!(
+                !out.waiting_for_steering || out.corner_turn,
+                "held mid-segment at {k}"
+            );
             if out.job.state == crate::job::JobState::Stop {
                 return (ctl.cause() == Some(crate::job::StopCause::Done), k, worst);
+            }
+            // Within a segment the angle commands move at the steering rate at most.
+            if let Some((seg, prev)) = last.filter(|_| !out.waiting_for_steering) {
+                if seg == out.errors.segment {
+                    for (w, a) in out.wheels.iter().zip(prev) {
+                        assert!((w.angle - a).abs() <= cfg.steer_rate_rad_s * 0.1 + 1e-9);
+                    }
+                }
+            }
+            if !out.waiting_for_steering {
+                last = Some((out.errors.segment, out.wheels.map(|w| w.angle)));
             }
             let (_, d) = segs[out.errors.segment].project(Point::new(pose.x, pose.y));
             worst = worst.max(d.abs());
@@ -1336,15 +1351,24 @@ steer_bus = "can0"
         use crate::route::{Direction, SegmentKind};
         // Today's rectangular config is still valid: translations, no lead-in.
         let c = sprayer_cfg(SPRAYER).unwrap();
-        assert_eq!((c.start_edge_rad, c.end_edge_rad, c.lead_in_m), (0.0, 0.0, 0.0));
+        assert_eq!(
+            (c.start_edge_rad, c.end_edge_rad, c.lead_in_m),
+            (0.0, 0.0, 0.0)
+        );
         assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
         assert!((c.steer_rate_rad_s - 38.3f64.to_radians()).abs() < 1e-12);
         let (_, r) = c.route().unwrap();
         let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
         use SegmentKind::*;
-        assert_eq!(kinds, [Spray, Translate, Spray, Translate, Spray, Translate, Spray]);
+        assert_eq!(
+            kinds,
+            [Spray, Translate, Spray, Translate, Spray, Translate, Spray]
+        );
         let (done, _, worst) = drive_ideal(&c, r, [0.0, 0.0]);
-        assert!(done && worst < 0.05, "rectangle: done {done}, worst {worst}");
+        assert!(
+            done && worst < 0.05,
+            "rectangle: done {done}, worst {worst}"
+        );
 
         // Oblique field, diagonal line changes, lead-in, explicit row length, reverse
         // rows, a 0.8 m / 0.3 m lever arm.
@@ -1388,7 +1412,10 @@ steer_bus = "can0"
         );
         let (_, r) = sprayer_cfg(&text).unwrap().route().unwrap();
         let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
-        assert_eq!(kinds, [Spray, Diagonal, Spray, Translate, Spray, Diagonal, Spray]);
+        assert_eq!(
+            kinds,
+            [Spray, Diagonal, Spray, Translate, Spray, Diagonal, Spray]
+        );
         assert_eq!(r.segments()[1].direction, Direction::Reverse);
     }
 
@@ -1422,7 +1449,10 @@ steer_bus = "can0"
         assert_eq!(bad("antenna = { x_m = 11.0 }"), "sprayer.antenna.x_m");
         assert_eq!(bad("antenna = { x_m = nan }"), "sprayer.antenna.x_m");
         assert_eq!(bad("antenna = { x_m = 8.0, y_m = 8.0 }"), "sprayer.antenna");
-        assert_eq!(bad("steer_rate_deg_per_s = 0"), "sprayer.steer_rate_deg_per_s");
+        assert_eq!(
+            bad("steer_rate_deg_per_s = 0"),
+            "sprayer.steer_rate_deg_per_s"
+        );
         // edges that cross inside the field: 22.2 m rows, 4 rows 3 m apart, an end
         // edge at -68° runs back 7.4 m per row: row 3 would be shorter than 1 m
         assert_eq!(
