@@ -119,14 +119,17 @@ fn dead_rtk_stops_the_job_with_the_pump_off() {
 }
 
 #[test]
-fn on_field_ground_the_neuron_lowers_the_max_line_change_error() {
-    // Measured property of this plant (docs/accuracy.md): with field noise and slip the
-    // single-neuron PID's lower effective gain lowers the worst line-change error. Its
-    // mean error is *higher* than the plain PID's; see the docs.
+fn on_field_ground_the_plain_pid_has_the_lower_max_line_change_error() {
+    // Measured property of this plant (docs/accuracy.md). Before the speed profile of
+    // issue 12 item 4 the neuron had the lower max (2.83 vs 4.27 cm here): the plain
+    // PID's higher gain made it stop and go more near segment ends (136 s held vs
+    // 71 s). Without the stop-and-go the PID's line changes are the better ones
+    // (1.85 vs 2.81 cm): the paper's gain of the neuron is not reproduced.
     let (sc, seed) = sprayer(&text("square-field"));
     let pid = run(&sc, seed, SprayerLawKind::Pid).unwrap();
     let neuron = run(&sc, seed, SprayerLawKind::Neuron).unwrap();
     let (pm, _) = pid.line_change_average();
     let (nm, _) = neuron.line_change_average();
-    assert!(nm < pm, "neuron {nm} m vs pid {pm} m");
+    assert!(pm < nm, "pid {pm} m vs neuron {nm} m");
+    assert_eq!(pid.mid_segment_wait_ticks + neuron.mid_segment_wait_ticks, 0);
 }
