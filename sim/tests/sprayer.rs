@@ -131,5 +131,8 @@ fn on_field_ground_the_plain_pid_has_the_lower_max_line_change_error() {
     let (pm, _) = pid.line_change_average();
     let (nm, _) = neuron.line_change_average();
     assert!(pm < nm, "pid {pm} m vs neuron {nm} m");
-    assert_eq!(pid.mid_segment_wait_ticks + neuron.mid_segment_wait_ticks, 0);
+    assert_eq!(
+        pid.mid_segment_wait_ticks + neuron.mid_segment_wait_ticks,
+        0
+    );
 }
