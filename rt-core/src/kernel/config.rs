@@ -1328,11 +1328,11 @@ steer_bus = "can0"
                 return (ctl.cause() == Some(crate::job::StopCause::Done), k, worst);
             }
             // Within a segment the angle commands move at the steering rate at most.
-            if let Some((seg, prev)) = last.filter(|_| !out.waiting_for_steering) {
-                if seg == out.errors.segment {
-                    for (w, a) in out.wheels.iter().zip(prev) {
-                        assert!((w.angle - a).abs() <= cfg.steer_rate_rad_s * 0.1 + 1e-9);
-                    }
+            if let Some((_, prev)) =
+                last.filter(|(seg, _)| !out.waiting_for_steering && *seg == out.errors.segment)
+            {
+                for (w, a) in out.wheels.iter().zip(prev) {
+                    assert!((w.angle - a).abs() <= cfg.steer_rate_rad_s * 0.1 + 1e-9);
                 }
             }
             if !out.waiting_for_steering {
@@ -1417,6 +1417,18 @@ steer_bus = "can0"
             [Spray, Diagonal, Spray, Translate, Spray, Diagonal, Spray]
         );
         assert_eq!(r.segments()[1].direction, Direction::Reverse);
+    }
+
+    #[test]
+    fn shipped_sprayer_kernel_configs_stay_valid() {
+        for text in [
+            include_str!("../../../configs/kernel-sprayer.toml"),
+            include_str!("../../../configs/kernel-sprayer-field.toml"),
+        ] {
+            let c = sprayer_cfg(text).unwrap();
+            assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
+            assert_eq!(c.route().unwrap().1.segments().len(), 7);
+        }
     }
 
     #[test]
