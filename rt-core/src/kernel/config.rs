@@ -15,7 +15,8 @@ use fieldctl_ipc::names::{Instance, validate_segment};
 
 use crate::control::{CascadeParams, PathParams};
 use crate::drive::{DriveError, DriveParams};
-use crate::geodesy::Lla;
+use crate::geodesy::{EnuFrame, Lla};
+use crate::route::{FieldPlan, Point, Route, RouteError, Side};
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -296,6 +297,30 @@ pub struct RawSprayer {
     pub rows: u64,
     /// `left` or `right` of A->B.
     pub side: String,
+    /// `rectangle` (default) or `oblique` (seed 001 Fig. 1a / 1b).
+    #[serde(default = "default_shape")]
+    pub shape: String,
+    /// Length of the first row from A towards B, m (default |AB|).
+    pub row_length_m: Option<f64>,
+    /// Headland edge angles from the perpendicular to the rows, deg (oblique only).
+    #[serde(default)]
+    pub start_edge_deg: f64,
+    #[serde(default)]
+    pub end_edge_deg: f64,
+    /// `translation` or `diagonal` (default: the shape's, checked against it).
+    pub line_change: Option<String>,
+    /// Every other row in reverse with the body heading held (the planner's only mode).
+    #[serde(default = "yes")]
+    pub reverse_rows: bool,
+    /// Lead-in before A with the pump off, m.
+    #[serde(default)]
+    pub lead_in_m: f64,
+    /// RTK antenna on the body from the chassis centre.
+    #[serde(default)]
+    pub antenna: RawAntenna,
+    /// Steering actuator rate (angle commands within a segment), deg/s.
+    #[serde(default = "default_steer_rate")]
+    pub steer_rate_deg_per_s: f64,
     #[serde(default = "default_row_speed")]
     pub row_speed_mps: f64,
     /// Steering bus (service segment).
@@ -306,6 +331,25 @@ pub struct RawSprayer {
 
 fn default_row_speed() -> f64 {
     0.7
+}
+fn default_shape() -> String {
+    "rectangle".to_string()
+}
+fn yes() -> bool {
+    true
+}
+fn default_steer_rate() -> f64 {
+    38.3
+}
+
+/// `antenna = { x_m, y_m }`: body x forward, y left of the chassis centre, m.
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawAntenna {
+    #[serde(default)]
+    pub x_m: f64,
+    #[serde(default)]
+    pub y_m: f64,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize)]
@@ -626,9 +670,41 @@ pub struct SprayerConfig {
     pub row_spacing_m: f64,
     pub rows: usize,
     pub left: bool,
+    /// First row length, m (|AB| unless `row_length_m` is given).
+    pub row_length_m: Option<f64>,
+    /// Start / end headland edge angles from the perpendicular, rad (0 = rectangle).
+    pub start_edge_rad: f64,
+    pub end_edge_rad: f64,
+    /// Lead-in before A, m (0 = none).
+    pub lead_in_m: f64,
+    /// RTK antenna (body x forward, y left) from the chassis centre, m.
+    pub antenna_offset_m: [f64; 2],
+    /// Steering actuator rate, rad/s.
+    pub steer_rate_rad_s: f64,
     pub row_speed_mps: f64,
     pub steer_bus: String,
     pub min_fix: FixQuality,
+}
+
+impl SprayerConfig {
+    /// The local ENU frame at A and the planned route in it (seed 001 Fig. 1, the
+    /// planner of [`crate::route`]).
+    pub fn route(&self) -> Result<(EnuFrame, Route), RouteError> {
+        let enu = EnuFrame::new(self.row_a);
+        let b = enu.enu_from_lla(&self.row_b);
+        let mut plan = FieldPlan::rectangle(
+            Point::new(0.0, 0.0),
+            libm::atan2(b.n, b.e),
+            self.row_length_m.unwrap_or(libm::hypot(b.e, b.n)),
+            self.row_spacing_m,
+            self.rows,
+            if self.left { Side::Left } else { Side::Right },
+        );
+        plan.start_edge_angle = self.start_edge_rad;
+        plan.end_edge_angle = self.end_edge_rad;
+        plan.lead_in = self.lead_in_m;
+        Ok((enu, Route::plan(&plan)?))
+    }
 }
 
 /// Machine profile.
@@ -1191,17 +1267,131 @@ fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigError> {
             format!("1..=32 chars of [a-z0-9_-] ({})", e.reason),
         )
     })?;
-    Ok(SprayerConfig {
+    // Field shape and line changes (seed 001 Fig. 1): the planner changes lines across
+    // a square edge by translation and along an oblique edge diagonally.
+    let edge = |key: &str, deg: f64| range(key, deg, -68.0, 68.0).map(f64::to_radians);
+    let start_edge_rad = edge("sprayer.start_edge_deg", r.start_edge_deg)?;
+    let end_edge_rad = edge("sprayer.end_edge_deg", r.end_edge_deg)?;
+    let oblique = match r.shape.as_str() {
+        "rectangle" => {
+            for (key, v) in [
+                ("sprayer.start_edge_deg", r.start_edge_deg),
+                ("sprayer.end_edge_deg", r.end_edge_deg),
+            ] {
+                if v != 0.0 {
+                    return Err(invalid(key, v, "0 when shape = \"rectangle\""));
+                }
+            }
+            false
+        }
+        "oblique" => {
+            if r.start_edge_deg == 0.0 && r.end_edge_deg == 0.0 {
+                return Err(invalid(
+                    "sprayer.end_edge_deg",
+                    r.end_edge_deg,
+                    "[-68, 68], not 0 with start_edge_deg also 0 when shape = \"oblique\"",
+                ));
+            }
+            true
+        }
+        other => {
+            return Err(invalid(
+                "sprayer.shape",
+                other,
+                "one of \"rectangle\", \"oblique\"",
+            ));
+        }
+    };
+    match (r.line_change.as_deref(), oblique) {
+        (None, _) | (Some("translation"), false) | (Some("diagonal"), true) => {}
+        (Some(v @ ("translation" | "diagonal")), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                if oblique {
+                    "\"diagonal\" when shape = \"oblique\" (lines change along the oblique edge)"
+                } else {
+                    "\"translation\" when shape = \"rectangle\""
+                },
+            ));
+        }
+        (Some(v), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                "one of \"translation\", \"diagonal\"",
+            ));
+        }
+    }
+    if !r.reverse_rows {
+        return Err(invalid(
+            "sprayer.reverse_rows",
+            false,
+            "true (the body heading is held: every other row is driven in reverse)",
+        ));
+    }
+    let row_length_m = r
+        .row_length_m
+        .map(|v| range("sprayer.row_length_m", v, 1.0, 1e5))
+        .transpose()?;
+    let antenna_offset_m = [
+        range("sprayer.antenna.x_m", r.antenna.x_m, -10.0, 10.0)?,
+        range("sprayer.antenna.y_m", r.antenna.y_m, -10.0, 10.0)?,
+    ];
+    range(
+        "sprayer.antenna",
+        libm::hypot(antenna_offset_m[0], antenna_offset_m[1]),
+        0.0,
+        10.0,
+    )
+    .map_err(|_| {
+        invalid(
+            "sprayer.antenna",
+            format!("({}, {})", antenna_offset_m[0], antenna_offset_m[1]),
+            "a lever arm of at most 10 m",
+        )
+    })?;
+    let cfg = SprayerConfig {
         law,
         row_a: a,
         row_b: b,
         row_spacing_m: range("sprayer.row_spacing_m", r.row_spacing_m, 0.1, 1000.0)?,
         rows: range_u("sprayer.rows", r.rows, 1, 100)? as usize,
         left,
+        row_length_m,
+        start_edge_rad,
+        end_edge_rad,
+        lead_in_m: range("sprayer.lead_in_m", r.lead_in_m, 0.0, 1000.0)?,
+        antenna_offset_m,
+        steer_rate_rad_s: range(
+            "sprayer.steer_rate_deg_per_s",
+            r.steer_rate_deg_per_s,
+            1.0,
+            720.0,
+        )?
+        .to_radians(),
         row_speed_mps: range("sprayer.row_speed_mps", r.row_speed_mps, 0.01, 5.0)?,
         steer_bus: r.steer_bus.clone(),
         min_fix: min_fix("sprayer.min_fix", &r.min_fix)?,
-    })
+    };
+    // Plan now: a field the planner cannot lay out is refused at load.
+    cfg.route().map_err(|e| match e {
+        RouteError::RowTooShort { row, length } => invalid(
+            "sprayer.start_edge_deg/end_edge_deg",
+            format!("{} / {}", r.start_edge_deg, r.end_edge_deg),
+            format!(
+                "edges that leave every row at least 1 m long (row {row} would be {length:.2} m with sprayer.rows = {} and sprayer.row_spacing_m = {})",
+                cfg.rows, cfg.row_spacing_m
+            ),
+        ),
+        RouteError::Param(p) => invalid(
+            format!("sprayer ({})", p.field),
+            p.value,
+            format!("[{}, {}]", p.min, p.max),
+        ),
+        other => invalid("sprayer.rows", cfg.rows, other.to_string()),
+    })?;
+    Ok(cfg)
 }
 
 #[cfg(test)]
@@ -1239,6 +1429,216 @@ id = 3
 bus = "bus1"
 slave = 1
 "#;
+
+    pub(crate) const SPRAYER: &str = r#"
+instance = "spr-test"
+loop_rate_hz = 100
+machine = "sprayer"
+
+[sprayer]
+controller = "neuron"
+row = { a = { lat_deg = 34.2960, lon_deg = 108.0640 }, b = { lat_deg = 34.2962, lon_deg = 108.0640 } }
+row_spacing_m = 3.0
+rows = 4
+side = "right"
+steer_bus = "can0"
+"#;
+
+    fn sprayer_cfg(text: &str) -> Result<SprayerConfig, ConfigError> {
+        match parse(text)?.machine {
+            MachineConfig::Sprayer(c) => Ok(c),
+            _ => panic!("sprayer"),
+        }
+    }
+
+    /// Drive `route` with the kernel's controller on an ideal plant (the wheels reach
+    /// their commands at once, the chassis moves by the commanded twist), measuring
+    /// the antenna at `mount`; returns (done, ticks, worst true |cross-track| of the
+    /// chassis centre).
+    fn drive_ideal(cfg: &SprayerConfig, route: Route, mount: [f64; 2]) -> (bool, usize, f64) {
+        use crate::kinematics::{Pose, advance_body};
+        use crate::machine::{SprayerController, SprayerInput, SprayerLawKind, SprayerParams};
+        let mut p = SprayerParams::paper(SprayerLawKind::Neuron);
+        p.antenna_offset = cfg.antenna_offset_m;
+        p.steer_rate = cfg.steer_rate_rad_s;
+        let segs: std::vec::Vec<_> = route.segments().to_vec();
+        let first = segs[0];
+        let mut pose = Pose::new(first.start.x, first.start.y, route.body_heading());
+        let mut ctl = SprayerController::new(p, route).unwrap();
+        let mut angles = [0.0; 4];
+        let mut last: Option<(usize, [f64; 4])> = None;
+        let mut worst: f64 = 0.0;
+        for k in 0..200_000 {
+            let [lx, ly] = mount;
+            let (sn, cs) = libm::sincos(pose.theta);
+            let antenna = Pose::new(
+                pose.x + cs * lx - sn * ly,
+                pose.y + sn * lx + cs * ly,
+                pose.theta,
+            );
+            let out = ctl.step(
+                &SprayerInput {
+                    pose: antenna,
+                    valid: true,
+                    age: 0.0,
+                    run: true,
+                    fault: None,
+                    steer_angles: Some(angles),
+                },
+                0.1,
+            );
+            assert!(
+                !out.waiting_for_steering || out.corner_turn,
+                "held mid-segment at {k}"
+            );
+            if out.job.state == crate::job::JobState::Stop {
+                return (ctl.cause() == Some(crate::job::StopCause::Done), k, worst);
+            }
+            // Within a segment the angle commands move at the steering rate at most.
+            if let Some((_, prev)) =
+                last.filter(|(seg, _)| !out.waiting_for_steering && *seg == out.errors.segment)
+            {
+                for (w, a) in out.wheels.iter().zip(prev) {
+                    assert!((w.angle - a).abs() <= cfg.steer_rate_rad_s * 0.1 + 1e-9);
+                }
+            }
+            if !out.waiting_for_steering {
+                last = Some((out.errors.segment, out.wheels.map(|w| w.angle)));
+            }
+            let (_, d) = segs[out.errors.segment].project(Point::new(pose.x, pose.y));
+            worst = worst.max(d.abs());
+            angles = out.wheels.map(|w| w.angle);
+            pose = advance_body(&pose, &out.twist, 0.1).unwrap();
+        }
+        (false, 200_000, worst)
+    }
+
+    #[test]
+    fn sprayer_routes_come_from_config_and_run_to_completion() {
+        use crate::route::{Direction, SegmentKind};
+        // Today's rectangular config is still valid: translations, no lead-in.
+        let c = sprayer_cfg(SPRAYER).unwrap();
+        assert_eq!(
+            (c.start_edge_rad, c.end_edge_rad, c.lead_in_m),
+            (0.0, 0.0, 0.0)
+        );
+        assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
+        assert!((c.steer_rate_rad_s - 38.3f64.to_radians()).abs() < 1e-12);
+        let (_, r) = c.route().unwrap();
+        let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
+        use SegmentKind::*;
+        assert_eq!(
+            kinds,
+            [Spray, Translate, Spray, Translate, Spray, Translate, Spray]
+        );
+        let (done, _, worst) = drive_ideal(&c, r, [0.0, 0.0]);
+        assert!(
+            done && worst < 0.05,
+            "rectangle: done {done}, worst {worst}"
+        );
+
+        // Oblique field, diagonal line changes, lead-in, explicit row length, reverse
+        // rows, a 0.8 m / 0.3 m lever arm.
+        let text = SPRAYER.replace(
+            "steer_bus = \"can0\"\n",
+            "steer_bus = \"can0\"\nshape = \"oblique\"\nstart_edge_deg = 30\nend_edge_deg = 30\n\
+             line_change = \"diagonal\"\nreverse_rows = true\nlead_in_m = 2.5\nrow_length_m = 15\n\
+             antenna = { x_m = 0.8, y_m = 0.3 }\nsteer_rate_deg_per_s = 40\n",
+        );
+        let c = sprayer_cfg(&text).unwrap();
+        assert_eq!(c.antenna_offset_m, [0.8, 0.3]);
+        let (_, r) = c.route().unwrap();
+        let s = r.segments();
+        assert_eq!(s.len(), 8);
+        assert_eq!(s[0].kind, Transit);
+        assert!((s[0].length() - 2.5).abs() < 1e-9);
+        assert!((s[1].length() - 15.0).abs() < 1e-6);
+        assert_eq!(
+            s.iter().filter(|s| s.kind == Diagonal).count(),
+            3,
+            "every line change along the 30° edges"
+        );
+        assert_eq!(s[3].direction, Direction::Reverse);
+        assert_eq!(s[5].direction, Direction::Forward);
+        assert_eq!(s[7].direction, Direction::Reverse);
+        let (done, _, worst) = drive_ideal(&c, r.clone(), [0.8, 0.3]);
+        assert!(done && worst < 0.05, "oblique: done {done}, worst {worst}");
+        // Without the lever arm the controller steers the antenna onto the line: the
+        // centre runs 0.3 m beside the rows (and 0.8 m along them beside the changes).
+        let wrong = SprayerConfig {
+            antenna_offset_m: [0.0, 0.0],
+            ..c.clone()
+        };
+        let (_, _, w_wrong) = drive_ideal(&wrong, r, [0.8, 0.3]);
+        assert!(w_wrong > 0.25, "uncompensated lever arm: worst {w_wrong} m");
+
+        // One oblique edge: diagonal at the end edge, translation at the start edge.
+        let text = SPRAYER.replace(
+            "steer_bus = \"can0\"\n",
+            "steer_bus = \"can0\"\nshape = \"oblique\"\nend_edge_deg = -20\n",
+        );
+        let (_, r) = sprayer_cfg(&text).unwrap().route().unwrap();
+        let kinds: std::vec::Vec<_> = r.segments().iter().map(|s| s.kind).collect();
+        assert_eq!(
+            kinds,
+            [Spray, Diagonal, Spray, Translate, Spray, Diagonal, Spray]
+        );
+        assert_eq!(r.segments()[1].direction, Direction::Reverse);
+    }
+
+    #[test]
+    fn shipped_sprayer_kernel_configs_stay_valid() {
+        for text in [
+            include_str!("../../../configs/kernel-sprayer.toml"),
+            include_str!("../../../configs/kernel-sprayer-field.toml"),
+        ] {
+            let c = sprayer_cfg(text).unwrap();
+            assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
+            assert_eq!(c.route().unwrap().1.segments().len(), 7);
+        }
+    }
+
+    #[test]
+    fn sprayer_route_errors_name_the_key() {
+        let bad = |extra: &str| {
+            field_of(
+                sprayer_cfg(&SPRAYER.replace(
+                    "steer_bus = \"can0\"\n",
+                    &format!("steer_bus = \"can0\"\n{extra}\n"),
+                ))
+                .unwrap_err(),
+            )
+        };
+        assert_eq!(bad("shape = \"round\""), "sprayer.shape");
+        assert_eq!(bad("end_edge_deg = 10"), "sprayer.end_edge_deg");
+        assert_eq!(bad("shape = \"oblique\""), "sprayer.end_edge_deg");
+        assert_eq!(
+            bad("shape = \"oblique\"\nstart_edge_deg = 70"),
+            "sprayer.start_edge_deg"
+        );
+        assert_eq!(
+            bad("shape = \"oblique\"\nend_edge_deg = 20\nline_change = \"translation\""),
+            "sprayer.line_change"
+        );
+        assert_eq!(bad("line_change = \"diagonal\""), "sprayer.line_change");
+        assert_eq!(bad("line_change = \"hop\""), "sprayer.line_change");
+        assert_eq!(bad("reverse_rows = false"), "sprayer.reverse_rows");
+        assert_eq!(bad("lead_in_m = -1"), "sprayer.lead_in_m");
+        assert_eq!(bad("row_length_m = 0.5"), "sprayer.row_length_m");
+        assert_eq!(bad("antenna = { x_m = 11.0 }"), "sprayer.antenna.x_m");
+        assert_eq!(bad("antenna = { x_m = nan }"), "sprayer.antenna.x_m");
+        assert_eq!(bad("antenna = { x_m = 8.0, y_m = 8.0 }"), "sprayer.antenna");
+        assert_eq!(
+            bad("steer_rate_deg_per_s = 0"),
+            "sprayer.steer_rate_deg_per_s"
+        );
+        // edges that cross inside the field: 22.2 m rows, 4 rows 3 m apart, an end
+        // edge at -68° runs back 7.4 m per row: row 3 would be shorter than 1 m
+        assert_eq!(
+            bad("shape = \"oblique\"\nend_edge_deg = -68"),
+            "sprayer.start_edge_deg/end_edge_deg"
+        );
+    }
 
     fn parse(text: &str) -> Result<KernelConfig, ConfigError> {
         KernelConfig::parse(text, &Overrides::default(), Path::new("/base"))
