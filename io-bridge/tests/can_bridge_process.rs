@@ -39,6 +39,8 @@ struct Ipc {
     /// Publish the safety state with every tick (false: a silent supervisor).
     publish_safety: bool,
     last: Option<SteeringStatus>,
+    /// Statuses received with a wheel offline (every sample, not only the newest).
+    offline_statuses: u64,
 }
 
 impl Ipc {
@@ -76,7 +78,11 @@ impl Ipc {
             };
             ports::send(&self.cmd, c).unwrap();
         }
-        if let (Some(s), _) = ports::drain_latest(&self.status).unwrap() {
+        while let Some(s) = self.status.receive().unwrap() {
+            let s = *s.payload();
+            if s.wheels.iter().any(|w| w.online != 1) {
+                self.offline_statuses += 1;
+            }
             self.last = Some(s);
         }
     }
@@ -99,6 +105,7 @@ impl Ipc {
             epoch,
             publish_safety: true,
             last: None,
+            offline_statuses: 0,
         }
     }
 }
@@ -580,4 +587,97 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
     );
     assert!(wait_exit(&mut bridge.0).success());
     assert!((0..4).all(|i| !adapter.wheel(i).enabled()));
+}
+
+/// A hot-swap handover (SIGUSR1, what the supervisor sends on `fieldctl swap` of a
+/// `handover = true` bridge): the old bridge exits without halting the wheels and
+/// without a final status; the replacement publishes nothing until the wheels have
+/// reported, so the consumer never reads a wheel offline and no wheel halts. A real
+/// SIGTERM afterwards still halts every wheel.
+#[test]
+fn can_bridge_hands_over_to_a_replacement_without_a_halt_or_an_offline_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!(
+        "t-canho-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    );
+    let adapter = Adapter::plug(&dir.path().join("ttyCAN0"));
+    let cfg = can_config(dir.path(), &dir.path().join("ttyCAN0"));
+    let mut ipc = Ipc::open(&instance, true, 1);
+    let spawn = || {
+        KillOnDrop(
+            Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+                .env(
+                    fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+                    test_signer("").public_hex(),
+                )
+                .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+                .stdin(Stdio::null())
+                .spawn()
+                .expect("spawn can-bridge"),
+        )
+    };
+    let target = 8f32.to_radians();
+    let mut old = spawn();
+    until("driving at 8 deg", &mut ipc, Some(target), |i| {
+        i.last.is_some_and(|s| {
+            s.wheels
+                .iter()
+                .all(|w| w.online == 1 && (w.angle_rad - target).abs() < 2e-3)
+        }) && (0..4).all(|w| adapter.wheel(w).enabled())
+    });
+    // the first bridge's own start published no offline status either
+    assert_eq!(
+        ipc.offline_statuses, 0,
+        "a status before the first feedback"
+    );
+    let halts_before = adapter.halts.load(Ordering::Relaxed);
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe {
+            libc::kill(
+                old.0.id() as libc::pid_t,
+                io_bridge::fieldbus::process::HANDOVER_SIGNAL,
+            )
+        },
+        0
+    );
+    assert!(wait_exit(&mut old.0).success(), "handover is a clean exit");
+    assert!(
+        (0..4).all(|w| adapter.wheel(w).enabled()),
+        "the old bridge halted a wheel on handover"
+    );
+    let mut new = spawn();
+    until("the replacement drives", &mut ipc, Some(target), |i| {
+        i.last.is_some_and(|s| {
+            s.wheels
+                .iter()
+                .all(|w| w.online == 1 && w.acked_source_mono_ns > 0)
+        })
+    });
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(300) {
+        ipc.tick(Some(target));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        ipc.offline_statuses, 0,
+        "a wheel was reported offline during the handover"
+    );
+    assert_eq!(
+        adapter.halts.load(Ordering::Relaxed),
+        halts_before,
+        "a wheel halted during the handover"
+    );
+    assert!((0..4).all(|w| (adapter.wheel(w).angle_rad - target).abs() < 2e-3));
+    // A real stop still halts.
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe { libc::kill(new.0.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(wait_exit(&mut new.0).success());
+    assert!((0..4).all(|w| !adapter.wheel(w).enabled()));
+    adapter.unplug();
 }

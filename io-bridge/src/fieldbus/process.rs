@@ -160,3 +160,43 @@ impl Heartbeater {
         }
     }
 }
+
+/// The signal a supervisor sends instead of SIGTERM when it hands a bridge's device
+/// over to a hot-swap replacement (`handover = true` in the stack config): the bridge
+/// exits without the shutdown actions of a real stop (a can-bridge leaves the wheels
+/// on their last commanded set and publishes no final status), so the consumers see
+/// a gap, not a halted machine. The nodes' own command watchdog and every consumer's
+/// staleness limit still stop the machine if no replacement takes over.
+pub const HANDOVER_SIGNAL: libc::c_int = libc::SIGUSR1;
+
+static HANDOVER: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_handover(_: libc::c_int) {
+    // async-signal-safe: one atomic store
+    HANDOVER.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Install the [`HANDOVER_SIGNAL`] handler; [`handover_requested`] then says whether
+/// it arrived.
+pub fn install_handover() -> Result<(), BridgeError> {
+    // SAFETY: the handler only stores to an atomic; sigaction with an empty mask.
+    let rc = unsafe {
+        let mut sa: libc::sigaction = std::mem::zeroed();
+        sa.sa_sigaction = on_handover as extern "C" fn(libc::c_int) as usize;
+        sa.sa_flags = libc::SA_RESTART;
+        libc::sigemptyset(&mut sa.sa_mask);
+        libc::sigaction(HANDOVER_SIGNAL, &sa, std::ptr::null_mut())
+    };
+    if rc != 0 {
+        return Err(BridgeError::Other(format!(
+            "cannot install the handover signal handler: {}",
+            std::io::Error::last_os_error()
+        )));
+    }
+    Ok(())
+}
+
+/// The supervisor asked for a hot-swap handover ([`HANDOVER_SIGNAL`]).
+pub fn handover_requested() -> bool {
+    HANDOVER.load(std::sync::atomic::Ordering::SeqCst)
+}

@@ -33,7 +33,7 @@ use super::can::{CanBus, CanFrame};
 use super::canopen::{
     CW_ENABLE_OPERATION, CW_HALT, Feedback, FrameMap, HB_OPERATIONAL, NMT_START, SW_FAULT,
 };
-use super::process::{BridgeError, Heartbeater};
+use super::process::{self, BridgeError, Heartbeater};
 use super::safety_watch::{self, SafetyWatch};
 use super::vfd_config::{ConfigError, validate_time_scale};
 
@@ -306,6 +306,10 @@ pub struct SteerBus {
     pending_source: Option<u64>,
     commanding: bool,
     shutting_down: bool,
+    /// When the engine first ran (the status is held back until every wheel reported
+    /// or `feedback_timeout_ms` passed from here).
+    started_ns: Option<u64>,
+    reported_once: bool,
     seq: u64,
     pub range_errors: u64,
 }
@@ -327,6 +331,8 @@ impl SteerBus {
             pending_source: None,
             commanding: false,
             shutting_down: false,
+            started_ns: None,
+            reported_once: false,
             seq: 0,
             range_errors: 0,
         }
@@ -520,6 +526,25 @@ impl SteerBus {
         st
     }
 
+    /// Whether a status may be published at `now_ns`. A fresh bridge (a start, a
+    /// restart, a hot-swap replacement) publishes its first status only once every
+    /// wheel has reported, or once `feedback_timeout_ms` has passed since it started:
+    /// a status before the first feedback would call working wheels offline (and stop
+    /// the machine), while a wheel that never reports is still reported offline after
+    /// the timeout. Until then the consumers see a gap, which their staleness limits
+    /// cover. After the first status every period publishes.
+    pub fn status_due(&mut self, now_ns: u64) -> bool {
+        if self.reported_once {
+            return true;
+        }
+        let since = *self.started_ns.get_or_insert(now_ns);
+        let all = self.wheels.iter().all(|w| w.last_feedback_ns != 0);
+        if all || now_ns.saturating_sub(since) >= self.feedback_timeout_ns {
+            self.reported_once = true;
+        }
+        self.reported_once
+    }
+
     pub fn any_offline(&self, now_ns: u64) -> bool {
         self.wheels.iter().any(|w| !self.online(w, now_ns))
     }
@@ -565,6 +590,10 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         &cfg.id,
         SignalHandlingMode::HandleTerminationRequests,
     )?;
+    // after iceoryx2 set up its own signal handling (it catches SIGUSR1 too, from the
+    // node's first wait on), so ours is the one that stays
+    let _ = node.wait(Duration::ZERO);
+    process::install_handover()?;
     let cmd_sub = ports::subscriber(&node, &names.steer_cmd(&cfg.bus)?)?;
     // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
     let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
@@ -638,7 +667,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         };
 
     loop {
-        if node.wait(Duration::ZERO).is_err() {
+        if node.wait(Duration::ZERO).is_err() || process::handover_requested() {
             break;
         }
         // every sample is verified, not only the newest
@@ -708,7 +737,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             std::thread::sleep(Duration::from_millis(2));
         }
         let now = monotonic_ns();
-        if now >= next_status {
+        if now >= next_status && bus.status_due(now) {
             next_status = now + status_period_ns;
             if let Err(e) = ports::send(&status_pub, bus.status(now)) {
                 tracing::warn!(error = ?e, "steering status not sent");
@@ -717,6 +746,17 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         hb.tick(health_of(&bus, &watch, false, now), false);
     }
 
+    if process::handover_requested() {
+        // A hot swap: the replacement takes the adapter over. The wheels keep the last
+        // command set they received (angles held, speeds kept) until it does, or until
+        // their own command watchdog halts them; no final status is published, so the
+        // kernel sees a gap within its staleness limit instead of a halted machine.
+        tracing::info!(
+            "handover requested (hot swap): wheels left on their last command, no final status"
+        );
+        hb.tick(health_of(&bus, &watch, true, monotonic_ns()), true);
+        return Ok(());
+    }
     tracing::info!("termination requested: halting every wheel, steering held");
     let now = monotonic_ns();
     bus.begin_shutdown(now);
@@ -943,5 +983,77 @@ mod tests {
         bus.begin_shutdown(now);
         run(&mut bus, &mut node, &mut now, 50, Some(&k), &armed(), true);
         assert!(!node.wheel(2).enabled());
+    }
+
+    #[test]
+    fn first_status_waits_for_every_wheel_or_the_feedback_timeout() {
+        let c = cfg();
+        let mut bus = SteerBus::new(&c, 1.0);
+        let mut node = SteerNode::new(SteerParams::default());
+        let mut out = Vec::new();
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        let mut now = 1000 * MS;
+        // Nothing reported yet: a status now would call four working wheels offline.
+        assert!(!bus.status_due(now));
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            200,
+            None,
+            &SafetyState::default(),
+            false,
+        );
+        assert!(bus.status_due(now), "every wheel reported");
+        let st = bus.status(now);
+        assert!(st.wheels.iter().all(|f| f.online == 1), "{st:?}");
+        assert!(
+            bus.status_due(now + 10 * MS),
+            "publishes every period from then on"
+        );
+
+        // A wheel that never reports: the status is held only until the timeout, then
+        // it is reported offline (a dead node still stops the machine).
+        let mut bus = SteerBus::new(&c, 1.0);
+        let t0 = 5000 * MS;
+        assert!(!bus.status_due(t0));
+        let mut dec = super::super::slcan::Decoder::new();
+        let mut node = SteerNode::new(SteerParams::default());
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        // NMT start and the command set go out, the nodes answer
+        let mut frames =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        let mut line = [0u8; super::super::slcan::MAX_LINE];
+        bus.set_inputs(None, &SafetyState::default(), t0);
+        let n = bus.frames_due(t0, &mut frames);
+        for f in &frames[..n] {
+            let k = super::super::slcan::encode_frame(f, &mut line);
+            node.on_bytes(&line[..k], t0 / 1000, &mut out);
+        }
+        out.clear();
+        for ms in 0..50 {
+            node.step(t0 / 1000 + ms * 1000, &mut out);
+        }
+        // feedback of wheel 0 only
+        for &b in &out {
+            if let Some(Ok(super::super::slcan::Event::Frame(f))) = dec.push(b)
+                && matches!(
+                    bus.map.decode_feedback(&f),
+                    Some(Feedback::Position { wheel: 0, .. })
+                        | Some(Feedback::Velocity { wheel: 0, .. })
+                )
+            {
+                bus.on_frame(&f, t0);
+            }
+        }
+        let fb = c.feedback_timeout_ms * MS;
+        assert!(
+            !bus.status_due(t0 + fb - MS),
+            "three wheels silent, within the timeout"
+        );
+        assert!(bus.status_due(t0 + fb));
+        let st = bus.status(t0 + fb);
+        assert_eq!(st.wheels[0].online, 1);
+        assert!(st.wheels[1..].iter().all(|f| f.online == 0), "{st:?}");
     }
 }
