@@ -178,6 +178,11 @@ pub struct RawProcess {
     /// hot swap starts the replacement at once instead of after the old one exited.
     #[serde(default)]
     pub port_lock: Option<bool>,
+    /// A bridge that understands a hot-swap handover (can-bridge): on `fieldctl swap`
+    /// the old process gets SIGUSR1 instead of SIGTERM and exits without the actions
+    /// of a real stop (the wheels are not halted, no final status is published).
+    #[serde(default)]
+    pub handover: Option<bool>,
 }
 
 // ---------------------------------------------------------------- validated
@@ -256,6 +261,8 @@ pub struct ProcessSpec {
     pub stale: Duration,
     /// The process locks its serial port and waits for it (see [`RawProcess`]).
     pub port_lock: bool,
+    /// A swap tells the old process with SIGUSR1 (a handover), not SIGTERM.
+    pub handover: bool,
 }
 
 /// A bridge output the supervisor subscribes to (sample ages, fix, faults, swap gaps).
@@ -734,6 +741,13 @@ impl StackConfig {
                     "only a bridge with transport = \"serial\" locks a port",
                 ));
             }
+            let handover = p.handover.unwrap_or(false);
+            if handover && kind != ProcessKind::Bridge {
+                return Err(invalid(
+                    f("handover"),
+                    "only a bridge (kind = \"bridge\") is hot-swapped",
+                ));
+            }
             processes.push(ProcessSpec {
                 name: p.name,
                 kind,
@@ -747,6 +761,7 @@ impl StackConfig {
                 report_file: p.report_file,
                 stale,
                 port_lock,
+                handover,
             });
         }
         if kernels > 1 {

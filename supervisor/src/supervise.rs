@@ -48,6 +48,12 @@ const ARM_WAIT: Duration = Duration::from_secs(60);
 /// How long a make-before-break replacement may take to come up while the old one still
 /// serves (it is not responsible for data yet).
 const MBB_START: Duration = Duration::from_secs(5);
+/// Added to a swapped input's staleness window before an armed swap's verdict: the
+/// kernel's status carrying a stop reaches the supervisor within a few of its periods.
+const SWAP_SETTLE_MARGIN: Duration = Duration::from_millis(100);
+/// What a swap sends the old process of a `handover = true` bridge instead of SIGTERM
+/// (io_bridge::fieldbus::process::HANDOVER_SIGNAL).
+const HANDOVER_SIGNAL: libc::c_int = libc::SIGUSR1;
 
 static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
 
@@ -172,6 +178,10 @@ enum SwapPhase {
     NewAfterOld,
     /// Waiting for the first data sample (or heartbeat) from the new process alone.
     AwaitData,
+    /// The replacement delivers; the machine was armed when the swap began: the verdict
+    /// waits one staleness window of the swapped input, so a stop the swap caused (a
+    /// consumer that read the handover as a fault) fails the swap.
+    Settling,
 }
 
 struct Swap {
@@ -199,6 +209,11 @@ struct Swap {
     port_lock: bool,
     /// SHA-256 of `new_exec`, as checked before the swap started.
     sha256: Option<String>,
+    /// The machine was armed when the swap began: a swap that ends with it stopped
+    /// is reported as failed.
+    armed_at_start: bool,
+    /// End of the [`SwapPhase::Settling`] window.
+    settle_until: Option<Instant>,
 }
 
 /// A swap whose binary is being checked and hashed off the loop thread (a large binary
@@ -1125,8 +1140,9 @@ impl Supervisor {
                         }
                 });
                 if through {
-                    // first sample from the replacement alone: the swap is through
-                    self.finish_swap(true, "");
+                    // first sample from the replacement alone: the swap is through,
+                    // and settles for one staleness window if the machine was armed
+                    self.swap_through();
                 }
                 self.on_data(i, d, now);
             }
@@ -1433,6 +1449,8 @@ impl Supervisor {
             new_data_seen: false,
             port_lock: !mbb && self.procs[idx].spec.port_lock,
             sha256: Some(sha256),
+            armed_at_start: self.latch.state().is_armed(),
+            settle_until: None,
         };
         self.say(&format!(
             "swap {bridge}: {} to {}",
@@ -1469,12 +1487,38 @@ impl Supervisor {
             }
         } else {
             if let Some(o) = &sw.old {
-                o.signal(libc::SIGTERM);
+                o.signal(self.swap_signal(idx));
             }
             sw.responsible_from = Some(Instant::now());
             sw.phase = SwapPhase::OldStopping;
         }
         self.swap = Some(sw);
+    }
+
+    /// How the old process of a swap is told to go: SIGUSR1 (a handover) for a bridge
+    /// with `handover = true`, else SIGTERM.
+    fn swap_signal(&self, idx: usize) -> libc::c_int {
+        if self.procs[idx].spec.handover {
+            HANDOVER_SIGNAL
+        } else {
+            libc::SIGTERM
+        }
+    }
+
+    /// The replacement alone delivers. If the machine was armed when the swap began,
+    /// the verdict waits one staleness window of the input (wall, plus a margin for the
+    /// kernel's status to reach us): a consumer that reads the handover as a fault
+    /// stops the machine within it, and that fails the swap.
+    fn swap_through(&mut self) {
+        let Some(sw) = &mut self.swap else { return };
+        if !sw.armed_at_start {
+            self.finish_swap(true, "");
+            return;
+        }
+        let stale = self.procs[sw.idx].spec.stale.as_secs_f64() / self.cfg.time_scale;
+        sw.phase = SwapPhase::Settling;
+        sw.settle_until =
+            Some(Instant::now() + Duration::from_secs_f64(stale) + SWAP_SETTLE_MARGIN);
     }
 
     fn advance_swap(&mut self) {
@@ -1500,6 +1544,13 @@ impl Supervisor {
             self.finish_swap(false, &msg);
             return;
         }
+        if sw.phase == SwapPhase::Settling {
+            let stopped = !self.latch.state().is_armed();
+            if stopped || sw.settle_until.is_none_or(|t| Instant::now() >= t) {
+                self.finish_swap(true, "");
+            }
+            return;
+        }
         match sw.phase {
             SwapPhase::NewStarting => {
                 // with a data topic, the old one serves until the new one delivers too
@@ -1508,8 +1559,13 @@ impl Supervisor {
                 // old one released the port; its heartbeat is the signal
                 let ready = sw.healthy_at.is_some() && (!sw.mbb || sw.new_data_seen || !has_data);
                 if ready {
+                    let sig = if self.procs[sw.idx].spec.handover {
+                        HANDOVER_SIGNAL
+                    } else {
+                        libc::SIGTERM
+                    };
                     if let Some(o) = &sw.old {
-                        o.signal(libc::SIGTERM);
+                        o.signal(sig);
                     }
                     sw.responsible_from = Some(Instant::now());
                     sw.phase = SwapPhase::OldStopping;
@@ -1569,7 +1625,7 @@ impl Supervisor {
             SwapPhase::NewAfterOld => {
                 if sw.port_lock && sw.new_data_seen {
                     // its first sample came while the old one was being reaped
-                    self.finish_swap(true, "");
+                    self.swap_through();
                     return;
                 }
                 if sw.healthy_at.is_some() {
@@ -1578,10 +1634,12 @@ impl Supervisor {
             }
             SwapPhase::AwaitData => {
                 if self.procs[sw.idx].data.is_none() && sw.healthy_at.is_some() {
-                    self.finish_swap(true, "");
+                    self.swap_through();
                     return;
                 }
             }
+            // handled above
+            SwapPhase::Settling => return,
         }
         let Some(sw) = &self.swap else { return };
         if let Some(t) = sw.responsible_from
@@ -1627,6 +1685,15 @@ impl Supervisor {
             }
         }
         let has_data = self.procs[idx].data.is_some();
+        // the process side went through, but the machine did not stay armed: a failed
+        // swap (the replacement is kept; the stop is latched already)
+        let stopped_by = match self.latch.state() {
+            SafetyState::SafeStopped { cause, .. } if ok && sw.armed_at_start => {
+                Some(format!("the machine stopped during the swap: {cause}"))
+            }
+            _ => None,
+        };
+        let verdict_ok = ok && stopped_by.is_none();
         let report = SwapReport {
             bridge: name.clone(),
             mode: if sw.mbb {
@@ -1635,12 +1702,16 @@ impl Supervisor {
                 "break-before-make"
             }
             .into(),
-            ok,
+            ok: verdict_ok,
             gap_ms: has_data.then_some(sw.max_gap.as_secs_f64() * 1000.0),
             healthy_after_ms: sw
                 .healthy_at
                 .map(|t| (t - sw.started).as_secs_f64() * 1000.0),
-            message: if ok { "ok".into() } else { msg.to_string() },
+            message: match (&stopped_by, ok) {
+                (Some(why), _) => why.clone(),
+                (None, true) => "ok".into(),
+                (None, false) => msg.to_string(),
+            },
             exec: Some(sw.new_exec.display().to_string()),
             sha256: sw.sha256.clone(),
         };
@@ -1687,8 +1758,12 @@ impl Supervisor {
             self.monitor.process_started(&name, now);
         }
         self.say(&format!(
-            "swap {name}: {} gap {} ms",
-            if ok { "ok" } else { "FAILED" },
+            "swap {name}: {}; gap {} ms",
+            if verdict_ok {
+                "ok".to_string()
+            } else {
+                format!("FAILED ({})", report.message)
+            },
             report.gap_ms.map_or("-".into(), |g| format!("{g:.1}"))
         ));
         self.swaps.push(report.clone());

@@ -11,7 +11,8 @@
 
 use std::time::{Duration, Instant};
 
-use fieldctl_tests::{Stack, configs_dir, unique_instance};
+use fieldctl_tests::{SafetyWatch, Stack, configs_dir, unique_instance, workspace_bin};
+use supervisor::control::{Reply, Request};
 
 /// Generous bound on a segment's max |d|: a whole-stack run tracks within about 6 cm;
 /// a wrong wheel map, angle sign or range flip drives metres off (or off the route,
@@ -25,6 +26,11 @@ fn shortened_b_lon(shipped_b_lon: f64, a_lon: f64, len: f64) -> f64 {
 }
 
 fn stack_files(instance: &str) -> (String, Vec<(String, String)>) {
+    stack_files_len(instance, 6.0)
+}
+
+/// The shortened field with rows of `len` m (2 rows, 3 m apart).
+fn stack_files_len(instance: &str, len: f64) -> (String, Vec<(String, String)>) {
     let dir = configs_dir();
     let read =
         |n: &str| std::fs::read_to_string(dir.join(n)).unwrap_or_else(|e| panic!("{n}: {e}"));
@@ -37,7 +43,7 @@ fn stack_files(instance: &str) -> (String, Vec<(String, String)>) {
     }
     let scenario = scenario
         .replace("rows = 4 ", "rows = 2 ")
-        .replace("row_length_m = 30.0 ", "row_length_m = 6.0 ")
+        .replace("row_length_m = 30.0 ", &format!("row_length_m = {len:.1} "))
         .replace("row_spacing_m = 6.0 ", "row_spacing_m = 3.0 ");
     files.push(("sprayer-short.toml".to_string(), scenario));
 
@@ -53,7 +59,7 @@ fn stack_files(instance: &str) -> (String, Vec<(String, String)>) {
     let (a_lon, b_lon) = ("108.9422", "108.942526073");
     assert!(kernel.contains(&format!("lon_deg = {a_lon}, height_m = 400.0 }}, b =")));
     assert!(kernel.contains(&format!("lon_deg = {b_lon},")));
-    let short_b = shortened_b_lon(b_lon.parse().unwrap(), a_lon.parse().unwrap(), 6.0);
+    let short_b = shortened_b_lon(b_lon.parse().unwrap(), a_lon.parse().unwrap(), len);
     let kernel = kernel
         .replace(
             &format!("lon_deg = {b_lon},"),
@@ -148,4 +154,132 @@ fn real_sprayer_stack_drives_the_line_change_within_centimetres() {
         first_stop.is_some_and(|l| l.contains("safe stop: job done")),
         "first stop {first_stop:?}\n{out}"
     );
+}
+
+/// Steering-bridge hot swaps on the real sprayer stack (K = 1, the can-bridge on the
+/// slcan pty, break-before-make with a handover): the machine stays armed across every
+/// swap and each verdict is `ok`, with the status gap inside the kernel's 1000 ms
+/// actuator-status limit. Then a swap to a replacement that cannot see the wheels (a
+/// wrong node map: its status reports them offline once its feedback timeout passed)
+/// stops the machine, and that swap is reported as failed, not `ok`: a dead steering
+/// bridge still ends in a safe stop.
+#[test]
+fn real_sprayer_stack_hot_swaps_the_steering_bridge_without_a_stop() {
+    const SWAPS: usize = 10;
+    let instance = unique_instance("sswap");
+    // rows of 30 m: the job lasts long enough for the swaps
+    let (stack_toml, mut files) = stack_files_len(&instance, 30.0);
+    // the failing replacement: can-bridge with the wheels at nodes 5-8
+    let bin = workspace_bin("can-bridge");
+    let bin_dir = bin.parent().expect("bin dir").to_path_buf();
+    let can = std::fs::read_to_string(configs_dir().join("can-sprayer.toml")).unwrap();
+    files.push((
+        "can-wrong-nodes.toml".into(),
+        format!("{can}\n[frame_map]\nnodes = [5, 6, 7, 8]\n"),
+    ));
+    let stack_toml = format!(
+        "{stack_toml}\n[swap]\nexec_dirs = [\"{}\"]\n",
+        bin_dir.display()
+    );
+    let stack = Stack::start_with(&stack_toml, &files);
+    let watch = SafetyWatch::start(&instance);
+    let wrapper = bin_dir.join(format!("can-bridge-wrong-nodes-{instance}"));
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/bin/sh\n# the stack's args with another config\nshift 2\nexec {} --config {} \"$@\"\n",
+            bin.display(),
+            stack.run_dir.path().join("can-wrong-nodes.toml").display()
+        ),
+    )
+    .unwrap();
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(&wrapper, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    struct Rm(std::path::PathBuf);
+    impl Drop for Rm {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+    let _rm = Rm(wrapper.clone());
+
+    let t0 = Instant::now();
+    while !(watch.armed() && stack.status().safety.is_armed()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "never armed\n{}",
+            stack.output()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // let the kernel drive for a moment
+    std::thread::sleep(Duration::from_secs(2));
+    let from = watch.events().len();
+    let mut gaps = Vec::new();
+    for i in 0..SWAPS {
+        let r = stack
+            .request(&Request::Swap {
+                bridge: "steer".into(),
+                exec: None,
+            })
+            .expect("swap request");
+        let Reply::Swap(r) = r else {
+            panic!("swap {i}: {r:?}\n{}", stack.output())
+        };
+        assert!(r.ok, "swap {i} of steer failed: {r:?}\n{}", stack.output());
+        let gap = r.gap_ms.expect("gap");
+        assert!(
+            gap <= 1000.0,
+            "swap {i}: gap {gap:.1} ms > the 1000 ms actuator-status limit\n{}",
+            stack.output()
+        );
+        gaps.push(gap);
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let during = watch.events()[from..].to_vec();
+    assert!(
+        during.iter().all(|e| e.armed),
+        "safe stop during steering swaps: {during:?}\n{}",
+        stack.output()
+    );
+    assert!(stack.status().safety.is_armed(), "{}", stack.output());
+    gaps.sort_by(f64::total_cmp);
+    println!(
+        "steer swaps: {SWAPS} ok, no stop; status gap min {:.1} median {:.1} max {:.1} ms",
+        gaps[0],
+        gaps[gaps.len() / 2],
+        gaps[gaps.len() - 1]
+    );
+
+    // A replacement that cannot reach the wheels: a stop, and a failed swap.
+    let t_bad = fieldctl_ipc::time::monotonic_ns();
+    let r = stack
+        .request(&Request::Swap {
+            bridge: "steer".into(),
+            exec: Some(wrapper.display().to_string()),
+        })
+        .expect("swap request");
+    let Reply::Swap(r) = r else {
+        panic!("bad swap: {r:?}\n{}", stack.output())
+    };
+    let out = stack.output();
+    assert!(
+        !r.ok,
+        "a swap that stopped the machine reported ok: {r:?}\n{out}"
+    );
+    assert!(
+        r.message.contains("stopped"),
+        "the verdict names the stop: {r:?}\n{out}"
+    );
+    let stop = watch
+        .wait_stop_after(t_bad, Duration::from_secs(5))
+        .unwrap_or_else(|| panic!("no safe stop with the wheels unreachable\n{out}"));
+    println!(
+        "bad steer swap: safe stop {:.0} ms after the request; verdict: {}",
+        (stop.rx_ns - t_bad) as f64 / 1e6,
+        r.message
+    );
+    stack.shutdown();
 }
