@@ -49,6 +49,12 @@ pub struct DriveMap {
     pub cmd_run_reverse: u16,
     /// Ramp-down stop (the drive decelerates on its deceleration time).
     pub cmd_stop: u16,
+    /// The drive's fastest stop over the control word, written on a safe stop to a
+    /// drive configured `safe_stop = "quick"`; `None`: the map has none (such a config
+    /// is refused). The built-in models have no quick-*deceleration* command on the
+    /// control word: theirs is the emergency/free stop, which cuts the output (the
+    /// motor coasts); a map with a real quick-stop command sets `registers.quick_stop`.
+    pub cmd_quick_stop: Option<u16>,
     /// Fault-reset command, written to the control word (FC06). The drive acts on the
     /// change to this value (a rising edge of its reset input), so the bridge writes it
     /// once and then the stop command again.
@@ -92,7 +98,7 @@ impl DriveMap {
     pub fn builtin(model: DriveModel, max_hz: f32) -> Self {
         match model {
             // INVT GD20/GD200A communication appendix: 2000H control (1 fwd, 2 rev,
-            // 5 stop, 6 coast, 7 fault reset), 2001H setpoint 0.01 Hz, 2100H state
+            // 5 stop, 6 coast to stop = "emergency stop", 7 fault reset), 2001H setpoint 0.01 Hz, 2100H state
             // (1 fwd, 2 rev, 3 stopped, 4 fault), 2102H fault code, 3000H running
             // frequency 0.01 Hz, P14.04 (address 0E04H) comm timeout 0.1 s; fault
             // code 18 (0x0012) "CE", 485 communication fault.
@@ -101,6 +107,7 @@ impl DriveMap {
                 cmd_run_forward: 1,
                 cmd_run_reverse: 2,
                 cmd_stop: 5,
+                cmd_quick_stop: Some(6),
                 cmd_fault_reset: 7,
                 comm_loss_fault: 0x0012,
                 setpoint_reg: 0x2001,
@@ -135,6 +142,9 @@ impl DriveMap {
                 cmd_run_forward: 1,
                 cmd_run_reverse: 2,
                 cmd_stop: 6,
+                // 5 = coast to stop (free stop); the MD's emergency-stop deceleration
+                // (F8-55) is a DI function, not a control-word command
+                cmd_quick_stop: Some(5),
                 cmd_fault_reset: 7,
                 comm_loss_fault: 0x0010,
                 setpoint_reg: 0x1000,
@@ -255,6 +265,15 @@ mod tests {
         assert_eq!(m.encode_setpoint(50.0).unwrap(), 10_000);
         assert!((m.decode_setpoint(5000) - 25.0).abs() < 1e-4);
         assert_eq!(m.cmd_stop, 6);
+        assert_eq!(m.cmd_quick_stop, Some(5));
+        assert_eq!(
+            DriveMap::builtin(DriveModel::InvtGd, 50.0).cmd_quick_stop,
+            Some(6)
+        );
+        assert_eq!(
+            DriveMap::builtin(DriveModel::Ski600, 50.0).cmd_quick_stop,
+            Some(6)
+        );
         assert!(m.is_comm_loss(0x0010) && !m.is_comm_loss(0x0012));
         assert!(!m.control_and_setpoint_adjacent());
         assert_eq!(m.encode_comm_timeout(1.5).unwrap(), 15);

@@ -53,7 +53,7 @@ use super::modbus::{
     FC_WRITE_MULTIPLE, FC_WRITE_SINGLE, Link, MAX_FRAME, Master, MasterStats, ModbusError, Request,
     Response, RtuTiming,
 };
-use super::vfd_config::{DriveSpec, WallTiming};
+use super::vfd_config::{DriveSpec, SafeStop, WallTiming};
 
 /// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
 pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
@@ -67,6 +67,9 @@ const MERGE_SPAN: u16 = 1;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Desired {
     run: bool,
+    /// A stop that is a safe stop of a `safe_stop = "quick"` drive: the map's quick
+    /// stop instead of the ramp.
+    quick: bool,
     reverse: bool,
     setpoint_raw: u16,
     source_mono_ns: u64,
@@ -76,6 +79,7 @@ struct Desired {
 impl Desired {
     const STOP: Desired = Desired {
         run: false,
+        quick: false,
         reverse: false,
         setpoint_raw: 0,
         source_mono_ns: 0,
@@ -369,9 +373,15 @@ impl VfdBus {
         }
         self.commanding = usable.is_some();
         self.armed = safety.is_armed();
+        // A safe stop: not armed (a supervisor stop, a kernel stop latched by it, a stale
+        // safety state), or armed without a usable command (the kernel is silent or
+        // on another epoch). A stop entry of a usable command is the kernel's own
+        // ramp-down.
+        let safe_stop = usable.is_none();
         for s in &mut self.slots {
             // never reset a drive while armed
             s.reset_pending &= !self.armed && !self.shutting_down;
+            let quick = safe_stop && s.spec.safe_stop == SafeStop::Quick;
             s.desired = usable
                 .and_then(|c| {
                     c.active()
@@ -384,6 +394,7 @@ impl VfdBus {
                     match (e.run, dir, raw) {
                         (1, Ok(d), Ok(raw)) => Desired {
                             run: true,
+                            quick: false,
                             reverse: d == Direction::Reverse,
                             setpoint_raw: raw,
                             source_mono_ns: e.source_mono_ns,
@@ -398,6 +409,9 @@ impl VfdBus {
                         _ => Desired::STOP,
                     }
                 });
+            if quick {
+                s.desired.quick = true;
+            }
         }
     }
 
@@ -406,7 +420,10 @@ impl VfdBus {
         self.shutting_down = true;
         self.commanding = false;
         for s in &mut self.slots {
-            s.desired = Desired::STOP;
+            s.desired = Desired {
+                quick: s.spec.safe_stop == SafeStop::Quick,
+                ..Desired::STOP
+            };
             s.written = None;
             s.stop_done = false;
             s.skip_until_ns = 0;
@@ -447,7 +464,8 @@ impl VfdBus {
     /// take the whole bus).
     fn urgent_stop(s: &Slot, now_ns: u64) -> bool {
         !s.desired.run
-            && s.written.is_some_and(|w| w.run)
+            // after a run, or a ramp-down the safe stop turns into a quick stop
+            && s.written.is_some_and(|w| w.run || (s.desired.quick && !w.quick))
             && (!s.stop_failed || now_ns >= s.skip_until_ns)
     }
 
@@ -601,6 +619,8 @@ impl VfdBus {
             m.cmd_run_reverse
         } else if d.run {
             m.cmd_run_forward
+        } else if d.quick {
+            m.cmd_quick_stop.unwrap_or(m.cmd_stop)
         } else {
             m.cmd_stop
         };
@@ -974,12 +994,14 @@ mod tests {
                 slave: 1,
                 map: DriveMap::builtin(DriveModel::Ski600, 50.0),
                 comm_timeout: None,
+                safe_stop: SafeStop::Ramp,
             },
             DriveSpec {
                 drive_id: 1,
                 slave: 2,
                 map: DriveMap::builtin(DriveModel::InovanceMd, 50.0),
                 comm_timeout: Some((0xFD04, 10)),
+                safe_stop: SafeStop::Ramp,
             },
         ]
     }
@@ -1555,5 +1577,76 @@ mod tests {
         let c = rig.bus.counters();
         assert!(c.missed_transactions <= 1, "{c:?}");
         assert_eq!(c.offline_reports, 1, "{c:?}");
+    }
+
+    /// A `quick` drive gets its map's quick stop on a safe stop (safety stop, stale
+    /// command) and its ramp stop on the kernel's own stop entry; a `ramp` drive always
+    /// the ramp stop.
+    #[test]
+    fn quick_drives_get_the_quick_stop_on_a_safe_stop_and_the_ramp_otherwise() {
+        let mut s = specs();
+        s[0].safe_stop = SafeStop::Quick; // SKI600: ramp 5, quick 6
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&s),
+            now: 1_000 * MS,
+        };
+        let (ski, ino) = (s[0].map, s[1].map);
+        assert_eq!((ski.cmd_stop, ski.cmd_quick_stop), (5, Some(6)));
+        let cw = |rig: &Rig, slave| rig.emu.drive(slave).unwrap().control_word();
+        let mut seq = 1;
+        let mut drive = |rig: &mut Rig, ms| {
+            for _ in 0..ms / 10 {
+                seq += 1;
+                let c = command(seq, rig.now, 1, 30.0);
+                rig.run(10, Some(&c), &armed(1));
+            }
+        };
+        drive(&mut rig, 300);
+        assert_eq!(cw(&rig, 1), ski.cmd_run_forward);
+        // The kernel's own stop (run = 0 entries of a fresh, armed command): the ramp.
+        for _ in 0..30 {
+            let mut c = command(1000 + rig.now / MS, rig.now, 1, 30.0);
+            c.drives[0].run = 0;
+            c.drives[1].run = 0;
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(cw(&rig, 1), ski.cmd_stop, "a kernel stop entry ramps");
+        assert_eq!(cw(&rig, 2), ino.cmd_stop);
+        // The supervisor's safe stop now: the ramp-down turns into the quick stop.
+        let c = command(5000, rig.now, 1, 30.0);
+        rig.run(20, Some(&c), &SafetyState::default());
+        assert_eq!(cw(&rig, 1), 6, "quick stop on a safe stop");
+        assert_eq!(
+            cw(&rig, 2),
+            ino.cmd_stop,
+            "a ramp drive keeps its ramp stop"
+        );
+
+        // Running, then the commands stop coming (stale while armed): quick as well.
+        let mut rig2 = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&s),
+            now: 1_000 * MS,
+        };
+        let mut seq = 1;
+        for _ in 0..30 {
+            seq += 1;
+            let c = command(seq, rig2.now, 1, 30.0);
+            rig2.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(cw(&rig2, 1), ski.cmd_run_forward);
+        let c = command(seq + 1, rig2.now, 1, 30.0);
+        rig2.run(700, Some(&c), &armed(1));
+        assert_eq!(cw(&rig2, 1), 6, "stale command: quick stop");
+        assert_eq!(cw(&rig2, 2), ino.cmd_stop);
+        // Bridge shutdown: a quick drive is quick-stopped too.
+        rig2.bus.begin_shutdown();
+        let mut rig3 = rig2;
+        for _ in 0..200 {
+            rig3.run(1, None, &SafetyState::default());
+        }
+        assert!(rig3.bus.shutdown_complete());
+        assert_eq!(cw(&rig3, 1), 6);
     }
 }

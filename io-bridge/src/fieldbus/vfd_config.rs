@@ -51,6 +51,22 @@ pub struct RawDrive {
     /// Per-register overrides of the model's map.
     #[serde(default)]
     pub registers: Option<RawRegisters>,
+    /// What a safe stop writes to this drive: `"ramp"` (its stop command, the drive's
+    /// deceleration time) or `"quick"` (its map's quick stop); default the bus's
+    /// `safe_stop`, else `"ramp"`.
+    #[serde(default)]
+    pub safe_stop: Option<SafeStop>,
+}
+
+/// What the bridge writes a drive on a safe stop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SafeStop {
+    /// The ramp-down stop command (`cmd_stop`), as on every other stop.
+    #[default]
+    Ramp,
+    /// The map's quick stop (`cmd_quick_stop`).
+    Quick,
 }
 
 /// Register overrides (holding-register addresses and values).
@@ -61,6 +77,8 @@ pub struct RawRegisters {
     pub run_forward: Option<u16>,
     pub run_reverse: Option<u16>,
     pub stop: Option<u16>,
+    /// Quick-stop command value; 0 = the drive has none.
+    pub quick_stop: Option<u16>,
     pub fault_reset: Option<u16>,
     /// Fault code of the drive's comm-loss fault (the one an operator reset clears).
     pub comm_loss_fault: Option<u16>,
@@ -134,6 +152,9 @@ pub struct RawVfdConfig {
     /// `SafeStopped` (default 1000, 100..=10000; see `safety_watch`).
     #[serde(default)]
     pub safety_stale_ms: Option<u64>,
+    /// Default `safe_stop` of every drive on this bus (`"ramp"` | `"quick"`).
+    #[serde(default)]
+    pub safe_stop: Option<SafeStop>,
     pub drive: Vec<RawDrive>,
 }
 
@@ -153,6 +174,8 @@ pub struct DriveSpec {
     pub map: DriveMap,
     /// Raw value for the comm-loss parameter, written at start-up (register, value).
     pub comm_timeout: Option<(u16, u16)>,
+    /// What a safe stop writes (validated: `Quick` only with a map quick stop).
+    pub safe_stop: SafeStop,
 }
 
 /// Validated bus timing, machine time as configured.
@@ -291,7 +314,11 @@ fn segment(field: &str, v: &str) -> Result<(), ConfigError> {
 }
 
 impl RawDrive {
-    fn validate(&self, i: usize) -> Result<DriveSpec, ConfigError> {
+    fn validate(
+        &self,
+        i: usize,
+        bus_safe_stop: Option<SafeStop>,
+    ) -> Result<DriveSpec, ConfigError> {
         let f = |k: &str| format!("drive[{i}].{k}");
         if !(1..=247).contains(&self.slave) {
             return Err(ConfigError::new(
@@ -311,6 +338,9 @@ impl RawDrive {
             set(&mut map.cmd_run_forward, r.run_forward);
             set(&mut map.cmd_run_reverse, r.run_reverse);
             set(&mut map.cmd_stop, r.stop);
+            if let Some(q) = r.quick_stop {
+                map.cmd_quick_stop = (q != 0).then_some(q);
+            }
             set(&mut map.cmd_fault_reset, r.fault_reset);
             set(&mut map.comm_loss_fault, r.comm_loss_fault);
             set(&mut map.setpoint_reg, r.setpoint);
@@ -352,6 +382,27 @@ impl RawDrive {
                 ));
             }
         }
+        if let Some(q) = map.cmd_quick_stop
+            && cmds.contains(&q)
+        {
+            return Err(ConfigError::new(
+                f("registers.quick_stop"),
+                format!(
+                    "{q} is also a run, stop or fault-reset value; a quick stop must be its own command"
+                ),
+            ));
+        }
+        let safe_stop = self.safe_stop.or(bus_safe_stop).unwrap_or_default();
+        if safe_stop == SafeStop::Quick && map.cmd_quick_stop.is_none() {
+            return Err(ConfigError::new(
+                if self.safe_stop.is_some() {
+                    f("safe_stop")
+                } else {
+                    "safe_stop".to_string()
+                },
+                "\"quick\": this drive's map has no quick-stop command (registers.quick_stop = 0); allowed \"ramp\", or set registers.quick_stop",
+            ));
+        }
         if map.setpoint_reg == map.control_reg {
             return Err(ConfigError::new(
                 f("registers.setpoint"),
@@ -378,6 +429,7 @@ impl RawDrive {
             slave: self.slave,
             map,
             comm_timeout,
+            safe_stop,
         })
     }
 }
@@ -508,7 +560,7 @@ impl RawVfdConfig {
         }
         let mut drives = Vec::with_capacity(self.drive.len());
         for (i, raw) in self.drive.iter().enumerate() {
-            let spec = raw.validate(i)?;
+            let spec = raw.validate(i, self.safe_stop)?;
             if drives.iter().any(|d: &DriveSpec| d.slave == spec.slave) {
                 return Err(ConfigError::new(
                     format!("drive[{i}].slave"),
@@ -660,5 +712,53 @@ comm_timeout_s = 1.5
         assert_eq!(m.setpoint_reg, 0x3001);
         assert_eq!(m.encode_setpoint(12.3).unwrap(), 123);
         assert_eq!(m.comm_timeout_reg, Some(0x0F09));
+    }
+
+    #[test]
+    fn safe_stop_per_drive_and_bus_with_refusals_naming_the_key() {
+        let c = RawVfdConfig::parse(GOOD).unwrap().validate().unwrap();
+        assert!(
+            c.drives.iter().all(|d| d.safe_stop == SafeStop::Ramp),
+            "default ramp"
+        );
+        let bus = GOOD.replace(
+            "bus = \"rs485-0\"\n",
+            "bus = \"rs485-0\"\nsafe_stop = \"quick\"\n",
+        );
+        let c = RawVfdConfig::parse(&bus).unwrap().validate().unwrap();
+        assert!(c.drives.iter().all(|d| d.safe_stop == SafeStop::Quick));
+        // a drive's own key wins over the bus's
+        let one = bus.replace("slave = 1\n", "slave = 1\nsafe_stop = \"ramp\"\n");
+        let c = RawVfdConfig::parse(&one).unwrap().validate().unwrap();
+        assert_eq!(c.drives[0].safe_stop, SafeStop::Ramp);
+        assert_eq!(c.drives[1].safe_stop, SafeStop::Quick);
+        // a map without a quick stop: refused, naming the key that asked for it
+        let none = "slave = 1\nsafe_stop = \"quick\"\n[drive.registers]\nquick_stop = 0\n";
+        let e = RawVfdConfig::parse(&GOOD.replace("slave = 1\n", none))
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.field, "drive[0].safe_stop");
+        assert!(e.message.contains("allowed \"ramp\""), "{e}");
+        let via_bus = bus.replace(
+            "slave = 1\n",
+            "slave = 1\n[drive.registers]\nquick_stop = 0\n",
+        );
+        let e = RawVfdConfig::parse(&via_bus)
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.field, "safe_stop");
+        // a quick stop that is another command's value
+        let clash = GOOD.replace(
+            "slave = 1\n",
+            "slave = 1\n[drive.registers]\nquick_stop = 5\n",
+        );
+        let e = RawVfdConfig::parse(&clash).unwrap().validate().unwrap_err();
+        assert_eq!(e.field, "drive[0].registers.quick_stop");
+        assert!(
+            RawVfdConfig::parse(&GOOD.replace("slave = 1\n", "slave = 1\nsafe_stop = \"coast\"\n"))
+                .is_err()
+        );
     }
 }
