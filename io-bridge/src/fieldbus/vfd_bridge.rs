@@ -270,6 +270,10 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         if bus.any_offline() {
             h |= health::DEGRADED;
         }
+        // a drive without its comm-loss protection is never run
+        if bus.any_protection_failed() {
+            h |= health::DEGRADED;
+        }
         if bus.any_fault() {
             h |= health::DEVICE_FAULT;
         }

@@ -13,9 +13,13 @@
 //! direction and a frequency within `0..=max_hz`. Anything else means stop (the
 //! drive's ramp-down stop command, setpoint 0).
 //!
-//! Scheduling, one transaction at a time: pending writes first (round robin), then
-//! the first poll of each drive not known yet, the start-up comm-loss parameter
-//! writes, then due status polls. A transaction that
+//! Scheduling, one transaction at a time: urgent stops, then the start-up comm-loss
+//! parameter of each drive that configures one (FC06, then an FC03 read-back that
+//! must return the value written), pending writes (round robin), the first poll of
+//! each drive not known yet, then due status polls. A drive with a comm-loss
+//! parameter gets no run command until it is verified; one that refuses it or reads
+//! back another value never does ([`Protection::Failed`], counted, logged at error,
+//! the bridge heartbeats `DEGRADED`). A transaction that
 //! fails (timeout, CRC error, malformed reply, exception) is retried up to
 //! `retries` times; then the drive is skipped for one poll period so a dead drive
 //! cannot starve the others. An exception is reported at once (the drive answered:
@@ -91,6 +95,8 @@ impl Desired {
 enum Op {
     /// Comm-loss timeout parameter (start-up).
     CommTimeout,
+    /// FC03 read-back of the comm-loss parameter just written.
+    VerifyCommTimeout,
     /// FC06 of the map's fault-reset command to the control word (operator order).
     FaultReset,
     /// FC16 control word + setpoint (adjacent registers).
@@ -121,6 +127,11 @@ struct Slot {
     written: Option<Desired>,
     last_write_ns: u64,
     comm_timeout_pending: bool,
+    /// The comm-loss parameter's state; a drive runs only when it is `None` (nothing
+    /// configured) or verified.
+    protection: Protection,
+    /// Value of the read-back in progress.
+    read_comm: Option<u16>,
     next_poll_ns: u64,
     skip_until_ns: u64,
     /// Values of the poll in progress.
@@ -142,6 +153,21 @@ struct Slot {
     last_good_ns: u64,
     /// An operator's fault reset is to be written (comm-loss fault, safe-stopped).
     reset_pending: bool,
+    /// Command seq of the last run refused for missing protection (counted once).
+    refused_seq: u64,
+}
+
+/// A drive's comm-loss protection (its `comm_timeout_s` parameter).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Protection {
+    /// None configured: the drive runs without one (the config's choice).
+    NotConfigured,
+    /// Not written and read back yet: the drive gets no run command.
+    Pending,
+    /// Written and read back equal.
+    Verified,
+    /// Refused by the drive or read back different: never a run command.
+    Failed,
 }
 
 /// What an operator's fault-reset order did to one drive.
@@ -186,6 +212,12 @@ pub struct BusCounters {
     pub missed_transactions: u64,
     /// Times a drive went from online (or unknown) to offline.
     pub offline_reports: u64,
+    /// Drives whose comm-loss parameter could not be written and verified (refused,
+    /// read back different): they never get a run command.
+    pub protection_failures: u64,
+    /// Run orders not written because the drive's protection is not verified (yet),
+    /// counted per command.
+    pub unprotected_runs_refused: u64,
 }
 
 /// The bus engine of one `vfd-bridge`.
@@ -259,6 +291,12 @@ impl VfdBus {
                     written: None,
                     last_write_ns: 0,
                     comm_timeout_pending: spec.comm_timeout.is_some(),
+                    protection: if spec.comm_timeout.is_some() {
+                        Protection::Pending
+                    } else {
+                        Protection::NotConfigured
+                    },
+                    read_comm: None,
                     next_poll_ns: 0,
                     skip_until_ns: 0,
                     read_status: None,
@@ -276,6 +314,7 @@ impl VfdBus {
                     fails_in_row: 0,
                     last_good_ns: 0,
                     reset_pending: false,
+                    refused_seq: 0,
                 }
             })
             .collect();
@@ -412,7 +451,38 @@ impl VfdBus {
             if quick {
                 s.desired.quick = true;
             }
+            // No run command before the drive's last line of defence is in place.
+            if s.desired.run
+                && !matches!(
+                    s.protection,
+                    Protection::NotConfigured | Protection::Verified
+                )
+            {
+                if s.desired.cmd_seq != s.refused_seq {
+                    s.refused_seq = s.desired.cmd_seq;
+                    self.counters.unprotected_runs_refused += 1;
+                }
+                s.desired = Desired {
+                    source_mono_ns: s.desired.source_mono_ns,
+                    cmd_seq: s.desired.cmd_seq,
+                    ..Desired::STOP
+                };
+            }
         }
+    }
+
+    /// Each drive's comm-loss protection state.
+    pub fn protection(&self) -> impl Iterator<Item = (u8, u8, Protection)> + '_ {
+        self.slots
+            .iter()
+            .map(|s| (s.spec.drive_id, s.spec.slave, s.protection))
+    }
+
+    /// Some drive's protection failed (it is never run): the bridge is degraded.
+    pub fn any_protection_failed(&self) -> bool {
+        self.slots
+            .iter()
+            .any(|s| s.protection == Protection::Failed)
     }
 
     /// Stop every drive and never run again; see [`Self::shutdown_complete`].
@@ -534,8 +604,9 @@ impl VfdBus {
             .find(|&i| want(&self.slots[i]))
     }
 
-    /// Order: urgent stops; setpoint writes and polls a full period late (taking
-    /// turns); first polls of drives not known yet; start-up parameters; due polls.
+    /// Order: urgent stops; start-up comm-loss parameters (write + read-back);
+    /// setpoint writes and polls a full period late (taking turns); first polls of
+    /// drives not known yet; due polls.
     fn pick_job(&mut self, now_ns: u64) -> Option<Job> {
         let n = self.slots.len();
         if let Some(i) = self.find(self.rr_write, |s| Self::urgent_stop(s, now_ns)) {
@@ -551,6 +622,19 @@ impl VfdBus {
         }
         let period = self.timing.poll_period_ns;
         let poll_ok = |s: &Slot| now_ns >= s.skip_until_ns;
+        // The comm-loss protection first (after urgent stops): a drive gets no run
+        // command before it is written and read back, so nothing may starve it.
+        if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
+            let s = &self.slots[i];
+            return Some(Job {
+                drive: i,
+                ops: [Some(Op::CommTimeout), Some(Op::VerifyCommTimeout), None],
+                next: 0,
+                attempt: 0,
+                desired: s.desired,
+                is_write: false,
+            });
+        }
         // An operator's fault reset (safe-stopped only: the drives are stopped, nothing
         // else is urgent).
         if !self.armed
@@ -593,17 +677,6 @@ impl VfdBus {
             self.rr_poll = (i + 1) % n;
             return Some(self.poll_job(i));
         }
-        if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
-            let s = &self.slots[i];
-            return Some(Job {
-                drive: i,
-                ops: [Some(Op::CommTimeout), None, None],
-                next: 0,
-                attempt: 0,
-                desired: s.desired,
-                is_write: false,
-            });
-        }
         if let Some(i) = self.find(self.rr_poll, |s| poll_ok(s) && now_ns >= s.next_poll_ns) {
             self.rr_poll = (i + 1) % n;
             return Some(self.poll_job(i));
@@ -630,6 +703,11 @@ impl VfdBus {
                 let (addr, value) = s.spec.comm_timeout.unwrap_or((0, 0));
                 Request::WriteSingle { slave, addr, value }
             }
+            Op::VerifyCommTimeout => Request::ReadHolding {
+                slave,
+                start: s.spec.comm_timeout.map_or(0, |(a, _)| a),
+                count: 1,
+            },
             Op::FaultReset => Request::WriteSingle {
                 slave,
                 addr: m.control_reg,
@@ -740,6 +818,9 @@ impl VfdBus {
         let op = job.ops[job.next];
         let s = &mut self.slots[job.drive];
         Self::answered(s, now_ns);
+        if op == Some(Op::VerifyCommTimeout) {
+            s.read_comm = r.registers().first().copied();
+        }
         if let Some(Op::Read(g)) = op {
             let (start, _) = s.groups[usize::from(g)];
             let m = s.spec.map;
@@ -765,9 +846,32 @@ impl VfdBus {
         // Job done.
         self.job = None;
         match op {
-            Some(Op::CommTimeout) => {
+            Some(Op::VerifyCommTimeout) => {
                 s.comm_timeout_pending = false;
-                tracing::info!(slave = s.spec.slave, "comm-loss timeout written");
+                let (addr, want) = s.spec.comm_timeout.unwrap_or((0, 0));
+                match s.read_comm.take() {
+                    Some(v) if v == want => {
+                        s.protection = Protection::Verified;
+                        tracing::info!(
+                            slave = s.spec.slave,
+                            register = format_args!("{addr:#06x}"),
+                            value = want,
+                            "comm-loss timeout written and read back"
+                        );
+                    }
+                    got => {
+                        s.protection = Protection::Failed;
+                        self.counters.protection_failures += 1;
+                        tracing::error!(
+                            drive = s.spec.drive_id,
+                            slave = s.spec.slave,
+                            register = format_args!("{addr:#06x}"),
+                            wrote = want,
+                            read_back = ?got,
+                            "comm-loss timeout read back different: this drive gets no run command"
+                        );
+                    }
+                }
             }
             Some(Op::FaultReset) => {
                 s.reset_pending = false;
@@ -861,8 +965,19 @@ impl VfdBus {
                         EXCEPTION_FAULT_BASE | u16::from(function) << 8 | u16::from(code.0);
                 }
                 if job.ops[0] == Some(Op::CommTimeout) {
-                    // The drive refuses the parameter; do not insist.
+                    // The drive refuses the parameter; do not insist, and never run it.
                     s.comm_timeout_pending = false;
+                    s.read_comm = None;
+                    if s.protection != Protection::Failed {
+                        s.protection = Protection::Failed;
+                        self.counters.protection_failures += 1;
+                        tracing::error!(
+                            drive = s.spec.drive_id,
+                            slave = s.spec.slave,
+                            error = %e,
+                            "drive refused its comm-loss timeout: this drive gets no run command"
+                        );
+                    }
                 }
                 if job.ops[0] == Some(Op::FaultReset) {
                     s.reset_pending = false;
@@ -1648,5 +1763,112 @@ mod tests {
         }
         assert!(rig3.bus.shutdown_complete());
         assert_eq!(cw(&rig3, 1), 6);
+    }
+
+    /// (slave, function, register, value) of each request: FC06 value, FC16 first
+    /// value, FC03 count.
+    fn decode_req(b: &[u8]) -> (u8, u8, u16, u16) {
+        let reg = u16::from_be_bytes([b[2], b[3]]);
+        let v = match b[1] {
+            0x10 => u16::from_be_bytes([b[7], b[8]]),
+            _ => u16::from_be_bytes([b[4], b[5]]),
+        };
+        (b[0], b[1], reg, v)
+    }
+
+    /// Run in 1 ms steps like [`Rig::run`], logging every request.
+    fn run_logged(rig: &mut Rig, ms: u64, epoch: u64, log: &mut Vec<(u8, u8, u16, u16)>) {
+        let mut out = [0u8; MAX_FRAME];
+        let mut reply = Vec::new();
+        let mut c = command(10, rig.now, epoch, 30.0);
+        for k in 0..ms {
+            // a 100 Hz kernel
+            if k % 10 == 0 {
+                c = command(10 + k, rig.now, epoch, 30.0);
+            }
+            rig.bus.set_inputs(Some(&c), &armed(epoch), rig.now);
+            if let Some(n) = rig.bus.next_request(rig.now, &mut out) {
+                log.push(decode_req(&out[..n]));
+                reply.clear();
+                rig.emu.on_bytes(&out[..n], rig.now / 1000, &mut reply);
+                if !reply.is_empty() {
+                    rig.bus.on_bytes(&reply, rig.now + 200_000);
+                }
+            }
+            rig.now += MS;
+            rig.emu.step(rig.now / 1000);
+            rig.bus.poll(rig.now);
+        }
+    }
+
+    fn is_run(m: &DriveMap, (_, fc, reg, v): (u8, u8, u16, u16)) -> bool {
+        (fc == 0x06 || fc == 0x10)
+            && reg == m.control_reg
+            && (v == m.cmd_run_forward || v == m.cmd_run_reverse)
+    }
+
+    /// Armed and commanded from the first millisecond: the comm-loss parameter of
+    /// drive 2 is written (FC06) and read back (FC03) before its first run command;
+    /// the drive without one configured runs at once.
+    #[test]
+    fn protection_is_written_and_read_back_before_the_first_run_command() {
+        let s = specs();
+        let mut rig = Rig::new();
+        let mut log = Vec::new();
+        run_logged(&mut rig, 400, 1, &mut log);
+        let (reg, val) = s[1].comm_timeout.unwrap();
+        let write = log
+            .iter()
+            .position(|&(sl, fc, r, v)| sl == 2 && fc == 0x06 && r == reg && v == val)
+            .expect("comm-loss parameter written");
+        let read = log
+            .iter()
+            .position(|&(sl, fc, r, _)| sl == 2 && fc == 0x03 && r == reg)
+            .expect("comm-loss parameter read back");
+        let run2 = log
+            .iter()
+            .position(|&q| q.0 == 2 && is_run(&s[1].map, q))
+            .expect("drive 2 runs once protected");
+        assert!(
+            write < read && read < run2,
+            "order {write} {read} {run2}: {log:x?}"
+        );
+        assert!(log.iter().any(|&q| q.0 == 1 && is_run(&s[0].map, q)));
+        assert_eq!(
+            rig.bus.protection().map(|p| p.2).collect::<Vec<_>>(),
+            [Protection::NotConfigured, Protection::Verified]
+        );
+        assert!(
+            rig.bus.counters().unprotected_runs_refused > 0,
+            "the early runs were held"
+        );
+        assert_eq!(rig.bus.counters().protection_failures, 0);
+        assert!(rig.emu.drive(2).unwrap().is_running());
+    }
+
+    /// A drive that refuses its comm-loss parameter (exception) is never run; the
+    /// failure is counted and the other drive runs.
+    #[test]
+    fn a_drive_refusing_its_protection_never_gets_a_run_command() {
+        let s = specs();
+        // the emulated drive 2 has no such register: exception 02 on write and read
+        let mut emu_specs = s.clone();
+        emu_specs[1].map.comm_timeout_reg = None;
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&emu_specs),
+            now: 1_000 * MS,
+        };
+        let mut log = Vec::new();
+        run_logged(&mut rig, 1500, 1, &mut log);
+        assert!(
+            !log.iter().any(|&q| q.0 == 2 && is_run(&s[1].map, q)),
+            "{log:x?}"
+        );
+        assert!(!rig.emu.drive(2).unwrap().is_running());
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        assert_eq!(rig.bus.counters().protection_failures, 1);
+        assert!(rig.bus.any_protection_failed());
+        assert_eq!(rig.bus.protection().nth(1).unwrap().2, Protection::Failed);
     }
 }
