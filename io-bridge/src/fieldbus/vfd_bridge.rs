@@ -274,6 +274,11 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
         if bus.any_protection_failed() {
             h |= health::DEGRADED;
         }
+        // a refused setpoint stops its drive; a bus refusing or failing more than a
+        // tenth of its transactions over 5 s is unwell
+        if bus.any_scaling_refused() || bus.refusing(monotonic_ns()) {
+            h |= health::DEGRADED;
+        }
         if bus.any_fault() {
             h |= health::DEVICE_FAULT;
         }

@@ -57,7 +57,18 @@ use super::modbus::{
     FC_WRITE_MULTIPLE, FC_WRITE_SINGLE, Link, MAX_FRAME, Master, MasterStats, ModbusError, Request,
     Response, RtuTiming,
 };
+use super::throttle::{Ratio, Say, Throttle};
 use super::vfd_config::{DriveSpec, SafeStop, WallTiming};
+
+/// Repeated warnings of one cause and drive: the first at once, then one line per
+/// period with the count of those not logged.
+const WARN_PERIOD_NS: u64 = 10_000_000_000;
+/// Failed or refused transactions over this window (wall) ...
+const REFUSAL_WINDOW_NS: u64 = 5_000_000_000;
+/// ... above this share make the bridge `DEGRADED` ...
+const REFUSAL_FRACTION: f64 = 0.1;
+/// ... once the window has this many transactions (or at its end).
+const REFUSAL_MIN_COUNT: u64 = 20;
 
 /// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
 pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
@@ -155,6 +166,14 @@ struct Slot {
     reset_pending: bool,
     /// Command seq of the last run refused for missing protection (counted once).
     refused_seq: u64,
+    /// The current command's entry for this drive was refused (above `max_hz`, bad
+    /// direction): the drive is stopped.
+    scale_refused: bool,
+    /// Command seq of the last refused entry (counted once per command).
+    scale_seq: u64,
+    scale_log: Throttle,
+    /// "drive refused request" (Modbus exceptions).
+    exception_log: Throttle,
 }
 
 /// A drive's comm-loss protection (its `comm_timeout_s` parameter).
@@ -218,6 +237,11 @@ pub struct BusCounters {
     /// Run orders not written because the drive's protection is not verified (yet),
     /// counted per command.
     pub unprotected_runs_refused: u64,
+    /// Setpoint entries refused (frequency outside `0..=max_hz`, unknown direction):
+    /// the drive was stopped instead; counted per command and drive.
+    pub scaling_errors: u64,
+    /// Modbus exception replies (the drive refused a request).
+    pub exceptions: u64,
 }
 
 /// The bus engine of one `vfd-bridge`.
@@ -242,6 +266,8 @@ pub struct VfdBus {
     reset_seq: Option<u32>,
     /// The safety state of the last [`Self::set_inputs`] is `Armed`.
     armed: bool,
+    /// Failed or refused share of transactions (health).
+    refusals: Ratio,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -315,6 +341,10 @@ impl VfdBus {
                     last_good_ns: 0,
                     reset_pending: false,
                     refused_seq: 0,
+                    scale_refused: false,
+                    scale_seq: 0,
+                    scale_log: Throttle::new(WARN_PERIOD_NS),
+                    exception_log: Throttle::new(WARN_PERIOD_NS),
                 }
             })
             .collect();
@@ -335,6 +365,7 @@ impl VfdBus {
             started_ns: 0,
             reset_seq: None,
             armed: false,
+            refusals: Ratio::new(REFUSAL_WINDOW_NS, REFUSAL_FRACTION, REFUSAL_MIN_COUNT),
         })
     }
 
@@ -421,6 +452,7 @@ impl VfdBus {
             // never reset a drive while armed
             s.reset_pending &= !self.armed && !self.shutting_down;
             let quick = safe_stop && s.spec.safe_stop == SafeStop::Quick;
+            let mut refused = None;
             s.desired = usable
                 .and_then(|c| {
                     c.active()
@@ -445,9 +477,35 @@ impl VfdBus {
                             cmd_seq: usable.map_or(0, |c| c.seq),
                             ..Desired::STOP
                         },
+                        (_, Err(_), _) => {
+                            refused = Some((e.freq_hz, "unknown direction"));
+                            Desired::STOP
+                        }
+                        (_, _, Err(_)) => {
+                            refused = Some((e.freq_hz, "frequency outside 0..=max_hz"));
+                            Desired::STOP
+                        }
                         _ => Desired::STOP,
                     }
                 });
+            s.scale_refused = refused.is_some();
+            if let (Some((hz, why)), Some(c)) = (refused, usable)
+                && c.seq != s.scale_seq
+            {
+                s.scale_seq = c.seq;
+                self.counters.scaling_errors += 1;
+                if let Say::Log { suppressed } = s.scale_log.hit(now_ns) {
+                    tracing::warn!(
+                        drive = s.spec.drive_id,
+                        slave = s.spec.slave,
+                        freq_hz = hz,
+                        max_hz = s.spec.map.max_hz,
+                        suppressed,
+                        total = s.scale_log.total(),
+                        "setpoint refused ({why}): drive stopped"
+                    );
+                }
+            }
             if quick {
                 s.desired.quick = true;
             }
@@ -476,6 +534,16 @@ impl VfdBus {
         self.slots
             .iter()
             .map(|s| (s.spec.drive_id, s.spec.slave, s.protection))
+    }
+
+    /// Some drive's current setpoint is refused (scaling): it is stopped.
+    pub fn any_scaling_refused(&self) -> bool {
+        self.slots.iter().any(|s| s.scale_refused)
+    }
+
+    /// Failed or refused transactions above their share over the window (health).
+    pub fn refusing(&self, now_ns: u64) -> bool {
+        self.refusals.bad(now_ns)
     }
 
     /// Some drive's protection failed (it is never run): the bridge is degraded.
@@ -796,6 +864,10 @@ impl VfdBus {
 
     fn complete(&mut self, r: Result<Response, ModbusError>, now_ns: u64) {
         let Some(mut job) = self.job else { return };
+        self.refusals.record(now_ns, r.is_err());
+        if matches!(r, Err(ModbusError::Exception { .. })) {
+            self.counters.exceptions += 1;
+        }
         let r = match r {
             Ok(r) => r,
             Err(e) => {
@@ -983,7 +1055,15 @@ impl VfdBus {
                     s.reset_pending = false;
                     tracing::warn!(slave = s.spec.slave, error = %e, "drive refused the fault reset");
                 }
-                tracing::warn!(slave = s.spec.slave, error = %e, "drive refused request");
+                if let Say::Log { suppressed } = s.exception_log.hit(now_ns) {
+                    tracing::warn!(
+                        slave = s.spec.slave,
+                        error = %e,
+                        suppressed,
+                        total = s.exception_log.total(),
+                        "drive refused request"
+                    );
+                }
             }
             _ => {
                 if job.ops[0] == Some(Op::FaultReset) {
@@ -1870,5 +1950,66 @@ mod tests {
         assert_eq!(rig.bus.counters().protection_failures, 1);
         assert!(rig.bus.any_protection_failed());
         assert_eq!(rig.bus.protection().nth(1).unwrap().2, Protection::Failed);
+    }
+
+    /// A setpoint above `max_hz` stops that drive and is counted once per command
+    /// (not per loop pass); the bus shows it while it lasts.
+    #[test]
+    fn a_setpoint_above_max_hz_is_counted_and_shown() {
+        let mut rig = Rig::new();
+        for k in 0..30 {
+            let c = command(1 + k, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        assert!(!rig.bus.any_scaling_refused());
+        // 60 Hz for drive 0 (max 50), 30 Hz for drive 1: 5 commands, 10 passes each
+        for k in 0..5 {
+            let c = command(100 + k, rig.now, 1, 60.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(rig.bus.counters().scaling_errors, 5);
+        assert!(rig.bus.any_scaling_refused());
+        rig.run(300, Some(&command(200, rig.now, 1, 60.0)), &armed(1));
+        assert!(
+            !rig.emu.drive(1).unwrap().is_running(),
+            "the refused drive is stopped"
+        );
+        assert!(rig.emu.drive(2).unwrap().is_running(), "the other one runs");
+        assert_eq!(rig.bus.counters().scaling_errors, 6);
+        for k in 0..5 {
+            let c = command(300 + k, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert!(
+            !rig.bus.any_scaling_refused(),
+            "cleared with a valid setpoint"
+        );
+        assert_eq!(rig.bus.counters().scaling_errors, 6);
+    }
+
+    /// A drive that answers its polls with exceptions: counted, and the bus is
+    /// `refusing` (health) while they exceed a tenth of the transactions; a clean bus
+    /// is not.
+    #[test]
+    fn exceptions_above_a_fraction_of_requests_show_in_health() {
+        let mut rig = Rig::new();
+        rig.run(1000, None, &SafetyState::default());
+        assert!(!rig.bus.refusing(rig.now));
+        assert_eq!(rig.bus.counters().exceptions, 0);
+        let s = specs();
+        let mut emu_specs = s.clone();
+        // the emulated drive 1 has its fault register elsewhere: every poll of 0x2102
+        // is refused with exception 02
+        emu_specs[0].map.fault_reg = 0x2105;
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&emu_specs),
+            now: 1_000 * MS,
+        };
+        rig.run(2000, None, &SafetyState::default());
+        let c = rig.bus.counters();
+        assert!(c.exceptions >= 5, "{c:?}");
+        assert!(rig.bus.refusing(rig.now), "{c:?}");
     }
 }
