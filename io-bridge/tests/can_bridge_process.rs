@@ -293,6 +293,12 @@ impl Adapter {
     /// A fresh pty with the adapter behind it; `link` (a symlink, like a udev name)
     /// is pointed at its slave end.
     fn plug(link: &std::path::Path) -> Adapter {
+        Self::plug_silent_for(link, Duration::ZERO)
+    }
+
+    /// As [`Self::plug`], but the adapter reads nothing and answers nothing for
+    /// `silent` (an adapter still booting, or a pty nobody serves yet).
+    fn plug_silent_for(link: &std::path::Path, silent: Duration) -> Adapter {
         let pty = PtyPair::open().unwrap();
         let _ = std::fs::remove_file(link);
         std::os::unix::fs::symlink(pty.slave_path(), link).unwrap();
@@ -308,6 +314,10 @@ impl Adapter {
             let halts = halts.clone();
             let mut was_enabled = [false; MAX_WHEELS];
             std::thread::spawn(move || {
+                let t0 = Instant::now();
+                while t0.elapsed() < silent && !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
                 while !stop.load(Ordering::Relaxed) {
                     let mut g = served.lock().unwrap();
                     let r = g.poll_io(monotonic_ns() / 1000, Duration::from_millis(2));
@@ -679,5 +689,102 @@ fn can_bridge_hands_over_to_a_replacement_without_a_halt_or_an_offline_status() 
     );
     assert!(wait_exit(&mut new.0).success());
     assert!((0..4).all(|w| !adapter.wheel(w).enabled()));
+    adapter.unplug();
+}
+
+/// An adapter that does not answer `S` at start (silent for 2.5 s): the bridge does not
+/// exit, heartbeats DEGRADED, reports the wheels offline (after its feedback timeout)
+/// and retries with back-off; once the adapter answers, the wheels come online and
+/// steer when armed.
+#[test]
+fn can_bridge_retries_an_adapter_silent_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let instance = format!(
+        "t-canst-{}-{}",
+        std::process::id(),
+        monotonic_ns() % 1_000_000_000
+    );
+    let adapter =
+        Adapter::plug_silent_for(&dir.path().join("ttyCAN0"), Duration::from_millis(2500));
+    let cfg = can_config(dir.path(), &dir.path().join("ttyCAN0"));
+    let names = Names::for_instance(&instance).unwrap();
+    let mut ipc = Ipc::open(&instance, false, 0);
+    let hb_node =
+        ports::open_node(&names, Role::Sim, "test-hb", SignalHandlingMode::Disabled).unwrap();
+    let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
+        &hb_node,
+        &names.heartbeat(Role::CanBridge, "steer0").unwrap(),
+    )
+    .unwrap();
+    let mut bridge = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+            .env(
+                fieldctl_ipc::auth::PUBLIC_KEY_ENV,
+                test_signer("").public_hex(),
+            )
+            .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("spawn can-bridge"),
+    );
+    let t0 = Instant::now();
+    let mut degraded_seen = false;
+    let mut last_health = 0;
+    while t0.elapsed() < Duration::from_millis(1200) {
+        ipc.tick(None);
+        while let Some(h) = hb_sub.receive().unwrap() {
+            last_health = h.payload().health;
+            degraded_seen |= last_health & health::DEGRADED != 0;
+        }
+        assert!(
+            bridge.0.try_wait().unwrap().is_none(),
+            "can-bridge exited with the adapter silent at start"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(degraded_seen, "heartbeat not DEGRADED without an adapter");
+    // feedback_timeout_ms (200) passed: the status says offline, not nothing
+    assert!(
+        ipc.offline_statuses > 0,
+        "no status reported the wheels offline: {:?}",
+        ipc.last
+    );
+    until("the adapter answers: wheels online", &mut ipc, None, |i| {
+        i.last
+            .is_some_and(|s| s.wheels.iter().all(|w| w.online == 1))
+    });
+    let t1 = Instant::now();
+    while t1.elapsed() < Duration::from_millis(300) {
+        ipc.tick(None);
+        while let Some(h) = hb_sub.receive().unwrap() {
+            last_health = h.payload().health;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        last_health & health::DEGRADED,
+        0,
+        "still DEGRADED: {last_health:#x}"
+    );
+    ipc.armed = true;
+    ipc.epoch = 1;
+    let target = 5f32.to_radians();
+    until(
+        "steers once the adapter came",
+        &mut ipc,
+        Some(target),
+        |_| {
+            (0..4).all(|w| {
+                let s = adapter.wheel(w);
+                s.enabled() && (s.angle_rad - target).abs() < 2e-3
+            })
+        },
+    );
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(
+        unsafe { libc::kill(bridge.0.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(wait_exit(&mut bridge.0).success());
     adapter.unplug();
 }

@@ -35,6 +35,7 @@ use super::canopen::{
 };
 use super::process::{self, BridgeError, Heartbeater};
 use super::safety_watch::{self, SafetyWatch};
+use super::throttle::{Say, Throttle};
 use super::vfd_config::{ConfigError, validate_time_scale};
 
 /// `[can]` as written.
@@ -312,6 +313,8 @@ pub struct SteerBus {
     reported_once: bool,
     seq: u64,
     pub range_errors: u64,
+    /// No CAN adapter open (the process loop sets it; health).
+    pub adapter_missing: bool,
 }
 
 impl SteerBus {
@@ -335,6 +338,7 @@ impl SteerBus {
             reported_once: false,
             seq: 0,
             range_errors: 0,
+            adapter_missing: false,
         }
     }
 
@@ -562,7 +566,7 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
                 path, *baud,
             ))?;
             let bus =
-                super::slcan_bus::SlcanBus::open(Box::new(link), *bitrate, Duration::from_secs(2))
+                super::slcan_bus::SlcanBus::open(Box::new(link), *bitrate, SLCAN_ANSWER_TIMEOUT)
                     .map_err(|e| BridgeError::Other(format!("slcan adapter {path}: {e}")))?;
             Ok(Box::new(bus))
         }
@@ -572,6 +576,12 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
         )),
     }
 }
+
+/// Wall time an slcan adapter has to answer each of `C`, `S`, `O`. A Lawicel-style
+/// adapter answers within milliseconds; a silent one (not plugged in yet, wrong
+/// device) costs at most `C` + `S` per attempt, short enough that the loop keeps
+/// heartbeating within the supervisor's deadline while it retries.
+const SLCAN_ANSWER_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// First retry after a lost adapter, then doubling up to [`REOPEN_MAX`] (wall time).
 const REOPEN_INITIAL: Duration = Duration::from_millis(100);
@@ -600,7 +610,30 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let safety_sub = ports::subscriber(&node, &names.safety())?;
     let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
     let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
-    let mut can = Some(open_can(&cfg.can)?);
+    // A missing or silent adapter at start is retried like a lost one (below): USB
+    // adapters plugged in after boot are normal in the field. Meanwhile no wheel
+    // reports, so the status (after `feedback_timeout_ms`) says offline, the kernel
+    // holds and the heartbeat is DEGRADED.
+    hb.tick(health::OK | health::DEGRADED, true);
+    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
+    let mut next_open_ns = 0u64;
+    let mut open_fail_log = Throttle::new(10_000_000_000);
+    let mut can = match open_can(&cfg.can) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            let d = reopen.next_delay();
+            tracing::warn!(
+                error = %e,
+                retry_in = ?d,
+                "CAN adapter not available at start; retrying with back-off (up to {} s), \
+                 wheels reported offline and steering not ready meanwhile",
+                REOPEN_MAX.as_secs()
+            );
+            let _ = open_fail_log.hit(monotonic_ns());
+            next_open_ns = monotonic_ns() + d.as_nanos() as u64;
+            None
+        }
+    };
     let mut bus = SteerBus::new(cfg, k);
     tracing::info!(
         bus = %cfg.bus,
@@ -612,8 +645,6 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     // A lost adapter (unplugged USB-CAN, closed pty) is dropped and reopened at its
     // configured path; meanwhile the wheels' feedback times out, so the status reports
     // them offline and the kernel holds. Wall time: a property of the hardware.
-    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
-    let mut next_open_ns = 0u64;
     let mut send_failures_in_row = 0u32;
     let mut reopens = 0u64;
 
@@ -631,6 +662,9 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let health_of = |bus: &SteerBus, watch: &SafetyWatch, stopping: bool, now: u64| {
         let safety = watch.effective();
         let mut h = health::OK;
+        if bus.adapter_missing {
+            h |= health::DEGRADED;
+        }
         if watch.is_stale() {
             // The safety input is lost: every wheel is halted and held.
             h |= health::STALE_INPUT | health::DEGRADED;
@@ -684,7 +718,13 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             match open_can(&cfg.can) {
                 Ok(c) => {
                     reopens += 1;
-                    tracing::info!(can = %c.describe(), reopens, "CAN adapter reopened");
+                    tracing::info!(
+                        can = %c.describe(),
+                        reopens,
+                        failed_attempts = open_fail_log.total(),
+                        "CAN adapter opened"
+                    );
+                    open_fail_log = Throttle::new(10_000_000_000);
                     reopen.reset();
                     send_failures_in_row = 0;
                     bus.link_reset(now);
@@ -692,11 +732,20 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
                 }
                 Err(e) => {
                     let d = reopen.next_delay();
-                    tracing::debug!(error = %e, retry_in = ?d, "CAN adapter reopen failed");
-                    next_open_ns = now + d.as_nanos() as u64;
+                    if let Say::Log { suppressed } = open_fail_log.hit(now) {
+                        tracing::warn!(
+                            error = %e,
+                            retry_in = ?d,
+                            failed_attempts = open_fail_log.total(),
+                            suppressed,
+                            "CAN adapter still not available"
+                        );
+                    }
+                    next_open_ns = monotonic_ns() + d.as_nanos() as u64;
                 }
             }
         }
+        bus.adapter_missing = can.is_none();
         if let Some(c) = can.as_mut() {
             let n = bus.frames_due(now, &mut frames);
             if n > 0 {
