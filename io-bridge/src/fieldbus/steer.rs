@@ -282,6 +282,8 @@ impl RawSteerConfig {
 struct Wheel {
     driving: bool,
     hold_angle_rad: f32,
+    /// `hold_angle_rad` is an angle the wheel reported (not a default or a target).
+    hold_from_report: bool,
     target_angle_rad: f32,
     target_speed_mps: f32,
     angle_rad: Option<f32>,
@@ -372,15 +374,20 @@ impl SteerBus {
             match drive {
                 Some(s) => {
                     w.driving = true;
+                    w.hold_from_report = false;
                     w.target_angle_rad = s.angle_rad;
                     w.target_speed_mps = s.speed_mps;
                 }
                 None => {
-                    if w.driving || w.angle_rad.is_none() {
-                        // Hold where the wheel is now (or the last target if it never
-                        // reported).
+                    if w.driving || !w.hold_from_report {
+                        // Hold where the wheel is now: the angle it reports, from its
+                        // first report on (before the first arm too), else the last
+                        // target (a wheel that never reported is not commanded, see
+                        // `frames_due`).
+                        let was_reported = w.hold_from_report;
                         w.hold_angle_rad = w.angle_rad.unwrap_or(w.target_angle_rad);
-                        if w.driving {
+                        w.hold_from_report = w.angle_rad.is_some();
+                        if w.driving || (w.hold_from_report && !was_reported) {
                             self.next_tx_ns = now_ns;
                         }
                     }
@@ -411,6 +418,11 @@ impl SteerBus {
         }
         self.next_tx_ns = now_ns + self.tx_period_ns;
         for (i, w) in self.wheels.iter().enumerate() {
+            if !w.driving && !w.hold_from_report {
+                // Never reported and not driven: no target to hold yet, and a default
+                // one (0 rad) would turn the wheel. The node keeps its own state.
+                continue;
+            }
             let (cw, angle, speed) = if w.driving {
                 (CW_ENABLE_OPERATION, w.target_angle_rad, w.target_speed_mps)
             } else {
@@ -1104,5 +1116,73 @@ mod tests {
         let st = bus.status(t0 + fb);
         assert_eq!(st.wheels[0].online, 1);
         assert!(st.wheels[1..].iter().all(|f| f.online == 0), "{st:?}");
+    }
+
+    /// Before the first arm the hold target is the angle each wheel reports (5 deg
+    /// here), not 0: the first held command set never turns a wheel; before a wheel
+    /// reported, no target goes to it at all.
+    #[test]
+    fn hold_target_follows_the_reported_angles_before_the_first_arm() {
+        let c = cfg();
+        let mut bus = SteerBus::new(&c, 1.0);
+        let mut node = SteerNode::new(SteerParams::default());
+        let mut out = Vec::new();
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        let five = 5f32.to_radians();
+        for w in 0..MAX_WHEELS {
+            node.set_actual(w, five, 0.0);
+        }
+        let mut now = 1000 * MS;
+        // Before any feedback: NMT start only, no RPDO (nothing to hold yet).
+        let mut frames =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        bus.set_inputs(None, &SafetyState::default(), now);
+        assert_eq!(bus.frames_due(now, &mut frames), 1, "NMT start alone");
+        let mut line = [0u8; super::super::slcan::MAX_LINE];
+        let k = super::super::slcan::encode_frame(&frames[0], &mut line);
+        node.on_bytes(&line[..k], now / 1000, &mut out);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            500,
+            None,
+            &SafetyState::default(),
+            false,
+        );
+        for w in 0..MAX_WHEELS {
+            let st = node.wheel(w);
+            assert!(
+                (st.target_angle_rad - five).abs() < 1e-3,
+                "wheel {w} held at {} deg, reported 5 deg",
+                st.target_angle_rad.to_degrees()
+            );
+        }
+        // Armed and driving to 10 deg, then stopped: held where it is then.
+        let k = cmd(1, now, 10f32.to_radians(), 0.3);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            1000,
+            Some(&k),
+            &armed(),
+            true,
+        );
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            300,
+            Some(&k),
+            &SafetyState::default(),
+            true,
+        );
+        let held = node.wheel(0).target_angle_rad;
+        assert!(
+            (held - 10f32.to_radians()).abs() < 1e-2,
+            "{}",
+            held.to_degrees()
+        );
     }
 }
