@@ -1040,6 +1040,11 @@ data = "rtk/tower0"
                 "transport = \"tcp\"\nport_lock = true\n",
                 "process[1].port_lock",
             ),
+            (
+                "kind = \"kernel\"\n",
+                "kind = \"kernel\"\nhandover = true\n",
+                "process[0].handover",
+            ),
         ];
         for (from, to, field) in cases {
             let text = GOOD.replacen(from, to, 1);
@@ -1157,6 +1162,11 @@ data = "rtk/tower0"
             if name.starts_with("stack-") && name.ends_with(".toml") {
                 let c = StackConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
                 assert!(c.time_scale >= 1.0);
+                if name == "stack-sprayer.toml" {
+                    // the can-bridge is swapped with a handover (SIGUSR1)
+                    assert!(c.process("steer").is_some_and(|p| p.handover), "{name}");
+                    assert!(!c.process("rtk0").is_some_and(|p| p.handover), "{name}");
+                }
                 n += 1;
             }
         }
