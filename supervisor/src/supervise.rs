@@ -1688,7 +1688,10 @@ impl Supervisor {
         // the process side went through, but the machine did not stay armed: a failed
         // swap (the replacement is kept; the stop is latched already)
         let stopped_by = match self.latch.state() {
-            SafetyState::SafeStopped { cause, .. } if ok && sw.armed_at_start => {
+            // the job ending during the settle window is not a stop the swap caused
+            SafetyState::SafeStopped { cause, .. }
+                if ok && sw.armed_at_start && *cause != Cause::JobDone =>
+            {
                 Some(format!("the machine stopped during the swap: {cause}"))
             }
             _ => None,
