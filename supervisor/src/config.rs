@@ -179,6 +179,11 @@ pub struct RawProcess {
     /// hot swap starts the replacement at once instead of after the old one exited.
     #[serde(default)]
     pub port_lock: Option<bool>,
+    /// A bridge that understands a hot-swap handover (can-bridge): on `fieldctl swap`
+    /// the old process gets SIGUSR1 instead of SIGTERM and exits without the actions
+    /// of a real stop (the wheels are not halted, no final status is published).
+    #[serde(default)]
+    pub handover: Option<bool>,
 }
 
 // ---------------------------------------------------------------- validated
@@ -260,6 +265,8 @@ pub struct ProcessSpec {
     pub stale: Duration,
     /// The process locks its serial port and waits for it (see [`RawProcess`]).
     pub port_lock: bool,
+    /// A swap tells the old process with SIGUSR1 (a handover), not SIGTERM.
+    pub handover: bool,
 }
 
 /// A bridge output the supervisor subscribes to (sample ages, fix, faults, swap gaps).
@@ -746,6 +753,13 @@ impl StackConfig {
                     "only a bridge with transport = \"serial\" locks a port",
                 ));
             }
+            let handover = p.handover.unwrap_or(false);
+            if handover && kind != ProcessKind::Bridge {
+                return Err(invalid(
+                    f("handover"),
+                    "only a bridge (kind = \"bridge\") is hot-swapped",
+                ));
+            }
             processes.push(ProcessSpec {
                 name: p.name,
                 kind,
@@ -759,6 +773,7 @@ impl StackConfig {
                 report_file: p.report_file,
                 stale,
                 port_lock,
+                handover,
             });
         }
         if kernels > 1 {
@@ -1044,6 +1059,11 @@ data = "rtk/tower0"
                 "transport = \"tcp\"\nport_lock = true\n",
                 "process[1].port_lock",
             ),
+            (
+                "kind = \"kernel\"\n",
+                "kind = \"kernel\"\nhandover = true\n",
+                "process[0].handover",
+            ),
         ];
         for (from, to, field) in cases {
             let text = GOOD.replacen(from, to, 1);
@@ -1161,6 +1181,11 @@ data = "rtk/tower0"
             if name.starts_with("stack-") && name.ends_with(".toml") {
                 let c = StackConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
                 assert!(c.time_scale >= 1.0);
+                if name == "stack-sprayer.toml" {
+                    // the can-bridge is swapped with a handover (SIGUSR1)
+                    assert!(c.process("steer").is_some_and(|p| p.handover), "{name}");
+                    assert!(!c.process("rtk0").is_some_and(|p| p.handover), "{name}");
+                }
                 n += 1;
             }
         }

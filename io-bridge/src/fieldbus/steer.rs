@@ -33,8 +33,9 @@ use super::can::{CanBus, CanFrame};
 use super::canopen::{
     CW_ENABLE_OPERATION, CW_HALT, Feedback, FrameMap, HB_OPERATIONAL, NMT_START, SW_FAULT,
 };
-use super::process::{BridgeError, Heartbeater};
+use super::process::{self, BridgeError, Heartbeater};
 use super::safety_watch::{self, SafetyWatch};
+use super::throttle::{Say, Throttle};
 use super::vfd_config::{ConfigError, validate_time_scale};
 
 /// `[can]` as written.
@@ -281,6 +282,8 @@ impl RawSteerConfig {
 struct Wheel {
     driving: bool,
     hold_angle_rad: f32,
+    /// `hold_angle_rad` is an angle the wheel reported (not a default or a target).
+    hold_from_report: bool,
     target_angle_rad: f32,
     target_speed_mps: f32,
     angle_rad: Option<f32>,
@@ -306,8 +309,14 @@ pub struct SteerBus {
     pending_source: Option<u64>,
     commanding: bool,
     shutting_down: bool,
+    /// When the engine first ran (the status is held back until every wheel reported
+    /// or `feedback_timeout_ms` passed from here).
+    started_ns: Option<u64>,
+    reported_once: bool,
     seq: u64,
     pub range_errors: u64,
+    /// No CAN adapter open (the process loop sets it; health).
+    pub adapter_missing: bool,
 }
 
 impl SteerBus {
@@ -327,8 +336,11 @@ impl SteerBus {
             pending_source: None,
             commanding: false,
             shutting_down: false,
+            started_ns: None,
+            reported_once: false,
             seq: 0,
             range_errors: 0,
+            adapter_missing: false,
         }
     }
 
@@ -362,15 +374,20 @@ impl SteerBus {
             match drive {
                 Some(s) => {
                     w.driving = true;
+                    w.hold_from_report = false;
                     w.target_angle_rad = s.angle_rad;
                     w.target_speed_mps = s.speed_mps;
                 }
                 None => {
-                    if w.driving || w.angle_rad.is_none() {
-                        // Hold where the wheel is now (or the last target if it never
-                        // reported).
+                    if w.driving || !w.hold_from_report {
+                        // Hold where the wheel is now: the angle it reports, from its
+                        // first report on (before the first arm too), else the last
+                        // target (a wheel that never reported is not commanded, see
+                        // `frames_due`).
+                        let was_reported = w.hold_from_report;
                         w.hold_angle_rad = w.angle_rad.unwrap_or(w.target_angle_rad);
-                        if w.driving {
+                        w.hold_from_report = w.angle_rad.is_some();
+                        if w.driving || (w.hold_from_report && !was_reported) {
                             self.next_tx_ns = now_ns;
                         }
                     }
@@ -401,6 +418,11 @@ impl SteerBus {
         }
         self.next_tx_ns = now_ns + self.tx_period_ns;
         for (i, w) in self.wheels.iter().enumerate() {
+            if !w.driving && !w.hold_from_report {
+                // Never reported and not driven: no target to hold yet, and a default
+                // one (0 rad) would turn the wheel. The node keeps its own state.
+                continue;
+            }
             let (cw, angle, speed) = if w.driving {
                 (CW_ENABLE_OPERATION, w.target_angle_rad, w.target_speed_mps)
             } else {
@@ -520,6 +542,25 @@ impl SteerBus {
         st
     }
 
+    /// Whether a status may be published at `now_ns`. A fresh bridge (a start, a
+    /// restart, a hot-swap replacement) publishes its first status only once every
+    /// wheel has reported, or once `feedback_timeout_ms` has passed since it started:
+    /// a status before the first feedback would call working wheels offline (and stop
+    /// the machine), while a wheel that never reports is still reported offline after
+    /// the timeout. Until then the consumers see a gap, which their staleness limits
+    /// cover. After the first status every period publishes.
+    pub fn status_due(&mut self, now_ns: u64) -> bool {
+        if self.reported_once {
+            return true;
+        }
+        let since = *self.started_ns.get_or_insert(now_ns);
+        let all = self.wheels.iter().all(|w| w.last_feedback_ns != 0);
+        if all || now_ns.saturating_sub(since) >= self.feedback_timeout_ns {
+            self.reported_once = true;
+        }
+        self.reported_once
+    }
+
     pub fn any_offline(&self, now_ns: u64) -> bool {
         self.wheels.iter().any(|w| !self.online(w, now_ns))
     }
@@ -537,7 +578,7 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
                 path, *baud,
             ))?;
             let bus =
-                super::slcan_bus::SlcanBus::open(Box::new(link), *bitrate, Duration::from_secs(2))
+                super::slcan_bus::SlcanBus::open(Box::new(link), *bitrate, SLCAN_ANSWER_TIMEOUT)
                     .map_err(|e| BridgeError::Other(format!("slcan adapter {path}: {e}")))?;
             Ok(Box::new(bus))
         }
@@ -547,6 +588,12 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
         )),
     }
 }
+
+/// Wall time an slcan adapter has to answer each of `C`, `S`, `O`. A Lawicel-style
+/// adapter answers within milliseconds; a silent one (not plugged in yet, wrong
+/// device) costs at most `C` + `S` per attempt, short enough that the loop keeps
+/// heartbeating within the supervisor's deadline while it retries.
+const SLCAN_ANSWER_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// First retry after a lost adapter, then doubling up to [`REOPEN_MAX`] (wall time).
 const REOPEN_INITIAL: Duration = Duration::from_millis(100);
@@ -565,13 +612,40 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         &cfg.id,
         SignalHandlingMode::HandleTerminationRequests,
     )?;
+    // after iceoryx2 set up its own signal handling (it catches SIGUSR1 too, from the
+    // node's first wait on), so ours is the one that stays
+    let _ = node.wait(Duration::ZERO);
+    process::install_handover()?;
     let cmd_sub = ports::subscriber(&node, &names.steer_cmd(&cfg.bus)?)?;
     // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
     let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
     let safety_sub = ports::subscriber(&node, &names.safety())?;
     let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
     let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
-    let mut can = Some(open_can(&cfg.can)?);
+    // A missing or silent adapter at start is retried like a lost one (below): USB
+    // adapters plugged in after boot are normal in the field. Meanwhile no wheel
+    // reports, so the status (after `feedback_timeout_ms`) says offline, the kernel
+    // holds and the heartbeat is DEGRADED.
+    hb.tick(health::OK | health::DEGRADED, true);
+    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
+    let mut next_open_ns = 0u64;
+    let mut open_fail_log = Throttle::new(10_000_000_000);
+    let mut can = match open_can(&cfg.can) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            let d = reopen.next_delay();
+            tracing::warn!(
+                error = %e,
+                retry_in = ?d,
+                "CAN adapter not available at start; retrying with back-off (up to {} s), \
+                 wheels reported offline and steering not ready meanwhile",
+                REOPEN_MAX.as_secs()
+            );
+            let _ = open_fail_log.hit(monotonic_ns());
+            next_open_ns = monotonic_ns() + d.as_nanos() as u64;
+            None
+        }
+    };
     let mut bus = SteerBus::new(cfg, k);
     tracing::info!(
         bus = %cfg.bus,
@@ -583,8 +657,6 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     // A lost adapter (unplugged USB-CAN, closed pty) is dropped and reopened at its
     // configured path; meanwhile the wheels' feedback times out, so the status reports
     // them offline and the kernel holds. Wall time: a property of the hardware.
-    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
-    let mut next_open_ns = 0u64;
     let mut send_failures_in_row = 0u32;
     let mut reopens = 0u64;
 
@@ -602,6 +674,9 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
     let health_of = |bus: &SteerBus, watch: &SafetyWatch, stopping: bool, now: u64| {
         let safety = watch.effective();
         let mut h = health::OK;
+        if bus.adapter_missing {
+            h |= health::DEGRADED;
+        }
         if watch.is_stale() {
             // The safety input is lost: every wheel is halted and held.
             h |= health::STALE_INPUT | health::DEGRADED;
@@ -638,7 +713,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         };
 
     loop {
-        if node.wait(Duration::ZERO).is_err() {
+        if node.wait(Duration::ZERO).is_err() || process::handover_requested() {
             break;
         }
         // every sample is verified, not only the newest
@@ -655,7 +730,13 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             match open_can(&cfg.can) {
                 Ok(c) => {
                     reopens += 1;
-                    tracing::info!(can = %c.describe(), reopens, "CAN adapter reopened");
+                    tracing::info!(
+                        can = %c.describe(),
+                        reopens,
+                        failed_attempts = open_fail_log.total(),
+                        "CAN adapter opened"
+                    );
+                    open_fail_log = Throttle::new(10_000_000_000);
                     reopen.reset();
                     send_failures_in_row = 0;
                     bus.link_reset(now);
@@ -663,11 +744,20 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
                 }
                 Err(e) => {
                     let d = reopen.next_delay();
-                    tracing::debug!(error = %e, retry_in = ?d, "CAN adapter reopen failed");
-                    next_open_ns = now + d.as_nanos() as u64;
+                    if let Say::Log { suppressed } = open_fail_log.hit(now) {
+                        tracing::warn!(
+                            error = %e,
+                            retry_in = ?d,
+                            failed_attempts = open_fail_log.total(),
+                            suppressed,
+                            "CAN adapter still not available"
+                        );
+                    }
+                    next_open_ns = monotonic_ns() + d.as_nanos() as u64;
                 }
             }
         }
+        bus.adapter_missing = can.is_none();
         if let Some(c) = can.as_mut() {
             let n = bus.frames_due(now, &mut frames);
             if n > 0 {
@@ -708,7 +798,7 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
             std::thread::sleep(Duration::from_millis(2));
         }
         let now = monotonic_ns();
-        if now >= next_status {
+        if now >= next_status && bus.status_due(now) {
             next_status = now + status_period_ns;
             if let Err(e) = ports::send(&status_pub, bus.status(now)) {
                 tracing::warn!(error = ?e, "steering status not sent");
@@ -717,6 +807,17 @@ pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError>
         hb.tick(health_of(&bus, &watch, false, now), false);
     }
 
+    if process::handover_requested() {
+        // A hot swap: the replacement takes the adapter over. The wheels keep the last
+        // command set they received (angles held, speeds kept) until it does, or until
+        // their own command watchdog halts them; no final status is published, so the
+        // kernel sees a gap within its staleness limit instead of a halted machine.
+        tracing::info!(
+            "handover requested (hot swap): wheels left on their last command, no final status"
+        );
+        hb.tick(health_of(&bus, &watch, true, monotonic_ns()), true);
+        return Ok(());
+    }
     tracing::info!("termination requested: halting every wheel, steering held");
     let now = monotonic_ns();
     bus.begin_shutdown(now);
@@ -943,5 +1044,145 @@ mod tests {
         bus.begin_shutdown(now);
         run(&mut bus, &mut node, &mut now, 50, Some(&k), &armed(), true);
         assert!(!node.wheel(2).enabled());
+    }
+
+    #[test]
+    fn first_status_waits_for_every_wheel_or_the_feedback_timeout() {
+        let c = cfg();
+        let mut bus = SteerBus::new(&c, 1.0);
+        let mut node = SteerNode::new(SteerParams::default());
+        let mut out = Vec::new();
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        let mut now = 1000 * MS;
+        // Nothing reported yet: a status now would call four working wheels offline.
+        assert!(!bus.status_due(now));
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            200,
+            None,
+            &SafetyState::default(),
+            false,
+        );
+        assert!(bus.status_due(now), "every wheel reported");
+        let st = bus.status(now);
+        assert!(st.wheels.iter().all(|f| f.online == 1), "{st:?}");
+        assert!(
+            bus.status_due(now + 10 * MS),
+            "publishes every period from then on"
+        );
+
+        // A wheel that never reports: the status is held only until the timeout, then
+        // it is reported offline (a dead node still stops the machine).
+        let mut bus = SteerBus::new(&c, 1.0);
+        let t0 = 5000 * MS;
+        assert!(!bus.status_due(t0));
+        let mut dec = super::super::slcan::Decoder::new();
+        let mut node = SteerNode::new(SteerParams::default());
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        // NMT start and the command set go out, the nodes answer
+        let mut frames =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        let mut line = [0u8; super::super::slcan::MAX_LINE];
+        bus.set_inputs(None, &SafetyState::default(), t0);
+        let n = bus.frames_due(t0, &mut frames);
+        for f in &frames[..n] {
+            let k = super::super::slcan::encode_frame(f, &mut line);
+            node.on_bytes(&line[..k], t0 / 1000, &mut out);
+        }
+        out.clear();
+        for ms in 0..50 {
+            node.step(t0 / 1000 + ms * 1000, &mut out);
+        }
+        // feedback of wheel 0 only
+        for &b in &out {
+            if let Some(Ok(super::super::slcan::Event::Frame(f))) = dec.push(b)
+                && matches!(
+                    bus.map.decode_feedback(&f),
+                    Some(Feedback::Position { wheel: 0, .. })
+                        | Some(Feedback::Velocity { wheel: 0, .. })
+                )
+            {
+                bus.on_frame(&f, t0);
+            }
+        }
+        let fb = c.feedback_timeout_ms * MS;
+        assert!(
+            !bus.status_due(t0 + fb - MS),
+            "three wheels silent, within the timeout"
+        );
+        assert!(bus.status_due(t0 + fb));
+        let st = bus.status(t0 + fb);
+        assert_eq!(st.wheels[0].online, 1);
+        assert!(st.wheels[1..].iter().all(|f| f.online == 0), "{st:?}");
+    }
+
+    /// Before the first arm the hold target is the angle each wheel reports (5 deg
+    /// here), not 0: the first held command set never turns a wheel; before a wheel
+    /// reported, no target goes to it at all.
+    #[test]
+    fn hold_target_follows_the_reported_angles_before_the_first_arm() {
+        let c = cfg();
+        let mut bus = SteerBus::new(&c, 1.0);
+        let mut node = SteerNode::new(SteerParams::default());
+        let mut out = Vec::new();
+        node.on_bytes(b"S6\rO\r", 0, &mut out);
+        let five = 5f32.to_radians();
+        for w in 0..MAX_WHEELS {
+            node.set_actual(w, five, 0.0);
+        }
+        let mut now = 1000 * MS;
+        // Before any feedback: NMT start only, no RPDO (nothing to hold yet).
+        let mut frames =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        bus.set_inputs(None, &SafetyState::default(), now);
+        assert_eq!(bus.frames_due(now, &mut frames), 1, "NMT start alone");
+        let mut line = [0u8; super::super::slcan::MAX_LINE];
+        let k = super::super::slcan::encode_frame(&frames[0], &mut line);
+        node.on_bytes(&line[..k], now / 1000, &mut out);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            500,
+            None,
+            &SafetyState::default(),
+            false,
+        );
+        for w in 0..MAX_WHEELS {
+            let st = node.wheel(w);
+            assert!(
+                (st.target_angle_rad - five).abs() < 1e-3,
+                "wheel {w} held at {} deg, reported 5 deg",
+                st.target_angle_rad.to_degrees()
+            );
+        }
+        // Armed and driving to 10 deg, then stopped: held where it is then.
+        let k = cmd(1, now, 10f32.to_radians(), 0.3);
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            1000,
+            Some(&k),
+            &armed(),
+            true,
+        );
+        run(
+            &mut bus,
+            &mut node,
+            &mut now,
+            300,
+            Some(&k),
+            &SafetyState::default(),
+            true,
+        );
+        let held = node.wheel(0).target_angle_rad;
+        assert!(
+            (held - 10f32.to_radians()).abs() < 1e-2,
+            "{}",
+            held.to_degrees()
+        );
     }
 }

@@ -13,9 +13,13 @@
 //! direction and a frequency within `0..=max_hz`. Anything else means stop (the
 //! drive's ramp-down stop command, setpoint 0).
 //!
-//! Scheduling, one transaction at a time: pending writes first (round robin), then
-//! the first poll of each drive not known yet, the start-up comm-loss parameter
-//! writes, then due status polls. A transaction that
+//! Scheduling, one transaction at a time: urgent stops, then the start-up comm-loss
+//! parameter of each drive that configures one (FC06, then an FC03 read-back that
+//! must return the value written), pending writes (round robin), the first poll of
+//! each drive not known yet, then due status polls. A drive with a comm-loss
+//! parameter gets no run command until it is verified; one that refuses it or reads
+//! back another value never does ([`Protection::Failed`], counted, logged at error,
+//! the bridge heartbeats `DEGRADED`). A transaction that
 //! fails (timeout, CRC error, malformed reply, exception) is retried up to
 //! `retries` times; then the drive is skipped for one poll period so a dead drive
 //! cannot starve the others. An exception is reported at once (the drive answered:
@@ -53,7 +57,18 @@ use super::modbus::{
     FC_WRITE_MULTIPLE, FC_WRITE_SINGLE, Link, MAX_FRAME, Master, MasterStats, ModbusError, Request,
     Response, RtuTiming,
 };
-use super::vfd_config::{DriveSpec, WallTiming};
+use super::throttle::{Ratio, Say, Throttle};
+use super::vfd_config::{DriveSpec, SafeStop, WallTiming};
+
+/// Repeated warnings of one cause and drive: the first at once, then one line per
+/// period with the count of those not logged.
+const WARN_PERIOD_NS: u64 = 10_000_000_000;
+/// Failed or refused transactions over this window (wall) ...
+const REFUSAL_WINDOW_NS: u64 = 5_000_000_000;
+/// ... above this share make the bridge `DEGRADED` ...
+const REFUSAL_FRACTION: f64 = 0.1;
+/// ... once the window has this many transactions (or at its end).
+const REFUSAL_MIN_COUNT: u64 = 20;
 
 /// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
 pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
@@ -67,6 +82,9 @@ const MERGE_SPAN: u16 = 1;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Desired {
     run: bool,
+    /// A stop that is a safe stop of a `safe_stop = "quick"` drive: the map's quick
+    /// stop instead of the ramp.
+    quick: bool,
     reverse: bool,
     setpoint_raw: u16,
     source_mono_ns: u64,
@@ -76,6 +94,7 @@ struct Desired {
 impl Desired {
     const STOP: Desired = Desired {
         run: false,
+        quick: false,
         reverse: false,
         setpoint_raw: 0,
         source_mono_ns: 0,
@@ -87,6 +106,8 @@ impl Desired {
 enum Op {
     /// Comm-loss timeout parameter (start-up).
     CommTimeout,
+    /// FC03 read-back of the comm-loss parameter just written.
+    VerifyCommTimeout,
     /// FC06 of the map's fault-reset command to the control word (operator order).
     FaultReset,
     /// FC16 control word + setpoint (adjacent registers).
@@ -117,6 +138,11 @@ struct Slot {
     written: Option<Desired>,
     last_write_ns: u64,
     comm_timeout_pending: bool,
+    /// The comm-loss parameter's state; a drive runs only when it is `None` (nothing
+    /// configured) or verified.
+    protection: Protection,
+    /// Value of the read-back in progress.
+    read_comm: Option<u16>,
     next_poll_ns: u64,
     skip_until_ns: u64,
     /// Values of the poll in progress.
@@ -138,6 +164,29 @@ struct Slot {
     last_good_ns: u64,
     /// An operator's fault reset is to be written (comm-loss fault, safe-stopped).
     reset_pending: bool,
+    /// Command seq of the last run refused for missing protection (counted once).
+    refused_seq: u64,
+    /// The current command's entry for this drive was refused (above `max_hz`, bad
+    /// direction): the drive is stopped.
+    scale_refused: bool,
+    /// Command seq of the last refused entry (counted once per command).
+    scale_seq: u64,
+    scale_log: Throttle,
+    /// "drive refused request" (Modbus exceptions).
+    exception_log: Throttle,
+}
+
+/// A drive's comm-loss protection (its `comm_timeout_s` parameter).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Protection {
+    /// None configured: the drive runs without one (the config's choice).
+    NotConfigured,
+    /// Not written and read back yet: the drive gets no run command.
+    Pending,
+    /// Written and read back equal.
+    Verified,
+    /// Refused by the drive or read back different: never a run command.
+    Failed,
 }
 
 /// What an operator's fault-reset order did to one drive.
@@ -182,6 +231,17 @@ pub struct BusCounters {
     pub missed_transactions: u64,
     /// Times a drive went from online (or unknown) to offline.
     pub offline_reports: u64,
+    /// Drives whose comm-loss parameter could not be written and verified (refused,
+    /// read back different): they never get a run command.
+    pub protection_failures: u64,
+    /// Run orders not written because the drive's protection is not verified (yet),
+    /// counted per command.
+    pub unprotected_runs_refused: u64,
+    /// Setpoint entries refused (frequency outside `0..=max_hz`, unknown direction):
+    /// the drive was stopped instead; counted per command and drive.
+    pub scaling_errors: u64,
+    /// Modbus exception replies (the drive refused a request).
+    pub exceptions: u64,
 }
 
 /// The bus engine of one `vfd-bridge`.
@@ -206,6 +266,8 @@ pub struct VfdBus {
     reset_seq: Option<u32>,
     /// The safety state of the last [`Self::set_inputs`] is `Armed`.
     armed: bool,
+    /// Failed or refused share of transactions (health).
+    refusals: Ratio,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -255,6 +317,12 @@ impl VfdBus {
                     written: None,
                     last_write_ns: 0,
                     comm_timeout_pending: spec.comm_timeout.is_some(),
+                    protection: if spec.comm_timeout.is_some() {
+                        Protection::Pending
+                    } else {
+                        Protection::NotConfigured
+                    },
+                    read_comm: None,
                     next_poll_ns: 0,
                     skip_until_ns: 0,
                     read_status: None,
@@ -272,6 +340,11 @@ impl VfdBus {
                     fails_in_row: 0,
                     last_good_ns: 0,
                     reset_pending: false,
+                    refused_seq: 0,
+                    scale_refused: false,
+                    scale_seq: 0,
+                    scale_log: Throttle::new(WARN_PERIOD_NS),
+                    exception_log: Throttle::new(WARN_PERIOD_NS),
                 }
             })
             .collect();
@@ -292,6 +365,7 @@ impl VfdBus {
             started_ns: 0,
             reset_seq: None,
             armed: false,
+            refusals: Ratio::new(REFUSAL_WINDOW_NS, REFUSAL_FRACTION, REFUSAL_MIN_COUNT),
         })
     }
 
@@ -369,9 +443,16 @@ impl VfdBus {
         }
         self.commanding = usable.is_some();
         self.armed = safety.is_armed();
+        // A safe stop: not armed (a supervisor stop, a kernel stop latched by it, a stale
+        // safety state), or armed without a usable command (the kernel is silent or
+        // on another epoch). A stop entry of a usable command is the kernel's own
+        // ramp-down.
+        let safe_stop = usable.is_none();
         for s in &mut self.slots {
             // never reset a drive while armed
             s.reset_pending &= !self.armed && !self.shutting_down;
+            let quick = safe_stop && s.spec.safe_stop == SafeStop::Quick;
+            let mut refused = None;
             s.desired = usable
                 .and_then(|c| {
                     c.active()
@@ -384,6 +465,7 @@ impl VfdBus {
                     match (e.run, dir, raw) {
                         (1, Ok(d), Ok(raw)) => Desired {
                             run: true,
+                            quick: false,
                             reverse: d == Direction::Reverse,
                             setpoint_raw: raw,
                             source_mono_ns: e.source_mono_ns,
@@ -395,10 +477,80 @@ impl VfdBus {
                             cmd_seq: usable.map_or(0, |c| c.seq),
                             ..Desired::STOP
                         },
+                        (_, Err(_), _) => {
+                            refused = Some((e.freq_hz, "unknown direction"));
+                            Desired::STOP
+                        }
+                        (_, _, Err(_)) => {
+                            refused = Some((e.freq_hz, "frequency outside 0..=max_hz"));
+                            Desired::STOP
+                        }
                         _ => Desired::STOP,
                     }
                 });
+            s.scale_refused = refused.is_some();
+            if let (Some((hz, why)), Some(c)) = (refused, usable)
+                && c.seq != s.scale_seq
+            {
+                s.scale_seq = c.seq;
+                self.counters.scaling_errors += 1;
+                if let Say::Log { suppressed } = s.scale_log.hit(now_ns) {
+                    tracing::warn!(
+                        drive = s.spec.drive_id,
+                        slave = s.spec.slave,
+                        freq_hz = hz,
+                        max_hz = s.spec.map.max_hz,
+                        suppressed,
+                        total = s.scale_log.total(),
+                        "setpoint refused ({why}): drive stopped"
+                    );
+                }
+            }
+            if quick {
+                s.desired.quick = true;
+            }
+            // No run command before the drive's last line of defence is in place.
+            if s.desired.run
+                && !matches!(
+                    s.protection,
+                    Protection::NotConfigured | Protection::Verified
+                )
+            {
+                if s.desired.cmd_seq != s.refused_seq {
+                    s.refused_seq = s.desired.cmd_seq;
+                    self.counters.unprotected_runs_refused += 1;
+                }
+                s.desired = Desired {
+                    source_mono_ns: s.desired.source_mono_ns,
+                    cmd_seq: s.desired.cmd_seq,
+                    ..Desired::STOP
+                };
+            }
         }
+    }
+
+    /// Each drive's comm-loss protection state.
+    pub fn protection(&self) -> impl Iterator<Item = (u8, u8, Protection)> + '_ {
+        self.slots
+            .iter()
+            .map(|s| (s.spec.drive_id, s.spec.slave, s.protection))
+    }
+
+    /// Some drive's current setpoint is refused (scaling): it is stopped.
+    pub fn any_scaling_refused(&self) -> bool {
+        self.slots.iter().any(|s| s.scale_refused)
+    }
+
+    /// Failed or refused transactions above their share over the window (health).
+    pub fn refusing(&self, now_ns: u64) -> bool {
+        self.refusals.bad(now_ns)
+    }
+
+    /// Some drive's protection failed (it is never run): the bridge is degraded.
+    pub fn any_protection_failed(&self) -> bool {
+        self.slots
+            .iter()
+            .any(|s| s.protection == Protection::Failed)
     }
 
     /// Stop every drive and never run again; see [`Self::shutdown_complete`].
@@ -406,7 +558,10 @@ impl VfdBus {
         self.shutting_down = true;
         self.commanding = false;
         for s in &mut self.slots {
-            s.desired = Desired::STOP;
+            s.desired = Desired {
+                quick: s.spec.safe_stop == SafeStop::Quick,
+                ..Desired::STOP
+            };
             s.written = None;
             s.stop_done = false;
             s.skip_until_ns = 0;
@@ -447,7 +602,8 @@ impl VfdBus {
     /// take the whole bus).
     fn urgent_stop(s: &Slot, now_ns: u64) -> bool {
         !s.desired.run
-            && s.written.is_some_and(|w| w.run)
+            // after a run, or a ramp-down the safe stop turns into a quick stop
+            && s.written.is_some_and(|w| w.run || (s.desired.quick && !w.quick))
             && (!s.stop_failed || now_ns >= s.skip_until_ns)
     }
 
@@ -516,8 +672,9 @@ impl VfdBus {
             .find(|&i| want(&self.slots[i]))
     }
 
-    /// Order: urgent stops; setpoint writes and polls a full period late (taking
-    /// turns); first polls of drives not known yet; start-up parameters; due polls.
+    /// Order: urgent stops; start-up comm-loss parameters (write + read-back);
+    /// setpoint writes and polls a full period late (taking turns); first polls of
+    /// drives not known yet; due polls.
     fn pick_job(&mut self, now_ns: u64) -> Option<Job> {
         let n = self.slots.len();
         if let Some(i) = self.find(self.rr_write, |s| Self::urgent_stop(s, now_ns)) {
@@ -533,6 +690,19 @@ impl VfdBus {
         }
         let period = self.timing.poll_period_ns;
         let poll_ok = |s: &Slot| now_ns >= s.skip_until_ns;
+        // The comm-loss protection first (after urgent stops): a drive gets no run
+        // command before it is written and read back, so nothing may starve it.
+        if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
+            let s = &self.slots[i];
+            return Some(Job {
+                drive: i,
+                ops: [Some(Op::CommTimeout), Some(Op::VerifyCommTimeout), None],
+                next: 0,
+                attempt: 0,
+                desired: s.desired,
+                is_write: false,
+            });
+        }
         // An operator's fault reset (safe-stopped only: the drives are stopped, nothing
         // else is urgent).
         if !self.armed
@@ -575,17 +745,6 @@ impl VfdBus {
             self.rr_poll = (i + 1) % n;
             return Some(self.poll_job(i));
         }
-        if let Some(i) = self.find(0, |s| s.comm_timeout_pending && poll_ok(s)) {
-            let s = &self.slots[i];
-            return Some(Job {
-                drive: i,
-                ops: [Some(Op::CommTimeout), None, None],
-                next: 0,
-                attempt: 0,
-                desired: s.desired,
-                is_write: false,
-            });
-        }
         if let Some(i) = self.find(self.rr_poll, |s| poll_ok(s) && now_ns >= s.next_poll_ns) {
             self.rr_poll = (i + 1) % n;
             return Some(self.poll_job(i));
@@ -601,6 +760,8 @@ impl VfdBus {
             m.cmd_run_reverse
         } else if d.run {
             m.cmd_run_forward
+        } else if d.quick {
+            m.cmd_quick_stop.unwrap_or(m.cmd_stop)
         } else {
             m.cmd_stop
         };
@@ -610,6 +771,11 @@ impl VfdBus {
                 let (addr, value) = s.spec.comm_timeout.unwrap_or((0, 0));
                 Request::WriteSingle { slave, addr, value }
             }
+            Op::VerifyCommTimeout => Request::ReadHolding {
+                slave,
+                start: s.spec.comm_timeout.map_or(0, |(a, _)| a),
+                count: 1,
+            },
             Op::FaultReset => Request::WriteSingle {
                 slave,
                 addr: m.control_reg,
@@ -698,6 +864,10 @@ impl VfdBus {
 
     fn complete(&mut self, r: Result<Response, ModbusError>, now_ns: u64) {
         let Some(mut job) = self.job else { return };
+        self.refusals.record(now_ns, r.is_err());
+        if matches!(r, Err(ModbusError::Exception { .. })) {
+            self.counters.exceptions += 1;
+        }
         let r = match r {
             Ok(r) => r,
             Err(e) => {
@@ -720,6 +890,9 @@ impl VfdBus {
         let op = job.ops[job.next];
         let s = &mut self.slots[job.drive];
         Self::answered(s, now_ns);
+        if op == Some(Op::VerifyCommTimeout) {
+            s.read_comm = r.registers().first().copied();
+        }
         if let Some(Op::Read(g)) = op {
             let (start, _) = s.groups[usize::from(g)];
             let m = s.spec.map;
@@ -745,9 +918,32 @@ impl VfdBus {
         // Job done.
         self.job = None;
         match op {
-            Some(Op::CommTimeout) => {
+            Some(Op::VerifyCommTimeout) => {
                 s.comm_timeout_pending = false;
-                tracing::info!(slave = s.spec.slave, "comm-loss timeout written");
+                let (addr, want) = s.spec.comm_timeout.unwrap_or((0, 0));
+                match s.read_comm.take() {
+                    Some(v) if v == want => {
+                        s.protection = Protection::Verified;
+                        tracing::info!(
+                            slave = s.spec.slave,
+                            register = format_args!("{addr:#06x}"),
+                            value = want,
+                            "comm-loss timeout written and read back"
+                        );
+                    }
+                    got => {
+                        s.protection = Protection::Failed;
+                        self.counters.protection_failures += 1;
+                        tracing::error!(
+                            drive = s.spec.drive_id,
+                            slave = s.spec.slave,
+                            register = format_args!("{addr:#06x}"),
+                            wrote = want,
+                            read_back = ?got,
+                            "comm-loss timeout read back different: this drive gets no run command"
+                        );
+                    }
+                }
             }
             Some(Op::FaultReset) => {
                 s.reset_pending = false;
@@ -841,14 +1037,33 @@ impl VfdBus {
                         EXCEPTION_FAULT_BASE | u16::from(function) << 8 | u16::from(code.0);
                 }
                 if job.ops[0] == Some(Op::CommTimeout) {
-                    // The drive refuses the parameter; do not insist.
+                    // The drive refuses the parameter; do not insist, and never run it.
                     s.comm_timeout_pending = false;
+                    s.read_comm = None;
+                    if s.protection != Protection::Failed {
+                        s.protection = Protection::Failed;
+                        self.counters.protection_failures += 1;
+                        tracing::error!(
+                            drive = s.spec.drive_id,
+                            slave = s.spec.slave,
+                            error = %e,
+                            "drive refused its comm-loss timeout: this drive gets no run command"
+                        );
+                    }
                 }
                 if job.ops[0] == Some(Op::FaultReset) {
                     s.reset_pending = false;
                     tracing::warn!(slave = s.spec.slave, error = %e, "drive refused the fault reset");
                 }
-                tracing::warn!(slave = s.spec.slave, error = %e, "drive refused request");
+                if let Say::Log { suppressed } = s.exception_log.hit(now_ns) {
+                    tracing::warn!(
+                        slave = s.spec.slave,
+                        error = %e,
+                        suppressed,
+                        total = s.exception_log.total(),
+                        "drive refused request"
+                    );
+                }
             }
             _ => {
                 if job.ops[0] == Some(Op::FaultReset) {
@@ -974,12 +1189,14 @@ mod tests {
                 slave: 1,
                 map: DriveMap::builtin(DriveModel::Ski600, 50.0),
                 comm_timeout: None,
+                safe_stop: SafeStop::Ramp,
             },
             DriveSpec {
                 drive_id: 1,
                 slave: 2,
                 map: DriveMap::builtin(DriveModel::InovanceMd, 50.0),
                 comm_timeout: Some((0xFD04, 10)),
+                safe_stop: SafeStop::Ramp,
             },
         ]
     }
@@ -1555,5 +1772,244 @@ mod tests {
         let c = rig.bus.counters();
         assert!(c.missed_transactions <= 1, "{c:?}");
         assert_eq!(c.offline_reports, 1, "{c:?}");
+    }
+
+    /// A `quick` drive gets its map's quick stop on a safe stop (safety stop, stale
+    /// command) and its ramp stop on the kernel's own stop entry; a `ramp` drive always
+    /// the ramp stop.
+    #[test]
+    fn quick_drives_get_the_quick_stop_on_a_safe_stop_and_the_ramp_otherwise() {
+        let mut s = specs();
+        s[0].safe_stop = SafeStop::Quick; // SKI600: ramp 5, quick 6
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&s),
+            now: 1_000 * MS,
+        };
+        let (ski, ino) = (s[0].map, s[1].map);
+        assert_eq!((ski.cmd_stop, ski.cmd_quick_stop), (5, Some(6)));
+        let cw = |rig: &Rig, slave| rig.emu.drive(slave).unwrap().control_word();
+        let mut seq = 1;
+        let mut drive = |rig: &mut Rig, ms| {
+            for _ in 0..ms / 10 {
+                seq += 1;
+                let c = command(seq, rig.now, 1, 30.0);
+                rig.run(10, Some(&c), &armed(1));
+            }
+        };
+        drive(&mut rig, 300);
+        assert_eq!(cw(&rig, 1), ski.cmd_run_forward);
+        // The kernel's own stop (run = 0 entries of a fresh, armed command): the ramp.
+        for _ in 0..30 {
+            let mut c = command(1000 + rig.now / MS, rig.now, 1, 30.0);
+            c.drives[0].run = 0;
+            c.drives[1].run = 0;
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(cw(&rig, 1), ski.cmd_stop, "a kernel stop entry ramps");
+        assert_eq!(cw(&rig, 2), ino.cmd_stop);
+        // The supervisor's safe stop now: the ramp-down turns into the quick stop.
+        let c = command(5000, rig.now, 1, 30.0);
+        rig.run(20, Some(&c), &SafetyState::default());
+        assert_eq!(cw(&rig, 1), 6, "quick stop on a safe stop");
+        assert_eq!(
+            cw(&rig, 2),
+            ino.cmd_stop,
+            "a ramp drive keeps its ramp stop"
+        );
+
+        // Running, then the commands stop coming (stale while armed): quick as well.
+        let mut rig2 = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&s),
+            now: 1_000 * MS,
+        };
+        let mut seq = 1;
+        for _ in 0..30 {
+            seq += 1;
+            let c = command(seq, rig2.now, 1, 30.0);
+            rig2.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(cw(&rig2, 1), ski.cmd_run_forward);
+        let c = command(seq + 1, rig2.now, 1, 30.0);
+        rig2.run(700, Some(&c), &armed(1));
+        assert_eq!(cw(&rig2, 1), 6, "stale command: quick stop");
+        assert_eq!(cw(&rig2, 2), ino.cmd_stop);
+        // Bridge shutdown: a quick drive is quick-stopped too.
+        rig2.bus.begin_shutdown();
+        let mut rig3 = rig2;
+        for _ in 0..200 {
+            rig3.run(1, None, &SafetyState::default());
+        }
+        assert!(rig3.bus.shutdown_complete());
+        assert_eq!(cw(&rig3, 1), 6);
+    }
+
+    /// (slave, function, register, value) of each request: FC06 value, FC16 first
+    /// value, FC03 count.
+    fn decode_req(b: &[u8]) -> (u8, u8, u16, u16) {
+        let reg = u16::from_be_bytes([b[2], b[3]]);
+        let v = match b[1] {
+            0x10 => u16::from_be_bytes([b[7], b[8]]),
+            _ => u16::from_be_bytes([b[4], b[5]]),
+        };
+        (b[0], b[1], reg, v)
+    }
+
+    /// Run in 1 ms steps like [`Rig::run`], logging every request.
+    fn run_logged(rig: &mut Rig, ms: u64, epoch: u64, log: &mut Vec<(u8, u8, u16, u16)>) {
+        let mut out = [0u8; MAX_FRAME];
+        let mut reply = Vec::new();
+        let mut c = command(10, rig.now, epoch, 30.0);
+        for k in 0..ms {
+            // a 100 Hz kernel
+            if k % 10 == 0 {
+                c = command(10 + k, rig.now, epoch, 30.0);
+            }
+            rig.bus.set_inputs(Some(&c), &armed(epoch), rig.now);
+            if let Some(n) = rig.bus.next_request(rig.now, &mut out) {
+                log.push(decode_req(&out[..n]));
+                reply.clear();
+                rig.emu.on_bytes(&out[..n], rig.now / 1000, &mut reply);
+                if !reply.is_empty() {
+                    rig.bus.on_bytes(&reply, rig.now + 200_000);
+                }
+            }
+            rig.now += MS;
+            rig.emu.step(rig.now / 1000);
+            rig.bus.poll(rig.now);
+        }
+    }
+
+    fn is_run(m: &DriveMap, (_, fc, reg, v): (u8, u8, u16, u16)) -> bool {
+        (fc == 0x06 || fc == 0x10)
+            && reg == m.control_reg
+            && (v == m.cmd_run_forward || v == m.cmd_run_reverse)
+    }
+
+    /// Armed and commanded from the first millisecond: the comm-loss parameter of
+    /// drive 2 is written (FC06) and read back (FC03) before its first run command;
+    /// the drive without one configured runs at once.
+    #[test]
+    fn protection_is_written_and_read_back_before_the_first_run_command() {
+        let s = specs();
+        let mut rig = Rig::new();
+        let mut log = Vec::new();
+        run_logged(&mut rig, 400, 1, &mut log);
+        let (reg, val) = s[1].comm_timeout.unwrap();
+        let write = log
+            .iter()
+            .position(|&(sl, fc, r, v)| sl == 2 && fc == 0x06 && r == reg && v == val)
+            .expect("comm-loss parameter written");
+        let read = log
+            .iter()
+            .position(|&(sl, fc, r, _)| sl == 2 && fc == 0x03 && r == reg)
+            .expect("comm-loss parameter read back");
+        let run2 = log
+            .iter()
+            .position(|&q| q.0 == 2 && is_run(&s[1].map, q))
+            .expect("drive 2 runs once protected");
+        assert!(
+            write < read && read < run2,
+            "order {write} {read} {run2}: {log:x?}"
+        );
+        assert!(log.iter().any(|&q| q.0 == 1 && is_run(&s[0].map, q)));
+        assert_eq!(
+            rig.bus.protection().map(|p| p.2).collect::<Vec<_>>(),
+            [Protection::NotConfigured, Protection::Verified]
+        );
+        assert!(
+            rig.bus.counters().unprotected_runs_refused > 0,
+            "the early runs were held"
+        );
+        assert_eq!(rig.bus.counters().protection_failures, 0);
+        assert!(rig.emu.drive(2).unwrap().is_running());
+    }
+
+    /// A drive that refuses its comm-loss parameter (exception) is never run; the
+    /// failure is counted and the other drive runs.
+    #[test]
+    fn a_drive_refusing_its_protection_never_gets_a_run_command() {
+        let s = specs();
+        // the emulated drive 2 has no such register: exception 02 on write and read
+        let mut emu_specs = s.clone();
+        emu_specs[1].map.comm_timeout_reg = None;
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&emu_specs),
+            now: 1_000 * MS,
+        };
+        let mut log = Vec::new();
+        run_logged(&mut rig, 1500, 1, &mut log);
+        assert!(
+            !log.iter().any(|&q| q.0 == 2 && is_run(&s[1].map, q)),
+            "{log:x?}"
+        );
+        assert!(!rig.emu.drive(2).unwrap().is_running());
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        assert_eq!(rig.bus.counters().protection_failures, 1);
+        assert!(rig.bus.any_protection_failed());
+        assert_eq!(rig.bus.protection().nth(1).unwrap().2, Protection::Failed);
+    }
+
+    /// A setpoint above `max_hz` stops that drive and is counted once per command
+    /// (not per loop pass); the bus shows it while it lasts.
+    #[test]
+    fn a_setpoint_above_max_hz_is_counted_and_shown() {
+        let mut rig = Rig::new();
+        for k in 0..30 {
+            let c = command(1 + k, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert!(rig.emu.drive(1).unwrap().is_running());
+        assert!(!rig.bus.any_scaling_refused());
+        // 60 Hz for drive 0 (max 50), 30 Hz for drive 1: 5 commands, 10 passes each
+        for k in 0..5 {
+            let c = command(100 + k, rig.now, 1, 60.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert_eq!(rig.bus.counters().scaling_errors, 5);
+        assert!(rig.bus.any_scaling_refused());
+        rig.run(300, Some(&command(200, rig.now, 1, 60.0)), &armed(1));
+        assert!(
+            !rig.emu.drive(1).unwrap().is_running(),
+            "the refused drive is stopped"
+        );
+        assert!(rig.emu.drive(2).unwrap().is_running(), "the other one runs");
+        assert_eq!(rig.bus.counters().scaling_errors, 6);
+        for k in 0..5 {
+            let c = command(300 + k, rig.now, 1, 30.0);
+            rig.run(10, Some(&c), &armed(1));
+        }
+        assert!(
+            !rig.bus.any_scaling_refused(),
+            "cleared with a valid setpoint"
+        );
+        assert_eq!(rig.bus.counters().scaling_errors, 6);
+    }
+
+    /// A drive that answers its polls with exceptions: counted, and the bus is
+    /// `refusing` (health) while they exceed a tenth of the transactions; a clean bus
+    /// is not.
+    #[test]
+    fn exceptions_above_a_fraction_of_requests_show_in_health() {
+        let mut rig = Rig::new();
+        rig.run(1000, None, &SafetyState::default());
+        assert!(!rig.bus.refusing(rig.now));
+        assert_eq!(rig.bus.counters().exceptions, 0);
+        let s = specs();
+        let mut emu_specs = s.clone();
+        // the emulated drive 1 has its fault register elsewhere: every poll of 0x2102
+        // is refused with exception 02
+        emu_specs[0].map.fault_reg = 0x2105;
+        let mut rig = Rig {
+            bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+            emu: emulator(&emu_specs),
+            now: 1_000 * MS,
+        };
+        rig.run(2000, None, &SafetyState::default());
+        let c = rig.bus.counters();
+        assert!(c.exceptions >= 5, "{c:?}");
+        assert!(rig.bus.refusing(rig.now), "{c:?}");
     }
 }
