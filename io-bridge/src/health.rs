@@ -4,8 +4,10 @@
 //! nor is a Modbus bridge whose drives answer with exception replies. [`DropWindow`]
 //! watches two cumulative counters, what the device offered (messages, requests) and
 //! what the bridge had to drop or the device refused, over a sliding window, and says
-//! `degraded` while the dropped share is above a fraction. [`LogThrottle`] keeps the
-//! log of such events to one line per period with a count of what it held back.
+//! `degraded` while the dropped share is above a fraction. [`Throttle`] keeps the
+//! log of such events to the first one and then one line per period with a count of
+//! what it held back. The rtk-bridge (late messages), the vfd-bridge (failed and
+//! refused Modbus transactions) and the can-bridge use them.
 //!
 //! Sans-IO: times are CLOCK_MONOTONIC nanoseconds passed in; nothing here reads a
 //! clock or allocates.
@@ -111,38 +113,51 @@ impl DropWindow {
     }
 }
 
-/// At most one log line per `period_ns`; the rest are counted.
-#[derive(Debug, Clone, Copy)]
-pub struct LogThrottle {
+/// The first occurrence is logged at once; later ones within `period_ns` are counted
+/// and summarised by the first occurrence after the period ("N more since").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Throttle {
     period_ns: u64,
-    last_ns: Option<u64>,
-    held: u64,
+    next_ns: u64,
+    suppressed: u64,
+    total: u64,
 }
 
-impl LogThrottle {
+/// What to do with one occurrence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Say {
+    /// Log it; `suppressed` occurrences were not logged since the last line.
+    Log { suppressed: u64 },
+    /// Count it only.
+    Quiet,
+}
+
+impl Throttle {
     pub const fn new(period_ns: u64) -> Self {
         Self {
             period_ns,
-            last_ns: None,
-            held: 0,
+            next_ns: 0,
+            suppressed: 0,
+            total: 0,
         }
     }
 
-    /// An event at `now_ns`: `Some(held)` when it should be logged (with the number
-    /// of events held back since the last line), `None` when it is held back.
-    pub fn hit(&mut self, now_ns: u64) -> Option<u64> {
-        match self.last_ns {
-            Some(t) if now_ns.saturating_sub(t) < self.period_ns => {
-                self.held += 1;
-                None
-            }
-            _ => {
-                self.last_ns = Some(now_ns);
-                let held = self.held;
-                self.held = 0;
-                Some(held)
-            }
+    /// One occurrence at `now_ns`.
+    pub fn hit(&mut self, now_ns: u64) -> Say {
+        self.total += 1;
+        if now_ns >= self.next_ns {
+            self.next_ns = now_ns.saturating_add(self.period_ns);
+            let suppressed = core::mem::take(&mut self.suppressed);
+            Say::Log { suppressed }
+        } else {
+            self.suppressed += 1;
+            Say::Quiet
         }
+    }
+
+    /// Every occurrence so far.
+    pub fn total(&self) -> u64 {
+        self.total
     }
 }
 
@@ -204,13 +219,15 @@ mod tests {
     }
 
     #[test]
-    fn throttle_logs_once_per_period_and_counts_the_rest() {
-        let mut t = LogThrottle::new(10_000 * MS);
-        assert_eq!(t.hit(0), Some(0));
-        for k in 1..50u64 {
-            assert_eq!(t.hit(k * 200 * MS), None);
+    fn first_then_one_summary_per_period() {
+        const S: u64 = 1_000_000_000;
+        let mut t = Throttle::new(10 * S);
+        assert_eq!(t.hit(S), Say::Log { suppressed: 0 });
+        for k in 0..49 {
+            assert_eq!(t.hit(S + k * S / 5), Say::Quiet);
         }
-        assert_eq!(t.hit(10_000 * MS), Some(49));
-        assert_eq!(t.hit(10_001 * MS), None);
+        assert_eq!(t.hit(11 * S), Say::Log { suppressed: 49 });
+        assert_eq!(t.hit(11 * S + 1), Say::Quiet);
+        assert_eq!(t.total(), 52);
     }
 }

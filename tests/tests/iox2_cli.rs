@@ -63,7 +63,14 @@ fn iox2_lists_measures_and_dumps_a_fieldctl_service() {
     let instance = unique_instance("iox2");
     let _bridge = Kill(
         Command::new(env!("CARGO_BIN_EXE_ipc-test-bridge"))
-            .args(["--instance", &instance, "--role", "rtk-bridge", "--id", "t0"])
+            .args([
+                "--instance",
+                &instance,
+                "--role",
+                "rtk-bridge",
+                "--id",
+                "t0",
+            ])
             .args(["--data", "rtk/tower0", "--rate-hz", "20", "--ready-file"])
             .arg(&ready)
             .stdout(Stdio::null())
@@ -79,14 +86,26 @@ fn iox2_lists_measures_and_dumps_a_fieldctl_service() {
     let service = format!("fieldctl/{instance}/rtk/tower0");
 
     let list = run(&iox2, &["service", "list"]);
-    assert!(list.contains(&format!("PublishSubscribe(\"{service}\")")), "{list}");
-    assert!(list.contains(&format!("fieldctl/{instance}/hb/rtk-bridge/t0")), "{list}");
+    assert!(
+        list.contains(&format!("PublishSubscribe(\"{service}\")")),
+        "{list}"
+    );
+    assert!(
+        list.contains(&format!("fieldctl/{instance}/hb/rtk-bridge/t0")),
+        "{list}"
+    );
 
     let nodes = run(&iox2, &["node", "list"]);
-    assert!(nodes.contains(&format!("fieldctl/{instance}/rtk-bridge/t0")), "{nodes}");
+    assert!(
+        nodes.contains(&format!("fieldctl/{instance}/rtk-bridge/t0")),
+        "{nodes}"
+    );
 
     let details = run(&iox2, &["service", "details", &service]);
-    assert!(details.contains("type_name: \"fieldctl.RtkSample.v2\""), "{details}");
+    assert!(
+        details.contains("type_name: \"fieldctl.RtkSample.v2\""),
+        "{details}"
+    );
     assert!(
         details.contains(&format!(
             "size: {}",
@@ -102,7 +121,10 @@ fn iox2_lists_measures_and_dumps_a_fieldctl_service() {
         .and_then(|r| r.split([',', '}']).next())
         .and_then(|r| r.trim().parse().ok())
         .unwrap_or_else(|| panic!("no rate in {hz}"));
-    assert!((10.0..30.0).contains(&rate), "20 Hz publisher measured at {rate} Hz");
+    assert!(
+        (10.0..30.0).contains(&rate),
+        "20 Hz publisher measured at {rate} Hz"
+    );
 
     // Two samples, as hex; the bytes are our layout: seq (u64 LE) first, growing.
     let dump = run(

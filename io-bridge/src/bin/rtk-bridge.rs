@@ -180,7 +180,7 @@ fn try_main() -> Result<()> {
     // Health from delivery: messages the merger had to drop (late for an epoch it
     // already emitted) against the messages decoded, over 5 s.
     let mut drops = io_bridge::health::DropWindow::default();
-    let mut drop_log = io_bridge::health::LogThrottle::new(10_000_000_000);
+    let mut drop_log = io_bridge::health::Throttle::new(10_000_000_000);
     let mut hb_seq = 0u64;
     let mut last_hb = 0u64;
     let mut last_status = Instant::now();
@@ -266,7 +266,7 @@ fn try_main() -> Result<()> {
             let c = core.counters();
             let delivery = drops.observe(now, c.frames, c.late_messages);
             if delivery.degraded
-                && let Some(held) = drop_log.hit(now)
+                && let io_bridge::health::Say::Log { suppressed: held } = drop_log.hit(now)
             {
                 tracing::warn!(
                     dropped = delivery.dropped,

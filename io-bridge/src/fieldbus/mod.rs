@@ -19,7 +19,6 @@ pub mod slcan;
 pub mod slcan_bus;
 pub mod socketcan;
 pub mod steer;
-pub mod throttle;
 pub mod vfd_bridge;
 pub mod vfd_bus;
 pub mod vfd_config;

@@ -35,8 +35,8 @@ use super::canopen::{
 };
 use super::process::{self, BridgeError, Heartbeater};
 use super::safety_watch::{self, SafetyWatch};
-use super::throttle::{Say, Throttle};
 use super::vfd_config::{ConfigError, validate_time_scale};
+use crate::health::{Say, Throttle};
 
 /// `[can]` as written.
 #[derive(Debug, Clone, Deserialize, PartialEq)]

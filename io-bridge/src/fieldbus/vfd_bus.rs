@@ -57,8 +57,8 @@ use super::modbus::{
     FC_WRITE_MULTIPLE, FC_WRITE_SINGLE, Link, MAX_FRAME, Master, MasterStats, ModbusError, Request,
     Response, RtuTiming,
 };
-use super::throttle::{Ratio, Say, Throttle};
 use super::vfd_config::{DriveSpec, SafeStop, WallTiming};
+use crate::health::{Delivery, DropWindow, Say, Throttle};
 
 /// Repeated warnings of one cause and drive: the first at once, then one line per
 /// period with the count of those not logged.
@@ -67,8 +67,11 @@ const WARN_PERIOD_NS: u64 = 10_000_000_000;
 const REFUSAL_WINDOW_NS: u64 = 5_000_000_000;
 /// ... above this share make the bridge `DEGRADED` ...
 const REFUSAL_FRACTION: f64 = 0.1;
-/// ... once the window has this many transactions (or at its end).
-const REFUSAL_MIN_COUNT: u64 = 20;
+/// ... once the window has at least this many failed ones.
+const REFUSAL_MIN_FAILED: u64 = 3;
+/// The window is fed at most this often (one sample per transaction would overrun
+/// its buffer on a fast bus).
+const REFUSAL_SAMPLE_NS: u64 = 20_000_000;
 
 /// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
 pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
@@ -266,8 +269,13 @@ pub struct VfdBus {
     reset_seq: Option<u32>,
     /// The safety state of the last [`Self::set_inputs`] is `Armed`.
     armed: bool,
-    /// Failed or refused share of transactions (health).
-    refusals: Ratio,
+    /// Failed or refused share of transactions (health): the window over the
+    /// cumulative counts, its last verdict and when it was fed.
+    refusals: DropWindow,
+    tx_total: u64,
+    tx_failed: u64,
+    refusal_state: Delivery,
+    refusal_at_ns: u64,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -365,7 +373,11 @@ impl VfdBus {
             started_ns: 0,
             reset_seq: None,
             armed: false,
-            refusals: Ratio::new(REFUSAL_WINDOW_NS, REFUSAL_FRACTION, REFUSAL_MIN_COUNT),
+            refusals: DropWindow::new(REFUSAL_WINDOW_NS, REFUSAL_FRACTION, REFUSAL_MIN_FAILED),
+            tx_total: 0,
+            tx_failed: 0,
+            refusal_state: Delivery::default(),
+            refusal_at_ns: 0,
         })
     }
 
@@ -543,7 +555,8 @@ impl VfdBus {
 
     /// Failed or refused transactions above their share over the window (health).
     pub fn refusing(&self, now_ns: u64) -> bool {
-        self.refusals.bad(now_ns)
+        // a verdict older than the window (no transactions since) has expired
+        self.refusal_state.degraded && now_ns.saturating_sub(self.refusal_at_ns) < REFUSAL_WINDOW_NS
     }
 
     /// Some drive's protection failed (it is never run): the bridge is degraded.
@@ -864,7 +877,13 @@ impl VfdBus {
 
     fn complete(&mut self, r: Result<Response, ModbusError>, now_ns: u64) {
         let Some(mut job) = self.job else { return };
-        self.refusals.record(now_ns, r.is_err());
+        self.tx_total += 1;
+        self.tx_failed += u64::from(r.is_err());
+        if self.refusal_at_ns == 0 || now_ns.saturating_sub(self.refusal_at_ns) >= REFUSAL_SAMPLE_NS
+        {
+            self.refusal_state = self.refusals.observe(now_ns, self.tx_total, self.tx_failed);
+            self.refusal_at_ns = now_ns.max(1);
+        }
         if matches!(r, Err(ModbusError::Exception { .. })) {
             self.counters.exceptions += 1;
         }
