@@ -301,7 +301,7 @@ fn real_stack_with_a_link_delay_of_1_5_s_never_arms() {
                 refusals += 1;
                 last = message;
             }
-            other => panic!("arm: {other:?}"),
+            other => panic!("arm: {other:?}\n{}", stack.output()),
         }
         std::thread::sleep(Duration::from_millis(200));
     }
