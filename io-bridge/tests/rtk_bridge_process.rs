@@ -1065,6 +1065,24 @@ allowed_peers = ["127.0.0.1"]
     }
     let h = flagged.expect("heartbeat never said DROPPING_INPUT");
     assert!(h.health & health::DEGRADED != 0 && h.health & health::OK == 0);
+    // half delivered is below the default health.min_delivery_pct (80 %): the input
+    // is stale for the safety chain
+    let stale = Instant::now() + Duration::from_secs(3);
+    let mut said_stale = h.health & health::STALE_INPUT != 0;
+    while !said_stale && Instant::now() < stale {
+        let f = pvt_frame(gnss_now());
+        dtu.s.write_all(&f).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        dtu.s.write_all(&f).unwrap();
+        std::thread::sleep(Duration::from_millis(45));
+        said_stale = drain_heartbeats(&l)
+            .iter()
+            .any(|h| h.health & health::STALE_INPUT != 0);
+    }
+    assert!(
+        said_stale,
+        "heartbeat never said STALE_INPUT at 50 % delivered"
+    );
     let (st, log) = br.terminate();
     assert!(st.success(), "exit {st:?}\n{log}");
     assert_eq!(

@@ -29,6 +29,9 @@ pub enum Cause {
     RtkFixLost { input: String, lost_ms: u32 },
     /// A sub-tower's sync error beyond the field limit.
     SyncError { tower: u32, error_mm: i32 },
+    /// An RTK bridge delivers less than its configured share of the receiver's
+    /// messages (heartbeat `STALE_INPUT`): its input counts as stale.
+    LowDelivery { input: String },
     /// A sub-tower's sync error predicted at standstill (the kernel's standstill guard:
     /// if every drive stopped now) beyond the field limit less the stop margin.
     SyncAtStandstill { tower: u32, predicted_mm: i32 },
@@ -69,6 +72,7 @@ impl Cause {
             Cause::Shutdown => 12,
             Cause::SafetyIntrusion { .. } => 13,
             Cause::SyncAtStandstill { .. } => 14,
+            Cause::LowDelivery { .. } => 15,
         }
     }
 
@@ -83,6 +87,7 @@ impl Cause {
             (RtkFixLost { input: a, .. }, RtkFixLost { input: b, .. }) => a == b,
             (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
             (SyncAtStandstill { tower: a, .. }, SyncAtStandstill { tower: b, .. }) => a == b,
+            (LowDelivery { input: a }, LowDelivery { input: b }) => a == b,
             (SwapFailed { bridge: a, .. }, SwapFailed { bridge: b, .. }) => a == b,
             (SafetyIntrusion { what: a }, SafetyIntrusion { what: b }) => a == b,
             (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
@@ -108,6 +113,10 @@ impl fmt::Display for Cause {
             Cause::SyncError { tower, error_mm } => {
                 write!(f, "tower {tower} sync error {error_mm} mm beyond limit")
             }
+            Cause::LowDelivery { input } => write!(
+                f,
+                "input {input} stale: its bridge delivers less than health.min_delivery_pct of the receiver's messages"
+            ),
             Cause::SyncAtStandstill {
                 tower,
                 predicted_mm,
@@ -332,6 +341,8 @@ pub struct Monitor {
     sync_errors_m: BTreeMap<u32, f64>,
     /// Predicted sync error at standstill per tower, m (only while the kernel has one).
     stop_sync_m: BTreeMap<u32, f64>,
+    /// Inputs whose bridge says it delivers too little.
+    undelivered: std::collections::BTreeSet<String>,
     worst_latency: Option<Duration>,
     kernel_stop: Option<(u32, u32)>,
     /// (bridge, reason) of a failed swap.
@@ -352,6 +363,7 @@ impl Monitor {
             drive_faults: BTreeMap::new(),
             sync_errors_m: BTreeMap::new(),
             stop_sync_m: BTreeMap::new(),
+            undelivered: std::collections::BTreeSet::new(),
             worst_latency: None,
             kernel_stop: None,
             swap_failed: None,
@@ -539,6 +551,15 @@ impl Monitor {
         self.sync_errors_m.insert(tower, error_m);
     }
 
+    /// Whether the bridge of `input` delivers less than its configured share.
+    pub fn undelivered(&mut self, input: &str, low: bool) {
+        if low {
+            self.undelivered.insert(input.to_string());
+        } else {
+            self.undelivered.remove(input);
+        }
+    }
+
     /// The kernel's predicted sync error at standstill of `tower` (None: no prediction
     /// now, e.g. while stopped; a stale figure must not hold a stop after it).
     pub fn sync_at_standstill(&mut self, tower: u32, predicted_m: Option<f64>) {
@@ -699,6 +720,11 @@ impl Monitor {
                     error_mm: mm,
                 });
             }
+        }
+        for input in &self.undelivered {
+            out.push(Cause::LowDelivery {
+                input: input.clone(),
+            });
         }
         let stop_limit = l.sync_limit_m - l.sync_stop_margin_m;
         for (tower, e) in &self.stop_sync_m {
@@ -957,6 +983,22 @@ mod tests {
             &m.active(t(0))[..],
             [Cause::SyncError { tower: 2, .. }]
         ));
+    }
+
+    #[test]
+    fn an_rtk_bridge_delivering_too_little_is_a_stale_input() {
+        let mut m = Monitor::new(limits());
+        m.undelivered("rtk/tower2", true);
+        let a = m.active(t(0));
+        assert_eq!(
+            a,
+            vec![Cause::LowDelivery {
+                input: "rtk/tower2".into()
+            }]
+        );
+        assert!(a[0].to_string().contains("rtk/tower2 stale"), "{}", a[0]);
+        m.undelivered("rtk/tower2", false);
+        assert!(m.active(t(0)).is_empty());
     }
 
     #[test]

@@ -280,6 +280,7 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
         Cause::StaleInput { age_ms, .. } => (StopReason::StaleSample, *age_ms),
         Cause::DriveFault { code, .. } => (StopReason::DriveFault, *code),
         Cause::RtkFixLost { lost_ms, .. } => (StopReason::FixLost, *lost_ms),
+        Cause::LowDelivery { .. } => (StopReason::StaleSample, 0),
         Cause::SyncError { tower, .. } | Cause::SyncAtStandstill { tower, .. } => {
             (StopReason::SyncLimit, *tower)
         }
@@ -1084,6 +1085,20 @@ impl Supervisor {
                             ));
                         }
                         self.monitor.set_intrusion(&key, forged);
+                        // An RTK bridge delivering less than its configured share of
+                        // the receiver's messages: its input counts as stale.
+                        if let Some(DataTopic::Rtk(_)) = &self.procs[i].spec.data {
+                            let label = self.procs[i]
+                                .spec
+                                .data
+                                .as_ref()
+                                .map(DataTopic::label)
+                                .unwrap_or_default();
+                            self.monitor.undelivered(
+                                &label,
+                                h.health & fieldctl_ipc::health::STALE_INPUT != 0,
+                            );
+                        }
                         if self.procs[i].swap_failed && self.swap.is_none() {
                             self.procs[i].swap_failed = false;
                             self.monitor.swap_failed(None);

@@ -115,9 +115,13 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
     };
     let from = watch.events().len();
     let mut gaps: Vec<(String, f64)> = Vec::new();
-    let order = ["rtk1", "vfd", "rtk0", "rtk3", "vfd", "rtk2", "rtk4"];
+    // every bridge of the irrigator: 10 swaps of the vfd-bridge, 10 of rtk-bridges
+    // (two of each tower's)
+    let order = [
+        "rtk1", "vfd", "rtk0", "vfd", "rtk3", "vfd", "rtk2", "vfd", "rtk4", "vfd",
+    ];
     let t_swaps = Instant::now();
-    for i in 0..21 {
+    for i in 0..20 {
         let bridge = order[i % order.len()];
         let r = stack
             .request(&Request::Swap {

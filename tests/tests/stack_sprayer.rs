@@ -217,41 +217,58 @@ fn real_sprayer_stack_hot_swaps_the_steering_bridge_without_a_stop() {
     // let the kernel drive for a moment
     std::thread::sleep(Duration::from_secs(2));
     let from = watch.events().len();
-    let mut gaps = Vec::new();
-    for i in 0..SWAPS {
+    let mut gaps: Vec<(&str, f64)> = Vec::new();
+    // every bridge of the sprayer, SWAPS times each, interleaved
+    let kinds = ["steer", "imu", "rtk0"];
+    for i in 0..SWAPS * kinds.len() {
+        let bridge = kinds[i % kinds.len()];
         let r = stack
             .request(&Request::Swap {
-                bridge: "steer".into(),
+                bridge: bridge.into(),
                 exec: None,
             })
             .expect("swap request");
         let Reply::Swap(r) = r else {
             panic!("swap {i}: {r:?}\n{}", stack.output())
         };
-        assert!(r.ok, "swap {i} of steer failed: {r:?}\n{}", stack.output());
-        let gap = r.gap_ms.expect("gap");
         assert!(
-            gap <= 1000.0,
-            "swap {i}: gap {gap:.1} ms > the 1000 ms actuator-status limit\n{}",
+            r.ok,
+            "swap {i} of {bridge} failed: {r:?}\n{}",
             stack.output()
         );
-        gaps.push(gap);
+        let gap = r.gap_ms.expect("gap");
+        // steering: the kernel's 1000 ms actuator-status limit; sensors: the budget
+        let limit = if bridge == "steer" { 1000.0 } else { 440.0 };
+        assert!(
+            gap <= limit,
+            "swap {i} of {bridge}: gap {gap:.1} ms > {limit} ms\n{}",
+            stack.output()
+        );
+        gaps.push((bridge, gap));
         std::thread::sleep(Duration::from_millis(300));
     }
     let during = watch.events()[from..].to_vec();
     assert!(
         during.iter().all(|e| e.armed),
-        "safe stop during steering swaps: {during:?}\n{}",
+        "safe stop during the swaps: {during:?}\n{}",
         stack.output()
     );
     assert!(stack.status().safety.is_armed(), "{}", stack.output());
-    gaps.sort_by(f64::total_cmp);
-    println!(
-        "steer swaps: {SWAPS} ok, no stop; status gap min {:.1} median {:.1} max {:.1} ms",
-        gaps[0],
-        gaps[gaps.len() / 2],
-        gaps[gaps.len() - 1]
-    );
+    for kind in kinds {
+        let mut g: Vec<f64> = gaps
+            .iter()
+            .filter(|(b, _)| *b == kind)
+            .map(|(_, g)| *g)
+            .collect();
+        g.sort_by(f64::total_cmp);
+        println!(
+            "{kind} swaps: {} ok, no stop; data gap min {:.1} median {:.1} max {:.1} ms",
+            g.len(),
+            g[0],
+            g[g.len() / 2],
+            g[g.len() - 1]
+        );
+    }
 
     // A replacement that cannot reach the wheels: a stop, and a failed swap.
     let t_bad = fieldctl_ipc::time::monotonic_ns();

@@ -179,7 +179,11 @@ fn try_main() -> Result<()> {
     };
     // Health from delivery: messages the merger had to drop (late for an epoch it
     // already emitted) against the messages decoded, over 5 s.
-    let mut drops = io_bridge::health::DropWindow::default();
+    let mut drops = io_bridge::health::DropWindow::new(
+        io_bridge::health::DROP_WINDOW_NS,
+        cfg.health.max_drop,
+        io_bridge::health::DROP_MIN,
+    );
     let mut drop_log = io_bridge::health::Throttle::new(10_000_000_000);
     let mut hb_seq = 0u64;
     let mut last_hb = 0u64;
@@ -286,6 +290,13 @@ fn try_main() -> Result<()> {
             };
             if delivery.degraded {
                 h |= health::DROPPING_INPUT;
+            }
+            // Delivering less than the configured share: the samples that do come
+            // are not a sensor the safety chain can rely on (the supervisor stops).
+            if delivery.dropped >= io_bridge::health::DROP_MIN
+                && 1.0 - delivery.fraction() < cfg.health.min_delivery
+            {
+                h |= health::STALE_INPUT;
             }
             if implausible {
                 h |= health::IMPLAUSIBLE_INPUT;

@@ -50,6 +50,77 @@ pub struct RawBridgeConfig {
     /// "Plausibility").
     #[serde(default)]
     pub plausibility: RawPlausibility,
+    /// Health from delivery (docs/configuration.md, rtk-bridge `[health]`).
+    #[serde(default)]
+    pub health: RawHealth,
+}
+
+/// `[health]`: what share of the receiver's messages the bridge must deliver.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RawHealth {
+    /// Dropped share over the 5 s window above which the heartbeat says
+    /// `DROPPING_INPUT | DEGRADED`, percent.
+    pub max_drop_pct: Option<f64>,
+    /// Delivered share below which the input counts as stale for the safety chain
+    /// (heartbeat `STALE_INPUT`; the supervisor stops on it), percent.
+    pub min_delivery_pct: Option<f64>,
+}
+
+/// Validated `[health]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HealthConfig {
+    /// Dropped share that degrades, 0..1.
+    pub max_drop: f64,
+    /// Delivered share below which the input is stale, 0..1.
+    pub min_delivery: f64,
+}
+
+impl Default for HealthConfig {
+    fn default() -> Self {
+        Self {
+            max_drop: 0.05,
+            min_delivery: 0.8,
+        }
+    }
+}
+
+impl RawHealth {
+    pub fn validate(&self) -> Result<HealthConfig, ConfigError> {
+        let pct = |name: &'static str, v: Option<f64>, default: f64, lo: f64, hi: f64| {
+            let v = v.unwrap_or(default);
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(v / 100.0)
+            } else {
+                Err(field(
+                    name,
+                    format!("{v} % is out of range, allowed {lo}..={hi} %"),
+                ))
+            }
+        };
+        let max_drop = pct("health.max_drop_pct", self.max_drop_pct, 5.0, 0.1, 50.0)?;
+        let min_delivery = pct(
+            "health.min_delivery_pct",
+            self.min_delivery_pct,
+            80.0,
+            0.0,
+            99.9,
+        )?;
+        if 1.0 - min_delivery < max_drop {
+            return Err(field(
+                "health.min_delivery_pct",
+                format!(
+                    "{} % delivered is above 100 % - health.max_drop_pct ({} %): the input would be stale before the bridge says it drops",
+                    min_delivery * 100.0,
+                    max_drop * 100.0
+                ),
+            ));
+        }
+        Ok(HealthConfig {
+            max_drop,
+            min_delivery,
+        })
+    }
 }
 
 /// How solution times are placed on the host clock (docs/deployment.md, "Clock
@@ -153,6 +224,7 @@ pub struct BridgeConfig {
     /// Machine time (the sim-field relation scales it by itself).
     pub clock_max_ahead: Duration,
     pub plausibility: PlausibilityConfig,
+    pub health: HealthConfig,
 }
 
 /// Names accepted in `gnss.messages` and the kind bit each sets.
@@ -378,7 +450,9 @@ impl RawBridgeConfig {
             .plausibility
             .validate(k)
             .map_err(|e| field(e.field, e.message))?;
+        let health = self.health.validate()?;
         Ok(BridgeConfig {
+            health,
             plausibility,
             clock,
             clock_max_ahead,
@@ -907,6 +981,16 @@ baud = 115200
 
     #[test]
     fn config_errors_name_the_field() {
+        assert_eq!(
+            field_of(cfg(&format!("{CFG}\n[health]\nmax_drop_pct = 80\n"))),
+            "health.max_drop_pct"
+        );
+        assert_eq!(
+            field_of(cfg(&format!(
+                "{CFG}\n[health]\nmax_drop_pct = 30\nmin_delivery_pct = 90\n"
+            ))),
+            "health.min_delivery_pct"
+        );
         assert_eq!(
             field_of(cfg(&CFG.replace("\"hdt\"", "\"hdx\""))),
             "gnss.messages"
