@@ -8,10 +8,13 @@
 //! ended after the next deadline; missed periods are deadlines that passed without a
 //! cycle.
 //!
-//! When `cyclictest` (rt-tests) is on `PATH`, it then runs with the same interval,
-//! loop count, priority, pinning and `mlockall` (`-m -N -v --threads=1 -d 0`), its
-//! per-cycle values in ns are read into a histogram of the same kind, and both are
-//! printed side by side with the ratio fieldctl / cyclictest. Like cyclictest, the
+//! When `cyclictest` (rt-tests) is on `PATH`, it runs with the same interval,
+//! priority, pinning and `mlockall` (`-m -N -v --threads=1 -d 0`), and its per-cycle
+//! values in ns are read into a histogram of the same kind. The two **alternate in
+//! short rounds** (`--rounds`, default 10; the order flips every round), so both see
+//! the same noise of a shared host: the report gives the pooled percentiles side by
+//! side and the ratio fieldctl / cyclictest pooled and per round (min / median /
+//! max), which says whether a ratio is the loop or the host's stalls. Like cyclictest, the
 //! report holds `/dev/cpu_dma_latency` at 0 while its loop runs (when permitted).
 
 use std::fs::File;
@@ -56,6 +59,10 @@ pub struct LatencyReportArgs {
     /// The cyclictest executable.
     #[arg(long, default_value = "cyclictest")]
     pub cyclictest: PathBuf,
+    /// Alternate the loop and cyclictest in this many rounds (each runs duration /
+    /// rounds per round), 1..=1000.
+    #[arg(long, default_value_t = 10)]
+    pub rounds: u32,
 }
 
 /// Bad arguments or a failed run.
@@ -65,6 +72,10 @@ pub enum ReportError {
     Rate { rate: f64 },
     #[error("--duration {duration} s at --rate {rate} Hz: must give 1..=100000000 cycles")]
     Duration { duration: f64, rate: f64 },
+    #[error(
+        "--rounds {rounds}: allowed 1..=1000, and at most one round per cycle ({cycles} cycles)"
+    )]
+    Rounds { rounds: u32, cycles: u64 },
     #[error("real-time setup: {0}")]
     Rt(#[from] rt_core::kernel::rt::RtError),
     #[error("timer: {0}")]
@@ -85,6 +96,7 @@ pub enum ReportError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Settings {
     pub period_ns: u64,
+    /// Cycles of one run (one round).
     pub cycles: u64,
     pub prio: Option<u8>,
     pub cpu: Option<usize>,
@@ -117,6 +129,18 @@ impl Settings {
             prio: a.prio,
             cpu: a.cpu,
         })
+    }
+
+    /// The settings of one round of `rounds` (cycles split evenly, the remainder to
+    /// the first rounds).
+    pub fn round(self, k: u32, rounds: u32) -> Self {
+        let r = u64::from(rounds.max(1));
+        let base = self.cycles / r;
+        let extra = u64::from(u64::from(k) < self.cycles % r);
+        Self {
+            cycles: base + extra,
+            ..self
+        }
     }
 }
 
@@ -311,7 +335,41 @@ fn host_line() -> String {
     )
 }
 
-/// Side-by-side report text.
+/// The loop's results of several rounds pooled into one.
+pub fn pool(rounds: &[LoopResult]) -> Option<LoopResult> {
+    let mut it = rounds.iter();
+    let mut all = it.next()?.clone();
+    for r in it {
+        // same bounds (same settings), so the add cannot fail
+        let _ = all.lateness.add(&r.lateness);
+        all.saturated += r.saturated;
+        all.overruns += r.overruns;
+        all.missed_periods += r.missed_periods;
+    }
+    Some(all)
+}
+
+/// Per-round ratios fieldctl / cyclictest of one percentile: (min, median, max).
+pub fn ratio_spread(
+    ours: &[LoopResult],
+    cyc: &[Histogram<u64>],
+    q: f64,
+) -> Option<(f64, f64, f64)> {
+    let mut v: Vec<f64> = ours
+        .iter()
+        .zip(cyc)
+        .map(|(o, c)| {
+            o.lateness.value_at_quantile(q) as f64 / (c.value_at_quantile(q) as f64).max(1.0)
+        })
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some((v[0], v[v.len() / 2], v[v.len() - 1]))
+}
+
+/// Side-by-side report text (`s.cycles` = the pooled cycles per side).
 pub fn report(
     s: Settings,
     ours: &LoopResult,
@@ -365,24 +423,68 @@ pub fn report(
     t
 }
 
-/// The whole command: validate, run the loop, run cyclictest, print, save files.
+/// The whole command: validate, alternate the loop and cyclictest in rounds, print,
+/// save files.
 pub fn run(a: &LatencyReportArgs) -> Result<String, ReportError> {
     let s = Settings::from_args(a)?;
-    let ours = run_loop(s)?;
-    let (cyc, note) = if a.no_cyclictest {
-        (None, "skipped (--no-cyclictest)".to_string())
+    if !(1..=1000).contains(&a.rounds) || u64::from(a.rounds) > s.cycles {
+        return Err(ReportError::Rounds {
+            rounds: a.rounds,
+            cycles: s.cycles,
+        });
+    }
+    let (with_cyc, note) = if a.no_cyclictest {
+        (false, "skipped (--no-cyclictest)".to_string())
     } else if !cyclictest_available(&a.cyclictest) {
         (
-            None,
+            false,
             format!(
                 "{} not found (Debian: apt install rt-tests)",
                 a.cyclictest.display()
             ),
         )
     } else {
-        (Some(run_cyclictest(&a.cyclictest, s)?), String::new())
+        (true, String::new())
     };
-    let text = report(s, &ours, cyc.as_ref(), &note);
+    let mut ours_rounds = Vec::new();
+    let mut cyc_rounds = Vec::new();
+    for k in 0..a.rounds {
+        let sk = s.round(k, a.rounds);
+        // the order flips every round: neither always runs after the other
+        if with_cyc && k % 2 == 1 {
+            cyc_rounds.push(run_cyclictest(&a.cyclictest, sk)?);
+        }
+        ours_rounds.push(run_loop(sk)?);
+        if with_cyc && k % 2 == 0 {
+            cyc_rounds.push(run_cyclictest(&a.cyclictest, sk)?);
+        }
+    }
+    let ours = pool(&ours_rounds).ok_or(ReportError::LoopPanicked)?;
+    let cyc = cyc_rounds.first().cloned().map(|mut all| {
+        for c in &cyc_rounds[1..] {
+            let _ = all.add(c);
+        }
+        all
+    });
+    let mut text = report(s, &ours, cyc.as_ref(), &note);
+    {
+        use std::fmt::Write as _;
+        let _ = writeln!(
+            text,
+            "rounds: {} alternating (order flips each round), {} cycles per side in all",
+            a.rounds, s.cycles
+        );
+        if with_cyc {
+            for (name, q) in [("p99", 0.99), ("p99.9", 0.999)] {
+                if let Some((lo, mid, hi)) = ratio_spread(&ours_rounds, &cyc_rounds, q) {
+                    let _ = writeln!(
+                        text,
+                        "ratio {name} per round: min {lo:.2}, median {mid:.2}, max {hi:.2}"
+                    );
+                }
+            }
+        }
+    }
     let write = |p: &Path, body: String| {
         std::fs::write(p, body).map_err(|source| ReportError::Io {
             what: format!("writing {}", p.display()),
@@ -431,7 +533,47 @@ mod tests {
             svg: None,
             no_cyclictest: true,
             cyclictest: "cyclictest".into(),
+            rounds: 10,
         }
+    }
+
+    #[test]
+    fn rounds_split_the_cycles_and_pool_back() {
+        let s = Settings::from_args(&args(1000.0, 1.003)).unwrap();
+        assert_eq!(s.cycles, 1003);
+        let per: Vec<u64> = (0..10).map(|k| s.round(k, 10).cycles).collect();
+        assert_eq!(per.iter().sum::<u64>(), 1003);
+        assert_eq!((per[0], per[2], per[3], per[9]), (101, 101, 100, 100));
+        let mk = |v: u64, n: u64| {
+            let mut h = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+            for _ in 0..n {
+                h.record(v).unwrap();
+            }
+            LoopResult {
+                lateness: h,
+                saturated: 1,
+                overruns: 2,
+                missed_periods: 0,
+                notes: vec![],
+            }
+        };
+        let all = pool(&[mk(1000, 10), mk(5000, 30)]).unwrap();
+        assert_eq!(all.lateness.len(), 40);
+        assert_eq!((all.saturated, all.overruns), (2, 4));
+        // per-round ratios: 2.0 and 0.5 -> spread (0.5, 2.0, 2.0)
+        let cyc: Vec<Histogram<u64>> = [500u64, 10_000]
+            .iter()
+            .map(|&v| {
+                let mut h = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+                h.record(v).unwrap();
+                h
+            })
+            .collect();
+        let (lo, _, hi) = ratio_spread(&[mk(1000, 1), mk(5000, 1)], &cyc, 0.99).unwrap();
+        assert!(
+            (lo - 0.5).abs() < 0.01 && (hi - 2.0).abs() < 0.01,
+            "{lo} {hi}"
+        );
     }
 
     #[test]

@@ -82,4 +82,16 @@ fn cyclictest_runs_beside_the_loop_when_installed() {
     assert_eq!(count_of(&stdout, "fieldctl loop"), 300);
     assert_eq!(count_of(&stdout, "cyclictest"), 300);
     assert!(stdout.contains("ratio fieldctl / cyclictest"), "{stdout}");
+    // the two alternate in rounds, and the ratio's spread over them is reported
+    assert!(stdout.contains("rounds: 10 alternating"), "{stdout}");
+    assert!(stdout.contains("ratio p99.9 per round: min"), "{stdout}");
+}
+
+#[test]
+fn rounds_out_of_range_are_refused() {
+    for bad in ["0", "400"] {
+        let (ok, _, stderr) = report(&["--no-cyclictest", "--rounds", bad]);
+        assert!(!ok);
+        assert!(stderr.contains(&format!("--rounds {bad}")), "{stderr}");
+    }
 }
