@@ -150,6 +150,9 @@ pub fn run(cfg: &ImuConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
     let mut seq = 0u64;
     let mut failures_in_row = 0u32;
     let mut failures = 0u64;
+    // Health from delivery: failed polls against all polls over 5 s, beside the
+    // sensor that stopped answering (3 in a row).
+    let mut delivery = crate::health::DropWindow::default();
     tracing::info!(id = %cfg.id, link = %link.describe(), slave = cfg.slave, "imu-bridge running");
     loop {
         if node.wait(Duration::ZERO).is_err() {
@@ -222,9 +225,13 @@ pub fn run(cfg: &ImuConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
             }
             None => {}
         }
+        let failing = delivery.observe(monotonic_ns(), seq + failures, failures);
         let mut h = health::OK;
-        if failures_in_row >= 3 {
+        if failures_in_row >= 3 || failing.degraded {
             h |= health::DEGRADED;
+        }
+        if failing.degraded {
+            h |= health::DROPPING_INPUT;
         }
         hb.tick(h, false);
     }
