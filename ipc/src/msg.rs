@@ -439,7 +439,22 @@ pub struct DriveFeedback {
     pub online: u8,
     /// [`Direction`] code actually running.
     pub direction: u8,
-    pub _reserved: [u8; 4],
+    /// The drive's comm-loss protection ([`protection`] codes): a drive whose
+    /// protection could not be written and read back is never given a run command.
+    pub protection: u8,
+    pub _reserved: [u8; 3],
+}
+
+/// [`DriveFeedback::protection`] codes.
+pub mod protection {
+    /// No comm-loss register configured for this drive.
+    pub const NOT_CONFIGURED: u8 = 0;
+    /// Being written / read back; no run command yet.
+    pub const PENDING: u8 = 1;
+    /// Written and read back: the drive may run.
+    pub const VERIFIED: u8 = 2;
+    /// Refused or read back wrong: the drive is never run.
+    pub const FAILED: u8 = 3;
 }
 
 /// Feedback of all VFDs of one drive bus.
@@ -447,7 +462,7 @@ pub struct DriveFeedback {
 /// Service: [`crate::names::Names::drive_status`]. Entries `0..count` are valid.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.DriveStatus.v1")]
+#[type_name("fieldctl.DriveStatus.v2")]
 pub struct DriveStatus {
     pub seq: u64,
     pub publish_mono_ns: u64,
@@ -920,7 +935,7 @@ mod layout {
         check::<RtkSample>("fieldctl.RtkSample.v2", 88);
         check::<ImuSample>("fieldctl.ImuSample.v1", 72);
         check::<DriveCommand>("fieldctl.DriveCommand.v1", 32 + 16 * 16);
-        check::<DriveStatus>("fieldctl.DriveStatus.v1", 24 + 16 * 48);
+        check::<DriveStatus>("fieldctl.DriveStatus.v2", 24 + 16 * 48);
         check::<SteeringCommand>("fieldctl.SteeringCommand.v1", 32 + 4 * 16);
         check::<SteeringStatus>("fieldctl.SteeringStatus.v1", 16 + 4 * 32);
         check::<PumpCommand>("fieldctl.PumpCommand.v1", 40);

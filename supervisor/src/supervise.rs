@@ -1214,9 +1214,19 @@ impl Supervisor {
                 for f in s.active() {
                     let drive = format!("{label}#{}", f.drive_id);
                     self.monitor.drive_fault(&drive, f.fault_code as u32);
+                    let unprotected = f.protection == fieldctl_ipc::msg::protection::FAILED;
                     self.monitor.set_pending(
                         &drive,
-                        (f.online == 0).then(|| format!("drive {drive} offline")),
+                        if f.online == 0 {
+                            Some(format!("drive {drive} offline"))
+                        } else if unprotected {
+                            Some(format!(
+                                "drive {drive}: its comm-loss protection could not be written \
+                                 and read back, so the vfd-bridge never runs it"
+                            ))
+                        } else {
+                            None
+                        },
                     );
                     if running
                         && let Some(lat) =

@@ -1175,6 +1175,12 @@ impl VfdBus {
         };
         for (dst, s) in st.drives.iter_mut().zip(&self.slots) {
             *dst = s.fb;
+            dst.protection = match s.protection {
+                Protection::NotConfigured => fieldctl_ipc::msg::protection::NOT_CONFIGURED,
+                Protection::Pending => fieldctl_ipc::msg::protection::PENDING,
+                Protection::Verified => fieldctl_ipc::msg::protection::VERIFIED,
+                Protection::Failed => fieldctl_ipc::msg::protection::FAILED,
+            };
         }
         st
     }
@@ -1969,6 +1975,15 @@ mod tests {
         assert_eq!(rig.bus.counters().protection_failures, 1);
         assert!(rig.bus.any_protection_failed());
         assert_eq!(rig.bus.protection().nth(1).unwrap().2, Protection::Failed);
+        // and the drive status says so (DriveStatus.v2); drive 1 has none configured
+        let st = rig.bus.status(rig.now);
+        assert_eq!(
+            [st.drives[0].protection, st.drives[1].protection],
+            [
+                fieldctl_ipc::msg::protection::NOT_CONFIGURED,
+                fieldctl_ipc::msg::protection::FAILED
+            ]
+        );
     }
 
     /// A setpoint above `max_hz` stops that drive and is counted once per command
