@@ -29,7 +29,7 @@ pub enum Cause {
     RtkFixLost { input: String, lost_ms: u32 },
     /// A sub-tower's sync error beyond the field limit.
     SyncError { tower: u32, error_mm: i32 },
-    /// An RTK bridge delivers less than its configured share of the receiver's
+    /// A sensor bridge (rtk, imu) delivers less than its share of the device's
     /// messages (heartbeat `STALE_INPUT`): its input counts as stale.
     LowDelivery { input: String },
     /// A sub-tower's sync error predicted at standstill (the kernel's standstill guard:
@@ -115,7 +115,7 @@ impl fmt::Display for Cause {
             }
             Cause::LowDelivery { input } => write!(
                 f,
-                "input {input} stale: its bridge delivers less than health.min_delivery_pct of the receiver's messages"
+                "input {input} stale: its bridge delivers less than its minimum share of the device's messages"
             ),
             Cause::SyncAtStandstill {
                 tower,

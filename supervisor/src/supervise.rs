@@ -1085,9 +1085,11 @@ impl Supervisor {
                             ));
                         }
                         self.monitor.set_intrusion(&key, forged);
-                        // An RTK bridge delivering less than its configured share of
-                        // the receiver's messages: its input counts as stale.
-                        if let Some(DataTopic::Rtk(_)) = &self.procs[i].spec.data {
+                        // A sensor bridge delivering less than its share of the
+                        // device's messages: its input counts as stale.
+                        if let Some(DataTopic::Rtk(_) | DataTopic::Imu(_)) =
+                            &self.procs[i].spec.data
+                        {
                             let label = self.procs[i]
                                 .spec
                                 .data

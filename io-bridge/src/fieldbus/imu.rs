@@ -17,6 +17,9 @@ use super::modbus::{Link as MbLink, MAX_FRAME, Master, RtuTiming};
 use super::process::{BridgeError, Heartbeater};
 use super::vfd_config::{ConfigError, validate_time_scale};
 use super::wt901;
+
+/// Share of answered polls below which the imu-bridge says `STALE_INPUT`.
+const IMU_MIN_DELIVERY: f64 = 0.8;
 use crate::transport::{self, RawTransport, ReadOutcome, TransportSpec};
 
 /// The `imu-bridge` config as written.
@@ -232,6 +235,12 @@ pub fn run(cfg: &ImuConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
         }
         if failing.degraded {
             h |= health::DROPPING_INPUT;
+        }
+        // Fewer than 80 % of the polls answered: the attitude the kernel gets is not
+        // one the safety chain can rely on (the supervisor stops on it).
+        if failing.dropped >= crate::health::DROP_MIN && 1.0 - failing.fraction() < IMU_MIN_DELIVERY
+        {
+            h |= health::STALE_INPUT;
         }
         hb.tick(h, false);
     }
