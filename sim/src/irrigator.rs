@@ -20,7 +20,7 @@ use crate::law::{self, LawError, Obs};
 use crate::models::{Link, RtkFix, RtkReceiver, SlipProcess, Stream, VfdRamp, stream};
 use crate::record::{Progress, Recorder, Sinks};
 use crate::report::{IrrigatorReport, Stats, TimeRow, write_irrigator_row};
-use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant, SafeStop};
+use crate::scenario::{FixKind, IrrigatorScenario, IrrigatorVariant, Patch, SafeStop, Stuck};
 
 /// True state of one tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,6 +51,10 @@ pub struct IrrigatorPlant {
     /// Each drive's map (`IrrigatorScenario::drive_maps`): the VFD cannot exceed its
     /// `max_hz`.
     maps: Vec<rt_core::drive::DriveMap>,
+    /// The field's soft patches (speed factors by tower and along-track range).
+    patches: Vec<Patch>,
+    /// Drives that get stuck, and when (machine time, s).
+    stuck_at: Vec<Stuck>,
 }
 
 impl IrrigatorPlant {
@@ -86,6 +90,8 @@ impl IrrigatorPlant {
             wheel_speed: vec![0.0; drives],
             stuck: vec![false; drives],
             maps: law::drive_maps(sc),
+            patches: sc.patches.clone(),
+            stuck_at: sc.stuck.clone(),
         }
     }
 
@@ -102,8 +108,28 @@ impl IrrigatorPlant {
         out
     }
 
-    /// Advance by `dt`; `patch(drive, x_along)` gives the soft-patch speed factor.
-    pub fn step(&mut self, dt: f64, patch: impl Fn(usize, f64) -> f64) {
+    /// Advance from `t - dt` to `t` (machine time, s) with the field's disturbances:
+    /// the stuck drives whose time has come stop for good (a stuck main tower stops
+    /// both its drives), and each drive's ground speed takes the soft patches under
+    /// its tower. The simulation and the field mode step the same plant this way.
+    pub fn step(&mut self, t: f64, dt: f64) {
+        for s in &self.stuck_at {
+            if t >= s.at_s {
+                if s.tower == 0 {
+                    self.stuck[0] = true;
+                    self.stuck[1] = true;
+                } else {
+                    self.stuck[s.tower + 1] = true;
+                }
+            }
+        }
+        let patches = &self.patches;
+        let patch = |tower: usize, x: f64| {
+            patches
+                .iter()
+                .filter(|p| p.tower == tower && x >= p.from_m && x < p.to_m)
+                .fold(1.0, |f, p| f * p.speed_factor)
+        };
         let poses = self.poses();
         for k in 0..self.vfd.len() {
             self.vfd[k].step(dt);
@@ -259,23 +285,7 @@ pub fn run_with(
                 }
             }
         }
-        for s in &sc.stuck {
-            if t >= s.at_s {
-                if s.tower == 0 {
-                    plant.stuck[0] = true;
-                    plant.stuck[1] = true;
-                } else {
-                    plant.stuck[s.tower + 1] = true;
-                }
-            }
-        }
-        let patches = &sc.patches;
-        plant.step(dt, |tower, x| {
-            patches
-                .iter()
-                .filter(|p| p.tower == tower && x >= p.from_m && x < p.to_m)
-                .fold(1.0, |f, p| f * p.speed_factor)
-        });
+        plant.step(t, dt);
         let poses = plant.poses();
         for i in 0..towers {
             let p = poses[i];

@@ -445,14 +445,11 @@ pub struct DriveRamp {
     pub quick_s: Option<f64>,
 }
 
-/// The deceleration every drive is given on a safe stop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SafeStop {
-    /// The normal ramp-down (`decel_time_s`): it meets the field limit at this speed.
-    Ramp,
-    /// The VFD quick stop (`quick_stop_time_s`): the ramp cannot meet the limit.
-    Quick,
-}
+/// The deceleration every drive is given on a safe stop: the ramp-down
+/// (`decel_time_s`) where it meets the field limit at this speed, else the VFD quick
+/// stop (`quick_stop_time_s`). The control core's kind, so the simulator and the
+/// kernel check a stop the same way.
+pub use rt_core::machine::standstill::StopKind as SafeStop;
 
 impl DriveRamp {
     /// Deceleration of a safe stop of this kind, Hz/s.
@@ -1231,55 +1228,46 @@ impl StopCheck {
         self.rtk_period_s + self.sensor_max_s + STOP_SPEED_TAU_S
     }
 
-    /// Speed the check assumes for a stop of `kind`: the set speed for the quick stop,
-    /// × [`RAMP_SPEED_HEADROOM`](rt_core::machine::standstill::RAMP_SPEED_HEADROOM) for
-    /// the ramp-down (a law catching up drives a tower faster than the set speed).
-    fn headroom(kind: SafeStop) -> f64 {
-        match kind {
-            SafeStop::Ramp => rt_core::machine::standstill::RAMP_SPEED_HEADROOM,
-            SafeStop::Quick => 1.0,
-        }
+    /// The check of a stop of `kind` on the simulated drive (one map for every
+    /// drive, the reference machine's).
+    pub fn assess(&self, kind: SafeStop) -> rt_core::machine::standstill::Assessment {
+        rt_core::machine::standstill::assess(
+            self.speed_mps,
+            kind,
+            self.detect_s(),
+            [(self.model(kind), crate::law::drive_map())],
+        )
     }
 
     /// Worst-case true |sync| at standstill for a stop of `kind`, m.
     pub fn worst_case(&self, kind: SafeStop) -> f64 {
-        let m = self.model(kind);
-        let map = crate::law::drive_map();
-        rt_core::machine::standstill::worst_case(
-            &m,
-            &map,
-            self.speed_mps * Self::headroom(kind),
-            self.detect_s(),
-        )
+        self.assess(kind).worst_case_m
     }
 
     /// The ramp if it meets the limit, else the quick stop if configured and it does;
     /// else an error naming the keys and the fastest speed each stop allows.
     pub fn choose(&self) -> Result<SafeStop, ScenarioError> {
-        let budget = self.field_limit_m - self.stop_margin_m;
-        if self.worst_case(SafeStop::Ramp) <= budget {
+        let ramp = self.assess(SafeStop::Ramp);
+        let quick = self.drive.quick_s.map(|_| self.assess(SafeStop::Quick));
+        if ramp.fits() {
             return Ok(SafeStop::Ramp);
         }
-        if self.drive.quick_s.is_some() && self.worst_case(SafeStop::Quick) <= budget {
+        if quick.is_some_and(|q| q.fits()) {
             return Ok(SafeStop::Quick);
         }
-        let map = crate::law::drive_map();
-        let vmax = |k| {
-            rt_core::machine::standstill::max_speed(&self.model(k), &map, self.detect_s()) * 60.0
-                / Self::headroom(k)
-        };
+        let vmax = |a: rt_core::machine::standstill::Assessment| a.max_set_speed_mps * 60.0;
         let mut allowed = format!(
             "with decel_time_s = {} s at most {:.2} m/min",
             self.drive.decel_s,
-            vmax(SafeStop::Ramp)
+            vmax(ramp)
         );
-        match self.drive.quick_s {
-            Some(q) => {
+        match self.drive.quick_s.zip(quick) {
+            Some((q, quick)) => {
                 let _ = std::fmt::Write::write_fmt(
                     &mut allowed,
                     format_args!(
                         ", with quick_stop_time_s = {q} s at most {:.2} m/min",
-                        vmax(SafeStop::Quick)
+                        vmax(quick)
                     ),
                 );
             }
@@ -1288,12 +1276,10 @@ impl StopCheck {
         Err(ScenarioError::StopTooLong {
             keys: "irrigator.run.speed_m_per_min × irrigator.drive.decel_time_s / quick_stop_time_s (irrigator.drive.ramp_base_hz, irrigator.controller.field_limit_m, stop_margin_m, irrigator.link.*)".to_string(),
             speed_m_per_min: self.speed_mps * 60.0,
-            worst_case_m: self.worst_case(SafeStop::Ramp).min(if self.drive.quick_s.is_some() {
-                self.worst_case(SafeStop::Quick)
-            } else {
-                f64::INFINITY
-            }),
-            budget_m: budget,
+            worst_case_m: ramp
+                .worst_case_m
+                .min(quick.map_or(f64::INFINITY, |q| q.worst_case_m)),
+            budget_m: ramp.budget_m,
             allowed,
         })
     }

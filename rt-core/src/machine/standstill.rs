@@ -137,6 +137,75 @@ impl StandstillModel {
 /// second whatever its speed.
 pub const RAMP_SPEED_HEADROOM: f64 = 1.5;
 
+/// The deceleration the drives are given on a safe stop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopKind {
+    /// The normal ramp-down (the VFD's `decel_time_s`).
+    Ramp,
+    /// The VFD's quick stop (`quick_stop_time_s`), for where the ramp cannot meet the
+    /// field limit.
+    Quick,
+}
+
+impl StopKind {
+    /// Factor on the set speed the configuration check assumes for a stop of this
+    /// kind: [`RAMP_SPEED_HEADROOM`] for the ramp-down (a tower catching up runs
+    /// faster than the set speed and coasts from there), 1 for the quick stop (it
+    /// stops a tower within about a second whatever its speed).
+    pub fn headroom(self) -> f64 {
+        match self {
+            StopKind::Ramp => RAMP_SPEED_HEADROOM,
+            StopKind::Quick => 1.0,
+        }
+    }
+}
+
+/// The configuration check of the standstill guard over every drive of a machine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Assessment {
+    /// Worst-case true |sync| at standstill over the drives, m.
+    pub worst_case_m: f64,
+    /// limit − margin, m.
+    pub budget_m: f64,
+    /// Fastest set speed whose worst case fits the budget on every drive, m/s.
+    pub max_set_speed_mps: f64,
+}
+
+impl Assessment {
+    /// The configuration meets the limit.
+    pub fn fits(&self) -> bool {
+        self.worst_case_m <= self.budget_m
+    }
+}
+
+/// A neighbour stuck while the machine runs at `set_speed_mps`, detected `detect_s`
+/// after it stalled, stopped with a stop of `kind`: the worst case over `drives`
+/// (each drive's standstill model and validated map), from set speed ×
+/// [`StopKind::headroom`]. The kernel's and the simulator's configuration checks
+/// both decide with this; they differ only in the detection time and the models.
+pub fn assess(
+    set_speed_mps: f64,
+    kind: StopKind,
+    detect_s: f64,
+    drives: impl IntoIterator<Item = (StandstillModel, DriveMap)>,
+) -> Assessment {
+    let headroom = kind.headroom();
+    let v = libm::fabs(set_speed_mps) * headroom;
+    let mut out = Assessment {
+        worst_case_m: 0.0,
+        budget_m: f64::INFINITY,
+        max_set_speed_mps: f64::INFINITY,
+    };
+    for (model, map) in drives {
+        out.budget_m = out.budget_m.min(model.limit_m - model.margin_m);
+        out.worst_case_m = out.worst_case_m.max(worst_case(&model, &map, v, detect_s));
+        out.max_set_speed_mps = out
+            .max_set_speed_mps
+            .min(max_speed(&model, &map, detect_s) / headroom);
+    }
+    out
+}
+
 /// Worst-case sync error at standstill for a neighbour stuck while the other tower runs
 /// at `v` m/s (set speed × headroom), detected `detect_s` after it stalled:
 /// v · (detect_s + stop_delay_s + t_stop(v) / 2), m. The configuration is acceptable
@@ -471,6 +540,32 @@ impl StandstillGuard {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn assessment_checks_the_ramp_from_the_headroom_and_takes_the_worst_drive() {
+        // 10 s ramp from 50 Hz, 1 s quick stop; the second drive decelerates slower
+        let ramp = StandstillModel::field(5.0);
+        let slow = StandstillModel::field(2.5);
+        let quick = StandstillModel::field(50.0);
+        let map = ramp.validate().unwrap();
+        let (v, detect) = (0.02, 3.5);
+        let a = assess(v, StopKind::Ramp, detect, [(ramp, map), (slow, map)]);
+        let expect = worst_case(&slow, &map, v * RAMP_SPEED_HEADROOM, detect);
+        assert_eq!(
+            a.worst_case_m, expect,
+            "the slower drive at 1.5 x set speed"
+        );
+        assert!(a.worst_case_m > worst_case(&ramp, &map, v * RAMP_SPEED_HEADROOM, detect));
+        assert_eq!(a.budget_m, 0.30 - 0.08);
+        // the speed it allows fits, a little more does not
+        let at = |s| assess(s, StopKind::Ramp, detect, [(ramp, map), (slow, map)]);
+        assert!(at(a.max_set_speed_mps * 0.999).fits());
+        assert!(!at(a.max_set_speed_mps * 1.01).fits());
+        // the quick stop is checked at the set speed itself
+        let q = assess(v, StopKind::Quick, detect, [(quick, map)]);
+        assert_eq!(q.worst_case_m, worst_case(&quick, &map, v, detect));
+        assert!(q.max_set_speed_mps > a.max_set_speed_mps);
+    }
 
     #[test]
     fn speed_estimate_recovers_a_line() {

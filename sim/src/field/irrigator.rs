@@ -306,7 +306,6 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
     let mut output = Vec::with_capacity(4096);
     let mut fds = Vec::new();
     let mut epoch_buf = vec![0u8; MAX_EPOCH_BYTES];
-    let patches = &irr.patches;
     let mut next_progress = Instant::now() + Duration::from_secs(10);
 
     let start = clock.start;
@@ -359,22 +358,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
                 }
             }
         }
-        for s in &irr.stuck {
-            if t >= s.at_s {
-                if s.tower == 0 {
-                    plant.stuck[0] = true;
-                    plant.stuck[1] = true;
-                } else {
-                    plant.stuck[s.tower + 1] = true;
-                }
-            }
-        }
-        plant.step(dt, |tower, x| {
-            patches
-                .iter()
-                .filter(|p| p.tower == tower && x >= p.from_m && x < p.to_m)
-                .fold(1.0, |f, p| f * p.speed_factor)
-        });
+        plant.step(t, dt);
         let poses = plant.poses();
 
         for tw in &mut towers {
