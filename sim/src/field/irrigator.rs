@@ -5,11 +5,11 @@
 //! plant's own ramp is disabled (zero ramp time): the ramp lives in the emulated drives,
 //! and the plant integrates the drives' actual output frequency.
 
-use super::config::{EndpointSpec, FieldConfig, RtkSpec};
+use super::config::{FieldConfig, RtkSpec};
 use super::endpoint::Endpoint;
 use super::{
-    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, outage_end, prepare_run,
-    resolve, write_atomic,
+    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, open_endpoint, outage_end,
+    prepare_run, write_atomic,
 };
 use crate::irrigator::{IrrigatorPlant, IrrigatorRunInfo, TowerPose};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
@@ -22,6 +22,7 @@ use io_bridge::gnss::emulator::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Tr
 use rt_core::geodesy::{Enu, EnuFrame, NavFrame, true_deg_from_enu_heading, wrap_pi};
 use serde_json::json;
 use std::fmt::Write as _;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// Figures of the field itself (not of the controller).
@@ -183,92 +184,8 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
     let mut plant = IrrigatorPlant::new(&plant_sc, seed);
     let n_towers = irr.sub_towers + 1;
 
-    let open = |what: &str, ep: &EndpointSpec| -> Result<Endpoint, FieldError> {
-        Ok(match ep {
-            EndpointSpec::Pty(p) => Endpoint::pty(what, &resolve(&run_dir, p))?,
-            EndpointSpec::Tcp(a) => Endpoint::tcp(what, a)?,
-        })
-    };
-
-    let mut towers = Vec::new();
-    for spec in &cfg.rtk {
-        let i = spec.tower;
-        let endpoint = open(&format!("rtk{i}"), &spec.endpoint)?;
-        let rx = RtkReceiver::new(
-            cfg.rtk_period_s.unwrap_or(irr.rtk.period_s),
-            irr.rtk.position_sigma_m,
-            irr.rtk.float_sigma_m,
-            irr.rtk.heading_sigma_rad,
-            irr.outages
-                .iter()
-                .filter(|o| o.tower == i)
-                .copied()
-                .collect(),
-            Stream::new(seed, stream::RTK + i as u64),
-        );
-        let emu = RtkEmulator::new(EmulatorConfig {
-            outputs: spec.outputs,
-            talker: spec.talker,
-            heading_log: spec.heading_log,
-            attitude_sentence: spec.attitude_sentence,
-            baseline_m: irr.antenna_baseline_m,
-            ..EmulatorConfig::default()
-        });
-        let (lo, hi) = cfg
-            .sensor_delay_s
-            .unwrap_or((irr.link.sensor_min_s, irr.link.sensor_max_s));
-        let link = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK + i as u64));
-        towers.push(Tower {
-            spec: spec.clone(),
-            endpoint,
-            rx,
-            emu,
-            link,
-            delay: cfg.sensor_link_delay,
-            last_nofix_t: f64::NEG_INFINITY,
-            epochs: 0,
-        });
-    }
-
-    let mut vfd = match &cfg.vfd {
-        None => None,
-        Some(v) => {
-            let endpoint = open("vfd", &v.endpoint)?;
-            let to_max = v.map.max_hz as f64 / irr.drive.base_hz;
-            let params = v
-                .drives
-                .iter()
-                .map(|&(_, slave)| VfdParams {
-                    slave,
-                    map: v.map,
-                    accel_s: (irr.drive.accel_s * to_max) as f32,
-                    decel_s: (irr.drive.decel_s * to_max) as f32,
-                    quick_s: irr.drive.quick_s.map(|q| (q * to_max) as f32),
-                })
-                .collect();
-            // Stream framing (length + CRC): the bus runs on machine time, in which the
-            // wall-clock gaps a 3.5-character silence is made of mean nothing.
-            let mut bus = VfdSlave::new(params, None);
-            if let (Some(t), Some(reg)) = (v.comm_loss_timeout_s, v.map.comm_timeout_reg) {
-                // Preset the drives' own comm-loss parameter, as set on the keypad.
-                let value = (t / v.map.comm_timeout_lsb_s as f64).round() as u16;
-                let mut frame = [0u8; MAX_FRAME];
-                let mut scratch = Vec::new();
-                for &(_, slave) in &v.drives {
-                    let req = Request::WriteSingle {
-                        slave,
-                        addr: reg,
-                        value,
-                    };
-                    if let Ok(n) = req.encode(&mut frame) {
-                        bus.on_bytes(&frame[..n], 0, &mut scratch);
-                    }
-                }
-                bus.stats = Default::default();
-            }
-            Some((endpoint, bus, v.drives.clone()))
-        }
-    };
+    let mut towers = open_towers(cfg, irr, &run_dir, seed)?;
+    let mut vfd = open_vfd(cfg, irr, &run_dir)?;
 
     // Every endpoint exists: announce them.
     let mut ready = String::new();
@@ -529,6 +446,105 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         report,
         summary,
         series,
+    })
+}
+
+/// One emulated receiver per configured tower, each behind its endpoint and sensor link.
+fn open_towers(
+    cfg: &FieldConfig,
+    irr: &IrrigatorScenario,
+    run_dir: &Path,
+    seed: u64,
+) -> Result<Vec<Tower>, FieldError> {
+    let mut towers = Vec::new();
+    for spec in &cfg.rtk {
+        let i = spec.tower;
+        let endpoint = open_endpoint(run_dir, &format!("rtk{i}"), &spec.endpoint)?;
+        let rx = RtkReceiver::new(
+            cfg.rtk_period_s.unwrap_or(irr.rtk.period_s),
+            irr.rtk.position_sigma_m,
+            irr.rtk.float_sigma_m,
+            irr.rtk.heading_sigma_rad,
+            irr.outages
+                .iter()
+                .filter(|o| o.tower == i)
+                .copied()
+                .collect(),
+            Stream::new(seed, stream::RTK + i as u64),
+        );
+        let emu = RtkEmulator::new(EmulatorConfig {
+            outputs: spec.outputs,
+            talker: spec.talker,
+            heading_log: spec.heading_log,
+            attitude_sentence: spec.attitude_sentence,
+            baseline_m: irr.antenna_baseline_m,
+            ..EmulatorConfig::default()
+        });
+        let (lo, hi) = cfg
+            .sensor_delay_s
+            .unwrap_or((irr.link.sensor_min_s, irr.link.sensor_max_s));
+        let link = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK + i as u64));
+        towers.push(Tower {
+            spec: spec.clone(),
+            endpoint,
+            rx,
+            emu,
+            link,
+            delay: cfg.sensor_link_delay,
+            last_nofix_t: f64::NEG_INFINITY,
+            epochs: 0,
+        });
+    }
+
+    Ok(towers)
+}
+
+/// The emulated VFD bus, if the field has one: its endpoint, the drives' slaves, and
+/// the (drive id, slave) pairs.
+#[allow(clippy::type_complexity)]
+fn open_vfd(
+    cfg: &FieldConfig,
+    irr: &IrrigatorScenario,
+    run_dir: &Path,
+) -> Result<Option<(Endpoint, VfdSlave, Vec<(usize, u8)>)>, FieldError> {
+    Ok(match &cfg.vfd {
+        None => None,
+        Some(v) => {
+            let endpoint = open_endpoint(run_dir, "vfd", &v.endpoint)?;
+            let to_max = v.map.max_hz as f64 / irr.drive.base_hz;
+            let params = v
+                .drives
+                .iter()
+                .map(|&(_, slave)| VfdParams {
+                    slave,
+                    map: v.map,
+                    accel_s: (irr.drive.accel_s * to_max) as f32,
+                    decel_s: (irr.drive.decel_s * to_max) as f32,
+                    quick_s: irr.drive.quick_s.map(|q| (q * to_max) as f32),
+                })
+                .collect();
+            // Stream framing (length + CRC): the bus runs on machine time, in which the
+            // wall-clock gaps a 3.5-character silence is made of mean nothing.
+            let mut bus = VfdSlave::new(params, None);
+            if let (Some(t), Some(reg)) = (v.comm_loss_timeout_s, v.map.comm_timeout_reg) {
+                // Preset the drives' own comm-loss parameter, as set on the keypad.
+                let value = (t / v.map.comm_timeout_lsb_s as f64).round() as u16;
+                let mut frame = [0u8; MAX_FRAME];
+                let mut scratch = Vec::new();
+                for &(_, slave) in &v.drives {
+                    let req = Request::WriteSingle {
+                        slave,
+                        addr: reg,
+                        value,
+                    };
+                    if let Ok(n) = req.encode(&mut frame) {
+                        bus.on_bytes(&frame[..n], 0, &mut scratch);
+                    }
+                }
+                bus.stats = Default::default();
+            }
+            Some((endpoint, bus, v.drives.clone()))
+        }
     })
 }
 

@@ -352,3 +352,15 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<Outcome, FieldErr
         }
     }
 }
+
+/// Opens the endpoint of one device (a pty under the run directory or a TCP listener).
+pub(crate) fn open_endpoint(
+    run_dir: &Path,
+    what: &str,
+    ep: &config::EndpointSpec,
+) -> Result<endpoint::Endpoint, FieldError> {
+    Ok(match ep {
+        config::EndpointSpec::Pty(p) => endpoint::Endpoint::pty(what, &resolve(run_dir, p))?,
+        config::EndpointSpec::Tcp(a) => endpoint::Endpoint::tcp(what, a)?,
+    })
+}

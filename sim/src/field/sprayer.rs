@@ -15,11 +15,10 @@
 //! (-180..180, as `ImuSample::yaw_deg` expects) plus the scenario's heading noise, and
 //! the yaw rate.
 
-use super::config::{EndpointSpec, FieldConfig};
-use super::endpoint::Endpoint;
+use super::config::FieldConfig;
 use super::{
-    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, outage_end, prepare_run,
-    resolve, write_atomic,
+    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, open_endpoint, outage_end,
+    prepare_run, write_atomic,
 };
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{Stats, paper_sprayer};
@@ -363,12 +362,7 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
     let mut plant =
         SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Plant(e.to_string()))?;
 
-    let open = |what: &str, ep: &EndpointSpec| -> Result<Endpoint, FieldError> {
-        Ok(match ep {
-            EndpointSpec::Pty(p) => Endpoint::pty(what, &resolve(&run_dir, p))?,
-            EndpointSpec::Tcp(a) => Endpoint::tcp(what, a)?,
-        })
-    };
+    let open = |what: &str, ep| open_endpoint(&run_dir, what, ep);
     let mut rtk = match cfg.rtk.first() {
         None => None,
         Some(spec) => {
