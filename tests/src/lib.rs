@@ -7,7 +7,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use supervisor::control::{self, Reply, Request, Status};
+use supervisor::control::{self, Reply, Request, Status, SwapReport};
 
 /// The profile directory the test executables live in (`target/<profile>`).
 pub fn profile_dir() -> PathBuf {
@@ -110,6 +110,26 @@ impl Stack {
 
     pub fn request(&self, req: &Request) -> Result<Reply, control::ControlError> {
         control::request(&self.socket, req, Duration::from_secs(30))
+    }
+
+    /// Hot-swaps `bridge` (its own executable) and returns the report, which must say
+    /// the swap succeeded; `i` numbers the swap in the panic message.
+    pub fn swap_ok(&self, bridge: &str, i: usize) -> SwapReport {
+        let r = self
+            .request(&Request::Swap {
+                bridge: bridge.into(),
+                exec: None,
+            })
+            .expect("swap request");
+        let Reply::Swap(r) = r else {
+            panic!("swap {i}: {r:?}\n{}", self.output())
+        };
+        assert!(
+            r.ok,
+            "swap {i} of {bridge} failed: {r:?}\n{}",
+            self.output()
+        );
+        r
     }
 
     pub fn status(&self) -> Status {

@@ -123,20 +123,7 @@ fn real_stack_repeated_hot_swaps_without_false_stop() {
     let t_swaps = Instant::now();
     for i in 0..20 {
         let bridge = order[i % order.len()];
-        let r = stack
-            .request(&Request::Swap {
-                bridge: bridge.into(),
-                exec: None,
-            })
-            .expect("swap request");
-        let Reply::Swap(r) = r else {
-            panic!("swap {i}: {r:?}\n{}", stack.output())
-        };
-        assert!(
-            r.ok,
-            "swap {i} of {bridge} failed: {r:?}\n{}",
-            stack.output()
-        );
+        let r = stack.swap_ok(bridge, i);
         let gap = r.gap_ms.expect("gap");
         let limit = limit_ms(bridge);
         assert!(

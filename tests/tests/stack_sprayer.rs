@@ -222,20 +222,7 @@ fn real_sprayer_stack_hot_swaps_the_steering_bridge_without_a_stop() {
     let kinds = ["steer", "imu", "rtk0"];
     for i in 0..SWAPS * kinds.len() {
         let bridge = kinds[i % kinds.len()];
-        let r = stack
-            .request(&Request::Swap {
-                bridge: bridge.into(),
-                exec: None,
-            })
-            .expect("swap request");
-        let Reply::Swap(r) = r else {
-            panic!("swap {i}: {r:?}\n{}", stack.output())
-        };
-        assert!(
-            r.ok,
-            "swap {i} of {bridge} failed: {r:?}\n{}",
-            stack.output()
-        );
+        let r = stack.swap_ok(bridge, i);
         let gap = r.gap_ms.expect("gap");
         // steering: the kernel's 1000 ms actuator-status limit; sensors: the budget
         let limit = if bridge == "steer" { 1000.0 } else { 440.0 };

@@ -177,20 +177,7 @@ fn repeated_hot_swaps_have_no_false_stop_and_no_gap_over_budget() {
     let mut gaps = Vec::new();
     for i in 0..24 {
         let bridge = if i % 2 == 0 { "rtk0" } else { "vfd" };
-        let r = stack
-            .request(&Request::Swap {
-                bridge: bridge.into(),
-                exec: None,
-            })
-            .expect("swap request");
-        let Reply::Swap(r) = r else {
-            panic!("swap {i}: {r:?}\n{}", stack.output())
-        };
-        assert!(
-            r.ok,
-            "swap {i} of {bridge} failed: {r:?}\n{}",
-            stack.output()
-        );
+        let r = stack.swap_ok(bridge, i);
         let gap = r.gap_ms.expect("data bridge has a gap figure");
         assert!(
             gap <= BUDGET_MS,
