@@ -495,58 +495,7 @@ impl RawField {
                 Some((lo / 1e3, hi / 1e3))
             }
         };
-        let mut faults = Vec::new();
-        for (i, raw) in self.fault.iter().enumerate() {
-            let key = |k: &str| format!("fault[{i}].{k}");
-            let at_s = range(&key("at_s"), raw.at_s, 0.0, 1e6)?;
-            let tower = match raw.tower {
-                None => None,
-                Some(t) => Some(range(&key("tower"), t as f64, 0.0, 7.0)? as usize),
-            };
-            let duration = |required: bool| -> Result<f64, FieldConfigError> {
-                match raw.duration_s {
-                    Some(d) => range(&key("duration_s"), d, 0.001, 1e6),
-                    None if required => Err(invalid(&key("duration_s"), "missing for an outage")),
-                    None => Ok(f64::INFINITY),
-                }
-            };
-            let duration_s = duration(raw.kind == "outage")?;
-            let kind = match raw.kind.as_str() {
-                "outage" => FaultKind::Outage,
-                "delay" => FaultKind::Delay {
-                    delay_s: range(
-                        &key("delay_ms"),
-                        raw.delay_ms
-                            .ok_or_else(|| invalid(&key("delay_ms"), "missing for a delay"))?,
-                        0.0,
-                        60_000.0,
-                    )? / 1e3,
-                },
-                "clock-step" => FaultKind::ClockStep {
-                    step_ms: range(
-                        &key("step_ms"),
-                        raw.step_ms
-                            .ok_or_else(|| invalid(&key("step_ms"), "missing for a clock-step"))?,
-                        -86_400_000.0,
-                        86_400_000.0,
-                    )?,
-                },
-                other => {
-                    return Err(invalid(
-                        &key("kind"),
-                        format!(
-                            "unknown fault {other:?}, allowed \"outage\", \"delay\" or \"clock-step\""
-                        ),
-                    ));
-                }
-            };
-            faults.push(LinkFault {
-                tower,
-                at_s,
-                duration_s,
-                kind,
-            });
-        }
+        let faults = validate_faults(&self.fault)?;
 
         let s = &self.site;
         let lla = |key: &str, lat: f64, lon: f64, h: f64| -> Result<Lla, FieldConfigError> {
@@ -560,198 +509,13 @@ impl RawField {
         rt_core::geodesy::NavFrame::from_lla(site_a, site_b)
             .map_err(|e| invalid("site", format!("path A -> B: {e}")))?;
 
-        let (towers, drives, law) = match &scenario.machine {
-            Machine::Irrigator(irr) => {
-                if self.steer.is_some() || self.imu.is_some() {
-                    return Err(invalid(
-                        if self.steer.is_some() { "steer" } else { "imu" },
-                        "only a sprayer field has steering and an IMU",
-                    ));
-                }
-                let law = match f.law.as_deref() {
-                    None => "paper",
-                    Some(s) => IrrigatorVariant::parse("field.law", s)
-                        .map_err(|_| {
-                            invalid("field.law", format!("`{s}` is not one of paper, improved"))
-                        })?
-                        .as_str(),
-                };
-                (irr.sub_towers + 1, irr.sub_towers + 2, law.to_string())
-            }
-            Machine::Sprayer(_) => {
-                if self.vfd.is_some() {
-                    return Err(invalid("vfd", "a sprayer field has no VFD bus"));
-                }
-                let law = match f.law.as_deref() {
-                    None | Some("neuron") => "neuron",
-                    Some("pid") => "pid",
-                    Some(s) => {
-                        return Err(invalid(
-                            "field.law",
-                            format!("`{s}` is not one of pid, neuron"),
-                        ));
-                    }
-                };
-                (1, 0, law.to_string())
-            }
-        };
+        let (towers, drives, law) = self.machine(&scenario)?;
 
-        let mut rtk = Vec::new();
-        let mut seen = vec![false; towers];
-        for (k, r) in self.rtk.iter().enumerate() {
-            let key = format!("rtk[{k}]");
-            if r.tower as usize >= towers {
-                return Err(FieldConfigError::Range {
-                    key: format!("{key}.tower"),
-                    value: r.tower.to_string(),
-                    allowed: format!("0 ..= {} (the scenario's towers)", towers - 1),
-                });
-            }
-            let tower = r.tower as usize;
-            if std::mem::replace(&mut seen[tower], true) {
-                return Err(invalid(
-                    &format!("{key}.tower"),
-                    format!("tower {tower} listed twice"),
-                ));
-            }
-            let endpoint = endpoint(&key, &r.pty, &r.tcp)?;
-            let names = r
-                .messages
-                .clone()
-                .unwrap_or_else(|| vec!["gga".into(), "hdt".into()]);
-            if names.is_empty() {
-                return Err(invalid(&format!("{key}.messages"), "must not be empty"));
-            }
-            let mut outputs = 0u16;
-            let mut heading_log = HeadingLog::UniHeading;
-            let mut attitude_sentence = AttitudeSentence::Hpr;
-            for m in &names {
-                let bit = MESSAGE_NAMES
-                    .iter()
-                    .find(|(n, _)| n == m)
-                    .map(|&(_, b)| b)
-                    .ok_or_else(|| {
-                        let all: Vec<&str> = MESSAGE_NAMES.iter().map(|(n, _)| *n).collect();
-                        invalid(
-                            &format!("{key}.messages"),
-                            format!("unknown message {m:?}; allowed {}", all.join(", ")),
-                        )
-                    })?;
-                match m.as_str() {
-                    "headinga" => heading_log = HeadingLog::Heading,
-                    "dualantennaheadinga" => heading_log = HeadingLog::DualAntennaHeading,
-                    "tra" => attitude_sentence = AttitudeSentence::Tra,
-                    _ => {}
-                }
-                outputs |= bit;
-            }
-            let talker = match r.talker.as_deref() {
-                None => Talker::Gn,
-                Some(t) if t.len() == 2 && t.bytes().all(|b| b.is_ascii_uppercase()) => {
-                    let b = t.as_bytes();
-                    Talker::from_bytes([b[0], b[1]])
-                }
-                Some(t) => {
-                    return Err(invalid(
-                        &format!("{key}.talker"),
-                        format!("{t:?}: two upper-case letters (GP, GN, GL, GA, GB, BD)"),
-                    ));
-                }
-            };
-            rtk.push(RtkSpec {
-                tower,
-                endpoint,
-                outputs,
-                heading_log,
-                attitude_sentence,
-                talker,
-            });
-        }
+        let rtk = validate_rtk(&self.rtk, towers)?;
 
         let vfd = match &self.vfd {
             None => None,
-            Some(v) => {
-                let endpoint = endpoint("vfd", &v.pty, &v.tcp)?;
-                let model = match v.model.as_deref().unwrap_or("ski600") {
-                    "ski600" => DriveModel::Ski600,
-                    "invt-gd" => DriveModel::InvtGd,
-                    "inovance-md" => DriveModel::InovanceMd,
-                    m => {
-                        return Err(invalid(
-                            "vfd.model",
-                            format!("`{m}` is not one of ski600, invt-gd, inovance-md"),
-                        ));
-                    }
-                };
-                let max_hz = range("vfd.max_hz", v.max_hz.unwrap_or(50.0), 10.0, 400.0)?;
-                let mut map = DriveMap::builtin(model, max_hz as f32);
-                if let Some(reg) = v.comm_timeout_reg {
-                    map.comm_timeout_reg = Some(reg);
-                }
-                let comm_loss_timeout_s = match v.comm_loss_timeout_s {
-                    None => None,
-                    Some(t) => {
-                        let t = range("vfd.comm_loss_timeout_s", t, 0.0, 60.0)?;
-                        if t > 0.0 && map.comm_timeout_reg.is_none() {
-                            return Err(invalid(
-                                "vfd.comm_loss_timeout_s",
-                                "this drive model has no comm-loss parameter: set vfd.comm_timeout_reg",
-                            ));
-                        }
-                        (t > 0.0).then_some(t)
-                    }
-                };
-                let mut list = Vec::new();
-                if v.drive.is_empty() {
-                    // Default addresses: slave = drive id + 1 (address 0 is broadcast).
-                    list.extend((0..drives).map(|d| (d, d as u8 + 1)));
-                } else {
-                    let mut seen_d = vec![false; drives];
-                    let mut seen_s = [false; 248];
-                    for (k, d) in v.drive.iter().enumerate() {
-                        let key = format!("vfd.drive[{k}]");
-                        if d.drive as usize >= drives {
-                            return Err(FieldConfigError::Range {
-                                key: format!("{key}.drive"),
-                                value: d.drive.to_string(),
-                                allowed: format!(
-                                    "0 ..= {} (0/1 main left/right, 1 + i sub-tower i)",
-                                    drives - 1
-                                ),
-                            });
-                        }
-                        if !(1..=247).contains(&d.slave) {
-                            return Err(FieldConfigError::Range {
-                                key: format!("{key}.slave"),
-                                value: d.slave.to_string(),
-                                allowed: "1 ..= 247".into(),
-                            });
-                        }
-                        if std::mem::replace(&mut seen_d[d.drive as usize], true) {
-                            return Err(invalid(&format!("{key}.drive"), "drive listed twice"));
-                        }
-                        if std::mem::replace(&mut seen_s[d.slave as usize], true) {
-                            return Err(invalid(
-                                &format!("{key}.slave"),
-                                "slave address used twice",
-                            ));
-                        }
-                        list.push((d.drive as usize, d.slave as u8));
-                    }
-                    if let Some(missing) = seen_d.iter().position(|s| !s) {
-                        return Err(invalid(
-                            "vfd.drive",
-                            format!("drive {missing} has no slave address (every drive needs one)"),
-                        ));
-                    }
-                }
-                Some(VfdSpec {
-                    endpoint,
-                    map,
-                    drives: list,
-                    comm_loss_timeout_s,
-                })
-            }
+            Some(v) => Some(validate_vfd(v, drives)?),
         };
 
         let steer = match &self.steer {
@@ -814,6 +578,263 @@ impl RawField {
             imu,
         })
     }
+
+    /// Towers, drives and the law name of the scenario's machine; the sections of the
+    /// other machine are refused.
+    fn machine(&self, scenario: &Scenario) -> Result<(usize, usize, String), FieldConfigError> {
+        let f = &self.field;
+        Ok(match &scenario.machine {
+            Machine::Irrigator(irr) => {
+                if self.steer.is_some() || self.imu.is_some() {
+                    return Err(invalid(
+                        if self.steer.is_some() { "steer" } else { "imu" },
+                        "only a sprayer field has steering and an IMU",
+                    ));
+                }
+                let law = match f.law.as_deref() {
+                    None => "paper",
+                    Some(s) => IrrigatorVariant::parse("field.law", s)
+                        .map_err(|_| {
+                            invalid("field.law", format!("`{s}` is not one of paper, improved"))
+                        })?
+                        .as_str(),
+                };
+                (irr.sub_towers + 1, irr.sub_towers + 2, law.to_string())
+            }
+            Machine::Sprayer(_) => {
+                if self.vfd.is_some() {
+                    return Err(invalid("vfd", "a sprayer field has no VFD bus"));
+                }
+                let law = match f.law.as_deref() {
+                    None | Some("neuron") => "neuron",
+                    Some("pid") => "pid",
+                    Some(s) => {
+                        return Err(invalid(
+                            "field.law",
+                            format!("`{s}` is not one of pid, neuron"),
+                        ));
+                    }
+                };
+                (1, 0, law.to_string())
+            }
+        })
+    }
+}
+
+/// The `[[fault]]` sections.
+fn validate_faults(raw_faults: &[RawFault]) -> Result<Vec<LinkFault>, FieldConfigError> {
+    let mut faults = Vec::new();
+    for (i, raw) in raw_faults.iter().enumerate() {
+        let key = |k: &str| format!("fault[{i}].{k}");
+        let at_s = range(&key("at_s"), raw.at_s, 0.0, 1e6)?;
+        let tower = match raw.tower {
+            None => None,
+            Some(t) => Some(range(&key("tower"), t as f64, 0.0, 7.0)? as usize),
+        };
+        let duration = |required: bool| -> Result<f64, FieldConfigError> {
+            match raw.duration_s {
+                Some(d) => range(&key("duration_s"), d, 0.001, 1e6),
+                None if required => Err(invalid(&key("duration_s"), "missing for an outage")),
+                None => Ok(f64::INFINITY),
+            }
+        };
+        let duration_s = duration(raw.kind == "outage")?;
+        let kind = match raw.kind.as_str() {
+            "outage" => FaultKind::Outage,
+            "delay" => FaultKind::Delay {
+                delay_s: range(
+                    &key("delay_ms"),
+                    raw.delay_ms
+                        .ok_or_else(|| invalid(&key("delay_ms"), "missing for a delay"))?,
+                    0.0,
+                    60_000.0,
+                )? / 1e3,
+            },
+            "clock-step" => FaultKind::ClockStep {
+                step_ms: range(
+                    &key("step_ms"),
+                    raw.step_ms
+                        .ok_or_else(|| invalid(&key("step_ms"), "missing for a clock-step"))?,
+                    -86_400_000.0,
+                    86_400_000.0,
+                )?,
+            },
+            other => {
+                return Err(invalid(
+                    &key("kind"),
+                    format!(
+                        "unknown fault {other:?}, allowed \"outage\", \"delay\" or \"clock-step\""
+                    ),
+                ));
+            }
+        };
+        faults.push(LinkFault {
+            tower,
+            at_s,
+            duration_s,
+            kind,
+        });
+    }
+
+    Ok(faults)
+}
+
+/// The `[[rtk]]` sections against the scenario's `towers`.
+fn validate_rtk(raw: &[RawRtk], towers: usize) -> Result<Vec<RtkSpec>, FieldConfigError> {
+    let mut rtk = Vec::new();
+    let mut seen = vec![false; towers];
+    for (k, r) in raw.iter().enumerate() {
+        let key = format!("rtk[{k}]");
+        if r.tower as usize >= towers {
+            return Err(FieldConfigError::Range {
+                key: format!("{key}.tower"),
+                value: r.tower.to_string(),
+                allowed: format!("0 ..= {} (the scenario's towers)", towers - 1),
+            });
+        }
+        let tower = r.tower as usize;
+        if std::mem::replace(&mut seen[tower], true) {
+            return Err(invalid(
+                &format!("{key}.tower"),
+                format!("tower {tower} listed twice"),
+            ));
+        }
+        let endpoint = endpoint(&key, &r.pty, &r.tcp)?;
+        let names = r
+            .messages
+            .clone()
+            .unwrap_or_else(|| vec!["gga".into(), "hdt".into()]);
+        if names.is_empty() {
+            return Err(invalid(&format!("{key}.messages"), "must not be empty"));
+        }
+        let mut outputs = 0u16;
+        let mut heading_log = HeadingLog::UniHeading;
+        let mut attitude_sentence = AttitudeSentence::Hpr;
+        for m in &names {
+            let bit = MESSAGE_NAMES
+                .iter()
+                .find(|(n, _)| n == m)
+                .map(|&(_, b)| b)
+                .ok_or_else(|| {
+                    let all: Vec<&str> = MESSAGE_NAMES.iter().map(|(n, _)| *n).collect();
+                    invalid(
+                        &format!("{key}.messages"),
+                        format!("unknown message {m:?}; allowed {}", all.join(", ")),
+                    )
+                })?;
+            match m.as_str() {
+                "headinga" => heading_log = HeadingLog::Heading,
+                "dualantennaheadinga" => heading_log = HeadingLog::DualAntennaHeading,
+                "tra" => attitude_sentence = AttitudeSentence::Tra,
+                _ => {}
+            }
+            outputs |= bit;
+        }
+        let talker = match r.talker.as_deref() {
+            None => Talker::Gn,
+            Some(t) if t.len() == 2 && t.bytes().all(|b| b.is_ascii_uppercase()) => {
+                let b = t.as_bytes();
+                Talker::from_bytes([b[0], b[1]])
+            }
+            Some(t) => {
+                return Err(invalid(
+                    &format!("{key}.talker"),
+                    format!("{t:?}: two upper-case letters (GP, GN, GL, GA, GB, BD)"),
+                ));
+            }
+        };
+        rtk.push(RtkSpec {
+            tower,
+            endpoint,
+            outputs,
+            heading_log,
+            attitude_sentence,
+            talker,
+        });
+    }
+
+    Ok(rtk)
+}
+
+/// The `[vfd]` section against the scenario's `drives`.
+fn validate_vfd(v: &RawVfd, drives: usize) -> Result<VfdSpec, FieldConfigError> {
+    let endpoint = endpoint("vfd", &v.pty, &v.tcp)?;
+    let model = match v.model.as_deref().unwrap_or("ski600") {
+        "ski600" => DriveModel::Ski600,
+        "invt-gd" => DriveModel::InvtGd,
+        "inovance-md" => DriveModel::InovanceMd,
+        m => {
+            return Err(invalid(
+                "vfd.model",
+                format!("`{m}` is not one of ski600, invt-gd, inovance-md"),
+            ));
+        }
+    };
+    let max_hz = range("vfd.max_hz", v.max_hz.unwrap_or(50.0), 10.0, 400.0)?;
+    let mut map = DriveMap::builtin(model, max_hz as f32);
+    if let Some(reg) = v.comm_timeout_reg {
+        map.comm_timeout_reg = Some(reg);
+    }
+    let comm_loss_timeout_s = match v.comm_loss_timeout_s {
+        None => None,
+        Some(t) => {
+            let t = range("vfd.comm_loss_timeout_s", t, 0.0, 60.0)?;
+            if t > 0.0 && map.comm_timeout_reg.is_none() {
+                return Err(invalid(
+                    "vfd.comm_loss_timeout_s",
+                    "this drive model has no comm-loss parameter: set vfd.comm_timeout_reg",
+                ));
+            }
+            (t > 0.0).then_some(t)
+        }
+    };
+    let mut list = Vec::new();
+    if v.drive.is_empty() {
+        // Default addresses: slave = drive id + 1 (address 0 is broadcast).
+        list.extend((0..drives).map(|d| (d, d as u8 + 1)));
+    } else {
+        let mut seen_d = vec![false; drives];
+        let mut seen_s = [false; 248];
+        for (k, d) in v.drive.iter().enumerate() {
+            let key = format!("vfd.drive[{k}]");
+            if d.drive as usize >= drives {
+                return Err(FieldConfigError::Range {
+                    key: format!("{key}.drive"),
+                    value: d.drive.to_string(),
+                    allowed: format!(
+                        "0 ..= {} (0/1 main left/right, 1 + i sub-tower i)",
+                        drives - 1
+                    ),
+                });
+            }
+            if !(1..=247).contains(&d.slave) {
+                return Err(FieldConfigError::Range {
+                    key: format!("{key}.slave"),
+                    value: d.slave.to_string(),
+                    allowed: "1 ..= 247".into(),
+                });
+            }
+            if std::mem::replace(&mut seen_d[d.drive as usize], true) {
+                return Err(invalid(&format!("{key}.drive"), "drive listed twice"));
+            }
+            if std::mem::replace(&mut seen_s[d.slave as usize], true) {
+                return Err(invalid(&format!("{key}.slave"), "slave address used twice"));
+            }
+            list.push((d.drive as usize, d.slave as u8));
+        }
+        if let Some(missing) = seen_d.iter().position(|s| !s) {
+            return Err(invalid(
+                "vfd.drive",
+                format!("drive {missing} has no slave address (every drive needs one)"),
+            ));
+        }
+    }
+    Ok(VfdSpec {
+        endpoint,
+        map,
+        drives: list,
+        comm_loss_timeout_s,
+    })
 }
 
 #[cfg(test)]
