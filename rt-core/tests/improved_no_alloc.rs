@@ -2,50 +2,12 @@
 //! behind `IrrigatorController` with the sync limit (the kernel's path): a counting
 //! global allocator (thread-local counter) wraps the system allocator.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use rt_core::machine::improved::{ImprovedLaw, ImprovedParams, TowerSample};
 use rt_core::machine::{IrrigatorController, IrrigatorInput};
 
-struct Counting;
-
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to `System`; the only addition is a thread-local counter that does
-// not allocate (const-initialised `Cell`).
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocs() -> u64 {
-    ALLOCS.with(|c| c.get())
-}
-
-/// Run `f` and return how many allocations it made on this thread.
-fn count(mut f: impl FnMut()) -> u64 {
-    let before = allocs();
-    f();
-    allocs() - before
-}
+#[path = "support/counting.rs"]
+mod counting;
+use counting::count;
 
 #[test]
 fn counter_sees_allocations() {
