@@ -2,25 +2,28 @@
 //! slcan and SocketCAN (steering drives), per-model drive register maps, and device
 //! emulators that speak the same bytes.
 //!
-//! Every codec here is sans-IO: bytes in, frames out, time passed in as monotonic
+//! The pure wire codecs (Modbus RTU, slcan, the CAN frame, CANopen, WT901) live in
+//! [`fieldctl_codecs`] and are re-exported here as `fieldbus::modbus`,
+//! `fieldbus::slcan`, `fieldbus::canopen`, `fieldbus::wt901` (and the frame types in
+//! `fieldbus::can`), so those paths stay.
+//!
+//! Every codec is sans-IO: bytes in, frames out, time passed in as monotonic
 //! microseconds (`now_us: u64`). Nothing reads a clock or blocks; the bridge binaries
 //! own the sockets, ptys and clocks.
 
 pub mod can;
-pub mod canopen;
 pub mod config;
 pub mod drives;
 pub mod emulator;
 pub mod imu;
-pub mod modbus;
 pub mod port_lock;
 pub mod process;
 pub mod safety_watch;
-pub mod slcan;
 pub mod slcan_bus;
 pub mod socketcan;
 pub mod steer;
 pub mod vfd_bridge;
 pub mod vfd_bus;
 pub mod vfd_config;
-pub mod wt901;
+
+pub use fieldctl_codecs::{canopen, modbus, slcan, wt901};

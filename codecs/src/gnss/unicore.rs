@@ -333,7 +333,7 @@ pub fn parse_log(line: &[u8]) -> Result<Log, DecodeError> {
             }
             (
                 Some(week as u16),
-                Some((secs * 1000.0).round() as u32),
+                Some(libm::round(secs * 1000.0) as u32),
                 None,
             )
         }

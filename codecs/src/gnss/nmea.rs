@@ -8,7 +8,7 @@
 //!
 //! Lengths: the standard says 82 characters, but RTK receivers emit GGA with
 //! eight or more decimals of minutes and exceed it, so the only limit is the
-//! decoder's line buffer ([`super::stream::MAX_ASCII_LINE`]).
+//! decoder's line buffer (`io_bridge::gnss::stream::MAX_ASCII_LINE`).
 //!
 //! Every field is optional: an empty field decodes as `None`; missing trailing
 //! fields too. A non-empty field that does not parse, or is out of range, is a
@@ -674,9 +674,9 @@ fn put_latlon(
         return Err(EncodeError::BadValue);
     }
     let a = v.abs();
-    let mut deg = a.floor();
-    let scale = 10f64.powi(i32::from(decimals));
-    let mut min = ((a - deg) * 60.0 * scale).round() / scale;
+    let mut deg = libm::floor(a);
+    let scale = powi(10.0, u32::from(decimals));
+    let mut min = libm::round((a - deg) * 60.0 * scale) / scale;
     if min >= 60.0 {
         min -= 60.0;
         deg += 1.0;
@@ -801,6 +801,22 @@ pub fn encode_hpr(h: &Hpr, style: NmeaStyle, out: &mut [u8]) -> Result<usize, En
     put_f64(&mut w, h.diff_age_s, 2)?;
     put_uint(&mut w, h.station.map(u64::from), 4);
     finish_sentence(w)
+}
+
+/// `base` to the power `exp` by binary exponentiation, the algorithm of
+/// `f64::powi` (compiler-rt `__powidf2`), which `core` does not provide.
+fn powi(mut base: f64, mut exp: u32) -> f64 {
+    let mut r = 1.0;
+    loop {
+        if exp & 1 != 0 {
+            r *= base;
+        }
+        exp >>= 1;
+        if exp == 0 {
+            return r;
+        }
+        base *= base;
+    }
 }
 
 #[cfg(test)]

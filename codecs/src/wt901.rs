@@ -46,8 +46,10 @@ fn scaled(raw: u16, full_scale: f64) -> f64 {
 /// Register value for an angle in degrees (the emulator's view); wraps like the
 /// sensor does at +-180 deg.
 pub fn encode_angle(deg: f64) -> u16 {
-    let wrapped = (deg + 180.0).rem_euclid(360.0) - 180.0;
-    ((wrapped / 180.0 * 32768.0).round() as i32).clamp(-32768, 32767) as i16 as u16
+    // `f64::rem_euclid` as std defines it (core has no float `rem_euclid`).
+    let r = (deg + 180.0) % 360.0;
+    let wrapped = (if r < 0.0 { r + 360.0 } else { r }) - 180.0;
+    (libm::round(wrapped / 180.0 * 32768.0) as i32).clamp(-32768, 32767) as i16 as u16
 }
 
 /// Decode the 12 registers from 0x34. `None` if fewer were given.

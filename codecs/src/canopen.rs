@@ -109,7 +109,7 @@ pub struct RangeError {
 }
 
 fn counts(value: f32, lsb: f32, what: &'static str) -> Result<i32, RangeError> {
-    let c = (value / lsb).round();
+    let c = libm::roundf(value / lsb);
     if !c.is_finite() || c.abs() > i32::MAX as f32 / 2.0 {
         return Err(RangeError { what, value });
     }
