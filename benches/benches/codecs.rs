@@ -11,15 +11,15 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use io_bridge::fieldbus::can::{CanFrame, CanId};
-use io_bridge::fieldbus::modbus::{self, ModbusError, Request};
-use io_bridge::fieldbus::slcan;
+use fieldctl_codecs::can::{CanFrame, CanId};
+use fieldctl_codecs::gnss::ubx::NavPvt;
+use fieldctl_codecs::gnss::unicore::{self, HeadingLog};
+use fieldctl_codecs::gnss::{Talker, nmea};
+use fieldctl_codecs::modbus::{self, ModbusError, Request};
+use fieldctl_codecs::slcan;
 use io_bridge::gnss::emulator::{EmulatorConfig, GnssTime, RtkEmulator, Truth};
 use io_bridge::gnss::epoch::kinds;
 use io_bridge::gnss::stream::{Decoder, Message, UbxMessage};
-use io_bridge::gnss::ubx::NavPvt;
-use io_bridge::gnss::unicore::{self, HeadingLog};
-use io_bridge::gnss::{Talker, nmea};
 
 const TRUTH: Truth = Truth {
     lat_deg: 34.261_234_567,

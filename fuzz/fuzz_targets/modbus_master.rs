@@ -2,7 +2,7 @@
 //! every transaction must end (reply, error or timeout) without a panic.
 #![no_main]
 
-use io_bridge::fieldbus::modbus::{Link, MAX_FRAME, Master, Request, RtuTiming, decode_response};
+use fieldctl_codecs::modbus::{Link, MAX_FRAME, Master, Request, RtuTiming, decode_response};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -2,7 +2,7 @@
 //! decodes must re-encode and decode to the same kind.
 #![no_main]
 
-use io_bridge::gnss::nmea::{self, NmeaStyle, Sentence};
+use fieldctl_codecs::gnss::nmea::{self, NmeaStyle, Sentence};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

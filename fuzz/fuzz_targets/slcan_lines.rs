@@ -2,8 +2,8 @@
 //! frame must re-encode to a line that decodes to the same frame.
 #![no_main]
 
-use io_bridge::fieldbus::canopen::FrameMap;
-use io_bridge::fieldbus::slcan::{self, Decoder, Event};
+use fieldctl_codecs::canopen::FrameMap;
+use fieldctl_codecs::slcan::{self, Decoder, Event};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -2,7 +2,7 @@
 //! accessors; a payload that decodes must encode back to itself.
 #![no_main]
 
-use io_bridge::gnss::ubx::{NavPvt, RelPosNed};
+use fieldctl_codecs::gnss::ubx::{NavPvt, RelPosNed};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

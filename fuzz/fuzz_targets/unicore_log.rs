@@ -1,7 +1,7 @@
 //! One `#...` line through the Unicore/NovAtel log parser (CRC, header, fields).
 #![no_main]
 
-use io_bridge::gnss::unicore::{self, Log};
+use fieldctl_codecs::gnss::unicore::{self, Log};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
