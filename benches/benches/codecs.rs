@@ -17,7 +17,7 @@ use fieldctl_codecs::gnss::unicore::{self, HeadingLog};
 use fieldctl_codecs::gnss::{Talker, nmea};
 use fieldctl_codecs::modbus::{self, ModbusError, Request};
 use fieldctl_codecs::slcan;
-use io_bridge::gnss::emulator::{EmulatorConfig, GnssTime, RtkEmulator, Truth};
+use fieldctl_emulators::gnss::{EmulatorConfig, GnssTime, RtkEmulator, Truth};
 use io_bridge::gnss::epoch::kinds;
 use io_bridge::gnss::stream::{Decoder, Message, UbxMessage};
 

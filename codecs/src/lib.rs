@@ -1,7 +1,8 @@
 //! fieldctl's sans-IO wire codecs, `no_std` and allocation-free: NMEA 0183, Unicore
 //! ASCII and u-blox UBX ([`gnss`]), Modbus RTU frames, master and slave ([`modbus`]),
 //! slcan ([`slcan`]), the classic CAN frame ([`can`]), the steering drives' CANopen
-//! mapping ([`canopen`]) and the WT901C485 attitude sensor ([`wt901`]).
+//! mapping ([`canopen`]), the VFDs' Modbus register maps ([`drives`]) and the
+//! WT901C485 attitude sensor ([`wt901`]).
 //!
 //! # The one shape
 //!
@@ -42,6 +43,7 @@
 
 pub mod can;
 pub mod canopen;
+pub mod drives;
 pub mod gnss;
 pub mod modbus;
 pub mod slcan;

@@ -2,9 +2,9 @@
 //! no panic, replies only for CRC-valid requests.
 #![no_main]
 
+use fieldctl_codecs::drives::{DriveMap, DriveModel};
 use fieldctl_codecs::modbus::RtuTiming;
-use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
-use io_bridge::fieldbus::emulator::{VfdParams, VfdSlave};
+use fieldctl_emulators::fieldbus::{VfdParams, VfdSlave};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

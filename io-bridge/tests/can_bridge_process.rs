@@ -12,12 +12,12 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fieldctl_emulators::fieldbus::{Served, SteerNode, SteerParams};
 use fieldctl_ipc::{
     Heartbeat, MAX_WHEELS, Names, Role, SafetyMode, SafetyState, SteeringCommand, SteeringStatus,
     WheelSetpoint, health, ports, time::monotonic_ns,
 };
 use iceoryx2::prelude::SignalHandlingMode;
-use io_bridge::fieldbus::emulator::{Served, SteerNode, SteerParams};
 use io_bridge::transport::PtyPair;
 
 const WAIT: Duration = Duration::from_secs(15);
@@ -354,7 +354,7 @@ impl Adapter {
         }
     }
 
-    fn wheel(&self, i: usize) -> io_bridge::fieldbus::emulator::WheelState {
+    fn wheel(&self, i: usize) -> fieldctl_emulators::fieldbus::WheelState {
         self.served.lock().unwrap().device.wheel(i)
     }
 

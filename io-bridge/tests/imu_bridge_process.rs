@@ -7,9 +7,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fieldctl_emulators::fieldbus::{FaultInjection, Served, VfdSlave, Wt901Device};
 use fieldctl_ipc::{Heartbeat, ImuSample, Names, Role, health, ports, time::monotonic_ns};
 use iceoryx2::prelude::SignalHandlingMode;
-use io_bridge::fieldbus::emulator::{FaultInjection, Served, VfdSlave, Wt901Device};
 use io_bridge::fieldbus::modbus::RtuTiming;
 use io_bridge::transport::PtyPair;
 

@@ -2,7 +2,7 @@
 //! never panic and never grow memory, any split of a valid stream yields the
 //! same frames.
 
-use io_bridge::gnss::emulator::{
+use fieldctl_emulators::gnss::{
     Dropout, EmulatorConfig, GnssTime, MAX_EPOCH_BYTES, RtkEmulator, Truth,
 };
 use io_bridge::gnss::nmea::{self, Gga, Hdt, Hpr, NmeaStyle, Sentence};

@@ -11,13 +11,13 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fieldctl_emulators::fieldbus::{FaultInjection, Served, VfdParams, VfdSlave};
 use fieldctl_ipc::{
     Direction, DriveCommand, DriveSetpoint, DriveStatus, Heartbeat, Names, Role, SafetyMode,
     SafetyState, health, ports, time::monotonic_ns,
 };
 use iceoryx2::prelude::SignalHandlingMode;
 use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
-use io_bridge::fieldbus::emulator::{FaultInjection, Served, VfdParams, VfdSlave};
 use io_bridge::fieldbus::modbus::{ExceptionCode, RtuTiming};
 use io_bridge::fieldbus::vfd_bus::EXCEPTION_FAULT_BASE;
 use io_bridge::transport::{Link, PtyPair, TcpLink};

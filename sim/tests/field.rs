@@ -5,8 +5,8 @@
 //! only lags, so "the output frequency never rises faster than the configured ramp"
 //! holds however late the field runs, and the waits are generous.
 
-use io_bridge::fieldbus::modbus::{self, ExceptionCode, Master, ModbusError, Request, Response};
-use io_bridge::gnss::nmea::Sentence;
+use fieldctl_codecs::gnss::nmea::Sentence;
+use fieldctl_codecs::modbus::{self, ExceptionCode, Master, ModbusError, Request, Response};
 use io_bridge::gnss::{Decoder, FixQuality, Message};
 use io_bridge::transport::{Readiness, wait_fd};
 use std::fs::File;

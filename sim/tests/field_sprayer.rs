@@ -5,11 +5,11 @@
 //! SocketCAN is not used here: the field speaks slcan (Lawicel ASCII) on a pty, the
 //! USB-CAN adapter case; there is no vcan module on the test machines.
 
-use io_bridge::fieldbus::can::CanFrame;
-use io_bridge::fieldbus::canopen::{self, Feedback, FrameMap};
-use io_bridge::fieldbus::modbus::{self, Master, ModbusError, Response};
-use io_bridge::fieldbus::slcan::{self, Event};
-use io_bridge::fieldbus::wt901;
+use fieldctl_codecs::can::CanFrame;
+use fieldctl_codecs::canopen::{self, Feedback, FrameMap};
+use fieldctl_codecs::modbus::{self, Master, ModbusError, Response};
+use fieldctl_codecs::slcan::{self, Event};
+use fieldctl_codecs::wt901;
 use io_bridge::gnss::stream::UbxMessage;
 use io_bridge::gnss::{Decoder, Message};
 use io_bridge::transport::{Readiness, wait_fd};

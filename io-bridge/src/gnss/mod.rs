@@ -1,5 +1,6 @@
 //! GNSS receiver glue: a streaming decoder over NMEA 0183, Unicore ASCII and u-blox
 //! UBX, the epoch merger, the plausibility gate, the receiver clock and the bridge.
+//! The receiver emulator is `fieldctl_emulators::gnss`.
 //!
 //! The wire codecs themselves live in [`fieldctl_codecs::gnss`] and are re-exported
 //! here (modules `nmea`, `unicore`, `ubx` and the shared types), so
@@ -16,13 +17,16 @@
 
 pub mod bridge;
 pub mod clock;
-pub mod emulator;
 pub mod epoch;
 pub mod plausible;
 pub mod stream;
 
 pub use fieldctl_codecs::gnss::{
-    Date, DecodeError, EncodeError, ErrorClass, FixQuality, MessageKind, Protocol, Talker,
-    UtcTime, nmea, ubx, unicore,
+    Date, DecodeError, EncodeError, ErrorClass, FixQuality, MessageKind, Protocol, Talker, UtcTime,
+    nmea, ubx, unicore,
 };
 pub use stream::{Decoder, Message};
+
+// The unit tests here run against the receiver emulator under its old path.
+#[cfg(test)]
+pub(crate) use fieldctl_emulators::gnss as emulator;

@@ -7,11 +7,11 @@
 //! Relative endpoint and report paths are resolved later against the run directory.
 
 use crate::scenario::{IrrigatorVariant, Machine, Scenario, ScenarioError};
-use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
-use io_bridge::gnss::Talker;
-use io_bridge::gnss::emulator::GnssTime;
-use io_bridge::gnss::nmea::AttitudeSentence;
-use io_bridge::gnss::unicore::HeadingLog;
+use fieldctl_codecs::drives::{DriveMap, DriveModel};
+use fieldctl_codecs::gnss::Talker;
+use fieldctl_codecs::gnss::nmea::AttitudeSentence;
+use fieldctl_codecs::gnss::unicore::HeadingLog;
+use fieldctl_emulators::gnss::GnssTime;
 use rt_core::geodesy::Lla;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};

@@ -15,10 +15,10 @@ use crate::irrigator::{IrrigatorPlant, IrrigatorRunInfo, TowerPose};
 use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{IrrigatorReport, Stats, TimeRow};
 use crate::scenario::{DriveRamp, FixKind, IrrigatorScenario, Machine};
-use io_bridge::fieldbus::emulator::{VfdParams, VfdSlave};
-use io_bridge::fieldbus::modbus::{MAX_FRAME, Request};
-use io_bridge::gnss::FixQuality;
-use io_bridge::gnss::emulator::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
+use fieldctl_codecs::gnss::FixQuality;
+use fieldctl_codecs::modbus::{MAX_FRAME, Request};
+use fieldctl_emulators::fieldbus::{VfdParams, VfdSlave};
+use fieldctl_emulators::gnss::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
 use rt_core::geodesy::{Enu, EnuFrame, NavFrame, true_deg_from_enu_heading, wrap_pi};
 use serde_json::json;
 use std::fmt::Write as _;
@@ -78,7 +78,7 @@ impl FieldSummary {
             let _ = writeln!(
                 s,
                 "field: drive at slave {slave} latched fault {code}{} at t = {t:.1} s",
-                if *code == io_bridge::fieldbus::emulator::COMM_LOSS_FAULT {
+                if *code == fieldctl_emulators::fieldbus::COMM_LOSS_FAULT {
                     " (comm loss: no request within its timeout)"
                 } else {
                     ""

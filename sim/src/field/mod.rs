@@ -6,16 +6,16 @@
 //!   deadlines `start + k dt / K`; simulated time is `k dt`. Every device sees machine
 //!   time: receiver time stamps, VFD ramps and comm-loss watchdogs all run on `k dt`.
 //! - RTK: one emulated dual-antenna receiver per configured tower (the
-//!   `io_bridge::gnss::emulator`), fed with the plant's true tower pose plus the
+//!   `fieldctl_emulators::gnss`), fed with the plant's true tower pose plus the
 //!   scenario's noise, fix-quality schedule and sensor link delay (`crate::models`).
 //!   Positions are WGS-84 from the navigation frame of the configured path A -> B;
 //!   heading is that of the tower's direction of travel, degrees clockwise from north.
-//! - VFDs: one Modbus RTU slave bank (`io_bridge::fieldbus::emulator::VfdSlave`); each
+//! - VFDs: one Modbus RTU slave bank (`fieldctl_emulators::fieldbus::VfdSlave`); each
 //!   drive ramps its output frequency with the scenario's acceleration time, and the
 //!   plant's wheel speed follows the *actual output frequency* through the seed 000
 //!   Table 1 map, times the scenario's slip, soft patches and imbalance.
 //! - Sprayer (`sprayer`): the 4WS plant behind an RTK receiver, an slcan adapter with
-//!   four CiA 402-style wheel nodes (`io_bridge::fieldbus::emulator::SteerNode`) and a
+//!   four CiA 402-style wheel nodes (`fieldctl_emulators::fieldbus::SteerNode`) and a
 //!   WT901C485 attitude sensor on its own Modbus bus.
 //! - The run ends when the main tower has covered the scenario distance and the drives
 //!   have stopped (or `end_hold_s` later), or at the scenario's time limit, or on
@@ -34,8 +34,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use config::FaultKind;
+use fieldctl_emulators::gnss::GnssTime;
 use io_bridge::gnss::clock::{HostClocks, SimAnchor};
-use io_bridge::gnss::emulator::GnssTime;
 
 /// The field could not run.
 #[derive(Debug, thiserror::Error)]

@@ -4,7 +4,7 @@
 //!
 //! Frames: the route frame of `crate::sprayer` (origin at the first row's start, X
 //! along the first row = path A -> B of `[site]`, Y left). CANopen wheel nodes are
-//! front-left, front-right, rear-left, rear-right (`io_bridge::fieldbus::canopen`); the
+//! front-left, front-right, rear-left, rear-right (`fieldctl_codecs::canopen`); the
 //! plant's wheels are LF, LR, RR, RF (`rt_core::kinematics`), mapped physically.
 //!
 //! The plant owns the physics: the wheel nodes decode the commands (NMT, controlword,
@@ -25,10 +25,10 @@ use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
 use crate::report::{Stats, paper_sprayer};
 use crate::scenario::{FixKind, Machine};
 use crate::sprayer::{SprayerPlant, route};
-use io_bridge::fieldbus::canopen::WHEELS;
-use io_bridge::fieldbus::emulator::{SteerNode, SteerParams, VfdSlave, Wt901Device};
-use io_bridge::gnss::FixQuality;
-use io_bridge::gnss::emulator::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
+use fieldctl_codecs::canopen::WHEELS;
+use fieldctl_codecs::gnss::FixQuality;
+use fieldctl_emulators::fieldbus::{SteerNode, SteerParams, VfdSlave, Wt901Device};
+use fieldctl_emulators::gnss::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
 use rt_core::geodesy::{Enu, NavFrame, true_deg_from_enu_heading, wrap_pi};
 use rt_core::kinematics::{Pose, WheelCmd};
 use rt_core::metrics::Line;

@@ -1,6 +1,6 @@
 //! Device emulators that speak the real wire protocols, as library components a plant
-//! model can drive (and the `vfd-emulator` / `steer-emulator` binaries put on a pty or
-//! TCP socket):
+//! model can drive (the simulator and the process tests serve them on a pty or TCP
+//! socket with [`Served`]):
 //!
 //! - [`VfdSlave`]: one RS-485 bus of Modbus RTU VFD slaves (any [`DriveMap`]) plus
 //!   optional WT901C485 attitude sensors. Each drive ramps its output frequency
@@ -14,11 +14,13 @@
 //!
 //! Time is monotonic microseconds passed in; output bytes are appended to a `Vec`.
 
-use super::canopen::{self, FrameMap, NodeCommand, WHEELS};
-use super::drives::DriveMap;
-use super::modbus::{self, ExceptionCode, RegisterBank, RtuTiming, SlaveCodec, SlaveRequest};
-use super::slcan::{self, Command, Event};
-use super::wt901;
+use fieldctl_codecs::canopen::{self, FrameMap, NodeCommand, WHEELS};
+use fieldctl_codecs::drives::DriveMap;
+use fieldctl_codecs::modbus::{
+    self, ExceptionCode, RegisterBank, RtuTiming, SlaveCodec, SlaveRequest,
+};
+use fieldctl_codecs::slcan::{self, Command, Event};
+use fieldctl_codecs::wt901;
 
 /// Fault code an emulated SKI600 / INVT drive latches on communication loss (the
 /// vendor's "CE", 485 communication fault). Each drive latches its map's
@@ -622,7 +624,7 @@ impl SteerNode {
                     }
                     if !self.silent {
                         out.extend_from_slice(
-                            if matches!(f.id(), super::can::CanId::Standard(_)) {
+                            if matches!(f.id(), fieldctl_codecs::can::CanId::Standard(_)) {
                                 b"z\r"
                             } else {
                                 b"Z\r"
@@ -640,7 +642,7 @@ impl SteerNode {
         }
     }
 
-    fn on_frame(&mut self, f: &super::can::CanFrame, now_us: u64) {
+    fn on_frame(&mut self, f: &fieldctl_codecs::can::CanFrame, now_us: u64) {
         let map = self.params.map;
         match map.decode_command(f) {
             Some(NodeCommand::Nmt { command, node }) => {
@@ -791,13 +793,13 @@ impl WireDevice for SteerNode {
 /// ```
 pub struct Served<D> {
     pub device: D,
-    link: Box<dyn crate::transport::Link>,
+    link: Box<dyn io_bridge::transport::Link>,
     rx: [u8; 512],
     out: Vec<u8>,
 }
 
 impl<D: WireDevice> Served<D> {
-    pub fn new(device: D, link: Box<dyn crate::transport::Link>) -> Self {
+    pub fn new(device: D, link: Box<dyn io_bridge::transport::Link>) -> Self {
         Self {
             device,
             link,
@@ -813,8 +815,8 @@ impl<D: WireDevice> Served<D> {
         &mut self,
         now_us: u64,
         wait: std::time::Duration,
-    ) -> Result<usize, crate::transport::TransportError> {
-        use crate::transport::ReadOutcome;
+    ) -> Result<usize, io_bridge::transport::TransportError> {
+        use io_bridge::transport::ReadOutcome;
         self.out.clear();
         let mut got = 0;
         let mut wait = wait;
@@ -837,7 +839,7 @@ impl<D: WireDevice> Served<D> {
         Ok(got)
     }
 
-    pub fn into_parts(self) -> (D, Box<dyn crate::transport::Link>) {
+    pub fn into_parts(self) -> (D, Box<dyn io_bridge::transport::Link>) {
         (self.device, self.link)
     }
 }
@@ -845,8 +847,8 @@ impl<D: WireDevice> Served<D> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fieldbus::drives::DriveModel;
-    use crate::fieldbus::modbus::{Link, Master, Request};
+    use fieldctl_codecs::drives::DriveModel;
+    use fieldctl_codecs::modbus::{Link, Master, Request};
 
     fn bus() -> VfdSlave {
         let map = DriveMap::builtin(DriveModel::Ski600, 50.0);
@@ -1287,7 +1289,7 @@ mod tests {
         assert_eq!(out, b"\r\r");
         let map = n.params.map;
         let mut line = [0u8; slcan::MAX_LINE];
-        let mut send = |n: &mut SteerNode, f: super::super::can::CanFrame, t: u64| {
+        let mut send = |n: &mut SteerNode, f: fieldctl_codecs::can::CanFrame, t: u64| {
             let k = slcan::encode_frame(&f, &mut line);
             let mut o = Vec::new();
             n.on_bytes(&line[..k], t, &mut o);

@@ -176,9 +176,9 @@ impl DriveMap {
             });
         }
         let raw = match self.setpoint {
-            SetpointScale::Hz { lsb_hz } => (hz / lsb_hz).round(),
+            SetpointScale::Hz { lsb_hz } => libm::roundf(hz / lsb_hz),
             SetpointScale::PercentOfMax { max_hz, full_scale } => {
-                (hz / max_hz * f32::from(full_scale)).round()
+                libm::roundf(hz / max_hz * f32::from(full_scale))
             }
         };
         Ok(raw.clamp(0.0, f32::from(u16::MAX)) as u16)
@@ -203,9 +203,7 @@ impl DriveMap {
 
     /// Output frequency register value for `hz` (the emulator's view).
     pub fn encode_output_hz(&self, hz: f32) -> u16 {
-        (hz.abs() / self.output_freq_lsb_hz)
-            .round()
-            .clamp(0.0, 65535.0) as u16
+        libm::roundf(hz.abs() / self.output_freq_lsb_hz).clamp(0.0, 65535.0) as u16
     }
 
     pub fn decode_status(&self, raw: u16) -> RunState {
@@ -224,7 +222,7 @@ impl DriveMap {
         if !s.is_finite() || !(0.1..=max).contains(&s) {
             return Err(ScaleError::TimeoutRange { s, max });
         }
-        Ok((s / self.comm_timeout_lsb_s).round() as u16)
+        Ok(libm::roundf(s / self.comm_timeout_lsb_s) as u16)
     }
 
     /// Whether `code` (the fault register) is this drive's comm-loss fault.

@@ -17,8 +17,14 @@ use fieldctl_ipc::ports::{self, Subscriber};
 use fieldctl_ipc::{FixQuality, Heartbeat, Names, ReceiverTimeBase, Role, RtkSample, health};
 use iceoryx2::prelude::SignalHandlingMode;
 
-const BRIDGE: &str = env!("CARGO_BIN_EXE_rtk-bridge");
-const EMULATOR: &str = env!("CARGO_BIN_EXE_rtk-emulator");
+// Two packages' binaries (io-bridge's rtk-bridge, fieldctl-emulators' rtk-emulator),
+// so they are found (and built if stale) by the workspace helper, not `CARGO_BIN_EXE_`.
+fn bridge_bin() -> std::path::PathBuf {
+    fieldctl_tests::workspace_bin("rtk-bridge")
+}
+fn emulator_bin() -> std::path::PathBuf {
+    fieldctl_tests::workspace_bin("rtk-emulator")
+}
 const WAIT: Duration = Duration::from_secs(30);
 
 /// Kills (SIGKILL) the child if the test ends without stopping it.
@@ -94,7 +100,7 @@ fn unique_instance(tag: &str) -> String {
 fn emulator(args: &[&str]) -> (Proc, String) {
     let mut p = Proc::spawn(
         "rtk-emulator",
-        Command::new(EMULATOR)
+        Command::new(emulator_bin())
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::null()),
@@ -113,7 +119,7 @@ fn bridge(dir: &Path, instance: &str, config: &str) -> Proc {
     std::fs::write(&path, config).unwrap();
     Proc::spawn(
         "rtk-bridge",
-        Command::new(BRIDGE)
+        Command::new(bridge_bin())
             .arg("--config")
             .arg(&path)
             .args(["--instance", instance])
@@ -540,20 +546,20 @@ link_timeout_ms = 400
 /// altitude of 1e20 m, a 100 km jump).
 struct Dtu {
     s: TcpStream,
-    emu: io_bridge::gnss::emulator::RtkEmulator,
+    emu: fieldctl_emulators::gnss::RtkEmulator,
 }
 
 const LAT0: f64 = 34.2611;
 const LON0: f64 = 108.9422;
 
-fn gnss_now() -> io_bridge::gnss::emulator::GnssTime {
+fn gnss_now() -> fieldctl_emulators::gnss::GnssTime {
     let unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .expect("clock after 1970")
         .as_millis() as u64;
     // GPS epoch 1980-01-06 is 315964800 s after the Unix epoch; 18 leap seconds.
     let gps_ms = unix_ms - 315_964_800_000 + 18_000;
-    io_bridge::gnss::emulator::GnssTime {
+    fieldctl_emulators::gnss::GnssTime {
         gps_week: (gps_ms / 604_800_000) as u16,
         gps_tow_ms: (gps_ms % 604_800_000) as u32,
         leap_seconds: 18,
@@ -577,7 +583,7 @@ impl Dtu {
         s.set_nodelay(true).unwrap();
         s.set_write_timeout(Some(Duration::from_millis(500)))
             .unwrap();
-        use io_bridge::gnss::emulator::{EmulatorConfig, RtkEmulator};
+        use fieldctl_emulators::gnss::{EmulatorConfig, RtkEmulator};
         use io_bridge::gnss::epoch::kinds;
         let emu = RtkEmulator::new(EmulatorConfig {
             outputs: kinds::GGA | kinds::HDT,
@@ -590,7 +596,7 @@ impl Dtu {
     }
     /// One epoch at the given pose, time = now. Err once the bridge closed it.
     fn send(&mut self, lat: f64, lon: f64, height: f64) -> std::io::Result<()> {
-        let truth = io_bridge::gnss::emulator::Truth {
+        let truth = fieldctl_emulators::gnss::Truth {
             lat_deg: lat,
             lon_deg: lon,
             height_m: height,
@@ -600,7 +606,7 @@ impl Dtu {
             vel_e_mps: 0.0,
             vel_d_mps: 0.0,
         };
-        let mut buf = [0u8; io_bridge::gnss::emulator::MAX_EPOCH_BYTES];
+        let mut buf = [0u8; fieldctl_emulators::gnss::MAX_EPOCH_BYTES];
         let n = self
             .emu
             .epoch(&truth, gnss_now(), &mut buf)
@@ -974,8 +980,8 @@ fn implausible_fixes_are_not_published_and_are_counted_and_flagged() {
 
 /// A UBX NAV-PVT for `now` (iTOW of the GPS time now) whose UTC fields stay at
 /// 12:00:00 whatever the time: pyubx2-made streams do this with validTime set.
-fn pvt_frame(now: io_bridge::gnss::emulator::GnssTime) -> Vec<u8> {
-    use io_bridge::gnss::ubx::{CarrSoln, NavPvt, encode_frame};
+fn pvt_frame(now: fieldctl_emulators::gnss::GnssTime) -> Vec<u8> {
+    use fieldctl_codecs::gnss::ubx::{CarrSoln, NavPvt, encode_frame};
     let mut p = NavPvt {
         itow_ms: now.gps_tow_ms,
         year: 2026,

@@ -11,11 +11,13 @@
 //! heading clockwise from true north of the primary→secondary antenna baseline,
 //! velocity north/east/down in m/s.
 
-use super::epoch::kinds;
-use super::nmea::{self, AttitudeSentence, Gga, Gst, Hdt, Hpr, NmeaStyle, Rmc, Vtg};
-use super::ubx::{self, CarrSoln, NavPvt, RelPosNed};
-use super::unicore::{self, AttitudeLog, HeadingLog, PosType, SolStatus};
-use super::{Date, EncodeError, FixQuality, Talker, UtcTime};
+use fieldctl_codecs::gnss::nmea::{
+    self, AttitudeSentence, Gga, Gst, Hdt, Hpr, NmeaStyle, Rmc, Vtg,
+};
+use fieldctl_codecs::gnss::ubx::{self, CarrSoln, NavPvt, RelPosNed};
+use fieldctl_codecs::gnss::unicore::{self, AttitudeLog, HeadingLog, PosType, SolStatus};
+use fieldctl_codecs::gnss::{Date, EncodeError, FixQuality, Talker, UtcTime};
+use io_bridge::gnss::epoch::kinds;
 
 /// True state of the receiver's antennas at an epoch.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -486,8 +488,8 @@ pub const MAX_EPOCH_BYTES: usize = 2048;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gnss::epoch::{EpochMerger, MergeConfig};
-    use crate::gnss::stream::Decoder;
+    use io_bridge::gnss::epoch::{EpochMerger, MergeConfig};
+    use io_bridge::gnss::stream::Decoder;
 
     #[test]
     fn gps_time_to_utc() {

@@ -16,13 +16,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use io_bridge::gnss::FixQuality;
-use io_bridge::gnss::bridge::MESSAGE_NAMES;
-use io_bridge::gnss::emulator::{
+use fieldctl_codecs::gnss::FixQuality;
+use fieldctl_codecs::gnss::nmea::AttitudeSentence;
+use fieldctl_codecs::gnss::unicore::HeadingLog;
+use fieldctl_emulators::gnss::{
     Dropout, EmulatorConfig, GnssTime, MAX_EPOCH_BYTES, RtkEmulator, Truth,
 };
-use io_bridge::gnss::nmea::AttitudeSentence;
-use io_bridge::gnss::unicore::HeadingLog;
+use io_bridge::gnss::bridge::MESSAGE_NAMES;
 use io_bridge::transport::{Backoff, Link, PtyPair, TcpClientLink, TcpLink};
 use rt_core::geodesy::{Enu, EnuFrame, Lla};
 
@@ -223,7 +223,7 @@ fn try_main() -> Result<()> {
     events.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut emu = RtkEmulator::new(EmulatorConfig {
         outputs,
-        talker: io_bridge::gnss::Talker::from_bytes([tb[0], tb[1]]),
+        talker: fieldctl_codecs::gnss::Talker::from_bytes([tb[0], tb[1]]),
         heading_log,
         attitude_sentence: attitude,
         baseline_m: args.baseline,

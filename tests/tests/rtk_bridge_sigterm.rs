@@ -25,8 +25,14 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 
-const BRIDGE: &str = env!("CARGO_BIN_EXE_rtk-bridge");
-const EMULATOR: &str = env!("CARGO_BIN_EXE_rtk-emulator");
+// Two packages' binaries (io-bridge's rtk-bridge, fieldctl-emulators' rtk-emulator),
+// so they are found (and built if stale) by the workspace helper, not `CARGO_BIN_EXE_`.
+fn bridge_bin() -> std::path::PathBuf {
+    fieldctl_tests::workspace_bin("rtk-bridge")
+}
+fn emulator_bin() -> std::path::PathBuf {
+    fieldctl_tests::workspace_bin("rtk-emulator")
+}
 /// How long after SIGTERM the bridge must be gone.
 const BOUND: Duration = Duration::from_secs(2);
 /// How long a state may take to be reached (loaded 2-core CI).
@@ -76,7 +82,7 @@ link_timeout_ms = 500
             ),
         )
         .unwrap();
-        let mut child = Command::new(BRIDGE)
+        let mut child = Command::new(bridge_bin())
             .arg("--config")
             .arg(&path)
             .args(["--instance", &unique_instance("b")])
@@ -250,7 +256,7 @@ fn sigterm_while_starting() {
 }
 
 fn emulator() -> (Child, String) {
-    let mut c = Command::new(EMULATOR)
+    let mut c = Command::new(emulator_bin())
         .args([
             "--tcp-listen",
             "127.0.0.1:0",
