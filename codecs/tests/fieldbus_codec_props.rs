@@ -3,15 +3,15 @@
 //! Encode -> decode round trips; arbitrary bytes never panic; any split of a valid
 //! reply gives the same result.
 
-use io_bridge::fieldbus::can::{CanFrame, CanId};
-use io_bridge::fieldbus::canopen::{Feedback, FrameMap, NodeCommand};
-use io_bridge::fieldbus::drives::{DriveMap, DriveModel};
-use io_bridge::fieldbus::modbus::{
+use fieldctl_codecs::can::{CanFrame, CanId};
+use fieldctl_codecs::canopen::{Feedback, FrameMap, NodeCommand};
+use fieldctl_codecs::drives::{DriveMap, DriveModel};
+use fieldctl_codecs::modbus::{
     self, ExceptionCode, Link, MAX_FRAME, MAX_WRITE, Master, RegisterBank, Request, Response,
     RtuTiming, SlaveCodec, SlaveRequest,
 };
-use io_bridge::fieldbus::slcan::{self, Decoder, Event};
-use io_bridge::fieldbus::wt901;
+use fieldctl_codecs::slcan::{self, Decoder, Event};
+use fieldctl_codecs::wt901;
 use proptest::prelude::*;
 
 /// A bank where register `a` holds `a ^ 0x5A5A` and writes are recorded.
