@@ -1,0 +1,290 @@
+//! What a run shows: the `fieldctl status` answer, the progress line and the final
+//! report.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use fieldctl_ipc::{EpochSource, FixQuality, KernelMode};
+
+use crate::control::{self, KernelView, ProcStatus, Status, SwapReport};
+use crate::latency::{self, Set};
+use crate::process::Running;
+use crate::safety::SafetyState;
+
+use super::Supervisor;
+
+/// What a run ends with.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub events: Vec<crate::safety::Event>,
+    pub swaps: Vec<SwapReport>,
+    pub histograms: Set,
+    pub reports: Vec<(String, String)>,
+    pub finished: bool,
+    pub run_dir: PathBuf,
+    /// Wall time from supervisor start to the end of the run.
+    pub uptime: Duration,
+    /// The kernel's last latency snapshot (its own histograms, wall clock).
+    pub kernel_latency: Option<Vec<control::HistSummary>>,
+    /// The kernel's last counters: cycles, overruns, missed periods.
+    pub kernel: Option<KernelView>,
+    /// Why the run ended in failure, if not by a stop the operator can answer (a
+    /// crashed field that is not restarted).
+    pub failure: Option<String>,
+}
+
+impl Supervisor {
+    pub(super) fn status(&self, now: Duration) -> Status {
+        let processes = self
+            .procs
+            .iter()
+            .map(|p| {
+                let state = match (&p.run, p.restart_at, p.gave_up) {
+                    (Some(_), _, _) if self.monitor.healthy(&p.spec.name, now) => "running",
+                    (Some(_), _, _) => "unhealthy",
+                    (None, Some(_), _) => "restarting",
+                    (None, None, true) => "stopped",
+                    (None, None, false) => "down",
+                };
+                let swapping = self
+                    .swap
+                    .as_ref()
+                    .is_some_and(|s| self.procs[s.idx].spec.name == p.spec.name);
+                ProcStatus {
+                    name: p.spec.name.clone(),
+                    kind: format!("{:?}", p.spec.kind).to_lowercase(),
+                    pid: p.run.as_ref().map(Running::pid),
+                    state: if swapping {
+                        "swapping".into()
+                    } else {
+                        state.into()
+                    },
+                    restarts: p.backoff.restarts,
+                    heartbeat_age_ms: p.last_hb.map(|t| t.elapsed().as_millis() as u64),
+                    health: p.last_health,
+                    exec: p.exec.display().to_string(),
+                }
+            })
+            .collect();
+        let inputs = self
+            .procs
+            .iter()
+            .filter_map(|p| p.spec.data.as_ref().map(|d| (p, d.label())))
+            .map(|(p, label)| {
+                let epoch = self.input_epochs.get(&label);
+                control::InputStatus {
+                    // RTK: age of the newest measurement (epoch -> now); others: arrival.
+                    age_ms: match epoch {
+                        Some((e, _)) => Some(now.saturating_sub(*e).as_millis() as u64),
+                        None => p.last_data.map(|t| t.elapsed().as_millis() as u64),
+                    },
+                    fix: None,
+                    errors: self.inputs_err.get(&label).copied().unwrap_or(0),
+                    clock: epoch.map(|(_, s)| (*s).to_string()),
+                    name: label,
+                }
+            })
+            .collect();
+        let towers = self
+            .kernel
+            .map(|k| {
+                k.active_towers()
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| control::TowerStatus {
+                        tower: i as u32,
+                        sync_error_m: t.sync_error_m.is_finite().then_some(t.sync_error_m as f64),
+                        drive_hz: None,
+                        fault: 0,
+                        sample_age_ms: Some(t.sample_age_ms as f64),
+                        fix: FixQuality::try_from(t.fix_quality)
+                            .ok()
+                            .map(|f| f.as_str().to_string()),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let kernel = self.kernel.map(|k| {
+            let t0 = k.active_towers().first();
+            KernelView {
+                cycles: k.cycle_count,
+                overruns: k.overruns,
+                missed_periods: k.missed_periods,
+                lateral_error_m: t0
+                    .map(|t| t.lateral_error_m as f64)
+                    .filter(|v| v.is_finite()),
+                heading_error_deg: t0
+                    .map(|t| (t.heading_error_rad as f64).to_degrees())
+                    .filter(|v| v.is_finite()),
+                stop_reason: Some(k.stop_reason as u32),
+                mode: KernelMode::try_from(k.mode)
+                    .map(|m| m.as_str().to_string())
+                    .unwrap_or_default(),
+                plant_time_s: self
+                    .plant_t0_ms
+                    .map_or(0.0, |t0| k.plant_time_ms.saturating_sub(t0) as f64 / 1000.0),
+                route_done_m: finite(k.route_done_m),
+                route_total_m: finite(k.route_total_m),
+                speed_mps: finite(k.speed_mps),
+            }
+        });
+        Status {
+            name: self.cfg.name.clone(),
+            instance: self.cfg.instance.clone(),
+            machine: format!("{:?}", self.cfg.machine).to_lowercase(),
+            time_scale: self.cfg.time_scale,
+            budget_ms: self.wall.total.as_secs_f64() * 1000.0,
+            uptime_ms: now.as_millis() as u64,
+            safety: self.latch.state().clone(),
+            active: self.active(now),
+            processes,
+            inputs,
+            towers,
+            kernel,
+            swaps: self.swaps.clone(),
+            kernel_latency: self.kernel_latency.map(|l| {
+                l.active()
+                    .iter()
+                    .map(|h| control::HistSummary {
+                        kind: fieldctl_ipc::HistogramKind::try_from(h.kind)
+                            .map(|k| k.as_str().to_string())
+                            .unwrap_or_else(|_| format!("kind{}", h.kind)),
+                        count: h.count,
+                        p50_ms: h.p50_ns as f64 / 1e6,
+                        p99_ms: h.p99_ns as f64 / 1e6,
+                        p999_ms: h.p999_ns as f64 / 1e6,
+                        max_ms: h.max_ns as f64 / 1e6,
+                    })
+                    .collect()
+            }),
+        }
+    }
+
+    pub(super) fn progress_line(&mut self, now: Duration) {
+        let Some(every) = self.progress else { return };
+        if self.last_progress.elapsed() < every {
+            return;
+        }
+        self.last_progress = Instant::now();
+        let st = self.status(now);
+        let safety = match &st.safety {
+            SafetyState::Armed { .. } => "ARMED".to_string(),
+            SafetyState::SafeStopped { cause, .. } => format!("SAFE-STOPPED ({cause})"),
+        };
+        let mut line = format!("[{:8.3}] {safety}", now.as_secs_f64());
+        if let Some(k) = &st.kernel {
+            line += &format!(" | kernel {}", k.mode);
+            match (k.route_done_m, k.route_total_m) {
+                (Some(d), Some(t)) => line += &format!(" {d:.2}/{t:.1} m"),
+                (Some(d), None) => line += &format!(" {d:.2} m"),
+                _ => {}
+            }
+            if let Some(v) = k.speed_mps {
+                line += &format!(" {:.2} m/min", v * 60.0);
+                if let (Some(d), Some(t)) = (k.route_done_m, k.route_total_m)
+                    && v > 1e-4
+                    && t > d
+                {
+                    // machine time left, shown as wall time
+                    let left = (t - d) / v / st.time_scale;
+                    line += &format!(" {:.0}:{:02.0} left", (left / 60.0).floor(), left % 60.0);
+                }
+            }
+            if let Some(e) = k.lateral_error_m {
+                line += &format!(" e_l={:+.1}cm", e * 100.0);
+            }
+            if let Some(e) = k.heading_error_deg {
+                line += &format!(" e_h={:+.2}deg", e);
+            }
+        }
+        let syncs: Vec<String> = st
+            .towers
+            .iter()
+            .filter_map(|t| t.sync_error_m.map(|s| format!("{:+.1}", s * 100.0)))
+            .collect();
+        if !syncs.is_empty() {
+            line += &format!(" sync[cm]={}", syncs.join(","));
+        }
+        let down: Vec<&str> = st
+            .processes
+            .iter()
+            .filter(|p| p.state != "running")
+            .map(|p| p.name.as_str())
+            .collect();
+        if !down.is_empty() {
+            line += &format!(" | not running: {}", down.join(","));
+        }
+        println!("{line}");
+        let _ = std::io::stdout().flush();
+    }
+}
+
+fn finite(v: f32) -> Option<f64> {
+    v.is_finite().then_some(f64::from(v))
+}
+
+/// How an input's epochs are timed, as `fieldctl status` shows it.
+pub fn epoch_source_label(e: EpochSource) -> &'static str {
+    match e {
+        EpochSource::ReceiverUtc => "receiver-utc",
+        EpochSource::SimField => "sim-field",
+        EpochSource::AssumedDelay => "ASSUMED-DELAY",
+        EpochSource::Unknown => "unknown",
+    }
+}
+
+/// The final report: safety events, swaps, latency table and the processes' reports.
+pub fn final_report(s: &Summary, budget_ms: f64) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "\n==================== fieldctl run report ===================="
+    );
+    if let Some(f) = &s.failure {
+        let _ = writeln!(out, "RUN FAILED: {f}");
+    }
+    for (name, text) in &s.reports {
+        let _ = writeln!(out, "--- {name} report ---\n{}", text.trim_end());
+    }
+    let _ = writeln!(
+        out,
+        "--- latency, whole run (supervisor view, wall clock; budget {budget_ms:.1} ms; \
+         sensor_to_actuator = measurement epoch -> drive/steering write ack) ---"
+    );
+    out += &latency::table(&s.histograms);
+    if let Some(k) = &s.kernel_latency {
+        out += crate::status_view::kernel_latency(k).trim_start_matches('\n');
+    }
+    if let Some(k) = &s.kernel {
+        let _ = writeln!(
+            out,
+            "kernel: {} cycles, {} overruns, {} missed periods, last mode {}",
+            k.cycles, k.overruns, k.missed_periods, k.mode
+        );
+    }
+    let _ = writeln!(out, "--- safety events ---");
+    for e in &s.events {
+        let what = match &e.state {
+            SafetyState::Armed { .. } => "armed".to_string(),
+            SafetyState::SafeStopped { cause, .. } => format!("safe stop: {cause}"),
+        };
+        let _ = writeln!(out, "{:>10.3} s  {what}", e.at_ms as f64 / 1000.0);
+    }
+    if !s.swaps.is_empty() {
+        let _ = writeln!(out, "--- hot swaps ---");
+        for w in &s.swaps {
+            let _ = writeln!(
+                out,
+                "{} {} {} gap {} ms",
+                w.bridge,
+                w.mode,
+                if w.ok { "ok" } else { "FAILED" },
+                w.gap_ms.map_or("-".into(), |g| format!("{g:.1}"))
+            );
+        }
+    }
+    let _ = writeln!(out, "logs: {}", s.run_dir.display());
+    out
+}
