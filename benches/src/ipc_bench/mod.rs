@@ -30,20 +30,21 @@
 //! The peer process is this same executable started again with [`CHILD_ENV`] set;
 //! executables that use this module call [`child_main_if_requested`] first thing.
 
-use std::io::{Read, Write};
-use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use fieldctl_ipc::msg::{DriveCommand, DriveSetpoint, MAX_DRIVES, Role, RtkSample};
-use fieldctl_ipc::names::{Names, Topic};
-use fieldctl_ipc::ports::{self, Publisher, Subscriber};
+use fieldctl_ipc::msg::{DriveCommand, DriveSetpoint, MAX_DRIVES, RtkSample};
 use fieldctl_ipc::time::monotonic_ns;
 use hdrhistogram::Histogram;
-use iceoryx2::prelude::*;
 
 use crate::summary::{self, Percentiles};
+
+mod iox;
+mod uds;
+
+use iox::{child_iox, run_iox, run_iox_ref};
+use uds::{child_uds, run_uds};
 
 /// Environment variable that turns the executable into the peer process.
 pub const CHILD_ENV: &str = "FIELDCTL_BENCH_CHILD";
@@ -260,46 +261,6 @@ impl ModeResult {
     }
 }
 
-/// Messages copied byte for byte over the Unix socket.
-///
-/// # Safety
-/// Implementors are `#[repr(C)]`, have no padding bytes, and every bit pattern is a
-/// valid value (integers and floats only).
-unsafe trait Plain: Copy {
-    fn seq(&self) -> u64;
-}
-
-// SAFETY: repr(C) u64/f64/f32/u8 fields with explicit reserved bytes, 72 bytes, no
-// padding (checked below); any bits are valid.
-unsafe impl Plain for RtkSample {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-}
-// SAFETY: repr(C), 32-byte header + 16 x 16-byte setpoints, no padding (checked
-// below); integers and floats only.
-unsafe impl Plain for DriveCommand {
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-}
-const _: () = assert!(core::mem::size_of::<RtkSample>() == 88);
-const _: () = assert!(core::mem::size_of::<DriveSetpoint>() == 16);
-const _: () = assert!(core::mem::size_of::<DriveCommand>() == 32 + 16 * MAX_DRIVES);
-
-fn bytes_of<T: Plain>(v: &T) -> &[u8] {
-    // SAFETY: `Plain` types have no padding, so all size_of::<T>() bytes are
-    // initialised.
-    unsafe { core::slice::from_raw_parts((v as *const T).cast::<u8>(), size_of::<T>()) }
-}
-
-fn read_plain<T: Plain>(s: &mut UnixStream, buf: &mut [u8]) -> std::io::Result<T> {
-    let buf = &mut buf[..size_of::<T>()];
-    s.read_exact(buf)?;
-    // SAFETY: `buf` holds size_of::<T>() bytes and any bit pattern is a valid `T`.
-    Ok(unsafe { core::ptr::read_unaligned(buf.as_ptr().cast::<T>()) })
-}
-
 /// The sample the bridge side sends.
 fn rtk_sample(seq: u64) -> RtkSample {
     RtkSample {
@@ -360,37 +321,6 @@ fn check_command(cmd: &DriveCommand, sent: &RtkSample) -> Result<(), BenchError>
         });
     }
     Ok(())
-}
-
-/// Busy-poll `sub` until a sample with `seq >= want` arrives (older ones are stale
-/// duplicates from the handshake). Checks the clock only every 1024 polls.
-fn spin_receive<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    sub: &Subscriber<T>,
-    seq_of: impl Fn(&T) -> u64,
-    want: u64,
-    deadline_ns: u64,
-) -> Result<Option<T>, BenchError> {
-    let mut polls: u32 = 0;
-    loop {
-        if let Some(s) = sub.receive().map_err(iox("receive"))? {
-            let v = *s.payload();
-            if seq_of(&v) >= want {
-                return Ok(Some(v));
-            }
-            continue;
-        }
-        polls = polls.wrapping_add(1);
-        if polls.is_multiple_of(1024) && monotonic_ns() > deadline_ns {
-            return Ok(None);
-        }
-    }
-}
-
-fn send<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
-    p: &Publisher<T>,
-    v: T,
-) -> Result<(), BenchError> {
-    ports::send(p, v).map(|_| ()).map_err(iox("send"))
 }
 
 struct Ctx<'a> {
@@ -522,291 +452,6 @@ fn measure(
     Ok((hist, mean))
 }
 
-fn run_iox_ref(ctx: &Ctx<'_>) -> Result<ModeResult, BenchError> {
-    type S = ipc::Service;
-    let instance = unique_instance();
-    let node = NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<S>()
-        .map_err(iox("node"))?;
-    let svc = |name: &str| {
-        let n = ServiceName::new(&format!("{instance}/{name}")).map_err(iox("service name"))?;
-        node.service_builder(&n)
-            .publish_subscribe::<u64>()
-            .max_publishers(1)
-            .max_subscribers(1)
-            .history_size(0)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .create()
-            .map_err(iox("service"))
-    };
-    let a2b = svc("a2b")?;
-    let b2a = svc("b2a")?;
-    let timeout_ns = ctx.timeout_ns();
-    let iterations = ctx.args.warmup + ctx.args.iterations;
-    let barrier = std::sync::Barrier::new(2);
-    let peer = ctx.peer;
-
-    std::thread::scope(|sc| {
-        let echo = sc.spawn(|| -> Result<Vec<String>, BenchError> {
-            let notes = peer.apply();
-            let tx = b2a.publisher_builder().create().map_err(iox("publisher"))?;
-            let rx = a2b
-                .subscriber_builder()
-                .create()
-                .map_err(iox("subscriber"))?;
-            barrier.wait();
-            for i in 0..iterations {
-                let deadline = monotonic_ns() + timeout_ns;
-                let mut polls = 0u32;
-                loop {
-                    if let Some(s) = rx.receive().map_err(iox("receive"))? {
-                        let v = *s.payload();
-                        drop(s);
-                        tx.send_copy(v).map_err(iox("send"))?;
-                        break;
-                    }
-                    polls = polls.wrapping_add(1);
-                    if polls.is_multiple_of(1024) && monotonic_ns() > deadline {
-                        return Err(BenchError::Timeout {
-                            mode: "iox-ref peer",
-                            iteration: i,
-                            timeout: ctx.timeout,
-                        });
-                    }
-                }
-            }
-            Ok(notes)
-        });
-
-        let mut notes = ctx.here.apply();
-        let tx = a2b.publisher_builder().create().map_err(iox("publisher"))?;
-        let rx = b2a
-            .subscriber_builder()
-            .create()
-            .map_err(iox("subscriber"))?;
-        barrier.wait();
-        let r = measure(ctx, Mode::IoxRef, |seq| {
-            tx.send_copy(seq).map_err(iox("send"))?;
-            let deadline = monotonic_ns() + timeout_ns;
-            let mut polls = 0u32;
-            loop {
-                if let Some(s) = rx.receive().map_err(iox("receive"))? {
-                    return if *s.payload() == seq {
-                        Ok(())
-                    } else {
-                        Err(BenchError::Mismatch {
-                            mode: "iox-ref",
-                            sent: seq,
-                            got: *s.payload(),
-                        })
-                    };
-                }
-                polls = polls.wrapping_add(1);
-                if polls.is_multiple_of(1024) && monotonic_ns() > deadline {
-                    return Err(BenchError::Timeout {
-                        mode: "iox-ref",
-                        iteration: seq,
-                        timeout: ctx.timeout,
-                    });
-                }
-            }
-        });
-        let peer_notes = echo.join().map_err(|_| BenchError::Peer {
-            mode: "iox-ref",
-            detail: "echo thread panicked".into(),
-        })??;
-        let (hist, mean_ns) = r?;
-        notes.extend(peer_notes.into_iter().map(|n| format!("peer: {n}")));
-        Ok(ModeResult {
-            mode: Mode::IoxRef,
-            hist,
-            mean_ns,
-            notes,
-        })
-    })
-}
-
-/// The two topics of an iceoryx2 mode.
-struct IoxTopics {
-    ping: Topic<RtkSample>,
-    pong_rtk: Option<Topic<RtkSample>>,
-    pong_cmd: Option<Topic<DriveCommand>>,
-}
-
-fn iox_topics(names: &Names, mode: Mode) -> Result<IoxTopics, BenchError> {
-    Ok(match mode {
-        Mode::IoxHop => IoxTopics {
-            ping: names.rtk("ping")?,
-            pong_rtk: Some(names.rtk("pong")?),
-            pong_cmd: None,
-        },
-        _ => IoxTopics {
-            ping: names.rtk_tower(0),
-            pong_rtk: None,
-            pong_cmd: Some(names.drive_cmd("bus0")?),
-        },
-    })
-}
-
-fn run_iox(ctx: &Ctx<'_>, mode: Mode) -> Result<ModeResult, BenchError> {
-    let instance = unique_instance();
-    let names = Names::for_instance(&instance)?;
-    let topics = iox_topics(&names, mode)?;
-    let node = ports::open_node(&names, Role::Bench, "bridge", SignalHandlingMode::Disabled)?;
-    let tx = ports::publisher(&node, &topics.ping)?;
-    let rx_rtk = topics
-        .pong_rtk
-        .as_ref()
-        .map(|t| ports::subscriber(&node, t))
-        .transpose()?;
-    let rx_cmd = topics
-        .pong_cmd
-        .as_ref()
-        .map(|t| ports::subscriber(&node, t))
-        .transpose()?;
-    let notes = ctx.here.apply();
-    let child = spawn_peer(ctx, mode, &instance, Path::new(""))?;
-
-    let result = (|| {
-        // Handshake: ping seq 0 until the peer answers (its subscriber may connect
-        // after our first send).
-        let start = monotonic_ns();
-        loop {
-            send(&tx, rtk_sample(0))?;
-            let deadline = monotonic_ns() + 20_000_000;
-            let got = match (&rx_rtk, &rx_cmd) {
-                (Some(r), _) => spin_receive(r, |s| s.seq, 0, deadline)?.is_some(),
-                (_, Some(r)) => spin_receive(r, |c| c.seq, 0, deadline)?.is_some(),
-                _ => unreachable!("one reply topic per mode"),
-            };
-            if got {
-                break;
-            }
-            if monotonic_ns() - start > ctx.timeout_ns() {
-                return Err(BenchError::Timeout {
-                    mode: mode.name(),
-                    iteration: 0,
-                    timeout: ctx.timeout,
-                });
-            }
-        }
-        let timeout_ns = ctx.timeout_ns();
-        let r = measure(ctx, mode, |seq| {
-            let s = rtk_sample(seq);
-            send(&tx, s)?;
-            let deadline = monotonic_ns() + timeout_ns;
-            let timeout = || BenchError::Timeout {
-                mode: mode.name(),
-                iteration: seq,
-                timeout: ctx.timeout,
-            };
-            match (&rx_rtk, &rx_cmd) {
-                (Some(r), _) => {
-                    let back = spin_receive(r, |s| s.seq, seq, deadline)?.ok_or_else(timeout)?;
-                    if back != s {
-                        return Err(BenchError::Mismatch {
-                            mode: mode.name(),
-                            sent: seq,
-                            got: back.seq,
-                        });
-                    }
-                }
-                (_, Some(r)) => {
-                    let cmd = spin_receive(r, |c| c.seq, seq, deadline)?.ok_or_else(timeout)?;
-                    check_command(&cmd, &s)?;
-                }
-                _ => unreachable!("one reply topic per mode"),
-            }
-            Ok(())
-        });
-        send(&tx, rtk_sample(STOP_SEQ))?;
-        r
-    })();
-    if result.is_err() {
-        // Best effort: make the peer exit before reaping it.
-        let _ = send(&tx, rtk_sample(STOP_SEQ));
-    }
-    let reaped = reap(child, mode, ctx.timeout);
-    let (hist, mean_ns) = result?;
-    reaped?;
-    Ok(ModeResult {
-        mode,
-        hist,
-        mean_ns,
-        notes,
-    })
-}
-
-fn run_uds(ctx: &Ctx<'_>, mode: Mode) -> Result<ModeResult, BenchError> {
-    let dir = tempfile::tempdir().map_err(io("creating the socket directory"))?;
-    let path = dir.path().join("bench.sock");
-    let listener = UnixListener::bind(&path).map_err(io("binding the unix socket"))?;
-    listener
-        .set_nonblocking(true)
-        .map_err(io("configuring the unix socket"))?;
-    let notes = ctx.here.apply();
-    let child = spawn_peer(ctx, mode, "", &path)?;
-
-    let result = (|| {
-        let end = Instant::now() + ctx.timeout;
-        let mut s = loop {
-            match listener.accept() {
-                Ok((s, _)) => break s,
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    if Instant::now() > end {
-                        return Err(BenchError::Timeout {
-                            mode: mode.name(),
-                            iteration: 0,
-                            timeout: ctx.timeout,
-                        });
-                    }
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                Err(e) => return Err(io("accepting the peer")(e)),
-            }
-        };
-        s.set_nonblocking(false)
-            .map_err(io("configuring the stream"))?;
-        s.set_read_timeout(Some(ctx.timeout))
-            .map_err(io("configuring the stream"))?;
-        let mut buf = [0u8; size_of::<DriveCommand>()];
-        let r = measure(ctx, mode, |seq| {
-            let sample = rtk_sample(seq);
-            s.write_all(bytes_of(&sample))
-                .map_err(io("writing to the peer"))?;
-            if mode == Mode::UdsHop {
-                let back: RtkSample =
-                    read_plain(&mut s, &mut buf).map_err(io("reading from the peer"))?;
-                if back != sample {
-                    return Err(BenchError::Mismatch {
-                        mode: mode.name(),
-                        sent: seq,
-                        got: back.seq,
-                    });
-                }
-            } else {
-                let cmd: DriveCommand =
-                    read_plain(&mut s, &mut buf).map_err(io("reading from the peer"))?;
-                check_command(&cmd, &sample)?;
-            }
-            Ok(())
-        });
-        let _ = s.write_all(bytes_of(&rtk_sample(STOP_SEQ)));
-        r
-    })();
-    let reaped = reap(child, mode, ctx.timeout);
-    let (hist, mean_ns) = result?;
-    reaped?;
-    Ok(ModeResult {
-        mode,
-        hist,
-        mean_ns,
-        notes,
-    })
-}
-
 fn env_parse<T: std::str::FromStr>(name: &'static str) -> Result<Option<T>, BenchError> {
     match std::env::var(name) {
         Err(_) => Ok(None),
@@ -859,62 +504,6 @@ pub fn child_main_if_requested() -> Option<i32> {
             1
         }
     })
-}
-
-fn child_iox(mode: Mode, instance: &str, timeout: Duration) -> Result<(), BenchError> {
-    let names = Names::for_instance(instance)?;
-    let topics = iox_topics(&names, mode)?;
-    let node = ports::open_node(&names, Role::Bench, "kernel", SignalHandlingMode::Disabled)?;
-    let rx = ports::subscriber(&node, &topics.ping)?;
-    let tx_rtk = topics
-        .pong_rtk
-        .as_ref()
-        .map(|t| ports::publisher(&node, t))
-        .transpose()?;
-    let tx_cmd = topics
-        .pong_cmd
-        .as_ref()
-        .map(|t| ports::publisher(&node, t))
-        .transpose()?;
-    let timeout_ns = timeout.as_nanos() as u64;
-    let mut n = 0;
-    loop {
-        let Some(s) = spin_receive(&rx, |s| s.seq, 0, monotonic_ns() + timeout_ns)? else {
-            return Err(BenchError::Timeout {
-                mode: mode.name(),
-                iteration: n,
-                timeout,
-            });
-        };
-        if s.seq == STOP_SEQ {
-            return Ok(());
-        }
-        match (&tx_rtk, &tx_cmd) {
-            (Some(p), _) => send(p, s)?,
-            (_, Some(p)) => send(p, kernel_command(&s))?,
-            _ => unreachable!("one reply topic per mode"),
-        }
-        n += 1;
-    }
-}
-
-fn child_uds(mode: Mode, path: &Path, timeout: Duration) -> Result<(), BenchError> {
-    let mut s = UnixStream::connect(path).map_err(io("connecting to the bench"))?;
-    s.set_read_timeout(Some(timeout))
-        .map_err(io("configuring the stream"))?;
-    let mut buf = [0u8; size_of::<RtkSample>()];
-    loop {
-        let sample: RtkSample = read_plain(&mut s, &mut buf).map_err(io("reading a sample"))?;
-        if sample.seq() == STOP_SEQ {
-            return Ok(());
-        }
-        if mode == Mode::UdsHop {
-            s.write_all(bytes_of(&sample))
-        } else {
-            s.write_all(bytes_of(&kernel_command(&sample)))
-        }
-        .map_err(io("writing the reply"))?;
-    }
 }
 
 /// The report: table, ratios against the targets of the issue, notes.
@@ -996,6 +585,7 @@ pub fn run_and_report(args: &IpcBenchArgs) -> Result<Vec<ModeResult>, BenchError
 
 #[cfg(test)]
 mod tests {
+    use super::uds::bytes_of;
     use super::*;
 
     #[test]
