@@ -4,7 +4,7 @@
 #
 #   scripts/kernel-vs-cyclictest.sh [SECONDS] [PRIORITY] [CPU] [RATES...]
 #
-# Needs a release build (cargo build --release -p rt-core --bin fieldctl-kernel) and
+# Needs a release build (cargo build --release -p fieldctl-kernel --bin fieldctl-kernel) and
 # the right to use SCHED_FIFO and mlockall (root or CAP_SYS_NICE + RLIMIT_MEMLOCK).
 # The kernel runs with no bridges or supervisor: it stays SafeStopped but still drains,
 # decides and publishes every port each cycle. Prints a markdown table.

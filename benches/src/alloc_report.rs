@@ -8,13 +8,13 @@
 //! reported too. Repeated for a number of rounds; the allocator is driven through
 //! `GlobalAlloc` directly (not installed globally), from `claim_arena` and
 //! `KernelAllocator` only, so the same report builds against any version of
-//! `rt_core::kernel::alloc` and before/after figures come from one command.
+//! `fieldctl_kernel::alloc` and before/after figures come from one command.
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::fmt::Write as _;
 use std::time::Instant;
 
-use rt_core::kernel::alloc::{KernelAllocator, claim_arena};
+use fieldctl_kernel::alloc::{KernelAllocator, claim_arena};
 
 /// Settings of one report.
 #[derive(Debug, Clone, clap::Args)]

@@ -1,8 +1,8 @@
 //! `fieldctl-latency-report`: the kernel's loop timing on this host, beside cyclictest.
 //!
-//! The loop is the kernel's own ([`rt_core::kernel::timing::PeriodicTimer`]: absolute
+//! The loop is the kernel's own ([`fieldctl_kernel::timing::PeriodicTimer`]: absolute
 //! CLOCK_MONOTONIC deadlines, `clock_nanosleep(TIMER_ABSTIME)`, phase kept on late
-//! wake-ups) with the kernel's real-time setup ([`rt_core::kernel::rt::apply`]:
+//! wake-ups) with the kernel's real-time setup ([`fieldctl_kernel::rt::apply`]:
 //! `mlockall`, CPU pinning, SCHED_FIFO). It runs `rate * duration` cycles without work
 //! and records each wake-up's lateness (woke - deadline, ns). Overruns are cycles that
 //! ended after the next deadline; missed periods are deadlines that passed without a
@@ -24,9 +24,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fieldctl_ipc::msg::HistogramKind;
+use fieldctl_kernel::config::{Policy, RtSettings};
+use fieldctl_kernel::timing::{LatencyHistogram, MAX_PERIOD_NS, MIN_PERIOD_NS, PeriodicTimer};
 use hdrhistogram::Histogram;
-use rt_core::kernel::config::{Policy, RtSettings};
-use rt_core::kernel::timing::{LatencyHistogram, MAX_PERIOD_NS, MIN_PERIOD_NS, PeriodicTimer};
 
 use crate::summary::{self, Percentiles};
 
@@ -77,9 +77,9 @@ pub enum ReportError {
     )]
     Rounds { rounds: u32, cycles: u64 },
     #[error("real-time setup: {0}")]
-    Rt(#[from] rt_core::kernel::rt::RtError),
+    Rt(#[from] fieldctl_kernel::rt::RtError),
     #[error("timer: {0}")]
-    Timing(#[from] rt_core::kernel::timing::TimingError),
+    Timing(#[from] fieldctl_kernel::timing::TimingError),
     #[error("{what}: {source}")]
     Io {
         what: String,
@@ -175,7 +175,7 @@ pub fn run_loop(s: Settings) -> Result<LoopResult, ReportError> {
     let handle = std::thread::Builder::new()
         .name("latency-loop".into())
         .spawn(move || -> Result<LoopResult, ReportError> {
-            let rep = rt_core::kernel::rt::apply(&RtSettings {
+            let rep = fieldctl_kernel::rt::apply(&RtSettings {
                 sched_fifo: s.prio.map(|p| (p, Policy::Warn)),
                 mlockall: Some(Policy::Warn),
                 cpu: s.cpu.map(|c| (c, Policy::Warn)),

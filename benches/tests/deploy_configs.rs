@@ -19,7 +19,7 @@ fn stack_file_validates_and_runs_at_real_time() {
 
 #[test]
 fn kernel_config_validates_with_strict_real_time() {
-    use rt_core::kernel::config::{KernelConfig, Overrides, Policy};
+    use fieldctl_kernel::config::{KernelConfig, Overrides, Policy};
     let k = KernelConfig::load(&etc().join("kernel.toml"), &Overrides::default()).unwrap();
     assert_eq!(k.rt.sched_fifo, Some((80, Policy::Strict)));
     assert_eq!(k.rt.cpu, Some((1, Policy::Strict)));

@@ -4,7 +4,7 @@
 //! ([`svg`], in the style of the HdrHistogram plotter: x = percentile on a log scale
 //! of 1/(1-p), y = latency).
 //!
-//! Used by the kernel (`rt-core`, feature `kernel`), the supervisor and the benches.
+//! Used by the kernel (`fieldctl-kernel`), the supervisor and the benches.
 //! It is a crate of its own because the supervisor does not depend on rt-core or the
 //! benches, and the no_std control core must not pull in hdrhistogram; it depends on
 //! hdrhistogram and base64 only. Values are whatever unit the histogram recorded;

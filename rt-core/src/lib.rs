@@ -5,17 +5,14 @@
 //! parameters; no `step` allocates. See `docs/control.md` for frames, signs and the
 //! equations of the two source papers.
 #![cfg_attr(not(feature = "std"), no_std)]
-// Unsafe code lives in the kernel process only (FFI, the allocator, the histogram
-// handoff); the control core has none.
+// Unsafe code lives in the kernel process only (crate `fieldctl-kernel`: FFI, the
+// allocator, the histogram handoff); the control core has none.
 #![deny(unsafe_code)]
 
 pub mod control;
 pub mod drive;
 pub mod geodesy;
 pub mod job;
-#[cfg(feature = "kernel")]
-#[allow(unsafe_code)]
-pub mod kernel;
 pub mod kinematics;
 pub mod machine;
 pub mod metrics;

@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use fieldctl_ipc::msg::{HistogramKind, LatencySnapshot, MAX_HISTOGRAMS, Role};
 
-use super::timing::{LatencyHistogram, TimingError};
+use crate::timing::{LatencyHistogram, TimingError};
 
 /// The histograms the kernel records, in snapshot order: the loop's own timing, then
 /// the budget end to end (epoch -> acknowledgement) and its stages (docs/latency.md).

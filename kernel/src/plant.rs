@@ -15,17 +15,17 @@ use fieldctl_ipc::msg::{
     SteeringStatus, StopReason, TowerStatus, WheelSetpoint,
 };
 
-use crate::control::{StepError, TowerFault};
-use crate::geodesy::{EnuFrame, GeoError, Lla, NavFrame, enu_heading_from_true_deg};
-use crate::job::{JobFault, JobState, StopCause};
-use crate::machine::improved::{ImprovedFault, ImprovedLaw, ImprovedParams};
-use crate::machine::{
+use rt_core::control::{StepError, TowerFault};
+use rt_core::geodesy::{EnuFrame, GeoError, Lla, NavFrame, enu_heading_from_true_deg};
+use rt_core::job::{JobFault, JobState, StopCause};
+use rt_core::machine::improved::{ImprovedFault, ImprovedLaw, ImprovedParams};
+use rt_core::machine::{
     IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, IrrigatorParams, PaperLaw,
     SprayerController, SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams,
     StopReason as MStop, TowerSample,
 };
 
-use super::config::{
+use crate::config::{
     IrrigatorConfig, IrrigatorLawKind, MachineConfig, SprayerConfig, SprayerLaw, fix_meets,
 };
 
@@ -35,10 +35,10 @@ pub use fieldctl_ipc::stop_detail as detail;
 /// IPC wheel `i` (`SteeringCommand` / `SteeringStatus` order FL, FR, RL, RR) is
 /// rt-core wheel `IPC_TO_MACHINE[i]` (`kinematics` order LF, LR, RR, RF).
 pub const IPC_TO_MACHINE: [usize; 4] = [
-    crate::kinematics::LF,
-    crate::kinematics::RF,
-    crate::kinematics::LR,
-    crate::kinematics::RR,
+    rt_core::kinematics::LF,
+    rt_core::kinematics::RF,
+    rt_core::kinematics::LR,
+    rt_core::kinematics::RR,
 ];
 
 /// Measured steering angles of a `SteeringStatus` in rt-core wheel order, rad.
@@ -54,11 +54,11 @@ pub fn machine_angles(st: &SteeringStatus) -> [f64; 4] {
 #[derive(Debug, thiserror::Error)]
 pub enum PlantError {
     #[error("machine controller: {0}")]
-    Config(#[from] crate::machine::ConfigError),
+    Config(#[from] rt_core::machine::ConfigError),
     #[error("geodesy: {0}")]
     Geo(#[from] GeoError),
     #[error("route: {0}")]
-    Route(#[from] crate::route::RouteError),
+    Route(#[from] rt_core::route::RouteError),
 }
 
 /// The inputs of one step.
@@ -223,7 +223,7 @@ impl Plant {
                         // lowest max_hz enters through the speed limit below.
                         p.drive = c.drives[2].map;
                         Box::new(ImprovedLaw::new(p).map_err(|e| {
-                            PlantError::Config(crate::machine::ConfigError::Param(e))
+                            PlantError::Config(rt_core::machine::ConfigError::Param(e))
                         })?)
                     }
                 };
@@ -232,10 +232,10 @@ impl Plant {
                 let maps = c
                     .drives
                     .iter()
-                    .map(|d| crate::drive::DriveMap::new(d.map))
+                    .map(|d| rt_core::drive::DriveMap::new(d.map))
                     .collect::<Result<std::vec::Vec<_>, _>>()
                     .map_err(|e| PlantError::Config(e.into()))?;
-                let limit = crate::drive::plan_speed_limit(&maps, crate::drive::PLAN_HEADROOM);
+                let limit = rt_core::drive::plan_speed_limit(&maps, rt_core::drive::PLAN_HEADROOM);
                 let ctl = IrrigatorController::new(law)
                     .with_sync_limit(c.max_sync_m)
                     .and_then(|ctl| ctl.with_speed_limit(limit))
@@ -244,7 +244,7 @@ impl Plant {
                         // curve (sub-tower 1's, as the improved law).
                         ctl.with_standstill(c.standstill_model(2))
                     })
-                    .map_err(|e| PlantError::Config(crate::machine::ConfigError::Param(e)))?;
+                    .map_err(|e| PlantError::Config(rt_core::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
                     cfg: c.clone(),
@@ -638,7 +638,7 @@ impl Sprayer {
                 let th = enu_heading_from_true_deg(s.heading_deg);
                 match (fix_ok, pos, th) {
                     (true, Ok(p), Ok(th)) => (
-                        crate::kinematics::Pose {
+                        rt_core::kinematics::Pose {
                             x: p.e,
                             y: p.n,
                             theta: th,
@@ -646,10 +646,10 @@ impl Sprayer {
                         true,
                         age,
                     ),
-                    _ => (crate::kinematics::Pose::default(), false, age),
+                    _ => (rt_core::kinematics::Pose::default(), false, age),
                 }
             }
-            None => (crate::kinematics::Pose::default(), false, 1e9),
+            None => (rt_core::kinematics::Pose::default(), false, 1e9),
         };
         let steer_angles = inp.steering.map(machine_angles);
         let out = self.ctl.step(
@@ -685,7 +685,7 @@ pub fn tower_status_default() -> TowerStatus {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kinematics::{FourWs, FourWsParams};
+    use rt_core::kinematics::{FourWs, FourWsParams};
 
     /// IPC order FL, FR, RL, RR as (front?, left?) of the body frame (x forward, y left).
     const IPC_CORNERS: [(bool, bool); 4] =
@@ -716,7 +716,7 @@ mod tests {
             assert_eq!(a[m_i], f64::from(st.wheels[ipc_i].angle_rad));
         }
         // FL is rt-core's LF, FR its RF.
-        assert!((a[crate::kinematics::LF] - 0.1).abs() < 1e-6);
-        assert!((a[crate::kinematics::RF] - 0.2).abs() < 1e-6);
+        assert!((a[rt_core::kinematics::LF] - 0.1).abs() < 1e-6);
+        assert!((a[rt_core::kinematics::RF] - 0.2).abs() < 1e-6);
     }
 }

@@ -20,12 +20,12 @@ use fieldctl_ipc::time::monotonic_ns;
 use hdrhistogram::serialization::V2DeflateSerializer;
 use iceoryx2::prelude::SignalHandlingMode;
 
-use super::alloc;
-use super::config::{KernelConfig, MachineConfig};
-use super::hist::{self, AGE, BRIDGE, BUS, Handoff, HistSet, IPC_WAIT, LINK, S2A, STEP, WAKE};
-use super::plant::{Hold, Plant, PlantError, StepInput, detail, tower_status_default};
-use super::rt::{self, RtError};
-use super::timing::{PeriodicTimer, TimingError};
+use crate::alloc;
+use crate::config::{KernelConfig, MachineConfig};
+use crate::hist::{self, AGE, BRIDGE, BUS, Handoff, HistSet, IPC_WAIT, LINK, S2A, STEP, WAKE};
+use crate::plant::{Hold, Plant, PlantError, StepInput, detail, tower_status_default};
+use crate::rt::{self, RtError};
+use crate::timing::{PeriodicTimer, TimingError};
 
 /// The process id segment of the kernel's heartbeat and latency services.
 pub const KERNEL_ID: &str = "main";

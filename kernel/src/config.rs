@@ -13,10 +13,10 @@ use serde::Deserialize;
 use fieldctl_ipc::msg::{FixQuality, MAX_DRIVES, MAX_TOWERS};
 use fieldctl_ipc::names::{Instance, validate_segment};
 
-use crate::control::{CascadeParams, PathParams};
-use crate::drive::{DriveError, DriveParams};
-use crate::geodesy::{EnuFrame, Lla};
-use crate::route::{FieldPlan, Point, Route, RouteError, Side};
+use rt_core::control::{CascadeParams, PathParams};
+use rt_core::drive::{DriveError, DriveParams};
+use rt_core::geodesy::{EnuFrame, Lla};
+use rt_core::route::{FieldPlan, Point, Route, RouteError, Side};
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -235,7 +235,7 @@ pub struct RawIrrigatorGains {
 
 impl Default for RawIrrigatorGains {
     fn default() -> Self {
-        let g = crate::control::PaperGains::irrigator();
+        let g = rt_core::control::PaperGains::irrigator();
         Self {
             k_l: g.k_l,
             k_theta: g.k_theta,
@@ -586,9 +586,9 @@ pub const STOP_DELAY_S: f64 = 0.4;
 impl IrrigatorConfig {
     /// The standstill model of the configured safe stop, with the map of `drive`
     /// over its curve's whole range (a lower max_hz must not shorten the coast).
-    pub fn standstill_model(&self, drive: usize) -> crate::machine::standstill::StandstillModel {
+    pub fn standstill_model(&self, drive: usize) -> rt_core::machine::standstill::StandstillModel {
         let d = self.drives[drive.min(self.drives.len() - 1)].map;
-        crate::machine::standstill::StandstillModel {
+        rt_core::machine::standstill::StandstillModel {
             limit_m: self.field_limit_m,
             margin_m: self.stop_margin_m,
             stop_delay_s: STOP_DELAY_S,
@@ -608,7 +608,7 @@ impl IrrigatorConfig {
         let v = libm::fabs(self.set_speed_mps);
         // the ramp-down must hold from a tower catching up faster than the set speed
         let headroom = match self.safe_stop {
-            SafeStopKind::Ramp => crate::machine::standstill::RAMP_SPEED_HEADROOM,
+            SafeStopKind::Ramp => rt_core::machine::standstill::RAMP_SPEED_HEADROOM,
             SafeStopKind::Quick => 1.0,
         };
         let detect_s = rtk_stale_ms / 1000.0 + STOP_SPEED_TAU_S;
@@ -620,13 +620,13 @@ impl IrrigatorConfig {
             let map = m
                 .validate()
                 .map_err(|e| invalid(format!("irrigator.drives[id = {k}]"), e, "a valid map"))?;
-            worst = worst.max(crate::machine::standstill::worst_case(
+            worst = worst.max(rt_core::machine::standstill::worst_case(
                 &m,
                 &map,
                 v * headroom,
                 detect_s,
             ));
-            vmax = vmax.min(crate::machine::standstill::max_speed(&m, &map, detect_s) / headroom);
+            vmax = vmax.min(rt_core::machine::standstill::max_speed(&m, &map, detect_s) / headroom);
         }
         if worst <= budget {
             return Ok(worst);
@@ -697,7 +697,7 @@ pub struct SprayerConfig {
 
 impl SprayerConfig {
     /// The local ENU frame at A and the planned route in it (seed 001 Fig. 1, the
-    /// planner of [`crate::route`]).
+    /// planner of [`rt_core::route`]).
     pub fn route(&self) -> Result<(EnuFrame, Route), RouteError> {
         let enu = EnuFrame::new(self.row_a);
         let b = enu.enu_from_lla(&self.row_b);
@@ -831,7 +831,7 @@ impl KernelConfig {
         )?;
         let rate = range("loop_rate_hz", raw.loop_rate_hz, 0.1, 2000.0)?;
         let period_ns = (1e9 / rate / k).round() as u64;
-        if !(super::timing::MIN_PERIOD_NS..=super::timing::MAX_PERIOD_NS).contains(&period_ns) {
+        if !(crate::timing::MIN_PERIOD_NS..=crate::timing::MAX_PERIOD_NS).contains(&period_ns) {
             return Err(invalid(
                 "loop_rate_hz",
                 rate,
@@ -981,13 +981,13 @@ fn lla(field: &str, p: &RawLatLon) -> Result<Lla, ConfigError> {
 fn path_ends(field: &str, p: &RawPath) -> Result<(Lla, Lla), ConfigError> {
     let a = lla(&format!("{field}.a"), &p.a)?;
     let b = lla(&format!("{field}.b"), &p.b)?;
-    crate::geodesy::NavFrame::from_lla(a, b).map_err(|e| {
+    rt_core::geodesy::NavFrame::from_lla(a, b).map_err(|e| {
         invalid(
             field,
             "a -> b",
             format!(
                 "a path of at least {} m ({e})",
-                crate::geodesy::MIN_PATH_LENGTH_M
+                rt_core::geodesy::MIN_PATH_LENGTH_M
             ),
         )
     })?;
@@ -1470,8 +1470,8 @@ steer_bus = "can0"
     /// the antenna at `mount`; returns (done, ticks, worst true |cross-track| of the
     /// chassis centre).
     fn drive_ideal(cfg: &SprayerConfig, route: Route, mount: [f64; 2]) -> (bool, usize, f64) {
-        use crate::kinematics::{Pose, advance_body};
-        use crate::machine::{SprayerController, SprayerInput, SprayerLawKind, SprayerParams};
+        use rt_core::kinematics::{Pose, advance_body};
+        use rt_core::machine::{SprayerController, SprayerInput, SprayerLawKind, SprayerParams};
         let mut p = SprayerParams::paper(SprayerLawKind::Neuron);
         p.antenna_offset = cfg.antenna_offset_m;
         p.steer_rate = cfg.steer_rate_rad_s;
@@ -1505,8 +1505,8 @@ steer_bus = "can0"
                 !out.waiting_for_steering || out.corner_turn,
                 "held mid-segment at {k}"
             );
-            if out.job.state == crate::job::JobState::Stop {
-                return (ctl.cause() == Some(crate::job::StopCause::Done), k, worst);
+            if out.job.state == rt_core::job::JobState::Stop {
+                return (ctl.cause() == Some(rt_core::job::StopCause::Done), k, worst);
             }
             // Within a segment the angle commands move at the steering rate at most.
             if let Some((_, prev)) =
@@ -1529,7 +1529,7 @@ steer_bus = "can0"
 
     #[test]
     fn sprayer_routes_come_from_config_and_run_to_completion() {
-        use crate::route::{Direction, SegmentKind};
+        use rt_core::route::{Direction, SegmentKind};
         // Today's rectangular config is still valid: translations, no lead-in.
         let c = sprayer_cfg(SPRAYER).unwrap();
         assert_eq!(
@@ -1603,8 +1603,8 @@ steer_bus = "can0"
     #[test]
     fn shipped_sprayer_kernel_configs_stay_valid() {
         for text in [
-            include_str!("../../../configs/kernel-sprayer.toml"),
-            include_str!("../../../configs/kernel-sprayer-field.toml"),
+            include_str!("../../configs/kernel-sprayer.toml"),
+            include_str!("../../configs/kernel-sprayer-field.toml"),
         ] {
             let c = sprayer_cfg(text).unwrap();
             assert_eq!(c.antenna_offset_m, [0.0, 0.0]);
@@ -1667,7 +1667,7 @@ steer_bus = "can0"
 
     #[test]
     fn drive_maps_come_from_config_and_errors_name_the_key() {
-        use crate::drive::DriveMap;
+        use rt_core::drive::DriveMap;
         let irr = |text: &str| match parse(text).map(|c| c.machine) {
             Ok(MachineConfig::Irrigator(ic)) => Ok(ic),
             Ok(_) => panic!("irrigator"),

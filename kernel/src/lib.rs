@@ -1,4 +1,4 @@
-//! The real-time kernel process (feature `kernel`, std only): a fixed-rate loop on
+//! The real-time kernel process `fieldctl-kernel` (std): a fixed-rate loop on
 //! absolute CLOCK_MONOTONIC deadlines that drains sensor samples over iceoryx2, runs
 //! the `rt_core::machine` controllers and publishes drive, steering and pump commands,
 //! its status and a heartbeat. See `docs/kernel.md`.
@@ -13,6 +13,9 @@
 //! * [`run`]: the loop and the reporter thread;
 //!
 //! Signals: the one process latch of `fieldctl_app::signals` ([`Control`]).
+//!
+//! Unsafe code of the stack lives here (FFI of [`rt`], the allocator, the histogram
+//! handoff): the control core `rt-core` has none.
 
 pub mod alloc;
 pub mod config;

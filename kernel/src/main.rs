@@ -1,13 +1,13 @@
 //! `fieldctl-kernel`: the real-time control kernel of one machine. Thin glue over
-//! `rt_core::kernel`; see docs/kernel.md.
+//! the `fieldctl_kernel` library; see docs/kernel.md.
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
-use rt_core::kernel::alloc::KernelAllocator;
-use rt_core::kernel::{KernelConfig, Overrides, run};
+use fieldctl_kernel::alloc::KernelAllocator;
+use fieldctl_kernel::{KernelConfig, Overrides, run};
 
 #[global_allocator]
 static ALLOC: KernelAllocator = KernelAllocator::new();

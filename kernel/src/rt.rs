@@ -3,7 +3,7 @@
 //! `Warn` logs, marks the process `RT_DEGRADED` and goes on (a developer laptop or CI
 //! runner without `CAP_SYS_NICE` / `RLIMIT_MEMLOCK`).
 
-use super::config::{Policy, RtSettings};
+use crate::config::{Policy, RtSettings};
 
 /// A Strict RT setting the host refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
