@@ -866,3 +866,63 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
         running,
     );
 }
+
+/// The loop's steady-state allocations are iceoryx2's loans only (one small object per
+/// sent sample: drive command, pump command, status, and the heartbeat when due), all
+/// served from the arena: the loop's own code allocates nothing.
+#[test]
+fn steady_state_loop_allocates_only_the_ipc_loans() {
+    let dir = tempfile::tempdir().unwrap();
+    let inst = unique("alloc");
+    // 500 Hz, heartbeat every 50 ms: past the 200-cycle warm-up in 0.4 s
+    let cfg = irrigator_config(
+        &inst,
+        300,
+        "loop_rate_hz = 500\nheartbeat_period_ms = 50.0\n",
+    )
+    .replacen("loop_rate_hz = 100\n", "", 1);
+    let mut k = Kernel::spawn(dir.path(), &cfg, dir.path());
+    let mut f = Field::new(&inst, 2);
+    let long = Duration::from_secs(20);
+    let mut x = 0.0;
+    let mut feed = |f: &mut Field| {
+        f.send_safety(SafetyMode::Armed, 1);
+        x += 0.001;
+        f.send_tower(0, x, 0.2);
+        f.send_tower(1, x - 0.08, 50.0);
+        f.send_drive_status();
+    };
+    until(&mut f, long, "running", &k, &mut feed, |f| {
+        matches!(f.mode(), Some(KernelMode::Running))
+    });
+    let t0 = Instant::now();
+    until(&mut f, long, "1.5 s of running", &k, &mut feed, |f| {
+        t0.elapsed() > Duration::from_millis(1500) && matches!(f.mode(), Some(KernelMode::Running))
+    });
+    k.signal(libc::SIGTERM);
+    assert!(k.wait(long).success(), "stderr:\n{}", k.stderr());
+    let err = k.stderr();
+    let line = err
+        .lines()
+        .find(|l| l.contains("kernel stopped"))
+        .unwrap_or_else(|| panic!("no exit report:\n{err}"));
+    let field = |key: &str| -> u64 {
+        let at = line
+            .find(&format!(" {key}="))
+            .unwrap_or_else(|| panic!("{key} in {line}"));
+        line[at + key.len() + 2..]
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    eprintln!("{line}");
+    let (allocs, cycles) = (field("loop_allocs"), field("counted_cycles"));
+    assert!(cycles > 100, "{line}");
+    // 3 sends per cycle plus a heartbeat every 25th cycle (3.04; the margin is for
+    // missed periods under load, one allocation per cycle of our own would be 4)
+    assert!(allocs as f64 <= 3.2 * cycles as f64, "{line}");
+    assert_eq!(field("arena_fallbacks"), 0, "{line}");
+    assert_eq!(field("deferred_frees"), 0, "{line}");
+}
