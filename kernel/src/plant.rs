@@ -18,11 +18,11 @@ use fieldctl_ipc::msg::{
 use rt_core::control::{StepError, TowerFault};
 use rt_core::geodesy::{EnuFrame, GeoError, Lla, NavFrame, enu_heading_from_true_deg};
 use rt_core::job::{JobFault, JobState, StopCause};
-use rt_core::machine::improved::{ImprovedFault, ImprovedLaw, ImprovedParams};
+use rt_core::machine::improved::ImprovedFault;
+use rt_core::machine::setup::{self, LawChoice, LawSpec};
 use rt_core::machine::{
-    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, IrrigatorParams, PaperLaw,
-    SprayerController, SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams,
-    StopReason as MStop, TowerSample,
+    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, SprayerController,
+    SprayerInput, SprayerLawKind, SprayerOutput, SprayerParams, StopReason as MStop, TowerSample,
 };
 
 use crate::config::{
@@ -196,37 +196,30 @@ impl Plant {
         match m {
             MachineConfig::Irrigator(c) => {
                 let (enu, nav) = NavFrame::from_lla(c.path_a, c.path_b)?;
-                let law: Box<dyn IrrigatorLaw> = match c.law {
-                    IrrigatorLawKind::Paper => {
-                        let mut p = IrrigatorParams::paper();
-                        p.path = c.path;
-                        p.cascade = c.cascade;
-                        p.max_sample_age = max_age_s;
-                        // Each drive's own map (config `gear` / `table` / `max_hz`).
-                        let subs: std::vec::Vec<_> = c.drives[2..].iter().map(|d| d.map).collect();
-                        Box::new(PaperLaw::new(p)?.with_drives(
-                            c.drives[0].map,
-                            c.drives[1].map,
-                            &subs,
-                        )?)
-                    }
+                let drives: std::vec::Vec<_> = c.drives.iter().map(|d| d.map).collect();
+                let choice = match c.law {
+                    IrrigatorLawKind::Paper => LawChoice::Paper,
                     IrrigatorLawKind::Improved {
                         ramp_up_hz_per_s,
                         ramp_down_hz_per_s,
-                    } => {
-                        let mut p = ImprovedParams::reference(c.sub_towers, 1.0);
-                        p.path = c.path;
-                        p.ramp_up_hz_per_s = ramp_up_hz_per_s;
-                        p.ramp_down_hz_per_s = ramp_down_hz_per_s;
-                        p.max_age = max_age_s;
-                        // One curve for every drive (config refuses others); the
-                        // lowest max_hz enters through the speed limit below.
-                        p.drive = c.drives[2].map;
-                        Box::new(ImprovedLaw::new(p).map_err(|e| {
-                            PlantError::Config(rt_core::machine::ConfigError::Param(e))
-                        })?)
-                    }
+                    } => LawChoice::Improved {
+                        ramp_up_hz_per_s,
+                        ramp_down_hz_per_s,
+                        // the law's estimated-sync stop stays at its reference value
+                        estimated_sync_stop_m: None,
+                    },
                 };
+                // Each drive's own map (config `gear` / `table` / `max_hz`); the
+                // improved law takes one curve for all (config refuses others), the
+                // lowest max_hz enters through the speed limit below.
+                let law = setup::irrigator_law(&LawSpec {
+                    n_sub: c.sub_towers,
+                    path: c.path,
+                    cascade: c.cascade,
+                    max_sample_age_s: max_age_s,
+                    drives: &drives,
+                    choice,
+                })?;
                 // Plan with the drives' limits: the set speed never asks a tower for
                 // more than its map's top speed less the correction headroom.
                 let maps = c
@@ -236,15 +229,15 @@ impl Plant {
                     .collect::<Result<std::vec::Vec<_>, _>>()
                     .map_err(|e| PlantError::Config(e.into()))?;
                 let limit = rt_core::drive::plan_speed_limit(&maps, rt_core::drive::PLAN_HEADROOM);
-                let ctl = IrrigatorController::new(law)
-                    .with_sync_limit(c.max_sync_m)
-                    .and_then(|ctl| ctl.with_speed_limit(limit))
-                    .and_then(|ctl| {
-                        // The prediction maps speed to frequency through the configured
-                        // curve (sub-tower 1's, as the improved law).
-                        ctl.with_standstill(c.standstill_model(2))
-                    })
-                    .map_err(|e| PlantError::Config(rt_core::machine::ConfigError::Param(e)))?;
+                // The prediction maps speed to frequency through the configured curve
+                // (sub-tower 1's, as the improved law).
+                let ctl = setup::irrigator_controller(
+                    law.boxed(),
+                    c.max_sync_m,
+                    limit,
+                    c.standstill_model(2),
+                )
+                .map_err(|e| PlantError::Config(rt_core::machine::ConfigError::Param(e)))?;
                 let out = IrrigatorOutput::stopped(c.sub_towers, MStop::NotArmed);
                 Ok(Plant::Irrigator(Box::new(Irrigator {
                     cfg: c.clone(),

@@ -58,10 +58,9 @@ pub trait SimLaw {
 use rt_core::control::{CascadeParams, IrrigatorGains, PaperGains, PathParams};
 pub use rt_core::drive::DriveMap;
 use rt_core::drive::DriveParams;
-use rt_core::machine::improved::{ImprovedLaw, ImprovedParams};
+use rt_core::machine::setup::{self, LawChoice, LawSpec};
 use rt_core::machine::{
-    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, IrrigatorParams, PaperLaw,
-    StopReason, TowerSample,
+    IrrigatorController, IrrigatorInput, IrrigatorLaw, IrrigatorOutput, StopReason, TowerSample,
 };
 
 /// The drive map of seed 000 Table 1 (`rt_core::drive`).
@@ -107,47 +106,41 @@ pub fn irrigator_law(
     sc: &IrrigatorScenario,
     variant: IrrigatorVariant,
 ) -> Result<Box<dyn SimLaw>, LawError> {
-    let law: Box<dyn IrrigatorLaw> = match variant {
-        IrrigatorVariant::Paper => {
-            let g = gains(sc);
-            let p = IrrigatorParams {
-                path: path_params(sc),
-                cascade: CascadeParams {
-                    n_towers: sc.sub_towers,
-                    k_p: g.k_p,
-                    k_i: g.k_i,
-                    ..CascadeParams::paper()
-                },
-                max_sample_age: sc.stale_after_s,
-                ..IrrigatorParams::paper()
-            };
-            let d = &sc.drive_maps;
-            Box::new(
-                PaperLaw::new(p)
-                    .and_then(|l| l.with_drives(d[0], d[1], &d[2..]))
-                    .map_err(params_err)?,
-            )
-        }
-        IrrigatorVariant::Improved => {
-            let mut p = ImprovedParams::reference(sc.sub_towers, sc.drive.accel_s.max(1e-3));
-            p.path = path_params(sc);
-            p.ramp_up_hz_per_s = sc.drive.base_hz / sc.drive.accel_s.max(1e-3);
-            p.ramp_down_hz_per_s = sc.drive.base_hz / sc.drive.decel_s.max(1e-3);
-            p.max_age = sc.stale_after_s;
-            p.max_sync = sc.max_sync_m;
-            // One curve for all drives (Table 1); each max_hz enters via the limit.
-            p.drive = sc.drive_maps[2];
-            Box::new(ImprovedLaw::new(p).map_err(params_err)?)
-        }
+    let g = gains(sc);
+    let choice = match variant {
+        IrrigatorVariant::Paper => LawChoice::Paper,
+        IrrigatorVariant::Improved => LawChoice::Improved {
+            ramp_up_hz_per_s: sc.drive.base_hz / sc.drive.accel_s.max(1e-3),
+            ramp_down_hz_per_s: sc.drive.base_hz / sc.drive.decel_s.max(1e-3),
+            // unlike the kernel, the law's estimated-sync stop is the scenario's limit
+            estimated_sync_stop_m: Some(sc.max_sync_m),
+        },
     };
+    // One curve for all drives with the improved law (Table 1); each max_hz enters via
+    // the limit.
+    let law = setup::irrigator_law(&LawSpec {
+        n_sub: sc.sub_towers,
+        path: path_params(sc),
+        cascade: CascadeParams {
+            n_towers: sc.sub_towers,
+            k_p: g.k_p,
+            k_i: g.k_i,
+            ..CascadeParams::paper()
+        },
+        max_sample_age_s: sc.stale_after_s,
+        drives: &sc.drive_maps,
+        choice,
+    })
+    .map_err(params_err)?;
     // Plan with the drives' limits, as the kernel does (docs/control.md).
     let limit = rt_core::drive::plan_speed_limit(&drive_maps(sc), rt_core::drive::PLAN_HEADROOM);
-    let mut ctl = IrrigatorController::new(law)
-        .with_sync_limit(sc.max_sync_m)
-        .and_then(|c| c.with_speed_limit(limit))
-        .map_err(params_err)?
-        .with_standstill(sc.stop_check().model(sc.safe_stop))
-        .map_err(params_err)?;
+    let mut ctl = setup::irrigator_controller(
+        law.boxed(),
+        sc.max_sync_m,
+        limit,
+        sc.stop_check().model(sc.safe_stop),
+    )
+    .map_err(params_err)?;
     // The simulated operator arms once every tower has a fix (see `irrigator::run`).
     ctl.rearm();
     Ok(Box::new(Machine {

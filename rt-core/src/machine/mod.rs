@@ -4,6 +4,8 @@
 //! * [`irrigator`]: lateral-move irrigator (seed 000). [`IrrigatorLaw`] is the
 //!   object-safe interface every irrigator law implements; [`PaperLaw`] is eq 14-22 with
 //!   the paper's gains; [`IrrigatorController`] wraps any law with the safety latch.
+//! * [`setup`]: the one construction of an irrigator law and its controller from
+//!   validated parameters (kernel and simulator alike);
 //! * [`sprayer`]: 4WS boom sprayer (seed 001): route + job FSM + PID or single-neuron
 //!   PID + 4WS inverse kinematics.
 //!
@@ -12,6 +14,7 @@
 
 pub mod improved;
 pub mod irrigator;
+pub mod setup;
 pub mod sprayer;
 pub mod standstill;
 
