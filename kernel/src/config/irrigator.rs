@@ -70,14 +70,11 @@ pub struct IrrigatorConfig {
     pub buses: Vec<String>,
 }
 
-/// How the drives stop on a safe stop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SafeStopKind {
-    /// The normal ramp-down (`irrigator.vfd.decel_time_s`).
-    Ramp,
-    /// The VFD's quick stop (`irrigator.vfd.quick_stop_time_s`).
-    Quick,
-}
+/// How the drives stop on a safe stop: the normal ramp-down
+/// (`irrigator.vfd.decel_time_s`) or the VFD's quick stop
+/// (`irrigator.vfd.quick_stop_time_s`). The control core's kind, so the kernel and the
+/// simulator check a stop the same way (`rt_core::machine::standstill::assess`).
+pub use rt_core::machine::standstill::StopKind as SafeStopKind;
 
 /// Time constant of the standstill guard's speed estimate, s.
 pub const STOP_SPEED_TAU_S: f64 = 3.0;

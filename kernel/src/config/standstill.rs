@@ -27,29 +27,20 @@ impl IrrigatorConfig {
     /// `field_limit_m - stop_margin_m` on every drive's map. Returns the worst case, m.
     pub fn check_standstill(&self, rtk_stale_ms: f64) -> Result<f64, ConfigError> {
         let v = libm::fabs(self.set_speed_mps);
-        // the ramp-down must hold from a tower catching up faster than the set speed
-        let headroom = match self.safe_stop {
-            SafeStopKind::Ramp => rt_core::machine::standstill::RAMP_SPEED_HEADROOM,
-            SafeStopKind::Quick => 1.0,
-        };
         let detect_s = rtk_stale_ms / 1000.0 + STOP_SPEED_TAU_S;
-        let budget = self.field_limit_m - self.stop_margin_m;
-        let mut worst = 0.0f64;
-        let mut vmax = f64::INFINITY;
+        let mut drives = Vec::with_capacity(self.drives.len());
         for k in 0..self.drives.len() {
             let m = self.standstill_model(k);
             let map = m
                 .validate()
                 .map_err(|e| invalid(format!("irrigator.drives[id = {k}]"), e, "a valid map"))?;
-            worst = worst.max(rt_core::machine::standstill::worst_case(
-                &m,
-                &map,
-                v * headroom,
-                detect_s,
-            ));
-            vmax = vmax.min(rt_core::machine::standstill::max_speed(&m, &map, detect_s) / headroom);
+            drives.push((m, map));
         }
-        if worst <= budget {
+        // the ramp-down must hold from a tower catching up faster than the set speed
+        let headroom = self.safe_stop.headroom();
+        let a = rt_core::machine::standstill::assess(v, self.safe_stop, detect_s, drives);
+        let (worst, budget, vmax) = (a.worst_case_m, a.budget_m, a.max_set_speed_mps);
+        if a.fits() {
             return Ok(worst);
         }
         let (keys, stop) = match self.safe_stop {
