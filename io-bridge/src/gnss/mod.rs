@@ -19,6 +19,7 @@ pub mod bridge;
 pub mod clock;
 pub mod epoch;
 pub mod plausible;
+pub mod run;
 pub mod stream;
 
 pub use fieldctl_codecs::gnss::{
