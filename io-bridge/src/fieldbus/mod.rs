@@ -12,6 +12,7 @@
 //! own the sockets, ptys and clocks.
 
 pub mod can;
+pub mod can_bridge;
 pub mod config;
 pub mod imu;
 pub mod port_lock;

@@ -1,5 +1,6 @@
-//! The `can-bridge` for the sprayer's four steered wheels: config, the sans-IO
-//! steering engine, and the process loop.
+//! The `can-bridge` for the sprayer's four steered wheels: config and the sans-IO
+//! steering engine. The process loop is [`super::can_bridge`] (re-exported as
+//! [`run`]).
 //!
 //! Engine ([`SteerBus`]): every `tx_period_ms` (and at once on a new command) it
 //! sends, per wheel, RPDO1 (controlword + target angle) and RPDO2 (controlword +
@@ -23,20 +24,15 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
-use fieldctl_ipc::{
-    MAX_WHEELS, Names, Role, SafetyState, SteeringCommand, SteeringStatus, WheelFeedback, health,
-    ports, time::monotonic_ns,
-};
-use iceoryx2::prelude::SignalHandlingMode;
+use fieldctl_ipc::{MAX_WHEELS, SafetyState, SteeringCommand, SteeringStatus, WheelFeedback};
 
 use super::can::{CanBus, CanFrame};
 use super::canopen::{
     CW_ENABLE_OPERATION, CW_HALT, Feedback, FrameMap, HB_OPERATIONAL, NMT_START, SW_FAULT,
 };
 use super::config::{ConfigError, range_u64 as ms, segment as seg, validate_time_scale};
-use super::process::{BridgeError, Heartbeater};
-use super::safety_watch::{self, SafetyWatch};
-use crate::health::{Say, Throttle};
+use super::process::BridgeError;
+use super::safety_watch;
 
 /// `[can]` as written.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -579,266 +575,7 @@ pub fn open_can(spec: &CanSpec) -> Result<Box<dyn CanBus>, BridgeError> {
 /// heartbeating within the supervisor's deadline while it retries.
 const SLCAN_ANSWER_TIMEOUT: Duration = Duration::from_millis(100);
 
-/// First retry after a lost adapter, then doubling up to [`REOPEN_MAX`] (wall time).
-const REOPEN_INITIAL: Duration = Duration::from_millis(100);
-const REOPEN_MAX: Duration = Duration::from_secs(2);
-/// Command sets that failed to go out in a row before the adapter counts as lost
-/// (SocketCAN has no hang-up; a downed interface only fails its writes).
-const LOST_AFTER_SEND_FAILURES: u32 = 5;
-
-/// Run the `can-bridge` until SIGTERM/SIGINT; on exit every wheel is halted and its
-/// steering held (the halt set is sent three times).
-pub fn run(cfg: &SteerConfig, instance: &str, k: f64) -> Result<(), BridgeError> {
-    let names = Names::for_instance(instance)?;
-    let node = ports::open_node(
-        &names,
-        Role::CanBridge,
-        &cfg.id,
-        SignalHandlingMode::Disabled,
-    )?;
-    // termination comes from our own latch (fieldctl_app::signals), never iceoryx2's
-    fieldctl_app::signals::check().map_err(|e| BridgeError::Other(e.to_string()))?;
-    let cmd_sub = ports::subscriber(&node, &names.steer_cmd(&cfg.bus)?)?;
-    // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
-    let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
-    let safety_sub = ports::subscriber(&node, &names.safety())?;
-    let status_pub = ports::publisher(&node, &names.steer_status(&cfg.bus)?)?;
-    let mut hb = Heartbeater::new(&node, &names, Role::CanBridge, &cfg.id, cfg.heartbeat_ms)?;
-    // A missing or silent adapter at start is retried like a lost one (below): USB
-    // adapters plugged in after boot are normal in the field. Meanwhile no wheel
-    // reports, so the status (after `feedback_timeout_ms`) says offline, the kernel
-    // holds and the heartbeat is DEGRADED.
-    hb.tick(health::OK | health::DEGRADED, true);
-    let mut reopen = crate::transport::Backoff::new(REOPEN_INITIAL, REOPEN_MAX);
-    let mut next_open_ns = 0u64;
-    let mut open_fail_log = Throttle::new(10_000_000_000);
-    let mut can = match open_can(&cfg.can) {
-        Ok(c) => Some(c),
-        Err(e) => {
-            let d = reopen.next_delay();
-            tracing::warn!(
-                error = %e,
-                retry_in = ?d,
-                "CAN adapter not available at start; retrying with back-off (up to {} s), \
-                 wheels reported offline and steering not ready meanwhile",
-                REOPEN_MAX.as_secs()
-            );
-            let _ = open_fail_log.hit(monotonic_ns());
-            next_open_ns = monotonic_ns() + d.as_nanos() as u64;
-            None
-        }
-    };
-    let mut bus = SteerBus::new(cfg, k);
-    tracing::info!(
-        bus = %cfg.bus,
-        can = %can.as_ref().map_or(String::new(), |c| c.describe()),
-        time_scale = k,
-        safety_stale_ms = cfg.safety_stale_ms,
-        "can-bridge running"
-    );
-    // A lost adapter (unplugged USB-CAN, closed pty) is dropped and reopened at its
-    // configured path; meanwhile the wheels' feedback times out, so the status reports
-    // them offline and the kernel holds. Wall time: a property of the hardware.
-    let mut send_failures_in_row = 0u32;
-    let mut reopens = 0u64;
-
-    // What the supervisor last said, and whether it still says it (safety_watch).
-    let mut watch = SafetyWatch::new(
-        safety_watch::wall_limit_ns(cfg.safety_stale_ms, k),
-        verifier,
-    );
-    let mut cmd: Option<SteeringCommand> = None;
-    let mut frames = [CanFrame::data_frame(super::can::CanId::Standard(0), &[])
-        .unwrap_or_else(|_| unreachable!()); 1 + 2 * MAX_WHEELS];
-    let status_period_ns = (cfg.tx_period_ms as f64 * 1e6 / k.max(1.0)) as u64;
-    let mut next_status = 0u64;
-    let mut send_errors = 0u64;
-    let health_of = |bus: &SteerBus, watch: &SafetyWatch, stopping: bool, now: u64| {
-        let safety = watch.effective();
-        let mut h = health::OK;
-        if bus.adapter_missing {
-            h |= health::DEGRADED;
-        }
-        if watch.is_stale() {
-            // The safety input is lost: every wheel is halted and held.
-            h |= health::STALE_INPUT | health::DEGRADED;
-        }
-        if bus.any_offline(now) {
-            h |= health::DEGRADED;
-        }
-        if safety.is_armed() && !bus.commanding() {
-            h |= health::STALE_INPUT;
-        }
-        if watch.intruded(now) {
-            h |= health::FORGED_SAFETY | health::DEGRADED;
-        }
-        if stopping {
-            h |= health::STOPPING;
-        }
-        h
-    };
-    let mut send_all =
-        |can: &mut Box<dyn CanBus>, bus: &mut SteerBus, n: usize, frames: &[CanFrame]| {
-            let mut ok = true;
-            for f in &frames[..n] {
-                if let Err(e) = can.send(f) {
-                    ok = false;
-                    send_errors += 1;
-                    tracing::debug!(error = %e, "CAN send failed");
-                    break;
-                }
-            }
-            if ok {
-                bus.frames_sent(monotonic_ns());
-            }
-            ok
-        };
-
-    let started_ns = monotonic_ns();
-    loop {
-        if fieldctl_app::signals::terminate_requested()
-            || fieldctl_app::signals::handover_requested()
-        {
-            break;
-        }
-        // every sample is verified, not only the newest
-        while let Ok(Some(s)) = safety_sub.receive() {
-            watch.offer(*s.payload(), monotonic_ns());
-        }
-        if let Ok((Some(c), _)) = ports::drain_latest(&cmd_sub) {
-            cmd = Some(c);
-        }
-        let now = monotonic_ns();
-        safety_watch::log_transition(watch.update(now), watch.limit_ns());
-        bus.set_inputs(cmd.as_ref(), &watch.effective(), now);
-        if can.is_none() && now >= next_open_ns {
-            match open_can(&cfg.can) {
-                Ok(c) => {
-                    reopens += 1;
-                    tracing::info!(
-                        can = %c.describe(),
-                        reopens,
-                        failed_attempts = open_fail_log.total(),
-                        "CAN adapter opened"
-                    );
-                    open_fail_log = Throttle::new(10_000_000_000);
-                    reopen.reset();
-                    send_failures_in_row = 0;
-                    bus.link_reset(now);
-                    can = Some(c);
-                }
-                Err(e) => {
-                    let d = reopen.next_delay();
-                    if let Say::Log { suppressed } = open_fail_log.hit(now) {
-                        tracing::warn!(
-                            error = %e,
-                            retry_in = ?d,
-                            failed_attempts = open_fail_log.total(),
-                            suppressed,
-                            "CAN adapter still not available"
-                        );
-                    }
-                    next_open_ns = monotonic_ns() + d.as_nanos() as u64;
-                }
-            }
-        }
-        bus.adapter_missing = can.is_none();
-        // Until the supervisor has been heard (its first sample, at most one staleness
-        // limit), send no commands: "nothing received" reads as SafeStopped, and a
-        // replacement after a hot swap would halt the wheels its predecessor left
-        // running. The wheels' own command watchdog covers the wait; after the limit
-        // a silent supervisor is a stale state like any other.
-        let heard = watch.heard() || now.saturating_sub(started_ns) > watch.limit_ns();
-        if let Some(c) = can.as_mut() {
-            let n = if heard {
-                bus.frames_due(now, &mut frames)
-            } else {
-                0
-            };
-            if n > 0 {
-                if send_all(c, &mut bus, n, &frames) {
-                    send_failures_in_row = 0;
-                } else {
-                    send_failures_in_row += 1;
-                }
-            }
-            // Drain feedback for up to 2 ms.
-            let until = monotonic_ns() + 2_000_000;
-            loop {
-                let left = until.saturating_sub(monotonic_ns());
-                match c.recv(Duration::from_nanos(left)) {
-                    Ok(Some(f)) => bus.on_frame(&f, monotonic_ns()),
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::debug!(error = %e, "CAN receive failed");
-                        std::thread::sleep(Duration::from_millis(2));
-                        break;
-                    }
-                }
-                if left == 0 {
-                    break;
-                }
-            }
-            if c.is_lost() || send_failures_in_row >= LOST_AFTER_SEND_FAILURES {
-                tracing::warn!(
-                    can = %c.describe(),
-                    send_failures_in_row,
-                    "CAN adapter lost; wheels go offline until it is reopened"
-                );
-                can = None;
-                next_open_ns = monotonic_ns() + reopen.next_delay().as_nanos() as u64;
-            }
-        } else {
-            // Nothing to wait on without an adapter: do not spin.
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        let now = monotonic_ns();
-        if now >= next_status && bus.status_due(now) {
-            next_status = now + status_period_ns;
-            if let Err(e) = ports::send(&status_pub, bus.status(now)) {
-                tracing::warn!(error = ?e, "steering status not sent");
-            }
-        }
-        hb.tick(health_of(&bus, &watch, false, now), false);
-    }
-
-    if fieldctl_app::signals::handover_requested() {
-        // A hot swap: the replacement takes the adapter over. The wheels keep the last
-        // command set they received (angles held, speeds kept) until it does, or until
-        // their own command watchdog halts them; no final status is published, so the
-        // kernel sees a gap within its staleness limit instead of a halted machine.
-        tracing::info!(
-            "handover requested (hot swap): wheels left on their last command, no final status"
-        );
-        hb.tick(health_of(&bus, &watch, true, monotonic_ns()), true);
-        return Ok(());
-    }
-    tracing::info!("termination requested: halting every wheel, steering held");
-    let now = monotonic_ns();
-    bus.begin_shutdown(now);
-    if let Some(c) = can.as_mut() {
-        for i in 0..3 {
-            let n = bus.frames_due(monotonic_ns() + i * 1_000_000_000, &mut frames);
-            send_all(c, &mut bus, n, &frames);
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    } else {
-        tracing::warn!("no CAN adapter at exit: the nodes' own command timeout halts them");
-    }
-    let now = monotonic_ns();
-    let _ = ports::send(&status_pub, bus.status(now));
-    hb.tick(health_of(&bus, &watch, true, now), true);
-    if send_errors > 0 {
-        tracing::warn!(send_errors, "CAN send errors during the run");
-    }
-    if watch.stale_events() > 0 {
-        tracing::warn!(
-            safety_stale_events = watch.stale_events(),
-            "the safety state went stale during the run"
-        );
-    }
-    Ok(())
-}
+pub use super::can_bridge::run;
 
 #[cfg(test)]
 mod tests {

@@ -30,7 +30,10 @@
 
 use std::time::Duration;
 
-use fieldctl_ipc::{DriveCommand, Names, Role, SafetyMode, health, ports, time::monotonic_ns};
+use fieldctl_ipc::{
+    DriveCommand, DriveStatus, Names, Role, SafetyMode, SafetyState, health, ports,
+    time::monotonic_ns,
+};
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::modbus::MAX_FRAME;
@@ -173,142 +176,172 @@ fn log_reset_order(order: &ResetOrder) {
 
 /// Run the bridge until SIGTERM/SIGINT. `k` is the time scale.
 pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, BridgeError> {
-    let names = Names::for_instance(instance)?;
-    let node = ports::open_node(
-        &names,
-        Role::VfdBridge,
-        &cfg.id,
-        SignalHandlingMode::Disabled,
-    )?;
-    // termination comes from our own latch (fieldctl_app::signals), never iceoryx2's
-    fieldctl_app::signals::check().map_err(|e| BridgeError::Other(e.to_string()))?;
-    let cmd_sub = ports::subscriber(&node, &names.drive_cmd(&cfg.bus)?)?;
-    // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
-    let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
-    let safety_sub = ports::subscriber(&node, &names.safety())?;
-    let status_pub = ports::publisher(&node, &names.drive_status(&cfg.bus)?)?;
-    let mut hb = Heartbeater::new(
-        &node,
-        &names,
-        Role::VfdBridge,
-        &cfg.id,
-        cfg.timing.heartbeat_ms,
-    )?;
-    if let transport::TransportSpec::Serial(s) = &cfg.transport {
-        // A hot-swap replacement heartbeats while it waits (the supervisor tells the
-        // old bridge to stop on that) and says it is not serving yet.
-        let waiting = health::OK | health::STALE_INPUT;
-        let free = port_lock::wait_until_free(&s.path, PORT_WAIT, || {
-            hb.tick(waiting, false);
-            !fieldctl_app::signals::terminate_requested()
-        })?;
-        if !free {
-            tracing::info!(
-                "termination requested while waiting for the serial port; no drive was driven"
-            );
-            return Ok(RunSummary {
-                counters: BusCounters::default(),
-                safety_stale_events: 0,
-                all_stopped: true,
-            });
-        }
-    }
-    let mut link = transport::open(&cfg.transport)?;
-    let link_open_ns = monotonic_ns();
-    let mut bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
-    tracing::info!(
-        bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
-        safety_stale_ms = cfg.timing.safety_stale_ms,
-        "vfd-bridge running"
-    );
-
-    let mut reopen = Reopen {
-        failures_in_row: 0,
-        next_try_ns: 0,
+    let Some(mut lp) = VfdLoop::open(cfg, instance, k)? else {
+        tracing::info!(
+            "termination requested while waiting for the serial port; no drive was driven"
+        );
+        return Ok(RunSummary {
+            counters: BusCounters::default(),
+            safety_stale_events: 0,
+            all_stopped: true,
+        });
     };
-    // What the supervisor last said, and whether it still says it (safety_watch).
-    let mut watch = SafetyWatch::new(
-        safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k),
-        verifier,
-    );
-    let mut cmd: Option<DriveCommand> = None;
-    let mut out = [0u8; MAX_FRAME];
-    let mut rx = [0u8; 512];
-    let mut last_publish = 0u64;
-    let mut last_log = monotonic_ns();
-    let publish = |bus: &mut VfdBus, last: &mut u64, force: bool| {
-        // Until every drive was polled once (or found offline) its feedback is the
-        // zero value, "offline": publishing that would stop the kernel after every
-        // restart and swap. The consumers' staleness limits cover the wait.
-        if !bus.all_known() {
-            return;
-        }
-        let now = monotonic_ns();
-        let st = match bus.take_status(now) {
-            Some(s) => Some(s),
-            None if force || now.saturating_sub(*last) >= STATUS_PERIOD_NS => Some(bus.status(now)),
-            None => None,
-        };
-        if let Some(s) = st {
-            if *last == 0 {
-                tracing::info!(
-                    after_ms = now.saturating_sub(link_open_ns) / 1_000_000,
-                    "every drive known: first drive status"
-                );
-            }
-            *last = now;
-            if let Err(e) = ports::send(&status_pub, s) {
-                tracing::warn!(error = ?e, "drive status not sent");
-            }
-        }
-    };
-    let health_of = |bus: &VfdBus, watch: &SafetyWatch, stopping: bool| {
-        let safety = watch.effective();
-        let mut h = health::OK;
-        if watch.is_stale() {
-            // The safety input is lost: every drive is held stopped.
-            h |= health::STALE_INPUT | health::DEGRADED;
-        }
-        if bus.any_offline() {
-            h |= health::DEGRADED;
-        }
-        // a drive without its comm-loss protection is never run
-        if bus.any_protection_failed() {
-            h |= health::DEGRADED;
-        }
-        // a refused setpoint stops its drive; a bus refusing or failing more than a
-        // tenth of its transactions over 5 s is unwell
-        if bus.any_scaling_refused() || bus.refusing(monotonic_ns()) {
-            h |= health::DEGRADED;
-        }
-        if bus.any_fault() {
-            h |= health::DEVICE_FAULT;
-        }
-        if safety.is_armed() && !bus.commanding() {
-            h |= health::STALE_INPUT;
-        }
-        if watch.intruded(monotonic_ns()) {
-            h |= health::FORGED_SAFETY | health::DEGRADED;
-        }
-        if stopping {
-            h |= health::STOPPING;
-        }
-        h
-    };
-
     loop {
         if fieldctl_app::signals::terminate_requested() {
             break;
         }
+        lp.drain_inputs();
+        lp.step();
+        lp.publish(false);
+        lp.hb.tick(health_of(&lp.bus, &lp.watch, false), false);
+        lp.log_counters_if_due();
+    }
+    Ok(lp.shut_down())
+}
+
+/// The heartbeat health of the bridge.
+fn health_of(bus: &VfdBus, watch: &SafetyWatch, stopping: bool) -> u32 {
+    let safety = watch.effective();
+    let mut h = health::OK;
+    if watch.is_stale() {
+        // The safety input is lost: every drive is held stopped.
+        h |= health::STALE_INPUT | health::DEGRADED;
+    }
+    if bus.any_offline() {
+        h |= health::DEGRADED;
+    }
+    // a drive without its comm-loss protection is never run
+    if bus.any_protection_failed() {
+        h |= health::DEGRADED;
+    }
+    // a refused setpoint stops its drive; a bus refusing or failing more than a
+    // tenth of its transactions over 5 s is unwell
+    if bus.any_scaling_refused() || bus.refusing(monotonic_ns()) {
+        h |= health::DEGRADED;
+    }
+    if bus.any_fault() {
+        h |= health::DEVICE_FAULT;
+    }
+    if safety.is_armed() && !bus.commanding() {
+        h |= health::STALE_INPUT;
+    }
+    if watch.intruded(monotonic_ns()) {
+        h |= health::FORGED_SAFETY | health::DEGRADED;
+    }
+    if stopping {
+        h |= health::STOPPING;
+    }
+    h
+}
+
+/// The `vfd-bridge` loop's state between turns.
+struct VfdLoop<'c> {
+    cfg: &'c VfdConfig,
+    cmd_sub: ports::Subscriber<DriveCommand>,
+    safety_sub: ports::Subscriber<SafetyState>,
+    status_pub: ports::Publisher<DriveStatus>,
+    hb: Heartbeater,
+    link: Box<dyn Link>,
+    link_open_ns: u64,
+    bus: VfdBus,
+    reopen: Reopen,
+    // What the supervisor last said, and whether it still says it (safety_watch).
+    watch: SafetyWatch,
+    cmd: Option<DriveCommand>,
+    out: [u8; MAX_FRAME],
+    rx: [u8; 512],
+    last_publish: u64,
+    last_log: u64,
+    // Keeps the ports alive; dropped last.
+    _node: ports::Node,
+}
+
+impl<'c> VfdLoop<'c> {
+    /// Opens the iceoryx2 ports, waits for the serial port to be free, and opens the
+    /// link. `None`: termination was requested while waiting (no drive was driven).
+    fn open(cfg: &'c VfdConfig, instance: &str, k: f64) -> Result<Option<Self>, BridgeError> {
+        let names = Names::for_instance(instance)?;
+        let node = ports::open_node(
+            &names,
+            Role::VfdBridge,
+            &cfg.id,
+            SignalHandlingMode::Disabled,
+        )?;
+        // termination comes from our own latch (fieldctl_app::signals), never iceoryx2's
+        fieldctl_app::signals::check().map_err(|e| BridgeError::Other(e.to_string()))?;
+        let cmd_sub = ports::subscriber(&node, &names.drive_cmd(&cfg.bus)?)?;
+        // Only states signed by this run's supervisor are obeyed (fieldctl_ipc::auth).
+        let verifier = fieldctl_ipc::auth::SafetyVerifier::from_env(instance)?;
+        let safety_sub = ports::subscriber(&node, &names.safety())?;
+        let status_pub = ports::publisher(&node, &names.drive_status(&cfg.bus)?)?;
+        let mut hb = Heartbeater::new(
+            &node,
+            &names,
+            Role::VfdBridge,
+            &cfg.id,
+            cfg.timing.heartbeat_ms,
+        )?;
+        if let transport::TransportSpec::Serial(s) = &cfg.transport {
+            // A hot-swap replacement heartbeats while it waits (the supervisor tells the
+            // old bridge to stop on that) and says it is not serving yet.
+            let waiting = health::OK | health::STALE_INPUT;
+            let free = port_lock::wait_until_free(&s.path, PORT_WAIT, || {
+                hb.tick(waiting, false);
+                !fieldctl_app::signals::terminate_requested()
+            })?;
+            if !free {
+                return Ok(None);
+            }
+        }
+        let link = transport::open(&cfg.transport)?;
+        let link_open_ns = monotonic_ns();
+        let bus = VfdBus::new(&cfg.drives, cfg.baud, cfg.timing.wall(k))?;
+        tracing::info!(
+            bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
+            safety_stale_ms = cfg.timing.safety_stale_ms,
+            "vfd-bridge running"
+        );
+        let watch = SafetyWatch::new(
+            safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k),
+            verifier,
+        );
+        Ok(Some(Self {
+            cfg,
+            cmd_sub,
+            safety_sub,
+            status_pub,
+            hb,
+            link,
+            link_open_ns,
+            bus,
+            reopen: Reopen {
+                failures_in_row: 0,
+                next_try_ns: 0,
+            },
+            watch,
+            cmd: None,
+            out: [0u8; MAX_FRAME],
+            rx: [0u8; 512],
+            last_publish: 0,
+            last_log: monotonic_ns(),
+            _node: node,
+        }))
+    }
+
+    /// Takes every safety sample (and the fault-reset orders they carry) and the
+    /// newest command, and hands them to the bus.
+    fn drain_inputs(&mut self) {
         // every sample is verified, not only the newest
         loop {
-            match safety_sub.receive() {
+            match self.safety_sub.receive() {
                 Ok(Some(s)) => {
                     let s = *s.payload();
                     // an operator's fault reset counts only from a verified state
-                    if watch.offer(s, monotonic_ns()) {
+                    if self.watch.offer(s, monotonic_ns()) {
                         let safe_stopped = s.mode == SafetyMode::SafeStopped as u8;
-                        log_reset_order(&bus.on_fault_reset_seq(s.fault_reset_seq, safe_stopped));
+                        log_reset_order(
+                            &self.bus.on_fault_reset_seq(s.fault_reset_seq, safe_stopped),
+                        );
                     }
                 }
                 Ok(None) => break,
@@ -318,60 +351,102 @@ pub fn run(cfg: &VfdConfig, instance: &str, k: f64) -> Result<RunSummary, Bridge
                 }
             }
         }
-        match ports::drain_latest(&cmd_sub) {
-            Ok((Some(c), _)) => cmd = Some(c),
+        match ports::drain_latest(&self.cmd_sub) {
+            Ok((Some(c), _)) => self.cmd = Some(c),
             Ok((None, _)) => {}
             Err(e) => tracing::warn!(error = ?e, "command receive failed"),
         }
         let now = monotonic_ns();
-        safety_watch::log_transition(watch.update(now), watch.limit_ns());
-        bus.set_inputs(cmd.as_ref(), &watch.effective(), now);
-        let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
-        reopen.after_step(ok, cfg, &mut link);
-        publish(&mut bus, &mut last_publish, false);
-        hb.tick(health_of(&bus, &watch, false), false);
+        safety_watch::log_transition(self.watch.update(now), self.watch.limit_ns());
+        self.bus
+            .set_inputs(self.cmd.as_ref(), &self.watch.effective(), now);
+    }
+
+    /// One request/response step on the link; a failing serial link is reopened.
+    fn step(&mut self) {
+        let ok = io_step(&mut self.bus, &mut *self.link, &mut self.out, &mut self.rx);
+        self.reopen.after_step(ok, self.cfg, &mut self.link);
+    }
+
+    /// Publishes the drive status if it changed, is due, or `force`.
+    fn publish(&mut self, force: bool) {
+        // Until every drive was polled once (or found offline) its feedback is the
+        // zero value, "offline": publishing that would stop the kernel after every
+        // restart and swap. The consumers' staleness limits cover the wait.
+        if !self.bus.all_known() {
+            return;
+        }
         let now = monotonic_ns();
-        if now - last_log > 10_000_000_000 {
-            last_log = now;
-            let c = bus.counters();
+        let st = match self.bus.take_status(now) {
+            Some(s) => Some(s),
+            None if force || now.saturating_sub(self.last_publish) >= STATUS_PERIOD_NS => {
+                Some(self.bus.status(now))
+            }
+            None => None,
+        };
+        if let Some(s) = st {
+            if self.last_publish == 0 {
+                tracing::info!(
+                    after_ms = now.saturating_sub(self.link_open_ns) / 1_000_000,
+                    "every drive known: first drive status"
+                );
+            }
+            self.last_publish = now;
+            if let Err(e) = ports::send(&self.status_pub, s) {
+                tracing::warn!(error = ?e, "drive status not sent");
+            }
+        }
+    }
+
+    /// The bus counters every 10 s.
+    fn log_counters_if_due(&mut self) {
+        let now = monotonic_ns();
+        if now - self.last_log > 10_000_000_000 {
+            self.last_log = now;
+            let c = self.bus.counters();
             tracing::info!(
                 counters = ?c,
-                safety_stale_events = watch.stale_events(),
+                safety_stale_events = self.watch.stale_events(),
                 "bus counters"
             );
         }
     }
 
-    tracing::info!("termination requested: stopping every drive");
-    bus.begin_shutdown();
-    hb.tick(health_of(&bus, &watch, true), true);
-    // Enough for every drive to use all its attempts, but inside the supervisor's
-    // SIGTERM grace (1.5 s): reachable drives are stopped within milliseconds either
-    // way (round robin), only an unreachable one can use the time.
-    let per_drive = cfg.timing.response_timeout_ms * (u64::from(cfg.timing.retries) + 1);
-    let budget_ns = (per_drive * cfg.drives.len() as u64 + 100).min(SHUTDOWN_BUDGET_MS) * 1_000_000;
-    let deadline = monotonic_ns() + budget_ns;
-    while !bus.shutdown_complete() && monotonic_ns() < deadline {
-        let ok = io_step(&mut bus, &mut *link, &mut out, &mut rx);
-        reopen.after_step(ok, cfg, &mut link);
-        hb.tick(health_of(&bus, &watch, true), false);
-    }
-    publish(&mut bus, &mut last_publish, true);
-    let all_stopped = bus.all_stopped_acked();
-    let counters = bus.counters();
-    let safety_stale_events = watch.stale_events();
-    if all_stopped {
-        tracing::info!(counters = ?counters, safety_stale_events, "all drives stopped; exiting");
-    } else {
-        tracing::error!(
-            counters = ?counters,
+    /// Termination: writes every drive its stop within the shutdown budget, then
+    /// publishes the final status.
+    fn shut_down(mut self) -> RunSummary {
+        tracing::info!("termination requested: stopping every drive");
+        self.bus.begin_shutdown();
+        self.hb.tick(health_of(&self.bus, &self.watch, true), true);
+        // Enough for every drive to use all its attempts, but inside the supervisor's
+        // SIGTERM grace (1.5 s): reachable drives are stopped within milliseconds either
+        // way (round robin), only an unreachable one can use the time.
+        let timing = &self.cfg.timing;
+        let per_drive = timing.response_timeout_ms * (u64::from(timing.retries) + 1);
+        let budget_ns =
+            (per_drive * self.cfg.drives.len() as u64 + 100).min(SHUTDOWN_BUDGET_MS) * 1_000_000;
+        let deadline = monotonic_ns() + budget_ns;
+        while !self.bus.shutdown_complete() && monotonic_ns() < deadline {
+            self.step();
+            self.hb.tick(health_of(&self.bus, &self.watch, true), false);
+        }
+        self.publish(true);
+        let all_stopped = self.bus.all_stopped_acked();
+        let counters = self.bus.counters();
+        let safety_stale_events = self.watch.stale_events();
+        if all_stopped {
+            tracing::info!(counters = ?counters, safety_stale_events, "all drives stopped; exiting");
+        } else {
+            tracing::error!(
+                counters = ?counters,
+                safety_stale_events,
+                "not every drive acknowledged the stop"
+            );
+        }
+        RunSummary {
+            counters,
             safety_stale_events,
-            "not every drive acknowledged the stop"
-        );
+            all_stopped,
+        }
     }
-    Ok(RunSummary {
-        counters,
-        safety_stale_events,
-        all_stopped,
-    })
 }
