@@ -4,6 +4,8 @@
 //! decoder is total: arbitrary bytes give frames or structured errors, never a
 //! panic, and buffers are fixed-size.
 
+// Config toolkit of every bridge: the error naming the dotted key, range checks.
+pub mod config;
 // RTK path: NMEA 0183, Unicore ASCII, u-blox UBX, and the receiver emulator.
 pub mod gnss;
 // RS-485 / CAN path: Modbus RTU, slcan, SocketCAN, drive register maps, WT901C485.

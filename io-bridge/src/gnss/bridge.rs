@@ -15,6 +15,7 @@ use super::epoch::{Epoch, EpochMerger, MergeConfig, kinds};
 use super::plausible::{PlausibilityConfig, RawPlausibility};
 use super::stream::Decoder;
 use super::{DecodeError, FixQuality};
+use crate::config::range_u64;
 use crate::transport::{Link, RawTransport, ReadOutcome, TransportError, TransportSpec};
 
 /// `rtk-bridge` configuration as written (TOML). Durations are machine time
@@ -182,14 +183,13 @@ pub struct RawTiming {
     pub heartbeat_wall_ms: Option<u64>,
 }
 
-/// A configuration value out of range.
+/// A configuration the bridge refuses: a value out of range (the bridges' one
+/// error shape, [`crate::config::ConfigError`], naming the dotted key), a bad
+/// transport section, or TOML that does not parse.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{field}: {message}")]
-    Field {
-        field: &'static str,
-        message: String,
-    },
+    #[error(transparent)]
+    Field(#[from] crate::config::ConfigError),
     #[error(transparent)]
     Transport(#[from] crate::transport::TransportConfigError),
     #[error("cannot parse config: {0}")]
@@ -197,10 +197,7 @@ pub enum ConfigError {
 }
 
 fn field(field: &'static str, message: impl Into<String>) -> ConfigError {
-    ConfigError::Field {
-        field,
-        message: message.into(),
-    }
+    ConfigError::Field(crate::config::ConfigError::new(field, message))
 }
 
 /// Validated bridge configuration.
@@ -259,13 +256,7 @@ fn ms(
     lo: u64,
     hi: u64,
 ) -> Result<Duration, ConfigError> {
-    let v = v.unwrap_or(default);
-    if !(lo..=hi).contains(&v) {
-        return Err(field(
-            name,
-            format!("{v} ms is out of range, allowed {lo}..={hi} ms"),
-        ));
-    }
+    let v = crate::config::range_u64_unit(name, v, default, lo, hi, "ms")?;
     Ok(Duration::from_millis(v))
 }
 
@@ -294,6 +285,84 @@ impl RawBridgeConfig {
     }
 
     pub fn validate(&self, ov: &Overrides) -> Result<BridgeConfig, ConfigError> {
+        let (instance, receiver, id) = self.names(ov)?;
+        let k = ov.time_scale.or(self.time_scale).unwrap_or(1.0);
+        crate::config::validate_time_scale("time_scale", k)?;
+        let expected = self.expected_messages()?;
+        let leap = range_u64(
+            "gnss.leap_seconds",
+            self.gnss.leap_seconds.map(u64::from),
+            18,
+            0,
+            60,
+        )? as u8;
+        let wall = |d: Duration| Duration::from_secs_f64(d.as_secs_f64() / k);
+        // At large K the scaled windows would drop below what a loaded host can
+        // schedule; the floors keep an epoch's sentences together and a busy
+        // reader from declaring the link dead.
+        let wait = MIN_EPOCH_WAIT_WALL.max(wall(ms(
+            "timing.epoch_wait_ms",
+            self.timing.epoch_wait_ms,
+            60,
+            5,
+            1000,
+        )?));
+        let link_timeout = MIN_LINK_TIMEOUT_WALL.max(wall(ms(
+            "timing.link_timeout_ms",
+            self.timing.link_timeout_ms,
+            1000,
+            100,
+            60_000,
+        )?));
+        let reopen = ms(
+            "timing.reopen_wall_ms",
+            self.timing.reopen_wall_ms,
+            200,
+            10,
+            10_000,
+        )?;
+        let heartbeat = ms(
+            "timing.heartbeat_wall_ms",
+            self.timing.heartbeat_wall_ms,
+            50,
+            10,
+            100,
+        )?;
+        let clock = self.clock_spec(ov, k)?;
+        let clock_max_ahead = ms("clock.max_ahead_ms", self.clock.max_ahead_ms, 50, 1, 1000)?;
+        let plausibility = self
+            .plausibility
+            .validate(k)
+            .map_err(|e| field(e.field, e.message))?;
+        let health = self.health.validate()?;
+        Ok(BridgeConfig {
+            health,
+            plausibility,
+            clock,
+            clock_max_ahead,
+            instance,
+            tower_id: self.tower_id,
+            receiver_id: self.receiver_id.unwrap_or(0),
+            receiver,
+            id,
+            time_scale: k,
+            heading_accept_float: self.gnss.heading_accept_float.unwrap_or(false),
+            transport: self.transport.validate()?,
+            merge: MergeConfig {
+                expected,
+                max_wait_ns: wait.as_nanos() as u64,
+                keyless_window_ns: wait.as_nanos() as u64,
+                default_leap_seconds: leap,
+            },
+            link_timeout,
+            reopen,
+            heartbeat,
+        })
+    }
+
+    /// Instance (command line over file), receiver (default `tower<N>`) and process
+    /// id (default the receiver), each a valid name; and the tower id in range.
+    fn names(&self, ov: &Overrides) -> Result<(String, String, String), ConfigError> {
         let instance = ov
             .instance
             .clone()
@@ -332,13 +401,11 @@ impl RawBridgeConfig {
                 format!("{id:?}: 1..=32 characters of a-z, 0-9, '-' or '_'"),
             ));
         }
-        let k = ov.time_scale.or(self.time_scale).unwrap_or(1.0);
-        if fieldctl_app::TimeScale::check(k).is_err() {
-            return Err(field(
-                "time_scale",
-                format!("{k} is out of range, allowed 1..={MAX_TIME_SCALE}"),
-            ));
-        }
+        Ok((instance, receiver, id))
+    }
+
+    /// The kinds bits of `gnss.messages`; a position message is required.
+    fn expected_messages(&self) -> Result<u16, ConfigError> {
         let mut expected = 0u16;
         for m in &self.gnss.messages {
             let bit = MESSAGE_NAMES
@@ -360,45 +427,12 @@ impl RawBridgeConfig {
                 "must include a position message (\"gga\" or \"nav-pvt\")",
             ));
         }
-        let leap = self.gnss.leap_seconds.unwrap_or(18);
-        if leap > 60 {
-            return Err(field(
-                "gnss.leap_seconds",
-                format!("{leap} is out of range, allowed 0..=60"),
-            ));
-        }
+        Ok(expected)
+    }
+
+    /// The `[clock]` section: where the solutions' UTC comes from.
+    fn clock_spec(&self, ov: &Overrides, k: f64) -> Result<ClockSpec, ConfigError> {
         let wall = |d: Duration| Duration::from_secs_f64(d.as_secs_f64() / k);
-        // At large K the scaled windows would drop below what a loaded host can
-        // schedule; the floors keep an epoch's sentences together and a busy
-        // reader from declaring the link dead.
-        let wait = MIN_EPOCH_WAIT_WALL.max(wall(ms(
-            "timing.epoch_wait_ms",
-            self.timing.epoch_wait_ms,
-            60,
-            5,
-            1000,
-        )?));
-        let link_timeout = MIN_LINK_TIMEOUT_WALL.max(wall(ms(
-            "timing.link_timeout_ms",
-            self.timing.link_timeout_ms,
-            1000,
-            100,
-            60_000,
-        )?));
-        let reopen = ms(
-            "timing.reopen_wall_ms",
-            self.timing.reopen_wall_ms,
-            200,
-            10,
-            10_000,
-        )?;
-        let heartbeat = ms(
-            "timing.heartbeat_wall_ms",
-            self.timing.heartbeat_wall_ms,
-            50,
-            10,
-            100,
-        )?;
         let clock = match self.clock.source.as_deref().unwrap_or("host-utc") {
             "host-utc" => {
                 if k != 1.0 {
@@ -445,35 +479,7 @@ impl RawBridgeConfig {
                 ));
             }
         };
-        let clock_max_ahead = ms("clock.max_ahead_ms", self.clock.max_ahead_ms, 50, 1, 1000)?;
-        let plausibility = self
-            .plausibility
-            .validate(k)
-            .map_err(|e| field(e.field, e.message))?;
-        let health = self.health.validate()?;
-        Ok(BridgeConfig {
-            health,
-            plausibility,
-            clock,
-            clock_max_ahead,
-            instance,
-            tower_id: self.tower_id,
-            receiver_id: self.receiver_id.unwrap_or(0),
-            receiver,
-            id,
-            time_scale: k,
-            heading_accept_float: self.gnss.heading_accept_float.unwrap_or(false),
-            transport: self.transport.validate()?,
-            merge: MergeConfig {
-                expected,
-                max_wait_ns: wait.as_nanos() as u64,
-                keyless_window_ns: wait.as_nanos() as u64,
-                default_leap_seconds: leap,
-            },
-            link_timeout,
-            reopen,
-            heartbeat,
-        })
+        Ok(clock)
     }
 }
 
@@ -897,9 +903,9 @@ baud = 115200
         RawBridgeConfig::from_toml(text)?.validate(&Overrides::default())
     }
 
-    fn field_of(r: Result<BridgeConfig, ConfigError>) -> &'static str {
+    fn field_of(r: Result<BridgeConfig, ConfigError>) -> String {
         match r {
-            Err(ConfigError::Field { field, .. }) => field,
+            Err(ConfigError::Field(e)) => e.field,
             other => panic!("expected a field error, got {other:?}"),
         }
     }
