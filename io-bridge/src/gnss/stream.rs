@@ -257,182 +257,208 @@ impl Decoder {
     fn step(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
         match self.state {
             State::Idle => self.idle(b),
-            State::Ascii => match b {
-                b'\r' | b'\n' => {
-                    self.state = State::Idle;
-                    let line = &self.buf[..self.len];
-                    let r = if line[0] == b'#' {
-                        unicore::parse_log(line).map(Message::Unicore)
-                    } else {
-                        nmea::parse_sentence(line).map(Message::Nmea)
-                    };
-                    self.emit(r)
-                }
-                b'$' | b'#' | 0xB5 => {
-                    let e = DecodeError::Truncated {
-                        protocol: self.ascii_protocol(),
-                        bytes: self.len,
-                    };
-                    if b == 0xB5 {
-                        self.state = State::UbxSync2;
-                    } else {
-                        self.start_ascii(b);
-                    }
-                    self.emit(Err(e))
-                }
-                0x20..=0x7E => {
-                    if self.len >= MAX_ASCII_LINE {
-                        let e = DecodeError::TooLong {
-                            protocol: self.ascii_protocol(),
-                            limit: MAX_ASCII_LINE,
-                        };
-                        self.state = State::SkipLine;
-                        return self.emit(Err(e));
-                    }
-                    self.buf[self.len] = b;
-                    self.len += 1;
-                    None
-                }
-                _ => {
-                    let e = DecodeError::Truncated {
-                        protocol: self.ascii_protocol(),
-                        bytes: self.len,
-                    };
-                    self.state = State::Idle;
-                    self.junk(1);
-                    self.emit(Err(e))
-                }
-            },
-            State::SkipLine => {
-                match b {
-                    b'\r' | b'\n' => self.state = State::Idle,
-                    b'$' | b'#' => self.start_ascii(b),
-                    0xB5 => self.state = State::UbxSync2,
-                    _ => {}
-                }
-                None
-            }
-            State::UbxSync2 => {
-                if b == ubx::SYNC[1] {
-                    self.buf[0] = b;
-                    self.len = 1;
-                    self.state = State::UbxHeader;
-                    None
-                } else {
-                    // The 0xB5 was noise; look at this byte afresh.
-                    self.state = State::Idle;
-                    self.junk(1);
-                    self.idle(b)
-                }
-            }
-            State::UbxHeader => {
-                self.buf[self.len] = b;
-                self.len += 1;
-                if self.len < 5 {
-                    return None;
-                }
-                let (class, id) = (self.buf[1], self.buf[2]);
-                let len = u16::from_le_bytes([self.buf[3], self.buf[4]]);
-                let ulen = usize::from(len);
-                if ulen > MAX_UBX_LEN {
-                    self.state = State::Idle;
-                    self.schedule_replay(1, 5);
-                    return self.emit(Err(DecodeError::UbxLengthTooLarge { class, id, len }));
-                }
-                // Messages of fixed size are checked at the header, so a corrupted
-                // length costs no waiting for bytes that will never match.
-                if let Some((kind, expected)) = fixed_len(class, id, ulen) {
-                    self.state = State::Idle;
-                    self.schedule_replay(1, 5);
-                    return self.emit(Err(DecodeError::BadLength {
-                        kind,
-                        len: ulen,
-                        expected,
-                    }));
-                }
-                if ulen > MAX_UBX_PAYLOAD {
-                    self.state = State::UbxSkip {
-                        class,
-                        id,
-                        len,
-                        left: ulen,
-                        ck: ubx::fletcher8(&self.buf[1..5]),
-                    };
-                } else {
-                    self.state = State::UbxPayload { len: ulen };
-                }
-                None
-            }
-            State::UbxPayload { len } => {
-                self.buf[self.len] = b;
-                self.len += 1;
-                if self.len < 5 + len + 2 {
-                    return None;
-                }
-                self.state = State::Idle;
-                let (a, bb) = ubx::fletcher8(&self.buf[1..5 + len]);
-                let got = (self.buf[5 + len], self.buf[6 + len]);
-                if (a, bb) != got {
-                    self.schedule_replay(1, self.len);
-                    return self.emit(Err(DecodeError::BadChecksum {
-                        protocol: Protocol::Ubx,
-                        expected: u32::from(u16::from_be_bytes([a, bb])),
-                        got: u32::from(u16::from_be_bytes([got.0, got.1])),
-                    }));
-                }
-                let (class, id) = (self.buf[1], self.buf[2]);
-                let payload = &self.buf[5..5 + len];
-                let r = match (class, id) {
-                    (ubx::CLASS_NAV, ubx::ID_NAV_PVT) => {
-                        NavPvt::decode(payload).map(UbxMessage::NavPvt)
-                    }
-                    (ubx::CLASS_NAV, ubx::ID_NAV_RELPOSNED) => {
-                        RelPosNed::decode(payload).map(UbxMessage::RelPosNed)
-                    }
-                    _ => Ok(UbxMessage::Other {
-                        class,
-                        id,
-                        len: len as u16,
-                    }),
-                };
-                self.emit(r.map(Message::Ubx))
-            }
+            State::Ascii => self.ascii(b),
+            State::SkipLine => self.skip_line(b),
+            State::UbxSync2 => self.ubx_sync2(b),
+            State::UbxHeader => self.ubx_header(b),
+            State::UbxPayload { len } => self.ubx_payload(b, len),
             State::UbxSkip {
                 class,
                 id,
                 len,
                 left,
                 ck,
-            } => {
-                if left > 0 {
-                    let a = ck.0.wrapping_add(b);
-                    self.state = State::UbxSkip {
-                        class,
-                        id,
-                        len,
-                        left: left - 1,
-                        ck: (a, ck.1.wrapping_add(a)),
-                    };
-                    return None;
-                }
-                // First checksum byte arrives with left == 0: stash it in buf.
-                if self.len == 5 {
-                    self.buf[5] = b;
-                    self.len = 6;
-                    return None;
-                }
+            } => self.ubx_skip(b, class, id, len, left, ck),
+        }
+    }
+
+    /// A byte of an ASCII line (NMEA `$...`, Unicore `#...`).
+    fn ascii(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
+        match b {
+            b'\r' | b'\n' => {
                 self.state = State::Idle;
-                let got = (self.buf[5], b);
-                if got != ck {
-                    return self.emit(Err(DecodeError::BadChecksum {
-                        protocol: Protocol::Ubx,
-                        expected: u32::from(u16::from_be_bytes([ck.0, ck.1])),
-                        got: u32::from(u16::from_be_bytes([got.0, got.1])),
-                    }));
+                let line = &self.buf[..self.len];
+                let r = if line[0] == b'#' {
+                    unicore::parse_log(line).map(Message::Unicore)
+                } else {
+                    nmea::parse_sentence(line).map(Message::Nmea)
+                };
+                self.emit(r)
+            }
+            b'$' | b'#' | 0xB5 => {
+                let e = DecodeError::Truncated {
+                    protocol: self.ascii_protocol(),
+                    bytes: self.len,
+                };
+                if b == 0xB5 {
+                    self.state = State::UbxSync2;
+                } else {
+                    self.start_ascii(b);
                 }
-                self.emit(Ok(Message::Ubx(UbxMessage::Other { class, id, len })))
+                self.emit(Err(e))
+            }
+            0x20..=0x7E => {
+                if self.len >= MAX_ASCII_LINE {
+                    let e = DecodeError::TooLong {
+                        protocol: self.ascii_protocol(),
+                        limit: MAX_ASCII_LINE,
+                    };
+                    self.state = State::SkipLine;
+                    return self.emit(Err(e));
+                }
+                self.buf[self.len] = b;
+                self.len += 1;
+                None
+            }
+            _ => {
+                let e = DecodeError::Truncated {
+                    protocol: self.ascii_protocol(),
+                    bytes: self.len,
+                };
+                self.state = State::Idle;
+                self.junk(1);
+                self.emit(Err(e))
             }
         }
+    }
+
+    /// Skipping the rest of an over-long line.
+    fn skip_line(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
+        match b {
+            b'\r' | b'\n' => self.state = State::Idle,
+            b'$' | b'#' => self.start_ascii(b),
+            0xB5 => self.state = State::UbxSync2,
+            _ => {}
+        }
+        None
+    }
+
+    /// After 0xB5: the second UBX sync byte, or the 0xB5 was noise.
+    fn ubx_sync2(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
+        if b == ubx::SYNC[1] {
+            self.buf[0] = b;
+            self.len = 1;
+            self.state = State::UbxHeader;
+            None
+        } else {
+            // The 0xB5 was noise; look at this byte afresh.
+            self.state = State::Idle;
+            self.junk(1);
+            self.idle(b)
+        }
+    }
+
+    /// UBX class, id and length; over-long and wrongly sized frames are refused here.
+    fn ubx_header(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
+        self.buf[self.len] = b;
+        self.len += 1;
+        if self.len < 5 {
+            return None;
+        }
+        let (class, id) = (self.buf[1], self.buf[2]);
+        let len = u16::from_le_bytes([self.buf[3], self.buf[4]]);
+        let ulen = usize::from(len);
+        if ulen > MAX_UBX_LEN {
+            self.state = State::Idle;
+            self.schedule_replay(1, 5);
+            return self.emit(Err(DecodeError::UbxLengthTooLarge { class, id, len }));
+        }
+        // Messages of fixed size are checked at the header, so a corrupted
+        // length costs no waiting for bytes that will never match.
+        if let Some((kind, expected)) = fixed_len(class, id, ulen) {
+            self.state = State::Idle;
+            self.schedule_replay(1, 5);
+            return self.emit(Err(DecodeError::BadLength {
+                kind,
+                len: ulen,
+                expected,
+            }));
+        }
+        if ulen > MAX_UBX_PAYLOAD {
+            self.state = State::UbxSkip {
+                class,
+                id,
+                len,
+                left: ulen,
+                ck: ubx::fletcher8(&self.buf[1..5]),
+            };
+        } else {
+            self.state = State::UbxPayload { len: ulen };
+        }
+        None
+    }
+
+    /// A UBX payload (and checksum) kept in the buffer, decoded at its end.
+    fn ubx_payload(&mut self, b: u8, len: usize) -> Option<Result<Message, DecodeError>> {
+        self.buf[self.len] = b;
+        self.len += 1;
+        if self.len < 5 + len + 2 {
+            return None;
+        }
+        self.state = State::Idle;
+        let (a, bb) = ubx::fletcher8(&self.buf[1..5 + len]);
+        let got = (self.buf[5 + len], self.buf[6 + len]);
+        if (a, bb) != got {
+            self.schedule_replay(1, self.len);
+            return self.emit(Err(DecodeError::BadChecksum {
+                protocol: Protocol::Ubx,
+                expected: u32::from(u16::from_be_bytes([a, bb])),
+                got: u32::from(u16::from_be_bytes([got.0, got.1])),
+            }));
+        }
+        let (class, id) = (self.buf[1], self.buf[2]);
+        let payload = &self.buf[5..5 + len];
+        let r = match (class, id) {
+            (ubx::CLASS_NAV, ubx::ID_NAV_PVT) => NavPvt::decode(payload).map(UbxMessage::NavPvt),
+            (ubx::CLASS_NAV, ubx::ID_NAV_RELPOSNED) => {
+                RelPosNed::decode(payload).map(UbxMessage::RelPosNed)
+            }
+            _ => Ok(UbxMessage::Other {
+                class,
+                id,
+                len: len as u16,
+            }),
+        };
+        self.emit(r.map(Message::Ubx))
+    }
+
+    /// A UBX frame too long to keep: checksummed in passing, reported as `Other`.
+    fn ubx_skip(
+        &mut self,
+        b: u8,
+        class: u8,
+        id: u8,
+        len: u16,
+        left: usize,
+        ck: (u8, u8),
+    ) -> Option<Result<Message, DecodeError>> {
+        if left > 0 {
+            let a = ck.0.wrapping_add(b);
+            self.state = State::UbxSkip {
+                class,
+                id,
+                len,
+                left: left - 1,
+                ck: (a, ck.1.wrapping_add(a)),
+            };
+            return None;
+        }
+        // First checksum byte arrives with left == 0: stash it in buf.
+        if self.len == 5 {
+            self.buf[5] = b;
+            self.len = 6;
+            return None;
+        }
+        self.state = State::Idle;
+        let got = (self.buf[5], b);
+        if got != ck {
+            return self.emit(Err(DecodeError::BadChecksum {
+                protocol: Protocol::Ubx,
+                expected: u32::from(u16::from_be_bytes([ck.0, ck.1])),
+                got: u32::from(u16::from_be_bytes([got.0, got.1])),
+            }));
+        }
+        self.emit(Ok(Message::Ubx(UbxMessage::Other { class, id, len })))
     }
 }
 
