@@ -87,14 +87,13 @@ fn ms_in(
     lo: u64,
     hi: u64,
 ) -> Result<Duration, TransportConfigError> {
-    let v = v.unwrap_or(default);
-    if !(lo..=hi).contains(&v) {
-        return Err(TransportConfigError {
+    // the bridges' one range check; the key is prefixed `transport.` by the Display
+    crate::config::range_u64_unit(field, v, default, lo, hi, "ms")
+        .map(Duration::from_millis)
+        .map_err(|e| TransportConfigError {
             field,
-            message: format!("{v} ms is out of range, allowed {lo}..={hi} ms"),
-        });
-    }
-    Ok(Duration::from_millis(v))
+            message: e.message,
+        })
 }
 
 impl RawTransport {
