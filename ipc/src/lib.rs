@@ -6,6 +6,7 @@
 //! - [`ports`]: nodes, publishers and subscribers opened with the shared QoS;
 //! - [`lock`]: one process per instance and role;
 //! - [`time`]: CLOCK_MONOTONIC stamps, `time::monotonic_ns`;
+//! - [`wire`]: a message as its exact bytes (recordings, replay);
 //! - [`exit`]: how every binary ends (an error is one `error:` line, no backtrace).
 //!
 //! See `docs/ipc.md` for the service table and the rules of the contract.
@@ -17,6 +18,7 @@ pub mod msg;
 pub mod names;
 pub mod ports;
 pub mod time;
+pub mod wire;
 
 pub use msg::*;
 pub use names::{Instance, NameError, Names, Topic};
