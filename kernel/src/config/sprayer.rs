@@ -86,62 +86,7 @@ pub(super) fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigEr
             format!("1..=32 chars of [a-z0-9_-] ({})", e.reason),
         )
     })?;
-    // Field shape and line changes (seed 001 Fig. 1): the planner changes lines across
-    // a square edge by translation and along an oblique edge diagonally.
-    let edge = |key: &str, deg: f64| range(key, deg, -68.0, 68.0).map(f64::to_radians);
-    let start_edge_rad = edge("sprayer.start_edge_deg", r.start_edge_deg)?;
-    let end_edge_rad = edge("sprayer.end_edge_deg", r.end_edge_deg)?;
-    let oblique = match r.shape.as_str() {
-        "rectangle" => {
-            for (key, v) in [
-                ("sprayer.start_edge_deg", r.start_edge_deg),
-                ("sprayer.end_edge_deg", r.end_edge_deg),
-            ] {
-                if v != 0.0 {
-                    return Err(invalid(key, v, "0 when shape = \"rectangle\""));
-                }
-            }
-            false
-        }
-        "oblique" => {
-            if r.start_edge_deg == 0.0 && r.end_edge_deg == 0.0 {
-                return Err(invalid(
-                    "sprayer.end_edge_deg",
-                    r.end_edge_deg,
-                    "[-68, 68], not 0 with start_edge_deg also 0 when shape = \"oblique\"",
-                ));
-            }
-            true
-        }
-        other => {
-            return Err(invalid(
-                "sprayer.shape",
-                other,
-                "one of \"rectangle\", \"oblique\"",
-            ));
-        }
-    };
-    match (r.line_change.as_deref(), oblique) {
-        (None, _) | (Some("translation"), false) | (Some("diagonal"), true) => {}
-        (Some(v @ ("translation" | "diagonal")), _) => {
-            return Err(invalid(
-                "sprayer.line_change",
-                v,
-                if oblique {
-                    "\"diagonal\" when shape = \"oblique\" (lines change along the oblique edge)"
-                } else {
-                    "\"translation\" when shape = \"rectangle\""
-                },
-            ));
-        }
-        (Some(v), _) => {
-            return Err(invalid(
-                "sprayer.line_change",
-                v,
-                "one of \"translation\", \"diagonal\"",
-            ));
-        }
-    }
+    let (start_edge_rad, end_edge_rad) = field_shape(r)?;
     if !r.reverse_rows {
         return Err(invalid(
             "sprayer.reverse_rows",
@@ -211,4 +156,65 @@ pub(super) fn validate_sprayer(r: &RawSprayer) -> Result<SprayerConfig, ConfigEr
         other => invalid("sprayer.rows", cfg.rows, other.to_string()),
     })?;
     Ok(cfg)
+}
+
+/// The field's edges and how lines change across them (seed 001 Fig. 1): the planner
+/// changes lines across a square edge by translation and along an oblique edge
+/// diagonally. Returns the start and end edge angles, rad.
+fn field_shape(r: &RawSprayer) -> Result<(f64, f64), ConfigError> {
+    let edge = |key: &str, deg: f64| range(key, deg, -68.0, 68.0).map(f64::to_radians);
+    let start_edge_rad = edge("sprayer.start_edge_deg", r.start_edge_deg)?;
+    let end_edge_rad = edge("sprayer.end_edge_deg", r.end_edge_deg)?;
+    let oblique = match r.shape.as_str() {
+        "rectangle" => {
+            for (key, v) in [
+                ("sprayer.start_edge_deg", r.start_edge_deg),
+                ("sprayer.end_edge_deg", r.end_edge_deg),
+            ] {
+                if v != 0.0 {
+                    return Err(invalid(key, v, "0 when shape = \"rectangle\""));
+                }
+            }
+            false
+        }
+        "oblique" => {
+            if r.start_edge_deg == 0.0 && r.end_edge_deg == 0.0 {
+                return Err(invalid(
+                    "sprayer.end_edge_deg",
+                    r.end_edge_deg,
+                    "[-68, 68], not 0 with start_edge_deg also 0 when shape = \"oblique\"",
+                ));
+            }
+            true
+        }
+        other => {
+            return Err(invalid(
+                "sprayer.shape",
+                other,
+                "one of \"rectangle\", \"oblique\"",
+            ));
+        }
+    };
+    match (r.line_change.as_deref(), oblique) {
+        (None, _) | (Some("translation"), false) | (Some("diagonal"), true) => {}
+        (Some(v @ ("translation" | "diagonal")), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                if oblique {
+                    "\"diagonal\" when shape = \"oblique\" (lines change along the oblique edge)"
+                } else {
+                    "\"translation\" when shape = \"rectangle\""
+                },
+            ));
+        }
+        (Some(v), _) => {
+            return Err(invalid(
+                "sprayer.line_change",
+                v,
+                "one of \"translation\", \"diagonal\"",
+            ));
+        }
+    }
+    Ok((start_edge_rad, end_edge_rad))
 }
