@@ -7,7 +7,7 @@
 #![cfg_attr(not(feature = "std"), no_std)]
 // Unsafe code lives in the kernel process only (crate `fieldctl-kernel`: FFI, the
 // allocator, the histogram handoff); the control core has none.
-#![deny(unsafe_code)]
+#![forbid(unsafe_code)]
 
 pub mod control;
 pub mod drive;
