@@ -254,7 +254,28 @@ impl Decoder {
         }
     }
 
+    #[inline]
     fn step(&mut self, b: u8) -> Option<Result<Message, DecodeError>> {
+        // Most bytes only extend a line or a payload: take them here, without a call
+        // (splitting the states into methods had cost the mixed stream 7-10 %).
+        match self.state {
+            State::Ascii
+                if matches!(b, 0x20..=0x7E)
+                    && b != b'$'
+                    && b != b'#'
+                    && self.len < MAX_ASCII_LINE =>
+            {
+                self.buf[self.len] = b;
+                self.len += 1;
+                return None;
+            }
+            State::UbxPayload { len } if self.len + 1 < 5 + len + 2 => {
+                self.buf[self.len] = b;
+                self.len += 1;
+                return None;
+            }
+            _ => {}
+        }
         match self.state {
             State::Idle => self.idle(b),
             State::Ascii => self.ascii(b),
