@@ -11,8 +11,8 @@ use core::fmt;
 use core::marker::PhantomData;
 
 use crate::msg::{
-    DriveCommand, DriveStatus, Heartbeat, ImuSample, KernelStatus, LatencySnapshot, PumpCommand,
-    PumpStatus, Role, RtkSample, SafetyState, SteeringCommand, SteeringStatus,
+    CycleTrace, DriveCommand, DriveStatus, Heartbeat, ImuSample, KernelStatus, LatencySnapshot,
+    PumpCommand, PumpStatus, Role, RtkSample, SafetyState, SteeringCommand, SteeringStatus,
 };
 use crate::ports::Qos;
 
@@ -241,6 +241,11 @@ impl Names {
         Topic::new(self.path("kernel/status"), Qos::STATUS)
     }
 
+    /// `fieldctl/<instance>/kernel/trace`: what each kernel cycle consumed (replay).
+    pub fn kernel_trace(&self) -> Topic<CycleTrace> {
+        Topic::new(self.path("kernel/trace"), Qos::STATUS)
+    }
+
     /// `fieldctl/<instance>/latency/<role>/<id>`.
     pub fn latency(&self, role: Role, id: &str) -> Result<Topic<LatencySnapshot>, NameError> {
         validate_segment("process id", id)?;
@@ -298,6 +303,7 @@ mod tests {
             "fieldctl/m1/hb/vfd-bridge/bus0"
         );
         assert_eq!(n.kernel_status().name(), "fieldctl/m1/kernel/status");
+        assert_eq!(n.kernel_trace().name(), "fieldctl/m1/kernel/trace");
         assert_eq!(
             n.latency(Role::Kernel, "main").unwrap().name(),
             "fieldctl/m1/latency/kernel/main"

@@ -164,3 +164,68 @@ impl LatencySnapshot {
         self.active().iter().find(|h| h.kind == kind as u8)
     }
 }
+
+/// Most drive buses a [`CycleTrace`] names: every drive of the largest irrigator
+/// (main tower left/right + 7 sub-towers) on a bus of its own.
+pub const MAX_DRIVE_BUSES: usize = MAX_TOWERS + 1;
+
+/// The identity of one received sample: its publisher's `seq` and its own publish
+/// stamp (a hot-swapped bridge restarts `seq` at 1, the stamp tells the two apart).
+/// All zero: no sample held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct SampleRef {
+    pub seq: u64,
+    /// The sample's publish stamp, CLOCK_MONOTONIC ns (`RtkSample::publish_mono_ns`,
+    /// `SafetyState::issued_mono_ns`, `DriveStatus::publish_mono_ns`,
+    /// `SteeringStatus::publish_mono_ns`).
+    pub stamp_mono_ns: u64,
+}
+
+impl SampleRef {
+    /// No sample held.
+    pub const NONE: SampleRef = SampleRef {
+        seq: 0,
+        stamp_mono_ns: 0,
+    };
+
+    /// Whether a sample is named (`seq` starts at 1).
+    pub fn is_some(&self) -> bool {
+        *self != Self::NONE
+    }
+}
+
+/// What the deterministic part of one kernel cycle consumed, published every cycle
+/// (after the cycle's commands, with their `seq`): the clock readings it used and the
+/// identity of the sample held in each input slot, so a recording replays the cycle
+/// without a clock (`fieldctl_kernel::replay`). Times are CLOCK_MONOTONIC ns.
+///
+/// Service: [`crate::names::Names::kernel_trace`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fieldctl.CycleTrace.v1")]
+pub struct CycleTrace {
+    /// The cycle's publish counter, the `seq` of its commands.
+    pub seq: u64,
+    /// The cycle's wake-up: the decision's "now" (every freshness check of `decide`).
+    pub wake_mono_ns: u64,
+    /// The reading of the command-source staleness check after the step.
+    pub check_mono_ns: u64,
+    /// The commands' `issued_mono_ns`.
+    pub issued_mono_ns: u64,
+    /// When a safety state last failed verification (0: never).
+    pub forged_at_mono_ns: u64,
+    /// The verified safety state held.
+    pub safety: SampleRef,
+    /// The steering status held (sprayer).
+    pub steering: SampleRef,
+    /// The newest sample of each tower (`towers[0..n_towers]`).
+    pub towers: [SampleRef; MAX_TOWERS],
+    /// The newest status of each drive bus, in config bus order (`[0..n_buses]`).
+    pub drive_status: [SampleRef; MAX_DRIVE_BUSES],
+    /// 1 on the last cycle (termination requested).
+    pub stopping: u8,
+    pub n_towers: u8,
+    pub n_buses: u8,
+    pub _reserved: [u8; 5],
+}

@@ -25,6 +25,12 @@ fn message_layouts_are_pinned() {
     check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
     check::<KernelStatus>("fieldctl.KernelStatus.v4", 88 + 8 * 24);
     check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
+    check::<CycleTrace>(
+        "fieldctl.CycleTrace.v1",
+        40 + 16 * (2 + MAX_TOWERS + MAX_DRIVE_BUSES) + 8,
+    );
+    assert_eq!(size_of::<CycleTrace>(), 352);
+    assert_eq!(size_of::<SampleRef>(), 16);
     assert_eq!(size_of::<DriveSetpoint>(), 16);
     assert_eq!(size_of::<DriveFeedback>(), 48);
     assert_eq!(size_of::<WheelSetpoint>(), 16);

@@ -14,7 +14,7 @@
 //!
 //! By family: `codes` (the `u8` enums and health bits), `sensors` (RTK, IMU),
 //! `actuators` (drives, steering, pump), `safety` (safety state, stop texts,
-//! heartbeat), `kernel` (kernel status, latency snapshot); all re-exported here, so
+//! heartbeat), `kernel` (kernel status, latency snapshot, cycle trace); all re-exported here, so
 //! every type is `fieldctl_ipc::msg::X` (and `fieldctl_ipc::X`). The message structs are
 //! layout tables: each field is part of the wire format.
 
@@ -107,7 +107,8 @@ zeroed_default!(
     TowerStatus,
     KernelStatus,
     HistogramSummary,
-    LatencySnapshot
+    LatencySnapshot,
+    CycleTrace
 );
 
 #[cfg(test)]
