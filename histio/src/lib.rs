@@ -2,7 +2,7 @@
 //! text ([`hgrm`], the `.hgrm` format of `outputPercentileDistribution`), interval
 //! logs ([`hlog`], `.hlog`, base64 V2-deflate, tagged) and SVG percentile plots
 //! ([`svg`], in the style of the HdrHistogram plotter: x = percentile on a log scale
-//! of 1/(1-p), y = latency).
+//! of 1/(1-p), y = latency) and line plots of (x, y) series ([`lines`]).
 //!
 //! Used by the kernel (`fieldctl-kernel`), the supervisor and the benches.
 //! It is a crate of its own because the supervisor does not depend on rt-core or the
@@ -14,6 +14,7 @@
 
 pub mod hgrm;
 pub mod hlog;
+pub mod lines;
 pub mod svg;
 
 pub use hgrm::hgrm;

@@ -10,7 +10,9 @@
 //! * [`rt`]: SCHED_FIFO, mlockall, CPU pinning with warn/strict policies;
 //! * [`alloc`]: the counting TLSF global allocator of the kernel binary;
 //! * [`plant`]: samples -> machine controller -> command messages;
-//! * [`run`]: the loop and the reporter thread;
+//! * [`run`]: the loop (around its deterministic [`run::core`]) and the reporter
+//!   thread;
+//! * [`replay`]: a recording replayed through the core, commands compared;
 //!
 //! Signals: the one process latch of `fieldctl_app::signals` ([`Control`]).
 //!
@@ -21,6 +23,7 @@ pub mod alloc;
 pub mod config;
 pub mod hist;
 pub mod plant;
+pub mod replay;
 pub mod rt;
 pub mod run;
 pub mod timing;

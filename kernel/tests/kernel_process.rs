@@ -920,9 +920,10 @@ fn steady_state_loop_allocates_only_the_ipc_loans() {
     eprintln!("{line}");
     let (allocs, cycles) = (field("loop_allocs"), field("counted_cycles"));
     assert!(cycles > 100, "{line}");
-    // 3 sends per cycle plus a heartbeat every 25th cycle (3.04; the margin is for
-    // missed periods under load, one allocation per cycle of our own would be 4)
-    assert!(allocs as f64 <= 3.2 * cycles as f64, "{line}");
+    // 4 sends per cycle (drive, pump, status, the cycle trace) plus a heartbeat every
+    // 25th cycle (4.04; the margin is for missed periods under load, one allocation
+    // per cycle of our own would be 5)
+    assert!(allocs as f64 <= 4.2 * cycles as f64, "{line}");
     assert_eq!(field("arena_fallbacks"), 0, "{line}");
     assert_eq!(field("deferred_frees"), 0, "{line}");
 }

@@ -1,22 +1,23 @@
 //! The kernel process around its loop: instance lock, ports opened before the loop,
 //! the reporter thread, the real-time settings, the exit report. The loop itself is
-//! [`cycle`]: drain -> decide ([`decide`], pure) -> step -> publish, on
-//! absolute-deadline periodic wake-ups. Times are CLOCK_MONOTONIC ns (wall); limits
+//! [`cycle`]: drain -> the deterministic [`core`] (decide ([`decide`], pure) -> step
+//! -> fill) -> publish, on absolute-deadline periodic wake-ups. Times are CLOCK_MONOTONIC ns (wall); limits
 //! from the config are already divided by the time scale K.
 
+pub mod core;
 mod cycle;
 mod decide;
 mod reporter;
 
-use core::sync::atomic::{AtomicBool, Ordering};
+use ::core::sync::atomic::{AtomicBool, Ordering};
 use std::fs::File;
 use std::path::PathBuf;
 
 use fieldctl_ipc::Names;
 use fieldctl_ipc::lock::{InstanceLock, LockError};
 use fieldctl_ipc::msg::{
-    DriveCommand, DriveStatus, Heartbeat, KernelStatus, PumpCommand, Role, RtkSample, SafetyState,
-    SteeringCommand, SteeringStatus,
+    CycleTrace, DriveCommand, DriveStatus, Heartbeat, KernelStatus, PumpCommand, Role, RtkSample,
+    SafetyState, SteeringCommand, SteeringStatus,
 };
 use fieldctl_ipc::ports::{self, IpcError, Publisher, Subscriber};
 use fieldctl_ipc::time::monotonic_ns;
@@ -109,9 +110,11 @@ struct Ports {
     pump_cmd: Publisher<PumpCommand>,
     status: Publisher<KernelStatus>,
     heartbeat: Publisher<Heartbeat>,
+    trace: Publisher<CycleTrace>,
 }
 
-fn buses(cfg: &KernelConfig) -> (Vec<String>, Option<String>) {
+/// The drive buses in config order, and the steering bus.
+pub(crate) fn buses(cfg: &KernelConfig) -> (Vec<String>, Option<String>) {
     match &cfg.machine {
         MachineConfig::Irrigator(i) => (i.buses.clone(), None),
         MachineConfig::Sprayer(s) => (Vec::new(), Some(s.steer_bus.clone())),
@@ -147,6 +150,7 @@ fn open_ports(node: &ports::Node, names: &Names, cfg: &KernelConfig) -> Result<P
         pump_cmd: ports::publisher(node, &names.pump_cmd())?,
         status: ports::publisher(node, &names.kernel_status())?,
         heartbeat: ports::publisher(node, &names.heartbeat(Role::Kernel, KERNEL_ID)?)?,
+        trace: ports::publisher(node, &names.kernel_trace())?,
     })
 }
 

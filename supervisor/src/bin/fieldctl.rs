@@ -1,7 +1,7 @@
 //! `fieldctl`: the operator CLI. Talks to a running supervisor over its Unix control
 //! socket (no network surface): `status`, `arm [--reset-faults]`, `reset-faults`, `stop`,
 //! `swap`, `latency`, `shutdown`;
-//! and `check-host` (local, no supervisor needed).
+//! and `check-host` and `replay` (local, no supervisor needed).
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
@@ -85,14 +85,73 @@ enum Cmd {
     /// governor, isolated CPUs, iceoryx2 root, RemoveIPC) and the clock discipline against
     /// the latency budget; needs no supervisor.
     CheckHost(supervisor::host_check::CheckHostArgs),
+    /// Replay a recording through the kernel's control core and compare its commands
+    /// with the recorded ones (exit 0: identical, 1: differences, 2: error); needs no
+    /// supervisor. See docs/replay.md.
+    Replay {
+        /// A recording directory (rotated segments) or one .mcap file.
+        recording: PathBuf,
+        /// Another kernel config (default: the recording's kernel.toml and overrides).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write an SVG plot of the main signal, recorded vs replayed.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> std::process::ExitCode {
-    fieldctl_ipc::exit::exit_code(try_main())
+    let cli = Cli::parse();
+    if let Cmd::Replay {
+        recording,
+        config,
+        plot,
+        json,
+    } = &cli.cmd
+    {
+        return match replay(recording, config.clone(), plot.as_deref(), *json) {
+            Ok(true) => std::process::ExitCode::SUCCESS,
+            Ok(false) => std::process::ExitCode::from(1),
+            Err(e) => {
+                eprintln!("{}", fieldctl_ipc::exit::error_line(&e));
+                std::process::ExitCode::from(2)
+            }
+        };
+    }
+    fieldctl_ipc::exit::exit_code(try_main(cli))
 }
 
-fn try_main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
+/// `fieldctl replay`: the kernel library's replay, printed. Whether identical.
+fn replay(
+    recording: &std::path::Path,
+    config: Option<PathBuf>,
+    plot: Option<&std::path::Path>,
+    json: bool,
+) -> anyhow::Result<bool> {
+    use fieldctl_kernel::replay::{ReplayOptions, text_report};
+    let opts = ReplayOptions {
+        config,
+        plot: plot.is_some(),
+    };
+    let rep = fieldctl_kernel::replay::replay(recording, &opts)?;
+    if let (Some(p), Some(svg)) = (plot, &rep.plot) {
+        std::fs::write(p, svg).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        print!("{}", text_report(&rep));
+        if let Some(p) = plot.filter(|_| rep.plot.is_some()) {
+            println!("plot: {}", p.display());
+        }
+    }
+    Ok(rep.identical)
+}
+
+fn try_main(cli: Cli) -> anyhow::Result<()> {
     let socket = cli
         .socket
         .clone()
@@ -134,6 +193,7 @@ fn try_main() -> anyhow::Result<()> {
         Cmd::Stop => simple(ask(&Request::Stop, timeout)?),
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
         Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),
+        Cmd::Replay { .. } => bail!("replay runs without a supervisor (handled in main)"),
         Cmd::Swap { bridge, exec } => {
             // the supervisor runs elsewhere: a relative path means this shell's directory
             let exec = exec.map(|e| {

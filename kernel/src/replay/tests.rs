@@ -1,0 +1,451 @@
+//! Replay of recordings written here with `mcap::Writer` after the issue-15
+//! convention: the core drives a synthetic irrigator (the shipped
+//! `configs/kernel-irrigator.toml`: main tower + 4 sub-towers) whose towers move with
+//! the commanded drive frequencies, as the live loop would (same three core calls,
+//! readings after the wake-up as on a real host), and the recording holds its traces,
+//! the samples they name and the commands.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use fieldctl_ipc::msg::{
+    CycleTrace, DriveFeedback, DriveStatus, EpochSource, FixQuality, RtkSample, SafetyMode,
+    SafetyState, StopReason,
+};
+use fieldctl_ipc::wire::Wire;
+use rt_core::geodesy::{Lla, NavFrame};
+
+use super::*;
+
+const CONFIG: &str = include_str!("../../../configs/kernel-irrigator.toml");
+const PERIOD_NS: u64 = 10_000_000;
+/// Simulated host clock at the first wake-up.
+const T0: u64 = 5_000_000_000;
+
+/// Writes one segment per the convention.
+struct Seg {
+    w: mcap::Writer<BufWriter<File>>,
+    chans: BTreeMap<String, u16>,
+}
+
+impl Seg {
+    fn create(path: &Path, index: u32) -> Seg {
+        let f = BufWriter::new(File::create(path).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .chunk_size(Some(64 * 1024))
+            .create(f)
+            .unwrap();
+        let meta: BTreeMap<String, String> = [
+            ("instance", "irrigator"),
+            ("recorder_version", "test"),
+            ("started_utc", "20261218T094000Z"),
+            ("kernel.time_scale", "1"),
+        ]
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .chain([("segment_index".to_string(), index.to_string())])
+        .collect();
+        w.write_metadata(&mcap::records::Metadata {
+            name: "fieldctl".into(),
+            metadata: meta,
+        })
+        .unwrap();
+        w.attach(&mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: "kernel.toml".into(),
+            media_type: "application/toml".into(),
+            data: CONFIG.as_bytes().into(),
+        })
+        .unwrap();
+        Seg {
+            w,
+            chans: BTreeMap::new(),
+        }
+    }
+
+    fn put<T: Wire>(&mut self, rel: &str, log_time: u64, seq: u64, m: &T) {
+        let id = match self.chans.get(rel) {
+            Some(&id) => id,
+            None => {
+                let size = size_of::<T>().to_string();
+                let schema = self
+                    .w
+                    .add_schema(
+                        <T as Wire>::type_name(),
+                        "fieldctl-raw",
+                        format!("size={size}").as_bytes(),
+                    )
+                    .unwrap();
+                let meta: BTreeMap<String, String> = [
+                    ("service", format!("fieldctl/irrigator/{rel}")),
+                    ("type", <T as Wire>::type_name().to_string()),
+                    ("size", size),
+                ]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
+                let id = self
+                    .w
+                    .add_channel(schema, &format!("/raw/{rel}"), "fieldctl-raw", &meta)
+                    .unwrap();
+                self.chans.insert(rel.to_owned(), id);
+                id
+            }
+        };
+        let h = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: seq as u32,
+            log_time,
+            publish_time: log_time,
+        };
+        self.w.write_to_known_channel(&h, m.as_bytes()).unwrap();
+    }
+
+    fn finish(mut self) {
+        self.w.finish().unwrap();
+    }
+}
+
+/// What to leave out of a recording.
+#[derive(Clone, Copy, Default)]
+struct Flaws {
+    /// Leave out tower 0's sample of this seq (a recorder drop).
+    drop_rtk_seq: Option<u64>,
+    no_traces: bool,
+}
+
+/// Run `cycles` cycles of the core on the synthetic machine, recorded into `dir`
+/// (two segments). Returns the segment paths.
+fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
+    let cfg = KernelConfig::parse(CONFIG, &Overrides::default(), dir).unwrap();
+    let plant = Plant::new(&cfg.machine, cfg.rtk_max_age_s).unwrap();
+    let mut core = Core::new(&cfg, plant);
+    let n = cfg.n_towers();
+    let (enu, nav) = NavFrame::from_lla(
+        Lla::from_deg(34.2960, 108.0640, 0.0).unwrap(),
+        Lla::from_deg(34.2990, 108.0640, 0.0).unwrap(),
+    )
+    .unwrap();
+    // tower i along A->B and across, m: a main tower off the line, sub-towers lagging
+    let mut x: Vec<f64> = (0..n).map(|i| 0.5 - 0.03 * i as f64).collect();
+    let (mut y, mut yaw_deg) = (0.15, 0.5f64);
+    let paths: Vec<PathBuf> = (0..2)
+        .map(|i| dir.join(format!("rec-irrigator-20261218T094000Z-{i:04}.mcap")))
+        .collect();
+    let mut seg = Seg::create(&paths[0], 0);
+    let (mut rtk_seq, mut safety_seq, mut drive_seq) = (0u64, 0u64, 0u64);
+    let mut trace = CycleTrace::default();
+    for c in 0..cycles {
+        if c == cycles / 2 {
+            seg.finish();
+            seg = Seg::create(&paths[1], 1);
+        }
+        let wake = T0 + c * PERIOD_NS + 37_000 * (c % 7);
+        let log = wake + 1_000_000_000_000;
+        // RTK at 10 Hz, measured 60 ms before it is published
+        if c % 10 == 3 {
+            rtk_seq += 1;
+            for (i, xi) in x.iter().enumerate() {
+                let yi = if i == 0 { y } else { 0.0 };
+                let lla = enu.lla_from_enu(&nav.from_nav(*xi, yi)).unwrap();
+                let s = RtkSample {
+                    seq: rtk_seq,
+                    epoch_mono_ns: wake - 60_000_000,
+                    receive_mono_ns: wake - 2_000_000,
+                    publish_mono_ns: wake - 1_000_000 + i as u64,
+                    receiver_time_ms: rtk_seq * 100,
+                    lat_deg: lla.lat_deg(),
+                    lon_deg: lla.lon_deg(),
+                    tower_id: i as u8,
+                    fix_quality: FixQuality::RtkFixed.code(),
+                    satellites: 20,
+                    // A->B runs due north; the main tower yaws with its wheel difference
+                    heading_deg: if i == 0 {
+                        yaw_deg.rem_euclid(360.0)
+                    } else {
+                        0.0
+                    },
+                    heading_valid: 1,
+                    epoch_source: EpochSource::SimField.code(),
+                    time_base: 4,
+                    ..Default::default()
+                };
+                core.inp.towers[i] = Some(s);
+                if !(i == 0 && flaws.drop_rtk_seq == Some(rtk_seq)) {
+                    seg.put(&format!("rtk/tower{i}"), log, s.seq, &s);
+                }
+            }
+        }
+        if c % 10 == 0 {
+            safety_seq += 1;
+            let s = SafetyState {
+                seq: safety_seq,
+                issued_mono_ns: wake - 500_000,
+                epoch: 1,
+                // armed after 0.5 s, safe-stopped by the operator for the last 0.5 s
+                mode: if (50..cycles - 50).contains(&c) {
+                    SafetyMode::Armed.code()
+                } else {
+                    SafetyMode::SafeStopped.code()
+                },
+                reason: StopReason::None.code(),
+                ..Default::default()
+            };
+            core.inp.safety = Some(s);
+            seg.put("safety", log, s.seq, &s);
+        }
+        if c % 5 == 1 {
+            drive_seq += 1;
+            let mut st = DriveStatus {
+                seq: drive_seq,
+                publish_mono_ns: wake - 300_000,
+                count: (n + 1) as u8,
+                ..Default::default()
+            };
+            for id in 0..=n {
+                st.drives[id] = DriveFeedback {
+                    drive_id: id as u8,
+                    slave_addr: id as u8 + 1,
+                    online: 1,
+                    ..Default::default()
+                };
+            }
+            core.inp.drive_status[0] = Some(st);
+            seg.put("drive/rs485-0/status", log, st.seq, &st);
+        }
+        // the cycle, as Kernel::cycle calls the core
+        let s = core.decide_and_step(wake, false);
+        let check = wake + 41_000;
+        core.check_source(&s.d, check);
+        let issued = check + 2_000;
+        core.fill(&s.d, false, issued);
+        core.trace(&mut trace, false, check, issued);
+        let out = core.commands();
+        seg.put(
+            "drive/rs485-0/cmd",
+            log + 50_000,
+            out.drive[0].seq,
+            &out.drive[0],
+        );
+        seg.put("pump/cmd", log + 50_000, out.pump.seq, &out.pump);
+        if !flaws.no_traces {
+            seg.put("kernel/trace", log + 60_000, trace.seq, &trace);
+        }
+        // the machine: each drive moves its tower at 1 mm/s per Hz
+        let hz = |id: usize| {
+            out.drive[0]
+                .active()
+                .iter()
+                .find(|d| d.drive_id as usize == id)
+                .map_or(0.0, |d| {
+                    if d.run == 1 {
+                        f64::from(d.freq_hz)
+                    } else {
+                        0.0
+                    }
+                })
+        };
+        let dt = PERIOD_NS as f64 * 1e-9;
+        x[0] += 0.5e-3 * (hz(0) + hz(1)) * dt;
+        yaw_deg += 0.05 * (hz(1) - hz(0)) * dt;
+        y += 0.5e-3 * (hz(0) + hz(1)) * dt * yaw_deg.to_radians().sin();
+        for (i, xi) in x.iter_mut().enumerate().skip(1) {
+            *xi += 1e-3 * hz(1 + i) * dt;
+        }
+    }
+    seg.finish();
+    paths
+}
+
+fn other_config(dir: &Path, from: &str, to: &str) -> PathBuf {
+    assert!(CONFIG.contains(from));
+    let p = dir.join("other.toml");
+    std::fs::write(&p, CONFIG.replacen(from, to, 1)).unwrap();
+    p
+}
+
+#[test]
+fn an_unmodified_run_replays_to_identical_commands() {
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), 3000, Flaws::default());
+    let r = replay(dir.path(), &ReplayOptions::default()).unwrap();
+    assert_eq!(r.segments, 2);
+    assert_eq!(r.runs, 1);
+    assert_eq!(r.cycles, 3000);
+    assert!(!r.starts_mid_run);
+    assert_eq!(r.trace_gaps, 0);
+    // drive bus + pump every cycle
+    assert_eq!(r.commands_compared, 6000, "{r:?}");
+    assert_eq!(r.commands_differing, 0, "{:?}", r.first_divergence);
+    assert!(r.identical);
+    assert!(r.first_divergence.is_none());
+    // the machine moved: the setpoints are not all zero
+    let moving = r
+        .signals
+        .iter()
+        .filter(|s| s.signal.starts_with("drive/"))
+        .count();
+    assert_eq!(moving, 6, "{:?}", r.signals);
+    assert!(
+        r.signals
+            .iter()
+            .all(|s| s.differing == 0 && s.max_abs == 0.0)
+    );
+    assert!(r.speedup > 1.0, "faster than real time: {r:?}");
+}
+
+#[test]
+fn the_recording_really_drives() {
+    // guard for the test above: armed cycles command non-zero frequencies
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), 1000, Flaws::default());
+    let rec = source::read(dir.path()).unwrap();
+    let ch = rec.raw("drive/rs485-0/cmd").unwrap();
+    let running = ch
+        .messages
+        .iter()
+        .filter(|m| {
+            let c = DriveCommand::from_bytes(&m.data).unwrap();
+            c.active().iter().any(|d| d.run == 1 && d.freq_hz > 1.0)
+        })
+        .count();
+    assert!(running > 500, "{running} cycles drive");
+}
+
+#[test]
+fn other_gains_differ_per_signal_with_a_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), 2000, Flaws::default());
+    let cfg = other_config(dir.path(), "k_l = 0.008", "k_l = 0.08");
+    let opts = ReplayOptions {
+        config: Some(cfg),
+        plot: true,
+    };
+    let r = replay(dir.path(), &opts).unwrap();
+    assert!(!r.identical);
+    assert!(r.commands_differing > 0);
+    let d = r.first_divergence.as_ref().unwrap();
+    assert!(d.signal.starts_with("drive/rs485-0/"), "{d:?}");
+    // the first divergence is at the first step after arming (cycle 51's RTK sample)
+    assert!(d.seq > 50 && d.seq < 70, "{d:?}");
+    let main = r
+        .signals
+        .iter()
+        .find(|s| s.signal == "drive/rs485-0/0 Hz")
+        .unwrap();
+    assert!(
+        main.differing > 0 && main.max_abs > 0.0 && main.rms > 0.0,
+        "{main:?}"
+    );
+    assert!(main.first_diff_s.is_some());
+    let pump = r.signals.iter().find(|s| s.signal == "pump on").unwrap();
+    assert_eq!(pump.differing, 0);
+    let svg = r.plot.unwrap();
+    assert!(svg.starts_with("<?xml") && svg.contains("recorded") && svg.contains("replayed"));
+    let t = table(&r.signals);
+    assert!(t.contains("drive/rs485-0/0 Hz") && t.contains("rms"), "{t}");
+}
+
+#[test]
+fn the_other_law_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), 1500, Flaws::default());
+    let cfg = other_config(
+        dir.path(),
+        "controller = \"paper\"",
+        "controller = \"improved\"",
+    );
+    let r = replay(
+        dir.path(),
+        &ReplayOptions {
+            config: Some(cfg),
+            plot: false,
+        },
+    )
+    .unwrap();
+    assert!(!r.identical && r.commands_differing > 0, "{r:?}");
+}
+
+#[test]
+fn a_truncated_recording_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let segs = record(dir.path(), 600, Flaws::default());
+    let bytes = std::fs::read(&segs[1]).unwrap();
+    std::fs::write(&segs[1], &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let e = replay(dir.path(), &ReplayOptions::default()).unwrap_err();
+    assert!(
+        matches!(&e, ReplayError::Source(SourceError::Truncated { path, .. }) if path == &segs[1]),
+        "{e:?}"
+    );
+    assert!(e.to_string().contains("truncated"), "{e}");
+}
+
+#[test]
+fn a_corrupt_chunk_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let segs = record(dir.path(), 600, Flaws::default());
+    let mut bytes = std::fs::read(&segs[0]).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 16] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&segs[0], &bytes).unwrap();
+    let e = replay(dir.path(), &ReplayOptions::default()).unwrap_err();
+    assert!(
+        matches!(&e, ReplayError::Source(SourceError::Corrupt { .. })),
+        "{e:?}"
+    );
+    assert!(e.to_string().contains("corrupt"), "{e}");
+}
+
+#[test]
+fn a_sample_the_recorder_dropped_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let flaws = Flaws {
+        drop_rtk_seq: Some(12),
+        ..Default::default()
+    };
+    record(dir.path(), 600, flaws);
+    let e = replay(dir.path(), &ReplayOptions::default()).unwrap_err();
+    match &e {
+        ReplayError::MissingSample {
+            slot, seq, cycle, ..
+        } => {
+            assert_eq!((slot.as_str(), *seq), ("rtk/tower0", 12));
+            // published in cycle index 113 (seq 114), held until the next one
+            assert_eq!(*cycle, 114);
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(e.to_string().contains("rtk/tower0 sample seq 12"), "{e}");
+}
+
+#[test]
+fn a_recording_without_traces_or_files_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let flaws = Flaws {
+        no_traces: true,
+        ..Default::default()
+    };
+    record(dir.path(), 100, flaws);
+    let e = replay(dir.path(), &ReplayOptions::default()).unwrap_err();
+    assert!(matches!(e, ReplayError::NoTraces), "{e:?}");
+    let empty = tempfile::tempdir().unwrap();
+    let e = replay(empty.path(), &ReplayOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, ReplayError::Source(SourceError::NoSegments { .. })),
+        "{e:?}"
+    );
+    let e = replay(&empty.path().join("nope.mcap"), &ReplayOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, ReplayError::Source(SourceError::Io { .. })),
+        "{e:?}"
+    );
+    let junk = empty.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    let e = replay(&junk, &ReplayOptions::default()).unwrap_err();
+    assert!(matches!(e, ReplayError::Source(_)), "{e:?}");
+}
