@@ -5,9 +5,6 @@
 //! readings after the wake-up as on a real host), and the recording holds its traces,
 //! the samples they name and the commands.
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use fieldctl_ipc::msg::{
@@ -17,6 +14,7 @@ use fieldctl_ipc::msg::{
 use fieldctl_ipc::wire::Wire;
 use rt_core::geodesy::{Lla, NavFrame};
 
+use super::source::RawWriter;
 use super::*;
 
 const CONFIG: &str = include_str!("../../../configs/kernel-irrigator.toml");
@@ -24,89 +22,19 @@ const PERIOD_NS: u64 = 10_000_000;
 /// Simulated host clock at the first wake-up.
 const T0: u64 = 5_000_000_000;
 
-/// Writes one segment per the convention.
-struct Seg {
-    w: mcap::Writer<BufWriter<File>>,
-    chans: BTreeMap<String, u16>,
-}
-
-impl Seg {
-    fn create(path: &Path, index: u32) -> Seg {
-        let f = BufWriter::new(File::create(path).unwrap());
-        let mut w = mcap::WriteOptions::new()
-            .chunk_size(Some(64 * 1024))
-            .create(f)
-            .unwrap();
-        let meta: BTreeMap<String, String> = [
-            ("instance", "irrigator"),
-            ("recorder_version", "test"),
-            ("started_utc", "20261218T094000Z"),
-            ("kernel.time_scale", "1"),
-        ]
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .chain([("segment_index".to_string(), index.to_string())])
-        .collect();
-        w.write_metadata(&mcap::records::Metadata {
-            name: "fieldctl".into(),
-            metadata: meta,
-        })
-        .unwrap();
-        w.attach(&mcap::Attachment {
-            log_time: 0,
-            create_time: 0,
-            name: "kernel.toml".into(),
-            media_type: "application/toml".into(),
-            data: CONFIG.as_bytes().into(),
-        })
-        .unwrap();
-        Seg {
-            w,
-            chans: BTreeMap::new(),
-        }
-    }
-
-    fn put<T: Wire>(&mut self, rel: &str, log_time: u64, seq: u64, m: &T) {
-        let id = match self.chans.get(rel) {
-            Some(&id) => id,
-            None => {
-                let size = size_of::<T>().to_string();
-                let schema = self
-                    .w
-                    .add_schema(
-                        <T as Wire>::type_name(),
-                        "fieldctl-raw",
-                        format!("size={size}").as_bytes(),
-                    )
-                    .unwrap();
-                let meta: BTreeMap<String, String> = [
-                    ("service", format!("fieldctl/irrigator/{rel}")),
-                    ("type", <T as Wire>::type_name().to_string()),
-                    ("size", size),
-                ]
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v))
-                .collect();
-                let id = self
-                    .w
-                    .add_channel(schema, &format!("/raw/{rel}"), "fieldctl-raw", &meta)
-                    .unwrap();
-                self.chans.insert(rel.to_owned(), id);
-                id
-            }
-        };
-        let h = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: seq as u32,
-            log_time,
-            publish_time: log_time,
-        };
-        self.w.write_to_known_channel(&h, m.as_bytes()).unwrap();
-    }
-
-    fn finish(mut self) {
-        self.w.finish().unwrap();
-    }
+/// Writes one segment per the convention, with the metadata and attachment the
+/// shipped stack configs give the recorder.
+fn segment(path: &Path, index: u32) -> RawWriter {
+    let mut w = RawWriter::create(path, "irrigator").unwrap();
+    let meta = [
+        ("recorder_version", "test".to_string()),
+        ("started_utc", "20261218T094000Z".to_string()),
+        ("kernel.time_scale", "1".to_string()),
+        ("segment_index", index.to_string()),
+    ];
+    w.metadata(&meta).unwrap();
+    w.attach("kernel.toml", CONFIG.as_bytes()).unwrap();
+    w
 }
 
 /// What to leave out of a recording.
@@ -135,13 +63,13 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
     let paths: Vec<PathBuf> = (0..2)
         .map(|i| dir.join(format!("rec-irrigator-20261218T094000Z-{i:04}.mcap")))
         .collect();
-    let mut seg = Seg::create(&paths[0], 0);
+    let mut seg = segment(&paths[0], 0);
     let (mut rtk_seq, mut safety_seq, mut drive_seq) = (0u64, 0u64, 0u64);
     let mut trace = CycleTrace::default();
     for c in 0..cycles {
         if c == cycles / 2 {
-            seg.finish();
-            seg = Seg::create(&paths[1], 1);
+            seg.finish().unwrap();
+            seg = segment(&paths[1], 1);
         }
         let wake = T0 + c * PERIOD_NS + 37_000 * (c % 7);
         let log = wake + 1_000_000_000_000;
@@ -175,7 +103,7 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
                 };
                 core.inp.towers[i] = Some(s);
                 if !(i == 0 && flaws.drop_rtk_seq == Some(rtk_seq)) {
-                    seg.put(&format!("rtk/tower{i}"), log, s.seq, &s);
+                    seg.put(&format!("rtk/tower{i}"), log, s.seq, &s).unwrap();
                 }
             }
         }
@@ -195,7 +123,7 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
                 ..Default::default()
             };
             core.inp.safety = Some(s);
-            seg.put("safety", log, s.seq, &s);
+            seg.put("safety", log, s.seq, &s).unwrap();
         }
         if c % 5 == 1 {
             drive_seq += 1;
@@ -214,7 +142,7 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
                 };
             }
             core.inp.drive_status[0] = Some(st);
-            seg.put("drive/rs485-0/status", log, st.seq, &st);
+            seg.put("drive/rs485-0/status", log, st.seq, &st).unwrap();
         }
         // the cycle, as Kernel::cycle calls the core
         let s = core.decide_and_step(wake, false);
@@ -229,10 +157,13 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
             log + 50_000,
             out.drive[0].seq,
             &out.drive[0],
-        );
-        seg.put("pump/cmd", log + 50_000, out.pump.seq, &out.pump);
+        )
+        .unwrap();
+        seg.put("pump/cmd", log + 50_000, out.pump.seq, &out.pump)
+            .unwrap();
         if !flaws.no_traces {
-            seg.put("kernel/trace", log + 60_000, trace.seq, &trace);
+            seg.put("kernel/trace", log + 60_000, trace.seq, &trace)
+                .unwrap();
         }
         // the machine: each drive moves its tower at 1 mm/s per Hz
         let hz = |id: usize| {
@@ -256,7 +187,7 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
             *xi += 1e-3 * hz(1 + i) * dt;
         }
     }
-    seg.finish();
+    seg.finish().unwrap();
     paths
 }
 
