@@ -49,9 +49,9 @@ pub(crate) fn decode<T: Wire>(topic: &str, ch: &RawChannel) -> Result<Vec<(u64, 
         .map(|m| {
             T::from_bytes(&m.data)
                 .map(|v| (m.log_time_ns, v))
-                .map_err(|source| ReplayError::BadMessage {
+                .map_err(|cause| ReplayError::BadMessage {
                     topic: topic.to_owned(),
-                    source,
+                    cause,
                 })
         })
         .collect()

@@ -51,7 +51,7 @@ pub enum ReplayError {
     NoConfig,
     #[error("recorded {CONFIG_ATTACHMENT} is not UTF-8")]
     ConfigText,
-    #[error("kernel config: {0}")]
+    #[error(transparent)]
     Config(#[from] ConfigError),
     #[error("recording metadata {key} = {value:?} is not a number")]
     BadMeta { key: String, value: String },
@@ -63,8 +63,8 @@ pub enum ReplayError {
         expected: &'static str,
         got: String,
     },
-    #[error("channel {topic}: {source}")]
-    BadMessage { topic: String, source: WireError },
+    #[error("channel {topic}: {cause}")]
+    BadMessage { topic: String, cause: WireError },
     #[error(
         "cycle {cycle} used {slot} sample seq {seq} (published at {stamp_mono_ns} ns), which the recording does not hold (dropped by the recorder?)"
     )]
@@ -107,6 +107,8 @@ pub struct ReplayReport {
     pub identical: bool,
     pub first_divergence: Option<Divergence>,
     pub signals: Vec<SignalDiff>,
+    /// Wall time of reading the recording, s ([`replay`] only).
+    pub read_s: f64,
     /// Wall time of the replayed cycles, s, and of the recording they span.
     pub replay_s: f64,
     pub recorded_s: f64,
@@ -121,8 +123,12 @@ pub struct ReplayReport {
 
 /// Replay the recording at `path` (a directory of segments or one `.mcap` file).
 pub fn replay(path: &Path, opts: &ReplayOptions) -> Result<ReplayReport, ReplayError> {
+    let t0 = Instant::now();
     let rec = source::read(path)?;
-    replay_recording(&rec, path, opts)
+    let read_s = t0.elapsed().as_secs_f64();
+    let mut r = replay_recording(&rec, path, opts)?;
+    r.read_s = read_s;
+    Ok(r)
 }
 
 /// The kernel configuration: `opts.config` or the recorded one, with the recorded
@@ -252,6 +258,7 @@ pub fn replay_recording(
         identical: false,
         first_divergence: None,
         signals: Vec::new(),
+        read_s: 0.0,
         replay_s: 0.0,
         recorded_s: 0.0,
         cycles_per_s: 0.0,

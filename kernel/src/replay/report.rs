@@ -54,8 +54,8 @@ pub fn text_report(r: &ReplayReport) -> String {
     }
     let _ = writeln!(
         s,
-        "speed: {:.0} cycles/s, {:.1} s of recording in {:.3} s ({:.0}x real time)",
-        r.cycles_per_s, r.recorded_s, r.replay_s, r.speedup
+        "speed: {:.0} cycles/s, {:.1} s of recording in {:.3} s ({:.0}x real time; reading the files took {:.3} s more)",
+        r.cycles_per_s, r.recorded_s, r.replay_s, r.speedup, r.read_s
     );
     s
 }

@@ -23,10 +23,11 @@ pub const META_NAME: &str = "fieldctl";
 /// Why a recording cannot be read.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    #[error("recording {path}: {source}")]
+    // `cause`, not `source`: the message says it once (no source chain to repeat it)
+    #[error("recording {path}: {cause}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("recording {path}: no .mcap segment in the directory")]
     NoSegments { path: PathBuf },
@@ -82,9 +83,9 @@ impl Recording {
 
 /// The segments of `path` (a directory or one file), in name order.
 pub fn segments(path: &Path) -> Result<Vec<PathBuf>, SourceError> {
-    let io = |source| SourceError::Io {
+    let io = |cause| SourceError::Io {
         path: path.to_owned(),
-        source,
+        cause,
     };
     let meta = std::fs::metadata(path).map_err(io)?;
     if !meta.is_dir() {
@@ -110,9 +111,9 @@ pub fn segments(path: &Path) -> Result<Vec<PathBuf>, SourceError> {
 pub fn read(path: &Path) -> Result<Recording, SourceError> {
     let mut rec = Recording::default();
     for seg in segments(path)? {
-        let bytes = std::fs::read(&seg).map_err(|source| SourceError::Io {
+        let bytes = std::fs::read(&seg).map_err(|cause| SourceError::Io {
             path: seg.clone(),
-            source,
+            cause,
         })?;
         read_segment(&seg, &bytes, &mut rec)?;
         rec.segments.push(seg);
@@ -198,9 +199,9 @@ pub struct RawWriter {
 impl RawWriter {
     /// A new segment at `path` for machine `instance`.
     pub fn create(path: &Path, instance: &str) -> Result<Self, SourceError> {
-        let f = std::fs::File::create(path).map_err(|source| SourceError::Io {
+        let f = std::fs::File::create(path).map_err(|cause| SourceError::Io {
             path: path.to_owned(),
-            source,
+            cause,
         })?;
         let w = mcap::WriteOptions::new()
             .chunk_size(Some(64 * 1024))

@@ -228,6 +228,23 @@ fn an_unmodified_run_replays_to_identical_commands() {
     assert!(r.speedup > 1.0, "faster than real time: {r:?}");
 }
 
+/// `FIELDCTL_REPLAY_SAVE=<dir> cargo test -p fieldctl-kernel --lib save_a_recording --
+/// --ignored` writes a 10-minute recording (60 000 cycles) there, for measuring
+/// `fieldctl replay` (docs/replay.md).
+#[test]
+#[ignore = "writes a recording for measurements"]
+fn save_a_recording() {
+    let Some(dir) = std::env::var_os("FIELDCTL_REPLAY_SAVE") else {
+        return;
+    };
+    let dir = PathBuf::from(dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    record(&dir, 60_000, Flaws::default());
+    let r = replay(&dir, &ReplayOptions::default()).unwrap();
+    eprintln!("{}", text_report(&r));
+    assert!(r.identical);
+}
+
 #[test]
 fn the_recording_really_drives() {
     // guard for the test above: armed cycles command non-zero frequencies

@@ -4,6 +4,7 @@
 //! and `check-host` and `replay` (local, no supervisor needed).
 #![forbid(unsafe_code)]
 
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -140,12 +141,14 @@ fn replay(
     if let (Some(p), Some(svg)) = (plot, &rep.plot) {
         std::fs::write(p, svg).with_context(|| format!("writing {}", p.display()))?;
     }
+    // written, not println!: a closed pipe (`| head`) is an error, not a panic
+    let mut out = std::io::stdout().lock();
     if json {
-        println!("{}", serde_json::to_string_pretty(&rep)?);
+        writeln!(out, "{}", serde_json::to_string_pretty(&rep)?)?;
     } else {
-        print!("{}", text_report(&rep));
+        write!(out, "{}", text_report(&rep))?;
         if let Some(p) = plot.filter(|_| rep.plot.is_some()) {
-            println!("plot: {}", p.display());
+            writeln!(out, "plot: {}", p.display())?;
         }
     }
     Ok(rep.identical)
