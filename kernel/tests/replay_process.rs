@@ -65,6 +65,14 @@ safety_ms = 1000
 }
 
 struct Field {
+    signer: fieldctl_ipc::auth::SafetySigner,
+    nav: NavFrame,
+    enu: rt_core::geodesy::EnuFrame,
+    /// Towers along A->B, m.
+    x: [f64; 2],
+    seq: u64,
+    safety_seq: u64,
+    status_seq: u64,
     rtk: Vec<Publisher<RtkSample>>,
     safety: Publisher<SafetyState>,
     drive_status: Publisher<DriveStatus>,
@@ -72,6 +80,97 @@ struct Field {
     pump_cmd: Subscriber<PumpCommand>,
     trace: Subscriber<CycleTrace>,
     _node: ports::Node,
+}
+
+impl Field {
+    /// Both towers' fixes, moved on by the last command (1 mm/s per Hz over 100 ms).
+    fn send_rtk(&mut self, w: &mut RawWriter, last: Option<DriveCommand>) {
+        self.seq += 1;
+        if let Some(c) = last {
+            let hz = |id: usize| c.drives[id].freq_hz as f64 * f64::from(c.drives[id].run);
+            self.x[0] += 0.1 * 1e-3 * (hz(0) + hz(1)) / 2.0;
+            self.x[1] += 0.1 * 1e-3 * hz(2);
+        }
+        for (i, p) in self.rtk.iter().enumerate() {
+            let lla = self
+                .enu
+                .lla_from_enu(&self.nav.from_nav(self.x[i], 0.1))
+                .unwrap();
+            let now = monotonic_ns();
+            let s = RtkSample {
+                seq: self.seq,
+                epoch_mono_ns: now - 30_000_000,
+                receive_mono_ns: now - 1_000_000,
+                publish_mono_ns: now,
+                receiver_time_ms: self.seq * 100,
+                lat_deg: lla.lat_deg(),
+                lon_deg: lla.lon_deg(),
+                tower_id: i as u8,
+                fix_quality: FixQuality::RtkFixed.code(),
+                satellites: 20,
+                heading_valid: 1,
+                time_base: 4,
+                epoch_source: fieldctl_ipc::EpochSource::SimField.code(),
+                ..Default::default()
+            };
+            ports::send(p, s).unwrap();
+            w.put(&format!("rtk/tower{i}"), monotonic_ns(), s.seq, &s)
+                .unwrap();
+        }
+    }
+
+    /// The supervisor's signed state.
+    fn send_safety(&mut self, w: &mut RawWriter, armed: bool) {
+        self.safety_seq += 1;
+        let mut st = SafetyState {
+            seq: self.safety_seq,
+            issued_mono_ns: monotonic_ns(),
+            epoch: 1,
+            mode: if armed {
+                SafetyMode::Armed
+            } else {
+                SafetyMode::SafeStopped
+            }
+            .code(),
+            reason: if armed {
+                StopReason::None
+            } else {
+                StopReason::Operator
+            }
+            .code(),
+            latched: u8::from(!armed),
+            issuer_role: Role::Supervisor.code(),
+            ..Default::default()
+        };
+        self.signer.sign(&mut st);
+        ports::send(&self.safety, st).unwrap();
+        w.put("safety", monotonic_ns(), st.seq, &st).unwrap();
+    }
+
+    /// The VFD bridge's status: every drive online.
+    fn send_drive_status(&mut self, w: &mut RawWriter) {
+        self.status_seq += 1;
+        let now = monotonic_ns();
+        let mut st = DriveStatus {
+            seq: self.status_seq,
+            publish_mono_ns: now,
+            count: 3,
+            ..Default::default()
+        };
+        for id in 0..3usize {
+            st.drives[id] = DriveFeedback {
+                ack_mono_ns: now,
+                read_mono_ns: now,
+                drive_id: id as u8,
+                slave_addr: id as u8 + 1,
+                online: 1,
+                ..Default::default()
+            };
+        }
+        ports::send(&self.drive_status, st).unwrap();
+        w.put("drive/bus0/status", monotonic_ns(), st.seq, &st)
+            .unwrap();
+    }
 }
 
 /// Take every waiting message of `sub` into the recording; the newest is returned.
@@ -97,7 +196,20 @@ fn a_live_kernel_run_replays_bit_for_bit() {
     let names = Names::for_instance(&inst).unwrap();
     let node =
         ports::open_node(&names, Role::Bench, "field", SignalHandlingMode::Disabled).unwrap();
-    let f = Field {
+    let signer = fieldctl_ipc::auth::SafetySigner::from_seed(&inst, [7; 32]);
+    let (enu, nav) = NavFrame::from_lla(
+        Lla::from_deg(A.0, A.1, 0.0).unwrap(),
+        Lla::from_deg(B.0, B.1, 0.0).unwrap(),
+    )
+    .unwrap();
+    let mut f = Field {
+        signer,
+        nav,
+        enu,
+        x: [0.3, 0.22],
+        seq: 0,
+        safety_seq: 0,
+        status_seq: 0,
         rtk: (0..2)
             .map(|i| ports::publisher(&node, &names.rtk_tower(i)).unwrap())
             .collect(),
@@ -108,7 +220,6 @@ fn a_live_kernel_run_replays_bit_for_bit() {
         trace: ports::subscriber(&node, &names.kernel_trace()).unwrap(),
         _node: node,
     };
-    let signer = fieldctl_ipc::auth::SafetySigner::from_seed(&inst, [7; 32]);
     let cfg_text = config(&inst);
     let cfg = dir.path().join("kernel.toml");
     std::fs::write(&cfg, &cfg_text).unwrap();
@@ -124,19 +235,12 @@ fn a_live_kernel_run_replays_bit_for_bit() {
         .arg("--config")
         .arg(&cfg)
         .env("FIELDCTL_RUNTIME_DIR", dir.path())
-        .env(fieldctl_ipc::auth::PUBLIC_KEY_ENV, signer.public_hex())
+        .env(fieldctl_ipc::auth::PUBLIC_KEY_ENV, f.signer.public_hex())
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(dir.path().join("kernel.stderr")).unwrap())
         .spawn()
         .unwrap();
-    let (enu, nav) = NavFrame::from_lla(
-        Lla::from_deg(A.0, A.1, 0.0).unwrap(),
-        Lla::from_deg(B.0, B.1, 0.0).unwrap(),
-    )
-    .unwrap();
-    let mut x = [0.3, 0.22];
-    let (mut seq, mut safety_seq, mut status_seq) = (0u64, 0u64, 0u64);
     let (mut next_rtk, mut next_status) = (Instant::now(), Instant::now());
     let mut last_cmd: Option<DriveCommand> = None;
     let t0 = Instant::now();
@@ -146,86 +250,14 @@ fn a_live_kernel_run_replays_bit_for_bit() {
         let el = t0.elapsed();
         if Instant::now() >= next_rtk {
             next_rtk += Duration::from_millis(100);
-            seq += 1;
-            // the towers move with the last command: 1 mm/s per Hz
-            if let Some(c) = last_cmd {
-                let hz = |id: usize| c.drives[id].freq_hz as f64 * f64::from(c.drives[id].run);
-                x[0] += 0.1 * 1e-3 * (hz(0) + hz(1)) / 2.0;
-                x[1] += 0.1 * 1e-3 * hz(2);
-            }
-            for (i, p) in f.rtk.iter().enumerate() {
-                let lla = enu.lla_from_enu(&nav.from_nav(x[i], 0.1)).unwrap();
-                let now = monotonic_ns();
-                let s = RtkSample {
-                    seq,
-                    epoch_mono_ns: now - 30_000_000,
-                    receive_mono_ns: now - 1_000_000,
-                    publish_mono_ns: now,
-                    receiver_time_ms: seq * 100,
-                    lat_deg: lla.lat_deg(),
-                    lon_deg: lla.lon_deg(),
-                    tower_id: i as u8,
-                    fix_quality: FixQuality::RtkFixed.code(),
-                    satellites: 20,
-                    heading_valid: 1,
-                    time_base: 4,
-                    epoch_source: fieldctl_ipc::EpochSource::SimField.code(),
-                    ..Default::default()
-                };
-                ports::send(p, s).unwrap();
-                w.put(&format!("rtk/tower{i}"), monotonic_ns(), seq, &s)
-                    .unwrap();
-            }
+            f.send_rtk(&mut w, last_cmd);
             // the supervisor: armed from 0.5 s, an operator stop at 3.5 s
-            safety_seq += 1;
             let armed = el > Duration::from_millis(500) && el < Duration::from_millis(3500);
-            let mut st = SafetyState {
-                seq: safety_seq,
-                issued_mono_ns: monotonic_ns(),
-                epoch: 1,
-                mode: if armed {
-                    SafetyMode::Armed
-                } else {
-                    SafetyMode::SafeStopped
-                }
-                .code(),
-                reason: if armed {
-                    StopReason::None
-                } else {
-                    StopReason::Operator
-                }
-                .code(),
-                latched: u8::from(!armed),
-                issuer_role: Role::Supervisor.code(),
-                ..Default::default()
-            };
-            signer.sign(&mut st);
-            ports::send(&f.safety, st).unwrap();
-            w.put("safety", monotonic_ns(), safety_seq, &st).unwrap();
+            f.send_safety(&mut w, armed);
         }
         if Instant::now() >= next_status {
             next_status += Duration::from_millis(50);
-            status_seq += 1;
-            let now = monotonic_ns();
-            let mut st = DriveStatus {
-                seq: status_seq,
-                publish_mono_ns: now,
-                count: 3,
-                ..Default::default()
-            };
-            for id in 0..3usize {
-                st.drives[id] = DriveFeedback {
-                    ack_mono_ns: now,
-                    read_mono_ns: now,
-                    drive_id: id as u8,
-                    slave_addr: id as u8 + 1,
-                    online: 1,
-                    ..Default::default()
-                };
-            }
-            ports::send(&f.drive_status, st).unwrap();
-            w.put("drive/bus0/status", monotonic_ns(), status_seq, &st)
-                .unwrap();
+            f.send_drive_status(&mut w);
         }
         if let Some(c) = record_all(&f.drive_cmd, &mut w, "drive/bus0/cmd", |m| m.seq) {
             drove += usize::from(c.active().iter().any(|d| d.run == 1 && d.freq_hz > 0.0));
