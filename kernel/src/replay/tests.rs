@@ -45,26 +45,130 @@ struct Flaws {
     no_traces: bool,
 }
 
+/// The synthetic irrigator: tower i at x[i] along A->B (m), the main tower also
+/// across (y, m) and yawed (deg); each drive moves its tower with its frequency.
+struct Machine {
+    enu: rt_core::geodesy::EnuFrame,
+    nav: NavFrame,
+    x: Vec<f64>,
+    y: f64,
+    yaw_deg: f64,
+}
+
+impl Machine {
+    fn new(towers: usize) -> Self {
+        let (enu, nav) = NavFrame::from_lla(
+            Lla::from_deg(34.2960, 108.0640, 0.0).unwrap(),
+            Lla::from_deg(34.2990, 108.0640, 0.0).unwrap(),
+        )
+        .unwrap();
+        // a main tower off the line, sub-towers lagging
+        let x = (0..towers).map(|i| 0.5 - 0.03 * i as f64).collect();
+        Self {
+            enu,
+            nav,
+            x,
+            y: 0.15,
+            yaw_deg: 0.5,
+        }
+    }
+
+    /// Tower i's fix of number `seq`, measured 60 ms before `wake`.
+    fn fix(&self, i: usize, seq: u64, wake: u64) -> RtkSample {
+        let yi = if i == 0 { self.y } else { 0.0 };
+        let lla = self
+            .enu
+            .lla_from_enu(&self.nav.from_nav(self.x[i], yi))
+            .unwrap();
+        RtkSample {
+            seq,
+            epoch_mono_ns: wake - 60_000_000,
+            receive_mono_ns: wake - 2_000_000,
+            publish_mono_ns: wake - 1_000_000 + i as u64,
+            receiver_time_ms: seq * 100,
+            lat_deg: lla.lat_deg(),
+            lon_deg: lla.lon_deg(),
+            tower_id: i as u8,
+            fix_quality: FixQuality::RtkFixed.code(),
+            satellites: 20,
+            // A->B runs due north; the main tower yaws with its wheel difference
+            heading_deg: if i == 0 {
+                self.yaw_deg.rem_euclid(360.0)
+            } else {
+                0.0
+            },
+            heading_valid: 1,
+            epoch_source: EpochSource::SimField.code(),
+            time_base: 4,
+            ..Default::default()
+        }
+    }
+
+    /// One period under `cmd`: 1 mm/s per Hz (the main tower: the mean of its wheels).
+    fn drive(&mut self, cmd: &DriveCommand) {
+        let hz = |id: usize| {
+            let d = cmd.active().iter().find(|d| d.drive_id as usize == id);
+            d.map_or(0.0, |d| f64::from(d.freq_hz) * f64::from(d.run))
+        };
+        let dt = PERIOD_NS as f64 * 1e-9;
+        self.x[0] += 0.5e-3 * (hz(0) + hz(1)) * dt;
+        self.yaw_deg += 0.05 * (hz(1) - hz(0)) * dt;
+        self.y += 0.5e-3 * (hz(0) + hz(1)) * dt * self.yaw_deg.to_radians().sin();
+        for (i, xi) in self.x.iter_mut().enumerate().skip(1) {
+            *xi += 1e-3 * hz(1 + i) * dt;
+        }
+    }
+}
+
+/// The supervisor's state number `seq`.
+fn safety(seq: u64, wake: u64, armed: bool) -> SafetyState {
+    SafetyState {
+        seq,
+        issued_mono_ns: wake - 500_000,
+        epoch: 1,
+        mode: if armed {
+            SafetyMode::Armed
+        } else {
+            SafetyMode::SafeStopped
+        }
+        .code(),
+        reason: StopReason::None.code(),
+        ..Default::default()
+    }
+}
+
+/// The VFD bridge's status of drives 0..n, all online.
+fn drive_status(seq: u64, wake: u64, drives: usize) -> DriveStatus {
+    let mut st = DriveStatus {
+        seq,
+        publish_mono_ns: wake - 300_000,
+        count: drives as u8,
+        ..Default::default()
+    };
+    for id in 0..drives {
+        st.drives[id] = DriveFeedback {
+            drive_id: id as u8,
+            slave_addr: id as u8 + 1,
+            online: 1,
+            ..Default::default()
+        };
+    }
+    st
+}
+
 /// Run `cycles` cycles of the core on the synthetic machine, recorded into `dir`
-/// (two segments). Returns the segment paths.
+/// (two segments): RTK at 10 Hz, safety at 10 Hz (armed from 0.5 s until 0.5 s
+/// before the end), drive status at 20 Hz. Returns the segment paths.
 fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
     let cfg = KernelConfig::parse(CONFIG, &Overrides::default(), dir).unwrap();
     let plant = Plant::new(&cfg.machine, cfg.rtk_max_age_s).unwrap();
     let mut core = Core::new(&cfg, plant);
     let n = cfg.n_towers();
-    let (enu, nav) = NavFrame::from_lla(
-        Lla::from_deg(34.2960, 108.0640, 0.0).unwrap(),
-        Lla::from_deg(34.2990, 108.0640, 0.0).unwrap(),
-    )
-    .unwrap();
-    // tower i along A->B and across, m: a main tower off the line, sub-towers lagging
-    let mut x: Vec<f64> = (0..n).map(|i| 0.5 - 0.03 * i as f64).collect();
-    let (mut y, mut yaw_deg) = (0.15, 0.5f64);
+    let mut m = Machine::new(n);
     let paths: Vec<PathBuf> = (0..2)
         .map(|i| dir.join(format!("rec-irrigator-20261218T094000Z-{i:04}.mcap")))
         .collect();
     let mut seg = segment(&paths[0], 0);
-    let (mut rtk_seq, mut safety_seq, mut drive_seq) = (0u64, 0u64, 0u64);
     let mut trace = CycleTrace::default();
     for c in 0..cycles {
         if c == cycles / 2 {
@@ -73,78 +177,27 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
         }
         let wake = T0 + c * PERIOD_NS + 37_000 * (c % 7);
         let log = wake + 1_000_000_000_000;
-        // RTK at 10 Hz, measured 60 ms before it is published
         if c % 10 == 3 {
-            rtk_seq += 1;
-            for (i, xi) in x.iter().enumerate() {
-                let yi = if i == 0 { y } else { 0.0 };
-                let lla = enu.lla_from_enu(&nav.from_nav(*xi, yi)).unwrap();
-                let s = RtkSample {
-                    seq: rtk_seq,
-                    epoch_mono_ns: wake - 60_000_000,
-                    receive_mono_ns: wake - 2_000_000,
-                    publish_mono_ns: wake - 1_000_000 + i as u64,
-                    receiver_time_ms: rtk_seq * 100,
-                    lat_deg: lla.lat_deg(),
-                    lon_deg: lla.lon_deg(),
-                    tower_id: i as u8,
-                    fix_quality: FixQuality::RtkFixed.code(),
-                    satellites: 20,
-                    // A->B runs due north; the main tower yaws with its wheel difference
-                    heading_deg: if i == 0 {
-                        yaw_deg.rem_euclid(360.0)
-                    } else {
-                        0.0
-                    },
-                    heading_valid: 1,
-                    epoch_source: EpochSource::SimField.code(),
-                    time_base: 4,
-                    ..Default::default()
-                };
+            let seq = c / 10 + 1;
+            for i in 0..n {
+                let s = m.fix(i, seq, wake);
                 core.inp.towers[i] = Some(s);
-                if !(i == 0 && flaws.drop_rtk_seq == Some(rtk_seq)) {
+                if !(i == 0 && flaws.drop_rtk_seq == Some(seq)) {
                     seg.put(&format!("rtk/tower{i}"), log, s.seq, &s).unwrap();
                 }
             }
         }
         if c % 10 == 0 {
-            safety_seq += 1;
-            let s = SafetyState {
-                seq: safety_seq,
-                issued_mono_ns: wake - 500_000,
-                epoch: 1,
-                // armed after 0.5 s, safe-stopped by the operator for the last 0.5 s
-                mode: if (50..cycles - 50).contains(&c) {
-                    SafetyMode::Armed.code()
-                } else {
-                    SafetyMode::SafeStopped.code()
-                },
-                reason: StopReason::None.code(),
-                ..Default::default()
-            };
+            let s = safety(c / 10 + 1, wake, (50..cycles - 50).contains(&c));
             core.inp.safety = Some(s);
             seg.put("safety", log, s.seq, &s).unwrap();
         }
         if c % 5 == 1 {
-            drive_seq += 1;
-            let mut st = DriveStatus {
-                seq: drive_seq,
-                publish_mono_ns: wake - 300_000,
-                count: (n + 1) as u8,
-                ..Default::default()
-            };
-            for id in 0..=n {
-                st.drives[id] = DriveFeedback {
-                    drive_id: id as u8,
-                    slave_addr: id as u8 + 1,
-                    online: 1,
-                    ..Default::default()
-                };
-            }
+            let st = drive_status(c / 5 + 1, wake, n + 1);
             core.inp.drive_status[0] = Some(st);
             seg.put("drive/rs485-0/status", log, st.seq, &st).unwrap();
         }
-        // the cycle, as Kernel::cycle calls the core
+        // the cycle, as Kernel::cycle calls the core (readings after the wake-up)
         let s = core.decide_and_step(wake, false);
         let check = wake + 41_000;
         core.check_source(&s.d, check);
@@ -152,40 +205,16 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
         core.fill(&s.d, false, issued);
         core.trace(&mut trace, false, check, issued);
         let out = core.commands();
-        seg.put(
-            "drive/rs485-0/cmd",
-            log + 50_000,
-            out.drive[0].seq,
-            &out.drive[0],
-        )
-        .unwrap();
+        let cmd = out.drive[0];
+        seg.put("drive/rs485-0/cmd", log + 50_000, cmd.seq, &cmd)
+            .unwrap();
         seg.put("pump/cmd", log + 50_000, out.pump.seq, &out.pump)
             .unwrap();
         if !flaws.no_traces {
             seg.put("kernel/trace", log + 60_000, trace.seq, &trace)
                 .unwrap();
         }
-        // the machine: each drive moves its tower at 1 mm/s per Hz
-        let hz = |id: usize| {
-            out.drive[0]
-                .active()
-                .iter()
-                .find(|d| d.drive_id as usize == id)
-                .map_or(0.0, |d| {
-                    if d.run == 1 {
-                        f64::from(d.freq_hz)
-                    } else {
-                        0.0
-                    }
-                })
-        };
-        let dt = PERIOD_NS as f64 * 1e-9;
-        x[0] += 0.5e-3 * (hz(0) + hz(1)) * dt;
-        yaw_deg += 0.05 * (hz(1) - hz(0)) * dt;
-        y += 0.5e-3 * (hz(0) + hz(1)) * dt * yaw_deg.to_radians().sin();
-        for (i, xi) in x.iter_mut().enumerate().skip(1) {
-            *xi += 1e-3 * hz(1 + i) * dt;
-        }
+        m.drive(&cmd);
     }
     seg.finish().unwrap();
     paths
