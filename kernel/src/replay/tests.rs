@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use fieldctl_ipc::msg::{
     CycleTrace, DriveFeedback, DriveStatus, EpochSource, FixQuality, RtkSample, SafetyMode,
-    SafetyState, StopReason,
+    SafetyState, SteeringCommand, SteeringStatus, StopReason,
 };
 use fieldctl_ipc::wire::Wire;
 use rt_core::geodesy::{Lla, NavFrame};
@@ -25,7 +25,11 @@ const T0: u64 = 5_000_000_000;
 /// Writes one segment per the convention, with the metadata and attachment the
 /// shipped stack configs give the recorder.
 fn segment(path: &Path, index: u32) -> RawWriter {
-    let mut w = RawWriter::create(path, "irrigator").unwrap();
+    segment_of(path, index, "irrigator", CONFIG)
+}
+
+fn segment_of(path: &Path, index: u32, instance: &str, config: &str) -> RawWriter {
+    let mut w = RawWriter::create(path, instance).unwrap();
     let meta = [
         ("recorder_version", "test".to_string()),
         ("started_utc", "20261218T094000Z".to_string()),
@@ -33,7 +37,7 @@ fn segment(path: &Path, index: u32) -> RawWriter {
         ("segment_index", index.to_string()),
     ];
     w.metadata(&meta).unwrap();
-    w.attach("kernel.toml", CONFIG.as_bytes()).unwrap();
+    w.attach("kernel.toml", config.as_bytes()).unwrap();
     w
 }
 
@@ -218,6 +222,117 @@ fn record(dir: &Path, cycles: u64, flaws: Flaws) -> Vec<PathBuf> {
     }
     seg.finish().unwrap();
     paths
+}
+
+/// The sprayer (configs/kernel-sprayer.toml) on its first row: the antenna moves
+/// with the mean commanded wheel speed, the wheels report the commanded angles.
+fn record_sprayer(dir: &Path, cycles: u64) -> PathBuf {
+    const SPRAYER: &str = include_str!("../../../configs/kernel-sprayer.toml");
+    let cfg = KernelConfig::parse(SPRAYER, &Overrides::default(), dir).unwrap();
+    let mut core = Core::new(&cfg, Plant::new(&cfg.machine, cfg.rtk_max_age_s).unwrap());
+    let mut m = Machine::new(1);
+    (m.x[0], m.y, m.yaw_deg) = (0.2, 0.05, 1.0);
+    let path = dir.join("rec-sprayer-20261218T094000Z-0000.mcap");
+    let mut seg = segment_of(&path, 0, "sprayer", SPRAYER);
+    let mut trace = CycleTrace::default();
+    let mut cmd = SteeringCommand::default();
+    for c in 0..cycles {
+        let wake = T0 + c * PERIOD_NS + 23_000 * (c % 5);
+        let log = wake + 1_000_000_000_000;
+        if c % 10 == 3 {
+            let s = m.fix(0, c / 10 + 1, wake);
+            core.inp.towers[0] = Some(s);
+            seg.put("rtk/tower0", log, s.seq, &s).unwrap();
+        }
+        if c % 10 == 0 {
+            let s = safety(c / 10 + 1, wake, c >= 50);
+            core.inp.safety = Some(s);
+            seg.put("safety", log, s.seq, &s).unwrap();
+        }
+        if c % 2 == 1 {
+            let mut st = SteeringStatus {
+                seq: c / 2 + 1,
+                publish_mono_ns: wake - 200_000,
+                ..Default::default()
+            };
+            for (f, w) in st.wheels.iter_mut().zip(&cmd.wheels) {
+                (f.online, f.angle_rad, f.speed_mps) = (1, w.angle_rad, w.speed_mps);
+                (f.ack_mono_ns, f.acked_source_mono_ns) = (wake - 300_000, cmd.source_mono_ns);
+            }
+            core.inp.steer_status = Some(st);
+            seg.put("steer/can0/status", log, st.seq, &st).unwrap();
+        }
+        let s = core.decide_and_step(wake, false);
+        let check = wake + 35_000;
+        core.check_source(&s.d, check);
+        let issued = check + 1_500;
+        core.fill(&s.d, false, issued);
+        core.trace(&mut trace, false, check, issued);
+        let out = core.commands();
+        cmd = out.steer;
+        seg.put("steer/can0/cmd", log + 40_000, cmd.seq, &cmd)
+            .unwrap();
+        seg.put("pump/cmd", log + 40_000, out.pump.seq, &out.pump)
+            .unwrap();
+        seg.put("kernel/trace", log + 50_000, trace.seq, &trace)
+            .unwrap();
+        let v: f64 = cmd
+            .wheels
+            .iter()
+            .map(|w| f64::from(w.speed_mps))
+            .sum::<f64>()
+            / 4.0;
+        let dt = PERIOD_NS as f64 * 1e-9;
+        m.x[0] += v * dt;
+        m.y -= v * dt * m.yaw_deg.to_radians().sin();
+        m.yaw_deg -= 10.0 * f64::from(cmd.wheels[0].angle_rad) * v * dt;
+    }
+    seg.finish().unwrap();
+    path
+}
+
+#[test]
+fn a_sprayer_run_replays_its_steering_and_pump() {
+    let dir = tempfile::tempdir().unwrap();
+    let seg = record_sprayer(dir.path(), 1500);
+    let r = replay(&seg, &ReplayOptions::default()).unwrap();
+    assert_eq!(r.cycles, 1500);
+    // steering + pump every cycle, no drive bus
+    assert_eq!(r.commands_compared, 3000, "{r:?}");
+    assert!(r.identical, "{:?}", r.first_divergence);
+    let names: Vec<&str> = r.signals.iter().map(|s| s.signal.as_str()).collect();
+    assert!(
+        names.contains(&"wheel0 angle rad") && names.contains(&"pump on"),
+        "{names:?}"
+    );
+    // the sprayer drove: a recorded wheel speed is not zero
+    let rec = source::read(&seg).unwrap();
+    let moving = rec.raw("steer/can0/cmd").unwrap().messages.iter().any(|m| {
+        let c = SteeringCommand::from_bytes(&m.data).unwrap();
+        c.wheels.iter().any(|w| w.speed_mps.abs() > 0.1)
+    });
+    assert!(moving, "the sprayer never drove");
+    // a slower row speed: the wheel speeds differ, per wheel
+    let slow = dir.path().join("slow.toml");
+    let text = include_str!("../../../configs/kernel-sprayer.toml");
+    assert!(text.contains("row_speed_mps = 0.7"));
+    std::fs::write(
+        &slow,
+        text.replacen("row_speed_mps = 0.7", "row_speed_mps = 0.5", 1),
+    )
+    .unwrap();
+    let opts = ReplayOptions {
+        config: Some(slow),
+        plot: false,
+    };
+    let r = replay(&seg, &opts).unwrap();
+    assert!(!r.identical);
+    let speed = r
+        .signals
+        .iter()
+        .find(|s| s.signal == "wheel0 speed m/s")
+        .unwrap();
+    assert!(speed.differing > 0 && speed.max_abs > 0.05, "{speed:?}");
 }
 
 fn other_config(dir: &Path, from: &str, to: &str) -> PathBuf {
