@@ -199,9 +199,13 @@ impl<'a> Kernel<'a> {
         }
         self.drain(now);
         // The deterministic part, every clock reading passed in where it was read
-        // before the core was split off (so the live behaviour is unchanged): the
-        // wake-up for the decision, one reading after the step for the source
-        // staleness check, one for the commands' `issued`. All three go in the trace.
+        // before the core was split off: the wake-up for the decision, one reading
+        // after the step for the source-staleness check, one for the commands'
+        // `issued`. All three go in the trace, so replay needs no clock. The wake
+        // time is not reused for the other two: the check would then run earlier by
+        // the drain and step (tens of µs, up to ms under load) and could hold one
+        // cycle later at the limit, and `issued` is a published stamp (the bus-stage
+        // latency counts from it); 16 bytes of trace keep the behaviour unchanged.
         let s = self.core.decide_and_step(now, self.stopping);
         if s.stepped {
             self.record_step(now);
