@@ -124,7 +124,15 @@ pub struct ReplayReport {
 /// Replay the recording at `path` (a directory of segments or one `.mcap` file).
 pub fn replay(path: &Path, opts: &ReplayOptions) -> Result<ReplayReport, ReplayError> {
     let t0 = Instant::now();
-    let rec = source::read(path)?;
+    // only what replay reads: the kernel's inputs, its commands and its traces
+    let keep = |topic: &str| {
+        let rel = topic.strip_prefix("/raw/").unwrap_or(topic);
+        ["rtk/", "drive/", "steer/"]
+            .iter()
+            .any(|p| rel.starts_with(p))
+            || ["safety", "pump/cmd", "kernel/trace"].contains(&rel)
+    };
+    let rec = source::read_filtered(path, &keep)?;
     let read_s = t0.elapsed().as_secs_f64();
     let mut r = replay_recording(&rec, path, opts)?;
     r.read_s = read_s;

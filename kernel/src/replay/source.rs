@@ -109,13 +109,20 @@ pub fn segments(path: &Path) -> Result<Vec<PathBuf>, SourceError> {
 
 /// Read every segment of the recording at `path`.
 pub fn read(path: &Path) -> Result<Recording, SourceError> {
+    read_filtered(path, &|_| true)
+}
+
+/// Read every segment of the recording at `path`, keeping the messages of the raw
+/// channels whose topic `keep` accepts (every segment is still read whole, so a
+/// damaged one is refused either way).
+pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, SourceError> {
     let mut rec = Recording::default();
     for seg in segments(path)? {
         let bytes = std::fs::read(&seg).map_err(|cause| SourceError::Io {
             path: seg.clone(),
             cause,
         })?;
-        read_segment(&seg, &bytes, &mut rec)?;
+        read_segment(&seg, &bytes, keep, &mut rec)?;
         rec.segments.push(seg);
     }
     Ok(rec)
@@ -131,7 +138,12 @@ fn mcap_error(path: &Path, e: McapError) -> SourceError {
 }
 
 /// Add one segment's raw messages, metadata and attachments to `rec`.
-fn read_segment(path: &Path, bytes: &[u8], rec: &mut Recording) -> Result<(), SourceError> {
+fn read_segment(
+    path: &Path,
+    bytes: &[u8],
+    keep: &dyn Fn(&str) -> bool,
+    rec: &mut Recording,
+) -> Result<(), SourceError> {
     let first = rec.segments.is_empty();
     let reader = ChunkFlattener::new_with_options(bytes, Options::ValidateChunkCrcs.into())
         .map_err(|e| mcap_error(path, e))?;
@@ -144,7 +156,7 @@ fn read_segment(path: &Path, bytes: &[u8], rec: &mut Recording) -> Result<(), So
             Record::Schema { header, .. } => {
                 schemas.insert(header.id, header.name);
             }
-            Record::Channel(c) if c.message_encoding == RAW_ENCODING => {
+            Record::Channel(c) if c.message_encoding == RAW_ENCODING && keep(&c.topic) => {
                 let ty = schemas.get(&c.schema_id).cloned().unwrap_or_default();
                 let ch = rec.raw.entry(c.topic.clone()).or_default();
                 if ch.type_name.is_empty() {
