@@ -78,6 +78,7 @@ macro_rules! for_each_message {
         $m!($crate::msg::Heartbeat);
         $m!($crate::msg::KernelStatus);
         $m!($crate::msg::LatencySnapshot);
+        $m!($crate::msg::CycleTrace);
     };
 }
 
@@ -132,7 +133,7 @@ mod tests {
             };
         }
         for_each_message!(push);
-        assert_eq!(names.len(), 12);
+        assert_eq!(names.len(), 13);
         assert!(
             names
                 .iter()
