@@ -196,20 +196,7 @@ impl RtkEmulator {
         t: GnssTime,
         out: &mut [u8],
     ) -> Result<usize, EncodeError> {
-        for v in [
-            truth.lat_deg,
-            truth.lon_deg,
-            truth.height_m,
-            truth.heading_deg,
-            truth.pitch_deg,
-            truth.vel_n_mps,
-            truth.vel_e_mps,
-            truth.vel_d_mps,
-        ] {
-            if !v.is_finite() {
-                return Err(EncodeError::BadValue);
-            }
-        }
+        check_finite(truth)?;
         if self.dropout == Dropout::Silent {
             return Ok(0);
         }
@@ -217,19 +204,7 @@ impl RtkEmulator {
         let want = |k: u16| c.outputs & k != 0;
         let pos_on = self.dropout != Dropout::Position;
         let hdg_on = self.dropout != Dropout::Heading;
-        let (utc, date) = t.utc();
-        let q = self.quality;
-        let hq = self.heading_quality;
-        let has_pos = q.has_position();
-        let has_hdg = hq.has_position();
-        let heading = truth.heading_deg.rem_euclid(360.0);
-        let speed = truth.vel_n_mps.hypot(truth.vel_e_mps);
-        let course = truth
-            .vel_e_mps
-            .atan2(truth.vel_n_mps)
-            .to_degrees()
-            .rem_euclid(360.0);
-        let sigma = sigma_for(q);
+        let x = EpochInputs::new(c, truth, t, self.quality, self.heading_quality);
         let mut n = 0;
 
         macro_rules! put {
@@ -240,236 +215,40 @@ impl RtkEmulator {
         }
 
         if want(kinds::GGA) && pos_on {
-            let g = Gga {
-                talker: c.talker,
-                time: Some(utc),
-                lat_deg: has_pos.then_some(truth.lat_deg),
-                lon_deg: has_pos.then_some(truth.lon_deg),
-                quality: Some(q),
-                num_sats: Some(if has_pos { c.num_sats } else { 0 }),
-                hdop: Some(if has_pos { 0.6 } else { 99.99 }),
-                alt_msl_m: has_pos.then_some(truth.height_m - c.geoid_sep_m),
-                geoid_sep_m: has_pos.then_some(c.geoid_sep_m),
-                diff_age_s: matches!(
-                    q,
-                    FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
-                )
-                .then_some(1.0),
-                diff_station: matches!(
-                    q,
-                    FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
-                )
-                .then_some(c.station_id),
-            };
+            let g = x.gga();
             put!(|b: &mut [u8]| nmea::encode_gga(&g, c.style, b));
         }
         if want(kinds::RMC) && pos_on {
-            let r = Rmc {
-                talker: c.talker,
-                time: Some(utc),
-                valid: Some(has_pos),
-                lat_deg: has_pos.then_some(truth.lat_deg),
-                lon_deg: has_pos.then_some(truth.lon_deg),
-                speed_knots: has_pos.then_some(speed / nmea::KNOT_MPS),
-                course_deg: has_pos.then_some(course),
-                date: Some(date),
-                mag_var_deg: None,
-                mode: Some(match q {
-                    FixQuality::RtkFixed => b'R',
-                    FixQuality::RtkFloat => b'F',
-                    FixQuality::Differential => b'D',
-                    FixQuality::Autonomous => b'A',
-                    _ => b'N',
-                }),
-                nav_status: None,
-            };
+            let r = x.rmc();
             put!(|b: &mut [u8]| nmea::encode_rmc(&r, c.style, b));
         }
         if want(kinds::VTG) && pos_on {
-            let v = Vtg {
-                talker: c.talker,
-                course_true_deg: has_pos.then_some(course),
-                course_mag_deg: None,
-                speed_knots: has_pos.then_some(speed / nmea::KNOT_MPS),
-                speed_kmh: has_pos.then_some(speed * 3.6),
-                mode: Some(if has_pos { b'D' } else { b'N' }),
-            };
+            let v = x.vtg();
             put!(|b: &mut [u8]| nmea::encode_vtg(&v, b));
         }
         if want(kinds::HDT) && hdg_on {
-            let h = Hdt {
-                talker: c.talker,
-                heading_deg: has_hdg.then_some(heading),
-            };
+            let h = x.hdt();
             put!(|b: &mut [u8]| nmea::encode_hdt(&h, b));
         }
         if want(kinds::GST) && pos_on {
-            let g = Gst {
-                talker: c.talker,
-                time: Some(utc),
-                rms: Some(sigma),
-                sigma_major_m: Some(sigma),
-                sigma_minor_m: Some(sigma),
-                orientation_deg: Some(0.0),
-                sigma_lat_m: Some(sigma),
-                sigma_lon_m: Some(sigma),
-                sigma_alt_m: Some(sigma * 2.0),
-            };
+            let g = x.gst();
             put!(|b: &mut [u8]| nmea::encode_gst(&g, c.style, b));
         }
         if want(kinds::HPR) && hdg_on {
-            let h = Hpr {
-                talker: c.talker,
-                sentence: c.attitude_sentence,
-                time: Some(utc),
-                heading_deg: has_hdg.then_some(heading),
-                pitch_deg: has_hdg.then_some(truth.pitch_deg),
-                roll_deg: has_hdg.then_some(0.0),
-                quality: Some(hq),
-                num_sats: Some(c.num_sats),
-                diff_age_s: Some(1.0),
-                station: Some(c.station_id),
-            };
+            let h = x.hpr();
             put!(|b: &mut [u8]| nmea::encode_hpr(&h, c.style, b));
         }
         if want(kinds::HEADING_LOG) && hdg_on {
-            let (sol_status, pos_type) = match hq {
-                FixQuality::RtkFixed => (SolStatus::Computed, PosType::Fixed),
-                FixQuality::RtkFloat => (SolStatus::Computed, PosType::Float),
-                FixQuality::Differential => (SolStatus::Computed, PosType::PsrDiff),
-                FixQuality::Autonomous => (SolStatus::Computed, PosType::Single),
-                _ => (SolStatus::InsufficientObs, PosType::None),
-            };
-            let computed = sol_status == SolStatus::Computed;
-            let mut stn = [0u8; 4];
-            let digits = [
-                b'0' + (c.station_id / 1000 % 10) as u8,
-                b'0' + (c.station_id / 100 % 10) as u8,
-                b'0' + (c.station_id / 10 % 10) as u8,
-                b'0' + (c.station_id % 10) as u8,
-            ];
-            stn.copy_from_slice(&digits);
-            let a = AttitudeLog {
-                log: c.heading_log,
-                gps_week: Some(t.gps_week),
-                gps_tow_ms: Some(t.gps_tow_ms),
-                leap_seconds: (c.heading_log == HeadingLog::UniHeading).then_some(t.leap_seconds),
-                sol_status,
-                pos_type,
-                baseline_m: if computed { c.baseline_m } else { 0.0 },
-                heading_deg: if computed { heading } else { 0.0 },
-                pitch_deg: if computed {
-                    truth.pitch_deg.clamp(-90.0, 90.0)
-                } else {
-                    0.0
-                },
-                heading_sd_deg: if computed {
-                    (sigma_for(hq) / c.baseline_m.max(0.1)).to_degrees()
-                } else {
-                    0.0
-                },
-                pitch_sd_deg: if computed {
-                    2.0 * (sigma_for(hq) / c.baseline_m.max(0.1)).to_degrees()
-                } else {
-                    0.0
-                },
-                station_id: stn,
-                svs_tracked: Some(c.num_sats),
-                svs_used: Some(if computed { c.num_sats } else { 0 }),
-            };
+            let a = x.attitude_log();
             put!(|b: &mut [u8]| unicore::encode_attitude(&a, b));
         }
         if want(kinds::NAV_PVT) && pos_on {
-            let mut p = NavPvt {
-                itow_ms: t.gps_tow_ms,
-                year: date.year,
-                month: date.month,
-                day: date.day,
-                hour: utc.hour,
-                min: utc.minute,
-                sec: utc.second,
-                valid: 0b0111,
-                t_acc_ns: 20,
-                nano_ns: utc.nanos as i32,
-                fix_type: if has_pos { 3 } else { 0 },
-                num_sv: if has_pos { c.num_sats } else { 0 },
-                lon_1e7_deg: (truth.lon_deg / ubx::SCALE_LATLON_DEG).round() as i32,
-                lat_1e7_deg: (truth.lat_deg / ubx::SCALE_LATLON_DEG).round() as i32,
-                height_mm: (truth.height_m / ubx::SCALE_MM).round() as i32,
-                hmsl_mm: ((truth.height_m - c.geoid_sep_m) / ubx::SCALE_MM).round() as i32,
-                h_acc_mm: (sigma / ubx::SCALE_MM).round() as u32,
-                v_acc_mm: (2.0 * sigma / ubx::SCALE_MM).round() as u32,
-                vel_n_mm_s: (truth.vel_n_mps / ubx::SCALE_MM).round() as i32,
-                vel_e_mm_s: (truth.vel_e_mps / ubx::SCALE_MM).round() as i32,
-                vel_d_mm_s: (truth.vel_d_mps / ubx::SCALE_MM).round() as i32,
-                g_speed_mm_s: (speed / ubx::SCALE_MM).round() as i32,
-                head_mot_1e5_deg: (course / ubx::SCALE_HEADING_DEG).round() as i32,
-                s_acc_mm_s: 50,
-                head_acc_1e5_deg: 100_000,
-                p_dop_0_01: if has_pos { 120 } else { 9999 },
-                flags3: if has_pos { 0 } else { 1 },
-                ..NavPvt::default()
-            };
-            let carr = match q {
-                FixQuality::RtkFixed => CarrSoln::Fixed,
-                FixQuality::RtkFloat => CarrSoln::Float,
-                _ => CarrSoln::None,
-            };
-            p.set_solution(
-                has_pos,
-                matches!(
-                    q,
-                    FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
-                ),
-                carr,
-            );
+            let p = x.nav_pvt();
             let payload = p.encode_payload();
             put!(|b: &mut [u8]| ubx::encode_frame(ubx::CLASS_NAV, ubx::ID_NAV_PVT, &payload, b));
         }
         if want(kinds::RELPOSNED) && hdg_on {
-            let (hs, hc) = heading.to_radians().sin_cos();
-            let (ps, pc) = truth.pitch_deg.to_radians().sin_cos();
-            let l = c.baseline_m;
-            let ned = [l * pc * hc, l * pc * hs, -l * ps];
-            let split = |m: f64| -> (i32, i8) {
-                let cm = (m / ubx::SCALE_CM).trunc();
-                let hp = ((m - cm * ubx::SCALE_CM) / ubx::SCALE_0_1_MM)
-                    .round()
-                    .clamp(-99.0, 99.0);
-                (cm as i32, hp as i8)
-            };
-            let (n_cm, n_hp) = split(ned[0]);
-            let (e_cm, e_hp) = split(ned[1]);
-            let (d_cm, d_hp) = split(ned[2]);
-            let (l_cm, l_hp) = split(l);
-            let mut r = RelPosNed {
-                version: 1,
-                ref_station_id: c.station_id,
-                itow_ms: t.gps_tow_ms,
-                rel_pos_n_cm: n_cm,
-                rel_pos_e_cm: e_cm,
-                rel_pos_d_cm: d_cm,
-                rel_pos_length_cm: l_cm,
-                rel_pos_heading_1e5_deg: ((heading / ubx::SCALE_HEADING_DEG).round() as i32)
-                    .rem_euclid(36_000_000),
-                rel_pos_hp_n_0_1mm: n_hp,
-                rel_pos_hp_e_0_1mm: e_hp,
-                rel_pos_hp_d_0_1mm: d_hp,
-                rel_pos_hp_length_0_1mm: l_hp,
-                acc_n_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
-                acc_e_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
-                acc_d_0_1mm: (2.0 * sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
-                acc_length_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
-                acc_heading_1e5_deg: ((sigma_for(hq) / l.max(0.1)).to_degrees()
-                    / ubx::SCALE_HEADING_DEG) as u32,
-                flags: 0,
-            };
-            let carr = match hq {
-                FixQuality::RtkFixed => CarrSoln::Fixed,
-                FixQuality::RtkFloat => CarrSoln::Float,
-                _ => CarrSoln::None,
-            };
-            r.set_solution(has_hdg, has_hdg, carr, has_hdg && carr != CarrSoln::None);
+            let r = x.relposned();
             let (payload, len) = r.encode_payload();
             put!(|b: &mut [u8]| ubx::encode_frame(
                 ubx::CLASS_NAV,
@@ -479,6 +258,391 @@ impl RtkEmulator {
             ));
         }
         Ok(n)
+    }
+}
+
+/// Every input value must be finite: a NaN would be written as garbage digits.
+fn check_finite(truth: &Truth) -> Result<(), EncodeError> {
+    for v in [
+        truth.lat_deg,
+        truth.lon_deg,
+        truth.height_m,
+        truth.heading_deg,
+        truth.pitch_deg,
+        truth.vel_n_mps,
+        truth.vel_e_mps,
+        truth.vel_d_mps,
+    ] {
+        if !v.is_finite() {
+            return Err(EncodeError::BadValue);
+        }
+    }
+    Ok(())
+}
+
+/// What one epoch's messages are built from: the truth, the emulator's inputs
+/// and the values derived from them once per epoch (degrees, m/s, m).
+#[derive(Clone, Copy)]
+struct EpochInputs<'a> {
+    c: EmulatorConfig,
+    truth: &'a Truth,
+    t: GnssTime,
+    utc: UtcTime,
+    date: Date,
+    q: FixQuality,
+    hq: FixQuality,
+    has_pos: bool,
+    has_hdg: bool,
+    /// Baseline heading in [0, 360).
+    heading: f64,
+    /// Ground speed.
+    speed: f64,
+    /// Course over ground in [0, 360).
+    course: f64,
+    /// 1-sigma horizontal accuracy of the position fix.
+    sigma: f64,
+}
+
+impl<'a> EpochInputs<'a> {
+    fn new(
+        c: EmulatorConfig,
+        truth: &'a Truth,
+        t: GnssTime,
+        q: FixQuality,
+        hq: FixQuality,
+    ) -> Self {
+        let (utc, date) = t.utc();
+        let has_pos = q.has_position();
+        let has_hdg = hq.has_position();
+        let heading = truth.heading_deg.rem_euclid(360.0);
+        let speed = truth.vel_n_mps.hypot(truth.vel_e_mps);
+        let course = truth
+            .vel_e_mps
+            .atan2(truth.vel_n_mps)
+            .to_degrees()
+            .rem_euclid(360.0);
+        let sigma = sigma_for(q);
+        Self {
+            c,
+            truth,
+            t,
+            utc,
+            date,
+            q,
+            hq,
+            has_pos,
+            has_hdg,
+            heading,
+            speed,
+            course,
+            sigma,
+        }
+    }
+
+    fn gga(&self) -> Gga {
+        let Self {
+            c,
+            truth,
+            utc,
+            q,
+            has_pos,
+            ..
+        } = *self;
+        Gga {
+            talker: c.talker,
+            time: Some(utc),
+            lat_deg: has_pos.then_some(truth.lat_deg),
+            lon_deg: has_pos.then_some(truth.lon_deg),
+            quality: Some(q),
+            num_sats: Some(if has_pos { c.num_sats } else { 0 }),
+            hdop: Some(if has_pos { 0.6 } else { 99.99 }),
+            alt_msl_m: has_pos.then_some(truth.height_m - c.geoid_sep_m),
+            geoid_sep_m: has_pos.then_some(c.geoid_sep_m),
+            diff_age_s: matches!(
+                q,
+                FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
+            )
+            .then_some(1.0),
+            diff_station: matches!(
+                q,
+                FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
+            )
+            .then_some(c.station_id),
+        }
+    }
+
+    fn rmc(&self) -> Rmc {
+        let Self {
+            c,
+            truth,
+            utc,
+            date,
+            q,
+            has_pos,
+            speed,
+            course,
+            ..
+        } = *self;
+        Rmc {
+            talker: c.talker,
+            time: Some(utc),
+            valid: Some(has_pos),
+            lat_deg: has_pos.then_some(truth.lat_deg),
+            lon_deg: has_pos.then_some(truth.lon_deg),
+            speed_knots: has_pos.then_some(speed / nmea::KNOT_MPS),
+            course_deg: has_pos.then_some(course),
+            date: Some(date),
+            mag_var_deg: None,
+            mode: Some(match q {
+                FixQuality::RtkFixed => b'R',
+                FixQuality::RtkFloat => b'F',
+                FixQuality::Differential => b'D',
+                FixQuality::Autonomous => b'A',
+                _ => b'N',
+            }),
+            nav_status: None,
+        }
+    }
+
+    fn vtg(&self) -> Vtg {
+        let Self {
+            c,
+            has_pos,
+            speed,
+            course,
+            ..
+        } = *self;
+        Vtg {
+            talker: c.talker,
+            course_true_deg: has_pos.then_some(course),
+            course_mag_deg: None,
+            speed_knots: has_pos.then_some(speed / nmea::KNOT_MPS),
+            speed_kmh: has_pos.then_some(speed * 3.6),
+            mode: Some(if has_pos { b'D' } else { b'N' }),
+        }
+    }
+
+    fn hdt(&self) -> Hdt {
+        let Self {
+            c,
+            has_hdg,
+            heading,
+            ..
+        } = *self;
+        Hdt {
+            talker: c.talker,
+            heading_deg: has_hdg.then_some(heading),
+        }
+    }
+
+    fn gst(&self) -> Gst {
+        let Self { c, utc, sigma, .. } = *self;
+        Gst {
+            talker: c.talker,
+            time: Some(utc),
+            rms: Some(sigma),
+            sigma_major_m: Some(sigma),
+            sigma_minor_m: Some(sigma),
+            orientation_deg: Some(0.0),
+            sigma_lat_m: Some(sigma),
+            sigma_lon_m: Some(sigma),
+            sigma_alt_m: Some(sigma * 2.0),
+        }
+    }
+
+    fn hpr(&self) -> Hpr {
+        let Self {
+            c,
+            truth,
+            utc,
+            hq,
+            has_hdg,
+            heading,
+            ..
+        } = *self;
+        Hpr {
+            talker: c.talker,
+            sentence: c.attitude_sentence,
+            time: Some(utc),
+            heading_deg: has_hdg.then_some(heading),
+            pitch_deg: has_hdg.then_some(truth.pitch_deg),
+            roll_deg: has_hdg.then_some(0.0),
+            quality: Some(hq),
+            num_sats: Some(c.num_sats),
+            diff_age_s: Some(1.0),
+            station: Some(c.station_id),
+        }
+    }
+
+    fn attitude_log(&self) -> AttitudeLog {
+        let Self {
+            c,
+            truth,
+            t,
+            hq,
+            heading,
+            ..
+        } = *self;
+        let (sol_status, pos_type) = match hq {
+            FixQuality::RtkFixed => (SolStatus::Computed, PosType::Fixed),
+            FixQuality::RtkFloat => (SolStatus::Computed, PosType::Float),
+            FixQuality::Differential => (SolStatus::Computed, PosType::PsrDiff),
+            FixQuality::Autonomous => (SolStatus::Computed, PosType::Single),
+            _ => (SolStatus::InsufficientObs, PosType::None),
+        };
+        let computed = sol_status == SolStatus::Computed;
+        let mut stn = [0u8; 4];
+        let digits = [
+            b'0' + (c.station_id / 1000 % 10) as u8,
+            b'0' + (c.station_id / 100 % 10) as u8,
+            b'0' + (c.station_id / 10 % 10) as u8,
+            b'0' + (c.station_id % 10) as u8,
+        ];
+        stn.copy_from_slice(&digits);
+        AttitudeLog {
+            log: c.heading_log,
+            gps_week: Some(t.gps_week),
+            gps_tow_ms: Some(t.gps_tow_ms),
+            leap_seconds: (c.heading_log == HeadingLog::UniHeading).then_some(t.leap_seconds),
+            sol_status,
+            pos_type,
+            baseline_m: if computed { c.baseline_m } else { 0.0 },
+            heading_deg: if computed { heading } else { 0.0 },
+            pitch_deg: if computed {
+                truth.pitch_deg.clamp(-90.0, 90.0)
+            } else {
+                0.0
+            },
+            heading_sd_deg: if computed {
+                (sigma_for(hq) / c.baseline_m.max(0.1)).to_degrees()
+            } else {
+                0.0
+            },
+            pitch_sd_deg: if computed {
+                2.0 * (sigma_for(hq) / c.baseline_m.max(0.1)).to_degrees()
+            } else {
+                0.0
+            },
+            station_id: stn,
+            svs_tracked: Some(c.num_sats),
+            svs_used: Some(if computed { c.num_sats } else { 0 }),
+        }
+    }
+
+    fn nav_pvt(&self) -> NavPvt {
+        let Self {
+            c,
+            truth,
+            t,
+            utc,
+            date,
+            q,
+            has_pos,
+            speed,
+            course,
+            sigma,
+            ..
+        } = *self;
+        let mut p = NavPvt {
+            itow_ms: t.gps_tow_ms,
+            year: date.year,
+            month: date.month,
+            day: date.day,
+            hour: utc.hour,
+            min: utc.minute,
+            sec: utc.second,
+            valid: 0b0111,
+            t_acc_ns: 20,
+            nano_ns: utc.nanos as i32,
+            fix_type: if has_pos { 3 } else { 0 },
+            num_sv: if has_pos { c.num_sats } else { 0 },
+            lon_1e7_deg: (truth.lon_deg / ubx::SCALE_LATLON_DEG).round() as i32,
+            lat_1e7_deg: (truth.lat_deg / ubx::SCALE_LATLON_DEG).round() as i32,
+            height_mm: (truth.height_m / ubx::SCALE_MM).round() as i32,
+            hmsl_mm: ((truth.height_m - c.geoid_sep_m) / ubx::SCALE_MM).round() as i32,
+            h_acc_mm: (sigma / ubx::SCALE_MM).round() as u32,
+            v_acc_mm: (2.0 * sigma / ubx::SCALE_MM).round() as u32,
+            vel_n_mm_s: (truth.vel_n_mps / ubx::SCALE_MM).round() as i32,
+            vel_e_mm_s: (truth.vel_e_mps / ubx::SCALE_MM).round() as i32,
+            vel_d_mm_s: (truth.vel_d_mps / ubx::SCALE_MM).round() as i32,
+            g_speed_mm_s: (speed / ubx::SCALE_MM).round() as i32,
+            head_mot_1e5_deg: (course / ubx::SCALE_HEADING_DEG).round() as i32,
+            s_acc_mm_s: 50,
+            head_acc_1e5_deg: 100_000,
+            p_dop_0_01: if has_pos { 120 } else { 9999 },
+            flags3: if has_pos { 0 } else { 1 },
+            ..NavPvt::default()
+        };
+        let carr = match q {
+            FixQuality::RtkFixed => CarrSoln::Fixed,
+            FixQuality::RtkFloat => CarrSoln::Float,
+            _ => CarrSoln::None,
+        };
+        p.set_solution(
+            has_pos,
+            matches!(
+                q,
+                FixQuality::RtkFixed | FixQuality::RtkFloat | FixQuality::Differential
+            ),
+            carr,
+        );
+        p
+    }
+
+    fn relposned(&self) -> RelPosNed {
+        let Self {
+            c,
+            truth,
+            t,
+            hq,
+            has_hdg,
+            heading,
+            ..
+        } = *self;
+        let (hs, hc) = heading.to_radians().sin_cos();
+        let (ps, pc) = truth.pitch_deg.to_radians().sin_cos();
+        let l = c.baseline_m;
+        let ned = [l * pc * hc, l * pc * hs, -l * ps];
+        let split = |m: f64| -> (i32, i8) {
+            let cm = (m / ubx::SCALE_CM).trunc();
+            let hp = ((m - cm * ubx::SCALE_CM) / ubx::SCALE_0_1_MM)
+                .round()
+                .clamp(-99.0, 99.0);
+            (cm as i32, hp as i8)
+        };
+        let (n_cm, n_hp) = split(ned[0]);
+        let (e_cm, e_hp) = split(ned[1]);
+        let (d_cm, d_hp) = split(ned[2]);
+        let (l_cm, l_hp) = split(l);
+        let mut r = RelPosNed {
+            version: 1,
+            ref_station_id: c.station_id,
+            itow_ms: t.gps_tow_ms,
+            rel_pos_n_cm: n_cm,
+            rel_pos_e_cm: e_cm,
+            rel_pos_d_cm: d_cm,
+            rel_pos_length_cm: l_cm,
+            rel_pos_heading_1e5_deg: ((heading / ubx::SCALE_HEADING_DEG).round() as i32)
+                .rem_euclid(36_000_000),
+            rel_pos_hp_n_0_1mm: n_hp,
+            rel_pos_hp_e_0_1mm: e_hp,
+            rel_pos_hp_d_0_1mm: d_hp,
+            rel_pos_hp_length_0_1mm: l_hp,
+            acc_n_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
+            acc_e_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
+            acc_d_0_1mm: (2.0 * sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
+            acc_length_0_1mm: (sigma_for(hq) / ubx::SCALE_0_1_MM) as u32,
+            acc_heading_1e5_deg: ((sigma_for(hq) / l.max(0.1)).to_degrees()
+                / ubx::SCALE_HEADING_DEG) as u32,
+            flags: 0,
+        };
+        let carr = match hq {
+            FixQuality::RtkFixed => CarrSoln::Fixed,
+            FixQuality::RtkFloat => CarrSoln::Float,
+            _ => CarrSoln::None,
+        };
+        r.set_solution(has_hdg, has_hdg, carr, has_hdg && carr != CarrSoln::None);
+        r
     }
 }
 
