@@ -186,15 +186,22 @@ fn try_main() -> Result<()> {
     if !(0.1..=100.0).contains(&args.rate_hz) {
         bail!("--rate-hz {}: allowed 0.1..=100", args.rate_hz);
     }
+    let (mut emu, events) = emulator_of(&args)?;
+    let origin = Lla::from_deg(args.lat, args.lon, args.height)
+        .map_err(|e| anyhow::anyhow!("--lat/--lon/--height: {e}"))?;
+    let frame = EnuFrame::new(origin);
+    let mut out = open_output(&args)?;
+    std::io::stdout().flush()?;
+    stream(&args, &mut emu, &events, &frame, &mut out)
+}
+
+/// `--messages` as the output bit set, the heading log and the attitude sentence
+/// their names select.
+fn parse_messages(spec: &str) -> Result<(u16, HeadingLog, AttitudeSentence)> {
     let mut outputs = 0u16;
     let mut heading_log = HeadingLog::UniHeading;
     let mut attitude = AttitudeSentence::Hpr;
-    for m in args
-        .messages
-        .split(',')
-        .map(str::trim)
-        .filter(|m| !m.is_empty())
-    {
+    for m in spec.split(',').map(str::trim).filter(|m| !m.is_empty()) {
         let bit = MESSAGE_NAMES
             .iter()
             .find(|(n, _)| *n == m)
@@ -208,6 +215,13 @@ fn try_main() -> Result<()> {
         }
         outputs |= bit;
     }
+    Ok((outputs, heading_log, attitude))
+}
+
+/// The emulator the arguments describe, at its initial quality, and the script
+/// events sorted by time.
+fn emulator_of(args: &Args) -> Result<(RtkEmulator, Vec<(f64, Action)>)> {
+    let (outputs, heading_log, attitude) = parse_messages(&args.messages)?;
     if args.talker.len() != 2 || !args.talker.bytes().all(|b| b.is_ascii_uppercase()) {
         bail!(
             "--talker {:?}: two upper-case letters (GP, GN, GL, GA, GB)",
@@ -232,11 +246,12 @@ fn try_main() -> Result<()> {
     let q0 = parse_quality(&args.quality)?;
     emu.set_quality(q0);
     emu.set_heading_quality(q0);
-    let origin = Lla::from_deg(args.lat, args.lon, args.height)
-        .map_err(|e| anyhow::anyhow!("--lat/--lon/--height: {e}"))?;
-    let frame = EnuFrame::new(origin);
+    Ok((emu, events))
+}
 
-    let mut out = if args.pty {
+/// Opens the pty, listener or dialler and prints the ready line for it.
+fn open_output(args: &Args) -> Result<Out> {
+    Ok(if args.pty {
         let pair = PtyPair::open()?;
         if let Some(link) = &args.pty_link {
             // Build the link beside the target name and rename it over, so a bridge
@@ -263,9 +278,40 @@ fn try_main() -> Result<()> {
         ))
     } else {
         bail!("choose one of --pty, --tcp-listen ADDR, --tcp-connect ADDR");
-    };
-    std::io::stdout().flush()?;
+    })
+}
 
+/// The pose `t` seconds after the start: `speed * t` m along the heading from
+/// the origin (`hs`, `hc`: sine and cosine of the heading).
+fn truth_at(args: &Args, frame: &EnuFrame, hs: f64, hc: f64, t: f64) -> Result<Truth> {
+    let d = args.speed * t;
+    let lla = frame
+        .lla_from_enu(&Enu {
+            e: d * hs,
+            n: d * hc,
+            u: 0.0,
+        })
+        .map_err(|e| anyhow::anyhow!("pose: {e}"))?;
+    Ok(Truth {
+        lat_deg: lla.lat_deg(),
+        lon_deg: lla.lon_deg(),
+        height_m: lla.alt,
+        heading_deg: args.heading,
+        pitch_deg: args.pitch,
+        vel_n_mps: args.speed * hc,
+        vel_e_mps: args.speed * hs,
+        vel_d_mps: 0.0,
+    })
+}
+
+/// Streams one epoch per period until `--duration` or a termination request.
+fn stream(
+    args: &Args,
+    emu: &mut RtkEmulator,
+    events: &[(f64, Action)],
+    frame: &EnuFrame,
+    out: &mut Out,
+) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / args.rate_hz);
     let period_ms = (period.as_millis() as u32).max(1);
     let t0 = gps_now(period_ms, 18);
@@ -302,24 +348,7 @@ fn try_main() -> Result<()> {
         } else {
             Dropout::None
         });
-        let d = args.speed * t;
-        let lla = frame
-            .lla_from_enu(&Enu {
-                e: d * hs,
-                n: d * hc,
-                u: 0.0,
-            })
-            .map_err(|e| anyhow::anyhow!("pose: {e}"))?;
-        let truth = Truth {
-            lat_deg: lla.lat_deg(),
-            lon_deg: lla.lon_deg(),
-            height_m: lla.alt,
-            heading_deg: args.heading,
-            pitch_deg: args.pitch,
-            vel_n_mps: args.speed * hc,
-            vel_e_mps: args.speed * hs,
-            vel_d_mps: 0.0,
-        };
+        let truth = truth_at(args, frame, hs, hc, t)?;
         let gt = t0.plus_ms(k.wrapping_mul(period_ms));
         let mut start_at = 0;
         if args.noise_every.is_some_and(|n| n > 0 && k % n == n - 1) {
