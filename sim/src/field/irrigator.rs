@@ -5,21 +5,21 @@
 //! plant's own ramp is disabled (zero ramp time): the ramp lives in the emulated drives,
 //! and the plant integrates the drives' actual output frequency.
 
-use super::config::{FieldConfig, RtkSpec};
+use super::config::FieldConfig;
 use super::endpoint::Endpoint;
+use super::rtk::RtkTower;
 use super::{
-    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, open_endpoint, outage_end,
-    prepare_run, write_atomic,
+    Ending, FieldClock, FieldError, RunOptions, StepPacer, announce, open_endpoint, prepare_run,
+    serve_device,
 };
 use crate::irrigator::{IrrigatorPlant, IrrigatorRunInfo, TowerPose};
-use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
+use crate::models::{Link, RtkReceiver, Stream, stream};
 use crate::report::{IrrigatorReport, Stats, TimeRow};
-use crate::scenario::{DriveRamp, FixKind, IrrigatorScenario, Machine};
-use fieldctl_codecs::gnss::FixQuality;
+use crate::scenario::{DriveRamp, IrrigatorScenario, Machine};
 use fieldctl_codecs::modbus::{MAX_FRAME, Request};
 use fieldctl_emulators::fieldbus::{VfdParams, VfdSlave};
-use fieldctl_emulators::gnss::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
-use rt_core::geodesy::{Enu, EnuFrame, NavFrame, true_deg_from_enu_heading, wrap_pi};
+use fieldctl_emulators::gnss::{EmulatorConfig, RtkEmulator};
+use rt_core::geodesy::{EnuFrame, NavFrame, wrap_pi};
 use serde_json::json;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -143,16 +143,9 @@ impl FieldOutcome {
     }
 }
 
-struct Tower {
-    spec: RtkSpec,
-    endpoint: Endpoint,
-    rx: RtkReceiver,
-    emu: RtkEmulator,
-    link: Link<Vec<u8>>,
-    delay: bool,
-    last_nofix_t: f64,
-    epochs: u64,
-}
+/// The emulated VFD bus: its endpoint, the drives' slaves, and the (drive id, slave)
+/// pairs.
+type VfdBus = (Endpoint, VfdSlave, Vec<(usize, u8)>);
 
 /// Run the irrigator field until the experiment ends. The ready file exists while the
 /// endpoints do.
@@ -163,17 +156,86 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         });
     };
     let seed = cfg.scenario.seed;
-    let RunSetup {
-        k_scale,
-        run_dir,
-        ready_path,
-        clock_path,
-    } = prepare_run(cfg, opts)?;
+    let setup = prepare_run(cfg, opts)?;
+    let k_scale = setup.k_scale;
 
-    let (enu, nav) =
+    let frames =
         NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(|e| FieldError::Geo(e.to_string()))?;
+    let dt = cfg.plant_dt_s;
+    let mut st = IrrigatorRun {
+        cfg,
+        irr,
+        plant: field_plant(irr, seed),
+        towers: open_towers(cfg, irr, &setup.run_dir, seed)?,
+        vfd: open_vfd(cfg, irr, &setup.run_dir)?,
+        stats_every: ((irr.control_period_s / dt).round() as u64).max(1),
+        series_every: ((0.5 / dt).round() as u64).max(1),
+        lateral: Stats::default(),
+        heading: Stats::default(),
+        sync: vec![Stats::default(); irr.sub_towers],
+        series: Vec::new(),
+        summary: FieldSummary {
+            time_scale: k_scale,
+            plant_dt_s: dt,
+            ..FieldSummary::default()
+        },
+        moving_since: None,
+        finished_at: None,
+        standstill_at: None,
+    };
 
-    // The ramp lives in the emulated drives; the plant takes their output as is.
+    // Every endpoint exists: announce them.
+    let endpoints = st.towers.iter().map(|t| &t.endpoint);
+    let vfd_ep = st.vfd.as_ref().map(|(ep, _, _)| ep);
+    let clock = announce(cfg, k_scale, &setup, opts.progress, endpoints.chain(vfd_ep))?;
+
+    let dt_us = (dt * 1e6).round() as u64;
+    let mut input = Vec::with_capacity(4096);
+    let mut output = Vec::with_capacity(4096);
+    let mut fds = Vec::new();
+    let mut next_progress = Instant::now() + Duration::from_secs(10);
+
+    let start = clock.start;
+    let mut pacer = StepPacer::new(start, dt, k_scale);
+    let mut k: u64 = 0;
+    let ending = loop {
+        // Serve the wires until this step is due.
+        let served = pacer.serve_until_due(&mut fds, |now_us, fds| {
+            st.serve(now_us, fds, &mut input, &mut output);
+            if let Some(tick) = opts.tick.as_mut() {
+                tick();
+            }
+        });
+        if !served {
+            break Ending::Interrupted;
+        }
+
+        pacer.advance();
+        k += 1;
+        let t = k as f64 * dt;
+        st.step_drives(k * dt_us, t, opts.progress);
+        st.plant.step(t, dt);
+        let poses = st.plant.poses();
+        st.step_receivers(&clock, &frames, &poses, t)?;
+        if let Some(end) = st.after_step(k, t, &poses, opts.progress) {
+            break end;
+        }
+        if opts.progress && Instant::now() >= next_progress {
+            next_progress += Duration::from_secs(10);
+            st.progress_line(t, &poses);
+        }
+    };
+    st.summary.wall_s = start.elapsed().as_secs_f64();
+    st.summary.late_steps = pacer.late_steps;
+    st.summary.max_lateness_ms = pacer.max_lateness_ms;
+    st.summary.steps = k;
+    let _ = std::fs::remove_file(&setup.ready_path);
+    Ok(st.outcome(k_scale, ending, k as f64 * dt))
+}
+
+/// The plant of a field run: the ramp lives in the emulated drives, so the plant's
+/// own is disabled and it takes their output as is.
+fn field_plant(irr: &IrrigatorScenario, seed: u64) -> IrrigatorPlant {
     let mut plant_sc: IrrigatorScenario = irr.clone();
     plant_sc.drive = DriveRamp {
         accel_s: 0.0,
@@ -181,272 +243,235 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<FieldOutcome, Fie
         base_hz: irr.drive.base_hz,
         quick_s: None,
     };
-    let mut plant = IrrigatorPlant::new(&plant_sc, seed);
-    let n_towers = irr.sub_towers + 1;
+    IrrigatorPlant::new(&plant_sc, seed)
+}
 
-    let mut towers = open_towers(cfg, irr, &run_dir, seed)?;
-    let mut vfd = open_vfd(cfg, irr, &run_dir)?;
+/// The state of an irrigator field run between plant steps: the plant, the devices
+/// and what is measured of the plant's true poses.
+struct IrrigatorRun<'a> {
+    cfg: &'a FieldConfig,
+    irr: &'a IrrigatorScenario,
+    plant: IrrigatorPlant,
+    towers: Vec<RtkTower>,
+    vfd: Option<VfdBus>,
+    /// Steps between statistics samples (the control period) and time-series rows
+    /// (0.5 s).
+    stats_every: u64,
+    series_every: u64,
+    lateral: Stats,
+    heading: Stats,
+    sync: Vec<Stats>,
+    series: Vec<TimeRow>,
+    summary: FieldSummary,
+    /// Plant times of the first motion, of the distance covered and of the standstill
+    /// after it, s.
+    moving_since: Option<f64>,
+    finished_at: Option<f64>,
+    standstill_at: Option<f64>,
+}
 
-    // Every endpoint exists: announce them.
-    let mut ready = String::new();
-    for t in &towers {
-        let _ = writeln!(ready, "{}", t.endpoint.describe());
-    }
-    if let Some((ep, _, _)) = &vfd {
-        let _ = writeln!(ready, "{}", ep.describe());
-    }
-    // The clock file first: a bridge started on the ready file reads it at once.
-    let clock = FieldClock::start(cfg, k_scale, &clock_path)?;
-    write_atomic(&ready_path, &ready)?;
-    if opts.progress {
-        eprint!("fieldsim: ready ({}):\n{ready}", ready_path.display());
-    }
-
-    let dt = cfg.plant_dt_s;
-    let dt_us = (dt * 1e6).round() as u64;
-    let stats_every = ((irr.control_period_s / dt).round() as u64).max(1);
-    let series_every = ((0.5 / dt).round() as u64).max(1);
-    let mut lateral = Stats::default();
-    let mut heading = Stats::default();
-    let mut sync = vec![Stats::default(); irr.sub_towers];
-    let mut series = Vec::new();
-    let mut summary = FieldSummary {
-        time_scale: k_scale,
-        plant_dt_s: dt,
-        ..FieldSummary::default()
-    };
-    let mut moving_since: Option<f64> = None;
-    let mut finished_at: Option<f64> = None;
-    let mut standstill_at: Option<f64> = None;
-    let mut ending = Ending::Completed;
-    let mut input = Vec::with_capacity(4096);
-    let mut output = Vec::with_capacity(4096);
-    let mut fds = Vec::new();
-    let mut epoch_buf = vec![0u8; MAX_EPOCH_BYTES];
-    let mut next_progress = Instant::now() + Duration::from_secs(10);
-
-    let start = clock.start;
-    let mut pacer = StepPacer::new(start, dt, k_scale);
-    let mut k: u64 = 0;
-    loop {
-        // Serve the wires until this step is due.
-        let served = pacer.serve_until_due(&mut fds, |now_us, fds| {
-            if let Some((ep, bus, _)) = &mut vfd {
-                input.clear();
-                ep.service(&mut input);
-                if !input.is_empty() {
-                    output.clear();
-                    bus.on_bytes(&input, now_us, &mut output);
-                    ep.send(&output);
-                }
-                ep.fds(fds);
-            }
-            for t in &mut towers {
-                // Commands to the receiver (none are modelled) are read and dropped.
-                input.clear();
-                t.endpoint.service(&mut input);
-                t.endpoint.fds(fds);
-            }
-            if let Some(tick) = opts.tick.as_mut() {
-                tick();
-            }
-        });
-        if !served {
-            ending = Ending::Interrupted;
-            break;
+impl IrrigatorRun<'_> {
+    /// Serves the wires once: the VFD bus answers its master; commands to the
+    /// receivers (none are modelled) are read and dropped.
+    fn serve(
+        &mut self,
+        now_us: u64,
+        fds: &mut Vec<std::os::fd::RawFd>,
+        input: &mut Vec<u8>,
+        output: &mut Vec<u8>,
+    ) {
+        if let Some((ep, bus, _)) = &mut self.vfd {
+            serve_device(ep, input, output, fds, |i, o| bus.on_bytes(i, now_us, o));
         }
+        for t in &mut self.towers {
+            input.clear();
+            t.endpoint.service(input);
+            t.endpoint.fds(fds);
+        }
+    }
 
-        pacer.advance();
-        k += 1;
-        let t = k as f64 * dt;
-        if let Some((_, bus, drives)) = &mut vfd {
-            bus.step(k * dt_us);
-            for &(drive, slave) in drives.iter() {
-                plant.vfd[drive].cmd_hz = f64::from(bus.output_hz(slave).unwrap_or(0.0));
-                let code = bus.drive(slave).map_or(0, |d| d.fault_code());
-                let known = summary.drive_faults.iter().rev().find(|f| f.0 == slave);
-                if code != 0 && known.is_none_or(|f| f.1 != code) {
-                    summary.drive_faults.push((slave, code, t));
-                    if opts.progress {
-                        eprintln!(
-                            "fieldsim: drive at slave {slave} latched fault {code} at t = {t:.1} s"
-                        );
-                    }
+    /// Steps the drives to machine time `now_us` (plant time `t`, s): the plant's
+    /// wheels take their output frequency; newly latched faults are recorded.
+    fn step_drives(&mut self, now_us: u64, t: f64, progress: bool) {
+        let Some((_, bus, drives)) = &mut self.vfd else {
+            return;
+        };
+        bus.step(now_us);
+        for &(drive, slave) in drives.iter() {
+            self.plant.vfd[drive].cmd_hz = f64::from(bus.output_hz(slave).unwrap_or(0.0));
+            let code = bus.drive(slave).map_or(0, |d| d.fault_code());
+            let faults = &mut self.summary.drive_faults;
+            let known = faults.iter().rev().find(|f| f.0 == slave);
+            if code != 0 && known.is_none_or(|f| f.1 != code) {
+                faults.push((slave, code, t));
+                if progress {
+                    eprintln!(
+                        "fieldsim: drive at slave {slave} latched fault {code} at t = {t:.1} s"
+                    );
                 }
             }
         }
-        plant.step(t, dt);
-        let poses = plant.poses();
+    }
 
-        for tw in &mut towers {
-            let i = tw.spec.tower;
+    /// Each receiver reports its tower's pose when a fix is due and sends what its
+    /// sensor link delivers.
+    fn step_receivers(
+        &mut self,
+        clock: &FieldClock,
+        frames: &(EnuFrame, NavFrame),
+        poses: &[TowerPose],
+        t: f64,
+    ) -> Result<(), FieldError> {
+        for tw in &mut self.towers {
+            let i = tw.tower;
             let p = poses[i];
             let speed = if i == 0 {
-                0.5 * (plant.wheel_speed[0] + plant.wheel_speed[1])
+                0.5 * (self.plant.wheel_speed[0] + self.plant.wheel_speed[1])
             } else {
-                plant.wheel_speed[i + 1]
+                self.plant.wheel_speed[i + 1]
             };
-            let fix = match tw.rx.poll(t, p.x, p.y, p.heading) {
-                Some(f) => Some(f),
-                None if tw.rx.fix_at(t) == FixKind::None
-                    && t - tw.last_nofix_t >= tw.rx.period_s - 1e-9 =>
-                {
-                    tw.last_nofix_t = t;
-                    Some(RtkFix {
-                        t,
-                        x: p.x,
-                        y: p.y,
-                        heading: p.heading,
-                        fix: FixKind::None,
-                    })
-                }
-                None => None,
-            };
-            if let Some(f) = fix {
-                let q = match f.fix {
-                    FixKind::Fixed => FixQuality::RtkFixed,
-                    FixKind::Float => FixQuality::RtkFloat,
-                    FixKind::None => FixQuality::NoFix,
-                };
-                tw.emu.set_quality(q);
-                tw.emu.set_heading_quality(q);
-                let truth = truth_of(&enu, &nav, f, speed)?;
-                let when = clock.stamp(cfg, i, f.t);
-                if let Ok(n) = tw.emu.epoch(&truth, when, &mut epoch_buf) {
-                    tw.epochs += 1;
-                    let bytes = epoch_buf[..n].to_vec();
-                    let held = outage_end(cfg, i, t);
-                    if tw.delay || held.is_some() {
-                        tw.link.send_not_before(t, bytes, held.unwrap_or(t));
-                    } else {
-                        tw.endpoint.send(&bytes);
-                    }
-                }
+            if let Some(f) = tw.poll(t, p.x, p.y, p.heading) {
+                tw.emit(self.cfg, clock, frames, f, speed, t)?;
             }
-            while let Some((_, bytes)) = tw.link.recv(t) {
-                tw.endpoint.send(&bytes);
-            }
+            tw.flush(t);
         }
+        Ok(())
+    }
 
-        let any_motion = plant.wheel_speed.iter().any(|v| v.abs() > 1e-9);
-        if moving_since.is_none() && any_motion {
-            moving_since = Some(t);
+    /// Records step `k` (plant time `t`) and decides whether the run ends after it:
+    /// `Completed` once the drives stand still after the distance (or the end hold
+    /// expired), `TimeLimit` past the scenario's limit.
+    fn after_step(
+        &mut self,
+        k: u64,
+        t: f64,
+        poses: &[TowerPose],
+        progress: bool,
+    ) -> Option<Ending> {
+        let any_motion = self.plant.wheel_speed.iter().any(|v| v.abs() > 1e-9);
+        if self.moving_since.is_none() && any_motion {
+            self.moving_since = Some(t);
         }
         // Only while the machine moves: a stop (safe stop, waiting for re-arm) would
         // otherwise freeze its last errors into the statistics.
-        let recording = any_motion && finished_at.is_none();
-        if recording && k.is_multiple_of(stats_every) {
-            lateral.add(poses[0].y);
-            heading.add(wrap_pi(poses[0].heading));
-            for (i, s) in sync.iter_mut().enumerate() {
+        let recording = any_motion && self.finished_at.is_none();
+        if recording && k.is_multiple_of(self.stats_every) {
+            self.lateral.add(poses[0].y);
+            self.heading.add(wrap_pi(poses[0].heading));
+            for (i, s) in self.sync.iter_mut().enumerate() {
                 s.add(poses[i + 1].x - poses[0].x);
             }
         }
-        if k.is_multiple_of(series_every) {
-            series.push(row(t, &poses, &plant, vfd.as_ref().map(|(_, b, d)| (b, d))));
+        if k.is_multiple_of(self.series_every) {
+            let bus = self.vfd.as_ref().map(|(_, b, d)| (b, d));
+            self.series.push(row(t, poses, &self.plant, bus));
         }
-        if finished_at.is_none() && plant.main.x >= irr.distance_m {
-            finished_at = Some(t);
-            if opts.progress {
+        if self.finished_at.is_none() && self.plant.main.x >= self.irr.distance_m {
+            self.finished_at = Some(t);
+            if progress {
                 eprintln!(
                     "fieldsim: distance {} m covered at t = {t:.1} s; waiting for the drives to stop",
-                    irr.distance_m
+                    self.irr.distance_m
                 );
             }
         }
-        if let Some(tf) = finished_at {
+        if let Some(tf) = self.finished_at {
             let still = !any_motion
-                && plant.vfd.iter().all(|v| v.out_hz == 0.0)
-                && vfd
+                && self.plant.vfd.iter().all(|v| v.out_hz == 0.0)
+                && self
+                    .vfd
                     .as_ref()
                     .is_none_or(|(_, b, _)| b.drives().iter().all(|d| d.output_hz() == 0.0));
             if still {
-                standstill_at = Some(t);
-                break;
+                self.standstill_at = Some(t);
+                return Some(Ending::Completed);
             }
-            if t - tf > cfg.end_hold_s {
-                summary.drives_running_at_end = true;
-                break;
+            if t - tf > self.cfg.end_hold_s {
+                self.summary.drives_running_at_end = true;
+                return Some(Ending::Completed);
             }
         }
-        if t > irr.time_limit_s {
-            ending = Ending::TimeLimit;
-            break;
+        if t > self.irr.time_limit_s {
+            return Some(Ending::TimeLimit);
         }
-        if opts.progress && Instant::now() >= next_progress {
-            next_progress += Duration::from_secs(10);
-            let worst = poses[1..]
-                .iter()
-                .map(|p| (p.x - poses[0].x).abs())
-                .fold(0.0, f64::max);
-            eprintln!(
-                "fieldsim: t = {t:.0} s, x0 = {:.2} m of {} m, |e_l| = {:.1} cm, max |sync| = {:.1} cm",
-                poses[0].x,
-                irr.distance_m,
-                poses[0].y.abs() * 100.0,
-                worst * 100.0
-            );
-        }
-    }
-    summary.wall_s = start.elapsed().as_secs_f64();
-    summary.late_steps = pacer.late_steps;
-    summary.max_lateness_ms = pacer.max_lateness_ms;
-    summary.steps = k;
-    summary.rtk_epochs = towers.iter().map(|t| (t.spec.tower, t.epochs)).collect();
-    summary.bytes_dropped = towers.iter().map(|t| t.endpoint.stats.bytes_dropped).sum();
-    if let Some((ep, bus, _)) = &vfd {
-        summary.modbus_requests = bus.stats.requests;
-        summary.modbus_replies = bus.stats.replies;
-        let c = bus.codec_stats();
-        summary.modbus_crc_errors = c.crc_errors;
-        summary.modbus_noise_bytes = c.noise_bytes;
-        summary.bytes_dropped += ep.stats.bytes_dropped;
+        None
     }
 
-    let poses = plant.poses();
-    let completed = ending == Ending::Completed && finished_at.is_some();
-    let sim_time_s = k as f64 * dt;
-    let stop_reason = match ending {
-        Ending::Completed => None,
-        Ending::TimeLimit => Some(format!("time limit {} s reached", irr.time_limit_s)),
-        Ending::Interrupted => Some("interrupted by a signal".to_string()),
-    };
-    let report = IrrigatorReport {
-        info: IrrigatorRunInfo {
-            variant: crate::scenario::IrrigatorVariant::parse("field.law", &cfg.law)
-                .unwrap_or(crate::scenario::IrrigatorVariant::Paper),
-            speed_mps: irr.speed_mps,
-            distance_m: irr.distance_m,
-            travelled_m: plant.main.x,
-            sim_time_s,
-            armed_at_s: moving_since.unwrap_or(sim_time_s),
-            completed,
-            stop_reason: stop_reason.clone(),
-            stop_time_s: stop_reason.as_ref().map(|_| sim_time_s),
-            stopped_at_x_m: stop_reason.as_ref().map(|_| plant.main.x),
-            final_x_m: poses.iter().map(|p| p.x).collect(),
-            // the drives all at 0 Hz after the course (None: a signal or the time limit
-            // ended the run first)
-            standstill_s: standstill_at,
-            final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-            after_stop_max_sync_m: 0.0,
-            safe_stop: irr.safe_stop,
-        },
-        lateral,
-        heading,
-        sync,
-    };
-    let _ = std::fs::remove_file(&ready_path);
-    drop(towers);
-    drop(vfd);
-    let _ = n_towers;
-    Ok(FieldOutcome {
-        title: format!("{} (field mode, K = {k_scale})", cfg.scenario.name),
-        ending,
-        report,
-        summary,
-        series,
-    })
+    fn progress_line(&self, t: f64, poses: &[TowerPose]) {
+        let worst = poses[1..]
+            .iter()
+            .map(|p| (p.x - poses[0].x).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "fieldsim: t = {t:.0} s, x0 = {:.2} m of {} m, |e_l| = {:.1} cm, max |sync| = {:.1} cm",
+            poses[0].x,
+            self.irr.distance_m,
+            poses[0].y.abs() * 100.0,
+            worst * 100.0
+        );
+    }
+
+    /// The outcome of a run that ended with `ending` at plant time `sim_time_s`; the
+    /// endpoints close with it.
+    fn outcome(mut self, k_scale: f64, ending: Ending, sim_time_s: f64) -> FieldOutcome {
+        let (cfg, irr) = (self.cfg, self.irr);
+        let summary = &mut self.summary;
+        summary.rtk_epochs = self.towers.iter().map(|t| (t.tower, t.epochs)).collect();
+        summary.bytes_dropped = self
+            .towers
+            .iter()
+            .map(|t| t.endpoint.stats.bytes_dropped)
+            .sum();
+        if let Some((ep, bus, _)) = &self.vfd {
+            summary.modbus_requests = bus.stats.requests;
+            summary.modbus_replies = bus.stats.replies;
+            let c = bus.codec_stats();
+            summary.modbus_crc_errors = c.crc_errors;
+            summary.modbus_noise_bytes = c.noise_bytes;
+            summary.bytes_dropped += ep.stats.bytes_dropped;
+        }
+
+        let plant = &self.plant;
+        let poses = plant.poses();
+        let completed = ending == Ending::Completed && self.finished_at.is_some();
+        let stop_reason = match ending {
+            Ending::Completed => None,
+            Ending::TimeLimit => Some(format!("time limit {} s reached", irr.time_limit_s)),
+            Ending::Interrupted => Some("interrupted by a signal".to_string()),
+        };
+        let report = IrrigatorReport {
+            info: IrrigatorRunInfo {
+                variant: crate::scenario::IrrigatorVariant::parse("field.law", &cfg.law)
+                    .unwrap_or(crate::scenario::IrrigatorVariant::Paper),
+                speed_mps: irr.speed_mps,
+                distance_m: irr.distance_m,
+                travelled_m: plant.main.x,
+                sim_time_s,
+                armed_at_s: self.moving_since.unwrap_or(sim_time_s),
+                completed,
+                stop_reason: stop_reason.clone(),
+                stop_time_s: stop_reason.as_ref().map(|_| sim_time_s),
+                stopped_at_x_m: stop_reason.as_ref().map(|_| plant.main.x),
+                final_x_m: poses.iter().map(|p| p.x).collect(),
+                // the drives all at 0 Hz after the course (None: a signal or the time limit
+                // ended the run first)
+                standstill_s: self.standstill_at,
+                final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+                after_stop_max_sync_m: 0.0,
+                safe_stop: irr.safe_stop,
+            },
+            lateral: self.lateral,
+            heading: self.heading,
+            sync: self.sync,
+        };
+        FieldOutcome {
+            title: format!("{} (field mode, K = {k_scale})", cfg.scenario.name),
+            ending,
+            report,
+            summary: self.summary,
+            series: self.series,
+        }
+    }
 }
 
 /// One emulated receiver per configured tower, each behind its endpoint and sensor link.
@@ -455,7 +480,7 @@ fn open_towers(
     irr: &IrrigatorScenario,
     run_dir: &Path,
     seed: u64,
-) -> Result<Vec<Tower>, FieldError> {
+) -> Result<Vec<RtkTower>, FieldError> {
     let mut towers = Vec::new();
     for spec in &cfg.rtk {
         let i = spec.tower;
@@ -484,29 +509,25 @@ fn open_towers(
             .sensor_delay_s
             .unwrap_or((irr.link.sensor_min_s, irr.link.sensor_max_s));
         let link = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK + i as u64));
-        towers.push(Tower {
-            spec: spec.clone(),
+        towers.push(RtkTower::new(
+            i,
             endpoint,
             rx,
             emu,
             link,
-            delay: cfg.sensor_link_delay,
-            last_nofix_t: f64::NEG_INFINITY,
-            epochs: 0,
-        });
+            cfg.sensor_link_delay,
+        ));
     }
 
     Ok(towers)
 }
 
-/// The emulated VFD bus, if the field has one: its endpoint, the drives' slaves, and
-/// the (drive id, slave) pairs.
-#[allow(clippy::type_complexity)]
+/// The emulated VFD bus, if the field has one.
 fn open_vfd(
     cfg: &FieldConfig,
     irr: &IrrigatorScenario,
     run_dir: &Path,
-) -> Result<Option<(Endpoint, VfdSlave, Vec<(usize, u8)>)>, FieldError> {
+) -> Result<Option<VfdBus>, FieldError> {
     Ok(match &cfg.vfd {
         None => None,
         Some(v) => {
@@ -545,26 +566,6 @@ fn open_vfd(
             }
             Some((endpoint, bus, v.drives.clone()))
         }
-    })
-}
-
-/// The receiver's view of a (noisy) tower pose: WGS-84 position, heading of travel in
-/// degrees clockwise from north, velocity along it.
-fn truth_of(enu: &EnuFrame, nav: &NavFrame, f: RtkFix, speed: f64) -> Result<Truth, FieldError> {
-    let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
-    let p = nav.from_nav(f.x, f.y);
-    let lla = enu.lla_from_enu(&Enu::new(p.e, p.n, 0.0)).map_err(geo)?;
-    let h_enu = nav.enu_heading(f.heading).map_err(geo)?;
-    let heading_deg = true_deg_from_enu_heading(h_enu).map_err(geo)?;
-    Ok(Truth {
-        lat_deg: lla.lat_deg(),
-        lon_deg: lla.lon_deg(),
-        height_m: lla.alt,
-        heading_deg,
-        pitch_deg: 0.0,
-        vel_n_mps: speed * h_enu.sin(),
-        vel_e_mps: speed * h_enu.cos(),
-        vel_d_mps: 0.0,
     })
 }
 

@@ -25,6 +25,7 @@
 pub mod config;
 pub mod endpoint;
 pub mod irrigator;
+mod rtk;
 mod signal;
 pub mod sprayer;
 
@@ -363,4 +364,45 @@ pub(crate) fn open_endpoint(
         config::EndpointSpec::Pty(p) => endpoint::Endpoint::pty(what, &resolve(run_dir, p))?,
         config::EndpointSpec::Tcp(a) => endpoint::Endpoint::tcp(what, a)?,
     })
+}
+
+/// Announces a run's endpoints: the clock file first (a bridge started on the ready
+/// file reads it at once), then the ready file with one line per endpoint.
+pub(crate) fn announce<'a>(
+    cfg: &FieldConfig,
+    k_scale: f64,
+    setup: &RunSetup,
+    progress: bool,
+    endpoints: impl IntoIterator<Item = &'a endpoint::Endpoint>,
+) -> Result<FieldClock, FieldError> {
+    use std::fmt::Write as _;
+    let mut ready = String::new();
+    for ep in endpoints {
+        let _ = writeln!(ready, "{}", ep.describe());
+    }
+    let clock = FieldClock::start(cfg, k_scale, &setup.clock_path)?;
+    write_atomic(&setup.ready_path, &ready)?;
+    if progress {
+        eprint!("fieldsim: ready ({}):\n{ready}", setup.ready_path.display());
+    }
+    Ok(clock)
+}
+
+/// Serves one device endpoint: what arrived goes to `on_bytes(input, output)`, its
+/// answer back out; the endpoint's descriptors are added to `fds`.
+pub(crate) fn serve_device(
+    ep: &mut endpoint::Endpoint,
+    input: &mut Vec<u8>,
+    output: &mut Vec<u8>,
+    fds: &mut Vec<std::os::fd::RawFd>,
+    on_bytes: impl FnOnce(&[u8], &mut Vec<u8>),
+) {
+    input.clear();
+    ep.service(input);
+    if !input.is_empty() {
+        output.clear();
+        on_bytes(input, output);
+        ep.send(output);
+    }
+    ep.fds(fds);
 }
