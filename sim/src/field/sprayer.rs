@@ -16,24 +16,26 @@
 //! the yaw rate.
 
 use super::config::FieldConfig;
+use super::endpoint::Endpoint;
+use super::rtk::RtkTower;
 use super::{
-    Ending, FieldClock, FieldError, RunOptions, RunSetup, StepPacer, open_endpoint, outage_end,
-    prepare_run, write_atomic,
+    Ending, FieldClock, FieldError, RunOptions, StepPacer, announce, open_endpoint, prepare_run,
+    serve_device,
 };
-use crate::models::{Link, RtkFix, RtkReceiver, Stream, stream};
+use crate::models::{Link, RtkReceiver, Stream, stream};
 use crate::report::{Stats, paper_sprayer};
-use crate::scenario::{FixKind, Machine};
+use crate::scenario::{Machine, SprayerScenario};
 use crate::sprayer::{SprayerPlant, route};
 use fieldctl_codecs::canopen::WHEELS;
-use fieldctl_codecs::gnss::FixQuality;
 use fieldctl_emulators::fieldbus::{SteerNode, SteerParams, VfdSlave, Wt901Device};
-use fieldctl_emulators::gnss::{EmulatorConfig, MAX_EPOCH_BYTES, RtkEmulator, Truth};
-use rt_core::geodesy::{Enu, NavFrame, true_deg_from_enu_heading, wrap_pi};
+use fieldctl_emulators::gnss::{EmulatorConfig, RtkEmulator};
+use rt_core::geodesy::{EnuFrame, NavFrame, true_deg_from_enu_heading, wrap_pi};
 use rt_core::kinematics::{Pose, WheelCmd};
 use rt_core::metrics::Line;
 use rt_core::route::SegmentKind;
 use serde_json::json;
 use std::fmt::Write as _;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// CANopen wheel index (FL, FR, RL, RR) -> plant wheel index (LF, LR, RR, RF).
@@ -342,15 +344,112 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         });
     };
     let seed = cfg.scenario.seed;
-    let RunSetup {
-        k_scale,
-        run_dir,
-        ready_path,
-        clock_path,
-    } = prepare_run(cfg, opts)?;
-    let geo = |e: rt_core::geodesy::GeoError| FieldError::Geo(e.to_string());
-    let (enu, nav) = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
+    let setup = prepare_run(cfg, opts)?;
+    let k_scale = setup.k_scale;
+    let frames = NavFrame::from_lla(cfg.site_a, cfg.site_b).map_err(geo)?;
 
+    let (segs, lines, start) = route_lines(sc)?;
+    let plant = SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Plant(e.to_string()))?;
+    let run_dir = &setup.run_dir;
+    let rtk = open_rtk(cfg, sc, run_dir, seed)?;
+    let steer = open_steer(cfg, sc, run_dir)?;
+    let imu = open_imu(cfg, run_dir, &frames.1, plant.pose.theta)?;
+
+    let endpoints = [
+        rtk.as_ref().map(|r| &r.endpoint),
+        steer.as_ref().map(|r| &r.0),
+        imu.as_ref().map(|r| &r.0),
+    ];
+    let clock = announce(
+        cfg,
+        k_scale,
+        &setup,
+        opts.progress,
+        endpoints.into_iter().flatten(),
+    )?;
+
+    let dt = cfg.plant_dt_s;
+    let dt_us = (dt * 1e6).round() as u64;
+    let mut imu_rng = Stream::new(seed, stream::IMU);
+    let imu_next = imu_rng.uniform(0.0, sc.imu_period_s);
+    let mut st = SprayerRun {
+        cfg,
+        sc,
+        frames,
+        prev_theta: plant.pose.theta,
+        plant,
+        rtk,
+        steer,
+        imu,
+        last_cmd: [(0u64, f64::NEG_INFINITY); WHEELS],
+        imu_rng,
+        imu_next,
+        yaw_rate: 0.0,
+        stats_every: ((sc.control_period_s / dt).round() as u64).max(1),
+        segments: segs
+            .iter()
+            .map(|s| FieldSegment {
+                kind: s.kind,
+                stats: Stats::default(),
+            })
+            .collect(),
+        seg: 0,
+        follower: SegmentFollower::new(&segs),
+        segs,
+        lines,
+        route_done_at: None,
+        series: Vec::new(),
+    };
+    let mut input = Vec::with_capacity(4096);
+    let mut output = Vec::with_capacity(8192);
+    let mut fds = Vec::new();
+    let mut next_progress = Instant::now() + Duration::from_secs(10);
+
+    let start_wall = clock.start;
+    let mut pacer = StepPacer::new(start_wall, dt, k_scale);
+    let mut k: u64 = 0;
+    let ending = loop {
+        // Serve the wires until this step is due.
+        let served = pacer.serve_until_due(&mut fds, |now_us, fds| {
+            st.serve(now_us, fds, &mut input, &mut output);
+            if let Some(tick) = opts.tick.as_mut() {
+                tick();
+            }
+        });
+        if !served {
+            break Ending::Interrupted;
+        }
+
+        pacer.advance();
+        k += 1;
+        let t = k as f64 * dt;
+        st.command_wheels(k * dt_us, t, &mut output);
+        st.step_plant(dt)?;
+        st.step_imu(t)?;
+        st.step_rtk(&clock, t)?;
+        st.track(k, t, opts.progress);
+        if let Some(tf) = st.route_done_at
+            && (st.plant.still() || t - tf > cfg.end_hold_s)
+        {
+            break Ending::Completed;
+        }
+        if t > sc.time_limit_s {
+            break Ending::TimeLimit;
+        }
+        if opts.progress && Instant::now() >= next_progress {
+            next_progress += Duration::from_secs(10);
+            st.progress_line(t);
+        }
+    };
+    let wall_s = start_wall.elapsed().as_secs_f64();
+    let _ = std::fs::remove_file(&setup.ready_path);
+    Ok(st.outcome(k_scale, ending, k as f64 * dt, wall_s, pacer.late_steps))
+}
+
+/// The scenario's route: its segments, their lines and the start pose on it.
+fn route_lines(
+    sc: &SprayerScenario,
+) -> Result<(Vec<rt_core::route::Segment>, Vec<Line>, Pose), FieldError> {
     let rt = route(sc).map_err(|e| FieldError::Route(e.to_string()))?;
     let segs = rt.segments().to_vec();
     let lines: Vec<Line> = segs
@@ -359,277 +458,260 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
         .collect::<Result<_, _>>()
         .map_err(|e| FieldError::Route(e.to_string()))?;
     let start = Pose::new(segs[0].start.x, segs[0].start.y, rt.body_heading());
-    let mut plant =
-        SprayerPlant::new(sc, seed, start).map_err(|e| FieldError::Plant(e.to_string()))?;
+    Ok((segs, lines, start))
+}
 
-    let open = |what: &str, ep| open_endpoint(&run_dir, what, ep);
-    let mut rtk = match cfg.rtk.first() {
-        None => None,
-        Some(spec) => {
-            let ep = open("rtk0", &spec.endpoint)?;
-            let rx = RtkReceiver::new(
-                cfg.rtk_period_s.unwrap_or(sc.rtk_period_s),
-                sc.position_sigma_m,
-                sc.position_sigma_m * 20.0,
-                sc.heading_sigma_rad,
-                sc.outages.clone(),
-                Stream::new(seed, stream::RTK),
-            );
-            let emu = RtkEmulator::new(EmulatorConfig {
-                outputs: spec.outputs,
-                talker: spec.talker,
-                heading_log: spec.heading_log,
-                attitude_sentence: spec.attitude_sentence,
-                ..EmulatorConfig::default()
-            });
-            let (lo, hi) = cfg
-                .sensor_delay_s
-                .unwrap_or((sc.link.sensor_min_s, sc.link.sensor_max_s));
-            let link: Link<Vec<u8>> = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK));
-            Some((ep, rx, emu, link, f64::NEG_INFINITY))
-        }
-    };
-    let mut steer = match &cfg.steer {
-        None => None,
-        Some(s) => {
-            let ep = open("steer", &s.endpoint)?;
-            let node = SteerNode::new(SteerParams {
-                comm_timeout_us: (s.comm_timeout_s * 1e6) as u64,
-                tpdo_period_us: (s.tpdo_period_s * 1e6) as u64,
-                max_angle_rad: sc.steer_limit_rad as f32,
-                ..SteerParams::default()
-            });
-            Some((ep, node, s.comm_timeout_s))
-        }
-    };
-    let mut imu = match &cfg.imu {
-        None => None,
-        Some(s) => {
-            let ep = open("imu", &s.endpoint)?;
-            let mut bus = VfdSlave::new(Vec::new(), None);
-            // A WT901 reports its attitude from power-up, so a master's first read,
-            // possibly before the plant's first step, gets the true resting heading.
-            let mut dev = Wt901Device::new(s.slave);
-            dev.yaw_deg = wt901_yaw_deg(&nav, plant.pose.theta).map_err(geo)?;
-            bus.add_imu(dev);
-            Some((ep, bus, s.slave))
-        }
-    };
+fn geo(e: rt_core::geodesy::GeoError) -> FieldError {
+    FieldError::Geo(e.to_string())
+}
 
-    let mut ready = String::new();
-    for ep in [
-        rtk.as_ref().map(|r| &r.0),
-        steer.as_ref().map(|r| &r.0),
-        imu.as_ref().map(|r| &r.0),
-    ]
-    .into_iter()
-    .flatten()
-    {
-        let _ = writeln!(ready, "{}", ep.describe());
+/// The receiver, if the field has one (the first `[[rtk]]`).
+fn open_rtk(
+    cfg: &FieldConfig,
+    sc: &SprayerScenario,
+    run_dir: &Path,
+    seed: u64,
+) -> Result<Option<RtkTower>, FieldError> {
+    let Some(spec) = cfg.rtk.first() else {
+        return Ok(None);
+    };
+    let ep = open_endpoint(run_dir, "rtk0", &spec.endpoint)?;
+    let rx = RtkReceiver::new(
+        cfg.rtk_period_s.unwrap_or(sc.rtk_period_s),
+        sc.position_sigma_m,
+        sc.position_sigma_m * 20.0,
+        sc.heading_sigma_rad,
+        sc.outages.clone(),
+        Stream::new(seed, stream::RTK),
+    );
+    let emu = RtkEmulator::new(EmulatorConfig {
+        outputs: spec.outputs,
+        talker: spec.talker,
+        heading_log: spec.heading_log,
+        attitude_sentence: spec.attitude_sentence,
+        ..EmulatorConfig::default()
+    });
+    let (lo, hi) = cfg
+        .sensor_delay_s
+        .unwrap_or((sc.link.sensor_min_s, sc.link.sensor_max_s));
+    let link: Link<Vec<u8>> = Link::new(lo, hi, Stream::new(seed, stream::SENSOR_LINK));
+    Ok(Some(RtkTower::new(
+        0,
+        ep,
+        rx,
+        emu,
+        link,
+        cfg.sensor_link_delay,
+    )))
+}
+
+/// The four wheel nodes behind the slcan adapter, and their comm-loss timeout in s.
+fn open_steer(
+    cfg: &FieldConfig,
+    sc: &SprayerScenario,
+    run_dir: &Path,
+) -> Result<Option<(Endpoint, SteerNode, f64)>, FieldError> {
+    let Some(s) = &cfg.steer else {
+        return Ok(None);
+    };
+    let ep = open_endpoint(run_dir, "steer", &s.endpoint)?;
+    let node = SteerNode::new(SteerParams {
+        comm_timeout_us: (s.comm_timeout_s * 1e6) as u64,
+        tpdo_period_us: (s.tpdo_period_s * 1e6) as u64,
+        max_angle_rad: sc.steer_limit_rad as f32,
+        ..SteerParams::default()
+    });
+    Ok(Some((ep, node, s.comm_timeout_s)))
+}
+
+/// The WT901 on its own bus, and its slave address, resting at heading `theta_rad`.
+fn open_imu(
+    cfg: &FieldConfig,
+    run_dir: &Path,
+    nav: &NavFrame,
+    theta_rad: f64,
+) -> Result<Option<(Endpoint, VfdSlave, u8)>, FieldError> {
+    let Some(s) = &cfg.imu else {
+        return Ok(None);
+    };
+    let ep = open_endpoint(run_dir, "imu", &s.endpoint)?;
+    let mut bus = VfdSlave::new(Vec::new(), None);
+    // A WT901 reports its attitude from power-up, so a master's first read,
+    // possibly before the plant's first step, gets the true resting heading.
+    let mut dev = Wt901Device::new(s.slave);
+    dev.yaw_deg = wt901_yaw_deg(nav, theta_rad).map_err(geo)?;
+    bus.add_imu(dev);
+    Ok(Some((ep, bus, s.slave)))
+}
+
+/// The state of a sprayer field run between plant steps: the plant, its devices and
+/// the per-segment tracking of its true pose.
+struct SprayerRun<'a> {
+    cfg: &'a FieldConfig,
+    sc: &'a SprayerScenario,
+    frames: (EnuFrame, NavFrame),
+    plant: SprayerPlant,
+    rtk: Option<RtkTower>,
+    /// The wheel nodes and their comm-loss timeout, s.
+    steer: Option<(Endpoint, SteerNode, f64)>,
+    /// The WT901's bus and slave address.
+    imu: Option<(Endpoint, VfdSlave, u8)>,
+    /// Per wheel node: its command count and the plant time it last changed, s.
+    last_cmd: [(u64, f64); WHEELS],
+    imu_rng: Stream,
+    /// Plant time of the next IMU sample, s.
+    imu_next: f64,
+    prev_theta: f64,
+    /// Filtered yaw rate, rad/s.
+    yaw_rate: f64,
+    /// Steps between samples (the control period).
+    stats_every: u64,
+    segs: Vec<rt_core::route::Segment>,
+    lines: Vec<Line>,
+    segments: Vec<FieldSegment>,
+    seg: usize,
+    follower: SegmentFollower,
+    route_done_at: Option<f64>,
+    series: Vec<FieldRow>,
+}
+
+impl SprayerRun<'_> {
+    /// Serves the wires once: the wheel nodes and the IMU answer their masters;
+    /// commands to the receiver (none are modelled) are read and dropped.
+    fn serve(
+        &mut self,
+        now_us: u64,
+        fds: &mut Vec<std::os::fd::RawFd>,
+        input: &mut Vec<u8>,
+        output: &mut Vec<u8>,
+    ) {
+        if let Some((ep, node, _)) = &mut self.steer {
+            serve_device(ep, input, output, fds, |i, o| node.on_bytes(i, now_us, o));
+        }
+        if let Some((ep, bus, _)) = &mut self.imu {
+            serve_device(ep, input, output, fds, |i, o| bus.on_bytes(i, now_us, o));
+        }
+        if let Some(r) = &mut self.rtk {
+            input.clear();
+            r.endpoint.service(input);
+            r.endpoint.fds(fds);
+        }
     }
-    // The clock file first: a bridge started on the ready file reads it at once.
-    let clock = FieldClock::start(cfg, k_scale, &clock_path)?;
-    write_atomic(&ready_path, &ready)?;
-    if opts.progress {
-        eprint!("fieldsim: ready ({}):\n{ready}", ready_path.display());
+
+    /// Steps the wheel nodes to machine time `now_us` (plant time `t`, s) and hands
+    /// their commands to the plant's wheels: a node that is not enabled or has had no
+    /// command for its comm-loss timeout brakes and holds its angle.
+    fn command_wheels(&mut self, now_us: u64, t: f64, output: &mut Vec<u8>) {
+        let Some((ep, node, comm_timeout)) = &mut self.steer else {
+            return;
+        };
+        output.clear();
+        node.step(now_us, output);
+        ep.send(output);
+        for (n, &j) in NODE_TO_PLANT.iter().enumerate() {
+            let w = node.wheel(n);
+            let last_cmd = &mut self.last_cmd;
+            if w.commands != last_cmd[n].0 {
+                last_cmd[n] = (w.commands, t);
+            }
+            let fresh = *comm_timeout <= 0.0 || t - last_cmd[n].1 <= *comm_timeout;
+            let pw = &mut self.plant.wheels[j];
+            pw.cmd = if w.enabled() && fresh {
+                WheelCmd {
+                    angle: f64::from(w.target_angle_rad),
+                    speed: f64::from(w.target_speed_mps),
+                }
+            } else {
+                // Brake and hold the last commanded angle.
+                WheelCmd {
+                    angle: pw.cmd.angle,
+                    speed: 0.0,
+                }
+            };
+        }
     }
 
-    let dt = cfg.plant_dt_s;
-    let dt_us = (dt * 1e6).round() as u64;
-    let stats_every = ((sc.control_period_s / dt).round() as u64).max(1);
-    let mut imu_rng = Stream::new(seed, stream::IMU);
-    let mut imu_next = imu_rng.uniform(0.0, sc.imu_period_s);
-    let mut segments: Vec<FieldSegment> = segs
-        .iter()
-        .map(|s| FieldSegment {
-            kind: s.kind,
-            stats: Stats::default(),
-        })
-        .collect();
-    let mut seg = 0usize;
-    let mut follower = SegmentFollower::new(&segs);
-    let mut route_done_at: Option<f64> = None;
-    let mut ending = Ending::Completed;
-    let mut last_cmd = [(0u64, f64::NEG_INFINITY); WHEELS];
-    let mut rtk_epochs = 0u64;
-    let mut input = Vec::with_capacity(4096);
-    let mut output = Vec::with_capacity(8192);
-    let mut fds = Vec::new();
-    let mut epoch_buf = vec![0u8; MAX_EPOCH_BYTES];
-    let mut prev_theta = plant.pose.theta;
-    let mut yaw_rate = 0.0;
-    let mut next_progress = Instant::now() + Duration::from_secs(10);
-    let mut series = Vec::new();
-
-    let start_wall = clock.start;
-    let mut pacer = StepPacer::new(start_wall, dt, k_scale);
-    let mut k: u64 = 0;
-    loop {
-        // Serve the wires until this step is due.
-        let served = pacer.serve_until_due(&mut fds, |now_us, fds| {
-            if let Some((ep, node, _)) = &mut steer {
-                input.clear();
-                ep.service(&mut input);
-                if !input.is_empty() {
-                    output.clear();
-                    node.on_bytes(&input, now_us, &mut output);
-                    ep.send(&output);
-                }
-                ep.fds(fds);
-            }
-            if let Some((ep, bus, _)) = &mut imu {
-                input.clear();
-                ep.service(&mut input);
-                if !input.is_empty() {
-                    output.clear();
-                    bus.on_bytes(&input, now_us, &mut output);
-                    ep.send(&output);
-                }
-                ep.fds(fds);
-            }
-            if let Some(r) = &mut rtk {
-                input.clear();
-                r.0.service(&mut input);
-                r.0.fds(fds);
-            }
-            if let Some(tick) = opts.tick.as_mut() {
-                tick();
-            }
-        });
-        if !served {
-            ending = Ending::Interrupted;
-            break;
-        }
-
-        pacer.advance();
-        k += 1;
-        let t = k as f64 * dt;
-        if let Some((ep, node, comm_timeout)) = &mut steer {
-            output.clear();
-            node.step(k * dt_us, &mut output);
-            ep.send(&output);
-            for (n, &j) in NODE_TO_PLANT.iter().enumerate() {
-                let w = node.wheel(n);
-                if w.commands != last_cmd[n].0 {
-                    last_cmd[n] = (w.commands, t);
-                }
-                let fresh = *comm_timeout <= 0.0 || t - last_cmd[n].1 <= *comm_timeout;
-                let pw = &mut plant.wheels[j];
-                pw.cmd = if w.enabled() && fresh {
-                    WheelCmd {
-                        angle: f64::from(w.target_angle_rad),
-                        speed: f64::from(w.target_speed_mps),
-                    }
-                } else {
-                    // Brake and hold the last commanded angle.
-                    WheelCmd {
-                        angle: pw.cmd.angle,
-                        speed: 0.0,
-                    }
-                };
-            }
-        }
-        plant
+    /// One plant step of `dt` s; the nodes report the wheels' actual angles and speeds.
+    fn step_plant(&mut self, dt: f64) -> Result<(), FieldError> {
+        self.plant
             .step(dt)
             .map_err(|e| FieldError::Plant(e.to_string()))?;
-        let p = plant.pose;
-        yaw_rate = 0.9 * yaw_rate + 0.1 * wrap_pi(p.theta - prev_theta) / dt;
-        prev_theta = p.theta;
-        if let Some((_, node, _)) = &mut steer {
+        let p = self.plant.pose;
+        self.yaw_rate = 0.9 * self.yaw_rate + 0.1 * wrap_pi(p.theta - self.prev_theta) / dt;
+        self.prev_theta = p.theta;
+        if let Some((_, node, _)) = &mut self.steer {
             for (n, &j) in NODE_TO_PLANT.iter().enumerate() {
-                let w = plant.wheels[j];
+                let w = self.plant.wheels[j];
                 node.set_actual(n, w.angle as f32, w.speed as f32);
             }
         }
-        if let Some((_, bus, slave)) = &mut imu
-            && t + 1e-12 >= imu_next
+        Ok(())
+    }
+
+    /// The IMU's attitude registers at plant time `t`, when its sample is due.
+    fn step_imu(&mut self, t: f64) -> Result<(), FieldError> {
+        if let Some((_, bus, slave)) = &mut self.imu
+            && t + 1e-12 >= self.imu_next
         {
-            imu_next += sc.imu_period_s;
+            self.imu_next += self.sc.imu_period_s;
             // An aligned sensor (`ImuSample::yaw_deg`): heading clockwise from north,
             // -180..180 as the WT901 encodes it; z rate positive counter-clockwise.
-            let h = p.theta + sc.heading_sigma_rad * imu_rng.normal();
-            let yaw_deg = wt901_yaw_deg(&nav, h).map_err(geo)?;
+            let h = self.plant.pose.theta + self.sc.heading_sigma_rad * self.imu_rng.normal();
+            let yaw_deg = wt901_yaw_deg(&self.frames.1, h).map_err(geo)?;
             if let Some(d) = bus.imu_mut(*slave) {
                 d.yaw_deg = yaw_deg;
-                d.rate_dps = [0.0, 0.0, yaw_rate.to_degrees()];
+                d.rate_dps = [0.0, 0.0, self.yaw_rate.to_degrees()];
             }
         }
-        if let Some((ep, rx, emu, link, last_nofix)) = &mut rtk {
-            let fix = match rx.poll(t, p.x, p.y, p.theta) {
-                Some(f) => Some(f),
-                None if rx.fix_at(t) == FixKind::None && t - *last_nofix >= rx.period_s - 1e-9 => {
-                    *last_nofix = t;
-                    Some(RtkFix {
-                        t,
-                        x: p.x,
-                        y: p.y,
-                        heading: p.theta,
-                        fix: FixKind::None,
-                    })
-                }
-                None => None,
-            };
-            if let Some(f) = fix {
-                let q = match f.fix {
-                    FixKind::Fixed => FixQuality::RtkFixed,
-                    FixKind::Float => FixQuality::RtkFloat,
-                    FixKind::None => FixQuality::NoFix,
-                };
-                emu.set_quality(q);
-                emu.set_heading_quality(q);
-                let pe = nav.from_nav(f.x, f.y);
-                let lla = enu.lla_from_enu(&Enu::new(pe.e, pe.n, 0.0)).map_err(geo)?;
-                let h_enu = nav.enu_heading(f.heading).map_err(geo)?;
-                // Velocity of the chassis centre from the wheels' mean ground speed.
-                let v = plant.wheels.iter().map(|w| w.speed).sum::<f64>() / 4.0;
-                let truth = Truth {
-                    lat_deg: lla.lat_deg(),
-                    lon_deg: lla.lon_deg(),
-                    height_m: lla.alt,
-                    heading_deg: true_deg_from_enu_heading(h_enu).map_err(geo)?,
-                    pitch_deg: 0.0,
-                    vel_n_mps: v * h_enu.sin(),
-                    vel_e_mps: v * h_enu.cos(),
-                    vel_d_mps: 0.0,
-                };
-                let when = clock.stamp(cfg, 0, f.t);
-                if let Ok(n) = emu.epoch(&truth, when, &mut epoch_buf) {
-                    rtk_epochs += 1;
-                    let held = outage_end(cfg, 0, t);
-                    if cfg.sensor_link_delay || held.is_some() {
-                        link.send_not_before(t, epoch_buf[..n].to_vec(), held.unwrap_or(t));
-                    } else {
-                        ep.send(&epoch_buf[..n]);
-                    }
-                }
-            }
-            while let Some((_, bytes)) = link.recv(t) {
-                ep.send(&bytes);
-            }
-        }
+        Ok(())
+    }
 
-        if route_done_at.is_none() {
-            seg = follower.update(p.x, p.y);
-            if follower.done() {
-                route_done_at = Some(t);
-                if opts.progress {
+    /// The receiver's epoch at plant time `t`, when one is due, and what its sensor
+    /// link delivers.
+    fn step_rtk(&mut self, clock: &FieldClock, t: f64) -> Result<(), FieldError> {
+        let Some(r) = &mut self.rtk else {
+            return Ok(());
+        };
+        let p = self.plant.pose;
+        if let Some(f) = r.poll(t, p.x, p.y, p.theta) {
+            // Velocity of the chassis centre from the wheels' mean ground speed.
+            let v = self.plant.wheels.iter().map(|w| w.speed).sum::<f64>() / 4.0;
+            r.emit(self.cfg, clock, &self.frames, f, v, t)?;
+        }
+        r.flush(t);
+        Ok(())
+    }
+
+    /// Follows the route with the true pose after step `k` (plant time `t`) and
+    /// samples the segment's error and the time series every control period.
+    fn track(&mut self, k: u64, t: f64, progress: bool) {
+        let p = self.plant.pose;
+        if self.route_done_at.is_none() {
+            self.seg = self.follower.update(p.x, p.y);
+            if self.follower.done() {
+                self.route_done_at = Some(t);
+                if progress {
                     eprintln!("fieldsim: route driven at t = {t:.1} s");
                 }
             }
         }
+        let seg = self.seg;
+        let plant = &self.plant;
         let moving = plant.wheels.iter().any(|w| w.speed.abs() > 1e-4);
-        if k.is_multiple_of(stats_every) {
-            let d = lines[seg].signed_offset((p.x, p.y)).unwrap_or(f64::NAN);
-            if moving && route_done_at.is_none() && d.is_finite() {
-                segments[seg].stats.add(d);
+        if k.is_multiple_of(self.stats_every) {
+            let d = self.lines[seg]
+                .signed_offset((p.x, p.y))
+                .unwrap_or(f64::NAN);
+            if moving && self.route_done_at.is_none() && d.is_finite() {
+                self.segments[seg].stats.add(d);
             }
-            series.push(FieldRow {
+            self.series.push(FieldRow {
                 t,
                 x: p.x,
                 y: p.y,
                 theta: p.theta,
                 segment: seg,
-                kind: segs[seg].kind,
+                kind: self.segs[seg].kind,
                 d,
                 steer: plant.wheels.map(|w| w.angle),
                 speed: plant.wheels.map(|w| w.speed),
@@ -637,52 +719,55 @@ pub fn run(cfg: &FieldConfig, opts: &mut RunOptions) -> Result<SprayerOutcome, F
                 cmd_speed: plant.wheels.map(|w| w.cmd.speed),
             });
         }
-        if let Some(tf) = route_done_at
-            && (plant.still() || t - tf > cfg.end_hold_s)
-        {
-            break;
-        }
-        if t > sc.time_limit_s {
-            ending = Ending::TimeLimit;
-            break;
-        }
-        if opts.progress && Instant::now() >= next_progress {
-            next_progress += Duration::from_secs(10);
-            eprintln!(
-                "fieldsim: t = {t:.0} s, segment {} of {}, pose ({:.2}, {:.2}) m",
-                seg + 1,
-                segs.len(),
-                p.x,
-                p.y
-            );
+    }
+
+    fn progress_line(&self, t: f64) {
+        let p = self.plant.pose;
+        eprintln!(
+            "fieldsim: t = {t:.0} s, segment {} of {}, pose ({:.2}, {:.2}) m",
+            self.seg + 1,
+            self.segs.len(),
+            p.x,
+            p.y
+        );
+    }
+
+    /// The outcome of a run that ended with `ending` at plant time `sim_time_s`; the
+    /// endpoints close with it.
+    fn outcome(
+        self,
+        k_scale: f64,
+        ending: Ending,
+        sim_time_s: f64,
+        wall_s: f64,
+        late_steps: u64,
+    ) -> SprayerOutcome {
+        let (cfg, sc) = (self.cfg, self.sc);
+        let (can_commands, can_bad_lines) = self.steer.as_ref().map_or((0, 0), |(_, n, _)| {
+            ((0..WHEELS).map(|i| n.wheel(i).commands).sum(), n.bad_lines)
+        });
+        let imu_requests = self.imu.as_ref().map_or(0, |(_, b, _)| b.stats.requests);
+        SprayerOutcome {
+            title: format!("{} (field mode, K = {k_scale})", cfg.scenario.name),
+            ending,
+            law: cfg.law.clone(),
+            completed: ending == Ending::Completed && self.route_done_at.is_some(),
+            sim_time_s,
+            wall_s,
+            time_scale: k_scale,
+            segments: self.segments,
+            segments_reached: self.seg + 1,
+            rtk_epochs: self.rtk.as_ref().map_or(0, |r| r.epochs),
+            can_commands,
+            can_bad_lines,
+            imu_requests,
+            late_steps,
+            ground: sc.ground,
+            shape: sc.shape,
+            speed_mps: sc.speed_mps,
+            series: self.series,
         }
     }
-    let wall_s = start_wall.elapsed().as_secs_f64();
-    let _ = std::fs::remove_file(&ready_path);
-    let (can_commands, can_bad_lines) = steer.as_ref().map_or((0, 0), |(_, n, _)| {
-        ((0..WHEELS).map(|i| n.wheel(i).commands).sum(), n.bad_lines)
-    });
-    let imu_requests = imu.as_ref().map_or(0, |(_, b, _)| b.stats.requests);
-    Ok(SprayerOutcome {
-        title: format!("{} (field mode, K = {k_scale})", cfg.scenario.name),
-        ending,
-        law: cfg.law.clone(),
-        completed: ending == Ending::Completed && route_done_at.is_some(),
-        sim_time_s: k as f64 * dt,
-        wall_s,
-        time_scale: k_scale,
-        segments,
-        segments_reached: seg + 1,
-        rtk_epochs,
-        can_commands,
-        can_bad_lines,
-        imu_requests,
-        late_steps: pacer.late_steps,
-        ground: sc.ground,
-        shape: sc.shape,
-        speed_mps: sc.speed_mps,
-        series,
-    })
 }
 
 /// WT901 yaw of nav-frame heading `theta_rad`: degrees clockwise from north in
