@@ -210,7 +210,221 @@ pub fn run_with(
     let mut plant = IrrigatorPlant::new(sc, seed);
     let mut law = law::irrigator_law(sc, variant)?;
 
-    let mut rtk: Vec<RtkReceiver> = (0..towers)
+    let (mut rtk, mut up, mut down) = links(sc, seed, towers);
+    let mut latest: Vec<Option<(f64, RtkFix)>> = vec![None; towers];
+
+    let dt = sc.plant_dt_s;
+    let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
+    let ctl_dt = steps_per_tick as f64 * dt;
+    let mut stats = IrrigatorStats::new(n);
+    let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
+    let mut max_retained = 0usize;
+    let mut progress = Progress::new(sinks.progress_every);
+    let mut c = Course::new(n);
+    let mut k: u64 = 0;
+    let mut obs = vec![Obs::default(); towers];
+    let mut ticks = 0u64;
+    let mut hz = vec![0.0; n + 2];
+
+    loop {
+        k += 1;
+        let t = k as f64 * dt;
+        apply_commands(&mut down, &mut plant, t);
+        plant.step(t, dt);
+        let poses = plant.poses();
+        sense(&mut rtk, &mut up, &mut latest, &poses, t);
+
+        if k.is_multiple_of(steps_per_tick) {
+            ticks += 1;
+            observe(&latest, &mut obs, t);
+            c.arm(&obs, sc.stale_after_s, t);
+            let out = c.decide(law.as_mut(), &obs, sc, ctl_dt, t, plant.main.x);
+            hz.copy_from_slice(&out.drive_hz);
+            // A stop decided by the controller is a safe stop: the drives get the
+            // scenario's safe-stop deceleration (the quick stop where the ramp cannot
+            // meet the field limit, `IrrigatorScenario::safe_stop`).
+            let quick = c.stop_reason.is_some() && sc.safe_stop == SafeStop::Quick;
+            down[0].send(t, (hz[0], hz[1], quick));
+            for i in 1..towers {
+                down[i].send(t, (hz[i + 1], 0.0, quick));
+            }
+            // Truth errors (eq 13) from arming until the machine stands still: the
+            // ramp-down after a stop or the end of the course is counted.
+            let e_l = poses[0].y;
+            let e_th = wrap(poses[0].heading);
+            if c.armed && c.standstill_at.is_none() {
+                stats.add(e_l, e_th, &poses);
+                if c.stop_reason.is_some() {
+                    worst_sync(&mut c.after_stop_max, &poses);
+                }
+            }
+            if ticks % 5 == 1 || c.finished {
+                let row = time_row(t, &poses, hz.clone(), &plant);
+                series.record(row, |r, w| write_irrigator_row(w, r));
+                max_retained = max_retained.max(series.retained());
+            }
+            if plant.main.x >= sc.distance_m && !c.finished {
+                c.finished = true;
+            }
+        }
+        progress.tick(t, || {
+            format!("irrigator x0 = {:.1} / {} m", plant.main.x, sc.distance_m)
+        });
+        let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
+            && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
+        if (c.finished || c.stop_reason.is_some()) && all_still {
+            c.standstill_at = Some(t);
+            // the standstill pose is counted too
+            let poses = plant.poses();
+            stats.add(poses[0].y, wrap(poses[0].heading), &poses);
+            if c.stop_reason.is_some() {
+                worst_sync(&mut c.after_stop_max, &poses);
+            }
+            break;
+        }
+        if t > sc.time_limit_s {
+            if c.stop_reason.is_none() && !c.finished {
+                c.stop_reason = Some(format!("time limit {} s reached", sc.time_limit_s));
+                c.stop_time = Some(t);
+            }
+            break;
+        }
+    }
+    let final_t = k as f64 * dt;
+    let poses = plant.poses();
+    let cmd_hz = plant.vfd.iter().map(|v| v.cmd_hz).collect();
+    let row = time_row(final_t, &poses, cmd_hz, &plant);
+    series.record(row, |r, w| write_irrigator_row(w, r));
+    max_retained = max_retained.max(series.retained());
+    let rows_recorded = series.rows();
+    let (series, csv_error) = series.finish();
+    if let Some(e) = csv_error {
+        return Err(LawError::Io(e.to_string()));
+    }
+    let report = stats.finish(c.info(variant, sc, plant.main.x, final_t, &poses));
+    Ok(IrrigatorRun {
+        report,
+        series,
+        rows_recorded,
+        max_rows_retained: max_retained,
+    })
+}
+
+/// How a closed-loop run goes: arming, the end of the course, a stop and why, and the
+/// standstill after it (machine times, s; positions m).
+struct Course {
+    armed: bool,
+    armed_at: f64,
+    finished: bool,
+    stop_reason: Option<String>,
+    stop_time: Option<f64>,
+    stopped_at_x: Option<f64>,
+    standstill_at: Option<f64>,
+    /// Worst true |e_s,i| per sub-tower from the stop decision to standstill.
+    after_stop_max: Vec<f64>,
+}
+
+impl Course {
+    fn new(n_sub: usize) -> Self {
+        Self {
+            armed: false,
+            armed_at: 0.0,
+            finished: false,
+            stop_reason: None,
+            stop_time: None,
+            stopped_at_x: None,
+            standstill_at: None,
+            after_stop_max: vec![0.0f64; n_sub],
+        }
+    }
+
+    /// The operator arms the machine once every tower reports an RTK fixed pose.
+    fn arm(&mut self, obs: &[Obs], stale_after_s: f64, t: f64) {
+        if !self.armed {
+            self.armed = obs
+                .iter()
+                .all(|o| o.present && o.fixed && o.age_s <= stale_after_s);
+            if self.armed {
+                self.armed_at = t;
+            }
+        }
+    }
+
+    /// The drive frequencies at tick time `t` (main tower at `main_x`): the law's
+    /// while the machine moves, else all stopped; a stop the law decides is recorded.
+    fn decide(
+        &mut self,
+        law: &mut dyn law::SimLaw,
+        obs: &[Obs],
+        sc: &IrrigatorScenario,
+        ctl_dt: f64,
+        t: f64,
+        main_x: f64,
+    ) -> law::LawOutput {
+        let n = sc.sub_towers;
+        let moving = self.armed && !self.finished && self.stop_reason.is_none();
+        let out = if !self.armed {
+            law::LawOutput::stopped(n, "waiting for every tower's RTK fix")
+        } else if moving {
+            law.step(obs, sc.speed_mps, ctl_dt)
+        } else {
+            law::LawOutput::stopped(n, "run complete")
+        };
+        match &out.stop {
+            Some(reason) if moving && self.armed => {
+                self.stop_reason = Some(reason.clone());
+                self.stop_time = Some(t);
+                self.stopped_at_x = Some(main_x);
+            }
+            _ => {}
+        }
+        out
+    }
+
+    /// The run's figures for the report, the main tower at `travelled_m` and the
+    /// towers at `poses` when it ended at `final_t`.
+    fn info(
+        self,
+        variant: IrrigatorVariant,
+        sc: &IrrigatorScenario,
+        travelled_m: f64,
+        final_t: f64,
+        poses: &[TowerPose],
+    ) -> IrrigatorRunInfo {
+        IrrigatorRunInfo {
+            variant,
+            speed_mps: sc.speed_mps,
+            distance_m: sc.distance_m,
+            travelled_m,
+            sim_time_s: final_t,
+            armed_at_s: self.armed_at,
+            completed: self.finished && self.stop_reason.is_none(),
+            stop_reason: self.stop_reason,
+            stop_time_s: self.stop_time,
+            stopped_at_x_m: self.stopped_at_x,
+            final_x_m: poses.iter().map(|p| p.x).collect(),
+            standstill_s: self.standstill_at,
+            final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+            after_stop_max_sync_m: self.after_stop_max.iter().copied().fold(0.0, f64::max),
+            safe_stop: sc.safe_stop,
+        }
+    }
+}
+
+/// Per tower: the receiver, the sensor link to the controller and the command link
+/// back ((left, right) Hz for the main tower, (Hz, _) for a sub-tower, and the quick
+/// stop flag).
+#[allow(clippy::type_complexity)]
+fn links(
+    sc: &IrrigatorScenario,
+    seed: u64,
+    towers: usize,
+) -> (
+    Vec<RtkReceiver>,
+    Vec<Link<RtkFix>>,
+    Vec<Link<(f64, f64, bool)>>,
+) {
+    let rtk: Vec<RtkReceiver> = (0..towers)
         .map(|i| {
             RtkReceiver::new(
                 sc.rtk.period_s,
@@ -226,7 +440,7 @@ pub fn run_with(
             )
         })
         .collect();
-    let mut up: Vec<Link<RtkFix>> = (0..towers)
+    let up: Vec<Link<RtkFix>> = (0..towers)
         .map(|i| {
             Link::new(
                 sc.link.sensor_min_s,
@@ -236,7 +450,7 @@ pub fn run_with(
         })
         .collect();
     // Command messages per tower: (left, right) for the main tower, (hz, _) for a sub-tower.
-    let mut down: Vec<Link<(f64, f64, bool)>> = (0..towers)
+    let down: Vec<Link<(f64, f64, bool)>> = (0..towers)
         .map(|i| {
             Link::new(
                 sc.link.command_min_s,
@@ -245,208 +459,82 @@ pub fn run_with(
             )
         })
         .collect();
-    let mut latest: Vec<Option<(f64, RtkFix)>> = vec![None; towers];
+    (rtk, up, down)
+}
 
-    let dt = sc.plant_dt_s;
-    let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
-    let ctl_dt = steps_per_tick as f64 * dt;
-    let mut stats = IrrigatorStats::new(n);
-    let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
-    let mut max_retained = 0usize;
-    let mut progress = Progress::new(sinks.progress_every);
-    let mut stop_reason: Option<String> = None;
-    let mut stop_time: Option<f64> = None;
-    let mut stopped_at_x: Option<f64> = None;
-    let mut finished = false;
-    let mut k: u64 = 0;
-    let mut obs = vec![Obs::default(); towers];
-    let mut ticks = 0u64;
-    let mut hz = vec![0.0; n + 2];
-    let mut armed = false;
-    let mut armed_at = 0.0;
-    let mut standstill_at: Option<f64> = None;
-    // Worst true |e_s,i| per sub-tower from the stop decision to standstill.
-    let mut after_stop_max = vec![0.0f64; n];
-
-    loop {
-        k += 1;
-        let t = k as f64 * dt;
-        // Commands that arrived.
-        for (i, link) in down.iter_mut().enumerate() {
-            while let Some((_, (a, b, quick))) = link.recv(t) {
-                if i == 0 {
-                    plant.vfd[0].cmd_hz = a;
-                    plant.vfd[1].cmd_hz = b;
-                    plant.vfd[0].quick = quick;
-                    plant.vfd[1].quick = quick;
-                } else {
-                    plant.vfd[i + 1].cmd_hz = a;
-                    plant.vfd[i + 1].quick = quick;
-                }
-            }
-        }
-        plant.step(t, dt);
-        let poses = plant.poses();
-        for i in 0..towers {
-            let p = poses[i];
-            if let Some(fix) = rtk[i].poll(t, p.x, p.y, p.heading) {
-                up[i].send(fix.t, fix);
-            }
-            while let Some((arr, fix)) = up[i].recv(t) {
-                latest[i] = Some((arr, fix));
-            }
-        }
-
-        if k.is_multiple_of(steps_per_tick) {
-            ticks += 1;
-            for i in 0..towers {
-                obs[i] = match latest[i] {
-                    Some((_, f)) => Obs {
-                        x: f.x,
-                        y: f.y,
-                        heading: f.heading,
-                        age_s: t - f.t,
-                        fixed: f.fix == FixKind::Fixed,
-                        present: true,
-                    },
-                    None => Obs::default(),
-                };
-            }
-            // The operator arms the machine once every tower reports an RTK fixed pose.
-            if !armed {
-                armed = obs
-                    .iter()
-                    .all(|o| o.present && o.fixed && o.age_s <= sc.stale_after_s);
-                if armed {
-                    armed_at = t;
-                }
-            }
-            let moving = armed && !finished && stop_reason.is_none();
-            let out = if !armed {
-                law::LawOutput::stopped(n, "waiting for every tower's RTK fix")
-            } else if moving {
-                law.step(&obs, sc.speed_mps, ctl_dt)
+/// Commands that arrived by `t` go to the drives.
+fn apply_commands(down: &mut [Link<(f64, f64, bool)>], plant: &mut IrrigatorPlant, t: f64) {
+    for (i, link) in down.iter_mut().enumerate() {
+        while let Some((_, (a, b, quick))) = link.recv(t) {
+            if i == 0 {
+                plant.vfd[0].cmd_hz = a;
+                plant.vfd[1].cmd_hz = b;
+                plant.vfd[0].quick = quick;
+                plant.vfd[1].quick = quick;
             } else {
-                law::LawOutput::stopped(n, "run complete")
-            };
-            match &out.stop {
-                Some(reason) if moving && armed => {
-                    stop_reason = Some(reason.clone());
-                    stop_time = Some(t);
-                    stopped_at_x = Some(plant.main.x);
-                }
-                _ => {}
+                plant.vfd[i + 1].cmd_hz = a;
+                plant.vfd[i + 1].quick = quick;
             }
-            hz.copy_from_slice(&out.drive_hz);
-            // A stop decided by the controller is a safe stop: the drives get the
-            // scenario's safe-stop deceleration (the quick stop where the ramp cannot
-            // meet the field limit, `IrrigatorScenario::safe_stop`).
-            let quick = stop_reason.is_some() && sc.safe_stop == SafeStop::Quick;
-            down[0].send(t, (hz[0], hz[1], quick));
-            for i in 1..towers {
-                down[i].send(t, (hz[i + 1], 0.0, quick));
-            }
-            // Truth errors (eq 13) from arming until the machine stands still: the
-            // ramp-down after a stop or the end of the course is counted.
-            let e_l = poses[0].y;
-            let e_th = wrap(poses[0].heading);
-            if armed && standstill_at.is_none() {
-                stats.add(e_l, e_th, &poses);
-                if stop_reason.is_some() {
-                    for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
-                        *m = f64::max(*m, (p.x - poses[0].x).abs());
-                    }
-                }
-            }
-            if ticks % 5 == 1 || finished {
-                series.record(
-                    TimeRow {
-                        t,
-                        x: poses.iter().map(|p| p.x).collect(),
-                        y: poses.iter().map(|p| p.y).collect(),
-                        e_l,
-                        e_theta: e_th,
-                        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-                        cmd_hz: hz.clone(),
-                        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-                    },
-                    |r, w| write_irrigator_row(w, r),
-                );
-                max_retained = max_retained.max(series.retained());
-            }
-            if plant.main.x >= sc.distance_m && !finished {
-                finished = true;
-            }
-        }
-        progress.tick(t, || {
-            format!("irrigator x0 = {:.1} / {} m", plant.main.x, sc.distance_m)
-        });
-        let all_still = plant.wheel_speed.iter().all(|v| v.abs() < 1e-9)
-            && plant.vfd.iter().all(|v| v.out_hz == 0.0 && v.cmd_hz == 0.0);
-        if (finished || stop_reason.is_some()) && all_still {
-            standstill_at = Some(t);
-            // the standstill pose is counted too
-            let poses = plant.poses();
-            stats.add(poses[0].y, wrap(poses[0].heading), &poses);
-            if stop_reason.is_some() {
-                for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
-                    *m = f64::max(*m, (p.x - poses[0].x).abs());
-                }
-            }
-            break;
-        }
-        if t > sc.time_limit_s {
-            if stop_reason.is_none() && !finished {
-                stop_reason = Some(format!("time limit {} s reached", sc.time_limit_s));
-                stop_time = Some(t);
-            }
-            break;
         }
     }
-    let final_t = k as f64 * dt;
-    let poses = plant.poses();
-    series.record(
-        TimeRow {
-            t: final_t,
-            x: poses.iter().map(|p| p.x).collect(),
-            y: poses.iter().map(|p| p.y).collect(),
-            e_l: poses[0].y,
-            e_theta: wrap(poses[0].heading),
-            e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-            cmd_hz: plant.vfd.iter().map(|v| v.cmd_hz).collect(),
-            out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
-        },
-        |r, w| write_irrigator_row(w, r),
-    );
-    max_retained = max_retained.max(series.retained());
-    let rows_recorded = series.rows();
-    let (series, csv_error) = series.finish();
-    if let Some(e) = csv_error {
-        return Err(LawError::Io(e.to_string()));
+}
+
+/// Each tower's receiver reports its pose when due; the latest fix that arrived over
+/// the sensor link (and its arrival time) is kept.
+fn sense(
+    rtk: &mut [RtkReceiver],
+    up: &mut [Link<RtkFix>],
+    latest: &mut [Option<(f64, RtkFix)>],
+    poses: &[TowerPose],
+    t: f64,
+) {
+    for i in 0..rtk.len() {
+        let p = poses[i];
+        if let Some(fix) = rtk[i].poll(t, p.x, p.y, p.heading) {
+            up[i].send(fix.t, fix);
+        }
+        while let Some((arr, fix)) = up[i].recv(t) {
+            latest[i] = Some((arr, fix));
+        }
     }
-    let report = stats.finish(IrrigatorRunInfo {
-        variant,
-        speed_mps: sc.speed_mps,
-        distance_m: sc.distance_m,
-        travelled_m: plant.main.x,
-        sim_time_s: final_t,
-        armed_at_s: armed_at,
-        completed: finished && stop_reason.is_none(),
-        stop_reason,
-        stop_time_s: stop_time,
-        stopped_at_x_m: stopped_at_x,
-        final_x_m: poses.iter().map(|p| p.x).collect(),
-        standstill_s: standstill_at,
-        final_sync_m: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
-        after_stop_max_sync_m: after_stop_max.iter().copied().fold(0.0, f64::max),
-        safe_stop: sc.safe_stop,
-    });
-    Ok(IrrigatorRun {
-        report,
-        series,
-        rows_recorded,
-        max_rows_retained: max_retained,
-    })
+}
+
+/// The controller's observations at tick time `t`: the latest fix per tower, aged.
+fn observe(latest: &[Option<(f64, RtkFix)>], obs: &mut [Obs], t: f64) {
+    for (o, l) in obs.iter_mut().zip(latest) {
+        *o = match *l {
+            Some((_, f)) => Obs {
+                x: f.x,
+                y: f.y,
+                heading: f.heading,
+                age_s: t - f.t,
+                fixed: f.fix == FixKind::Fixed,
+                present: true,
+            },
+            None => Obs::default(),
+        };
+    }
+}
+
+/// Worst true |e_s,i| per sub-tower so far, with the poses now.
+fn worst_sync(after_stop_max: &mut [f64], poses: &[TowerPose]) {
+    for (m, p) in after_stop_max.iter_mut().zip(&poses[1..]) {
+        *m = f64::max(*m, (p.x - poses[0].x).abs());
+    }
+}
+
+/// The time-series row of the true poses at `t` with the commanded frequencies.
+fn time_row(t: f64, poses: &[TowerPose], cmd_hz: Vec<f64>, plant: &IrrigatorPlant) -> TimeRow {
+    TimeRow {
+        t,
+        x: poses.iter().map(|p| p.x).collect(),
+        y: poses.iter().map(|p| p.y).collect(),
+        e_l: poses[0].y,
+        e_theta: wrap(poses[0].heading),
+        e_s: poses[1..].iter().map(|p| p.x - poses[0].x).collect(),
+        cmd_hz,
+        out_hz: plant.vfd.iter().map(|v| v.out_hz).collect(),
+    }
 }
 
 fn wrap(a: f64) -> f64 {
