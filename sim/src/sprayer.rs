@@ -252,6 +252,34 @@ pub struct SprayerRow {
     pub speed: [f64; 4],
 }
 
+impl SprayerRow {
+    /// The row at `t` of the plant's true state, on `segment` (index, kind) in job
+    /// `state`.
+    fn of(
+        t: f64,
+        plant: &SprayerPlant,
+        segment: (usize, SegmentKind),
+        state: JobState,
+        pump: bool,
+        d: f64,
+    ) -> Self {
+        let p = plant.pose;
+        Self {
+            t,
+            x: p.x,
+            y: p.y,
+            theta: p.theta,
+            segment: segment.0,
+            kind: segment.1,
+            state,
+            pump,
+            d,
+            steer: plant.wheels.map(|w| w.angle),
+            speed: plant.wheels.map(|w| w.speed),
+        }
+    }
+}
+
 /// Result of one law's run.
 #[derive(Debug, Clone)]
 pub struct SprayerRun {
@@ -347,53 +375,19 @@ pub fn run_with(
         .map_err(|e| SprayerError::Config(e.to_string()))?;
     let mut plant = SprayerPlant::new(sc, seed, start)?;
 
-    let mut rtk = RtkReceiver::new(
-        sc.rtk_period_s,
-        sc.position_sigma_m,
-        sc.position_sigma_m * 20.0,
-        0.0,
-        sc.outages.clone(),
-        Stream::new(seed, stream::RTK),
-    );
-    let mut imu_rng = Stream::new(seed, stream::IMU);
-    let mut imu_next = imu_rng.uniform(0.0, sc.imu_period_s);
-    let mut up_rtk: Link<RtkFix> = Link::new(
-        sc.link.sensor_min_s,
-        sc.link.sensor_max_s,
-        Stream::new(seed, stream::SENSOR_LINK),
-    );
-    let mut up_imu: Link<(f64, f64)> = Link::new(
-        sc.link.sensor_min_s,
-        sc.link.sensor_max_s,
-        Stream::new(seed, stream::SENSOR_LINK + 1),
-    );
+    let mut sensors = Sensors::new(sc, seed);
     let mut down: Link<[WheelCmd; 4]> = Link::new(
         sc.link.command_min_s,
         sc.link.command_max_s,
         Stream::new(seed, stream::COMMAND_LINK),
     );
-    let mut latest_fix: Option<RtkFix> = None;
-    let mut latest_heading: Option<f64> = None;
 
     let dt = sc.plant_dt_s;
     let steps_per_tick = (sc.control_period_s / dt).round().max(1.0) as u64;
     let ctl_dt = steps_per_tick as f64 * dt;
-    let mut segments: Vec<SegmentStats> = segs
-        .iter()
-        .enumerate()
-        .map(|(index, s)| SegmentStats {
-            index,
-            kind: s.kind,
-            stats: Stats::default(),
-            pump_on_ticks: 0,
-            ticks: 0,
-        })
-        .collect();
+    let mut tally = Tally::new(&segs);
     let mut series = Recorder::new(sinks.csv, sinks.plot_rows);
     let mut progress = Progress::new(sinks.progress_every);
-    let mut pump_on_in_line_change = 0;
-    let mut waiting_ticks = 0;
-    let mut mid_segment_wait_ticks = 0;
     let mut ran = false;
     let mut stop_reason = None;
     let mut stop_time = None;
@@ -410,40 +404,11 @@ pub fn run_with(
         }
         plant.step(dt)?;
         let p = plant.pose;
-        // The receiver measures its antenna, at the lever arm from the centre.
-        let (sa, ca) = p.theta.sin_cos();
-        let [lx, ly] = sc.antenna_offset_m;
-        let (ax, ay) = (p.x + ca * lx - sa * ly, p.y + sa * lx + ca * ly);
-        if let Some(fix) = rtk.poll(t, ax, ay, p.theta) {
-            up_rtk.send(fix.t, fix);
-        }
-        if t + 1e-12 >= imu_next {
-            let epoch = imu_next;
-            imu_next += sc.imu_period_s;
-            let h = wrap(p.theta + sc.heading_sigma_rad * imu_rng.normal());
-            up_imu.send(epoch, (epoch, h));
-        }
-        while let Some((_, f)) = up_rtk.recv(t) {
-            latest_fix = Some(f);
-        }
-        while let Some((_, (_, h))) = up_imu.recv(t) {
-            latest_heading = Some(h);
-        }
+        sensors.sense(sc, t, p);
 
         if k.is_multiple_of(steps_per_tick) {
             ticks += 1;
-            let (pose, valid, age) = match (latest_fix, latest_heading) {
-                (Some(f), Some(h)) => (Pose::new(f.x, f.y, h), f.fix == FixKind::Fixed, t - f.t),
-                _ => (Pose::new(0.0, 0.0, 0.0), false, 0.0),
-            };
-            let input = SprayerInput {
-                pose,
-                valid,
-                age,
-                run: true,
-                fault: None,
-                steer_angles: Some(plant.wheels.map(|w| w.angle)),
-            };
+            let input = sensors.input(t, plant.wheels.map(|w| w.angle));
             let out = ctl.step(&input, ctl_dt);
             state = out.job.state;
             down.send(t, out.wheels);
@@ -451,46 +416,16 @@ pub fn run_with(
             if running {
                 ran = true;
             }
-            if out.waiting_for_steering {
-                waiting_ticks += 1;
-                if !out.corner_turn {
-                    mid_segment_wait_ticks += 1;
-                }
-            }
             let seg = ctl.segment_index();
             let d = lines[seg].signed_offset((p.x, p.y)).unwrap_or(f64::NAN);
-            if running {
-                let s = &mut segments[seg];
-                s.stats.add(d);
-                s.ticks += 1;
-                if out.pump {
-                    s.pump_on_ticks += 1;
-                    if matches!(s.kind, SegmentKind::Translate | SegmentKind::Diagonal) {
-                        pump_on_in_line_change += 1;
-                    }
-                }
-            }
+            tally.add(&out, seg, d, running);
             if state == JobState::Stop && stop_time.is_none() && ran {
                 stop_time = Some(t);
                 stop_reason = ctl.cause().map(|c| format!("{c:?}"));
             }
             if ticks % 2 == 1 || state == JobState::Stop {
-                series.record(
-                    SprayerRow {
-                        t,
-                        x: p.x,
-                        y: p.y,
-                        theta: p.theta,
-                        segment: seg,
-                        kind: segs[seg].kind,
-                        state,
-                        pump: out.pump,
-                        d,
-                        steer: plant.wheels.map(|w| w.angle),
-                        speed: plant.wheels.map(|w| w.speed),
-                    },
-                    |r, w| write_sprayer_row(w, law, r),
-                );
+                let row = SprayerRow::of(t, &plant, (seg, segs[seg].kind), state, out.pump, d);
+                series.record(row, |r, w| write_sprayer_row(w, law, r));
             }
         }
         progress.tick(t, || {
@@ -525,15 +460,156 @@ pub fn run_with(
         stop_reason,
         stop_time_s: stop_time,
         sim_time_s: k as f64 * dt,
-        segments,
+        segments: tally.segments,
         series,
         rows_recorded,
-        pump_on_in_line_change,
-        waiting_ticks,
-        mid_segment_wait_ticks,
+        pump_on_in_line_change: tally.pump_on_in_line_change,
+        waiting_ticks: tally.waiting_ticks,
+        mid_segment_wait_ticks: tally.mid_segment_wait_ticks,
         route: segs
             .iter()
             .map(|s| ((s.start.x, s.start.y), (s.end.x, s.end.y)))
             .collect(),
     })
+}
+
+/// The controller's sensors: the RTK receiver at the antenna and the IMU heading,
+/// each over its sensor link, and the latest of each that arrived.
+struct Sensors {
+    rtk: RtkReceiver,
+    imu_rng: Stream,
+    /// Time of the next IMU sample, s.
+    imu_next: f64,
+    up_rtk: Link<RtkFix>,
+    /// (sample time s, heading rad).
+    up_imu: Link<(f64, f64)>,
+    latest_fix: Option<RtkFix>,
+    latest_heading: Option<f64>,
+}
+
+impl Sensors {
+    fn new(sc: &SprayerScenario, seed: u64) -> Self {
+        let rtk = RtkReceiver::new(
+            sc.rtk_period_s,
+            sc.position_sigma_m,
+            sc.position_sigma_m * 20.0,
+            0.0,
+            sc.outages.clone(),
+            Stream::new(seed, stream::RTK),
+        );
+        let mut imu_rng = Stream::new(seed, stream::IMU);
+        let imu_next = imu_rng.uniform(0.0, sc.imu_period_s);
+        let up_rtk: Link<RtkFix> = Link::new(
+            sc.link.sensor_min_s,
+            sc.link.sensor_max_s,
+            Stream::new(seed, stream::SENSOR_LINK),
+        );
+        let up_imu: Link<(f64, f64)> = Link::new(
+            sc.link.sensor_min_s,
+            sc.link.sensor_max_s,
+            Stream::new(seed, stream::SENSOR_LINK + 1),
+        );
+        Self {
+            rtk,
+            imu_rng,
+            imu_next,
+            up_rtk,
+            up_imu,
+            latest_fix: None,
+            latest_heading: None,
+        }
+    }
+
+    /// The sensors at time `t` of the true chassis pose `p`: what is due is sent, what
+    /// arrived is kept.
+    fn sense(&mut self, sc: &SprayerScenario, t: f64, p: Pose) {
+        // The receiver measures its antenna, at the lever arm from the centre.
+        let (sa, ca) = p.theta.sin_cos();
+        let [lx, ly] = sc.antenna_offset_m;
+        let (ax, ay) = (p.x + ca * lx - sa * ly, p.y + sa * lx + ca * ly);
+        if let Some(fix) = self.rtk.poll(t, ax, ay, p.theta) {
+            self.up_rtk.send(fix.t, fix);
+        }
+        if t + 1e-12 >= self.imu_next {
+            let epoch = self.imu_next;
+            self.imu_next += sc.imu_period_s;
+            let h = wrap(p.theta + sc.heading_sigma_rad * self.imu_rng.normal());
+            self.up_imu.send(epoch, (epoch, h));
+        }
+        while let Some((_, f)) = self.up_rtk.recv(t) {
+            self.latest_fix = Some(f);
+        }
+        while let Some((_, (_, h))) = self.up_imu.recv(t) {
+            self.latest_heading = Some(h);
+        }
+    }
+
+    /// The controller's input at tick time `t`: the latest fix with the latest IMU
+    /// heading (invalid until both arrived), and the wheels' steering angles.
+    fn input(&self, t: f64, steer_angles: [f64; 4]) -> SprayerInput {
+        let (pose, valid, age) = match (self.latest_fix, self.latest_heading) {
+            (Some(f), Some(h)) => (Pose::new(f.x, f.y, h), f.fix == FixKind::Fixed, t - f.t),
+            _ => (Pose::new(0.0, 0.0, 0.0), false, 0.0),
+        };
+        SprayerInput {
+            pose,
+            valid,
+            age,
+            run: true,
+            fault: None,
+            steer_angles: Some(steer_angles),
+        }
+    }
+}
+
+/// What a run counts per control tick: per-segment errors and pump ticks, pump ticks
+/// in line changes, and ticks the wheels were held for steering.
+struct Tally {
+    segments: Vec<SegmentStats>,
+    pump_on_in_line_change: u64,
+    waiting_ticks: u64,
+    mid_segment_wait_ticks: u64,
+}
+
+impl Tally {
+    fn new(segs: &[rt_core::route::Segment]) -> Self {
+        Self {
+            segments: segs
+                .iter()
+                .enumerate()
+                .map(|(index, s)| SegmentStats {
+                    index,
+                    kind: s.kind,
+                    stats: Stats::default(),
+                    pump_on_ticks: 0,
+                    ticks: 0,
+                })
+                .collect(),
+            pump_on_in_line_change: 0,
+            waiting_ticks: 0,
+            mid_segment_wait_ticks: 0,
+        }
+    }
+
+    /// One tick's output `out` on segment `seg`, the true pose `d` m off its line; the
+    /// errors count while the job runs.
+    fn add(&mut self, out: &rt_core::machine::SprayerOutput, seg: usize, d: f64, running: bool) {
+        if out.waiting_for_steering {
+            self.waiting_ticks += 1;
+            if !out.corner_turn {
+                self.mid_segment_wait_ticks += 1;
+            }
+        }
+        if running {
+            let s = &mut self.segments[seg];
+            s.stats.add(d);
+            s.ticks += 1;
+            if out.pump {
+                s.pump_on_ticks += 1;
+                if matches!(s.kind, SegmentKind::Translate | SegmentKind::Diagonal) {
+                    self.pump_on_in_line_change += 1;
+                }
+            }
+        }
+    }
 }
