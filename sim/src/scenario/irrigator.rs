@@ -276,7 +276,89 @@ pub struct RtkModel {
 
 impl RawIrrigator {
     pub(super) fn validate(self) -> Result<IrrigatorScenario, ScenarioError> {
-        let run = &self.run;
+        // Section by section, in this order: the first bad key is the one reported.
+        let IrrRun {
+            distance_m,
+            speed_mpm,
+            plant_dt_s,
+            control_period_s,
+            time_limit_s,
+        } = self.run.validate()?;
+        let IrrGeometry {
+            sub_towers,
+            spacing_m,
+            track_width_m,
+            antenna_baseline_m,
+        } = self.geometry.validate()?;
+        let c = &self.controller;
+        let IrrGains {
+            variant,
+            k_l,
+            k_theta,
+            k_p,
+            k_i,
+            stale_after_s,
+            max_sync_m,
+        } = c.gains()?;
+        let (drive, drive_maps) = self.drive.validate(sub_towers)?;
+        let IrrDisturbance {
+            slip,
+            main_imbalance,
+            initial_offset_m,
+            patches,
+            stuck,
+        } = self.disturbance.validate(sub_towers)?;
+        let (rtk, outages) = self.sensor.validate(sub_towers, antenna_baseline_m)?;
+        let link = self.link.validate("irrigator.link")?;
+        let (field_limit_m, stop_margin_m, safe_stop) =
+            c.stop_limits(speed_mpm, drive, control_period_s, rtk.period_s, &link)?;
+
+        Ok(IrrigatorScenario {
+            distance_m,
+            speed_mps: speed_mpm / 60.0,
+            plant_dt_s,
+            control_period_s,
+            time_limit_s,
+            sub_towers,
+            spacing_m,
+            track_width_m,
+            antenna_baseline_m,
+            variant,
+            k_l,
+            k_theta,
+            k_p,
+            k_i,
+            stale_after_s,
+            max_sync_m,
+            field_limit_m,
+            stop_margin_m,
+            safe_stop,
+            drive,
+            drive_maps,
+            slip,
+            main_imbalance,
+            initial_offset_m,
+            patches,
+            stuck,
+            rtk,
+            outages,
+            link,
+        })
+    }
+}
+
+/// `[irrigator.run]`: the speed in m/min as written, periods in s.
+struct IrrRun {
+    distance_m: f64,
+    speed_mpm: f64,
+    plant_dt_s: f64,
+    control_period_s: f64,
+    time_limit_s: f64,
+}
+
+impl RawIrrRun {
+    fn validate(&self) -> Result<IrrRun, ScenarioError> {
+        let run = self;
         let distance_m = range("irrigator.run.distance_m", run.distance_m, 0.1, 10_000.0)?;
         let speed_mpm = range(
             "irrigator.run.speed_m_per_min",
@@ -304,7 +386,27 @@ impl RawIrrigator {
             None => 2.0 * nominal_time + 120.0,
         };
 
-        let g = &self.geometry;
+        Ok(IrrRun {
+            distance_m,
+            speed_mpm,
+            plant_dt_s,
+            control_period_s,
+            time_limit_s,
+        })
+    }
+}
+
+/// `[irrigator.geometry]`, m.
+struct IrrGeometry {
+    sub_towers: usize,
+    spacing_m: f64,
+    track_width_m: f64,
+    antenna_baseline_m: f64,
+}
+
+impl RawIrrGeometry {
+    fn validate(&self) -> Result<IrrGeometry, ScenarioError> {
+        let g = self;
         let sub_towers = range_u("irrigator.geometry.sub_towers", g.sub_towers, 1, 64)? as usize;
         let spacing_m = range("irrigator.geometry.spacing_m", g.spacing_m, 5.0, 200.0)?;
         let track_width_m = range(
@@ -320,7 +422,30 @@ impl RawIrrigator {
             10.0,
         )?;
 
-        let c = &self.controller;
+        Ok(IrrGeometry {
+            sub_towers,
+            spacing_m,
+            track_width_m,
+            antenna_baseline_m,
+        })
+    }
+}
+
+/// The control law's keys of `[irrigator.controller]` (the stop limits are checked
+/// after the sensor and link sections, see [`RawIrrController::stop_limits`]).
+struct IrrGains {
+    variant: IrrigatorVariant,
+    k_l: f64,
+    k_theta: f64,
+    k_p: f64,
+    k_i: f64,
+    stale_after_s: f64,
+    max_sync_m: f64,
+}
+
+impl RawIrrController {
+    fn gains(&self) -> Result<IrrGains, ScenarioError> {
+        let c = self;
         let variant = IrrigatorVariant::parse("irrigator.controller.variant", &c.variant)?;
         let k_l = range("irrigator.controller.k_l", c.k_l, 0.0, 100.0)?;
         let k_theta = range("irrigator.controller.k_theta", c.k_theta, 0.0, 100.0)?;
@@ -334,7 +459,61 @@ impl RawIrrigator {
         )?;
 
         let max_sync_m = range("irrigator.controller.max_sync_m", c.max_sync_m, 0.01, 2.0)?;
-        let d = &self.drive;
+        Ok(IrrGains {
+            variant,
+            k_l,
+            k_theta,
+            k_p,
+            k_i,
+            stale_after_s,
+            max_sync_m,
+        })
+    }
+
+    /// The field limit and stop margin (m), and the safe stop that meets them.
+    fn stop_limits(
+        &self,
+        speed_mpm: f64,
+        drive: DriveRamp,
+        control_period_s: f64,
+        rtk_period_s: f64,
+        link: &LinkModel,
+    ) -> Result<(f64, f64, SafeStop), ScenarioError> {
+        let c = self;
+        let field_limit_m = range(
+            "irrigator.controller.field_limit_m",
+            c.field_limit_m.unwrap_or(0.30),
+            0.05,
+            2.0,
+        )?;
+        let stop_margin_m = range(
+            "irrigator.controller.stop_margin_m",
+            c.stop_margin_m.unwrap_or(0.08),
+            0.0,
+            field_limit_m * 0.9,
+        )?;
+        let stop = StopCheck {
+            speed_mps: speed_mpm / 60.0,
+            drive,
+            field_limit_m,
+            stop_margin_m,
+            control_period_s,
+            rtk_period_s,
+            sensor_max_s: link.sensor_max_s,
+            command_max_s: link.command_max_s,
+        };
+        let safe_stop = stop.choose()?;
+        Ok((field_limit_m, stop_margin_m, safe_stop))
+    }
+}
+
+impl RawDrive {
+    /// The drives' ramp and each drive's map (drive id order).
+    fn validate(
+        &self,
+        sub_towers: usize,
+    ) -> Result<(DriveRamp, Vec<rt_core::drive::DriveParams>), ScenarioError> {
+        let d = self;
         let drive = DriveRamp {
             accel_s: range("irrigator.drive.accel_time_s", d.accel_time_s, 0.0, 600.0)?,
             decel_s: range("irrigator.drive.decel_time_s", d.decel_time_s, 0.0, 600.0)?,
@@ -367,8 +546,22 @@ impl RawIrrigator {
             )?;
             drive_maps[id] = drive_max(&format!("{key}.max_hz"), l.max_hz)?;
         }
+        Ok((drive, drive_maps))
+    }
+}
 
-        let dist = &self.disturbance;
+/// `[irrigator.disturbance]`.
+struct IrrDisturbance {
+    slip: SlipWalk,
+    main_imbalance: f64,
+    initial_offset_m: Vec<f64>,
+    patches: Vec<Patch>,
+    stuck: Vec<Stuck>,
+}
+
+impl RawIrrDisturbance {
+    fn validate(&self, sub_towers: usize) -> Result<IrrDisturbance, ScenarioError> {
+        let dist = self;
         let slip = slip(
             "irrigator.disturbance",
             dist.slip_walk_sigma,
@@ -427,8 +620,25 @@ impl RawIrrigator {
                 at_s: range(&format!("{key}.at_s"), s.at_s, 0.0, 1.0e6)?,
             });
         }
+        Ok(IrrDisturbance {
+            slip,
+            main_imbalance,
+            initial_offset_m,
+            patches,
+            stuck,
+        })
+    }
+}
 
-        let s = &self.sensor;
+impl RawRtk {
+    /// The receiver model (heading sigma over the antenna baseline, m) and the
+    /// scripted outages.
+    fn validate(
+        &self,
+        sub_towers: usize,
+        antenna_baseline_m: f64,
+    ) -> Result<(RtkModel, Vec<Outage>), ScenarioError> {
+        let s = self;
         let rtk_rate = range("irrigator.sensor.rate_hz", s.rate_hz, 0.1, 100.0)?;
         let heading_per_m = range(
             "irrigator.sensor.heading_sigma_deg_per_m",
@@ -466,62 +676,7 @@ impl RawIrrigator {
                 fix: fix_kind(&format!("{key}.fix"), &o.fix)?,
             });
         }
-        let link = self.link.validate("irrigator.link")?;
-        let field_limit_m = range(
-            "irrigator.controller.field_limit_m",
-            c.field_limit_m.unwrap_or(0.30),
-            0.05,
-            2.0,
-        )?;
-        let stop_margin_m = range(
-            "irrigator.controller.stop_margin_m",
-            c.stop_margin_m.unwrap_or(0.08),
-            0.0,
-            field_limit_m * 0.9,
-        )?;
-        let stop = StopCheck {
-            speed_mps: speed_mpm / 60.0,
-            drive,
-            field_limit_m,
-            stop_margin_m,
-            control_period_s,
-            rtk_period_s: 1.0 / rtk_rate,
-            sensor_max_s: link.sensor_max_s,
-            command_max_s: link.command_max_s,
-        };
-        let safe_stop = stop.choose()?;
-
-        Ok(IrrigatorScenario {
-            distance_m,
-            speed_mps: speed_mpm / 60.0,
-            plant_dt_s,
-            control_period_s,
-            time_limit_s,
-            sub_towers,
-            spacing_m,
-            track_width_m,
-            antenna_baseline_m,
-            variant,
-            k_l,
-            k_theta,
-            k_p,
-            k_i,
-            stale_after_s,
-            max_sync_m,
-            field_limit_m,
-            stop_margin_m,
-            safe_stop,
-            drive,
-            drive_maps,
-            slip,
-            main_imbalance,
-            initial_offset_m,
-            patches,
-            stuck,
-            rtk,
-            outages,
-            link,
-        })
+        Ok((rtk, outages))
     }
 }
 
