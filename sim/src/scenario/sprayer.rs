@@ -187,7 +187,87 @@ pub struct SprayerScenario {
 
 impl RawSprayer {
     pub(super) fn validate(self) -> Result<SprayerScenario, ScenarioError> {
+        // Section by section, in this order: the first bad key is the one reported.
         let r = &self.run;
+        let (speed_mps, translate_speed_mps, plant_dt_s, control_period_s) = r.validate()?;
+        let f = &self.field;
+        let (shape, rows, row_length_m, row_spacing_m, edge_angle_deg) = f.validate()?;
+        let time_limit_s = match r.time_limit_s {
+            Some(t) => range("sprayer.run.time_limit_s", t, 1.0, 1.0e6)?,
+            None => {
+                let path = rows as f64 * row_length_m
+                    + (rows as f64 - 1.0) * row_spacing_m / edge_angle_deg.to_radians().cos();
+                3.0 * path / speed_mps.min(translate_speed_mps) + 60.0
+            }
+        };
+        let c = &self.controller;
+        let gr = &self.ground;
+        let ground = gr.kind()?;
+        let s = &self.sensor;
+        let (antenna, rtk_rate, imu_rate, outages) = s.validate()?;
+        let lead_in_m = range("sprayer.field.lead_in_m", f.lead_in_m, 0.0, 100.0)?;
+        let (track_m, wheelbase_m, steer_limit_rad) = self.geometry.validate()?;
+        let SprGains {
+            kp,
+            ki,
+            kd,
+            kc,
+            eta_p,
+            eta_i,
+            eta_d,
+            stale_after_s,
+        } = c.gains()?;
+        let (steer_rate_rad_s, steer_error, wheel_speed_tau_s) = self.chassis.validate()?;
+        let (slip, lateral_drift_sigma_mps, yaw_disturbance_sigma_rad_s) = gr.disturbance()?;
+        let (position_sigma_m, heading_sigma_rad) = s.noise()?;
+        let controller_antenna_offset_m = c.lever_arm(antenna)?;
+        Ok(SprayerScenario {
+            speed_mps,
+            translate_speed_mps,
+            plant_dt_s,
+            control_period_s,
+            time_limit_s,
+            shape,
+            rows,
+            row_length_m,
+            row_spacing_m,
+            edge_angle_rad: edge_angle_deg.to_radians(),
+            lead_in_m,
+            track_m,
+            wheelbase_m,
+            steer_limit_rad,
+            kp,
+            ki,
+            kd,
+            kc,
+            eta_p,
+            eta_i,
+            eta_d,
+            stale_after_s,
+            steer_rate_rad_s,
+            steer_error,
+            wheel_speed_tau_s,
+            ground,
+            slip,
+            lateral_drift_sigma_mps,
+            yaw_disturbance_sigma_rad_s,
+            rtk_period_s: 1.0 / rtk_rate,
+            position_sigma_m,
+            imu_period_s: 1.0 / imu_rate,
+            heading_sigma_rad,
+            antenna_offset_m: antenna,
+            controller_antenna_offset_m,
+            outages,
+            link: self.link.validate("sprayer.link")?,
+        })
+    }
+}
+
+impl RawSprRun {
+    /// Speeds (m/s), the plant step and the control period (s); the time limit is
+    /// checked after the field, whose path length gives its default.
+    fn validate(&self) -> Result<(f64, f64, f64, f64), ScenarioError> {
+        let r = self;
         let speed_mps = range("sprayer.run.speed_m_per_s", r.speed_m_per_s, 0.05, 3.0)?;
         let translate_speed_mps = range(
             "sprayer.run.translate_speed_m_per_s",
@@ -204,7 +284,15 @@ impl RawSprayer {
                 "control period must not be shorter than plant_dt_s",
             ));
         }
-        let f = &self.field;
+        Ok((speed_mps, translate_speed_mps, plant_dt_s, control_period_s))
+    }
+}
+
+impl RawField {
+    /// Shape, rows, row length and spacing (m) and the edge angle (degrees); the
+    /// lead-in is checked later.
+    fn validate(&self) -> Result<(FieldShape, usize, f64, f64, f64), ScenarioError> {
+        let f = self;
         let shape = match f.shape.as_str() {
             "square" => FieldShape::Square,
             "oblique" => FieldShape::Oblique,
@@ -236,19 +324,107 @@ impl RawSprayer {
                 "must be non-zero for an oblique field",
             ));
         }
-        let time_limit_s = match r.time_limit_s {
-            Some(t) => range("sprayer.run.time_limit_s", t, 1.0, 1.0e6)?,
-            None => {
-                let path = rows as f64 * row_length_m
-                    + (rows as f64 - 1.0) * row_spacing_m / edge_angle_deg.to_radians().cos();
-                3.0 * path / speed_mps.min(translate_speed_mps) + 60.0
-            }
-        };
-        let g = &self.geometry;
-        let c = &self.controller;
-        let ch = &self.chassis;
-        let gr = &self.ground;
-        let ground = match gr.kind.as_str() {
+        Ok((shape, rows, row_length_m, row_spacing_m, edge_angle_deg))
+    }
+}
+
+impl RawSprGeometry {
+    /// Track and wheelbase (m) and the steering limit (rad).
+    fn validate(&self) -> Result<(f64, f64, f64), ScenarioError> {
+        let g = self;
+        Ok((
+            range("sprayer.geometry.track_m", g.track_m, 0.3, 10.0)?,
+            range("sprayer.geometry.wheelbase_m", g.wheelbase_m, 0.3, 10.0)?,
+            range(
+                "sprayer.geometry.steer_limit_deg",
+                g.steer_limit_deg,
+                90.0,
+                180.0,
+            )?
+            .to_radians(),
+        ))
+    }
+}
+
+/// The control law's keys of `[sprayer.controller]`.
+struct SprGains {
+    kp: f64,
+    ki: f64,
+    kd: f64,
+    kc: f64,
+    eta_p: f64,
+    eta_i: f64,
+    eta_d: f64,
+    stale_after_s: f64,
+}
+
+impl RawSprController {
+    fn gains(&self) -> Result<SprGains, ScenarioError> {
+        let c = self;
+        Ok(SprGains {
+            kp: range("sprayer.controller.kp", c.kp, 0.0, 100.0)?,
+            ki: range("sprayer.controller.ki", c.ki, 0.0, 100.0)?,
+            kd: range("sprayer.controller.kd", c.kd, 0.0, 100.0)?,
+            kc: range("sprayer.controller.kc", c.kc, 0.0, 100.0)?,
+            eta_p: range("sprayer.controller.eta_p", c.eta_p, 0.0, 100.0)?,
+            eta_i: range("sprayer.controller.eta_i", c.eta_i, 0.0, 100.0)?,
+            eta_d: range("sprayer.controller.eta_d", c.eta_d, 0.0, 100.0)?,
+            stale_after_s: range(
+                "sprayer.controller.stale_after_s",
+                c.stale_after_s,
+                0.02,
+                10.0,
+            )?,
+        })
+    }
+
+    /// The lever arm the controller compensates, m (default: the sensor's `antenna`).
+    fn lever_arm(&self, antenna: [f64; 2]) -> Result<[f64; 2], ScenarioError> {
+        let c = self;
+        Ok([
+            lever(
+                "sprayer.controller.antenna_x_m",
+                c.antenna_x_m.unwrap_or(antenna[0]),
+            )?,
+            lever(
+                "sprayer.controller.antenna_y_m",
+                c.antenna_y_m.unwrap_or(antenna[1]),
+            )?,
+        ])
+    }
+}
+
+impl RawChassis {
+    /// Steering rate (rad/s), steering error (fraction) and wheel speed lag (s).
+    fn validate(&self) -> Result<(f64, f64, f64), ScenarioError> {
+        let ch = self;
+        Ok((
+            range(
+                "sprayer.chassis.steer_rate_deg_per_s",
+                ch.steer_rate_deg_per_s,
+                1.0,
+                720.0,
+            )?
+            .to_radians(),
+            range(
+                "sprayer.chassis.steer_error_percent",
+                ch.steer_error_percent,
+                0.0,
+                20.0,
+            )? / 100.0,
+            range(
+                "sprayer.chassis.wheel_speed_tau_s",
+                ch.wheel_speed_tau_s,
+                0.0,
+                10.0,
+            )?,
+        ))
+    }
+}
+
+impl RawGround {
+    fn kind(&self) -> Result<GroundKind, ScenarioError> {
+        Ok(match self.kind.as_str() {
             "hard" => GroundKind::Hard,
             "field" => GroundKind::Field,
             s => {
@@ -257,8 +433,41 @@ impl RawSprayer {
                     format!("`{s}` is not one of hard, field"),
                 ));
             }
-        };
-        let s = &self.sensor;
+        })
+    }
+
+    /// Slip walk, lateral drift sigma (m/s) and yaw disturbance sigma (rad/s).
+    fn disturbance(&self) -> Result<(SlipWalk, f64, f64), ScenarioError> {
+        let gr = self;
+        Ok((
+            slip(
+                "sprayer.ground",
+                gr.slip_walk_sigma,
+                gr.slip_walk_tau_s,
+                gr.slip_bound,
+            )?,
+            range(
+                "sprayer.ground.lateral_drift_sigma_m_per_s",
+                gr.lateral_drift_sigma_m_per_s,
+                0.0,
+                1.0,
+            )?,
+            range(
+                "sprayer.ground.yaw_disturbance_sigma_deg_per_s",
+                gr.yaw_disturbance_sigma_deg_per_s,
+                0.0,
+                30.0,
+            )?
+            .to_radians(),
+        ))
+    }
+}
+
+impl RawSprSensor {
+    /// The antenna's lever arm (m), the RTK and IMU rates (Hz) and the scripted
+    /// outages; the noise figures are checked later ([`RawSprSensor::noise`]).
+    fn validate(&self) -> Result<([f64; 2], f64, f64, Vec<Outage>), ScenarioError> {
+        let s = self;
         let antenna = [
             lever("sprayer.sensor.antenna_x_m", s.antenna_x_m)?,
             lever("sprayer.sensor.antenna_y_m", s.antenna_y_m)?,
@@ -289,108 +498,27 @@ impl RawSprayer {
                 fix: fix_kind(&format!("{key}.fix"), &o.fix)?,
             });
         }
-        Ok(SprayerScenario {
-            speed_mps,
-            translate_speed_mps,
-            plant_dt_s,
-            control_period_s,
-            time_limit_s,
-            shape,
-            rows,
-            row_length_m,
-            row_spacing_m,
-            edge_angle_rad: edge_angle_deg.to_radians(),
-            lead_in_m: range("sprayer.field.lead_in_m", f.lead_in_m, 0.0, 100.0)?,
-            track_m: range("sprayer.geometry.track_m", g.track_m, 0.3, 10.0)?,
-            wheelbase_m: range("sprayer.geometry.wheelbase_m", g.wheelbase_m, 0.3, 10.0)?,
-            steer_limit_rad: range(
-                "sprayer.geometry.steer_limit_deg",
-                g.steer_limit_deg,
-                90.0,
-                180.0,
-            )?
-            .to_radians(),
-            kp: range("sprayer.controller.kp", c.kp, 0.0, 100.0)?,
-            ki: range("sprayer.controller.ki", c.ki, 0.0, 100.0)?,
-            kd: range("sprayer.controller.kd", c.kd, 0.0, 100.0)?,
-            kc: range("sprayer.controller.kc", c.kc, 0.0, 100.0)?,
-            eta_p: range("sprayer.controller.eta_p", c.eta_p, 0.0, 100.0)?,
-            eta_i: range("sprayer.controller.eta_i", c.eta_i, 0.0, 100.0)?,
-            eta_d: range("sprayer.controller.eta_d", c.eta_d, 0.0, 100.0)?,
-            stale_after_s: range(
-                "sprayer.controller.stale_after_s",
-                c.stale_after_s,
-                0.02,
-                10.0,
-            )?,
-            steer_rate_rad_s: range(
-                "sprayer.chassis.steer_rate_deg_per_s",
-                ch.steer_rate_deg_per_s,
-                1.0,
-                720.0,
-            )?
-            .to_radians(),
-            steer_error: range(
-                "sprayer.chassis.steer_error_percent",
-                ch.steer_error_percent,
-                0.0,
-                20.0,
-            )? / 100.0,
-            wheel_speed_tau_s: range(
-                "sprayer.chassis.wheel_speed_tau_s",
-                ch.wheel_speed_tau_s,
-                0.0,
-                10.0,
-            )?,
-            ground,
-            slip: slip(
-                "sprayer.ground",
-                gr.slip_walk_sigma,
-                gr.slip_walk_tau_s,
-                gr.slip_bound,
-            )?,
-            lateral_drift_sigma_mps: range(
-                "sprayer.ground.lateral_drift_sigma_m_per_s",
-                gr.lateral_drift_sigma_m_per_s,
-                0.0,
-                1.0,
-            )?,
-            yaw_disturbance_sigma_rad_s: range(
-                "sprayer.ground.yaw_disturbance_sigma_deg_per_s",
-                gr.yaw_disturbance_sigma_deg_per_s,
-                0.0,
-                30.0,
-            )?
-            .to_radians(),
-            rtk_period_s: 1.0 / rtk_rate,
-            position_sigma_m: range(
+        Ok((antenna, rtk_rate, imu_rate, outages))
+    }
+
+    /// Position sigma (m) and heading sigma (rad).
+    fn noise(&self) -> Result<(f64, f64), ScenarioError> {
+        let s = self;
+        Ok((
+            range(
                 "sprayer.sensor.position_sigma_m",
                 s.position_sigma_m,
                 0.0,
                 5.0,
             )?,
-            imu_period_s: 1.0 / imu_rate,
-            heading_sigma_rad: range(
+            range(
                 "sprayer.sensor.heading_sigma_deg",
                 s.heading_sigma_deg,
                 0.0,
                 10.0,
             )?
             .to_radians(),
-            antenna_offset_m: antenna,
-            controller_antenna_offset_m: [
-                lever(
-                    "sprayer.controller.antenna_x_m",
-                    c.antenna_x_m.unwrap_or(antenna[0]),
-                )?,
-                lever(
-                    "sprayer.controller.antenna_y_m",
-                    c.antenna_y_m.unwrap_or(antenna[1]),
-                )?,
-            ],
-            outages,
-            link: self.link.validate("sprayer.link")?,
-        })
+        ))
     }
 }
 
