@@ -417,97 +417,26 @@ fn endpoint(
 
 impl RawField {
     fn validate(self, config_dir: &Path) -> Result<FieldConfig, FieldConfigError> {
+        // Section by section, in this order: the first bad key is the one reported.
         let f = &self.field;
-        let name = f.name.clone().unwrap_or_else(|| DEFAULT_NAME.to_string());
-        if name.is_empty()
-            || name.len() > 64
-            || !name
-                .bytes()
-                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-        {
-            return Err(invalid(
-                "field.name",
-                format!("{name:?}: 1..=64 characters of [A-Za-z0-9_-]"),
-            ));
-        }
+        let name = f.name()?;
         let scenario_path = config_dir.join(&f.scenario);
         let scenario =
             Scenario::load(&scenario_path).map_err(|source| FieldConfigError::Scenario {
                 path: scenario_path.display().to_string(),
                 source,
             })?;
-        let time_scale = range(
-            "field.time_scale",
-            f.time_scale.unwrap_or(1.0),
-            fieldctl_app::TimeScale::MIN,
-            fieldctl_app::TimeScale::MAX,
-        )?;
-        let plant_dt_s = range(
-            "field.plant_dt_ms",
-            f.plant_dt_ms.unwrap_or(10.0),
-            1.0,
-            100.0,
-        )? / 1e3;
-        let end_hold_s = range(
-            "field.end_hold_s",
-            f.end_hold_s.unwrap_or(60.0),
-            0.0,
-            3600.0,
-        )?;
-        let rtk_period_s = match f.rtk_rate_hz {
-            Some(hz) => Some(1.0 / range("field.rtk_rate_hz", hz, 0.1, 100.0)?),
-            None => None,
-        };
-        let gps_tow_s = range(
-            "field.gps_tow_s",
-            f.gps_tow_s.unwrap_or(200_000.0),
-            0.0,
-            604_799.0,
-        )?;
-        let gnss_t0 = GnssTime {
-            gps_week: f.gps_week.unwrap_or(2400),
-            gps_tow_ms: (gps_tow_s * 1e3).round() as u32,
-            leap_seconds: f.leap_seconds.unwrap_or(18),
-        };
-        if gnss_t0.gps_week > 9999 {
-            return Err(FieldConfigError::Range {
-                key: "field.gps_week".into(),
-                value: gnss_t0.gps_week.to_string(),
-                allowed: "0 ..= 9999".into(),
-            });
-        }
-
-        let clock_from_host = match f.clock.as_deref().unwrap_or("host") {
-            "host" => true,
-            "fixed" => false,
-            other => {
-                return Err(invalid(
-                    "field.clock",
-                    format!("unknown clock {other:?}, allowed \"host\" or \"fixed\""),
-                ));
-            }
-        };
-        let sensor_delay_s = match f.sensor_delay_ms {
-            None => None,
-            Some([lo, hi]) => {
-                let lo = range("field.sensor_delay_ms[0]", lo, 0.0, 10_000.0)?;
-                let hi = range("field.sensor_delay_ms[1]", hi, lo, 10_000.0)?;
-                Some((lo / 1e3, hi / 1e3))
-            }
-        };
+        let FieldTiming {
+            time_scale,
+            plant_dt_s,
+            end_hold_s,
+            rtk_period_s,
+            gnss_t0,
+            clock_from_host,
+            sensor_delay_s,
+        } = f.timing()?;
         let faults = validate_faults(&self.fault)?;
-
-        let s = &self.site;
-        let lla = |key: &str, lat: f64, lon: f64, h: f64| -> Result<Lla, FieldConfigError> {
-            let lat = range(&format!("site.{key}_lat_deg"), lat, -89.0, 89.0)?;
-            let lon = range(&format!("site.{key}_lon_deg"), lon, -180.0, 180.0)?;
-            let h = range(&format!("site.{key}_height_m"), h, -500.0, 9000.0)?;
-            Lla::from_deg(lat, lon, h).map_err(|e| invalid(&format!("site.{key}"), e.to_string()))
-        };
-        let site_a = lla("a", s.a_lat_deg, s.a_lon_deg, s.a_height_m)?;
-        let site_b = lla("b", s.b_lat_deg, s.b_lon_deg, s.b_height_m)?;
-        rt_core::geodesy::NavFrame::from_lla(site_a, site_b)
-            .map_err(|e| invalid("site", format!("path A -> B: {e}")))?;
+        let (site_a, site_b) = self.site.validate()?;
 
         let (towers, drives, law) = self.machine(&scenario)?;
 
@@ -517,42 +446,8 @@ impl RawField {
             None => None,
             Some(v) => Some(validate_vfd(v, drives)?),
         };
-
-        let steer = match &self.steer {
-            None => None,
-            Some(st) => Some(SteerSpec {
-                endpoint: endpoint("steer", &st.pty, &st.tcp)?,
-                comm_timeout_s: range(
-                    "steer.comm_timeout_ms",
-                    st.comm_timeout_ms.unwrap_or(500.0),
-                    0.0,
-                    60_000.0,
-                )? / 1e3,
-                tpdo_period_s: range(
-                    "steer.tpdo_period_ms",
-                    st.tpdo_period_ms.unwrap_or(50.0),
-                    5.0,
-                    1000.0,
-                )? / 1e3,
-            }),
-        };
-        let imu = match &self.imu {
-            None => None,
-            Some(im) => {
-                let slave = im.slave.unwrap_or(0x50);
-                if !(1..=247).contains(&slave) {
-                    return Err(FieldConfigError::Range {
-                        key: "imu.slave".into(),
-                        value: slave.to_string(),
-                        allowed: "1 ..= 247".into(),
-                    });
-                }
-                Some(ImuSpec {
-                    endpoint: endpoint("imu", &im.pty, &im.tcp)?,
-                    slave: slave as u8,
-                })
-            }
-        };
+        let steer = self.steer.as_ref().map(RawSteer::validate).transpose()?;
+        let imu = self.imu.as_ref().map(RawImu::validate).transpose()?;
 
         Ok(FieldConfig {
             name,
@@ -617,6 +512,169 @@ impl RawField {
                 };
                 (1, 0, law.to_string())
             }
+        })
+    }
+}
+
+/// The time keys of `[field]`: scale, plant step and end hold (s), the receivers'
+/// clock and the DTU delay override.
+struct FieldTiming {
+    time_scale: f64,
+    plant_dt_s: f64,
+    end_hold_s: f64,
+    rtk_period_s: Option<f64>,
+    gnss_t0: GnssTime,
+    clock_from_host: bool,
+    sensor_delay_s: Option<(f64, f64)>,
+}
+
+impl RawFieldSection {
+    /// `field.name`, default [`DEFAULT_NAME`].
+    fn name(&self) -> Result<String, FieldConfigError> {
+        let f = self;
+        let name = f.name.clone().unwrap_or_else(|| DEFAULT_NAME.to_string());
+        if name.is_empty()
+            || name.len() > 64
+            || !name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+        {
+            return Err(invalid(
+                "field.name",
+                format!("{name:?}: 1..=64 characters of [A-Za-z0-9_-]"),
+            ));
+        }
+        Ok(name)
+    }
+
+    fn timing(&self) -> Result<FieldTiming, FieldConfigError> {
+        let f = self;
+        let time_scale = range(
+            "field.time_scale",
+            f.time_scale.unwrap_or(1.0),
+            fieldctl_app::TimeScale::MIN,
+            fieldctl_app::TimeScale::MAX,
+        )?;
+        let plant_dt_s = range(
+            "field.plant_dt_ms",
+            f.plant_dt_ms.unwrap_or(10.0),
+            1.0,
+            100.0,
+        )? / 1e3;
+        let end_hold_s = range(
+            "field.end_hold_s",
+            f.end_hold_s.unwrap_or(60.0),
+            0.0,
+            3600.0,
+        )?;
+        let rtk_period_s = match f.rtk_rate_hz {
+            Some(hz) => Some(1.0 / range("field.rtk_rate_hz", hz, 0.1, 100.0)?),
+            None => None,
+        };
+        let gps_tow_s = range(
+            "field.gps_tow_s",
+            f.gps_tow_s.unwrap_or(200_000.0),
+            0.0,
+            604_799.0,
+        )?;
+        let gnss_t0 = GnssTime {
+            gps_week: f.gps_week.unwrap_or(2400),
+            gps_tow_ms: (gps_tow_s * 1e3).round() as u32,
+            leap_seconds: f.leap_seconds.unwrap_or(18),
+        };
+        if gnss_t0.gps_week > 9999 {
+            return Err(FieldConfigError::Range {
+                key: "field.gps_week".into(),
+                value: gnss_t0.gps_week.to_string(),
+                allowed: "0 ..= 9999".into(),
+            });
+        }
+
+        let clock_from_host = match f.clock.as_deref().unwrap_or("host") {
+            "host" => true,
+            "fixed" => false,
+            other => {
+                return Err(invalid(
+                    "field.clock",
+                    format!("unknown clock {other:?}, allowed \"host\" or \"fixed\""),
+                ));
+            }
+        };
+        let sensor_delay_s = match f.sensor_delay_ms {
+            None => None,
+            Some([lo, hi]) => {
+                let lo = range("field.sensor_delay_ms[0]", lo, 0.0, 10_000.0)?;
+                let hi = range("field.sensor_delay_ms[1]", hi, lo, 10_000.0)?;
+                Some((lo / 1e3, hi / 1e3))
+            }
+        };
+        Ok(FieldTiming {
+            time_scale,
+            plant_dt_s,
+            end_hold_s,
+            rtk_period_s,
+            gnss_t0,
+            clock_from_host,
+            sensor_delay_s,
+        })
+    }
+}
+
+impl RawSite {
+    /// Path points A and B, refused when they make no navigation frame.
+    fn validate(&self) -> Result<(Lla, Lla), FieldConfigError> {
+        let s = self;
+        let lla = |key: &str, lat: f64, lon: f64, h: f64| -> Result<Lla, FieldConfigError> {
+            let lat = range(&format!("site.{key}_lat_deg"), lat, -89.0, 89.0)?;
+            let lon = range(&format!("site.{key}_lon_deg"), lon, -180.0, 180.0)?;
+            let h = range(&format!("site.{key}_height_m"), h, -500.0, 9000.0)?;
+            Lla::from_deg(lat, lon, h).map_err(|e| invalid(&format!("site.{key}"), e.to_string()))
+        };
+        let site_a = lla("a", s.a_lat_deg, s.a_lon_deg, s.a_height_m)?;
+        let site_b = lla("b", s.b_lat_deg, s.b_lon_deg, s.b_height_m)?;
+        rt_core::geodesy::NavFrame::from_lla(site_a, site_b)
+            .map_err(|e| invalid("site", format!("path A -> B: {e}")))?;
+        Ok((site_a, site_b))
+    }
+}
+
+impl RawSteer {
+    /// The `[steer]` section: endpoint, comm-loss timeout and TPDO period (s).
+    fn validate(&self) -> Result<SteerSpec, FieldConfigError> {
+        let st = self;
+        Ok(SteerSpec {
+            endpoint: endpoint("steer", &st.pty, &st.tcp)?,
+            comm_timeout_s: range(
+                "steer.comm_timeout_ms",
+                st.comm_timeout_ms.unwrap_or(500.0),
+                0.0,
+                60_000.0,
+            )? / 1e3,
+            tpdo_period_s: range(
+                "steer.tpdo_period_ms",
+                st.tpdo_period_ms.unwrap_or(50.0),
+                5.0,
+                1000.0,
+            )? / 1e3,
+        })
+    }
+}
+
+impl RawImu {
+    /// The `[imu]` section: Modbus slave (default 0x50) and endpoint.
+    fn validate(&self) -> Result<ImuSpec, FieldConfigError> {
+        let im = self;
+        let slave = im.slave.unwrap_or(0x50);
+        if !(1..=247).contains(&slave) {
+            return Err(FieldConfigError::Range {
+                key: "imu.slave".into(),
+                value: slave.to_string(),
+                allowed: "1 ..= 247".into(),
+            });
+        }
+        Ok(ImuSpec {
+            endpoint: endpoint("imu", &im.pty, &im.tcp)?,
+            slave: slave as u8,
         })
     }
 }
