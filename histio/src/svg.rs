@@ -152,6 +152,21 @@ pub fn percentile_svg(plot: &Plot<'_>, series: &[(&str, &Histogram<u64>)]) -> St
             xml(plot.unit)
         );
     }
+    draw_series(&mut s, series, d, (ml, pw, mt), &x_of, &y_of);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// One percentile line per series and its legend entry; `frame` is (left margin,
+/// plot width, top margin) in px.
+fn draw_series(
+    s: &mut String,
+    series: &[(&str, &Histogram<u64>)],
+    d: f64,
+    (ml, pw, mt): (f64, f64, f64),
+    x_of: &dyn Fn(f64) -> f64,
+    y_of: &dyn Fn(f64) -> f64,
+) {
     for (k, (name, hist)) in series.iter().enumerate() {
         let c = COLOURS[k % COLOURS.len()];
         if !hist.is_empty() {
@@ -186,8 +201,6 @@ pub fn percentile_svg(plot: &Plot<'_>, series: &[(&str, &Histogram<u64>)]) -> St
             if hist.is_empty() { " (empty)" } else { "" }
         );
     }
-    s.push_str("</svg>\n");
-    s
 }
 
 fn xml(s: &str) -> String {
