@@ -12,7 +12,7 @@ use core::marker::PhantomData;
 
 use crate::msg::{
     DriveCommand, DriveStatus, Heartbeat, ImuSample, KernelStatus, LatencySnapshot, PumpCommand,
-    PumpStatus, Role, RtkSample, SafetyState, SteeringCommand, SteeringStatus,
+    PumpStatus, RecorderStatus, Role, RtkSample, SafetyState, SteeringCommand, SteeringStatus,
 };
 use crate::ports::Qos;
 
@@ -239,6 +239,12 @@ impl Names {
     /// `fieldctl/<instance>/kernel/status`.
     pub fn kernel_status(&self) -> Topic<KernelStatus> {
         Topic::new(self.path("kernel/status"), Qos::STATUS)
+    }
+
+    /// `fieldctl/<instance>/recorder/status`: the flight recorder's current file and
+    /// counts.
+    pub fn recorder_status(&self) -> Topic<RecorderStatus> {
+        Topic::new(self.path("recorder/status"), Qos::STATUS)
     }
 
     /// `fieldctl/<instance>/latency/<role>/<id>`.

@@ -12,7 +12,6 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-
 /// A byte string that is not a message of the expected type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("{type_name}: {got} bytes, expected {expected}")]
@@ -79,6 +78,7 @@ macro_rules! for_each_message {
         $m!($crate::msg::Heartbeat);
         $m!($crate::msg::KernelStatus);
         $m!($crate::msg::LatencySnapshot);
+        $m!($crate::msg::RecorderStatus);
     };
 }
 
@@ -133,8 +133,12 @@ mod tests {
             };
         }
         for_each_message!(push);
-        assert_eq!(names.len(), 12);
-        assert!(names.iter().all(|n| n.starts_with("fieldctl.") && n.contains(".v")));
+        assert_eq!(names.len(), 13);
+        assert!(
+            names
+                .iter()
+                .all(|n| n.starts_with("fieldctl.") && n.contains(".v"))
+        );
         let mut d = names.clone();
         d.sort();
         d.dedup();

@@ -130,6 +130,8 @@ u8_enum! {
         Sim = 7,
         Cli = 8,
         Bench = 9,
+        /// The flight recorder (`fieldctl-recorder`): subscribes only.
+        Recorder = 10,
     }
 }
 
@@ -146,6 +148,7 @@ impl Role {
             Role::Sim => "sim",
             Role::Cli => "cli",
             Role::Bench => "bench",
+            Role::Recorder => "recorder",
         }
     }
 }

@@ -25,6 +25,7 @@ fn message_layouts_are_pinned() {
     check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
     check::<KernelStatus>("fieldctl.KernelStatus.v4", 88 + 8 * 24);
     check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
+    check::<RecorderStatus>("fieldctl.RecorderStatus.v1", 64 + 96);
     assert_eq!(size_of::<DriveSetpoint>(), 16);
     assert_eq!(size_of::<DriveFeedback>(), 48);
     assert_eq!(size_of::<WheelSetpoint>(), 16);

@@ -14,7 +14,8 @@
 //!
 //! By family: `codes` (the `u8` enums and health bits), `sensors` (RTK, IMU),
 //! `actuators` (drives, steering, pump), `safety` (safety state, stop texts,
-//! heartbeat), `kernel` (kernel status, latency snapshot); all re-exported here, so
+//! heartbeat), `kernel` (kernel status, latency snapshot), `recorder` (the flight
+//! recorder's status); all re-exported here, so
 //! every type is `fieldctl_ipc::msg::X` (and `fieldctl_ipc::X`). The message structs are
 //! layout tables: each field is part of the wire format.
 
@@ -80,12 +81,14 @@ macro_rules! zeroed_default {
 mod actuators;
 mod codes;
 mod kernel;
+mod recorder;
 mod safety;
 mod sensors;
 
 pub use actuators::*;
 pub use codes::*;
 pub use kernel::*;
+pub use recorder::*;
 pub use safety::*;
 pub use sensors::*;
 
@@ -107,7 +110,8 @@ zeroed_default!(
     TowerStatus,
     KernelStatus,
     HistogramSummary,
-    LatencySnapshot
+    LatencySnapshot,
+    RecorderStatus
 );
 
 #[cfg(test)]
