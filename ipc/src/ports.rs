@@ -6,6 +6,13 @@
 //! publisher while the old one still exists (`max_publishers` >= 2 everywhere), and
 //! every subscriber gets the last sample on connect (`history` 1), so a new bridge or
 //! a restarted kernel sees the current command / safety state at once.
+//!
+//! Buffers are 16 samples per subscriber in every class: the flight recorder
+//! (`fieldctl-recorder`, normal priority) must hold every sample of the 100 Hz kernel
+//! topics across a scheduling gap; with 4 (40 ms at 100 Hz) it lost ~1 % of them on a
+//! loaded 2-core host (docs/recording.md, "Drops"). Every other consumer drains its
+//! subscriber fully and keeps the newest sample, so a longer queue changes nothing
+//! for it but the few hundred bytes of shared memory per subscriber.
 
 use core::fmt::Debug;
 
@@ -46,7 +53,7 @@ impl Qos {
     /// Sensor samples and actuator feedback (rtk, imu, drive/steer/pump status).
     pub const SENSOR: Qos = Qos {
         history: 1,
-        buffer: 8,
+        buffer: 16,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -55,7 +62,7 @@ impl Qos {
     /// Commands from the kernel (drive, steer, pump).
     pub const COMMAND: Qos = Qos {
         history: 1,
-        buffer: 4,
+        buffer: 16,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -67,7 +74,7 @@ impl Qos {
     /// failing unseen (its states fail verification anyway, `crate::auth`).
     pub const SAFETY: Qos = Qos {
         history: 1,
-        buffer: 4,
+        buffer: 16,
         max_publishers: 2,
         max_subscribers: 16,
         max_nodes: 24,
@@ -76,7 +83,7 @@ impl Qos {
     /// Heartbeats, kernel status, latency snapshots.
     pub const STATUS: Qos = Qos {
         history: 1,
-        buffer: 4,
+        buffer: 16,
         max_publishers: 2,
         max_subscribers: 8,
         max_nodes: 16,

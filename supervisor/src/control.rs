@@ -135,6 +135,30 @@ pub struct Status {
     pub kernel: Option<KernelView>,
     pub swaps: Vec<SwapReport>,
     pub kernel_latency: Option<Vec<HistSummary>>,
+    /// The flight recorder, if the stack has one.
+    #[serde(default)]
+    pub recording: Option<RecordingView>,
+}
+
+/// The flight recorder as `fieldctl status` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingView {
+    /// The recorder process's name in the stack.
+    pub process: String,
+    /// Its segment directory (`--out`), if the args name one.
+    pub dir: Option<String>,
+    /// The segment being written (from its last status).
+    pub file: Option<String>,
+    pub bytes_written: u64,
+    pub messages: u64,
+    /// Samples lost before the recorder got them (seq gaps).
+    pub dropped: u64,
+    pub write_errors: u64,
+    /// Age of its last status, wall ms.
+    pub status_age_ms: Option<u64>,
+    /// What is wrong with the recording, if anything: the machine runs on, but the
+    /// recording has a hole or is not being written.
+    pub warning: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -5,8 +5,8 @@
 use fieldctl_ipc::auth::SafetySigner;
 use fieldctl_ipc::ports;
 use fieldctl_ipc::{
-    DriveStatus, Heartbeat, ImuSample, IpcError, KernelStatus, LatencySnapshot, Names, Node, Role,
-    RtkSample, SafetyState, SteeringStatus, Subscriber,
+    DriveStatus, Heartbeat, ImuSample, IpcError, KernelStatus, LatencySnapshot, Names, Node,
+    RecorderStatus, Role, RtkSample, SafetyState, SteeringStatus, Subscriber,
 };
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::{CallbackProgression, Config, SignalHandlingMode};
@@ -39,6 +39,8 @@ pub struct Link {
     signer: SafetySigner,
     pub kernel_status: Subscriber<KernelStatus>,
     pub kernel_latency: Subscriber<LatencySnapshot>,
+    /// The flight recorder's status (current file, counts).
+    pub recorder_status: Subscriber<RecorderStatus>,
 }
 
 pub fn role_of(slug: &str) -> Option<Role> {
@@ -60,6 +62,7 @@ impl Link {
         let safety = ports::sole_publisher(&node, &names.safety())?;
         let kernel_status = ports::subscriber(&node, &names.kernel_status())?;
         let kernel_latency = ports::subscriber(&node, &names.latency(Role::Kernel, "main")?)?;
+        let recorder_status = ports::subscriber(&node, &names.recorder_status())?;
         Ok(Link {
             names,
             node,
@@ -67,6 +70,7 @@ impl Link {
             signer,
             kernel_status,
             kernel_latency,
+            recorder_status,
         })
     }
 

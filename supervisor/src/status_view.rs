@@ -161,6 +161,25 @@ pub fn render(st: &Status) -> String {
             );
         }
     }
+    if let Some(r) = &st.recording {
+        s += &recording(r);
+    }
+    s
+}
+
+/// The flight recorder's line: current file, counts, and what is wrong.
+pub fn recording(r: &crate::control::RecordingView) -> String {
+    let mut s = format!(
+        "\nrecording: {} ({} messages, {} dropped, {:.1} MB) in {}\n",
+        r.file.as_deref().unwrap_or("-"),
+        r.messages,
+        r.dropped,
+        r.bytes_written as f64 / 1e6,
+        r.dir.as_deref().unwrap_or("?"),
+    );
+    if let Some(w) = &r.warning {
+        s += &format!("  WARNING: {w}\n");
+    }
     s
 }
 
@@ -349,6 +368,7 @@ mod tests {
             kernel: None,
             swaps: vec![],
             kernel_latency: None,
+            recording: None,
         };
         let t = render(&st);
         let lines: Vec<&str> = t.lines().collect();

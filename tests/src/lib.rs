@@ -418,6 +418,7 @@ pub fn irrigator_stack_files(
     assert!(vfd.contains("comm_timeout_s = 1.0"));
     let vfd = vfd.replace("comm_timeout_s = 1.0", "comm_timeout_s = 10.0");
     files.push(("vfd-irrigator.toml".into(), vfd));
+    files.push(("recorder.toml".into(), read("recorder.toml")));
     let shipped = read("stack-irrigator.toml");
     assert!(shipped.contains("\ntime_scale = 1\n"), "shipped K changed");
     assert!(shipped.contains("\nend_after_stop_s = 30\n"));

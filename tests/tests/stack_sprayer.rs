@@ -72,7 +72,12 @@ fn stack_files_len(instance: &str, len: f64) -> (String, Vec<(String, String)>) 
             &format!("instance = \"{instance}\""),
         );
     files.push(("kernel-sprayer-field.toml".to_string(), kernel));
-    for n in ["rtk-sprayer.toml", "can-sprayer.toml", "imu-sprayer.toml"] {
+    for n in [
+        "rtk-sprayer.toml",
+        "can-sprayer.toml",
+        "imu-sprayer.toml",
+        "recorder.toml",
+    ] {
         files.push((n.to_string(), read(n)));
     }
 

@@ -210,6 +210,10 @@ pub enum ProcessKind {
     Bridge,
     /// The simulator hosting the device emulators (the "field").
     Sim,
+    /// The flight recorder (`fieldctl-recorder`): only subscribes. Its death never
+    /// stops the machine (it is restarted and named in the status and the report);
+    /// list it first so it starts before and stops after everything else.
+    Recorder,
 }
 
 /// How a bridge reaches its device; decides the hot-swap order.
@@ -294,7 +298,7 @@ impl DataTopic {
 }
 
 /// Heartbeat roles a process may declare (the ipc role slugs).
-pub const ROLES: [&str; 7] = [
+pub const ROLES: [&str; 8] = [
     "kernel",
     "rtk-bridge",
     "imu-bridge",
@@ -302,6 +306,7 @@ pub const ROLES: [&str; 7] = [
     "can-bridge",
     "sim",
     "bench",
+    "recorder",
 ];
 
 /// Lowercase name segment as the ipc contract requires: `[a-z0-9][a-z0-9_-]{0,31}`.

@@ -279,10 +279,11 @@ fn process(
         "kernel" => ProcessKind::Kernel,
         "bridge" => ProcessKind::Bridge,
         "sim" => ProcessKind::Sim,
+        "recorder" => ProcessKind::Recorder,
         other => {
             return Err(invalid(
                 f("kind"),
-                format!("{other:?}: allowed \"kernel\", \"bridge\" or \"sim\""),
+                format!("{other:?}: allowed \"kernel\", \"bridge\", \"sim\" or \"recorder\""),
             ));
         }
     };

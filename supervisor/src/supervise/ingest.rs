@@ -35,6 +35,7 @@ impl Supervisor {
         if let Some(l) = link::drain_all(&self.link.kernel_latency).pop() {
             self.kernel_latency = Some(l);
         }
+        self.drain_recorder();
     }
 
     fn drain_heartbeats(&mut self, i: usize, now: Duration) {

@@ -37,6 +37,7 @@ use crate::safety::{ArmError, Cause, Latch, Limits, Monitor, SafetyState};
 pub mod hot_swap;
 mod ingest;
 mod processes;
+mod recording;
 mod report;
 mod swap;
 
@@ -146,6 +147,8 @@ pub struct Supervisor {
     hists: Set,
     kernel: Option<KernelStatus>,
     kernel_latency: Option<LatencySnapshot>,
+    /// The recorder's last status and when it arrived.
+    recorder: Option<(fieldctl_ipc::RecorderStatus, Instant)>,
     last_acks: BTreeMap<(usize, u8), u64>,
     job_done: bool,
     finished: bool,
@@ -310,6 +313,7 @@ impl Supervisor {
             hists,
             kernel: None,
             kernel_latency: None,
+            recorder: None,
             last_acks: BTreeMap::new(),
             job_done: false,
             finished: false,
@@ -445,8 +449,15 @@ impl Supervisor {
         }
         let _ = link::dead_nodes(&self.cfg.instance);
         let run_dir = self.run_dir.clone();
+        // the recorder has written its last status before it exited
+        self.drain_recorder();
         let last = self.status(self.clock.now());
+        let utc_at_start_ns =
+            recording::realtime_ns().saturating_sub(self.clock.now().as_nanos() as u64);
         Ok(Summary {
+            recording: last.recording.clone(),
+            recording_files: self.recording_files(),
+            utc_at_start_ns,
             events: self.latch.events().to_vec(),
             swaps: self.swaps.clone(),
             histograms: self.hists.clone(),

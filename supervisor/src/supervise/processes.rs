@@ -108,8 +108,11 @@ impl Supervisor {
             let r = self.spawn_idx(i, &exec)?;
             let now = self.clock.now();
             let p = &mut self.procs[i];
-            self.monitor
-                .watch_process(&p.spec.name, now, p.hb.is_some());
+            // the recorder is not a safety input: its death is reported, never a stop
+            if p.spec.kind != ProcessKind::Recorder {
+                self.monitor
+                    .watch_process(&p.spec.name, now, p.hb.is_some());
+            }
             if let Some(t) = &p.spec.data {
                 let limit = p.spec.stale.as_secs_f64() / self.cfg.time_scale;
                 self.monitor

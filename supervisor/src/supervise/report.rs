@@ -32,6 +32,13 @@ pub struct Summary {
     /// Why the run ended in failure, if not by a stop the operator can answer (a
     /// crashed field that is not restarted).
     pub failure: Option<String>,
+    /// The flight recorder at the end of the run, if the stack has one.
+    pub recording: Option<control::RecordingView>,
+    /// Its segment files, in name (= time) order.
+    pub recording_files: Vec<String>,
+    /// CLOCK_REALTIME (UTC, ns) of supervisor time 0: an event at `at_ms` is at
+    /// `utc_at_start_ns + at_ms` in the recording's log_time terms.
+    pub utc_at_start_ns: u64,
 }
 
 impl Supervisor {
@@ -40,8 +47,15 @@ impl Supervisor {
             .procs
             .iter()
             .map(|p| {
+                // the recorder is not watched by the safety monitor: healthy = beating
+                let healthy = if p.spec.kind == crate::config::ProcessKind::Recorder {
+                    p.last_hb
+                        .is_some_and(|t| t.elapsed() < Duration::from_secs(2))
+                } else {
+                    self.monitor.healthy(&p.spec.name, now)
+                };
                 let state = match (&p.run, p.restart_at, p.gave_up) {
-                    (Some(_), _, _) if self.monitor.healthy(&p.spec.name, now) => "running",
+                    (Some(_), _, _) if healthy => "running",
                     (Some(_), _, _) => "unhealthy",
                     (None, Some(_), _) => "restarting",
                     (None, None, true) => "stopped",
@@ -158,6 +172,7 @@ impl Supervisor {
                     })
                     .collect()
             }),
+            recording: self.recording_view(),
         }
     }
 
@@ -270,7 +285,13 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
             SafetyState::Armed { .. } => "armed".to_string(),
             SafetyState::SafeStopped { cause, .. } => format!("safe stop: {cause}"),
         };
-        let _ = writeln!(out, "{:>10.3} s  {what}", e.at_ms as f64 / 1000.0);
+        let utc = s.utc_at_start_ns + e.at_ms * 1_000_000;
+        let _ = writeln!(
+            out,
+            "{:>10.3} s  {}  {what}",
+            e.at_ms as f64 / 1000.0,
+            utc_text(utc)
+        );
     }
     if !s.swaps.is_empty() {
         let _ = writeln!(out, "--- hot swaps ---");
@@ -285,6 +306,61 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
             );
         }
     }
+    out += &recording_section(s);
     let _ = writeln!(out, "logs: {}", s.run_dir.display());
+    out
+}
+
+/// `2026-12-18T09:30:05.042Z`: the recording's log_time (UTC) of a report time.
+pub fn utc_text(utc_ns: u64) -> String {
+    let secs = utc_ns / 1_000_000_000;
+    let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
+    let t = secs % 86_400;
+    format!(
+        "{y:04}-{mo:02}-{d:02}T{:02}:{:02}:{:02}.{:03}Z",
+        t / 3600,
+        t % 3600 / 60,
+        t % 60,
+        utc_ns % 1_000_000_000 / 1_000_000
+    )
+}
+
+/// (year, month, day) of days since 1970-01-01 (H. Hinnant's civil_from_days).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+fn recording_section(s: &Summary) -> String {
+    use std::fmt::Write as _;
+    let Some(r) = &s.recording else {
+        return String::new();
+    };
+    let mut out = String::from("--- recording (times above are its log_time, UTC) ---\n");
+    let _ = writeln!(
+        out,
+        "dir: {}\n{} messages, {} dropped, {} not written, {:.1} MB",
+        r.dir.as_deref().unwrap_or("?"),
+        r.messages,
+        r.dropped,
+        r.write_errors,
+        r.bytes_written as f64 / 1e6
+    );
+    for f in &s.recording_files {
+        let _ = writeln!(out, "  {f}");
+    }
+    if s.recording_files.is_empty() {
+        let _ = writeln!(out, "WARNING: no recording files");
+    }
+    if let Some(w) = &r.warning {
+        let _ = writeln!(out, "WARNING: {w}");
+    }
     out
 }
