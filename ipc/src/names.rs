@@ -12,7 +12,8 @@ use core::marker::PhantomData;
 
 use crate::msg::{
     CycleTrace, DriveCommand, DriveStatus, Heartbeat, ImuSample, KernelStatus, LatencySnapshot,
-    PumpCommand, PumpStatus, Role, RtkSample, SafetyState, SteeringCommand, SteeringStatus,
+    PumpCommand, PumpStatus, RecorderStatus, Role, RtkSample, SafetyState, SteeringCommand,
+    SteeringStatus,
 };
 use crate::ports::Qos;
 
@@ -244,6 +245,12 @@ impl Names {
     /// `fieldctl/<instance>/kernel/trace`: what each kernel cycle consumed (replay).
     pub fn kernel_trace(&self) -> Topic<CycleTrace> {
         Topic::new(self.path("kernel/trace"), Qos::STATUS)
+    }
+
+    /// `fieldctl/<instance>/recorder/status`: the flight recorder's current file and
+    /// counts.
+    pub fn recorder_status(&self) -> Topic<RecorderStatus> {
+        Topic::new(self.path("recorder/status"), Qos::STATUS)
     }
 
     /// `fieldctl/<instance>/latency/<role>/<id>`.

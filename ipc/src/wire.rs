@@ -79,6 +79,7 @@ macro_rules! for_each_message {
         $m!($crate::msg::KernelStatus);
         $m!($crate::msg::LatencySnapshot);
         $m!($crate::msg::CycleTrace);
+        $m!($crate::msg::RecorderStatus);
     };
 }
 
@@ -133,7 +134,7 @@ mod tests {
             };
         }
         for_each_message!(push);
-        assert_eq!(names.len(), 13);
+        assert_eq!(names.len(), 14);
         assert!(
             names
                 .iter()

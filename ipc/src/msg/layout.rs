@@ -31,6 +31,7 @@ fn message_layouts_are_pinned() {
     );
     assert_eq!(size_of::<CycleTrace>(), 352);
     assert_eq!(size_of::<SampleRef>(), 16);
+    check::<RecorderStatus>("fieldctl.RecorderStatus.v1", 64 + 96);
     assert_eq!(size_of::<DriveSetpoint>(), 16);
     assert_eq!(size_of::<DriveFeedback>(), 48);
     assert_eq!(size_of::<WheelSetpoint>(), 16);
