@@ -244,7 +244,7 @@ impl Names {
 
     /// `fieldctl/<instance>/kernel/trace`: what each kernel cycle consumed (replay).
     pub fn kernel_trace(&self) -> Topic<CycleTrace> {
-        Topic::new(self.path("kernel/trace"), Qos::STATUS)
+        Topic::new(self.path("kernel/trace"), Qos::TRACE)
     }
 
     /// `fieldctl/<instance>/recorder/status`: the flight recorder's current file and

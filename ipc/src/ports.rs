@@ -80,6 +80,17 @@ impl Qos {
         max_nodes: 24,
         max_loans: 2,
     };
+    /// The kernel's cycle trace, read only by the flight recorder: a deep queue, so a
+    /// recorder descheduled for up to 2 s at the sprayer's K = 5 (500 Hz) loses no
+    /// cycle of the trace replay needs (2 s at 500 Hz = 1 000 traces of 352 bytes).
+    pub const TRACE: Qos = Qos {
+        history: 1,
+        buffer: 1024,
+        max_publishers: 2,
+        max_subscribers: 4,
+        max_nodes: 8,
+        max_loans: 2,
+    };
     /// Heartbeats, kernel status, latency snapshots.
     pub const STATUS: Qos = Qos {
         history: 1,

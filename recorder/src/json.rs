@@ -196,6 +196,14 @@ fn health_text(bits: u32) -> String {
     v.join("|")
 }
 
+fn trace_towers(m: &CycleTrace) -> &[SampleRef] {
+    &m.towers[..usize::from(m.n_towers).min(MAX_TOWERS)]
+}
+
+fn trace_buses(m: &CycleTrace) -> &[SampleRef] {
+    &m.drive_status[..usize::from(m.n_buses).min(MAX_DRIVE_BUSES)]
+}
+
 fn cmd_wheels(m: &SteeringCommand) -> &[WheelSetpoint] {
     &m.wheels
 }
@@ -324,6 +332,21 @@ json_struct!(RecorderStatus {
     derived: [file: String = |m: &RecorderStatus| m.file_name()],
 });
 
+json_struct!(SampleRef {
+    plain: [seq, stamp_mono_ns],
+    codes: [],
+    lists: [],
+    derived: [],
+});
+json_struct!(CycleTrace {
+    plain: [seq, wake_mono_ns, check_mono_ns, issued_mono_ns, forged_at_mono_ns, stopping,
+            n_towers, n_buses],
+    codes: [],
+    lists: [towers: trace_towers, drive_status: trace_buses],
+    derived: [safety_seq: u64 = |m: &CycleTrace| m.safety.seq,
+              steering_seq: u64 = |m: &CycleTrace| m.steering.seq],
+});
+
 /// How one message type is written as JSON.
 #[derive(Debug)]
 pub struct Codec {
@@ -378,6 +401,7 @@ static CODECS: &[Codec] = codecs!(
     KernelStatus => mono_ns,
     LatencySnapshot => mono_ns,
     RecorderStatus => mono_ns,
+    CycleTrace => issued_mono_ns,
 );
 
 /// The JSON encoder of the message type named `type_name` (`fieldctl.RtkSample.v2`).

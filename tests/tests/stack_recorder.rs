@@ -14,7 +14,7 @@ use fieldctl_ipc::wire::Wire;
 use fieldctl_tests::{Stack, configs_dir, unique_instance};
 
 /// The topics a sprayer run must have recorded (raw and JSON each).
-const EXPECTED: [&str; 10] = [
+const EXPECTED: [&str; 11] = [
     "rtk/tower0",
     "imu/imu0",
     "steer/can0/cmd",
@@ -25,6 +25,7 @@ const EXPECTED: [&str; 10] = [
     "hb/kernel/main",
     "latency/kernel/main",
     "recorder/status",
+    "kernel/trace",
 ];
 
 fn stack_toml(instance: &str) -> String {
@@ -180,6 +181,45 @@ fn the_recording_of_a_real_stack_reads_back_whole() {
     );
 
     python_reader_agrees(&files, raw);
+
+    replay_is_identical_and_another_law_differs(&dir, stack.run_dir.path());
+}
+
+/// `fieldctl replay` of the live recording: the kernel's core, fed the samples each
+/// cycle trace names, computes exactly the commands the live kernel sent; the other
+/// sprayer law (PID instead of the single neuron) computes other ones.
+fn replay_is_identical_and_another_law_differs(dir: &std::path::Path, scratch: &std::path::Path) {
+    let replay = |extra: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(fieldctl_tests::workspace_bin("fieldctl"))
+            .arg("replay")
+            .arg(dir)
+            .arg("--json")
+            .args(extra)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        (out.status.code(), text, err)
+    };
+    let (code, out, err) = replay(&[]);
+    assert_eq!(code, Some(0), "replay of the live recording\n{out}{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["identical"], true, "{out}");
+    let compared = v["commands_compared"].as_u64().unwrap();
+    assert!(compared > 1000, "{compared} commands compared\n{out}");
+
+    let live = std::fs::read_to_string(configs_dir().join("kernel-sprayer-field.toml")).unwrap();
+    assert!(live.contains("controller = \"neuron\""), "{live}");
+    let other = scratch.join("kernel-pid.toml");
+    std::fs::write(
+        &other,
+        live.replacen("controller = \"neuron\"", "controller = \"pid\"", 1),
+    )
+    .unwrap();
+    let (code, out, err) = replay(&["--config".as_ref(), other.as_os_str()]);
+    assert_eq!(code, Some(1), "replay with the PID law\n{out}{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["identical"], false, "{out}");
 }
 
 /// The Python `mcap` package (Foxglove's) reads the same raw message count. Skipped
