@@ -15,8 +15,8 @@ use fieldctl_ipc::msg::{
 use fieldctl_ipc::ports::{self, Publisher, Subscriber};
 use fieldctl_ipc::time::monotonic_ns;
 use fieldctl_ipc::{Names, Role};
-use fieldctl_kernel::replay::source::RawWriter;
 use fieldctl_kernel::replay::{ReplayOptions, replay, text_report};
+use fieldctl_recorder::raw::RawWriter;
 use iceoryx2::prelude::SignalHandlingMode;
 use rt_core::geodesy::{Lla, NavFrame};
 

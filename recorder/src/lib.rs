@@ -7,6 +7,7 @@
 //!   attachments per segment;
 //! - [`reader`]: a recording (directory or file) back as raw messages, refusing a
 //!   truncated or corrupt file with a clear error;
+//! - [`raw`]: a raw-only segment writer for tests and tools;
 //! - [`gaps`]: dropped samples from `seq` gaps per publisher;
 //! - [`discover`]: the instance's services, matched to the message types;
 //! - [`config`]: the validated config file; [`run`]: the process loop.
@@ -16,6 +17,7 @@ pub mod discover;
 pub mod format;
 pub mod gaps;
 pub mod json;
+pub mod raw;
 pub mod reader;
 pub mod run;
 pub mod writer;

@@ -174,11 +174,7 @@ impl Recording {
         for (i, p) in self.segments.iter().enumerate() {
             let buf = std::fs::read(p).map_err(io_err(p))?;
             let ends = check_magic(p, &buf, mode)?;
-            let opts = if ends {
-                enumset::EnumSet::empty()
-            } else {
-                Options::IgnoreEndMagic.into()
-            };
+            let opts = read_options(ends);
             let r = LinearReader::new_with_options(&buf, opts).map_err(|e| corrupt(p, 0, e))?;
             for rec in r {
                 match rec {
@@ -198,6 +194,16 @@ fn corrupt(p: &Path, messages: u64, e: mcap::McapError) -> ReadError {
         messages,
         detail: e.to_string(),
     }
+}
+
+/// Chunk CRCs are always checked (a flipped bit in an uncompressed chunk is an
+/// error, not a wrong value); a file without its end magic is read up to the cut.
+fn read_options(ends: bool) -> enumset::EnumSet<Options> {
+    let mut o: enumset::EnumSet<Options> = Options::ValidateChunkCrcs.into();
+    if !ends {
+        o |= Options::IgnoreEndMagic;
+    }
+    o
 }
 
 /// Checks the start magic; returns whether the end magic is there too (a closed
@@ -230,11 +236,7 @@ fn read_segment(
     f: &mut impl FnMut(&RawMessage<'_>),
 ) -> Result<bool, ReadError> {
     let ends = check_magic(p, buf, mode)?;
-    let opts = if ends {
-        enumset::EnumSet::empty()
-    } else {
-        Options::IgnoreEndMagic.into()
-    };
+    let opts = read_options(ends);
     let stream = MessageStream::new_with_options(buf, opts).map_err(|e| corrupt(p, *count, e))?;
     for (seen, m) in stream.enumerate() {
         let m = match m {

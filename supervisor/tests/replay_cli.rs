@@ -9,9 +9,9 @@ use std::process::Command;
 
 use fieldctl_ipc::msg::{CycleTrace, SafetyMode, SafetyState, SampleRef};
 use fieldctl_kernel::plant::Plant;
-use fieldctl_kernel::replay::source::RawWriter;
 use fieldctl_kernel::run::core::Core;
 use fieldctl_kernel::{KernelConfig, Overrides};
+use fieldctl_recorder::raw::RawWriter;
 
 const CONFIG: &str = include_str!("../../configs/kernel-irrigator.toml");
 

@@ -14,8 +14,8 @@ use fieldctl_ipc::msg::{
 use fieldctl_ipc::wire::Wire;
 use rt_core::geodesy::{Lla, NavFrame};
 
-use super::source::RawWriter;
 use super::*;
+use fieldctl_recorder::raw::RawWriter;
 
 const CONFIG: &str = include_str!("../../../configs/kernel-irrigator.toml");
 const PERIOD_NS: u64 = 10_000_000;
