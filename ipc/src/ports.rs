@@ -42,6 +42,10 @@ pub struct Qos {
     pub history: usize,
     /// Samples queued per subscriber; the oldest is overwritten when full.
     pub buffer: usize,
+    /// The service's deepest queue (`subscriber_max_buffer_size`), requested only by
+    /// the flight recorder, which must not lose a sample while it is descheduled; the
+    /// other subscribers keep the shallow `buffer` and drain it every cycle.
+    pub recorder_buffer: usize,
     pub max_publishers: usize,
     pub max_subscribers: usize,
     pub max_nodes: usize,
@@ -53,7 +57,8 @@ impl Qos {
     /// Sensor samples and actuator feedback (rtk, imu, drive/steer/pump status).
     pub const SENSOR: Qos = Qos {
         history: 1,
-        buffer: 16,
+        buffer: 8,
+        recorder_buffer: 512,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -62,7 +67,8 @@ impl Qos {
     /// Commands from the kernel (drive, steer, pump).
     pub const COMMAND: Qos = Qos {
         history: 1,
-        buffer: 16,
+        buffer: 4,
+        recorder_buffer: 512,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -74,7 +80,8 @@ impl Qos {
     /// failing unseen (its states fail verification anyway, `crate::auth`).
     pub const SAFETY: Qos = Qos {
         history: 1,
-        buffer: 16,
+        buffer: 4,
+        recorder_buffer: 512,
         max_publishers: 2,
         max_subscribers: 16,
         max_nodes: 24,
@@ -86,6 +93,7 @@ impl Qos {
     pub const TRACE: Qos = Qos {
         history: 1,
         buffer: 1024,
+        recorder_buffer: 1024,
         max_publishers: 2,
         max_subscribers: 4,
         max_nodes: 8,
@@ -94,7 +102,8 @@ impl Qos {
     /// Heartbeats, kernel status, latency snapshots.
     pub const STATUS: Qos = Qos {
         history: 1,
-        buffer: 16,
+        buffer: 4,
+        recorder_buffer: 512,
         max_publishers: 2,
         max_subscribers: 8,
         max_nodes: 16,
@@ -172,7 +181,7 @@ fn open_service<T: Debug + ZeroCopySend + 'static>(
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(q.history)
-        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_buffer_size(q.recorder_buffer.max(q.buffer))
         .subscriber_max_borrowed_samples(2)
         .max_publishers(q.max_publishers)
         .max_subscribers(q.max_subscribers)
