@@ -58,7 +58,7 @@ impl Qos {
     pub const SENSOR: Qos = Qos {
         history: 1,
         buffer: 8,
-        recorder_buffer: 512,
+        recorder_buffer: 64,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -68,7 +68,7 @@ impl Qos {
     pub const COMMAND: Qos = Qos {
         history: 1,
         buffer: 4,
-        recorder_buffer: 512,
+        recorder_buffer: 64,
         max_publishers: 4,
         max_subscribers: 8,
         max_nodes: 16,
@@ -81,7 +81,7 @@ impl Qos {
     pub const SAFETY: Qos = Qos {
         history: 1,
         buffer: 4,
-        recorder_buffer: 512,
+        recorder_buffer: 64,
         max_publishers: 2,
         max_subscribers: 16,
         max_nodes: 24,
@@ -103,7 +103,7 @@ impl Qos {
     pub const STATUS: Qos = Qos {
         history: 1,
         buffer: 4,
-        recorder_buffer: 512,
+        recorder_buffer: 64,
         max_publishers: 2,
         max_subscribers: 8,
         max_nodes: 16,
