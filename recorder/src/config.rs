@@ -51,7 +51,7 @@ pub struct Config {
 
 /// Default total cap: a 12 h working day of the irrigator stack at the measured
 /// ~300 MB/h (docs/recording.md, "Size") is ~3.7 GB; 4 GB keeps it whole.
-pub const DEFAULT_TOTAL_CAP_MB: u64 = 4_000;
+pub const DEFAULT_TOTAL_CAP_MB: u64 = 5_000;
 /// Default segment size.
 pub const DEFAULT_SEGMENT_MAX_MB: u64 = 64;
 /// Default segment duration.
