@@ -5,6 +5,7 @@
 //! - [`names`]: service names `fieldctl/<instance>/...` and their validation;
 //! - [`ports`]: nodes, publishers and subscribers opened with the shared QoS;
 //! - [`lock`]: one process per instance and role;
+//! - [`mac`]: authentication of every sample (run key, HMAC-SHA-256 tags, replay);
 //! - [`time`]: CLOCK_MONOTONIC stamps, `time::monotonic_ns`;
 //! - [`wire`]: a message as its exact bytes (recordings, replay);
 //! - [`exit`]: how every binary ends (an error is one `error:` line, no backtrace).
@@ -14,6 +15,7 @@
 pub mod auth;
 pub mod exit;
 pub mod lock;
+pub mod mac;
 pub mod msg;
 pub mod names;
 pub mod ports;

@@ -23,17 +23,126 @@ use iceoryx2::prelude::{
 };
 use iceoryx2::service::port_factory::PortFactory as _;
 
-use crate::msg::Role;
+use core::cell::RefCell;
+
+use crate::mac::{Counts, MacError, MsgAuth, Sealer, Verifier};
+use crate::msg::{Heartbeat, Role};
 use crate::names::{NameError, Names, Topic};
+use crate::wire::Wire;
 
 /// The iceoryx2 service flavour used by fieldctl (inter-process, single-threaded ports).
 pub type Service = iceoryx2::prelude::ipc::Service;
 /// A node of [`Service`].
 pub type Node = iceoryx2::node::Node<Service>;
-/// A publisher of `T`.
-pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Service, T, ()>;
-/// A subscriber of `T`.
-pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Service, T, ()>;
+/// iceoryx2's publisher of `T` with the authentication header.
+pub type RawPublisher<T> = iceoryx2::port::publisher::Publisher<Service, T, MsgAuth>;
+/// iceoryx2's subscriber of `T` with the authentication header.
+pub type RawSubscriber<T> = iceoryx2::port::subscriber::Subscriber<Service, T, MsgAuth>;
+
+/// A publisher of `T` that seals every sample with this run's key ([`crate::mac`]).
+pub struct Publisher<T: Wire + Debug> {
+    inner: RawPublisher<T>,
+    sealer: Sealer,
+}
+
+impl<T: Wire + Debug> Publisher<T> {
+    /// Seals `value` and publishes it. Returns the number of subscribers reached.
+    pub fn send(&self, mut value: T) -> Result<usize, iceoryx2::port::SendError> {
+        let now = crate::time::monotonic_ns();
+        // every heartbeat says what this process refused, so none can forget it
+        if let Some(hb) = (&mut value as &mut dyn core::any::Any).downcast_mut::<Heartbeat>() {
+            crate::mac::fill_heartbeat(hb, now);
+        }
+        let auth = self.sealer.seal(value.as_bytes(), now);
+        let mut sample = self
+            .inner
+            .loan_uninit()
+            .map_err(iceoryx2::port::SendError::from)?;
+        *sample.user_header_mut() = auth;
+        sample.write_payload(value).send()
+    }
+
+    /// Connects subscribers that joined since the last send (they get the history).
+    pub fn update_connections(&self) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        self.inner.update_connections()
+    }
+
+    /// iceoryx2's id of this publisher.
+    pub fn id(&self) -> iceoryx2::identifiers::UniquePublisherId {
+        self.inner.id()
+    }
+}
+
+/// A sample that passed authentication: a copy of the payload, taken before it was
+/// verified (a sample changed in shared memory after the check is never seen).
+#[derive(Debug, Clone, Copy)]
+pub struct Received<T> {
+    value: T,
+    auth: MsgAuth,
+}
+
+impl<T> core::ops::Deref for Received<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.value
+    }
+}
+
+impl<T> Received<T> {
+    /// The verified payload.
+    pub fn payload(&self) -> &T {
+        &self.value
+    }
+    /// Its authentication header (writer and send stamp).
+    pub fn auth(&self) -> &MsgAuth {
+        &self.auth
+    }
+}
+
+/// A subscriber of `T` that returns only samples sealed with this run's key for this
+/// service, each newer than the last of its writer ([`crate::mac`]). Refused samples
+/// are counted here and in the process-wide record that heartbeats carry.
+pub struct Subscriber<T: Wire + Debug> {
+    inner: RawSubscriber<T>,
+    /// None: an [`observer`], which verifies nothing.
+    verifier: Option<RefCell<Verifier>>,
+    /// Service name after `fieldctl/<instance>/`.
+    topic: String,
+}
+
+impl<T: Wire + Debug> Subscriber<T> {
+    /// The next verified sample, if any; refused samples are skipped (and counted).
+    /// Never blocks, never allocates.
+    pub fn receive(&self) -> Result<Option<Received<T>>, iceoryx2::port::ReceiveError> {
+        while let Some(s) = self.inner.receive()? {
+            let value: T = *s.payload();
+            let auth = *s.user_header();
+            drop(s);
+            let Some(v) = &self.verifier else {
+                return Ok(Some(Received { value, auth }));
+            };
+            let now = crate::time::monotonic_ns();
+            match v.borrow_mut().check(&auth, value.as_bytes(), now) {
+                Ok(()) => return Ok(Some(Received { value, auth })),
+                Err(r) => crate::mac::record(&self.topic, r, now),
+            }
+        }
+        Ok(None)
+    }
+
+    /// What this subscriber accepted and refused (all zero for an observer).
+    pub fn auth_counts(&self) -> Counts {
+        self.verifier
+            .as_ref()
+            .map_or_else(Counts::default, |v| v.borrow().counts())
+    }
+
+    /// The topic (service name after `fieldctl/<instance>/`).
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+}
 
 /// Limits of one topic class.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -132,6 +241,12 @@ pub enum IpcError {
     Receive { service: String, detail: String },
     #[error("sending on {service:?}: {detail}")]
     Send { service: String, detail: String },
+    #[error("opening {service:?}: {source}")]
+    Key {
+        service: String,
+        #[source]
+        source: MacError,
+    },
 }
 
 /// Create the node of one process, named `fieldctl/<instance>/<role>/<id>`.
@@ -174,11 +289,11 @@ fn service_name(topic_name: &str) -> Result<ServiceName, IpcError> {
 fn open_service<T: Debug + ZeroCopySend + 'static>(
     node: &Node,
     topic: &Topic<T>,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, ()>, IpcError>
-{
+) -> Result<Factory<T>, IpcError> {
     let q = topic.qos();
     node.service_builder(&service_name(topic.name())?)
         .publish_subscribe::<T>()
+        .user_header::<MsgAuth>()
         .enable_safe_overflow(true)
         .history_size(q.history)
         .subscriber_max_buffer_size(q.recorder_buffer.max(q.buffer))
@@ -193,36 +308,64 @@ fn open_service<T: Debug + ZeroCopySend + 'static>(
         })
 }
 
-/// Open (or create) the topic's service and a publisher on it.
-pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+fn key_for<T>(topic: &Topic<T>) -> Result<&'static crate::mac::RunKey, IpcError> {
+    crate::mac::process_key().map_err(|source| IpcError::Key {
+        service: topic.name().to_owned(),
+        source,
+    })
+}
+
+/// The service name after `fieldctl/<instance>/` (what heartbeats and status name).
+fn short_topic(name: &str) -> String {
+    let mut parts = name.splitn(3, '/');
+    match (parts.next(), parts.next(), parts.next()) {
+        (Some("fieldctl"), Some(_), Some(rest)) => rest.to_owned(),
+        _ => name.to_owned(),
+    }
+}
+
+fn wrap_publisher<T: Wire + Debug>(
+    inner: RawPublisher<T>,
+    topic: &Topic<T>,
+) -> Result<Publisher<T>, IpcError> {
+    let sealer = key_for(topic)?.sealer(topic.name());
+    Ok(Publisher { inner, sealer })
+}
+
+/// Open (or create) the topic's service and a publisher on it. Needs this process's
+/// run key (`crate::mac::process_key`): a process without one cannot publish.
+pub fn publisher<T: Wire + Debug>(
     node: &Node,
     topic: &Topic<T>,
 ) -> Result<Publisher<T>, IpcError> {
+    key_for(topic)?;
     let svc = open_service(node, topic)?;
-    svc.publisher_builder()
+    let inner = svc
+        .publisher_builder()
         .max_loaned_samples(topic.qos().max_loans)
         .create()
         .map_err(|e| IpcError::Port {
             kind: "publisher",
             service: topic.name().to_owned(),
             detail: format!("{e:?}"),
-        })
+        })?;
+    wrap_publisher(inner, topic)
 }
 
 /// Port factory of a topic's service.
 pub type Factory<T> =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, ()>;
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, T, MsgAuth>;
 
 /// The publisher that must be the only one of its service: opening fails if the
 /// service already has a publisher, and [`SolePublisher::others`] names every other
 /// publisher that appears later. (A subscriber may have created the service first,
 /// e.g. a monitoring tool; that is harmless, a publisher is not.)
-pub struct SolePublisher<T: Debug + ZeroCopySend + 'static> {
+pub struct SolePublisher<T: Wire + Debug> {
     factory: Factory<T>,
     pub publisher: Publisher<T>,
 }
 
-impl<T: Debug + ZeroCopySend + 'static> SolePublisher<T> {
+impl<T: Wire + Debug> SolePublisher<T> {
     /// Other publishers on the service: (their node's pid if known, publisher id).
     pub fn others(&self) -> Vec<(Option<u32>, String)> {
         let own = self.publisher.id();
@@ -240,10 +383,11 @@ impl<T: Debug + ZeroCopySend + 'static> SolePublisher<T> {
 
 /// Open (or create) the topic's service and its only publisher; refused if anyone
 /// else publishes on it already.
-pub fn sole_publisher<T: Debug + ZeroCopySend + 'static>(
+pub fn sole_publisher<T: Wire + Debug>(
     node: &Node,
     topic: &Topic<T>,
 ) -> Result<SolePublisher<T>, IpcError> {
+    key_for(topic)?;
     let q = topic.qos();
     let factory = open_service(node, topic)?;
     let mut before = Vec::new();
@@ -273,6 +417,7 @@ pub fn sole_publisher<T: Debug + ZeroCopySend + 'static>(
             service: topic.name().to_owned(),
             detail: format!("{e:?}"),
         })?;
+    let publisher = wrap_publisher(publisher, topic)?;
     Ok(SolePublisher { factory, publisher })
 }
 
@@ -280,13 +425,15 @@ pub fn sole_publisher<T: Debug + ZeroCopySend + 'static>(
 ///
 /// The history sample arrives when the publisher next sends or calls
 /// `UpdateConnections::update_connections`.
-pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+pub fn subscriber<T: Wire + Debug>(
     node: &Node,
     topic: &Topic<T>,
 ) -> Result<Subscriber<T>, IpcError> {
+    let verifier = key_for(topic)?.verifier(topic.name());
     let svc = open_service(node, topic)?;
     let q = topic.qos();
-    svc.subscriber_builder()
+    let inner = svc
+        .subscriber_builder()
         .buffer_size(q.buffer)
         .history_request(q.history)
         .create()
@@ -294,23 +441,81 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
             kind: "subscriber",
             service: topic.name().to_owned(),
             detail: format!("{e:?}"),
+        })?;
+    Ok(Subscriber {
+        inner,
+        verifier: Some(RefCell::new(verifier)),
+        topic: short_topic(topic.name()),
+    })
+}
+
+/// A subscriber that verifies nothing: for tools and tests that only watch (no key
+/// needed). Nothing that acts on a sample may use one.
+pub fn observer<T: Wire + Debug>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<Subscriber<T>, IpcError> {
+    let svc = open_service(node, topic)?;
+    let q = topic.qos();
+    let inner = svc
+        .subscriber_builder()
+        .buffer_size(q.buffer)
+        .history_request(q.history)
+        .create()
+        .map_err(|e| IpcError::Port {
+            kind: "subscriber",
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
+        })?;
+    Ok(Subscriber {
+        inner,
+        verifier: None,
+        topic: short_topic(topic.name()),
+    })
+}
+
+/// A publisher that seals nothing: sends whatever header it is given
+/// ([`send_with_header`]). What any process of the user can do with iceoryx2 directly;
+/// the attack tests use it to replay captured samples.
+pub fn raw_publisher<T: Wire + Debug>(
+    node: &Node,
+    topic: &Topic<T>,
+) -> Result<RawPublisher<T>, IpcError> {
+    let svc = open_service(node, topic)?;
+    svc.publisher_builder()
+        .max_loaned_samples(topic.qos().max_loans)
+        .create()
+        .map_err(|e| IpcError::Port {
+            kind: "publisher",
+            service: topic.name().to_owned(),
+            detail: format!("{e:?}"),
         })
 }
 
-/// Publish a copy of `value`. Returns the number of subscribers reached.
-pub fn send<T: Debug + ZeroCopySend + Copy + 'static>(
-    publisher: &Publisher<T>,
+/// Sends `value` with the header `auth` as it is (a replay, or a forgery).
+pub fn send_with_header<T: Wire + Debug>(
+    publisher: &RawPublisher<T>,
     value: T,
+    auth: MsgAuth,
 ) -> Result<usize, iceoryx2::port::SendError> {
-    let sample = publisher
+    let mut sample = publisher
         .loan_uninit()
         .map_err(iceoryx2::port::SendError::from)?;
+    *sample.user_header_mut() = auth;
     sample.write_payload(value).send()
 }
 
-/// Drain `sub` without blocking and return the newest sample (if any) and how many
-/// were drained. Never blocks, never allocates.
-pub fn drain_latest<T: Debug + ZeroCopySend + Copy + 'static>(
+/// Seal and publish a copy of `value`. Returns the number of subscribers reached.
+pub fn send<T: Wire + Debug>(
+    publisher: &Publisher<T>,
+    value: T,
+) -> Result<usize, iceoryx2::port::SendError> {
+    publisher.send(value)
+}
+
+/// Drain `sub` without blocking and return the newest verified sample (if any) and
+/// how many were accepted. Never blocks, never allocates.
+pub fn drain_latest<T: Wire + Debug>(
     sub: &Subscriber<T>,
 ) -> Result<(Option<T>, usize), iceoryx2::port::ReceiveError> {
     let mut latest = None;

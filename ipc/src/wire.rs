@@ -119,10 +119,10 @@ mod tests {
     #[test]
     fn a_byte_string_of_the_wrong_length_is_refused() {
         let e = Heartbeat::from_bytes(&[0u8; 31]).unwrap_err();
-        assert_eq!(e.expected, 32);
+        assert_eq!(e.expected, 88);
         assert_eq!(e.got, 31);
-        assert_eq!(e.type_name, "fieldctl.Heartbeat.v1");
-        assert!(e.to_string().contains("31 bytes, expected 32"));
+        assert_eq!(e.type_name, "fieldctl.Heartbeat.v2");
+        assert!(e.to_string().contains("31 bytes, expected 88"));
     }
 
     #[test]

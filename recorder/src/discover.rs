@@ -33,8 +33,11 @@ pub trait Source {
     fn drain(&mut self, f: &mut dyn FnMut(Sample<'_>)) -> Result<usize, String>;
 }
 
+/// The raw subscriber: the recorder keeps every sample as it was sent, forged ones
+/// included (evidence), without verifying its authentication header; what the stack's
+/// processes accepted is what their cycle traces and statuses say.
 struct Sub<T: Wire + Debug> {
-    sub: fieldctl_ipc::ports::Subscriber<T>,
+    sub: fieldctl_ipc::ports::RawSubscriber<T>,
 }
 
 impl<T: Wire + Debug> Source for Sub<T> {
@@ -81,6 +84,7 @@ fn open_sub<T: Wire + Debug>(node: &Node, service: &str) -> Result<Box<dyn Sourc
     let factory = node
         .service_builder(&name)
         .publish_subscribe::<T>()
+        .user_header::<fieldctl_ipc::mac::MsgAuth>()
         .open()
         .map_err(|e| format!("{e:?}"))?;
     let buffer = factory.static_config().subscriber_max_buffer_size();

@@ -175,7 +175,7 @@ fn stop_text(reason: u8, detail: u32) -> String {
 }
 
 fn health_text(bits: u32) -> String {
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (health::OK, "ok"),
         (health::DEGRADED, "degraded"),
         (health::RT_DEGRADED, "rt_degraded"),
@@ -184,6 +184,7 @@ fn health_text(bits: u32) -> String {
         (health::DEVICE_FAULT, "device_fault"),
         (health::STOPPING, "stopping"),
         (health::FORGED_SAFETY, "forged_safety"),
+        (health::FORGED_INPUT, "forged_input"),
         (health::IMPLAUSIBLE_INPUT, "implausible_input"),
         (health::PEER_TAKEOVER, "peer_takeover"),
         (health::DROPPING_INPUT, "dropping_input"),
@@ -299,9 +300,10 @@ json_struct!(SafetyState {
     derived: [reason_text: String = |m: &SafetyState| stop_text(m.reason, m.detail)],
 });
 json_struct!(Heartbeat {
-    plain: [seq, mono_ns, health, pid, instance_id],
+    plain: [seq, mono_ns, health, pid, instance_id, auth_refused, auth_stale],
     codes: [role: Role], lists: [],
-    derived: [health_text: String = |m: &Heartbeat| health_text(m.health)],
+    derived: [health_text: String = |m: &Heartbeat| health_text(m.health),
+              auth_topic: String = |m: &Heartbeat| fieldctl_ipc::mac::topic_str(&m.auth_topic).to_owned()],
 });
 json_struct!(TowerStatus {
     plain: [sample_age_ms, lateral_error_m, heading_error_rad, sync_error_m, cmd_speed_mps,

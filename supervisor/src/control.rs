@@ -64,6 +64,15 @@ pub struct ProcStatus {
     /// Health bits of the newest heartbeat (`fieldctl_ipc::health`).
     #[serde(default)]
     pub health: Option<u32>,
+    /// Samples the process refused as forged or replayed (message authentication).
+    #[serde(default)]
+    pub auth_refused: u32,
+    /// Samples it refused as stale (sealed more than 2 s before receipt).
+    #[serde(default)]
+    pub auth_stale: u32,
+    /// The service of its last refused forgery.
+    #[serde(default)]
+    pub auth_topic: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -125,7 +125,7 @@ impl Data {
 impl DataSub {
     /// Every pending sample, oldest first (bounded by the subscriber buffer).
     pub fn drain(&self, out: &mut Vec<Data>) {
-        fn d<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+        fn d<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(
             s: &Subscriber<T>,
             out: &mut Vec<Data>,
             f: fn(T) -> Data,
@@ -144,7 +144,7 @@ impl DataSub {
 }
 
 /// Drains a subscriber, returning every pending sample.
-pub fn drain_all<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+pub fn drain_all<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(
     s: &Subscriber<T>,
 ) -> Vec<T> {
     let mut v = Vec::new();

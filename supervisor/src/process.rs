@@ -20,6 +20,8 @@ pub enum SpawnError {
     },
     #[error("cannot create log file {path}: {reason}")]
     Log { path: String, reason: String },
+    #[error("cannot hand {name} its run key: {reason}")]
+    Key { name: String, reason: String },
 }
 
 /// Finds a program: a path with a '/' is taken as it is; a bare name is looked up next to
@@ -130,6 +132,14 @@ pub fn spawn(
     for (k, v) in env {
         cmd.env(k, v);
     }
+    // the run key on an inherited pipe (never argv or environ): every sample the child
+    // sends is sealed with it, every sample it acts on verified (fieldctl_ipc::mac)
+    fieldctl_ipc::mac::process_key()
+        .and_then(|k| k.hand_to(&mut cmd))
+        .map_err(|e| SpawnError::Key {
+            name: name.into(),
+            reason: e.to_string(),
+        })?;
     // SAFETY: the closure runs between fork and exec and calls only prctl(2), which is
     // async-signal-safe; it allocates nothing.
     unsafe {

@@ -11,7 +11,7 @@ use crate::safety::SafetyState;
 /// separated; bits this view does not know are shown in hex.
 pub fn health_names(bits: u32) -> String {
     use fieldctl_ipc::health as h;
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (h::OK, "ok"),
         (h::DEGRADED, "degraded"),
         (h::RT_DEGRADED, "rt-degraded"),
@@ -20,6 +20,7 @@ pub fn health_names(bits: u32) -> String {
         (h::DEVICE_FAULT, "device-fault"),
         (h::STOPPING, "stopping"),
         (h::FORGED_SAFETY, "forged-safety"),
+        (h::FORGED_INPUT, "forged-input"),
         (h::IMPLAUSIBLE_INPUT, "implausible-input"),
         (h::DROPPING_INPUT, "dropping-input"),
         (h::PEER_TAKEOVER, "peer-takeover"),
@@ -88,6 +89,18 @@ pub fn render(st: &Status) -> String {
         // takeover, a degraded link...).
         if let Some(h) = p.health.filter(|h| h & !fieldctl_ipc::health::OK != 0) {
             let _ = writeln!(s, "{:<14} health: {}", "", health_names(h));
+        }
+        // message authentication: what the process refused (a forger on one of its
+        // services, or old samples), by count and service
+        if p.auth_refused > 0 || p.auth_stale > 0 {
+            let _ = writeln!(
+                s,
+                "{:<14} refused: {} forged/replayed (last on {}), {} stale",
+                "",
+                p.auth_refused,
+                p.auth_topic.as_deref().unwrap_or("-"),
+                p.auth_stale
+            );
         }
     }
     if !st.inputs.is_empty() {
@@ -345,6 +358,9 @@ mod tests {
             heartbeat_age_ms: Some(10),
             exec: "rtk-bridge".into(),
             health,
+            auth_refused: 0,
+            auth_stale: 0,
+            auth_topic: None,
         };
         let st = Status {
             name: "t".into(),
@@ -380,6 +396,20 @@ mod tests {
         );
         assert!(
             lines[at("rtk2") + 1].contains("health: ok, peer-takeover"),
+            "{t}"
+        );
+        assert!(!t.contains("refused:"), "{t}");
+        let mut st = st;
+        st.processes[0] = crate::control::ProcStatus {
+            auth_refused: 12,
+            auth_stale: 1,
+            auth_topic: Some("drive/rs485-0/cmd".into()),
+            ..proc("vfd", Some(h::OK | h::FORGED_INPUT))
+        };
+        let t = render(&st);
+        assert!(t.contains("health: ok, forged-input"), "{t}");
+        assert!(
+            t.contains("refused: 12 forged/replayed (last on drive/rs485-0/cmd), 1 stale"),
             "{t}"
         );
     }

@@ -17,7 +17,7 @@ use super::{
 
 /// Busy-poll `sub` until a sample with `seq >= want` arrives (older ones are stale
 /// duplicates from the handshake). Checks the clock only every 1024 polls.
-pub(super) fn spin_receive<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+pub(super) fn spin_receive<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(
     sub: &Subscriber<T>,
     seq_of: impl Fn(&T) -> u64,
     want: u64,
@@ -39,7 +39,7 @@ pub(super) fn spin_receive<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
     }
 }
 
-pub(super) fn send<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
+pub(super) fn send<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(
     p: &Publisher<T>,
     v: T,
 ) -> Result<(), BenchError> {

@@ -220,6 +220,10 @@ impl<'c> CanLoop<'c> {
         if let Ok((Some(c), _)) = ports::drain_latest(&self.cmd_sub) {
             self.cmd = Some(c);
         }
+        // a forged or replayed command (or safety state) refused by the ports: the
+        // epoch is spent here, before any write (fieldctl_ipc::mac)
+        self.watch
+            .note_intrusion(fieldctl_ipc::mac::last_intrusion_ns());
         let now = monotonic_ns();
         safety_watch::log_transition(self.watch.update(now), self.watch.limit_ns());
         self.bus

@@ -63,6 +63,8 @@ pub struct SafetyWatch {
     /// Last refused state: when, and in total.
     forged_at: Option<u64>,
     forged_total: u64,
+    /// Last forged or replayed sample refused on another service (`note_intrusion`).
+    input_forged_at: Option<u64>,
     /// The epoch held when a forged state came: never obeyed as Armed again.
     spent_epoch: Option<u64>,
     held: SafetyState,
@@ -82,6 +84,7 @@ impl SafetyWatch {
             verifier,
             forged_at: None,
             forged_total: 0,
+            input_forged_at: None,
             spent_epoch: None,
             held: SafetyState::default(),
             last_fresh_ns: None,
@@ -133,6 +136,29 @@ impl SafetyWatch {
     pub fn intruded(&self, now_ns: u64) -> bool {
         self.forged_at
             .is_some_and(|t| now_ns.saturating_sub(t) <= FORGED_HOLD_NS)
+    }
+
+    /// This process's ports refused a forged or replayed sample at `at_ns` (the last
+    /// intrusion of `fieldctl_ipc::mac`, e.g. a drive command nobody legitimate sent):
+    /// the held epoch is spent, as for a forged safety state, so the devices stop at
+    /// once, here, without waiting for the supervisor's stop. Returns whether this was
+    /// a new intrusion.
+    pub fn note_intrusion(&mut self, at_ns: Option<u64>) -> bool {
+        let Some(t) = at_ns else { return false };
+        if self.input_forged_at.is_some_and(|f| f >= t) {
+            return false;
+        }
+        if self.spent_epoch != Some(self.held.epoch) {
+            tracing::error!(
+                held_epoch = self.held.epoch,
+                refused = fieldctl_ipc::mac::intrusions(),
+                topic = fieldctl_ipc::mac::topic_str(&fieldctl_ipc::mac::last_topic()),
+                "refused a sample not sealed with this run's key (forged or replayed); acting as SafeStopped until the supervisor issues a new epoch"
+            );
+        }
+        self.input_forged_at = Some(t);
+        self.spent_epoch = Some(self.held.epoch);
+        true
     }
 
     /// Safety states refused so far.

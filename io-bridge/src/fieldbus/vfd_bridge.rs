@@ -356,6 +356,10 @@ impl<'c> VfdLoop<'c> {
             Ok((None, _)) => {}
             Err(e) => tracing::warn!(error = ?e, "command receive failed"),
         }
+        // a forged or replayed command (or safety state) refused by the ports: the
+        // epoch is spent here, before any write (fieldctl_ipc::mac)
+        self.watch
+            .note_intrusion(fieldctl_ipc::mac::last_intrusion_ns());
         let now = monotonic_ns();
         safety_watch::log_transition(self.watch.update(now), self.watch.limit_ns());
         self.bus

@@ -231,4 +231,9 @@ pub mod health {
     /// window (5 s) more than 5 % (and at least 3) of what was offered was dropped
     /// (late or unmatched messages, exception replies). Comes with `DEGRADED`.
     pub const DROPPING_INPUT: u32 = 1 << 10;
+    /// A sample on one of the process's subscriptions failed message authentication
+    /// (not sealed with this run's key for that service, or a replay; `crate::mac`)
+    /// within the last 2 s. The sample was refused; the supervisor latches a stop
+    /// naming the process and `Heartbeat::auth_topic`.
+    pub const FORGED_INPUT: u32 = 1 << 15;
 }

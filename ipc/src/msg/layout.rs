@@ -22,7 +22,7 @@ fn message_layouts_are_pinned() {
     check::<PumpCommand>("fieldctl.PumpCommand.v1", 40);
     check::<PumpStatus>("fieldctl.PumpStatus.v1", 32);
     check::<SafetyState>("fieldctl.SafetyState.v2", 104);
-    check::<Heartbeat>("fieldctl.Heartbeat.v1", 32);
+    check::<Heartbeat>("fieldctl.Heartbeat.v2", 88);
     check::<KernelStatus>("fieldctl.KernelStatus.v4", 88 + 8 * 24);
     check::<LatencySnapshot>("fieldctl.LatencySnapshot.v1", 56 + 8 * 80);
     check::<CycleTrace>(

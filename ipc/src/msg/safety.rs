@@ -47,7 +47,7 @@ pub struct SafetyState {
 /// Service: [`crate::names::Names::heartbeat`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.Heartbeat.v1")]
+#[type_name("fieldctl.Heartbeat.v2")]
 pub struct Heartbeat {
     /// 1 for the first heartbeat of a process, +1 for each one after (a restarted
     /// process starts at 1 again).
@@ -66,6 +66,14 @@ pub struct Heartbeat {
     /// [`Role`] code.
     pub role: u8,
     pub _reserved: [u8; 3],
+    /// Samples this process refused as intrusions so far (bad tag, replay; all
+    /// services; `crate::mac`). Filled in by `ports::send`.
+    pub auth_refused: u32,
+    /// Samples it refused as stale (older than `mac::MAX_AGE_NS` when received).
+    pub auth_stale: u32,
+    /// The topic of the last intrusion (service name after `fieldctl/<instance>/`),
+    /// NUL-padded ASCII.
+    pub auth_topic: [u8; crate::mac::TOPIC_LEN],
 }
 
 impl Heartbeat {

@@ -235,6 +235,14 @@ impl<'a> Kernel<'a> {
         self.drain_safety(now);
         self.drain_drive_status();
         self.drain_steering();
+        // A sample that failed message authentication on any subscription (a forged
+        // or replayed fix, status or safety state; `fieldctl_ipc::mac`) was refused by
+        // the port; it spends the epoch exactly as a forged safety state does.
+        if let Some(t) = fieldctl_ipc::mac::last_intrusion_ns()
+            && self.core.inp.forged_at.is_none_or(|f| f < t)
+        {
+            self.core.inp.forged_at = Some(t);
+        }
     }
 
     /// Every safety sample is verified, not only the newest: a forged one must not

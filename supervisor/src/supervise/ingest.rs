@@ -6,7 +6,7 @@
 
 use std::time::{Duration, Instant};
 
-use fieldctl_ipc::{EpochSource, FixQuality, KernelMode, KernelStatus, StopReason};
+use fieldctl_ipc::{EpochSource, FixQuality, Heartbeat, KernelMode, KernelStatus, StopReason};
 
 use crate::config::DataTopic;
 use crate::latency;
@@ -50,16 +50,19 @@ impl Supervisor {
                 sw.m.on_heartbeat(h.health & fieldctl_ipc::health::OK != 0, Instant::now());
             }
             if pids.contains(&h.pid) {
-                self.on_heartbeat(i, &name, h.health, now);
+                self.on_heartbeat(i, &name, &h, now);
             }
         }
     }
 
     /// A heartbeat of one of process `i`'s own pids (also the two of a swap).
-    fn on_heartbeat(&mut self, i: usize, name: &str, health: u32, now: Duration) {
+    fn on_heartbeat(&mut self, i: usize, name: &str, h: &Heartbeat, now: Duration) {
+        let health = h.health;
         self.procs[i].last_hb = Some(Instant::now());
         self.procs[i].last_health = Some(health);
+        self.procs[i].auth = Some((h.auth_refused, h.auth_stale, h.auth_topic));
         self.monitor.heartbeat(name, now);
+        self.on_forged_input(name, h);
         let forged = (health & fieldctl_ipc::health::FORGED_SAFETY != 0)
             .then(|| format!("{name} refused safety states not signed by this supervisor"));
         let key = format!("forged/{name}");
@@ -80,6 +83,43 @@ impl Supervisor {
             self.procs[i].swap_failed = false;
             self.monitor.swap_failed(None);
         }
+    }
+
+    /// A process refused samples that failed message authentication: a latched stop
+    /// naming it, the service and the count (`fieldctl_ipc::mac`).
+    fn on_forged_input(&mut self, name: &str, h: &Heartbeat) {
+        let forged = (h.health & fieldctl_ipc::health::FORGED_INPUT != 0).then(|| {
+            format!(
+                "{name} refused {} forged or replayed sample(s) on {} (not sealed with this run's key)",
+                h.auth_refused,
+                fieldctl_ipc::mac::topic_str(&h.auth_topic)
+            )
+        });
+        self.set_forged_input(&format!("forged-input/{name}"), forged);
+    }
+
+    /// Sets or clears one forged-input intrusion, announcing it when it starts.
+    pub(super) fn set_forged_input(&mut self, key: &str, forged: Option<String>) {
+        if let Some(f) = &forged
+            && self.monitor.intrusion(key).is_none()
+        {
+            self.say(&format!("INTRUSION: {f}"));
+        }
+        self.monitor.set_intrusion(key, forged);
+    }
+
+    /// The supervisor's own subscriptions (heartbeats, inputs, kernel status) refused a
+    /// forged or replayed sample.
+    pub(super) fn own_forged_input(&mut self) {
+        let now = fieldctl_ipc::time::monotonic_ns();
+        let forged = fieldctl_ipc::mac::intruded(now).then(|| {
+            format!(
+                "supervisor refused {} forged or replayed sample(s) on {} (not sealed with this run's key)",
+                fieldctl_ipc::mac::intrusions(),
+                fieldctl_ipc::mac::topic_str(&fieldctl_ipc::mac::last_topic())
+            )
+        });
+        self.set_forged_input("forged-input/supervisor", forged);
     }
 
     /// One data sample of process `i`: first the swap's view of it (a replacement's

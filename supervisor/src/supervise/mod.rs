@@ -74,6 +74,8 @@ pub enum RunError {
     #[error(transparent)]
     Auth(#[from] fieldctl_ipc::auth::AuthError),
     #[error(transparent)]
+    Mac(#[from] fieldctl_ipc::mac::MacError),
+    #[error(transparent)]
     Control(#[from] control::ControlError),
     #[error(transparent)]
     Spawn(#[from] process::SpawnError),
@@ -246,6 +248,8 @@ impl Supervisor {
         // SAFETY: prctl with integer arguments has no memory-safety preconditions.
         unsafe { libc::prctl(libc::PR_SET_DUMPABLE, 0, 0, 0, 0) };
         let signer = fieldctl_ipc::auth::SafetySigner::generate(&cfg.instance)?;
+        // the run key every child receives on an inherited descriptor (fieldctl_ipc::mac)
+        fieldctl_ipc::mac::install_generated()?;
         let link = Link::open(&cfg.instance, signer)?;
         let wall = cfg.wall();
         let clock = Clock::new();
@@ -281,6 +285,7 @@ impl Supervisor {
                 data,
                 last_hb: None,
                 last_health: None,
+                auth: None,
                 last_data: None,
                 last_seq: 0,
                 exits: 0,
@@ -476,6 +481,7 @@ impl Supervisor {
         let now = self.clock.now();
         self.reap(now);
         self.drain(now);
+        self.own_forged_input();
         self.judge_hung(now);
         self.advance_swap();
         // judge and publish before the slow parts of the tick (dead-node cleanup,

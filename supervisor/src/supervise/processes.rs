@@ -27,6 +27,9 @@ pub(super) struct Proc {
     pub(super) last_hb: Option<Instant>,
     /// Health bits of the newest heartbeat (`fieldctl status` names them).
     pub(super) last_health: Option<u32>,
+    /// Message authentication of the newest heartbeat: intrusions and stale samples
+    /// the process refused, and the topic of its last intrusion.
+    pub(super) auth: Option<(u32, u32, [u8; fieldctl_ipc::mac::TOPIC_LEN])>,
     pub(super) last_data: Option<Instant>,
     /// `seq` of the newest data sample (tells a replacement's samples from the old
     /// publisher's: every publisher counts from 1).

@@ -77,6 +77,12 @@ impl Supervisor {
                     restarts: p.backoff.restarts,
                     heartbeat_age_ms: p.last_hb.map(|t| t.elapsed().as_millis() as u64),
                     health: p.last_health,
+                    auth_refused: p.auth.map_or(0, |a| a.0),
+                    auth_stale: p.auth.map_or(0, |a| a.1),
+                    auth_topic: p
+                        .auth
+                        .filter(|a| a.0 > 0)
+                        .map(|a| fieldctl_ipc::mac::topic_str(&a.2).to_owned()),
                     exec: p.exec.display().to_string(),
                 }
             })
