@@ -19,6 +19,8 @@ rates=("$@")
 bin=${KERNEL_BIN:-target/release/fieldctl-kernel}
 command -v cyclictest >/dev/null || { echo "cyclictest not found (apt install rt-tests)" >&2; exit 1; }
 [ -x "$bin" ] || { echo "$bin not built" >&2; exit 1; }
+fieldctl=${FIELDCTL_BIN:-$(dirname "$bin")/fieldctl}
+[ -x "$fieldctl" ] || { echo "$fieldctl not built (cargo build --release -p supervisor --bin fieldctl)" >&2; exit 1; }
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 
@@ -35,7 +37,9 @@ for rate in "${rates[@]}"; do
         -e "s/^cpu_policy = .*/cpu_policy = \"strict\"/" \
         -e "s/^snapshot_period_ms = .*/snapshot_period_ms = 5000/" \
         configs/kernel-irrigator.toml > "$tmp/k.toml"
-    FIELDCTL_RUNTIME_DIR="$tmp" RUST_LOG=info "$bin" --config "$tmp/k.toml" --hist-dir "$tmp" \
+    # the kernel seals and verifies every sample with a run key: hand it one as the
+    # supervisor would (fieldctl with-key execs the kernel, so $! is the kernel)
+    FIELDCTL_RUNTIME_DIR="$tmp" RUST_LOG=info "$fieldctl" with-key -- "$bin" --config "$tmp/k.toml" --hist-dir "$tmp" \
         2> "$tmp/k.err" &
     pid=$!
     sleep "$secs"

@@ -20,6 +20,7 @@ fn handler_of(sig: libc::c_int) -> usize {
 
 #[test]
 fn latch_survives_iceoryx2_and_sigcont() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     // started with SIGTERM blocked (as a parent may leave it): install unblocks it
     // SAFETY: plain sigprocmask calls on this thread with an initialised set.
     unsafe {

@@ -7,6 +7,7 @@
 //!
 //! Timeouts are generous (seconds); nothing asserts a latency figure.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -175,6 +176,7 @@ fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
 
 #[test]
 fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = format!(
         "t-can-{}-{}",
@@ -186,6 +188,7 @@ fn can_bridge_over_slcan_pty_steers_holds_and_stops() {
     let cfg = can_config(dir.path(), &dir.path().join("ttyCAN0"));
     let mut ipc = Ipc::open(&instance, false, 0);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .env(
             fieldctl_ipc::auth::PUBLIC_KEY_ENV,
             test_signer("").public_hex(),
@@ -378,6 +381,7 @@ impl Drop for Adapter {
 
 #[test]
 fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = format!(
         "t-canre-{}-{}",
@@ -389,6 +393,7 @@ fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() 
     let cfg = can_config(dir.path(), &link);
     let mut ipc = Ipc::open(&instance, true, 1);
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .env(
             fieldctl_ipc::auth::PUBLIC_KEY_ENV,
             test_signer("").public_hex(),
@@ -441,6 +446,7 @@ fn can_bridge_reopens_a_lost_adapter_and_reports_the_wheels_offline_meanwhile() 
 
 #[test]
 fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     // The safety publisher stays alive but goes silent on Armed while the kernel keeps
     // sending fresh steering commands of the current epoch: after safety_stale_ms every
     // wheel must be halted at 0 m/s with its steering held, and stay so.
@@ -478,6 +484,7 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
     let stale_bits = health::STALE_INPUT | health::DEGRADED;
     let mut bridge = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .env(
                 fieldctl_ipc::auth::PUBLIC_KEY_ENV,
                 test_signer("").public_hex(),
@@ -606,6 +613,7 @@ fn can_bridge_halts_the_wheels_when_the_safety_state_goes_stale() {
 /// SIGTERM afterwards still halts every wheel.
 #[test]
 fn can_bridge_hands_over_to_a_replacement_without_a_halt_or_an_offline_status() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = format!(
         "t-canho-{}-{}",
@@ -618,6 +626,7 @@ fn can_bridge_hands_over_to_a_replacement_without_a_halt_or_an_offline_status() 
     let spawn = || {
         KillOnDrop(
             Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+                .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
                 .env(
                     fieldctl_ipc::auth::PUBLIC_KEY_ENV,
                     test_signer("").public_hex(),
@@ -698,6 +707,7 @@ fn can_bridge_hands_over_to_a_replacement_without_a_halt_or_an_offline_status() 
 /// steer when armed.
 #[test]
 fn can_bridge_retries_an_adapter_silent_at_start() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = format!(
         "t-canst-{}-{}",
@@ -718,6 +728,7 @@ fn can_bridge_retries_an_adapter_silent_at_start() {
     .unwrap();
     let mut bridge = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_can-bridge"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .env(
                 fieldctl_ipc::auth::PUBLIC_KEY_ENV,
                 test_signer("").public_hex(),

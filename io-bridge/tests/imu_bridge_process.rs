@@ -2,6 +2,7 @@
 //! 0x50) on a real pty at 9600 baud RTU framing, over real iceoryx2 (unique
 //! instance). Generous timeouts; no timing figure is asserted.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -25,6 +26,7 @@ fn until(what: &str, mut done: impl FnMut() -> bool) {
 
 #[test]
 fn imu_bridge_publishes_attitude_and_reports_a_silent_sensor() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = format!(
         "t-imu-{}-{}",
@@ -80,6 +82,7 @@ fn imu_bridge_publishes_attitude_and_reports_a_silent_sensor() {
         ports::subscriber::<Heartbeat>(&node, &names.heartbeat(Role::ImuBridge, "imu0").unwrap())
             .unwrap();
     let mut bridge: Child = Command::new(env!("CARGO_BIN_EXE_imu-bridge"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
         .stdin(Stdio::null())
         .spawn()

@@ -5,6 +5,7 @@
 //! Timeouts are generous (seconds) so a loaded 2-core machine does not make the test
 //! flaky; nothing here asserts a latency figure.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -134,6 +135,7 @@ fn test_signer(instance: &str) -> fieldctl_ipc::auth::SafetySigner {
 
 fn spawn_bridge(config: &Path, instance: &str) -> Child {
     Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .env(
             fieldctl_ipc::auth::PUBLIC_KEY_ENV,
             test_signer("").public_hex(),
@@ -299,6 +301,7 @@ fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
 
 #[test]
 fn vfd_bridge_over_pty_runs_stops_and_reports() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = unique_instance("vfdpty");
     let pty = PtyPair::open().unwrap();
@@ -483,6 +486,7 @@ fn vfd_bridge_over_pty_runs_stops_and_reports() {
 
 #[test]
 fn vfd_bridge_over_tcp_dtu_survives_a_lost_link() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = unique_instance("vfdtcp");
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -552,6 +556,7 @@ fn vfd_bridge_over_tcp_dtu_survives_a_lost_link() {
 
 #[test]
 fn vfd_bridge_reopens_a_serial_port_that_came_back() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     // The bus pty is reached through a symlink, as the simulated field publishes it;
     // the first pty goes away (adapter unplugged) and a new one appears at the path.
     let dir = tempfile::tempdir().unwrap();
@@ -624,6 +629,7 @@ fn vfd_bridge_reopens_a_serial_port_that_came_back() {
 
 #[test]
 fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     // The supervisor's safety publisher stays alive (its service and port exist) but
     // stops publishing while the last state it sent was Armed; the kernel keeps sending
     // fresh commands of the current epoch. The drives must stop after safety_stale_ms
@@ -803,6 +809,7 @@ fn vfd_bridge_stops_the_drives_when_the_safety_state_goes_stale() {
 /// person at the drive.
 #[test]
 fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let instance = unique_instance("vfdreset");
     let pty = PtyPair::open().unwrap();
@@ -874,6 +881,7 @@ fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
     let log = dir.path().join("bridge2.log");
     let mut second = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_vfd-bridge"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .args(["--config", cfg.to_str().unwrap(), "--instance", &instance])
             .env(
                 fieldctl_ipc::auth::PUBLIC_KEY_ENV,

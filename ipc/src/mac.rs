@@ -128,7 +128,10 @@ impl core::fmt::Display for Refusal {
         match self {
             Refusal::BadTag => write!(f, "tag does not verify (not sealed with this run's key)"),
             Refusal::Replay { stamp, last } => {
-                write!(f, "replayed: stamp {stamp} not after the writer's last {last}")
+                write!(
+                    f,
+                    "replayed: stamp {stamp} not after the writer's last {last}"
+                )
             }
             Refusal::Future { ahead_ns } => write!(f, "stamp {ahead_ns} ns ahead of this host"),
             Refusal::TooManyWriters => write!(f, "more than {MAX_WRITERS} live writers"),
@@ -442,7 +445,11 @@ impl Verifier {
     }
 
     fn check_inner(&mut self, a: &MsgAuth, payload: &[u8], now: u64) -> Result<(), Refusal> {
-        if a.writer == 0 || !tags_equal(&tag_of(&self.mac, a.writer, a.stamp_mono_ns, payload), &a.tag)
+        if a.writer == 0
+            || !tags_equal(
+                &tag_of(&self.mac, a.writer, a.stamp_mono_ns, payload),
+                &a.tag,
+            )
         {
             return Err(Refusal::BadTag);
         }
@@ -593,7 +600,10 @@ mod tests {
         let other = RunKey::from_bytes([8; KEY_LEN]);
         let p = [0u8; 16];
         let mut v = k.verifier(SVC);
-        assert_eq!(v.check(&other.sealer(SVC).seal(&p, 10), &p, 10), Err(Refusal::BadTag));
+        assert_eq!(
+            v.check(&other.sealer(SVC).seal(&p, 10), &p, 10),
+            Err(Refusal::BadTag)
+        );
         let a = k.sealer("fieldctl/t/drive/bus1/cmd").seal(&p, 20);
         assert_eq!(v.check(&a, &p, 20), Err(Refusal::BadTag));
         assert_eq!(v.check(&MsgAuth::default(), &p, 30), Err(Refusal::BadTag));
@@ -616,7 +626,13 @@ mod tests {
                 last: 200
             })
         );
-        assert_eq!(v.check(&a2, &p, 300), Err(Refusal::Replay { stamp: 200, last: 200 }));
+        assert_eq!(
+            v.check(&a2, &p, 300),
+            Err(Refusal::Replay {
+                stamp: 200,
+                last: 200
+            })
+        );
         assert_eq!(v.check(&s.seal(&p, 400), &p, 400), Ok(()));
         // a stamp that does not grow is bumped by the sealer
         let b = s.seal(&p, 400);
@@ -679,6 +695,9 @@ mod tests {
         let hex: String = k.bytes.iter().map(|b| format!("{b:02x}")).collect();
         assert_eq!(lines.next().unwrap(), hex);
         assert!(text.contains(&format!("{KEY_FD_ENV}=3")));
-        assert!(!text[hex.len()..].contains("ABCDEFGH"), "key bytes in the environment");
+        assert!(
+            !text[hex.len()..].contains("ABCDEFGH"),
+            "key bytes in the environment"
+        );
     }
 }

@@ -63,7 +63,9 @@ impl<T: Wire + Debug> Publisher<T> {
     }
 
     /// Connects subscribers that joined since the last send (they get the history).
-    pub fn update_connections(&self) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
+    pub fn update_connections(
+        &self,
+    ) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
         use iceoryx2::port::update_connections::UpdateConnections as _;
         self.inner.update_connections()
     }
@@ -334,10 +336,7 @@ fn wrap_publisher<T: Wire + Debug>(
 
 /// Open (or create) the topic's service and a publisher on it. Needs this process's
 /// run key (`crate::mac::process_key`): a process without one cannot publish.
-pub fn publisher<T: Wire + Debug>(
-    node: &Node,
-    topic: &Topic<T>,
-) -> Result<Publisher<T>, IpcError> {
+pub fn publisher<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Publisher<T>, IpcError> {
     key_for(topic)?;
     let svc = open_service(node, topic)?;
     let inner = svc
@@ -451,10 +450,7 @@ pub fn subscriber<T: Wire + Debug>(
 
 /// A subscriber that verifies nothing: for tools and tests that only watch (no key
 /// needed). Nothing that acts on a sample may use one.
-pub fn observer<T: Wire + Debug>(
-    node: &Node,
-    topic: &Topic<T>,
-) -> Result<Subscriber<T>, IpcError> {
+pub fn observer<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Subscriber<T>, IpcError> {
     let svc = open_service(node, topic)?;
     let q = topic.qos();
     let inner = svc

@@ -4,6 +4,7 @@
 //! checked to stop "soon after the limit" with a margin of seconds, the figure itself
 //! is printed, not asserted tightly.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -92,6 +93,7 @@ impl Kernel {
         std::fs::write(&cfg, config).unwrap();
         let stderr = cfg.with_extension("stderr");
         let child = Command::new(env!("CARGO_BIN_EXE_fieldctl-kernel"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .current_dir(dir)
             .arg("--config")
             .arg(&cfg)
@@ -323,6 +325,7 @@ fn until(
 
 #[test]
 fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("run");
     let rtk_ms = 300;
@@ -573,6 +576,7 @@ fn commands_follow_samples_stale_and_safe_stop_then_clean_sigterm() {
 
 #[test]
 fn second_kernel_for_the_same_instance_is_refused() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("dup");
     let cfg = irrigator_config(&inst, 440, "");
@@ -605,6 +609,7 @@ fn second_kernel_for_the_same_instance_is_refused() {
 
 #[test]
 fn bad_config_is_refused_naming_field_and_range() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("bad");
     let cases = [
@@ -642,6 +647,7 @@ fn bad_config_is_refused_naming_field_and_range() {
 
 #[test]
 fn sprayer_steers_sprays_and_safe_stops() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     use fieldctl_ipc::msg::{PumpCommand, SteeringCommand, SteeringStatus, WheelFeedback};
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("spr");
@@ -787,6 +793,7 @@ steer_bus = "can0"
 
 #[test]
 fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("end");
     let cfg = irrigator_config(&inst, 300, "")
@@ -872,6 +879,7 @@ fn irrigator_run_end_stops_every_drive_as_job_done_until_rearmed() {
 /// served from the arena: the loop's own code allocates nothing.
 #[test]
 fn steady_state_loop_allocates_only_the_ipc_loans() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = unique("alloc");
     // 500 Hz, heartbeat every 50 ms: past the 200-cycle warm-up in 0.4 s

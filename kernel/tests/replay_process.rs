@@ -5,6 +5,7 @@
 //! kernel publishes into an MCAP segment as the recorder would, and replays it:
 //! every recorded command must be reproduced bit for bit.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -191,6 +192,7 @@ fn record_all<T: fieldctl_ipc::wire::Wire + std::fmt::Debug>(
 
 #[test]
 fn a_live_kernel_run_replays_bit_for_bit() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let inst = format!("rp{}", std::process::id());
     let names = Names::for_instance(&inst).unwrap();
@@ -231,6 +233,7 @@ fn a_live_kernel_run_replays_bit_for_bit() {
     w.attach("kernel.toml", cfg_text.as_bytes()).unwrap();
 
     let mut child = Command::new(env!("CARGO_BIN_EXE_fieldctl-kernel"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .current_dir(dir.path())
         .arg("--config")
         .arg(&cfg)

@@ -7,6 +7,7 @@
 
 use fieldctl_codecs::gnss::nmea::Sentence;
 use fieldctl_codecs::modbus::{self, ExceptionCode, Master, ModbusError, Request, Response};
+use fieldctl_ipc::mac::CommandExt as _;
 use io_bridge::gnss::{Decoder, FixQuality, Message};
 use io_bridge::transport::{Readiness, wait_fd};
 use std::fs::File;
@@ -94,6 +95,7 @@ impl Field {
         let instance = unique_instance();
         let run_dir = dir.join("run");
         let child = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .args(["field", "--config"])
             .arg(&cfg)
             .arg("--run-dir")
@@ -242,6 +244,7 @@ fn read_reg(port: &mut File, slave: u8, reg: u16) -> Result<u16, ModbusError> {
 
 #[test]
 fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut field = Field::start(dir.path());
     let ready = field.wait_ready();
@@ -468,6 +471,7 @@ fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
 
 #[test]
 fn bad_field_config_is_refused_naming_the_key() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path());
     let text = std::fs::read_to_string(&cfg)
@@ -475,6 +479,7 @@ fn bad_field_config_is_refused_naming_the_key() {
         .replace("time_scale = 1\n", "time_scale = 0\n");
     std::fs::write(&cfg, text).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_fieldsim"))
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .args(["field", "--config"])
         .arg(&cfg)
         .output()
@@ -486,6 +491,7 @@ fn bad_field_config_is_refused_naming_the_key() {
 
 #[test]
 fn experiment_ends_with_a_report_once_the_distance_is_covered_and_the_drives_stop() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     // The shipped experiment, shortened to 0.3 m.
     let sc = std::fs::read_to_string(shipped_scenario())

@@ -10,6 +10,7 @@ use fieldctl_codecs::canopen::{self, Feedback, FrameMap};
 use fieldctl_codecs::modbus::{self, Master, ModbusError, Response};
 use fieldctl_codecs::slcan::{self, Event};
 use fieldctl_codecs::wt901;
+use fieldctl_ipc::mac::CommandExt as _;
 use io_bridge::gnss::stream::UbxMessage;
 use io_bridge::gnss::{Decoder, Message};
 use io_bridge::transport::{Readiness, wait_fd};
@@ -164,10 +165,12 @@ fn imu_yaw(port: &mut File) -> Result<f64, ModbusError> {
 
 #[test]
 fn sprayer_field_steers_at_the_rate_limit_and_drives_over_slcan() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("run");
     let mut field = Field(
         Command::new(env!("CARGO_BIN_EXE_fieldsim"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .args(["field", "--config"])
             .arg(config(dir.path()))
             .arg("--run-dir")

@@ -144,9 +144,7 @@ impl DataSub {
 }
 
 /// Drains a subscriber, returning every pending sample.
-pub fn drain_all<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(
-    s: &Subscriber<T>,
-) -> Vec<T> {
+pub fn drain_all<T: fieldctl_ipc::wire::Wire + core::fmt::Debug>(s: &Subscriber<T>) -> Vec<T> {
     let mut v = Vec::new();
     while let Ok(Some(x)) = s.receive() {
         v.push(*x.payload());

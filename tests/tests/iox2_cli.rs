@@ -7,6 +7,7 @@
 //! `.ci/run` installs `iox2` and sets `FIELDCTL_REQUIRE_IOX2=1`, so there a missing
 //! tool fails the test; on a developer machine without it the test says so and passes.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -50,6 +51,7 @@ impl Drop for Kill {
 
 #[test]
 fn iox2_lists_measures_and_dumps_a_fieldctl_service() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let Some(iox2) = iox2() else {
         assert!(
             std::env::var_os("FIELDCTL_REQUIRE_IOX2").is_none(),
@@ -63,6 +65,7 @@ fn iox2_lists_measures_and_dumps_a_fieldctl_service() {
     let instance = unique_instance("iox2");
     let _bridge = Kill(
         Command::new(env!("CARGO_BIN_EXE_ipc-test-bridge"))
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .args([
                 "--instance",
                 &instance,

@@ -4,6 +4,7 @@
 //! in parallel. Timeouts are generous (loaded 2-core CI); nothing here asserts a
 //! timing figure.
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::io::{BufRead, BufReader, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::os::fd::FromRawFd;
@@ -101,6 +102,7 @@ fn emulator(args: &[&str]) -> (Proc, String) {
     let mut p = Proc::spawn(
         "rtk-emulator",
         Command::new(emulator_bin())
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::null()),
@@ -120,6 +122,7 @@ fn bridge(dir: &Path, instance: &str, config: &str) -> Proc {
     Proc::spawn(
         "rtk-bridge",
         Command::new(bridge_bin())
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .arg("--config")
             .arg(&path)
             .args(["--instance", instance])
@@ -217,6 +220,7 @@ fn drain_heartbeats(l: &Listener) -> Vec<Heartbeat> {
 
 #[test]
 fn pty_stream_with_wire_faults_and_emulator_restart() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("rtk-tower0");
     let link_s = link.to_str().unwrap().to_owned();
@@ -300,6 +304,7 @@ reopen_wall_ms = 50
 
 #[test]
 fn tcp_client_reconnects_after_emulator_restart_ubx() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (emu, line) = emulator(&[
         "--tcp-listen",
@@ -383,6 +388,7 @@ fn connect_from(src: [u8; 4], dst: SocketAddr) -> std::io::Result<TcpStream> {
 
 #[test]
 fn tcp_server_drops_a_peer_not_on_the_allowlist() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let port = {
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
@@ -469,6 +475,7 @@ allowed_peers = ["127.0.0.1"]
 /// heartbeat degraded) -> fixed again, all in one bridge run.
 #[test]
 fn quality_changes_and_silence_are_reported() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (_emu, line) = emulator(&[
         "--tcp-listen",
@@ -687,6 +694,7 @@ fn stream_for(
 
 #[test]
 fn tcp_server_refuses_a_second_allowed_connection_while_the_first_streams() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
@@ -780,6 +788,7 @@ fn tcp_server_refuses_a_second_allowed_connection_while_the_first_streams() {
 
 #[test]
 fn tcp_server_newcomer_takes_over_after_the_peer_is_silent_and_heartbeat_says_so() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
@@ -854,6 +863,7 @@ fn tcp_server_newcomer_takes_over_after_the_peer_is_silent_and_heartbeat_says_so
 
 #[test]
 fn implausible_fixes_are_not_published_and_are_counted_and_flagged() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
@@ -1011,6 +1021,7 @@ fn pvt_frame(now: fieldctl_emulators::gnss::GnssTime) -> Vec<u8> {
 
 #[test]
 fn ubx_epochs_match_by_itow_and_drops_show_in_the_heartbeat() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();

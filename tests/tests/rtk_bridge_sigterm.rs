@@ -16,6 +16,7 @@
 //! `backoff` (connects refused, SIGTERM between two attempts), `reconnecting` (SIGTERM
 //! during a connect attempt that hangs: a listener whose accept queue is full).
 
+use fieldctl_ipc::mac::CommandExt as _;
 use std::io::{BufRead, BufReader};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::os::unix::process::ExitStatusExt as _;
@@ -83,6 +84,7 @@ link_timeout_ms = 500
         )
         .unwrap();
         let mut child = Command::new(bridge_bin())
+            .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
             .arg("--config")
             .arg(&path)
             .args(["--instance", &unique_instance("b")])
@@ -229,6 +231,7 @@ fn refused_addr() -> SocketAddr {
 
 #[test]
 fn sigterm_while_starting() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     // early: at any point of start-up
     let mut early = Tally::default();
@@ -257,6 +260,7 @@ fn sigterm_while_starting() {
 
 fn emulator() -> (Child, String) {
     let mut c = Command::new(emulator_bin())
+        .with_run_key(fieldctl_ipc::mac::install_generated().unwrap())
         .args([
             "--tcp-listen",
             "127.0.0.1:0",
@@ -283,6 +287,7 @@ fn emulator() -> (Child, String) {
 
 #[test]
 fn sigterm_while_running_and_after_the_peer_closed() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut running = Tally::default();
     let mut down = Tally::default();
@@ -332,6 +337,7 @@ fn sigterm_while_running_and_after_the_peer_closed() {
 
 #[test]
 fn sigterm_while_refused_and_in_backoff() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut refused = Tally::default();
     let mut backoff = Tally::default();
@@ -397,6 +403,7 @@ fn full_listener() -> (std::os::fd::OwnedFd, SocketAddr, Vec<TcpStream>) {
 
 #[test]
 fn sigterm_while_reconnecting() {
+    fieldctl_ipc::mac::install_generated().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut t = Tally::default();
     for i in 0..RUNS {

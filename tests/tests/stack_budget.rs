@@ -64,11 +64,9 @@ impl Observer {
             )
             .expect("node");
             let subs: Vec<_> = (0..towers)
-                .map(|t| {
-                    ports::subscriber(&node, &names.rtk_tower(usize::from(t))).expect("rtk sub")
-                })
+                .map(|t| ports::observer(&node, &names.rtk_tower(usize::from(t))).expect("rtk sub"))
                 .collect();
-            let cmd = ports::subscriber(&node, &names.drive_cmd("rs485-0").expect("bus name"))
+            let cmd = ports::observer(&node, &names.drive_cmd("rs485-0").expect("bus name"))
                 .expect("cmd sub");
             let _ = tx.send(());
             while !stop2.load(Ordering::Relaxed) {
@@ -345,10 +343,9 @@ fn real_stack_silent_safety_publisher_stops_kernel_and_vfd_bridge_by_themselves(
         SignalHandlingMode::Disabled,
     )
     .unwrap();
-    let safety = ports::subscriber(&node, &names.safety()).unwrap();
-    let cmd = ports::subscriber(&node, &names.drive_cmd("rs485-0").unwrap()).unwrap();
-    let hb =
-        ports::subscriber(&node, &names.heartbeat(Role::VfdBridge, "rs485-0").unwrap()).unwrap();
+    let safety = ports::observer(&node, &names.safety()).unwrap();
+    let cmd = ports::observer(&node, &names.drive_cmd("rs485-0").unwrap()).unwrap();
+    let hb = ports::observer(&node, &names.heartbeat(Role::VfdBridge, "rs485-0").unwrap()).unwrap();
     arm(&stack, Duration::from_secs(40));
     // Drive a while, then silence the supervisor.
     let t_run = Instant::now();

@@ -59,7 +59,7 @@ impl Drives {
             iceoryx2::prelude::SignalHandlingMode::Disabled,
         )
         .unwrap();
-        let sub = ports::subscriber(&node, &names.drive_status("rs485-0").unwrap()).unwrap();
+        let sub = ports::observer(&node, &names.drive_status("rs485-0").unwrap()).unwrap();
         Drives {
             _node: node,
             sub,

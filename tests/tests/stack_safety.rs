@@ -46,12 +46,10 @@ impl BusWatch {
                 SignalHandlingMode::Disabled,
             )
             .unwrap();
-            let st =
-                ports::subscriber::<DriveStatus>(&node, &names.drive_status("rs485-0").unwrap())
-                    .unwrap();
-            let cmd =
-                ports::subscriber::<DriveCommand>(&node, &names.drive_cmd("rs485-0").unwrap())
-                    .unwrap();
+            let st = ports::observer::<DriveStatus>(&node, &names.drive_status("rs485-0").unwrap())
+                .unwrap();
+            let cmd = ports::observer::<DriveCommand>(&node, &names.drive_cmd("rs485-0").unwrap())
+                .unwrap();
             while !s.load(Ordering::Relaxed) {
                 while let Ok(Some(x)) = st.receive() {
                     let hz = x
@@ -161,6 +159,8 @@ fn intrusion_active(s: &supervisor::control::Status) -> bool {
 
 #[test]
 fn real_stack_a_second_safety_publisher_is_never_obeyed_and_stops_the_machine() {
+    // a run key of this process (not the stack's): the intruder can seal, wrongly
+    fieldctl_ipc::mac::install_generated().unwrap();
     let instance = unique_instance("rintr");
     let (toml, files) = irrigator_stack_files(&instance, 1.0, false, |f| f);
     let stack = Stack::start_with(&toml, &files);

@@ -178,6 +178,10 @@ pub(super) fn run_iox(ctx: &Ctx<'_>, mode: Mode) -> Result<ModeResult, BenchErro
     let instance = unique_instance();
     let names = Names::for_instance(&instance)?;
     let topics = iox_topics(&names, mode)?;
+    fieldctl_ipc::mac::install_generated().map_err(|e| BenchError::Peer {
+        mode: mode.name(),
+        detail: format!("run key: {e}"),
+    })?;
     let node = ports::open_node(&names, Role::Bench, "bridge", SignalHandlingMode::Disabled)?;
     let tx = ports::publisher(&node, &topics.ping)?;
     let rx_rtk = topics

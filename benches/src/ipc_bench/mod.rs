@@ -353,6 +353,13 @@ fn spawn_peer(
 ) -> Result<Child, BenchError> {
     let exe = std::env::current_exe().map_err(io("locating the bench executable"))?;
     let mut cmd = Command::new(exe);
+    // the peer seals and verifies with the key of this run, as a stack child would
+    fieldctl_ipc::mac::install_generated()
+        .and_then(|k| k.hand_to(&mut cmd))
+        .map_err(|e| BenchError::Peer {
+            mode: mode.name(),
+            detail: format!("handing the run key: {e}"),
+        })?;
     cmd.env(CHILD_ENV, mode.name())
         .env(ENV_INSTANCE, instance)
         .env(ENV_SOCKET, socket)

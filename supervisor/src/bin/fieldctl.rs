@@ -102,6 +102,16 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Run one stack process by hand (a bridge on the bench, the kernel beside
+    /// cyclictest) with a fresh run key on an inherited descriptor, as the supervisor
+    /// hands it: `fieldctl with-key -- rtk-bridge --config rtk.toml`. The command
+    /// replaces this process (exec); it can talk only to processes started under the
+    /// same `with-key`, never to a running stack (which has its own key).
+    WithKey {
+        /// The program and its arguments.
+        #[arg(required = true, trailing_var_arg = true, allow_hyphen_values = true)]
+        command: Vec<String>,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -122,7 +132,22 @@ fn main() -> std::process::ExitCode {
             }
         };
     }
+    if let Cmd::WithKey { command } = &cli.cmd {
+        return fieldctl_ipc::exit::exit_code(with_key(command));
+    }
     fieldctl_ipc::exit::exit_code(try_main(cli))
+}
+
+/// `fieldctl with-key -- CMD...`: exec CMD with a fresh run key on descriptor 3.
+fn with_key(command: &[String]) -> anyhow::Result<()> {
+    use std::os::unix::process::CommandExt as _;
+    let (prog, args) = command.split_first().context("no command given")?;
+    let key = fieldctl_ipc::mac::RunKey::generate()?;
+    let mut c = std::process::Command::new(prog);
+    c.args(args);
+    key.hand_to(&mut c)?;
+    let e = c.exec();
+    Err(anyhow::anyhow!("cannot run {prog}: {e}"))
 }
 
 /// `fieldctl replay`: the kernel library's replay, printed. Whether identical.
@@ -197,6 +222,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Cmd::Shutdown => simple(ask(&Request::Shutdown, timeout)?),
         Cmd::CheckHost(args) => std::process::exit(supervisor::host_check::cli(&args)?),
         Cmd::Replay { .. } => bail!("replay runs without a supervisor (handled in main)"),
+        Cmd::WithKey { .. } => bail!("with-key runs without a supervisor (handled in main)"),
         Cmd::Swap { bridge, exec } => {
             // the supervisor runs elsewhere: a relative path means this shell's directory
             let exec = exec.map(|e| {

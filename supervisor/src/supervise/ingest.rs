@@ -90,7 +90,7 @@ impl Supervisor {
     fn on_forged_input(&mut self, name: &str, h: &Heartbeat) {
         let forged = (h.health & fieldctl_ipc::health::FORGED_INPUT != 0).then(|| {
             format!(
-                "{name} refused {} forged or replayed sample(s) on {} (not sealed with this run's key)",
+                "{name} refused {} sample(s) that failed authentication on {} (forged, changed or replayed)",
                 h.auth_refused,
                 fieldctl_ipc::mac::topic_str(&h.auth_topic)
             )
@@ -114,7 +114,7 @@ impl Supervisor {
         let now = fieldctl_ipc::time::monotonic_ns();
         let forged = fieldctl_ipc::mac::intruded(now).then(|| {
             format!(
-                "supervisor refused {} forged or replayed sample(s) on {} (not sealed with this run's key)",
+                "supervisor refused {} sample(s) that failed authentication on {} (forged, changed or replayed)",
                 fieldctl_ipc::mac::intrusions(),
                 fieldctl_ipc::mac::topic_str(&fieldctl_ipc::mac::last_topic())
             )
