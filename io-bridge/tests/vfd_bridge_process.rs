@@ -157,6 +157,10 @@ struct Ipc {
     last_status: Option<DriveStatus>,
     /// `fault_reset_seq` of the published safety states.
     fault_reset_seq: u32,
+    /// How far behind its issue time a command's source epoch is.
+    source_age_ns: u64,
+    /// The source epoch of the last command.
+    last_source: u64,
 }
 
 impl Ipc {
@@ -175,6 +179,8 @@ impl Ipc {
             current_safety: (false, 0),
             last_status: None,
             fault_reset_seq: 0,
+            source_age_ns: 1_000_000,
+            last_source: 0,
         }
     }
 
@@ -217,7 +223,7 @@ impl Ipc {
             ..Default::default()
         };
         c.drives[0] = DriveSetpoint {
-            source_mono_ns: now - 1_000_000,
+            source_mono_ns: now - self.source_age_ns,
             freq_hz: hz,
             drive_id: 0,
             slave_addr: 1,
@@ -225,13 +231,14 @@ impl Ipc {
             run: 1,
         };
         c.drives[1] = DriveSetpoint {
-            source_mono_ns: now - 1_000_000,
+            source_mono_ns: now - self.source_age_ns,
             freq_hz: hz,
             drive_id: 1,
             slave_addr: 2,
             direction: Direction::Reverse as u8,
             run: 1,
         };
+        self.last_source = c.drives[0].source_mono_ns;
         ports::send(&self.cmd, c).unwrap();
     }
 
@@ -943,6 +950,150 @@ fn vfd_bridge_resets_only_comm_loss_faults_on_an_operator_order() {
     assert!(text.contains("resetting comm-loss fault"), "{text}");
     assert!(text.contains("needs a person at the drive"), "{text}");
     assert!(text.contains("ignored"), "{text}");
+    stop.store(true, Ordering::Relaxed);
+    emu_thread.join().unwrap();
+}
+
+/// The age check at the last point, on the real process over a pty: commands whose
+/// source epochs are a steady age behind (0 ms up to past the 440 ms budget, as a
+/// steady DTU delay would make them). No run write may be acknowledged later than the
+/// budget after its epoch; setpoints too old for it (age + the 20 ms worst write
+/// time over the budget) get their drive's stop instead, counted in the status and
+/// flagged in the heartbeat.
+#[test]
+fn vfd_bridge_refuses_setpoints_too_old_for_the_budget() {
+    const BUDGET_NS: u64 = 440_000_000;
+    let dir = tempfile::tempdir().unwrap();
+    let instance = unique_instance("vfdage");
+    let pty = PtyPair::open().unwrap();
+    let transport = format!(
+        "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
+        pty.slave_path().display()
+    );
+    // Commands stay fresh (issued now) whatever their source's age.
+    let cfg = write_config_with(
+        dir.path(),
+        &transport,
+        &instance,
+        400,
+        "budget_ms = 440\nwrite_ack_worst_ms = 20",
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let (served, emu_thread) = serve(
+        Box::new(pty.into_master_link()),
+        emulator(true),
+        stop.clone(),
+    );
+    let mut ipc = Ipc::new(&instance);
+    let names = Names::for_instance(&instance).unwrap();
+    let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
+        &ipc._node,
+        &names.heartbeat(Role::VfdBridge, "bus0").unwrap(),
+    )
+    .unwrap();
+    let status_sub: ports::Subscriber<DriveStatus> =
+        ports::subscriber(&ipc._node, &names.drive_status("bus0").unwrap()).unwrap();
+    let mut bridge = KillOnDrop(spawn_bridge(&cfg, &instance));
+    until(
+        "comm-loss timeout written and status published",
+        &mut ipc,
+        |i| i.safety(false, 0),
+        |i| {
+            let written = served
+                .lock()
+                .unwrap()
+                .device
+                .drive(2)
+                .unwrap()
+                .comm_timeout_s()
+                == 2.0;
+            written && i.status().is_some()
+        },
+    );
+    ipc.safety(true, 1);
+    let mut late_setpoints = 0u32;
+    let mut last_status = None::<DriveStatus>;
+    let mut seen = std::collections::HashSet::new();
+    for age_ms in [0u64, 200, 380, 420, 439, 500] {
+        ipc.source_age_ns = age_ms * 1_000_000;
+        let mut sources = std::collections::HashSet::new();
+        let (mut run_acks, mut stop_acks, mut ran) = (0u32, 0u32, false);
+        let mut worst_run_ack_ns = 0u64;
+        let mut flagged = false;
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(1200) {
+            ipc.command(1, 30.0);
+            sources.insert(ipc.last_source);
+            std::thread::sleep(Duration::from_millis(20));
+            while let Some(smp) = status_sub.receive().unwrap() {
+                let st = *smp.payload();
+                assert_eq!(
+                    st.late_acks, 0,
+                    "a run write acknowledged over the budget: {st:?}"
+                );
+                for f in st.active() {
+                    if f.acked_source_mono_ns == 0 || !seen.insert((f.drive_id, f.ack_mono_ns)) {
+                        continue;
+                    }
+                    let lat = f.ack_mono_ns.saturating_sub(f.acked_source_mono_ns);
+                    // every run ack, of whichever phase, is inside the budget
+                    if f.acked_run == 1 {
+                        assert!(
+                            lat <= BUDGET_NS,
+                            "age {age_ms} ms: drive {} run write acknowledged {:.1} ms after its epoch",
+                            f.drive_id,
+                            lat as f64 / 1e6
+                        );
+                    }
+                    if !sources.contains(&f.acked_source_mono_ns) {
+                        continue; // a write of the phase before
+                    }
+                    if f.acked_run == 1 {
+                        worst_run_ack_ns = worst_run_ack_ns.max(lat);
+                        run_acks += 1;
+                    } else {
+                        stop_acks += 1;
+                    }
+                }
+                last_status = Some(st);
+            }
+            if let (Some(h), _) = ports::drain_latest(&hb_sub).unwrap() {
+                flagged |= h.health & health::LATE_SETPOINT != 0;
+            }
+            ran |= drive_state(&served, 1).0 && drive_state(&served, 2).0;
+        }
+        let st = last_status.expect("statuses");
+        let refused = st.late_setpoints - late_setpoints;
+        late_setpoints = st.late_setpoints;
+        eprintln!(
+            "source age {age_ms:>3} ms: {run_acks} run acks (worst {:.1} ms after the epoch), \
+             {stop_acks} stop acks, {refused} setpoints refused",
+            worst_run_ack_ns as f64 / 1e6
+        );
+        match age_ms {
+            // well inside: the drives run, nothing refused (a host stall may refuse one)
+            0 | 200 | 380 => {
+                assert!(ran && run_acks > 0, "age {age_ms} ms: the drives must run");
+                assert!(refused <= 2, "age {age_ms} ms: {refused} refused");
+            }
+            // 420 + 20 = 440: on the edge, either; only the invariant above holds
+            420 => {}
+            // over: never a run, the drives are stopped and it is said
+            _ => {
+                assert_eq!(run_acks, 0, "age {age_ms} ms: no run write");
+                assert!(
+                    stop_acks > 0 && refused > 0,
+                    "age {age_ms} ms: stop writes instead"
+                );
+                assert!(!drive_state(&served, 1).0 && !drive_state(&served, 2).0);
+                assert!(flagged, "age {age_ms} ms: heartbeat LATE_SETPOINT");
+            }
+        }
+    }
+    assert_eq!(last_status.unwrap().late_acks, 0);
+    sigterm(&bridge.0);
+    let st = wait_exit(&mut bridge.0);
+    assert!(st.success(), "vfd-bridge exit status {st}");
     stop.store(true, Ordering::Relaxed);
     emu_thread.join().unwrap();
 }

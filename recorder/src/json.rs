@@ -246,13 +246,13 @@ json_struct!(DriveCommand {
 });
 json_struct!(DriveFeedback {
     plain: [ack_mono_ns, acked_source_mono_ns, acked_cmd_seq, read_mono_ns, actual_freq_hz,
-            status_word, fault_code, drive_id, slave_addr, online, protection],
+            status_word, fault_code, drive_id, slave_addr, online, protection, acked_run],
     codes: [direction: Direction], lists: [],
     derived: [ack_latency_ms: f64 =
         |m: &DriveFeedback| ms_between(m.ack_mono_ns, m.acked_source_mono_ns)],
 });
 json_struct!(DriveStatus {
-    plain: [seq, publish_mono_ns, count],
+    plain: [seq, publish_mono_ns, late_setpoints, late_acks, count],
     codes: [], lists: [drives: DriveStatus::active], derived: [],
 });
 json_struct!(WheelSetpoint {
@@ -266,13 +266,15 @@ json_struct!(SteeringCommand {
     codes: [], lists: [wheels: cmd_wheels], derived: [],
 });
 json_struct!(WheelFeedback {
-    plain: [ack_mono_ns, acked_source_mono_ns, angle_rad, speed_mps, fault_code, online],
+    plain: [ack_mono_ns, acked_source_mono_ns, angle_rad, speed_mps, fault_code, online,
+            acked_run],
     codes: [], lists: [],
     derived: [ack_latency_ms: f64 =
         |m: &WheelFeedback| ms_between(m.ack_mono_ns, m.acked_source_mono_ns)],
 });
 json_struct!(SteeringStatus {
-    plain: [seq, publish_mono_ns], codes: [], lists: [wheels: status_wheels], derived: [],
+    plain: [seq, publish_mono_ns, late_setpoints, late_acks], codes: [],
+    lists: [wheels: status_wheels], derived: [],
 });
 json_struct!(PumpCommand {
     plain: [seq, issued_mono_ns, source_mono_ns, safety_epoch, duty, on],

@@ -11,7 +11,7 @@ use crate::safety::SafetyState;
 /// separated; bits this view does not know are shown in hex.
 pub fn health_names(bits: u32) -> String {
     use fieldctl_ipc::health as h;
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (h::OK, "ok"),
         (h::DEGRADED, "degraded"),
         (h::RT_DEGRADED, "rt-degraded"),
@@ -23,6 +23,7 @@ pub fn health_names(bits: u32) -> String {
         (h::IMPLAUSIBLE_INPUT, "implausible-input"),
         (h::DROPPING_INPUT, "dropping-input"),
         (h::PEER_TAKEOVER, "peer-takeover"),
+        (h::LATE_SETPOINT, "late-setpoint"),
     ];
     let mut out: Vec<String> = NAMES
         .iter()
@@ -335,6 +336,10 @@ mod tests {
             "degraded, implausible-input"
         );
         assert_eq!(health_names(h::OK | h::PEER_TAKEOVER), "ok, peer-takeover");
+        assert_eq!(
+            health_names(h::DEGRADED | h::LATE_SETPOINT),
+            "degraded, late-setpoint"
+        );
         assert_eq!(health_names(1 << 20), "0x100000");
         let proc = |name: &str, health| crate::control::ProcStatus {
             name: name.into(),

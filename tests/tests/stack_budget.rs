@@ -418,3 +418,156 @@ fn real_stack_silent_safety_publisher_stops_kernel_and_vfd_bridge_by_themselves(
     );
     stack.shutdown();
 }
+
+/// Every drive acknowledgement the vfd-bridge published, as this process saw them.
+#[derive(Default)]
+struct AckLog {
+    /// (drive id, ack ns, source ns, run) of each new acknowledgement.
+    acks: Vec<(u8, u64, u64, bool)>,
+    /// Newest `late_setpoints` / `late_acks` of the status, and the most `late_acks` seen.
+    late_setpoints: u32,
+    late_acks_max: u32,
+}
+
+/// Collects every new acknowledgement of `drive/rs485-0/status` until `stop`.
+fn watch_acks(
+    instance: &str,
+    stop: Arc<AtomicBool>,
+) -> (Arc<Mutex<AckLog>>, std::thread::JoinHandle<()>) {
+    let log = Arc::new(Mutex::new(AckLog::default()));
+    let (log2, instance) = (log.clone(), instance.to_string());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let h = std::thread::spawn(move || {
+        let names = Names::for_instance(&instance).expect("instance");
+        let node = ports::open_node(&names, Role::Cli, "test-acks", SignalHandlingMode::Disabled)
+            .expect("node");
+        let sub = ports::subscriber::<fieldctl_ipc::DriveStatus>(
+            &node,
+            &names.drive_status("rs485-0").expect("bus name"),
+        )
+        .expect("status sub");
+        let _ = tx.send(());
+        let mut last = HashMap::new();
+        while !stop.load(Ordering::Relaxed) {
+            while let Ok(Some(s)) = sub.receive() {
+                let st = *s.payload();
+                let mut l = log2.lock().unwrap();
+                l.late_setpoints = st.late_setpoints;
+                l.late_acks_max = l.late_acks_max.max(st.late_acks);
+                for f in st.active() {
+                    if f.ack_mono_ns != 0
+                        && last.insert(f.drive_id, f.ack_mono_ns) != Some(f.ack_mono_ns)
+                    {
+                        l.acks.push((
+                            f.drive_id,
+                            f.ack_mono_ns,
+                            f.acked_source_mono_ns,
+                            f.acked_run == 1,
+                        ));
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    });
+    let _ = rx.recv_timeout(Duration::from_secs(30));
+    (log, h)
+}
+
+/// Issue 21: a steady DTU delay inside the budget (0.30 s, where main stopped on a run
+/// write acknowledged 467 ms after its epoch, and 0.40 s, near the budget) with the
+/// age check at the last point: no run write is acknowledged later than the budget
+/// after its epoch; the stack either keeps running or stops cleanly (latched, every
+/// drive's last write a stop).
+#[test]
+fn real_stack_with_a_steady_link_delay_inside_the_budget_never_acks_a_late_run() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    for delay_ms in [300, 400] {
+        let instance = unique_instance(&format!("steady{delay_ms}"));
+        let (stack_toml, files) = irrigator_stack_files(&instance, 1.0, false, |f| {
+            assert!(f.contains("sensor_delay_ms = [80, 250]"));
+            f.replace(
+                "sensor_delay_ms = [80, 250]",
+                &format!("sensor_delay_ms = [{delay_ms}, {delay_ms}]"),
+            )
+        });
+        let stack = Stack::start_with(&stack_toml, &files);
+        let watch = SafetyWatch::start(&instance);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (log, h) = watch_acks(&instance, stop.clone());
+        stack.wait_for("every process running", Duration::from_secs(120), |s| {
+            s.processes.iter().all(|p| p.state == "running")
+        });
+        let armed = {
+            let t0 = Instant::now();
+            loop {
+                match stack.request(&Request::Arm) {
+                    Ok(Reply::Ok { .. }) => break true,
+                    _ if t0.elapsed() > Duration::from_secs(40) => break false,
+                    _ => std::thread::sleep(Duration::from_millis(50)),
+                }
+            }
+        };
+        let armed_at = monotonic_ns();
+        std::thread::sleep(Duration::from_secs(30));
+        let stopped = watch.stop_after(armed_at);
+        if stopped.is_some() {
+            // a clean stop: latched, and every drive's last write is a stop
+            std::thread::sleep(Duration::from_secs(2));
+            assert!(!watch.armed(), "{delay_ms} ms: re-armed by itself");
+        }
+        stop.store(true, Ordering::Relaxed);
+        h.join().unwrap();
+        let st = stack.status();
+        let l = log.lock().unwrap();
+        let runs: Vec<u64> = l
+            .acks
+            .iter()
+            .filter(|a| a.3 && a.2 != 0)
+            .map(|a| a.1.saturating_sub(a.2))
+            .collect();
+        let worst = runs.iter().copied().max().unwrap_or(0);
+        let late: Vec<u64> = runs.iter().copied().filter(|&x| x > BUDGET_NS).collect();
+        println!(
+            "DTU {delay_ms} ms: armed {armed}, {} run acks (worst {:.1} ms after the epoch), \
+             {} stop acks, {} setpoints refused at the last point, late acks {}; {}",
+            runs.len(),
+            worst as f64 / 1e6,
+            l.acks.iter().filter(|a| !a.3).count(),
+            l.late_setpoints,
+            l.late_acks_max,
+            match &stopped {
+                Some(_) => format!("stopped: {:?}", st.safety),
+                None => "running to the end".into(),
+            }
+        );
+        assert!(
+            late.is_empty() && l.late_acks_max == 0,
+            "{delay_ms} ms: {} run writes acknowledged over the budget: {:?} ms",
+            late.len(),
+            late.iter().map(|x| x / 1_000_000).collect::<Vec<_>>()
+        );
+        if stopped.is_some() {
+            let mut last = HashMap::new();
+            for a in l.acks.iter() {
+                last.insert(a.0, a.3);
+            }
+            assert!(
+                last.values().all(|run| !run),
+                "{delay_ms} ms: stopped, but a drive's last acknowledged write is a run: {last:?}"
+            );
+        } else {
+            assert!(
+                armed && watch.armed(),
+                "{delay_ms} ms: neither running nor stopped\n{}",
+                stack.output()
+            );
+            assert!(
+                !runs.is_empty(),
+                "{delay_ms} ms: armed, but the drives never ran"
+            );
+        }
+        drop(l);
+        stack.shutdown();
+    }
+}

@@ -72,6 +72,11 @@ fn health_of(bus: &SteerBus, watch: &SafetyWatch, stopping: bool, now: u64) -> u
     if watch.intruded(now) {
         h |= health::FORGED_SAFETY | health::DEGRADED;
     }
+    // a command refused as too old for the budget (wheels halted and held), or a
+    // driving set sent late, within the last 5 s
+    if bus.late_recently(now) {
+        h |= health::LATE_SETPOINT | health::DEGRADED;
+    }
     if stopping {
         h |= health::STOPPING;
     }
@@ -178,6 +183,8 @@ impl<'c> CanLoop<'c> {
             can = %can.as_ref().map_or(String::new(), |c| c.describe()),
             time_scale = k,
             safety_stale_ms = cfg.safety_stale_ms,
+            budget_ms = cfg.budget_ms,
+            write_ack_worst_ms = bus.write_ack_worst_ns() as f64 / 1e6,
             "can-bridge running"
         );
         let watch = SafetyWatch::new(

@@ -14,6 +14,14 @@
 //! `feedback_timeout_ms`. CAN has no write acknowledge: `ack_mono_ns` is when the
 //! frames carrying a command were handed to the adapter without error.
 //!
+//! The age check at the last point: a frame set that would drive the wheels is sent
+//! only if `now + worst send time <= source epoch + budget_ms` (K-scaled); otherwise
+//! every wheel is halted and holds its angle (the `SafeStopped` command), counted once
+//! per source (`late_setpoints`), logged (throttled) and flagged for 5 s. The worst
+//! send time is the largest of `write_ack_worst_ms`, the wire time of a frame set
+//! ([`can_wire_ns`]) and the longest of the last 32 sends. A driving set handed over
+//! later than the budget after its epoch is counted as `late_acks`.
+//!
 //! A held `Armed` that no safety sample has refreshed for `safety_stale_ms` (machine
 //! time) is obeyed as `SafeStopped`: every wheel halts and holds, as on a safety stop,
 //! until a fresh safety sample arrives ([`super::safety_watch`]).
@@ -33,6 +41,7 @@ use super::canopen::{
 use super::config::{ConfigError, range_u64 as ms, segment as seg, validate_time_scale};
 use super::process::BridgeError;
 use super::safety_watch;
+use crate::health::{Say, Throttle};
 
 /// `[can]` as written.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -98,6 +107,14 @@ pub struct RawSteerConfig {
     /// `SafeStopped` (default 1000, 100..=10000).
     #[serde(default)]
     pub safety_stale_ms: Option<u64>,
+    /// Machine ms from a command's source epoch to its frames on the bus that a
+    /// driving frame set must fit in (default 440, 20..=10000).
+    #[serde(default)]
+    pub budget_ms: Option<u64>,
+    /// Wall ms a frame set may take to be handed to the adapter, at least (default 20,
+    /// 1..budget_ms); the larger of this, the wire time and the measured one is used.
+    #[serde(default)]
+    pub write_ack_worst_ms: Option<u64>,
 }
 
 /// Validated CAN back-end.
@@ -127,6 +144,26 @@ pub struct SteerConfig {
     pub feedback_timeout_ms: u64,
     pub heartbeat_ms: u64,
     pub safety_stale_ms: u64,
+    /// Budget from source epoch to the frames on the bus, machine ms.
+    pub budget_ms: u64,
+    /// Configured worst send time of a frame set, wall ms.
+    pub write_ack_worst_ms: u64,
+}
+
+/// Frames of one command set at most: an NMT start and two RPDOs per wheel.
+const FRAMES_PER_SET: u64 = 1 + 2 * MAX_WHEELS as u64;
+
+/// Wall ns one command set takes on the wire: slcan lines (`t` + id + dlc + 8 data
+/// bytes in hex + CR = 22 characters of 10 bits) on the adapter's serial link, or
+/// CAN frames of 8 data bytes (at most 135 bits with stuffing) at the bit rate.
+pub fn can_wire_ns(can: &CanSpec) -> u64 {
+    match can {
+        CanSpec::Slcan { baud, .. } => {
+            FRAMES_PER_SET * 22 * 10 * 1_000_000_000 / u64::from((*baud).max(1))
+        }
+        // SocketCAN's bit rate is the interface's; 125 kbit/s is the slowest in use
+        CanSpec::Socketcan { .. } => FRAMES_PER_SET * 135 * 1_000_000_000 / 125_000,
+    }
 }
 
 impl RawSteerConfig {
@@ -186,6 +223,13 @@ impl RawSteerConfig {
                 }
             }
         };
+        let budget_ms = ms(
+            "budget_ms",
+            self.budget_ms,
+            super::vfd_config::DEFAULT_BUDGET_MS,
+            20,
+            10_000,
+        )?;
         let mut map = FrameMap::default();
         if let Some(fm) = &self.frame_map {
             if let Some(nodes) = fm.nodes {
@@ -254,6 +298,14 @@ impl RawSteerConfig {
                 safety_watch::STALE_MS_MIN,
                 safety_watch::STALE_MS_MAX,
             )?,
+            budget_ms,
+            write_ack_worst_ms: ms(
+                "write_ack_worst_ms",
+                self.write_ack_worst_ms,
+                super::vfd_config::DEFAULT_WRITE_ACK_WORST_MS.min(budget_ms - 1),
+                1,
+                budget_ms - 1,
+            )?,
         })
     }
 }
@@ -274,7 +326,16 @@ struct Wheel {
     last_feedback_ns: u64,
     ack_mono_ns: u64,
     acked_source_mono_ns: u64,
+    /// The acknowledged set drove this wheel.
+    acked_run: bool,
+    /// The set being sent drives this wheel.
+    sent_run: bool,
 }
+
+/// Sends the measured worst send time is the maximum of.
+const SEND_SAMPLES: usize = 32;
+/// A refused set or a late one flags the health this long (wall).
+pub const LATE_WINDOW_NS: u64 = 5_000_000_000;
 
 /// The sans-IO steering engine.
 pub struct SteerBus {
@@ -297,6 +358,25 @@ pub struct SteerBus {
     pub range_errors: u64,
     /// No CAN adapter open (the process loop sets it; health).
     pub adapter_missing: bool,
+    budget_ns: u64,
+    write_ack_worst_ns: u64,
+    wire_ns: u64,
+    send_ns: [u64; SEND_SAMPLES],
+    send_at: usize,
+    /// When the set being sent was made (by [`Self::frames_due`]).
+    set_started_ns: u64,
+    /// Source epoch of the usable command (0: none).
+    cmd_source: u64,
+    /// Source epoch of the set being sent, if it drives a wheel.
+    set_source: Option<u64>,
+    /// Newest source refused as too old (counted once).
+    late_source: u64,
+    late_at_ns: u64,
+    late_log: Throttle,
+    /// Driving sets refused at the last point (one per source).
+    pub late_setpoints: u64,
+    /// Driving sets handed over later than the budget after their epoch.
+    pub late_acks: u64,
 }
 
 impl SteerBus {
@@ -321,7 +401,36 @@ impl SteerBus {
             seq: 0,
             range_errors: 0,
             adapter_missing: false,
+            budget_ns: scaled(cfg.budget_ms),
+            write_ack_worst_ns: cfg.write_ack_worst_ms * 1_000_000,
+            wire_ns: can_wire_ns(&cfg.can),
+            send_ns: [0; SEND_SAMPLES],
+            send_at: 0,
+            set_started_ns: 0,
+            cmd_source: 0,
+            set_source: None,
+            late_source: 0,
+            late_at_ns: 0,
+            late_log: Throttle::new(10_000_000_000),
+            late_setpoints: 0,
+            late_acks: 0,
         }
+    }
+
+    /// The worst send time the age check uses, wall ns.
+    pub fn write_ack_worst_ns(&self) -> u64 {
+        let measured = self.send_ns.iter().copied().max().unwrap_or(0);
+        self.write_ack_worst_ns.max(self.wire_ns).max(measured)
+    }
+
+    /// The budget, wall ns (machine / K).
+    pub fn budget_ns(&self) -> u64 {
+        self.budget_ns
+    }
+
+    /// A set was refused as too old, or sent late, within [`LATE_WINDOW_NS`].
+    pub fn late_recently(&self, now_ns: u64) -> bool {
+        self.late_at_ns != 0 && now_ns.saturating_sub(self.late_at_ns) < LATE_WINDOW_NS
     }
 
     pub fn commanding(&self) -> bool {
@@ -339,6 +448,7 @@ impl SteerBus {
                 && now_ns.saturating_sub(c.issued_mono_ns) <= self.command_timeout_ns
         });
         self.commanding = usable.is_some();
+        self.cmd_source = usable.map_or(0, |c| c.source_mono_ns);
         if let Some(c) = usable
             && c.seq != self.last_cmd_seq
         {
@@ -397,14 +507,47 @@ impl SteerBus {
             return n;
         }
         self.next_tx_ns = now_ns + self.tx_period_ns;
-        for (i, w) in self.wheels.iter().enumerate() {
+        self.set_started_ns = now_ns;
+        let driving = self.wheels.iter().any(|w| w.driving);
+        // The age check: a set that drives must be on the bus within the budget of its
+        // source epoch (one without an epoch cannot be judged: refused too).
+        let src = self.cmd_source;
+        let late = driving
+            && (src == 0
+                || now_ns.saturating_add(self.write_ack_worst_ns())
+                    > src.saturating_add(self.budget_ns));
+        if late {
+            self.late_at_ns = now_ns.max(1);
+            if src > self.late_source || src == 0 {
+                self.late_source = src;
+                self.late_setpoints += 1;
+                if let Say::Log { suppressed } = self.late_log.hit(now_ns) {
+                    tracing::warn!(
+                        age_ms = now_ns.saturating_sub(src) as f64 / 1e6,
+                        write_ack_worst_ms = self.write_ack_worst_ns() as f64 / 1e6,
+                        budget_ms = self.budget_ns as f64 / 1e6,
+                        suppressed,
+                        total = self.late_setpoints,
+                        "steering command too old for the budget: wheels halted and held instead"
+                    );
+                }
+            }
+        }
+        self.set_source = (driving && !late).then_some(src);
+        for (i, w) in self.wheels.iter_mut().enumerate() {
+            w.sent_run = false;
             if !w.driving && !w.hold_from_report {
                 // Never reported and not driven: no target to hold yet, and a default
                 // one (0 rad) would turn the wheel. The node keeps its own state.
                 continue;
             }
-            let (cw, angle, speed) = if w.driving {
+            let (cw, angle, speed) = if w.driving && !late {
+                w.sent_run = true;
                 (CW_ENABLE_OPERATION, w.target_angle_rad, w.target_speed_mps)
+            } else if w.driving {
+                // refused as too old: halt where the wheel is
+                let hold = w.angle_rad.unwrap_or(w.target_angle_rad);
+                (CW_ENABLE_OPERATION | CW_HALT, hold, 0.0)
             } else {
                 (CW_ENABLE_OPERATION | CW_HALT, w.hold_angle_rad, 0.0)
             };
@@ -441,10 +584,29 @@ impl SteerBus {
 
     /// The frames returned by [`Self::frames_due`] were handed to the adapter.
     pub fn frames_sent(&mut self, now_ns: u64) {
+        if self.set_started_ns != 0 {
+            self.send_ns[self.send_at] = now_ns.saturating_sub(self.set_started_ns);
+            self.send_at = (self.send_at + 1) % SEND_SAMPLES;
+            self.set_started_ns = 0;
+        }
+        if let Some(src) = self.set_source.take()
+            && now_ns.saturating_sub(src) > self.budget_ns
+        {
+            // the age check's miss: a send slower than its worst case
+            self.late_acks += 1;
+            self.late_at_ns = now_ns.max(1);
+            tracing::error!(
+                age_ms = now_ns.saturating_sub(src) as f64 / 1e6,
+                budget_ms = self.budget_ns as f64 / 1e6,
+                total = self.late_acks,
+                "driving frame set on the bus later than the budget after its epoch"
+            );
+        }
         if let Some(src) = self.pending_source.take() {
             for w in &mut self.wheels {
                 w.ack_mono_ns = now_ns;
                 w.acked_source_mono_ns = src;
+                w.acked_run = w.sent_run;
             }
         }
     }
@@ -498,6 +660,8 @@ impl SteerBus {
         let mut st = SteeringStatus {
             seq: self.seq,
             publish_mono_ns: now_ns,
+            late_setpoints: self.late_setpoints as u32,
+            late_acks: self.late_acks as u32,
             ..Default::default()
         };
         for (dst, w) in st.wheels.iter_mut().zip(&self.wheels) {
@@ -516,6 +680,7 @@ impl SteerBus {
                 speed_mps: w.speed_mps,
                 fault_code: fault,
                 online: u8::from(self.online(w, now_ns)),
+                acked_run: u8::from(w.acked_run),
                 ..Default::default()
             };
         }
@@ -916,5 +1081,112 @@ mod tests {
             "{}",
             held.to_degrees()
         );
+    }
+
+    #[test]
+    fn the_age_check_drives_a_command_just_inside_the_budget_and_holds_one_just_outside() {
+        let c = cfg();
+        assert_eq!((c.budget_ms, c.write_ack_worst_ms), (440, 20));
+        let mut bus = SteerBus::new(&c, 1.0);
+        // slcan at 115200 baud: 9 lines of 22 characters, 17.2 ms < 20 ms
+        assert_eq!(bus.write_ack_worst_ns(), 20 * MS);
+        let mut out =
+            [CanFrame::data_frame(super::super::can::CanId::Standard(0), &[]).unwrap(); 9];
+        let m = c.map;
+        let drive = |i| {
+            (
+                m.position_command(i, CW_ENABLE_OPERATION, 0.1).unwrap(),
+                m.velocity_command(i, CW_ENABLE_OPERATION, 0.5).unwrap(),
+            )
+        };
+        let halt = |i| {
+            (
+                m.position_command(i, CW_ENABLE_OPERATION | CW_HALT, 0.1)
+                    .unwrap(),
+                m.velocity_command(i, CW_ENABLE_OPERATION | CW_HALT, 0.0)
+                    .unwrap(),
+            )
+        };
+        let mut now = 10_000 * MS;
+        // just inside: 419 ms old (+ 20 <= 440)
+        let mut k = cmd(1, now, 0.1, 0.5);
+        k.source_mono_ns = now - 419 * MS;
+        bus.set_inputs(Some(&k), &armed(), now);
+        let n = bus.frames_due(now, &mut out);
+        for i in 0..MAX_WHEELS {
+            let (p, v) = drive(i);
+            assert!(
+                out[..n].contains(&p) && out[..n].contains(&v),
+                "wheel {i} driven"
+            );
+        }
+        bus.frames_sent(now);
+        let st = bus.status(now);
+        assert!(st.wheels.iter().all(|w| w.acked_run == 1));
+        assert_eq!((st.late_setpoints, st.late_acks), (0, 0));
+        assert!(!bus.late_recently(now));
+
+        // just outside: 421 ms old: every wheel halts and holds (the SafeStopped set)
+        now += 30 * MS;
+        let mut k = cmd(2, now, 0.1, 0.5);
+        k.source_mono_ns = now - 421 * MS;
+        bus.set_inputs(Some(&k), &armed(), now);
+        let n = bus.frames_due(now, &mut out);
+        for i in 0..MAX_WHEELS {
+            let (p, v) = halt(i);
+            assert!(
+                out[..n].contains(&p) && out[..n].contains(&v),
+                "wheel {i} held"
+            );
+            let (p, _) = drive(i);
+            assert!(!out[..n].contains(&p));
+        }
+        bus.frames_sent(now);
+        let st = bus.status(now);
+        assert!(st.wheels.iter().all(|w| w.acked_run == 0));
+        assert_eq!(st.wheels[0].acked_source_mono_ns, k.source_mono_ns);
+        assert_eq!((st.late_setpoints, st.late_acks), (1, 0));
+        assert!(bus.late_recently(now));
+        // re-sent every period while it stays the command: held, counted once
+        now += 30 * MS;
+        bus.set_inputs(Some(&k), &armed(), now);
+        let n = bus.frames_due(now, &mut out);
+        assert!(out[..n].contains(&halt(0).0));
+        assert_eq!(bus.late_setpoints, 1);
+        // a fresh command drives again
+        let mut k = cmd(3, now, 0.1, 0.5);
+        k.source_mono_ns = now - 5 * MS;
+        bus.set_inputs(Some(&k), &armed(), now);
+        let n = bus.frames_due(now, &mut out);
+        assert!(out[..n].contains(&drive(0).0));
+        // handed over only 500 ms after its epoch (a stalled adapter): a late ack
+        bus.frames_sent(now + 495 * MS);
+        assert_eq!(bus.status(now).late_acks, 1);
+        assert_eq!(bus.late_setpoints, 1);
+        // the stall is now the measured worst case
+        assert!(bus.write_ack_worst_ns() >= 495 * MS);
+    }
+
+    #[test]
+    fn steering_budget_keys_are_validated_naming_the_key() {
+        let base = "bus = \"can0\"\n[can]\nkind = \"slcan\"\npath = \"x\"\n";
+        let bad = |keys: &str| {
+            RawSteerConfig::parse(&format!("{keys}\n{base}"))
+                .unwrap()
+                .validate()
+                .unwrap_err()
+        };
+        let e = bad("budget_ms = 5");
+        assert_eq!(e.field, "budget_ms");
+        assert!(e.message.contains("20..=10000"), "{e}");
+        let e = bad("budget_ms = 100\nwrite_ack_worst_ms = 100");
+        assert_eq!(e.field, "write_ack_worst_ms");
+        assert!(e.message.contains("1..=99"), "{e}");
+        let ok =
+            RawSteerConfig::parse(&format!("budget_ms = 200\nwrite_ack_worst_ms = 30\n{base}"))
+                .unwrap()
+                .validate()
+                .unwrap();
+        assert_eq!((ok.budget_ms, ok.write_ack_worst_ms), (200, 30));
     }
 }

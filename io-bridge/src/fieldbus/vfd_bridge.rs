@@ -18,6 +18,11 @@
 //! command ([`VfdBus::on_fault_reset_seq`]). The first value a (re)started bridge sees
 //! is its baseline, not an order. Each reset and each refusal is logged.
 //!
+//! The age check at the last point (`vfd_bus`): a run setpoint that could not be
+//! acknowledged within `budget_ms` of its source epoch gets its drive's safe command
+//! instead; counted in `DriveStatus.late_setpoints`, late acknowledgements in
+//! `late_acks`, and heartbeat health `LATE_SETPOINT | DEGRADED` for 5 s after either.
+//!
 //! The first `DriveStatus` goes out once every drive's state is known (polled once,
 //! or found offline; see `vfd_bus`), never the all-offline zero value.
 //!
@@ -219,6 +224,11 @@ fn health_of(bus: &VfdBus, watch: &SafetyWatch, stopping: bool) -> u32 {
     if bus.any_scaling_refused() || bus.refusing(monotonic_ns()) {
         h |= health::DEGRADED;
     }
+    // a setpoint refused as too old for the budget (its drive got the safe command),
+    // or a run write acknowledged late, within the last 5 s
+    if bus.late_recently(monotonic_ns()) {
+        h |= health::LATE_SETPOINT | health::DEGRADED;
+    }
     if bus.any_fault() {
         h |= health::DEVICE_FAULT;
     }
@@ -299,8 +309,17 @@ impl<'c> VfdLoop<'c> {
         tracing::info!(
             bus = %cfg.bus, link = %link.describe(), drives = cfg.drives.len(), time_scale = k,
             safety_stale_ms = cfg.timing.safety_stale_ms,
+            budget_ms = cfg.timing.budget_ms,
+            write_ack_worst_ms = bus.write_ack_worst_ns() as f64 / 1e6,
             "vfd-bridge running"
         );
+        if bus.budget_ns() <= bus.write_ack_worst_ns() {
+            tracing::warn!(
+                budget_wall_ms = bus.budget_ns() as f64 / 1e6,
+                write_ack_worst_ms = bus.write_ack_worst_ns() as f64 / 1e6,
+                "at this time scale the budget is shorter than a write: every run setpoint will be refused"
+            );
+        }
         let watch = SafetyWatch::new(
             safety_watch::wall_limit_ns(cfg.timing.safety_stale_ms, k),
             verifier,

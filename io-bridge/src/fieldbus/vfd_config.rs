@@ -8,6 +8,12 @@
 //! (divided by the time scale K); `response_timeout_ms`, `offline_after_ms` and
 //! `heartbeat_ms` are wall time, because the bus and the IPC run in real time even when
 //! the field is sped up.
+//!
+//! The age check at the last point: `budget_ms` (machine, the stack's sensor-to-actuator
+//! budget) and `write_ack_worst_ms` (wall, the longest a drive's setpoint write may take
+//! from the request to its reply). The engine uses the largest of that key, the wire
+//! time of a write transaction at the RTU baud rate ([`write_ack_wire_ns`]) and the
+//! longest write it measured over its last writes (`vfd_bus`).
 
 use serde::Deserialize;
 
@@ -143,6 +149,15 @@ pub struct RawVfdConfig {
     /// Default `safe_stop` of every drive on this bus (`"ramp"` | `"quick"`).
     #[serde(default)]
     pub safe_stop: Option<SafeStop>,
+    /// Machine ms from a setpoint's source epoch to its write acknowledgement that a run
+    /// write must fit in (default 440, the stacks' budget; 20..=10000).
+    #[serde(default)]
+    pub budget_ms: Option<u64>,
+    /// Wall ms a setpoint write may take from request to reply on this bus, at least
+    /// (default 20, 1..budget_ms); the bridge uses the larger of this, the RTU wire time
+    /// and what it measures.
+    #[serde(default)]
+    pub write_ack_worst_ms: Option<u64>,
     pub drive: Vec<RawDrive>,
 }
 
@@ -180,6 +195,33 @@ pub struct BusTiming {
     pub heartbeat_ms: u64,
     /// Held `Armed` without a safety sample for longer: treated as `SafeStopped`.
     pub safety_stale_ms: u64,
+    /// Sensor-to-actuator budget (machine ms) a run write must be acknowledged within.
+    pub budget_ms: u64,
+    /// Configured worst write-and-acknowledge time (wall ms), the floor of the engine's.
+    pub write_ack_worst_ms: u64,
+}
+
+/// Default `budget_ms`: the shipped stacks' 440 ms.
+pub const DEFAULT_BUDGET_MS: u64 = 440;
+/// Default `write_ack_worst_ms`: a write and its reply take 2-7 ms on the shipped
+/// stacks' bus (docs/latency.md), 20 ms leaves room for a loaded host.
+pub const DEFAULT_WRITE_ACK_WORST_MS: u64 = 20;
+
+/// Wall ns of the longest setpoint write transaction on an RTU line of `baud`: an FC16
+/// of two registers (13 bytes) and its 8-byte reply, 11 bits a character, and the
+/// 3.5-character silence before each frame (1.75 ms above 19200 baud, as the master
+/// keeps it). The drive's own turnaround is not in it.
+pub fn write_ack_wire_ns(baud: u32) -> u64 {
+    let baud = u64::from(baud.max(1));
+    let chars = 13 + 8;
+    let frames_ns = chars * 11 * 1_000_000_000 / baud;
+    let silence_ns = if baud > 19_200 {
+        1_750_000
+    } else {
+        // 3.5 characters of 11 bits
+        77 * 1_000_000_000 / (2 * baud)
+    };
+    frames_ns + 2 * silence_ns
 }
 
 impl Default for BusTiming {
@@ -195,6 +237,8 @@ impl Default for BusTiming {
             refresh_period_ms: 1000,
             heartbeat_ms: 50,
             safety_stale_ms: super::safety_watch::DEFAULT_STALE_MS,
+            budget_ms: DEFAULT_BUDGET_MS,
+            write_ack_worst_ms: DEFAULT_WRITE_ACK_WORST_MS,
         }
     }
 }
@@ -213,6 +257,8 @@ impl BusTiming {
             poll_period_ns: scaled(self.poll_period_ms),
             write_period_ns: scaled(self.write_period_ms),
             refresh_period_ns: scaled(self.refresh_period_ms),
+            budget_ns: scaled(self.budget_ms),
+            write_ack_worst_ns: self.write_ack_worst_ms * 1_000_000,
         }
     }
 }
@@ -230,6 +276,11 @@ pub struct WallTiming {
     pub poll_period_ns: u64,
     pub write_period_ns: u64,
     pub refresh_period_ns: u64,
+    /// The budget from source epoch to write acknowledgement (machine ms / K).
+    pub budget_ns: u64,
+    /// Configured worst write-and-acknowledge time (wall, not scaled: the bus runs in
+    /// real time).
+    pub write_ack_worst_ns: u64,
 }
 
 /// The validated config.
@@ -484,7 +535,19 @@ impl RawVfdConfig {
                 super::safety_watch::STALE_MS_MIN,
                 super::safety_watch::STALE_MS_MAX,
             )?,
+            budget_ms: range_u64("budget_ms", self.budget_ms, d.budget_ms, 20, 10_000)?,
+            write_ack_worst_ms: 0,
         };
+        // The check refuses a setpoint older than budget - worst at its write: a worst
+        // time of the whole budget would refuse every one.
+        let mut timing = timing;
+        timing.write_ack_worst_ms = range_u64(
+            "write_ack_worst_ms",
+            self.write_ack_worst_ms,
+            d.write_ack_worst_ms.min(timing.budget_ms - 1),
+            1,
+            timing.budget_ms - 1,
+        )?;
         if self.drive.is_empty() {
             return Err(ConfigError::new(
                 "drive",
@@ -626,6 +689,41 @@ comm_timeout_s = 1.5
         assert!(e.message.contains("registers.comm_timeout"), "{e}");
         let e = bad("model = \"inovance-md\"", "model = \"acme\"");
         assert_eq!(e.field, "config");
+    }
+
+    #[test]
+    fn budget_and_worst_write_ack_are_validated_naming_the_key() {
+        let with = |keys: &str| {
+            RawVfdConfig::parse(&GOOD.replace("bus = ", &format!("{keys}\nbus = ")))
+                .and_then(|r| r.validate())
+        };
+        let c = with("").unwrap();
+        assert_eq!((c.timing.budget_ms, c.timing.write_ack_worst_ms), (440, 20));
+        let e = with("budget_ms = 10").unwrap_err();
+        assert_eq!(e.field, "budget_ms");
+        assert!(e.message.contains("20..=10000"), "{e}");
+        let e = with("write_ack_worst_ms = 440").unwrap_err();
+        assert_eq!(e.field, "write_ack_worst_ms");
+        assert!(e.message.contains("1..=439"), "{e}");
+        let e = with("write_ack_worst_ms = 0").unwrap_err();
+        assert_eq!(e.field, "write_ack_worst_ms");
+        let e = with("budget_ms = 30\nwrite_ack_worst_ms = 30").unwrap_err();
+        assert_eq!(e.field, "write_ack_worst_ms");
+        assert!(e.message.contains("1..=29"), "{e}");
+        // a short budget lowers the default worst time with it
+        let c = with("budget_ms = 20").unwrap();
+        assert_eq!(c.timing.write_ack_worst_ms, 19);
+        let w = with("budget_ms = 300\nwrite_ack_worst_ms = 35")
+            .unwrap()
+            .timing
+            .wall(2.0);
+        assert_eq!(
+            (w.budget_ns, w.write_ack_worst_ns),
+            (150_000_000, 35_000_000)
+        );
+        // RTU wire time of a write: 19200 baud 12.0 + 2 x 2.0 ms; above, 1.75 ms silences
+        assert_eq!(write_ack_wire_ns(19_200) / 100_000, 160);
+        assert_eq!(write_ack_wire_ns(115_200) / 100_000, 55);
     }
 
     #[test]

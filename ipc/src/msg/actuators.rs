@@ -85,7 +85,11 @@ pub struct DriveFeedback {
     /// The drive's comm-loss protection ([`protection`] codes): a drive whose
     /// protection could not be written and read back is never given a run command.
     pub protection: u8,
-    pub _reserved: [u8; 3],
+    /// 1 if the acknowledged write (`ack_mono_ns`) was a run command, 0 a stop (the
+    /// kernel's, a safe stop, or the safe command written in place of a setpoint too
+    /// old for the budget).
+    pub acked_run: u8,
+    pub _reserved: [u8; 2],
 }
 
 /// [`DriveFeedback::protection`] codes.
@@ -105,10 +109,17 @@ pub mod protection {
 /// Service: [`crate::names::Names::drive_status`]. Entries `0..count` are valid.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.DriveStatus.v2")]
+#[type_name("fieldctl.DriveStatus.v3")]
 pub struct DriveStatus {
     pub seq: u64,
     pub publish_mono_ns: u64,
+    /// Run setpoints the bridge refused at the last point since it started: their
+    /// source epoch plus the bus's worst write-and-acknowledge time would have been
+    /// over the budget, so the drive's safe command was written instead (wraps).
+    pub late_setpoints: u32,
+    /// Run writes acknowledged later than the budget after their source epoch since
+    /// the bridge started (the age check's miss; 0 when it holds; wraps).
+    pub late_acks: u32,
     pub count: u8,
     pub _reserved: [u8; 7],
     pub drives: [DriveFeedback; MAX_DRIVES],
@@ -154,16 +165,25 @@ pub struct WheelFeedback {
     pub speed_mps: f32,
     pub fault_code: u16,
     pub online: u8,
-    pub _reserved: [u8; 5],
+    /// 1 if the acknowledged frame set (`ack_mono_ns`) drove this wheel, 0 if it halted
+    /// and held it (a hold, a safe stop, or a setpoint refused as too old).
+    pub acked_run: u8,
+    pub _reserved: [u8; 4],
 }
 
 /// Steering feedback of the sprayer, same wheel order as [`SteeringCommand`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fieldctl.SteeringStatus.v1")]
+#[type_name("fieldctl.SteeringStatus.v2")]
 pub struct SteeringStatus {
     pub seq: u64,
     pub publish_mono_ns: u64,
+    /// Driving setpoints refused at the last point (see [`DriveStatus::late_setpoints`]):
+    /// the wheels were halted and held instead (wraps).
+    pub late_setpoints: u32,
+    /// Driving frame sets handed to the adapter later than the budget after their
+    /// source epoch (wraps).
+    pub late_acks: u32,
     pub wheels: [WheelFeedback; MAX_WHEELS],
 }
 

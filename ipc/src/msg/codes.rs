@@ -231,4 +231,9 @@ pub mod health {
     /// window (5 s) more than 5 % (and at least 3) of what was offered was dropped
     /// (late or unmatched messages, exception replies). Comes with `DEGRADED`.
     pub const DROPPING_INPUT: u32 = 1 << 10;
+    /// An actuator bridge refused a run setpoint at the last point within the last
+    /// window (5 s): its source epoch plus the device's worst write-and-acknowledge
+    /// time would have exceeded the latency budget, so the device's safe command was
+    /// written instead. Comes with `DEGRADED`.
+    pub const LATE_SETPOINT: u32 = 1 << 11;
 }

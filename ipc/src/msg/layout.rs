@@ -16,9 +16,9 @@ fn message_layouts_are_pinned() {
     check::<RtkSample>("fieldctl.RtkSample.v2", 88);
     check::<ImuSample>("fieldctl.ImuSample.v1", 72);
     check::<DriveCommand>("fieldctl.DriveCommand.v1", 32 + 16 * 16);
-    check::<DriveStatus>("fieldctl.DriveStatus.v2", 24 + 16 * 48);
+    check::<DriveStatus>("fieldctl.DriveStatus.v3", 32 + 16 * 48);
     check::<SteeringCommand>("fieldctl.SteeringCommand.v1", 32 + 4 * 16);
-    check::<SteeringStatus>("fieldctl.SteeringStatus.v1", 16 + 4 * 32);
+    check::<SteeringStatus>("fieldctl.SteeringStatus.v2", 24 + 4 * 32);
     check::<PumpCommand>("fieldctl.PumpCommand.v1", 40);
     check::<PumpStatus>("fieldctl.PumpStatus.v1", 32);
     check::<SafetyState>("fieldctl.SafetyState.v2", 104);

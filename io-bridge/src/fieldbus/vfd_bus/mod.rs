@@ -45,6 +45,19 @@
 //! Never while armed: an order seen while `Armed` is consumed and ignored, and arming
 //! cancels a reset not yet written.
 //!
+//! The age check at the last point ([`VfdBus::next_request`]): before each attempt of
+//! a run write, `now + worst write-and-ack time × steps left > source epoch + budget`
+//! refuses the setpoint: the job becomes the drive's safe command (its `safe_stop`,
+//! as on `SafeStopped`), stamped with the refused setpoint's epoch so its age is still
+//! seen, counted (`late_setpoints`), logged (throttled) and flagged in the health for
+//! [`LATE_WINDOW_NS`]. The same source is not tried again (a newer one is). The worst
+//! write-and-ack time is the largest of `write_ack_worst_ms`, the RTU wire time of a
+//! write at the baud rate, and the longest write attempt of the last
+//! [`WRITE_SAMPLES`] (request start to reply; measured, so a slow drive or a loaded
+//! host counts). A run write acknowledged later than the budget after its epoch all
+//! the same is counted (`late_acks`) and logged: the check's miss, which the
+//! supervisor's latency stop then judges.
+//!
 //! `fault_code` in the feedback is the drive's own fault register; when the drive
 //! answers with a Modbus exception and has no fault of its own it is
 //! [`EXCEPTION_FAULT_BASE`]` | function << 8 | exception code` (e.g. `0x9002`: FC16
@@ -73,6 +86,11 @@ const REFUSAL_MIN_FAILED: u64 = 3;
 /// The window is fed at most this often (one sample per transaction would overrun
 /// its buffer on a fast bus).
 const REFUSAL_SAMPLE_NS: u64 = 20_000_000;
+
+/// A refused setpoint or a late acknowledgement flags the health this long (wall).
+pub const LATE_WINDOW_NS: u64 = 5_000_000_000;
+/// Write attempts the measured worst write-and-ack time is the maximum of.
+pub const WRITE_SAMPLES: usize = 32;
 
 /// Marks a `fault_code` that carries a Modbus exception instead of a drive fault.
 pub const EXCEPTION_FAULT_BASE: u16 = 0x8000;
@@ -175,6 +193,8 @@ struct Slot {
     scale_refused: bool,
     /// Command seq of the last refused entry (counted once per command).
     scale_seq: u64,
+    /// Source epoch of the last run setpoint refused as too old (not tried again).
+    late_source: u64,
     scale_log: Throttle,
     /// "drive refused request" (Modbus exceptions).
     exception_log: Throttle,
@@ -246,6 +266,11 @@ pub struct BusCounters {
     pub scaling_errors: u64,
     /// Modbus exception replies (the drive refused a request).
     pub exceptions: u64,
+    /// Run setpoints refused at the last point (source epoch + worst write-and-ack
+    /// time over the budget): the drive's safe command was written instead.
+    pub late_setpoints: u64,
+    /// Run writes acknowledged later than the budget after their source epoch.
+    pub late_acks: u64,
 }
 
 /// The bus engine of one `vfd-bridge`.
@@ -277,6 +302,17 @@ pub struct VfdBus {
     tx_failed: u64,
     refusal_state: Delivery,
     refusal_at_ns: u64,
+    /// RTU wire time of a write transaction (0 on a stream link).
+    wire_ns: u64,
+    /// Durations of the last write attempts (request start to reply), ring.
+    write_ns: [u64; WRITE_SAMPLES],
+    write_at: usize,
+    /// When the request on the wire was started.
+    tx_started_ns: u64,
+    /// Last refused setpoint or late acknowledgement (health window).
+    late_at_ns: u64,
+    late_log: Throttle,
+    late_ack_log: Throttle,
 }
 
 fn read_groups(spec: &DriveSpec) -> ([(u16, u16); MAX_GROUPS], usize) {
@@ -352,6 +388,7 @@ impl VfdBus {
                     refused_seq: 0,
                     scale_refused: false,
                     scale_seq: 0,
+                    late_source: 0,
                     scale_log: Throttle::new(WARN_PERIOD_NS),
                     exception_log: Throttle::new(WARN_PERIOD_NS),
                 }
@@ -379,7 +416,36 @@ impl VfdBus {
             tx_failed: 0,
             refusal_state: Delivery::default(),
             refusal_at_ns: 0,
+            wire_ns: baud.map_or(0, super::vfd_config::write_ack_wire_ns),
+            write_ns: [0; WRITE_SAMPLES],
+            write_at: 0,
+            tx_started_ns: 0,
+            late_at_ns: 0,
+            late_log: Throttle::new(WARN_PERIOD_NS),
+            late_ack_log: Throttle::new(WARN_PERIOD_NS),
         })
+    }
+
+    /// The worst write-and-acknowledge time the age check uses, wall ns: the largest
+    /// of the configured one, the RTU wire time and the longest of the last
+    /// [`WRITE_SAMPLES`] write attempts.
+    pub fn write_ack_worst_ns(&self) -> u64 {
+        let measured = self.write_ns.iter().copied().max().unwrap_or(0);
+        self.timing
+            .write_ack_worst_ns
+            .max(self.wire_ns)
+            .max(measured)
+    }
+
+    /// The budget the age check and the late-ack count use, wall ns (machine / K).
+    pub fn budget_ns(&self) -> u64 {
+        self.timing.budget_ns
+    }
+
+    /// A setpoint was refused, or a run write acknowledged late, within the last
+    /// [`LATE_WINDOW_NS`] (health: `LATE_SETPOINT | DEGRADED`).
+    pub fn late_recently(&self, now_ns: u64) -> bool {
+        self.late_at_ns != 0 && now_ns.saturating_sub(self.late_at_ns) < LATE_WINDOW_NS
     }
 
     /// A safety sample's `fault_reset_seq`; `safe_stopped`: the sample's mode is
@@ -623,6 +689,8 @@ impl VfdBus {
             count: self.slots.len() as u8,
             ..Default::default()
         };
+        st.late_setpoints = self.counters.late_setpoints as u32;
+        st.late_acks = self.counters.late_acks as u32;
         for (dst, s) in st.drives.iter_mut().zip(&self.slots) {
             *dst = s.fb;
             dst.protection = match s.protection {

@@ -8,6 +8,7 @@ use fieldctl_ipc::Direction;
 
 use super::{
     EXCEPTION_FAULT_BASE, Job, MAX_GROUPS, Op, Protection, REFUSAL_SAMPLE_NS, Slot, VfdBus,
+    WRITE_SAMPLES,
 };
 
 impl VfdBus {
@@ -66,6 +67,11 @@ impl VfdBus {
             }
         };
         let op = job.ops[job.next];
+        if job.is_write {
+            // what a write attempt takes on this bus (the age check's worst case)
+            self.write_ns[self.write_at] = now_ns.saturating_sub(self.tx_started_ns);
+            self.write_at = (self.write_at + 1) % WRITE_SAMPLES;
+        }
         let s = &mut self.slots[job.drive];
         Self::answered(s, now_ns);
         Self::store_reply(s, op, &r);
@@ -159,6 +165,24 @@ impl VfdBus {
                 Self::write_acked(s, job, now_ns, self.shutting_down);
                 self.counters.writes_acked += 1;
                 self.dirty = true;
+                let src = job.desired.source_mono_ns;
+                let budget = self.timing.budget_ns;
+                if job.desired.run && now_ns.saturating_sub(src) > budget {
+                    // the age check's miss (a write slower than its worst case)
+                    self.counters.late_acks += 1;
+                    self.late_at_ns = now_ns.max(1);
+                    if let Say::Log { suppressed } = self.late_ack_log.hit(now_ns) {
+                        tracing::error!(
+                            drive = s.spec.drive_id,
+                            slave = s.spec.slave,
+                            age_ms = now_ns.saturating_sub(src) as f64 / 1e6,
+                            budget_ms = budget as f64 / 1e6,
+                            suppressed,
+                            total = self.counters.late_acks,
+                            "run write acknowledged later than the budget after its epoch"
+                        );
+                    }
+                }
             }
             _ => {}
         }
@@ -208,7 +232,10 @@ impl VfdBus {
         // writes computed from the same sample do not make it look older.
         if job.desired.source_mono_ns != s.fb.acked_source_mono_ns
             || job.desired.source_mono_ns == 0
+            // the safe command written in place of a too-old setpoint of this source
+            || u8::from(job.desired.run) != s.fb.acked_run
         {
+            s.fb.acked_run = u8::from(job.desired.run);
             s.fb.ack_mono_ns = now_ns;
             s.fb.acked_source_mono_ns = job.desired.source_mono_ns;
             s.fb.acked_cmd_seq = job.desired.cmd_seq;

@@ -3,8 +3,10 @@
 //! then due status polls; and the Modbus request each job step puts on the wire.
 
 use crate::fieldbus::modbus::{MAX_FRAME, Request};
+use crate::fieldbus::vfd_config::SafeStop;
+use crate::health::Say;
 
-use super::{Job, MAX_GROUPS, Op, Slot, VfdBus};
+use super::{Desired, Job, MAX_GROUPS, Op, Slot, VfdBus};
 
 impl VfdBus {
     /// When [`Self::poll`] / [`Self::next_request`] next want to run, ns: the reply
@@ -42,6 +44,11 @@ impl VfdBus {
         match s.written {
             None => true,
             Some(w) if w == s.desired => since >= self.timing.refresh_period_ns,
+            // Refused as too old and its safe command written: only a newer sample
+            // is tried again.
+            Some(_) if s.desired.run && s.desired.source_mono_ns <= s.late_source => {
+                since >= self.timing.refresh_period_ns
+            }
             // Computed from a newer sensor sample: out at once (that is the latency the
             // kernel and the supervisor measure).
             Some(w) if s.desired.source_mono_ns > w.source_mono_ns => true,
@@ -52,8 +59,11 @@ impl VfdBus {
     }
 
     fn write_job(&self, i: usize) -> Job {
+        self.write_job_of(i, self.slots[i].desired)
+    }
+
+    fn write_job_of(&self, i: usize, d: Desired) -> Job {
         let s = &self.slots[i];
-        let d = s.desired;
         let ops = if s.spec.map.control_and_setpoint_adjacent() {
             [Some(Op::WriteBoth), None, None]
         } else if d.run {
@@ -237,6 +247,48 @@ impl VfdBus {
         }
     }
 
+    /// The age check: would this run write, started now, be acknowledged later than
+    /// the budget after its source epoch, at the worst write-and-ack time for each of
+    /// its steps left? (A setpoint without an epoch cannot be judged: refused too.)
+    fn too_late(&self, job: &Job, now_ns: u64) -> bool {
+        let steps = job.ops[job.next..].iter().flatten().count().max(1) as u64;
+        let ack_by = now_ns.saturating_add(self.write_ack_worst_ns().saturating_mul(steps));
+        let src = job.desired.source_mono_ns;
+        src == 0 || ack_by > src.saturating_add(self.timing.budget_ns)
+    }
+
+    /// Turns a run write that fails the age check into the drive's safe command (the
+    /// `SafeStopped` one), stamped with the refused setpoint's epoch and seq.
+    fn refuse_late(&mut self, job: Job, now_ns: u64) -> Job {
+        let d = job.desired;
+        let worst_ns = self.write_ack_worst_ns();
+        let i = job.drive;
+        let quick = self.slots[i].spec.safe_stop == SafeStop::Quick;
+        let safe = Desired {
+            quick,
+            source_mono_ns: d.source_mono_ns,
+            cmd_seq: d.cmd_seq,
+            ..Desired::STOP
+        };
+        self.counters.late_setpoints += 1;
+        self.late_at_ns = now_ns.max(1);
+        let s = &mut self.slots[i];
+        s.late_source = s.late_source.max(d.source_mono_ns);
+        if let Say::Log { suppressed } = self.late_log.hit(now_ns) {
+            tracing::warn!(
+                drive = s.spec.drive_id,
+                slave = s.spec.slave,
+                age_ms = now_ns.saturating_sub(d.source_mono_ns) as f64 / 1e6,
+                write_ack_worst_ms = worst_ns as f64 / 1e6,
+                budget_ms = self.timing.budget_ns as f64 / 1e6,
+                suppressed,
+                total = self.counters.late_setpoints,
+                "setpoint too old for the budget: safe command written instead"
+            );
+        }
+        self.write_job_of(i, safe)
+    }
+
     /// The next request to put on the wire, if the bus is free and something is due.
     /// Returns the frame length written into `out`.
     pub fn next_request(&mut self, now_ns: u64, out: &mut [u8; MAX_FRAME]) -> Option<usize> {
@@ -250,10 +302,17 @@ impl VfdBus {
         if self.job.is_none() {
             self.job = self.pick_job(now_ns);
         }
-        let job = self.job?;
+        let mut job = self.job?;
+        if job.is_write && job.desired.run && self.too_late(&job, now_ns) {
+            job = self.refuse_late(job, now_ns);
+            self.job = Some(job);
+        }
         let req = self.request_for(&job);
         match self.master.start(&req, now_us, out) {
-            Ok(n) => Some(n),
+            Ok(n) => {
+                self.tx_started_ns = now_ns;
+                Some(n)
+            }
             Err(e) => {
                 // Only reachable with a map that encodes an illegal request.
                 tracing::error!(slave = req.slave(), error = %e, "cannot encode request");

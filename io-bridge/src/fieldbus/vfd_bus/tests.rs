@@ -303,7 +303,8 @@ fn a_new_sample_is_written_at_once_and_acked_once() {
     let mut rig = Rig::new();
     let safety = armed(1);
     let c = command(1, rig.now, 1, 20.0);
-    rig.run(300, Some(&c), &safety);
+    // (the sample stays inside the 440 ms budget: 5 + 100 + 300 ms old at the end)
+    rig.run(100, Some(&c), &safety);
     let first = rig.bus.status(rig.now).active()[0];
     assert_eq!(first.acked_source_mono_ns, c.drives[0].source_mono_ns);
     // Same sample, new setpoints for 300 ms: written, but the ack stays the first.
@@ -848,4 +849,205 @@ fn exceptions_above_a_fraction_of_requests_show_in_health() {
     let c = rig.bus.counters();
     assert!(c.exceptions >= 5, "{c:?}");
     assert!(rig.bus.refusing(rig.now), "{c:?}");
+}
+
+/// `command` with every entry's source epoch `age_ms` before `now`.
+fn aged(seq: u64, now: u64, age_ms: u64, hz: f32) -> DriveCommand {
+    let mut c = command(seq, now, 1, hz);
+    for d in &mut c.drives[..2] {
+        d.source_mono_ns = now - age_ms * MS;
+    }
+    c
+}
+
+/// One drive (SKI600, no comm-loss parameter), started up and stopped, for the age
+/// check's tests.
+fn one_drive_rig(safe_stop: SafeStop) -> Rig {
+    let mut s = specs();
+    s.truncate(1);
+    s[0].safe_stop = safe_stop;
+    let mut rig = Rig {
+        bus: VfdBus::new(&s, None, BusTiming::default().wall(1.0)).unwrap(),
+        emu: emulator(&s),
+        now: 1_000 * MS,
+    };
+    rig.run(50, None, &armed(1));
+    assert!(rig.bus.all_stopped_acked());
+    rig
+}
+
+/// One request at `rig.now` under `cmd` (armed, epoch 1); its reply is delivered
+/// `reply_after_ms` later (None: never, the response timeout passes). Returns the
+/// request as [`decode_req`] reads it.
+fn exchange(
+    rig: &mut Rig,
+    cmd: &DriveCommand,
+    reply_after_ms: Option<u64>,
+) -> Option<(u8, u8, u16, u16)> {
+    let mut out = [0u8; MAX_FRAME];
+    rig.bus.set_inputs(Some(cmd), &armed(1), rig.now);
+    let n = rig.bus.next_request(rig.now, &mut out)?;
+    let req = decode_req(&out[..n]);
+    let mut reply = Vec::new();
+    rig.emu.on_bytes(&out[..n], rig.now / 1000, &mut reply);
+    match reply_after_ms {
+        Some(ms) => {
+            rig.now += ms * MS;
+            rig.bus.on_bytes(&reply, rig.now);
+        }
+        None => {
+            rig.now += 101 * MS;
+            rig.bus.poll(rig.now);
+        }
+    }
+    Some(req)
+}
+
+#[test]
+fn the_age_check_runs_a_setpoint_just_inside_the_budget_and_stops_one_just_outside() {
+    // budget 440 ms, worst write-and-ack 20 ms (the defaults): a setpoint may be at most
+    // 420 ms old when its write starts
+    let t = BusTiming::default();
+    assert_eq!((t.budget_ms, t.write_ack_worst_ms), (440, 20));
+    let mut rig = one_drive_rig(SafeStop::Quick);
+    let m = DriveMap::builtin(DriveModel::Ski600, 50.0);
+    // just inside: 419 ms old at its write
+    let c = aged(2, rig.now, 419, 30.0);
+    let req = exchange(&mut rig, &c, Some(1)).expect("a write");
+    assert_eq!(
+        req,
+        (1, 0x10, m.control_reg, m.cmd_run_forward),
+        "run written"
+    );
+    assert!(rig.emu.drive(1).unwrap().is_running());
+    let st = rig.bus.status(rig.now);
+    assert_eq!(st.drives[0].acked_run, 1);
+    assert_eq!(
+        st.drives[0].acked_source_mono_ns,
+        c.drives[0].source_mono_ns
+    );
+    assert_eq!((st.late_setpoints, st.late_acks), (0, 0));
+    assert!(!rig.bus.late_recently(rig.now));
+
+    // just outside, from a newer sample 10 ms later: 421 ms old (+ 20 ms > 440 ms): the
+    // drive's safe command (its quick stop, as on SafeStopped) is written instead,
+    // stamped with that epoch
+    rig.now += 10 * MS;
+    let c = aged(3, rig.now, 421, 30.0);
+    let req = exchange(&mut rig, &c, Some(1)).expect("a write");
+    assert_eq!(
+        req,
+        (1, 0x10, m.control_reg, m.cmd_quick_stop.unwrap()),
+        "the safe command"
+    );
+    assert!(!rig.emu.drive(1).unwrap().is_running());
+    let st = rig.bus.status(rig.now);
+    assert_eq!(st.drives[0].acked_run, 0);
+    assert_eq!(
+        st.drives[0].acked_source_mono_ns,
+        c.drives[0].source_mono_ns
+    );
+    assert_eq!(st.drives[0].acked_cmd_seq, 3);
+    assert_eq!((st.late_setpoints, st.late_acks), (1, 0));
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    assert!(rig.bus.late_recently(rig.now));
+
+    // the refused source is not tried again (nor counted again) ...
+    rig.run(150, Some(&c), &armed(1));
+    assert!(!rig.emu.drive(1).unwrap().is_running());
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    // ... a newer, young one runs at once
+    let c = aged(4, rig.now, 10, 30.0);
+    rig.run(5, Some(&c), &armed(1));
+    assert!(rig.emu.drive(1).unwrap().is_running());
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    assert_eq!(rig.bus.counters().late_acks, 0);
+    // the health flag ends with its window
+    rig.run(LATE_WINDOW_NS / MS, None, &SafetyState::default());
+    assert!(!rig.bus.late_recently(rig.now));
+}
+
+#[test]
+fn a_ramp_drive_gets_its_ramp_stop_for_a_setpoint_too_old() {
+    let mut rig = one_drive_rig(SafeStop::Ramp);
+    let m = DriveMap::builtin(DriveModel::Ski600, 50.0);
+    // arrived already over the budget
+    let c = aged(2, rig.now, 500, 30.0);
+    assert_eq!(exchange(&mut rig, &c, Some(1)).unwrap().3, m.cmd_stop);
+    assert!(!rig.emu.drive(1).unwrap().is_running());
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    // a young one runs
+    let c = aged(3, rig.now, 5, 30.0);
+    assert_eq!(
+        exchange(&mut rig, &c, Some(1)).unwrap().3,
+        m.cmd_run_forward
+    );
+    assert!(rig.emu.drive(1).unwrap().is_running());
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+}
+
+#[test]
+fn a_run_write_acknowledged_after_the_budget_is_counted_late() {
+    let mut rig = one_drive_rig(SafeStop::Ramp);
+    // passes the check (400 + 20 <= 440), but the drive answers 50 ms later
+    let c = aged(2, rig.now, 400, 30.0);
+    exchange(&mut rig, &c, Some(50)).expect("a write");
+    let st = rig.bus.status(rig.now);
+    assert_eq!(st.drives[0].acked_run, 1);
+    assert_eq!((st.late_setpoints, st.late_acks), (0, 1));
+    assert!(rig.bus.late_recently(rig.now));
+    // ... and that slow write is now the bus's measured worst case
+    assert!(rig.bus.write_ack_worst_ns() >= 50 * MS);
+    // so a setpoint that the configured 20 ms would have let through (400 + 20 <=
+    // 440) is refused: 400 + 50 > 440
+    let c = aged(3, rig.now, 400, 20.0);
+    let m = DriveMap::builtin(DriveModel::Ski600, 50.0);
+    assert_eq!(exchange(&mut rig, &c, Some(1)).unwrap().3, m.cmd_stop);
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    assert_eq!(rig.bus.counters().late_acks, 1);
+}
+
+#[test]
+fn a_retry_is_checked_again_and_becomes_the_safe_command() {
+    let mut rig = one_drive_rig(SafeStop::Ramp);
+    let m = DriveMap::builtin(DriveModel::Ski600, 50.0);
+    // 300 ms old: the first attempt goes out as a run, and its reply is lost
+    let c = aged(2, rig.now, 300, 30.0);
+    assert_eq!(exchange(&mut rig, &c, None).unwrap().3, m.cmd_run_forward);
+    assert_eq!(rig.bus.counters().retries, 1);
+    // the retry starts 401 ms after the epoch (+ 20 <= 440): still the run; lost too
+    assert_eq!(exchange(&mut rig, &c, None).unwrap().3, m.cmd_run_forward);
+    assert_eq!(rig.bus.counters().retries, 2);
+    // the last attempt starts at 502 ms: refused
+    let req = exchange(&mut rig, &c, Some(1)).expect("the last attempt");
+    assert_eq!(req.3, m.cmd_stop, "502 ms old: the stop, not the run");
+    assert_eq!(rig.bus.counters().late_setpoints, 1);
+    assert_eq!(rig.bus.counters().late_acks, 0);
+    assert!(!rig.emu.drive(1).unwrap().is_running());
+}
+
+#[test]
+fn the_worst_write_time_is_at_least_the_rtu_wire_time() {
+    let s = specs();
+    let t = BusTiming::default().wall(1.0);
+    let stream = VfdBus::new(&s, None, t).unwrap();
+    assert_eq!(stream.write_ack_worst_ns(), 20 * MS, "the configured one");
+    // 9600 baud: 21 characters of 11 bits (24.1 ms) and two 3.5-character silences
+    // (8.0 ms)
+    let slow = VfdBus::new(&s, Some(9600), t).unwrap();
+    let w = slow.write_ack_worst_ns();
+    assert!((32 * MS..33 * MS).contains(&w), "{w}");
+    let fast = VfdBus::new(&s, Some(115_200), t).unwrap();
+    assert_eq!(
+        fast.write_ack_worst_ns(),
+        20 * MS,
+        "wire time 5.5 ms < 20 ms"
+    );
+    // at K = 10 the 440 ms machine budget is 44 ms of wall time
+    assert_eq!(
+        VfdBus::new(&s, None, BusTiming::default().wall(10.0))
+            .unwrap()
+            .budget_ns(),
+        44 * MS
+    );
 }
