@@ -970,13 +970,14 @@ fn vfd_bridge_refuses_setpoints_too_old_for_the_budget() {
         "[transport]\nkind = \"serial\"\npath = \"{}\"\nbaud = 115200\n",
         pty.slave_path().display()
     );
-    // Commands stay fresh (issued now) whatever their source's age.
+    // Commands stay fresh (issued now) whatever their source's age; a test thread
+    // stalled on a loaded host must not make the safety state stale meanwhile.
     let cfg = write_config_with(
         dir.path(),
         &transport,
         &instance,
         400,
-        "budget_ms = 440\nwrite_ack_worst_ms = 20",
+        "budget_ms = 440\nwrite_ack_worst_ms = 20\nsafety_stale_ms = 3000",
     );
     let stop = Arc::new(AtomicBool::new(false));
     let (served, emu_thread) = serve(

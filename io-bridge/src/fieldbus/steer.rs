@@ -829,6 +829,11 @@ mod tests {
             .validate()
             .unwrap();
         assert_eq!(c.map.nodes, [1, 2, 3, 4]);
+        assert_eq!((c.budget_ms, c.write_ack_worst_ms), (440, 20));
+        // at K = 5 the budget is 88 ms of wall time, the slcan set 17.2 ms of it
+        let bus = SteerBus::new(&c, 5.0);
+        assert_eq!(bus.budget_ns(), 88 * MS);
+        assert_eq!(bus.write_ack_worst_ns(), 20 * MS);
         assert_eq!(
             c.safety_stale_ms, 1000,
             "the K = 5 sprayer stack keeps 200 ms wall"

@@ -735,6 +735,8 @@ comm_timeout_s = 1.5
         assert_eq!(c.bus, "rs485-0");
         assert_eq!(c.drives.len(), 6);
         assert_eq!(c.timing.safety_stale_ms, 400);
+        // the stack's budget, and the worst write time the age check starts from
+        assert_eq!((c.timing.budget_ms, c.timing.write_ack_worst_ms), (440, 20));
         assert!(
             c.drives
                 .iter()
