@@ -980,11 +980,25 @@ fn vfd_bridge_refuses_setpoints_too_old_for_the_budget() {
         "budget_ms = 440\nwrite_ack_worst_ms = 20\nsafety_stale_ms = 3000",
     );
     let stop = Arc::new(AtomicBool::new(false));
-    let (served, emu_thread) = serve(
-        Box::new(pty.into_master_link()),
-        emulator(true),
-        stop.clone(),
+    // Seen by the emulator thread, so the test thread never waits for its lock (it
+    // would send no commands meanwhile): both drives running, either running.
+    let (both_run, any_run) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicBool::new(false)),
     );
+    let (served, emu_thread) = {
+        let (both, any) = (both_run.clone(), any_run.clone());
+        serve_observed(
+            Box::new(pty.into_master_link()),
+            emulator(true),
+            stop.clone(),
+            move |emu| {
+                let r = [1, 2].map(|a| emu.drive(a).unwrap().is_running());
+                both.store(r[0] && r[1], Ordering::Relaxed);
+                any.store(r[0] || r[1], Ordering::Relaxed);
+            },
+        )
+    };
     let mut ipc = Ipc::new(&instance);
     let names = Names::for_instance(&instance).unwrap();
     let hb_sub: ports::Subscriber<Heartbeat> = ports::subscriber(
@@ -1061,7 +1075,7 @@ fn vfd_bridge_refuses_setpoints_too_old_for_the_budget() {
             if let (Some(h), _) = ports::drain_latest(&hb_sub).unwrap() {
                 flagged |= h.health & health::LATE_SETPOINT != 0;
             }
-            ran |= drive_state(&served, 1).0 && drive_state(&served, 2).0;
+            ran |= both_run.load(Ordering::Relaxed);
         }
         let st = last_status.expect("statuses");
         let refused = st.late_setpoints - late_setpoints;
@@ -1086,7 +1100,10 @@ fn vfd_bridge_refuses_setpoints_too_old_for_the_budget() {
                     stop_acks > 0 && refused > 0,
                     "age {age_ms} ms: stop writes instead"
                 );
-                assert!(!drive_state(&served, 1).0 && !drive_state(&served, 2).0);
+                assert!(
+                    !any_run.load(Ordering::Relaxed),
+                    "age {age_ms} ms: a drive runs"
+                );
                 assert!(flagged, "age {age_ms} ms: heartbeat LATE_SETPOINT");
             }
         }
