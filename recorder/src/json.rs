@@ -175,7 +175,7 @@ fn stop_text(reason: u8, detail: u32) -> String {
 }
 
 fn health_text(bits: u32) -> String {
-    const NAMES: [(u32, &str); 12] = [
+    const NAMES: [(u32, &str); 13] = [
         (health::OK, "ok"),
         (health::DEGRADED, "degraded"),
         (health::RT_DEGRADED, "rt_degraded"),
@@ -185,6 +185,7 @@ fn health_text(bits: u32) -> String {
         (health::STOPPING, "stopping"),
         (health::FORGED_SAFETY, "forged_safety"),
         (health::FORGED_INPUT, "forged_input"),
+        (health::LATE_SETPOINT, "late_setpoint"),
         (health::IMPLAUSIBLE_INPUT, "implausible_input"),
         (health::PEER_TAKEOVER, "peer_takeover"),
         (health::DROPPING_INPUT, "dropping_input"),
@@ -247,13 +248,13 @@ json_struct!(DriveCommand {
 });
 json_struct!(DriveFeedback {
     plain: [ack_mono_ns, acked_source_mono_ns, acked_cmd_seq, read_mono_ns, actual_freq_hz,
-            status_word, fault_code, drive_id, slave_addr, online, protection],
+            status_word, fault_code, drive_id, slave_addr, online, protection, acked_run],
     codes: [direction: Direction], lists: [],
     derived: [ack_latency_ms: f64 =
         |m: &DriveFeedback| ms_between(m.ack_mono_ns, m.acked_source_mono_ns)],
 });
 json_struct!(DriveStatus {
-    plain: [seq, publish_mono_ns, count],
+    plain: [seq, publish_mono_ns, late_setpoints, late_acks, count],
     codes: [], lists: [drives: DriveStatus::active], derived: [],
 });
 json_struct!(WheelSetpoint {
@@ -267,13 +268,15 @@ json_struct!(SteeringCommand {
     codes: [], lists: [wheels: cmd_wheels], derived: [],
 });
 json_struct!(WheelFeedback {
-    plain: [ack_mono_ns, acked_source_mono_ns, angle_rad, speed_mps, fault_code, online],
+    plain: [ack_mono_ns, acked_source_mono_ns, angle_rad, speed_mps, fault_code, online,
+            acked_run],
     codes: [], lists: [],
     derived: [ack_latency_ms: f64 =
         |m: &WheelFeedback| ms_between(m.ack_mono_ns, m.acked_source_mono_ns)],
 });
 json_struct!(SteeringStatus {
-    plain: [seq, publish_mono_ns], codes: [], lists: [wheels: status_wheels], derived: [],
+    plain: [seq, publish_mono_ns, late_setpoints, late_acks], codes: [],
+    lists: [wheels: status_wheels], derived: [],
 });
 json_struct!(PumpCommand {
     plain: [seq, issued_mono_ns, source_mono_ns, safety_epoch, duty, on],
