@@ -138,6 +138,10 @@ pub struct Status {
     /// The flight recorder, if the stack has one.
     #[serde(default)]
     pub recording: Option<RecordingView>,
+    /// Intervals between the supervisor's publications of the safety state (wall):
+    /// at most `SAFETY_REPUBLISH` (20 ms) plus the tick's lateness.
+    #[serde(default)]
+    pub safety_republish: Option<HistSummary>,
 }
 
 /// The flight recorder as `fieldctl status` shows it.
@@ -421,11 +425,17 @@ fn groups_of_uid(uid: u32, gid: u32) -> Vec<u32> {
     }
 }
 
+mod serve;
+pub use serve::Limits;
+
+/// The control socket, served on its own thread ([`serve`]); the tick takes authorised
+/// requests with [`Server::poll`], which never blocks.
 pub struct Server {
-    listener: UnixListener,
     path: PathBuf,
-    access: Access,
+    serving: serve::Handle,
     refused: Vec<String>,
+    /// Requests taken off the channel by [`Server::take_refused`], for `poll`.
+    pending: std::collections::VecDeque<(Conn, Request)>,
 }
 
 fn sock_err(path: &Path, e: impl std::fmt::Display) -> ControlError {
@@ -454,6 +464,16 @@ impl Server {
     /// group the socket and its directory get that group (mode 0660 and 0750), so its
     /// members can connect. Every request is then authorised by the peer's credentials.
     pub fn bind_with(path: &Path, mode: u32, access: Access) -> Result<Self, ControlError> {
+        Self::bind_limited(path, mode, access, Limits::default())
+    }
+
+    /// As [`Server::bind_with`], with the serving thread's bounds.
+    pub fn bind_limited(
+        path: &Path,
+        mode: u32,
+        access: Access,
+        limits: Limits,
+    ) -> Result<Self, ControlError> {
         let gid = access.socket_gid();
         if let Some(dir) = path.parent()
             && !dir.as_os_str().is_empty()
@@ -488,11 +508,12 @@ impl Server {
         listener
             .set_nonblocking(true)
             .map_err(|e| sock_err(path, e))?;
+        let serving = serve::start(listener, access, limits).map_err(|e| sock_err(path, e))?;
         Ok(Server {
-            listener,
             path: path.to_path_buf(),
-            access,
+            serving,
             refused: Vec::new(),
+            pending: std::collections::VecDeque::new(),
         })
     }
 
@@ -500,61 +521,29 @@ impl Server {
         &self.path
     }
 
-    /// Log lines of the requests refused since the last call (who, what, why).
+    /// Log lines of the requests and connections refused so far and not yet taken
+    /// (who, what, why).
     pub fn take_refused(&mut self) -> Vec<String> {
+        while let Ok(ev) = self.serving.events.try_recv() {
+            match ev {
+                serve::Event::Request(conn, req) => self.pending.push_back((conn, req)),
+                serve::Event::Refused(line) => self.refused.push(line),
+            }
+        }
         std::mem::take(&mut self.refused)
     }
 
-    /// Accepts one pending connection and reads its request, without blocking when none is
-    /// pending. A malformed or unauthorised request is answered here and skipped (the
-    /// refusal is kept for [`Server::take_refused`]).
+    /// The next authorised request, if one is waiting; never blocks. Malformed,
+    /// unauthorised and over-limit requests were answered by the serving thread (the
+    /// refusals are kept for [`Server::take_refused`]).
     pub fn poll(&mut self) -> Option<(Conn, Request)> {
+        if let Some(x) = self.pending.pop_front() {
+            return Some(x);
+        }
         loop {
-            let (stream, _) = self.listener.accept().ok()?;
-            let _ = stream.set_nonblocking(false);
-            let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
-            let _ = stream.set_write_timeout(Some(Duration::from_millis(500)));
-            let peer = peer_of(&stream);
-            let mut line = String::new();
-            let mut r = BufReader::new(stream.try_clone().ok()?).take(64 * 1024);
-            let mut conn = Conn {
-                stream,
-                peer: peer.as_ref().ok().cloned(),
-            };
-            match r.read_line(&mut line) {
-                Ok(_) => match serde_json::from_str::<Request>(line.trim()) {
-                    Ok(req) => {
-                        let verdict = match &peer {
-                            Err(e) => Err(format!(
-                                "{} refused: cannot read the peer's credentials: {e}",
-                                req.name()
-                            )),
-                            Ok(p) => self.access.authorize(p, &req),
-                        };
-                        match verdict {
-                            Ok(()) => return Some((conn, req)),
-                            Err(message) => {
-                                self.refused.push(match &peer {
-                                    Ok(p) => format!(
-                                        "control: refused {} from uid {} gid {} (pid {}): {message}",
-                                        req.name(),
-                                        p.uid,
-                                        p.gid,
-                                        p.pid
-                                    ),
-                                    Err(_) => format!("control: {message}"),
-                                });
-                                conn.reply(&Reply::Error { message });
-                            }
-                        }
-                    }
-                    Err(e) => conn.reply(&Reply::Error {
-                        message: format!("bad request: {e}"),
-                    }),
-                },
-                Err(e) => conn.reply(&Reply::Error {
-                    message: format!("read: {e}"),
-                }),
+            match self.serving.events.try_recv().ok()? {
+                serve::Event::Request(conn, req) => return Some((conn, req)),
+                serve::Event::Refused(line) => self.refused.push(line),
             }
         }
     }
@@ -580,16 +569,19 @@ fn chgrp(path: &Path, gid: u32) -> std::io::Result<()> {
 
 impl Drop for Server {
     fn drop(&mut self) {
+        // `serving` stops and joins its thread when dropped (after this body): the
+        // socket file goes first, so nobody connects to a listener about to close
         let _ = std::fs::remove_file(&self.path);
     }
 }
 
-use std::io::Read as _;
-
-/// A client connection waiting for its reply.
+/// A client connection waiting for its reply (the reply is written by the serving
+/// thread). Dropped without a reply, the connection is closed.
 pub struct Conn {
-    stream: UnixStream,
+    id: u64,
     peer: Option<Peer>,
+    out: Option<std::sync::mpsc::Sender<serve::Outgoing>>,
+    waker: Option<std::sync::Arc<serve::Waker>>,
 }
 
 impl Conn {
@@ -598,11 +590,24 @@ impl Conn {
         self.peer.as_ref()
     }
 
+    /// Hands the reply to the serving thread (never blocks); a second reply is ignored.
     pub fn reply(&mut self, r: &Reply) {
-        if let Ok(mut s) = serde_json::to_string(r) {
-            s.push('\n');
-            let _ = self.stream.write_all(s.as_bytes());
+        self.send(Some(serve::line(r)));
+    }
+
+    fn send(&mut self, bytes: Option<Vec<u8>>) {
+        if let Some(out) = self.out.take() {
+            let _ = out.send((self.id, bytes));
+            if let Some(w) = &self.waker {
+                w.wake();
+            }
         }
+    }
+}
+
+impl Drop for Conn {
+    fn drop(&mut self) {
+        self.send(None);
     }
 }
 
@@ -626,6 +631,7 @@ pub fn request(path: &Path, req: &Request, timeout: Duration) -> Result<Reply, C
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Read as _;
     use std::os::unix::fs::MetadataExt;
 
     #[test]
@@ -693,6 +699,131 @@ mod tests {
         assert!(r.contains("bad request") && r.contains("fly"), "{r}");
         drop(server);
         assert!(!path.exists());
+    }
+
+    /// Polls the server until a request comes (each `poll` must return at once, whoever
+    /// else is connected) or `bound` passes.
+    fn next_request(server: &mut Server, bound: Duration) -> Option<(Conn, Request)> {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < bound {
+            let p0 = std::time::Instant::now();
+            let got = server.poll();
+            // generous: the old in-tick reading took 200 ms per silent client
+            assert!(p0.elapsed() < Duration::from_millis(100), "poll blocked");
+            if got.is_some() {
+                return got;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        None
+    }
+
+    fn read_reply(s: UnixStream) -> String {
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut r = String::new();
+        BufReader::new(s).read_line(&mut r).unwrap();
+        r
+    }
+
+    #[test]
+    fn silent_and_slow_clients_never_hold_up_the_tick_or_other_clients() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.sock");
+        let mut server = Server::bind(&path, 0o600).unwrap();
+        let silent: Vec<_> = (0..5)
+            .map(|_| UnixStream::connect(&path).unwrap())
+            .collect();
+        let mut slow = UnixStream::connect(&path).unwrap();
+        slow.write_all(b"{\"cmd\":").unwrap();
+        let p2 = path.clone();
+        let client = std::thread::spawn(move || {
+            request(&p2, &Request::Status, Duration::from_secs(5)).unwrap()
+        });
+        let (mut conn, req) = next_request(&mut server, Duration::from_secs(5)).expect("served");
+        assert_eq!(req, Request::Status);
+        conn.reply(&Reply::Ok {
+            message: "fine".into(),
+        });
+        assert_eq!(
+            client.join().unwrap(),
+            Reply::Ok {
+                message: "fine".into()
+            }
+        );
+        // the slow one completes its request later and is served too
+        slow.write_all(b"\"stop\"}\n").unwrap();
+        let (conn, req) = next_request(&mut server, Duration::from_secs(5)).expect("slow one");
+        assert_eq!(req, Request::Stop);
+        // dropped without a reply: the client sees the connection closed, not a hang
+        drop(conn);
+        slow.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut rest = Vec::new();
+        assert_eq!(slow.read_to_end(&mut rest).unwrap(), 0);
+        drop(silent);
+    }
+
+    #[test]
+    fn over_limit_clients_and_requests_are_refused_with_a_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("l.sock");
+        let limits = Limits {
+            max_clients: 2,
+            max_request_bytes: 64,
+            request_deadline: Duration::from_millis(300),
+            reply_deadline: Duration::from_secs(5),
+        };
+        let own = crate::exec_policy::own_uid();
+        let access = Access {
+            own_uid: own,
+            viewer: None,
+            operator: None,
+        };
+        let mut server = Server::bind_limited(&path, 0o600, access, limits).unwrap();
+        // a request line longer than the limit
+        let mut big = UnixStream::connect(&path).unwrap();
+        big.write_all(&[b'x'; 100]).unwrap();
+        let r = read_reply(big);
+        assert!(r.contains("longer than 64 bytes"), "{r}");
+        // two silent clients fill the slots: a third is refused at once, named
+        let a = UnixStream::connect(&path).unwrap();
+        let b = UnixStream::connect(&path).unwrap();
+        let t0 = std::time::Instant::now();
+        let r = loop {
+            // the first two may not be accepted yet: retry until the refusal comes
+            let c = UnixStream::connect(&path).unwrap();
+            c.set_read_timeout(Some(Duration::from_millis(100)))
+                .unwrap();
+            let mut r = String::new();
+            let _ = BufReader::new(c).read_line(&mut r);
+            if r.contains("too many") || t0.elapsed() > Duration::from_secs(5) {
+                break r;
+            }
+        };
+        assert!(
+            r.contains("too many control clients: 2 connected (at most 2)"),
+            "{r}"
+        );
+        // silent past the request deadline: told so and closed, the slots free again
+        for s in [a, b] {
+            let r = read_reply(s);
+            assert!(r.contains("no complete request line within 0.3 s"), "{r}");
+        }
+        let p2 = path.clone();
+        let client = std::thread::spawn(move || {
+            request(&p2, &Request::Latency, Duration::from_secs(5)).unwrap()
+        });
+        let (mut conn, req) = next_request(&mut server, Duration::from_secs(5)).expect("served");
+        assert_eq!(req, Request::Latency);
+        conn.reply(&Reply::Ok {
+            message: "ok".into(),
+        });
+        assert!(matches!(client.join().unwrap(), Reply::Ok { .. }));
+        let log = server.take_refused();
+        assert!(
+            log.iter()
+                .any(|l| l.contains("refused a connection from uid")),
+            "{log:?}"
+        );
     }
 
     fn access() -> Access {
@@ -846,9 +977,12 @@ mod tests {
                 "{log:?}"
             );
         }
-        // the credentials as read from a real connection
-        let s2 = UnixStream::connect(&path).unwrap();
-        let (srv, _) = server.listener.accept().unwrap();
+        // the credentials as read from a real connection (a listener of our own: the
+        // server's is its serving thread's)
+        let raw = dir.path().join("raw.sock");
+        let listener = UnixListener::bind(&raw).unwrap();
+        let s2 = UnixStream::connect(&raw).unwrap();
+        let (srv, _) = listener.accept().unwrap();
         let p = peer_of(&srv).unwrap();
         assert_eq!((p.uid, p.gid, p.pid), (own, gid, pid));
         // SAFETY: getgroups with size 0 returns the count only.

@@ -143,6 +143,13 @@ pub fn render(st: &Status) -> String {
     if let Some(k) = &st.kernel_latency {
         s += &kernel_latency(k);
     }
+    if let Some(h) = &st.safety_republish {
+        let _ = writeln!(
+            s,
+            "\nsafety re-publish interval (every 20 ms): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms ({} publications)",
+            h.p50_ms, h.p99_ms, h.max_ms, h.count
+        );
+    }
     if !st.swaps.is_empty() {
         let _ = writeln!(s, "\nhot swaps:");
         for w in &st.swaps {
@@ -369,6 +376,7 @@ mod tests {
             swaps: vec![],
             kernel_latency: None,
             recording: None,
+            safety_republish: None,
         };
         let t = render(&st);
         let lines: Vec<&str> = t.lines().collect();

@@ -173,6 +173,21 @@ impl Supervisor {
                     .collect()
             }),
             recording: self.recording_view(),
+            safety_republish: self
+                .hists
+                .get(super::SAFETY_INTERVAL)
+                .filter(|h| !h.is_empty())
+                .map(|h| {
+                    let q = |p: f64| h.value_at_quantile(p) as f64 / latency::US_PER_MS;
+                    control::HistSummary {
+                        kind: super::SAFETY_INTERVAL.to_string(),
+                        count: h.len(),
+                        p50_ms: q(0.5),
+                        p99_ms: q(0.99),
+                        p999_ms: q(0.999),
+                        max_ms: h.max() as f64 / latency::US_PER_MS,
+                    }
+                }),
         }
     }
 
