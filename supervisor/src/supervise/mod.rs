@@ -50,6 +50,8 @@ use swap::{PendingSwap, Swap};
 pub const TICK: Duration = Duration::from_millis(2);
 /// The safety state is re-published at least this often (wall clock).
 pub const SAFETY_REPUBLISH: Duration = Duration::from_millis(20);
+/// The histogram of intervals between safety publications (wall).
+pub const SAFETY_INTERVAL: &str = "safety_republish";
 /// How long a process gets to exit on SIGTERM before SIGKILL.
 const STOP_GRACE: Duration = Duration::from_millis(1500);
 /// How often dead iceoryx2 nodes are looked for.
@@ -82,6 +84,15 @@ pub enum RunError {
     /// A stack exec refused by [`crate::exec_policy`]; nothing was started.
     #[error("{0}")]
     Exec(String),
+    /// A child exited while the stack was starting (the run ends at once).
+    #[error("{name} exited during start-up ({status}){log}")]
+    StartupExit {
+        name: String,
+        /// `exit 1`, `signal 9`.
+        status: String,
+        /// The tail of its log, as `; last lines of <path>:\n  ...` (empty if none).
+        log: String,
+    },
     #[error("process {name}: waited {waited_s:.1} s for {path} to appear")]
     WaitPath {
         name: String,
@@ -169,6 +180,9 @@ pub struct Supervisor {
     fault_reset_seq: u32,
     reset: Option<PendingReset>,
     failure: Option<String>,
+    /// True while [`Supervisor::start_all`] runs: a child's exit then ends the start-up.
+    starting: bool,
+    startup_exit: Option<RunError>,
 }
 
 fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
@@ -288,7 +302,12 @@ impl Supervisor {
             });
         }
         let mut hists = Set::new();
-        for h in ["sensor_to_actuator", "rtk_age_at_supervisor", "swap_gap"] {
+        for h in [
+            "sensor_to_actuator",
+            "rtk_age_at_supervisor",
+            "swap_gap",
+            SAFETY_INTERVAL,
+        ] {
             hists.insert(h.to_string(), latency::new_histogram());
         }
         let now = Instant::now();
@@ -330,6 +349,8 @@ impl Supervisor {
             fault_reset_seq: 0,
             reset: None,
             failure: None,
+            starting: false,
+            startup_exit: None,
             cfg,
         })
     }
@@ -663,7 +684,13 @@ impl Supervisor {
             }
         }
         self.link.publish_safety(w);
-        self.last_safety_pub = Some(Instant::now());
+        let now = Instant::now();
+        if let Some(t) = self.last_safety_pub
+            && let Some(h) = self.hists.get_mut(SAFETY_INTERVAL)
+        {
+            latency::record(h, now - t);
+        }
+        self.last_safety_pub = Some(now);
     }
 
     fn handle(&mut self, mut conn: Conn, req: Request) {

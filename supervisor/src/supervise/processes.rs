@@ -56,7 +56,34 @@ impl Supervisor {
             .join(format!("{}.log", self.procs[i].spec.name))
     }
 
+    /// The process's arguments with every `{endpoint:...}` read from its ready file
+    /// now (a restarted field may listen on other ports than the last one).
+    fn spawn_args(&self, i: usize, exec: &Path) -> Result<Vec<String>, RunError> {
+        let p = &self.procs[i];
+        if !p.args.iter().any(|a| crate::config::uses_endpoint(a)) {
+            return Ok(p.args.clone());
+        }
+        let err = |reason: String| {
+            RunError::Spawn(process::SpawnError::Spawn {
+                name: p.spec.name.clone(),
+                exec: exec.display().to_string(),
+                reason,
+            })
+        };
+        // validation: {endpoint:...} needs a wait_path
+        let w = p.spec.wait_path.as_deref().unwrap_or_default();
+        let path = self.vars_path(w, &p.spec.name);
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            err(format!(
+                "reading its endpoints from {}: {e}",
+                path.display()
+            ))
+        })?;
+        crate::config::resolve_endpoints(&p.args, &text, &path).map_err(|e| err(e.to_string()))
+    }
+
     pub(super) fn spawn_idx(&mut self, i: usize, exec: &Path) -> Result<Running, RunError> {
+        let args = self.spawn_args(i, exec)?;
         let log = self.log_path(i);
         let env = vec![
             ("FIELDCTL_INSTANCE".to_string(), self.cfg.instance.clone()),
@@ -76,21 +103,36 @@ impl Supervisor {
         Ok(process::spawn(
             &self.procs[i].spec.name,
             exec,
-            &self.procs[i].args,
+            &args,
             &self.run_dir,
             &log,
             &env,
         )?)
     }
 
-    /// Starts every process in file order, waiting for each `wait_path` first.
+    /// Starts every process in file order, waiting for each `wait_path` first. A child
+    /// that exits meanwhile ends the start-up at once with [`RunError::StartupExit`]
+    /// (its name, exit status and the tail of its log), whatever it waited for.
     pub fn start_all(&mut self) -> Result<(), RunError> {
+        self.starting = true;
+        let r = self.start_each();
+        self.starting = false;
+        r
+    }
+
+    /// The start-up's failure, if a child exited (reaped by a tick).
+    fn startup_failed(&mut self) -> Result<(), RunError> {
+        self.startup_exit.take().map_or(Ok(()), Err)
+    }
+
+    fn start_each(&mut self) -> Result<(), RunError> {
         fieldctl_app::signals::install()?;
         for i in 0..self.procs.len() {
             if let Some(w) = self.procs[i].spec.wait_path.clone() {
                 let path = self.vars_path(&w, &self.procs[i].spec.name.clone());
                 let t0 = Instant::now();
                 while !path.exists() {
+                    self.startup_failed()?;
                     if t0.elapsed() > Duration::from_secs(30) || stop_requested() {
                         return Err(RunError::WaitPath {
                             name: self.procs[i].spec.name.clone(),
@@ -104,6 +146,7 @@ impl Supervisor {
                     std::thread::sleep(TICK);
                 }
             }
+            self.startup_failed()?;
             let exec = self.procs[i].exec.clone();
             let r = self.spawn_idx(i, &exec)?;
             let now = self.clock.now();
@@ -130,7 +173,33 @@ impl Supervisor {
             self.monitor
                 .expect_input("kernel/status", self.clock.now(), None);
         }
-        Ok(())
+        // one last look: the last process may have failed at once
+        self.reap(self.clock.now());
+        self.startup_failed()
+    }
+
+    /// The last lines of a child's log, for an error message (empty if there are none).
+    fn log_tail(&self, i: usize) -> String {
+        use std::io::{Read as _, Seek as _, SeekFrom};
+        let path = self.log_path(i);
+        let Ok(mut f) = std::fs::File::open(&path) else {
+            return String::new();
+        };
+        let len = f.metadata().map_or(0, |m| m.len());
+        let _ = f.seek(SeekFrom::Start(len.saturating_sub(4096)));
+        let mut buf = Vec::new();
+        let _ = f.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+        if lines.is_empty() {
+            return String::new();
+        }
+        let tail = &lines[lines.len().saturating_sub(8)..];
+        format!(
+            "; last lines of {}:\n  {}",
+            path.display(),
+            tail.join("\n  ")
+        )
     }
 
     pub(super) fn reap(&mut self, now: Duration) {
@@ -144,6 +213,19 @@ impl Supervisor {
             self.procs[i].exits += 1;
             self.monitor.process_died(&name, now);
             let desc = process::describe(&st);
+            if self.starting {
+                // no restart: the stack is not up, and the operator needs the cause now
+                self.say(&format!("{name} exited during start-up ({desc})"));
+                self.procs[i].gave_up = true;
+                if self.startup_exit.is_none() {
+                    self.startup_exit = Some(RunError::StartupExit {
+                        name,
+                        status: desc,
+                        log: self.log_tail(i),
+                    });
+                }
+                continue;
+            }
             if self.cfg.finish_with.as_deref() == Some(name.as_str()) && st.success() {
                 self.say(&format!("{name} finished ({desc})"));
                 self.finished = true;
