@@ -33,6 +33,7 @@ fn bridge_configs_validate() {
         instance: Some("irrigator".into()),
         time_scale: None,
         sim_clock: None,
+        addr: None,
     };
     for i in 0..5 {
         let name = format!("rtk-tower{i}.toml");

@@ -72,6 +72,11 @@ impl Stack {
 
     /// As [`Self::start`], with more files in the run dir (`{config_dir}` is the run dir).
     pub fn start_with(stack_toml: &str, files: &[(String, String)]) -> Stack {
+        Self::start_args(stack_toml, files, &[])
+    }
+
+    /// As [`Self::start_with`], with more `supervisor run` arguments.
+    pub fn start_args(stack_toml: &str, files: &[(String, String)], args: &[&str]) -> Stack {
         let run_dir = tempfile::Builder::new()
             .prefix("fctl")
             .tempdir()
@@ -90,6 +95,7 @@ impl Stack {
             .arg("--run-dir")
             .arg(run_dir.path())
             .args(["--progress-s", "0"])
+            .args(args)
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)
@@ -367,7 +373,8 @@ pub fn free_port() -> u16 {
         .expect("free port")
 }
 
-/// The shipped configs, rewritten for a private run: unique instance and TCP ports,
+/// The shipped configs, rewritten for a private run: unique instance (the field's TCP
+/// ports are chosen by the OS),
 /// the scenario path made absolute, K and restart policy as given; `field_edit` rewrites
 /// the field file (faults, link delays).
 pub fn irrigator_stack_files(
@@ -379,7 +386,6 @@ pub fn irrigator_stack_files(
     let dir = configs_dir();
     let read =
         |n: &str| std::fs::read_to_string(dir.join(n)).unwrap_or_else(|e| panic!("{n}: {e}"));
-    let ports: Vec<u16> = (0..4).map(|_| free_port()).collect();
     let mut files = Vec::new();
     let mut field = read("field-irrigator.toml");
     let scenario = std::fs::canonicalize(dir.join("../sim/scenarios/irrigator-1.5.toml")).unwrap();
@@ -387,23 +393,16 @@ pub fn irrigator_stack_files(
         "scenario = \"../sim/scenarios/irrigator-1.5.toml\"",
         &format!("scenario = \"{}\"", scenario.display()),
     );
-    for (i, p) in ports.iter().enumerate() {
-        field = field.replace(
-            &format!("127.0.0.1:4710{}", i + 1),
-            &format!("127.0.0.1:{p}"),
-        );
-    }
+    // the field's DTU listeners take OS-chosen ports (`tcp = "127.0.0.1:0"`), which the
+    // supervisor hands to the bridges (`--addr {endpoint:rtk1}`): nothing to rewrite
+    assert!(
+        field.contains("tcp = \"127.0.0.1:0\"") && !field.contains("tcp = \"127.0.0.1:47"),
+        "the shipped field listens on fixed ports again"
+    );
     files.push(("field-irrigator.toml".to_string(), field_edit(field)));
     for i in 0..5 {
         let name = format!("rtk-irrigator-tower{i}.toml");
-        let mut t = read(&name);
-        if i > 0 {
-            t = t.replace(
-                &format!("127.0.0.1:4710{i}"),
-                &format!("127.0.0.1:{}", ports[i - 1]),
-            );
-        }
-        files.push((name, t));
+        files.push((name.clone(), read(&name)));
     }
     // These tests are about processes, not about tracking: the machine creeps at
     // 0.12 m/min so the sync errors stay far from the 30 cm limit during a test.
@@ -441,4 +440,187 @@ pub fn irrigator_stack_files(
         stack = stack.replace("kind = \"sim\"\n", "kind = \"sim\"\nrestart = true\n");
     }
     (stack, files)
+}
+
+/// Control-socket clients that never complete a request: `silent` ones connect and send
+/// nothing, `slow` ones send `{"cmd":"status"}` one byte a second. Whenever the
+/// supervisor closes one (its request deadline), it connects again; so the load stays
+/// on for as long as this runs (one background thread).
+pub struct ControlLoad {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl ControlLoad {
+    pub fn start(socket: &Path, silent: usize, slow: usize) -> ControlLoad {
+        use std::io::{Read as _, Write as _};
+        use std::os::unix::net::UnixStream;
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let stop2 = stop.clone();
+        let socket = socket.to_path_buf();
+        let thread = std::thread::spawn(move || {
+            const REQ: &[u8] = b"{\"cmd\":\"status\"}\n";
+            let connect = || {
+                let s = UnixStream::connect(&socket).ok()?;
+                s.set_nonblocking(true).ok()?;
+                Some(s)
+            };
+            let mut connects = 0u64;
+            // (stream, bytes of REQ sent, last send, slow?)
+            let mut clients: Vec<(Option<UnixStream>, usize, Instant, bool)> = (0..silent + slow)
+                .map(|i| (None, 0, Instant::now(), i >= silent))
+                .collect();
+            let mut buf = [0u8; 4096];
+            while !stop2.load(Ordering::Relaxed) {
+                for (s, sent, last, slow) in &mut clients {
+                    let closed = match s {
+                        None => true,
+                        // the server answers (a refusal) only when it gives up on us
+                        Some(st) => match st.read(&mut buf) {
+                            Ok(_) => true,
+                            Err(e) => e.kind() != std::io::ErrorKind::WouldBlock,
+                        },
+                    };
+                    if closed {
+                        *s = connect();
+                        connects += u64::from(s.is_some());
+                        *sent = 0;
+                        *last = Instant::now();
+                        continue;
+                    }
+                    if *slow
+                        && last.elapsed() >= Duration::from_secs(1)
+                        && let Some(st) = s
+                    {
+                        // never the newline: the request stays incomplete
+                        let b = REQ[*sent % (REQ.len() - 1)];
+                        if st.write(&[b]).is_err() {
+                            *s = None;
+                        }
+                        *sent += 1;
+                        *last = Instant::now();
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            connects
+        });
+        ControlLoad {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Stops the load; the number of connections it made.
+    pub fn stop(mut self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.take().map_or(0, |t| t.join().unwrap_or(0))
+    }
+}
+
+impl Drop for ControlLoad {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Intervals between the supervisor's publications of the safety state, from their
+/// `issued_mono_ns` stamps (the publisher's clock: a subscriber's own scheduling does
+/// not enter), counted only between consecutive `seq`s.
+pub struct RepublishWatch {
+    intervals: std::sync::Arc<Mutex<(Vec<u64>, u64)>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// Percentiles of the intervals, ms.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intervals {
+    pub count: usize,
+    /// Publications not received (a `seq` gap; their interval is not counted).
+    pub lost: u64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+}
+
+impl RepublishWatch {
+    pub fn start(instance: &str) -> RepublishWatch {
+        use fieldctl_ipc::ports;
+        use std::sync::atomic::Ordering;
+        let intervals = std::sync::Arc::new(Mutex::new((Vec::new(), 0)));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (iv, stop2) = (intervals.clone(), stop.clone());
+        let instance = instance.to_string();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || {
+            let names = fieldctl_ipc::Names::for_instance(&instance).expect("instance");
+            let node = ports::open_node(
+                &names,
+                fieldctl_ipc::Role::Cli,
+                "republish-watch",
+                iceoryx2::prelude::SignalHandlingMode::Disabled,
+            )
+            .expect("node");
+            let sub = ports::subscriber(&node, &names.safety()).expect("safety subscriber");
+            let _ = tx.send(());
+            let mut last: Option<(u64, u64)> = None;
+            while !stop2.load(Ordering::Relaxed) {
+                while let Ok(Some(s)) = sub.receive() {
+                    let p = *s.payload();
+                    let mut g = iv.lock().unwrap_or_else(|e| e.into_inner());
+                    match last {
+                        Some((seq, ns)) if p.seq == seq + 1 => {
+                            g.0.push(p.issued_mono_ns.saturating_sub(ns))
+                        }
+                        Some((seq, _)) if p.seq > seq + 1 => g.1 += p.seq - seq - 1,
+                        _ => {}
+                    }
+                    last = Some((p.seq, p.issued_mono_ns));
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        });
+        let _ = rx.recv_timeout(Duration::from_secs(30));
+        RepublishWatch {
+            intervals,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Forgets what was seen so far (e.g. the start-up).
+    pub fn reset(&self) {
+        *self.intervals.lock().unwrap_or_else(|e| e.into_inner()) = (Vec::new(), 0);
+    }
+
+    pub fn intervals(&self) -> Intervals {
+        let g = self.intervals.lock().unwrap_or_else(|e| e.into_inner());
+        let mut v = g.0.clone();
+        v.sort_unstable();
+        let q = |p: f64| {
+            v.get(((v.len() as f64 * p) as usize).min(v.len().saturating_sub(1)))
+                .map_or(f64::NAN, |&ns| ns as f64 / 1e6)
+        };
+        Intervals {
+            count: v.len(),
+            lost: g.1,
+            p50_ms: q(0.5),
+            p99_ms: q(0.99),
+            max_ms: v.last().map_or(f64::NAN, |&ns| ns as f64 / 1e6),
+        }
+    }
+}
+
+impl Drop for RepublishWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }

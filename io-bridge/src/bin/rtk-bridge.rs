@@ -23,6 +23,10 @@ struct Args {
     /// `clock.file`).
     #[arg(long)]
     sim_clock: Option<std::path::PathBuf>,
+    /// `host:port` a `tcp-client` transport dials (overrides `transport.addr`; the
+    /// supervisor passes a simulated field's listener as `--addr {endpoint:rtk1}`).
+    #[arg(long)]
+    addr: Option<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -43,6 +47,7 @@ fn try_main() -> Result<()> {
                 instance: args.common.instance.clone(),
                 time_scale: args.common.time_scale.map(f64::from),
                 sim_clock: args.sim_clock.clone(),
+                addr: args.addr.clone(),
             })
         })
         .with_context(|| format!("config {}", config.display()))?;

@@ -277,6 +277,9 @@ pub struct Overrides {
     pub time_scale: Option<f64>,
     /// `--sim-clock`: the simulated field's clock file.
     pub sim_clock: Option<std::path::PathBuf>,
+    /// `--addr`: the address a `tcp-client` transport dials (the supervisor passes the
+    /// simulated field's OS-chosen port this way).
+    pub addr: Option<String>,
 }
 
 impl RawBridgeConfig {
@@ -347,7 +350,7 @@ impl RawBridgeConfig {
             id,
             time_scale: k,
             heading_accept_float: self.gnss.heading_accept_float.unwrap_or(false),
-            transport: self.transport.validate()?,
+            transport: self.transport_with(ov)?.validate()?,
             merge: MergeConfig {
                 expected,
                 max_wait_ns: wait.as_nanos() as u64,
@@ -358,6 +361,30 @@ impl RawBridgeConfig {
             reopen,
             heartbeat,
         })
+    }
+
+    /// The transport section with `--addr` applied (a `tcp-client` only).
+    fn transport_with(&self, ov: &Overrides) -> Result<RawTransport, ConfigError> {
+        let Some(a) = &ov.addr else {
+            return Ok(self.transport.clone());
+        };
+        match &self.transport {
+            RawTransport::TcpClient {
+                connect_timeout_ms,
+                backoff_initial_ms,
+                backoff_max_ms,
+                ..
+            } => Ok(RawTransport::TcpClient {
+                addr: a.clone(),
+                connect_timeout_ms: *connect_timeout_ms,
+                backoff_initial_ms: *backoff_initial_ms,
+                backoff_max_ms: *backoff_max_ms,
+            }),
+            _ => Err(field(
+                "transport.kind",
+                "--addr is given, but the transport is not \"tcp-client\" (it dials nothing)",
+            )),
+        }
     }
 
     /// Instance (command line over file), receiver (default `tower<N>`) and process
@@ -931,6 +958,7 @@ baud = 115200
                 instance: Some("other".into()),
                 time_scale: Some(10.0),
                 sim_clock: None,
+                addr: None,
             })
             .unwrap();
         assert_eq!(c.instance, "other");
@@ -943,10 +971,53 @@ baud = 115200
                 instance: None,
                 time_scale: Some(1000.0),
                 sim_clock: None,
+                addr: None,
             })
             .unwrap();
         assert_eq!(c.link_timeout, MIN_LINK_TIMEOUT_WALL);
         assert_eq!(c.merge.max_wait_ns, MIN_EPOCH_WAIT_WALL.as_nanos() as u64);
+    }
+
+    #[test]
+    fn addr_override_replaces_a_tcp_clients_address_only() {
+        let ov = Overrides {
+            addr: Some("127.0.0.1:40999".into()),
+            ..Overrides::default()
+        };
+        // a serial receiver dials nothing: the override is an error naming the key
+        assert_eq!(field_of(cfg_ov(CFG, &ov)), "transport.kind");
+        let tcp = CFG.replace(
+            "kind = \"serial\"\npath = \"/dev/ttyUSB0\"",
+            "kind = \"tcp-client\"\naddr = \"127.0.0.1:47101\"\nconnect_timeout_ms = 250",
+        );
+        assert_ne!(tcp, CFG);
+        let tcp = tcp.replace("baud = 115200\n", "");
+        let c = cfg_ov(&tcp, &ov).unwrap();
+        let TransportSpec::TcpClient {
+            addr,
+            connect_timeout,
+            ..
+        } = c.transport
+        else {
+            panic!("{:?}", c.transport)
+        };
+        assert_eq!(addr, "127.0.0.1:40999");
+        assert_eq!(connect_timeout, Duration::from_millis(250));
+        // a bad address is refused like one in the file
+        let bad = Overrides {
+            addr: Some("nowhere".into()),
+            ..Overrides::default()
+        };
+        assert!(
+            cfg_ov(&tcp, &bad)
+                .unwrap_err()
+                .to_string()
+                .contains("transport.addr")
+        );
+    }
+
+    fn cfg_ov(text: &str, ov: &Overrides) -> Result<BridgeConfig, ConfigError> {
+        RawBridgeConfig::from_toml(text)?.validate(ov)
     }
 
     /// Every shipped rtk config validates and leaves `[plausibility]` at the defaults,

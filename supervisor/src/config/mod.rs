@@ -576,7 +576,16 @@ fn check_placeholders(field: &str, s: &str) -> Result<(), ConfigError> {
             return Err(invalid(field, format!("unclosed '{{' in {s:?}")));
         };
         let key = &rest[start + 1..start + len];
-        if !PLACEHOLDERS.contains(&key) {
+        if let Some(ep) = key.strip_prefix(ENDPOINT_PREFIX) {
+            if ep.is_empty() || ep.contains(char::is_whitespace) {
+                return Err(invalid(
+                    field,
+                    format!(
+                        "{{{key}}} in {s:?}: name an endpoint of the ready file, e.g. {{endpoint:rtk1}}"
+                    ),
+                ));
+            }
+        } else if !PLACEHOLDERS.contains(&key) {
             return Err(invalid(
                 field,
                 format!("unknown placeholder {{{key}}} in {s:?}: allowed {PLACEHOLDERS:?}"),
@@ -585,6 +594,77 @@ fn check_placeholders(field: &str, s: &str) -> Result<(), ConfigError> {
         rest = &rest[start + len + 1..];
     }
     Ok(())
+}
+
+/// `{endpoint:<what>}`: the address of endpoint `<what>` as the process's ready file
+/// (its `wait_path`) lists it, read each time the process is started: the simulated
+/// field's listeners take ports the OS chose (docs/simulator.md, "Endpoints").
+pub const ENDPOINT_PREFIX: &str = "endpoint:";
+
+/// Why `{endpoint:...}` could not be resolved.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{{endpoint:{what}}}: {reason}")]
+pub struct EndpointError {
+    pub what: String,
+    pub reason: String,
+}
+
+/// Replaces every `{endpoint:<what>}` in `args` with the address `ready` (the text of a
+/// ready file, one `<what> tcp <host:port>` or `<what> pty <path> <slave>` per line)
+/// gives: the TCP address, or the pty's path. `ready_path` names the file in errors.
+pub fn resolve_endpoints(
+    args: &[String],
+    ready: &str,
+    ready_path: &Path,
+) -> Result<Vec<String>, EndpointError> {
+    let lookup = |what: &str| -> Result<String, EndpointError> {
+        for l in ready.lines() {
+            let mut f = l.split_whitespace();
+            if f.next() != Some(what) {
+                continue;
+            }
+            return match (f.next(), f.next()) {
+                (Some("tcp" | "pty"), Some(addr)) => Ok(addr.to_string()),
+                _ => Err(EndpointError {
+                    what: what.into(),
+                    reason: format!("malformed line {l:?} in {}", ready_path.display()),
+                }),
+            };
+        }
+        let known: Vec<&str> = ready
+            .lines()
+            .filter_map(|l| l.split_whitespace().next())
+            .collect();
+        Err(EndpointError {
+            what: what.into(),
+            reason: format!(
+                "{} lists no endpoint {what:?} (it lists {known:?})",
+                ready_path.display()
+            ),
+        })
+    };
+    args.iter()
+        .map(|a| {
+            let mut out = String::new();
+            let mut rest = a.as_str();
+            let open = format!("{{{ENDPOINT_PREFIX}");
+            while let Some(start) = rest.find(&open) {
+                let Some(len) = rest[start..].find('}') else {
+                    break;
+                };
+                out.push_str(&rest[..start]);
+                out.push_str(&lookup(&rest[start + open.len()..start + len])?);
+                rest = &rest[start + len + 1..];
+            }
+            out.push_str(rest);
+            Ok(out)
+        })
+        .collect()
+}
+
+/// True if an argument names an endpoint of a ready file.
+pub fn uses_endpoint(arg: &str) -> bool {
+    arg.contains(&format!("{{{ENDPOINT_PREFIX}"))
 }
 
 /// Values substituted into process arguments.

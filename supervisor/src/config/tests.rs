@@ -287,3 +287,58 @@ fn course_is_validated_and_needed_where_used() {
     let mut plain = parse(GOOD).unwrap();
     assert!(plain.override_with(None, None, Some(40.0)).is_err());
 }
+
+#[test]
+fn endpoints_come_from_the_ready_file() {
+    let ready = "rtk0 pty /run/x/rtk-tower0 /dev/pts/7\nrtk1 tcp 127.0.0.1:40123\nvfd pty vfd-bus0 /dev/pts/8\n";
+    let path = Path::new("/run/x/field.ready");
+    let args: Vec<String> = [
+        "--addr",
+        "{endpoint:rtk1}",
+        "tcp://{endpoint:rtk1}/{endpoint:rtk0}",
+    ]
+    .map(String::from)
+    .to_vec();
+    assert_eq!(
+        resolve_endpoints(&args, ready, path).unwrap(),
+        [
+            "--addr",
+            "127.0.0.1:40123",
+            "tcp://127.0.0.1:40123//run/x/rtk-tower0"
+        ]
+    );
+    let e = resolve_endpoints(&["{endpoint:rtk9}".to_string()], ready, path).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "{endpoint:rtk9}: /run/x/field.ready lists no endpoint \"rtk9\" (it lists [\"rtk0\", \"rtk1\", \"vfd\"])"
+    );
+    let e = resolve_endpoints(&["{endpoint:rtk1}".to_string()], "rtk1 tcp\n", path).unwrap_err();
+    assert!(e.to_string().contains("malformed line"), "{e}");
+    // arguments without endpoints pass unchanged
+    assert_eq!(
+        resolve_endpoints(&["{x}".to_string()], "", path).unwrap(),
+        ["{x}"]
+    );
+}
+
+#[test]
+fn endpoint_placeholders_need_a_wait_path() {
+    let with = GOOD.replace(
+        "data = \"rtk/tower0\"\n",
+        "data = \"rtk/tower0\"\nwait_path = \"{run_dir}/field.ready\"\nargs = [\"--addr\", \"{endpoint:rtk1}\"]\n",
+    );
+    assert_ne!(with, GOOD);
+    parse(&with).unwrap();
+    let without = GOOD.replace(
+        "data = \"rtk/tower0\"\n",
+        "data = \"rtk/tower0\"\nargs = [\"--addr\", \"{endpoint:rtk1}\"]\n",
+    );
+    let e = parse(&without).unwrap_err().to_string();
+    assert!(
+        e.contains("process[1].args") && e.contains("set wait_path"),
+        "{e}"
+    );
+    let bad = with.replace("{endpoint:rtk1}", "{endpoint:}");
+    let e = parse(&bad).unwrap_err().to_string();
+    assert!(e.contains("process[1].args"), "{e}");
+}

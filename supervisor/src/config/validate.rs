@@ -302,6 +302,18 @@ fn process(
     }
     if let Some(w) = &p.wait_path {
         check_placeholders(&f("wait_path"), w)?;
+        if super::uses_endpoint(w) {
+            return Err(invalid(
+                f("wait_path"),
+                "{endpoint:...} is resolved from the wait_path file; it cannot be in it",
+            ));
+        }
+    }
+    if p.wait_path.is_none() && p.args.iter().any(|a| super::uses_endpoint(a)) {
+        return Err(invalid(
+            f("args"),
+            "{endpoint:...} is read from the process's ready file: set wait_path",
+        ));
     }
     let heartbeat = match &p.heartbeat {
         None => None,
