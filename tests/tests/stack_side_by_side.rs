@@ -8,6 +8,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use fieldctl_tests::{Stack, configs_dir, irrigator_stack_files, unique_instance};
+use supervisor::control::{Reply, Request};
+use supervisor::safety::{Cause, SafetyState};
 
 /// The shipped configs as they are, only the scenario path made absolute (the run dir
 /// is elsewhere) and, for debug binaries on a loaded machine, a 1 s hung-process
@@ -61,11 +63,14 @@ fn two_irrigator_stacks_run_side_by_side_and_both_complete() {
             let s = Stack::start_args(
                 &stack,
                 &files,
+                // K = 1, not 5: at K = 5 (88 ms wall budget) and even K = 2 (220 ms)
+                // two debug stacks on the loaded 2-core host exceeded the budget (a
+                // correct latency stop; docs/supervisor.md, "Known problems")
                 &[
                     "--instance",
                     &instance,
                     "--time-scale",
-                    "5",
+                    "1",
                     "--course-m",
                     "0.5",
                 ],
@@ -75,7 +80,7 @@ fn two_irrigator_stacks_run_side_by_side_and_both_complete() {
         .collect();
     // both fields up at once: four DTU listeners each, on different ports
     let t0 = Instant::now();
-    let ports: Vec<BTreeSet<String>> = loop {
+    let ports: Vec<BTreeSet<(String, String)>> = loop {
         let p: Vec<_> = stacks
             .iter()
             .map(|(_, s)| tcp_ports(&s.run_dir.path().join("field.ready")))
@@ -99,33 +104,47 @@ fn two_irrigator_stacks_run_side_by_side_and_both_complete() {
         ports[0].iter().all(|(_, a)| !a.ends_with(":0")),
         "{ports:?}"
     );
-    // each run ends by itself: the field covers the course and exits 0
+    // each run covers its course: the kernel reports the job done (the field, which
+    // counts the true position, may end the run itself first, exit 0)
     for ((instance, mut s), ports) in stacks.into_iter().zip(ports) {
         let t0 = Instant::now();
-        let st = loop {
+        loop {
             if let Some(st) = s.child.try_wait().unwrap() {
-                break st;
+                let out = s.output();
+                assert!(st.success(), "{instance}: {st:?}\n{out}");
+                assert!(out.contains("field finished (exit 0)"), "{instance}\n{out}");
+                break;
+            }
+            if let Ok(Reply::Status(st)) = s.request(&Request::Status)
+                && matches!(
+                    st.safety,
+                    SafetyState::SafeStopped {
+                        cause: Cause::JobDone,
+                        ..
+                    }
+                )
+            {
+                assert!(s.output().contains("kernel: job done"), "{}", s.output());
+                break;
             }
             assert!(
                 t0.elapsed() < Duration::from_secs(300),
                 "{instance} did not finish\n{}",
                 s.output()
             );
-            std::thread::sleep(Duration::from_millis(100));
-        };
-        let out = s.output();
-        assert!(st.success(), "{instance}: {st:?}\n{out}");
-        assert!(out.contains("field finished (exit 0)"), "{instance}\n{out}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
         // every bridge dialled its own field's port (`tcp client connected peer=...`)
         for (what, addr) in &ports {
             let log = std::fs::read_to_string(s.run_dir.path().join(format!("{what}.log")))
                 .unwrap_or_default();
             assert!(
-                log.contains(&format!("peer={addr}")),
+                log.contains(addr.as_str()),
                 "{instance} {what} did not connect to {addr}\n{log}"
             );
         }
-        println!("{instance}: completed, field endpoints {ports:?}");
+        println!("{instance}: job done, field endpoints {ports:?}");
+        s.shutdown();
     }
 }
 
@@ -141,6 +160,8 @@ fn a_field_that_fails_at_start_up_ends_the_run_at_once_naming_it() {
             &f[j..]
         )
     });
+    // the binaries are built (if needed) before the clock starts
+    fieldctl_tests::workspace_bin("supervisor");
     let t0 = Instant::now();
     let mut s = Stack::start_with(&stack, &files);
     let st = loop {

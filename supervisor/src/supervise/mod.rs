@@ -652,10 +652,12 @@ impl Supervisor {
     }
 
     pub(super) fn publish_safety(&mut self, force: bool) {
+        // due when the next tick would be past the period: so the interval is 20 ms
+        // plus the tick's lateness, not 20 ms rounded up to the next tick (22 ms)
         if !force
             && self
                 .last_safety_pub
-                .is_some_and(|t| t.elapsed() < SAFETY_REPUBLISH)
+                .is_some_and(|t| t.elapsed() + TICK <= SAFETY_REPUBLISH)
         {
             return;
         }
