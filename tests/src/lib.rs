@@ -566,7 +566,7 @@ impl RepublishWatch {
                 iceoryx2::prelude::SignalHandlingMode::Disabled,
             )
             .expect("node");
-            let sub = ports::subscriber(&node, &names.safety()).expect("safety subscriber");
+            let sub = ports::observer(&node, &names.safety()).expect("safety subscriber");
             let _ = tx.send(());
             let mut last: Option<(u64, u64)> = None;
             while !stop2.load(Ordering::Relaxed) {
