@@ -406,6 +406,12 @@ fn field_main(
             .map(PathBuf::from)
             .unwrap_or_else(|| PathBuf::from("."))
     });
+    // how the run ended, for the supervisor (docs/simulator.md, "Exit codes and the end file")
+    let end_path = run_dir.join(format!(
+        "{}.{}",
+        name.clone().unwrap_or_else(|| cfg.name.clone()),
+        field::END_FILE_EXT
+    ));
     let mut opts = RunOptions {
         run_dir: Some(run_dir.clone()),
         time_scale,
@@ -441,6 +447,8 @@ fn field_main(
     let out = field::run(&cfg, &mut opts)?;
     // The heartbeat publisher goes before its node.
     drop(opts);
+    let signal = fieldctl_app::signals::latch().terminated_by();
+    field::write_atomic(&end_path, &out.end_text(&cfg, signal))?;
     let text = out.to_text();
     let js = serde_json::to_string_pretty(&out.to_json())?;
     if let Some(p) = &cfg.report_file {
@@ -459,8 +467,16 @@ fn field_main(
     } else {
         print!("{text}");
     }
-    match out.ending() {
-        Ending::Completed | Ending::Interrupted => Ok(()),
-        Ending::TimeLimit => std::process::exit(2),
+    match out.exit_code(signal) {
+        0 => Ok(()),
+        code => {
+            if out.ending() == Ending::Interrupted {
+                eprintln!(
+                    "fieldsim: interrupted by signal {} before the end of its run (exit {code})",
+                    signal.unwrap_or(libc::SIGTERM)
+                );
+            }
+            std::process::exit(code)
+        }
     }
 }

@@ -444,7 +444,19 @@ fn field_process_speaks_nmea_and_modbus_and_moves_as_commanded() {
 
     let run_dir = field.run_dir.clone();
     let (status, stdout) = field.terminate();
-    assert!(status.success(), "{status}");
+    // ended by the signal, not by covering its course: 128 + 15, never 0
+    assert_eq!(status.code(), Some(143), "{status}");
+    let end = std::fs::read_to_string(run_dir.join("testfield.end")).unwrap();
+    for l in [
+        "ending = interrupted",
+        "covered = false",
+        "exit_code = 143",
+        "signal = 15",
+        "distance_m = 40",
+        "tolerance_m = 0.05",
+    ] {
+        assert!(end.lines().any(|x| x == l), "{l:?} missing in\n{end}");
+    }
     assert!(stdout.contains("main tower lateral error / cm"), "{stdout}");
     assert!(stdout.contains("slave 3 latched fault 18"), "{stdout}");
     assert!(stdout.contains("INTERRUPTED"), "{stdout}");
@@ -526,6 +538,11 @@ fn experiment_ends_with_a_report_once_the_distance_is_covered_and_the_drives_sto
     let (status, stdout) = field.wait_exit();
     assert!(status.success(), "{status}");
     assert!(stdout.contains("run completed"), "{stdout}");
+    let end = std::fs::read_to_string(run_dir.join("testfield.end")).unwrap();
+    for l in ["ending = completed", "covered = true", "exit_code = 0"] {
+        assert!(end.lines().any(|x| x == l), "{l:?} missing in\n{end}");
+    }
+    assert!(!end.contains("signal"), "{end}");
     let js: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).unwrap())
             .unwrap();

@@ -286,7 +286,7 @@ fn sprayer_field_steers_at_the_rate_limit_and_drives_over_slcan() {
         }
     ));
 
-    // SIGTERM: report and clean exit.
+    // SIGTERM: a report, and exit 128 + 15 (ended by the signal, not by its route).
     // SAFETY: kill(2) on our own child's pid.
     unsafe { libc::kill(field.0.id() as i32, libc::SIGTERM) };
     let t0 = Instant::now();
@@ -300,7 +300,16 @@ fn sprayer_field_steers_at_the_rate_limit_and_drives_over_slcan() {
         );
         std::thread::sleep(Duration::from_millis(20));
     };
-    assert!(status.success(), "{status}");
+    assert_eq!(status.code(), Some(143), "{status}");
+    let end = std::fs::read_to_string(run_dir.join("spray.end")).unwrap();
+    for l in [
+        "ending = interrupted",
+        "covered = false",
+        "exit_code = 143",
+        "signal = 15",
+    ] {
+        assert!(end.lines().any(|x| x == l), "{l:?} missing in\n{end}");
+    }
     let mut out = String::new();
     field
         .0

@@ -138,6 +138,10 @@ pub struct Status {
     /// The flight recorder, if the stack has one.
     #[serde(default)]
     pub recording: Option<RecordingView>,
+    /// Safe-stopped: why `fieldctl arm` would be refused now (None: it would be
+    /// accepted, or the machine is armed).
+    #[serde(default)]
+    pub arm: Option<String>,
 }
 
 /// The flight recorder as `fieldctl status` shows it.

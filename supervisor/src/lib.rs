@@ -11,6 +11,7 @@ pub mod exec_policy;
 pub mod host_check;
 pub mod latency;
 pub mod link;
+pub mod outcome;
 pub mod process;
 pub mod reset;
 pub mod safety;

@@ -5,7 +5,9 @@
 //! fix quality, sync errors) into the set of *active* stop conditions. [`Latch`] holds the
 //! safety state: the first active condition while armed latches `SafeStopped(cause)`; it
 //! stays latched until an operator re-arms, and re-arming is refused while any condition
-//! is still active.
+//! is still active, and until every input has been healthy for a whole health window
+//! since its last fault ([`Monitor::note_health`], [`Monitor::unsettled`]): a bridge's
+//! delivery verdict lags its input by up to its 5 s window.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -279,6 +281,9 @@ pub struct Limits {
     /// A (re)started process must send its first heartbeat within this, else it is
     /// killed and restarted. Not scaled by K.
     pub startup_grace: Duration,
+    /// Arming needs every input healthy for this long since its last fault (wall, not
+    /// scaled by K: the bridges judge delivery over real time).
+    pub health_window: Duration,
 }
 
 /// Default [`Limits::startup_grace`].
@@ -294,6 +299,7 @@ impl From<crate::config::Budget> for Limits {
             sync_limit_m: b.sync_limit_m,
             sync_stop_margin_m: b.sync_stop_margin_m,
             startup_grace: STARTUP_GRACE,
+            health_window: b.health_window,
         }
     }
 }
@@ -329,6 +335,48 @@ struct InputWatch {
     seen: bool,
     /// Staleness limit; None = the budget.
     limit: Option<Duration>,
+    /// Supervisor time of its first sample: the start of its first health window.
+    first_at: Option<Duration>,
+}
+
+/// An input's health for arming: the last time it was seen unhealthy, and why.
+#[derive(Debug, Clone, Default)]
+struct InputHealth {
+    last_bad: Option<(Duration, String)>,
+}
+
+/// An input not yet healthy for a full health window: arming waits for it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Unsettled {
+    pub input: String,
+    /// Healthy (delivering at its thresholds) for this long.
+    pub healthy_for: Duration,
+    pub window: Duration,
+    /// Its last fault, None if it never had one (its first window since delivering).
+    pub last_fault: Option<String>,
+}
+
+impl Unsettled {
+    pub fn left(&self) -> Duration {
+        self.window.saturating_sub(self.healthy_for)
+    }
+}
+
+impl fmt::Display for Unsettled {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} healthy for {:.1} s of the {:.1} s window, {:.1} s left",
+            self.input,
+            self.healthy_for.as_secs_f64(),
+            self.window.as_secs_f64(),
+            self.left().as_secs_f64()
+        )?;
+        match &self.last_fault {
+            Some(w) => write!(f, " (last fault: {w})"),
+            None => write!(f, " (since its first sample)"),
+        }
+    }
 }
 
 /// Evaluates the stop conditions from observations. Pure.
@@ -352,6 +400,12 @@ pub struct Monitor {
     /// Conditions that keep arming off without being stop causes (e.g. a drive that has
     /// not answered its first poll yet), by key.
     pending: BTreeMap<String, String>,
+    /// Per input: the process whose bridge delivers it (its death is the input's fault).
+    input_process: BTreeMap<String, String>,
+    /// Inputs whose bridge flags implausible solutions (heartbeat `IMPLAUSIBLE_INPUT`).
+    implausible: std::collections::BTreeSet<String>,
+    /// Per input: its last fault, for the health window of arming.
+    health: BTreeMap<String, InputHealth>,
 }
 
 impl Monitor {
@@ -369,6 +423,9 @@ impl Monitor {
             swap_failed: None,
             intrusions: BTreeMap::new(),
             pending: BTreeMap::new(),
+            input_process: BTreeMap::new(),
+            implausible: std::collections::BTreeSet::new(),
+            health: BTreeMap::new(),
         }
     }
 
@@ -509,6 +566,7 @@ impl Monitor {
     pub fn sample(&mut self, input: &str, rx: Duration, rtk_fixed: Option<bool>, now: Duration) {
         let w = self.inputs.entry(input.to_string()).or_default();
         w.seen = true;
+        w.first_at.get_or_insert(now);
         if w.newest_rx.is_none_or(|t| rx > t) {
             w.newest_rx = Some(rx);
         }
@@ -617,6 +675,123 @@ impl Monitor {
                 self.pending.remove(key);
             }
         }
+    }
+
+    /// `input` is delivered by process `process` (its bridge): while that is down or
+    /// has not heartbeated since its restart, the input counts as unhealthy.
+    pub fn input_of(&mut self, input: &str, process: &str) {
+        self.input_process
+            .insert(input.to_string(), process.to_string());
+    }
+
+    /// The bridge of `input` flags implausible solutions (or stopped flagging them).
+    pub fn implausible(&mut self, input: &str, flagged: bool) {
+        if flagged {
+            self.implausible.insert(input.to_string());
+        } else {
+            self.implausible.remove(input);
+        }
+    }
+
+    /// Every input unhealthy at `now`, with the first reason: stale, without an RTK
+    /// fixed solution, delivering below its share, flagged implausible, a drive or
+    /// wheel of it faulted or offline, or its bridge down. Not all of these are stop
+    /// causes (a fix lost within its grace is not), but none is a sensor to arm on.
+    pub fn unhealthy_inputs(&self, now: Duration) -> BTreeMap<String, String> {
+        let l = &self.limits;
+        let mut out = BTreeMap::new();
+        let mut bad = |input: &str, why: String| {
+            out.entry(input.to_string()).or_insert(why);
+        };
+        for (name, w) in &self.inputs {
+            if let Some(rx) = w.newest_rx
+                && w.seen
+            {
+                let age = now.saturating_sub(rx);
+                if age > w.limit.unwrap_or(l.budget) {
+                    bad(name, format!("stale: newest sample {} ms old", ms32(age)));
+                }
+            }
+            if w.has_fix && w.fix_lost_since.is_some() {
+                bad(name, "no RTK fixed solution".into());
+            }
+        }
+        for input in &self.undelivered {
+            bad(
+                input,
+                "its bridge delivers less than its minimum share of the device's messages".into(),
+            );
+        }
+        for input in &self.implausible {
+            bad(input, "its bridge refused implausible solutions".into());
+        }
+        // drives and wheels are keyed `<input>#<id>`
+        for (drive, code) in &self.drive_faults {
+            if let Some((input, _)) = drive.split_once('#') {
+                bad(input, format!("drive {drive} fault code {code:#06x}"));
+            }
+        }
+        for (key, why) in &self.pending {
+            if let Some((input, _)) = key.split_once('#') {
+                bad(input, why.clone());
+            }
+        }
+        for (input, process) in &self.input_process {
+            if let Some(p) = self.procs.get(process)
+                && !p.exempt
+                && (!p.alive || p.down_since.is_some() || !p.hb_seen)
+            {
+                bad(input, format!("its bridge {process} is down or restarting"));
+            }
+        }
+        out
+    }
+
+    /// Notes the inputs unhealthy at `now` (called every supervisor tick): each one's
+    /// health window starts again.
+    pub fn note_health(&mut self, now: Duration) {
+        for (input, why) in self.unhealthy_inputs(now) {
+            self.health.entry(input).or_default().last_bad = Some((now, why));
+        }
+    }
+
+    /// The input that keeps arming off longest because it has not been healthy for a
+    /// whole [`Limits::health_window`] since its last fault (or since its first
+    /// sample); None when every input has.
+    pub fn unsettled(&self, now: Duration) -> Option<Unsettled> {
+        let window = self.limits.health_window;
+        let mut names: std::collections::BTreeSet<&String> = self.inputs.keys().collect();
+        names.extend(self.health.keys());
+        names
+            .into_iter()
+            .filter_map(|name| {
+                let last = self.health.get(name).and_then(|h| h.last_bad.as_ref());
+                let first = self.inputs.get(name).and_then(|w| w.first_at);
+                // healthy from the later of its first sample and its last fault
+                let from = match (last, first) {
+                    (Some((t, _)), Some(f)) => (*t).max(f),
+                    (Some((t, _)), None) => *t,
+                    (None, Some(f)) => f,
+                    (None, None) => return None, // not delivering: not_ready says so
+                };
+                let healthy_for = now.saturating_sub(from);
+                (healthy_for < window).then(|| Unsettled {
+                    input: name.clone(),
+                    healthy_for,
+                    window,
+                    last_fault: last.map(|(_, w)| w.clone()),
+                })
+            })
+            .max_by_key(Unsettled::left)
+    }
+
+    /// What keeps arming off besides an active stop cause, as the refusal says it:
+    /// a process or input not ready, or an input not healthy for a whole window.
+    pub fn arm_blocker(&self, now: Duration) -> Option<String> {
+        if let Some(what) = self.not_ready() {
+            return Some(format!("re-arm refused: {what}"));
+        }
+        self.unsettled(now).map(|u| format!("arm refused: {u}"))
     }
 
     pub fn not_ready(&self) -> Option<String> {
@@ -771,6 +946,7 @@ mod tests {
             sync_limit_m: 0.30,
             sync_stop_margin_m: 0.04,
             startup_grace: t(1000),
+            health_window: t(3000),
         }
     }
 
@@ -1056,5 +1232,116 @@ mod tests {
         assert!(m.hung(t(1000)).is_empty());
         m.set_exempt("rtk0", false, t(1000));
         assert!(m.active(t(1100)).is_empty());
+    }
+
+    /// Feeds `inputs` a fresh sample every 50 ms from `from` to `to` (ms) and notes the
+    /// health every tick, as the supervisor loop does.
+    fn deliver(m: &mut Monitor, inputs: &[&str], from: u64, to: u64) {
+        let mut now = from;
+        while now <= to {
+            for i in inputs {
+                m.sample(i, t(now), Some(true), t(now));
+            }
+            m.note_health(t(now));
+            now += 50;
+        }
+    }
+
+    #[test]
+    fn arming_waits_a_whole_health_window_after_an_input_fault() {
+        let mut m = Monitor::new(limits());
+        m.expect_input("rtk/tower2", t(0), None);
+        deliver(&mut m, &["rtk/tower2"], 0, 1000);
+        // the first window counts from the first sample
+        let u = m.unsettled(t(1000)).expect("inside the first window");
+        assert_eq!(u.input, "rtk/tower2");
+        assert_eq!(u.healthy_for, t(1000));
+        assert!(u.to_string().ends_with("(since its first sample)"), "{u}");
+        deliver(&mut m, &["rtk/tower2"], 1050, 4000);
+        assert_eq!(m.unsettled(t(4000)), None);
+        assert_eq!(m.arm_blocker(t(4000)), None);
+
+        // the bridge says it delivers too little for 500 ms, then recovers
+        m.undelivered("rtk/tower2", true);
+        deliver(&mut m, &["rtk/tower2"], 4050, 4500);
+        m.undelivered("rtk/tower2", false);
+        deliver(&mut m, &["rtk/tower2"], 4550, 5700);
+        assert!(m.active(t(5700)).is_empty(), "the fault itself is over");
+        let refusal = m.arm_blocker(t(5700)).expect("refused inside the window");
+        assert_eq!(
+            refusal,
+            "arm refused: rtk/tower2 healthy for 1.2 s of the 3.0 s window, 1.8 s left \
+             (last fault: its bridge delivers less than its minimum share of the device's messages)"
+        );
+        // the latch takes the arm once the window is over, not before
+        let mut latch = Latch::new();
+        assert!(m.arm_blocker(t(7450)).is_some());
+        deliver(&mut m, &["rtk/tower2"], 5750, 7550);
+        assert_eq!(
+            m.arm_blocker(t(7500)),
+            None,
+            "3.0 s after the last fault at 4.5 s"
+        );
+        latch.arm(t(7500), &m.active(t(7500))).unwrap();
+        assert!(latch.state().is_armed());
+    }
+
+    #[test]
+    fn a_second_input_faulting_resets_only_its_own_window() {
+        let mut m = Monitor::new(limits());
+        let both = ["rtk/tower1", "rtk/tower2"];
+        deliver(&mut m, &both, 0, 3000);
+        // tower1 goes stale (no sample 1000 ms) at 3.0 s; tower2 keeps delivering
+        deliver(&mut m, &["rtk/tower2"], 3050, 4000);
+        deliver(&mut m, &both, 4050, 5000);
+        let u = m.unsettled(t(5000)).expect("tower1 inside its window");
+        assert_eq!(u.input, "rtk/tower1");
+        assert!(u.last_fault.as_deref().unwrap().starts_with("stale"), "{u}");
+        // tower2 loses its fix at 6.0 s for 100 ms (inside the grace: no stop)
+        deliver(&mut m, &both, 5050, 5950);
+        m.sample("rtk/tower2", t(6000), Some(false), t(6000));
+        m.note_health(t(6000));
+        m.sample("rtk/tower2", t(6100), Some(true), t(6100));
+        deliver(&mut m, &both, 6100, 7000);
+        assert!(m.active(t(7000)).is_empty());
+        // tower1's window (last fault at 4.0 s) ends at 7.0 s; tower2's at 9.0 s
+        let u = m.unsettled(t(7000)).expect("tower2 inside its window");
+        assert_eq!(u.input, "rtk/tower2");
+        assert_eq!(u.left(), t(2000));
+        assert_eq!(u.last_fault.as_deref(), Some("no RTK fixed solution"));
+        deliver(&mut m, &both, 7050, 9000);
+        assert_eq!(m.unsettled(t(9000)), None);
+    }
+
+    #[test]
+    fn a_faulted_drive_or_a_restarting_bridge_is_an_unhealthy_input() {
+        let mut m = Monitor::new(limits());
+        m.watch_process("vfd", t(0), true);
+        m.input_of("drive/rs485-0", "vfd");
+        m.heartbeat("vfd", t(10));
+        m.sample("drive/rs485-0", t(10), None, t(10));
+        m.drive_fault("drive/rs485-0#3", 0x12);
+        let bad = m.unhealthy_inputs(t(20));
+        assert_eq!(
+            bad.get("drive/rs485-0").map(String::as_str),
+            Some("drive drive/rs485-0#3 fault code 0x0012")
+        );
+        m.drive_fault("drive/rs485-0#3", 0);
+        assert!(m.unhealthy_inputs(t(30)).is_empty());
+        // the bridge restarts: unhealthy until its first heartbeat
+        m.process_died("vfd", t(40));
+        m.process_started("vfd", t(50));
+        m.sample("drive/rs485-0", t(60), None, t(60));
+        assert!(m.unhealthy_inputs(t(60))["drive/rs485-0"].contains("bridge vfd"));
+        m.heartbeat("vfd", t(70));
+        assert!(m.unhealthy_inputs(t(70)).is_empty());
+        // an implausible solution flagged by its bridge
+        m.implausible("rtk/tower0", true);
+        assert_eq!(
+            m.unhealthy_inputs(t(80))
+                .get("rtk/tower0")
+                .map(String::as_str),
+            Some("its bridge refused implausible solutions")
+        );
     }
 }

@@ -59,8 +59,19 @@ pub fn render(st: &Status) -> String {
         st.uptime_ms as f64 / 1e3
     );
     let _ = writeln!(s, "safety: {safety}");
+    if let Some(why) = &st.arm {
+        let _ = writeln!(s, "arming: {why}");
+    }
     if st.active.is_empty() {
-        let _ = writeln!(s, "active stop causes: none (arming allowed)");
+        let _ = writeln!(
+            s,
+            "active stop causes: none{}",
+            if st.arm.is_none() {
+                " (arming allowed)"
+            } else {
+                ""
+            }
+        );
     } else {
         for c in &st.active {
             let _ = writeln!(s, "active stop cause: {c}");
@@ -369,10 +380,18 @@ mod tests {
             swaps: vec![],
             kernel_latency: None,
             recording: None,
+            arm: Some(
+                "arm refused: rtk/tower1 healthy for 1.0 s of the 5.0 s window, 4.0 s left".into(),
+            ),
         };
         let t = render(&st);
         let lines: Vec<&str> = t.lines().collect();
         let at = |name: &str| lines.iter().position(|l| l.starts_with(name)).unwrap();
+        assert!(
+            t.contains("arming: arm refused: rtk/tower1 healthy for 1.0 s")
+                && !t.contains("(arming allowed)"),
+            "{t}"
+        );
         assert!(!lines[at("rtk0") + 1].contains("health"), "{t}");
         assert!(
             lines[at("rtk1") + 1].contains("health: degraded, implausible-input"),

@@ -153,6 +153,10 @@ struct RawFieldSection {
     /// After the distance is covered, wait at most this long for the drives to stop, s.
     #[serde(default)]
     end_hold_s: Option<f64>,
+    /// The course counts as covered this close to its end, m (default: 3 sigma of the
+    /// scenario's RTK position noise, rounded up to whole cm).
+    #[serde(default)]
+    end_tolerance_m: Option<f64>,
     /// Apply the scenario's sensor link delay (4G DTU) to the RTK byte streams.
     #[serde(default)]
     sensor_link_delay: Option<bool>,
@@ -295,6 +299,9 @@ pub struct FieldConfig {
     /// (sprayer).
     pub law: String,
     pub end_hold_s: f64,
+    /// Irrigator: the course counts as covered once the main tower's true x is within
+    /// this of its end, m ([`FieldConfig::end_tolerance_m`]).
+    pub end_tolerance_m: f64,
     pub sensor_link_delay: bool,
     /// Epoch period of every emulated RTK receiver, s: the field's `rtk_rate_hz` if
     /// given, else the scenario's.
@@ -441,6 +448,10 @@ impl RawField {
         let (towers, drives, law) = self.machine(&scenario)?;
 
         let rtk = validate_rtk(&self.rtk, towers)?;
+        let end_tolerance_m = match f.end_tolerance_m {
+            Some(v) => range("field.end_tolerance_m", v, 0.0, 1.0)?,
+            None => default_end_tolerance_m(&scenario),
+        };
 
         let vfd = match &self.vfd {
             None => None,
@@ -459,6 +470,7 @@ impl RawField {
             report_json_file: f.report_json_file.as_ref().map(PathBuf::from),
             law,
             end_hold_s,
+            end_tolerance_m,
             sensor_link_delay: f.sensor_link_delay.unwrap_or(true),
             rtk_period_s,
             gnss_t0,
@@ -513,6 +525,22 @@ impl RawField {
                 (1, 0, law.to_string())
             }
         })
+    }
+}
+
+/// Default `field.end_tolerance_m`: the kernel ends the job on its *measured* x, the
+/// field judges on the true x; one fix is off by the receiver's position noise, so
+/// 3 sigma of it (per axis, RTK fixed) rounded up to whole cm: 0.05 m for the shipped
+/// receivers' 0.014 m. At least 0.01 m. The sprayer's route has no such end (0).
+pub fn default_end_tolerance_m(sc: &Scenario) -> f64 {
+    match &sc.machine {
+        Machine::Irrigator(irr) => {
+            let cm = (3.0 * irr.rtk.position_sigma_m * 100.0 - 1e-9)
+                .ceil()
+                .max(1.0);
+            cm / 100.0
+        }
+        _ => 0.0,
     }
 }
 
@@ -970,6 +998,17 @@ comm_loss_timeout_s = 2.0
         assert!(e.contains("rtk[1].tcp"), "{e}");
         let e = err(&BASE.replace("pty = \"rtk0\"", "pty = \"rtk0\"\ntcp = \"127.0.0.1:1\""));
         assert!(e.contains("rtk[0]") && e.contains("not both"), "{e}");
+        let e = err(&BASE.replace("time_scale = 10", "time_scale = 10\nend_tolerance_m = 2"));
+        assert!(
+            e.contains("field.end_tolerance_m") && e.contains("0 ..= 1"),
+            "{e}"
+        );
+        let c = FieldConfig::from_toml(
+            &BASE.replace("time_scale = 10", "time_scale = 10\nend_tolerance_m = 0.02"),
+            &dir(),
+        )
+        .unwrap();
+        assert_eq!(c.end_tolerance_m, 0.02);
         let e = err(&BASE.replace("time_scale = 10", "time_scale = 10\nspeed = 3"));
         assert!(e.contains("unknown field") && e.contains("speed"), "{e}");
         let e = err(&BASE.replace("comm_timeout_reg = 0x0E04\n", ""));
@@ -1023,6 +1062,8 @@ tcp = "127.0.0.1:0"
     fn shipped_field_configs_validate() {
         let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs");
         let irr = FieldConfig::load(&configs.join("field-irrigator.toml")).unwrap();
+        // 3 sigma of the shipped receivers' 0.014 m, rounded up to whole cm
+        assert_eq!(irr.end_tolerance_m, 0.05);
         assert_eq!(irr.rtk.len(), 5);
         assert_eq!(irr.vfd.unwrap().drives.len(), 6);
         let spr = FieldConfig::load(&configs.join("field-sprayer.toml")).unwrap();

@@ -366,12 +366,17 @@ impl IrrigatorRun<'_> {
             let bus = self.vfd.as_ref().map(|(_, b, d)| (b, d));
             self.series.push(row(t, poses, &self.plant, bus));
         }
-        if self.finished_at.is_none() && self.plant.main.x >= self.irr.distance_m {
+        // The kernel ends the job on its measured x, which is off the true x by the
+        // receivers' noise: the course counts as covered within the end tolerance.
+        if self.finished_at.is_none()
+            && self.plant.main.x >= self.irr.distance_m - self.cfg.end_tolerance_m
+        {
             self.finished_at = Some(t);
             if progress {
                 eprintln!(
-                    "fieldsim: distance {} m covered at t = {t:.1} s; waiting for the drives to stop",
-                    self.irr.distance_m
+                    "fieldsim: distance {} m covered (within {} m) at t = {t:.1} s, x = {:.4} m; \
+                     waiting for the drives to stop",
+                    self.irr.distance_m, self.cfg.end_tolerance_m, self.plant.main.x
                 );
             }
         }

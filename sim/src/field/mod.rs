@@ -265,6 +265,8 @@ pub(crate) fn prepare_run(cfg: &FieldConfig, opts: &RunOptions) -> Result<RunSet
     let _ = std::fs::remove_file(&ready_path);
     let clock_path = run_dir.join(format!("{name}.clock"));
     let _ = std::fs::remove_file(&clock_path);
+    // an end file of an earlier run would tell the supervisor how *that* run ended
+    let _ = std::fs::remove_file(run_dir.join(format!("{name}.{END_FILE_EXT}")));
     signal::install().map_err(FieldError::Signal)?;
     Ok(RunSetup {
         k_scale,
@@ -273,6 +275,12 @@ pub(crate) fn prepare_run(cfg: &FieldConfig, opts: &RunOptions) -> Result<RunSet
         clock_path,
     })
 }
+
+/// Exit status of a field run that reached the scenario's time limit.
+pub const EXIT_TIME_LIMIT: i32 = 2;
+
+/// Extension of the end file, `<run_dir>/<name>.end` ([`Outcome::end_text`]).
+pub const END_FILE_EXT: &str = "end";
 
 /// How a field run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -333,6 +341,65 @@ impl Outcome {
             Outcome::Sprayer(o) => o.to_json(),
         }
     }
+    /// Whether the course (irrigator: within `cfg.end_tolerance_m` of its end, true
+    /// x) or the route (sprayer) was covered, whatever ended the run.
+    pub fn covered(&self, cfg: &FieldConfig) -> bool {
+        match self {
+            Outcome::Irrigator(o) => {
+                let i = &o.report.info;
+                i.travelled_m >= i.distance_m - cfg.end_tolerance_m
+            }
+            Outcome::Sprayer(o) => o.completed,
+        }
+    }
+
+    /// The process exit status of a field run ended so: 0 the course covered (the
+    /// drives stopped or the end hold passed), 2 the time limit, 128 + N ended by
+    /// signal N (SIGTERM: 143), as a shell reports a process killed by it. A field
+    /// ended by a signal never exits 0, also after its course: it did not end by itself.
+    pub fn exit_code(&self, signal: Option<i32>) -> i32 {
+        match self.ending() {
+            Ending::Completed => 0,
+            Ending::TimeLimit => EXIT_TIME_LIMIT,
+            Ending::Interrupted => 128 + signal.unwrap_or(libc::SIGTERM),
+        }
+    }
+
+    /// The end file (`<run_dir>/<name>.end`, [`END_FILE_EXT`]): `key = value` lines
+    /// saying how the run ended, read by the supervisor to judge the run's outcome.
+    pub fn end_text(&self, cfg: &FieldConfig, signal: Option<i32>) -> String {
+        use std::fmt::Write as _;
+        let ending = match self.ending() {
+            Ending::Completed => "completed",
+            Ending::TimeLimit => "time_limit",
+            Ending::Interrupted => "interrupted",
+        };
+        let mut s = String::from(
+            "# fieldsim field: how the run ended (docs/simulator.md, \"Exit codes\")\n",
+        );
+        let _ = writeln!(s, "ending = {ending}");
+        let _ = writeln!(s, "covered = {}", self.covered(cfg));
+        let _ = writeln!(s, "exit_code = {}", self.exit_code(signal));
+        if self.ending() == Ending::Interrupted {
+            let _ = writeln!(s, "signal = {}", signal.unwrap_or(libc::SIGTERM));
+        }
+        if let Outcome::Irrigator(o) = self {
+            let i = &o.report.info;
+            let _ = writeln!(s, "x_m = {:.4}", i.travelled_m);
+            let _ = writeln!(s, "distance_m = {}", i.distance_m);
+            let _ = writeln!(s, "tolerance_m = {}", cfg.end_tolerance_m);
+        }
+        let _ = writeln!(s, "sim_time_s = {:.3}", self.sim_time_s());
+        s
+    }
+
+    fn sim_time_s(&self) -> f64 {
+        match self {
+            Outcome::Irrigator(o) => o.report.info.sim_time_s,
+            Outcome::Sprayer(o) => o.sim_time_s,
+        }
+    }
+
     /// CSV time series.
     pub fn csv(&self) -> String {
         match self {

@@ -185,9 +185,11 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Cmd::Arm {
             reset_faults: false,
         } => simple(ask(&Request::Arm, timeout)?),
+        // the reply waits for the drives' input to be healthy for its health window
+        // too (`budget.health_window_ms`, at most 60 s)
         Cmd::Arm { reset_faults: true } => simple(ask(
             &Request::ResetFaults { arm: true },
-            timeout.max(control::RESET_WAIT + Duration::from_secs(5)),
+            timeout.max(control::RESET_WAIT + Duration::from_secs(66)),
         )?),
         Cmd::ResetFaults => simple(ask(
             &Request::ResetFaults { arm: false },

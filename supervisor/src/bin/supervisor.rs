@@ -9,6 +9,7 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use supervisor::config::StackConfig;
 use supervisor::latency;
+use supervisor::outcome;
 use supervisor::supervise::{RunOptions, Supervisor, final_report};
 
 #[derive(Parser)]
@@ -185,12 +186,13 @@ fn try_main() -> anyhow::Result<()> {
                 std::fs::write(dir.join(format!("{name}.hgrm")), latency::hgrm(h))?;
             }
             println!("report, .hlog, .hgrm and SVG written to {}", dir.display());
-            if let Some(f) = &summary.failure {
-                anyhow::bail!("{f}");
+            // Exit 0 only for a true completion (or a run that was not scripted to end
+            // and was ended by the operator); the report's outcome line says why not.
+            if let outcome::RunOutcome::NotCompleted(why) = &summary.outcome {
+                anyhow::bail!("the run did not complete: {why}");
             }
-            if expect_finish && !summary.finished {
-                // a scripted run (the simulated field) that stopped short of its end
-                anyhow::bail!("the run did not complete (see the safety events above)");
+            if expect_finish && !summary.outcome.completed() {
+                anyhow::bail!("the run did not complete ({})", summary.outcome);
             }
             Ok(())
         }

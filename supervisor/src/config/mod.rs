@@ -123,6 +123,7 @@ pub struct RawBudget {
     pub sync_limit_m: Option<f64>,
     pub sync_stop_margin_m: Option<f64>,
     pub swap_healthy_ms: Option<f64>,
+    pub health_window_ms: Option<f64>,
 }
 
 #[derive(Debug, Deserialize, Default)]
@@ -176,6 +177,10 @@ pub struct RawProcess {
     /// A text report the process writes; printed in the final report.
     #[serde(default)]
     pub report_file: Option<String>,
+    /// The simulated field's end file (`key = value`: how its run ended, where the
+    /// machine stands); the run's outcome is judged with it.
+    #[serde(default)]
+    pub end_file: Option<String>,
     /// Staleness limit of `data`, ms machine time (default `budget.total_ms`).
     #[serde(default)]
     pub stale_ms: Option<f64>,
@@ -246,6 +251,10 @@ pub struct Budget {
     pub sync_stop_margin_m: f64,
     /// A swapped-in bridge must be healthy within this, else safe stop. <= total.
     pub swap_healthy: Duration,
+    /// Arming needs every input healthy for this long since its last fault. Wall
+    /// clock, never scaled by K: the bridges judge their delivery over a 5 s window
+    /// of real time (`io_bridge::health::DROP_WINDOW_NS`).
+    pub health_window: Duration,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -269,6 +278,8 @@ pub struct ProcessSpec {
     pub heartbeat: Option<(String, String)>,
     pub data: Option<DataTopic>,
     pub report_file: Option<String>,
+    /// `kind = "sim"` only: its end file, read when the run ends ([`crate::outcome`]).
+    pub end_file: Option<String>,
     /// Staleness limit of `data`, machine time.
     pub stale: Duration,
     /// The process locks its serial port and waits for it (see [`RawProcess`]).
@@ -514,6 +525,7 @@ impl StackConfig {
             sync_limit_m: b.sync_limit_m,
             sync_stop_margin_m: b.sync_stop_margin_m,
             swap_healthy: d(b.swap_healthy),
+            health_window: b.health_window,
         }
     }
 

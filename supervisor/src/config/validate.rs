@@ -129,7 +129,17 @@ pub(super) fn budget(b: &RawBudget) -> Result<Budget, ConfigError> {
         1.0,
         total_ms,
     )?;
+    // wall-clock like the heartbeat deadline: the bridges' delivery window is 5 s of
+    // real time at any K, so a shorter window would re-arm inside their verdict
+    let health_window = ms(
+        "budget.health_window_ms",
+        b.health_window_ms,
+        5000.0,
+        0.0,
+        60_000.0,
+    )?;
     Ok(Budget {
+        health_window,
         total,
         bridge_return,
         heartbeat_deadline,
@@ -324,6 +334,15 @@ fn process(
     if let Some(r) = &p.report_file {
         check_placeholders(&f("report_file"), r)?;
     }
+    if let Some(e) = &p.end_file {
+        if kind != ProcessKind::Sim {
+            return Err(invalid(
+                f("end_file"),
+                "only the simulated field (kind = \"sim\") writes an end file",
+            ));
+        }
+        check_placeholders(&f("end_file"), e)?;
+    }
     let port_lock = p.port_lock.unwrap_or(false);
     if port_lock && transport != Transport::Serial {
         return Err(invalid(
@@ -349,6 +368,7 @@ fn process(
         heartbeat,
         data,
         report_file: p.report_file,
+        end_file: p.end_file,
         stale,
         port_lock,
         handover,

@@ -75,6 +75,12 @@ impl Supervisor {
         if let Some(t @ (DataTopic::Rtk(_) | DataTopic::Imu(_))) = &self.procs[i].spec.data {
             self.monitor
                 .undelivered(&t.label(), health & fieldctl_ipc::health::STALE_INPUT != 0);
+            // not a stop cause (the bridge refuses those solutions itself), but no
+            // sensor to arm on until a whole health window passed without it
+            self.monitor.implausible(
+                &t.label(),
+                health & fieldctl_ipc::health::IMPLAUSIBLE_INPUT != 0,
+            );
         }
         if self.procs[i].swap_failed && self.swap.is_none() {
             self.procs[i].swap_failed = false;
@@ -246,9 +252,30 @@ impl Supervisor {
             )
         });
         self.monitor.set_pending("kernel/ready", pending);
+        let x = k
+            .route_done_m
+            .is_finite()
+            .then_some(f64::from(k.route_done_m));
+        if let Some(end) = &mut self.kernel_end
+            && x.is_some()
+        {
+            // the standing machine as the kernel measures it, for the outcome
+            end.last_x_m = x;
+        }
         if k.mode == KernelMode::Done.code() && !self.job_done {
             self.job_done = true;
-            self.say("kernel: job done");
+            self.kernel_end = Some(crate::outcome::KernelEnd {
+                decided_x_m: x,
+                last_x_m: x,
+                course_m: k
+                    .route_total_m
+                    .is_finite()
+                    .then_some(f64::from(k.route_total_m)),
+            });
+            self.say(&match x {
+                Some(x) => format!("kernel: job done at x = {x:.3} m (measured)"),
+                None => "kernel: job done".into(),
+            });
             // The job ended the machine's motion; latch that as the stop, so inputs
             // that wind down after it (a field writing its report) are not reported as
             // the cause.

@@ -30,6 +30,7 @@ use crate::config::{ProcessKind, StackConfig, Vars, expand};
 use crate::control::{self, Conn, Reply, Request, Server, SwapReport};
 use crate::latency::{self, Set};
 use crate::link::{self, Link};
+use crate::outcome::{self, FieldEnd, FieldExit, KernelEnd, OutcomeInput};
 use crate::process::{self, Backoff};
 use crate::reset::{self, PendingReset, Progress};
 use crate::safety::{ArmError, Cause, Latch, Limits, Monitor, SafetyState};
@@ -158,6 +159,8 @@ pub struct Supervisor {
     progress: Option<Duration>,
     last_progress: Instant,
     arm_pending: bool,
+    /// While `arm_on_start` waits: why it cannot arm yet (the progress line shows it).
+    arm_waiting: Option<String>,
     /// Since when nothing keeps the machine from being armed (for `arm_on_start`).
     clear_since: Option<Instant>,
     inputs_err: BTreeMap<String, u64>,
@@ -169,6 +172,14 @@ pub struct Supervisor {
     fault_reset_seq: u32,
     reset: Option<PendingReset>,
     failure: Option<String>,
+    /// The kernel's end of the job (`KernelMode::Done`), once it reported one.
+    kernel_end: Option<KernelEnd>,
+    /// How the `finish_with` process (the field) ended.
+    field_exit: Option<FieldExit>,
+    /// Children ended by a signal the supervisor did not send, named.
+    foreign_signals: Vec<String>,
+    /// Why the loop ended the run (the outcome line says it).
+    ended_by: Option<String>,
 }
 
 fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (StopReason, u32) {
@@ -285,6 +296,7 @@ impl Supervisor {
                 last_seq: 0,
                 exits: 0,
                 swap_failed: false,
+                signalled: false,
             });
         }
         let mut hists = Set::new();
@@ -323,6 +335,7 @@ impl Supervisor {
             progress: opts.progress,
             last_progress: now,
             arm_pending: cfg.arm_on_start,
+            arm_waiting: None,
             clear_since: None,
             inputs_err: BTreeMap::new(),
             input_epochs: BTreeMap::new(),
@@ -330,6 +343,10 @@ impl Supervisor {
             fault_reset_seq: 0,
             reset: None,
             failure: None,
+            kernel_end: None,
+            field_exit: None,
+            foreign_signals: Vec::new(),
+            ended_by: None,
             cfg,
         })
     }
@@ -365,12 +382,19 @@ impl Supervisor {
             self.tick();
             if stop_requested() {
                 self.say("signal: stopping the machine and shutting down");
+                self.end_by(format!(
+                    "the supervisor got {}",
+                    fieldctl_app::signals::latch()
+                        .terminated_by()
+                        .map_or("a termination request".into(), |s| format!("signal {s}"))
+                ));
                 self.shutdown = true;
             }
             if let Some(max) = self.cfg.max_run
                 && t0.elapsed() > max
             {
                 self.say("max_run_s reached: stopping the machine and shutting down");
+                self.end_by("max_run_s reached".into());
                 self.shutdown = true;
             }
             if let Some(after) = self.cfg.end_after_stop
@@ -379,10 +403,12 @@ impl Supervisor {
                 && !self.shutdown
                 && self.clock.now() > Duration::from_millis(*since_ms) + after
             {
-                self.say(&format!(
-                    "safe-stopped for {:.0} s and not re-armed (end_after_stop_s): ending the run",
+                let msg = format!(
+                    "safe-stopped ({cause}) for {:.0} s and not re-armed (end_after_stop_s)",
                     after.as_secs_f64()
-                ));
+                );
+                self.say(&format!("{msg}: ending the run"));
+                self.end_by(msg);
                 self.shutdown = true;
             }
             if self.shutdown || self.finished {
@@ -397,6 +423,11 @@ impl Supervisor {
             }
         }
         self.wind_down()
+    }
+
+    /// Notes the first reason the run ends for.
+    pub(super) fn end_by(&mut self, why: String) {
+        self.ended_by.get_or_insert(why);
     }
 
     /// Stops the machine and every started process (after a failed start-up).
@@ -428,9 +459,20 @@ impl Supervisor {
         }
         // reverse start order: bridges after the kernel, the simulator last
         for i in (0..self.procs.len()).rev() {
-            if let Some(r) = self.procs[i].run.take() {
+            if let Some(mut r) = self.procs[i].run.take() {
                 let name = self.procs[i].spec.name.clone();
-                let st = r.stop(STOP_GRACE);
+                let is_field = self.cfg.finish_with.as_deref() == Some(name.as_str());
+                // exited by itself just now (not reaped yet): not stopped by us
+                let by_itself = r.try_exit();
+                let st = by_itself.or_else(|| r.stop(STOP_GRACE));
+                if is_field && let Some(st) = &st {
+                    self.field_exit = Some(FieldExit {
+                        code: st.code(),
+                        signal: std::os::unix::process::ExitStatusExt::signal(st),
+                        before_kernel_done: !self.job_done,
+                        stopped_by_supervisor: by_itself.is_none(),
+                    });
+                }
                 self.say(&format!(
                     "stopped {name}: {}",
                     st.as_ref().map_or("?".into(), process::describe)
@@ -452,6 +494,7 @@ impl Supervisor {
         // the recorder has written its last status before it exited
         self.drain_recorder();
         let last = self.status(self.clock.now());
+        let outcome = outcome::judge(&self.outcome_input());
         let utc_at_start_ns =
             recording::realtime_ns().saturating_sub(self.clock.now().as_nanos() as u64);
         Ok(Summary {
@@ -468,7 +511,38 @@ impl Supervisor {
             run_dir,
             uptime: self.clock.now(),
             failure: self.failure.take(),
+            outcome,
         })
+    }
+
+    /// What the run's outcome is judged from, at its end (every process stopped).
+    fn outcome_input(&self) -> OutcomeInput {
+        let field = self
+            .cfg
+            .finish_with
+            .as_ref()
+            .and_then(|n| self.procs.iter().find(|p| &p.spec.name == n));
+        let field_end = field.and_then(|p| p.spec.end_file.as_ref()).map(|f| {
+            let path = self.vars_path(f, &field.map(|p| p.spec.name.clone()).unwrap_or_default());
+            std::fs::read_to_string(&path)
+                .map_err(|e| format!("{}: {e}", path.display()))
+                .and_then(|t| FieldEnd::parse(&t).map_err(|e| format!("{}: {e}", path.display())))
+        });
+        OutcomeInput {
+            field_name: field.map(|p| p.spec.name.clone()),
+            kernel: self.kernel_end,
+            field_exit: self.field_exit,
+            field_end,
+            foreign_signals: self.foreign_signals.clone(),
+            ended_by: self.ended_by.clone().unwrap_or_else(|| {
+                if self.finished {
+                    "job done".into()
+                } else {
+                    "shutdown requested".into()
+                }
+            }),
+            failure: self.failure.clone(),
+        }
     }
 
     /// One supervisor cycle.
@@ -481,25 +555,40 @@ impl Supervisor {
         // judge and publish before the slow parts of the tick (dead-node cleanup,
         // spawning), so a death seen by waitpid stops the machine in this tick
         let active = self.evaluate(now);
-        let clear = active.is_empty() && self.monitor.not_ready().is_none();
-        self.clear_since = if clear {
+        let blocker = self.arm_refusal(now, &active);
+        self.clear_since = if blocker.is_none() {
             self.clear_since.or(Some(Instant::now()))
         } else {
             None
         };
         let settled = self.clear_since.is_some_and(|t| t.elapsed() >= ARM_SETTLE);
-        if self.arm_pending && !self.latch.state().is_armed() && (settled || now > ARM_WAIT) {
-            match self.try_arm(now) {
-                Ok(()) => {
-                    self.arm_pending = false;
-                    self.say("armed (arm_on_start)");
+        if self.arm_pending && !self.latch.state().is_armed() {
+            // what the progress line shows instead of "not armed yet"
+            self.arm_waiting = Some(match (&blocker, self.clear_since) {
+                (Some(b), _) => b.clone(),
+                (None, Some(t)) => format!(
+                    "the stack is clear for {:.1} s of {:.1} s",
+                    t.elapsed().as_secs_f64().min(ARM_SETTLE.as_secs_f64()),
+                    ARM_SETTLE.as_secs_f64()
+                ),
+                (None, None) => "waiting".into(),
+            });
+            if settled || now > ARM_WAIT {
+                match self.try_arm(now) {
+                    Ok(()) => {
+                        self.arm_pending = false;
+                        self.say("armed (arm_on_start)");
+                    }
+                    Err(e) if now > ARM_WAIT => {
+                        self.arm_pending = false;
+                        self.say(&format!("arm_on_start gave up: {e}"));
+                    }
+                    Err(_) => {}
                 }
-                Err(e) if now > ARM_WAIT => {
-                    self.arm_pending = false;
-                    self.say(&format!("arm_on_start gave up: {e}"));
-                }
-                Err(_) => {}
             }
+        }
+        if !self.arm_pending || self.latch.state().is_armed() {
+            self.arm_waiting = None;
         }
         self.publish_safety(false);
         while let Some((conn, req)) = self.server.poll() {
@@ -572,9 +661,17 @@ impl Supervisor {
                         message: format!("{message}; armed"),
                     }
                 }
-                // The kernel and the supervisor see the cleared drives a cycle apart:
-                // arming is retried until the order's deadline.
-                Err(_) if started.elapsed() < control::RESET_WAIT => return,
+                // The kernel and the supervisor see the cleared drives a cycle apart,
+                // and the drives' input must then be healthy for a whole health
+                // window: arming is retried until the order's deadline plus that.
+                Err(_)
+                    if started.elapsed()
+                        < control::RESET_WAIT
+                            + self.wall.health_window
+                            + Duration::from_secs(1) =>
+                {
+                    return;
+                }
                 Err(e) => Reply::Error {
                     message: format!("{message}; {e}"),
                 },
@@ -599,9 +696,9 @@ impl Supervisor {
         }
         let active = self.active(now);
         if active.is_empty()
-            && let Some(what) = self.monitor.not_ready()
+            && let Some(why) = self.monitor.arm_blocker(now)
         {
-            return Err(format!("re-arm refused: {what}"));
+            return Err(why);
         }
         self.latch.arm(now, &active).map_err(|e| match &e {
             ArmError::CausePersists(Cause::DriveFault { .. }) => {
@@ -614,9 +711,24 @@ impl Supervisor {
         Ok(())
     }
 
+    /// Why arming would be refused now (None: it would be accepted), as `try_arm`
+    /// says it: a swap, the first active cause, a process or input not ready, an input
+    /// not healthy for a whole health window.
+    pub(super) fn arm_refusal(&self, now: Duration, active: &[Cause]) -> Option<String> {
+        if self.swap.is_some() {
+            return Some("re-arm refused: a hot swap is in progress".into());
+        }
+        if let Some(c) = active.first() {
+            return Some(ArmError::CausePersists(c.clone()).to_string());
+        }
+        self.monitor.arm_blocker(now)
+    }
+
     /// Latches a safe stop on the first active cause (publishing it at once) and
-    /// returns the active causes.
+    /// returns the active causes. Notes every input's health first (its health window
+    /// for arming).
     fn evaluate(&mut self, now: Duration) -> Vec<Cause> {
+        self.monitor.note_health(now);
         let active = self.active(now);
         if self.latch.update(now, &active) {
             self.epoch += 1;
@@ -706,6 +818,7 @@ impl Supervisor {
             },
             Request::ResetFaults { arm } => self.start_reset(conn, arm),
             Request::Shutdown => {
+                self.end_by("shutdown requested (fieldctl shutdown)".into());
                 self.shutdown = true;
                 conn.reply(&Reply::Ok {
                     message: "shutting down".into(),

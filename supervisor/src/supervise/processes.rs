@@ -34,6 +34,9 @@ pub(super) struct Proc {
     pub(super) exits: u32,
     /// Set after a failed swap: cleared by the first heartbeat of a healthy process.
     pub(super) swap_failed: bool,
+    /// The supervisor signalled the running process (killed it hung, stopped it for a
+    /// lost field): a death by signal is then its own doing, not a crash.
+    pub(super) signalled: bool,
 }
 
 impl Supervisor {
@@ -117,6 +120,7 @@ impl Supervisor {
                 let limit = p.spec.stale.as_secs_f64() / self.cfg.time_scale;
                 self.monitor
                     .expect_input(&t.label(), now, Some(Duration::from_secs_f64(limit)));
+                self.monitor.input_of(&t.label(), &p.spec.name);
             }
             let msg = format!("started {} (pid {})", p.spec.name, r.pid());
             p.run = Some(r);
@@ -144,9 +148,35 @@ impl Supervisor {
             self.procs[i].exits += 1;
             self.monitor.process_died(&name, now);
             let desc = process::describe(&st);
-            if self.cfg.finish_with.as_deref() == Some(name.as_str()) && st.success() {
-                self.say(&format!("{name} finished ({desc})"));
-                self.finished = true;
+            let signalled = std::mem::take(&mut self.procs[i].signalled);
+            let is_field = self.cfg.finish_with.as_deref() == Some(name.as_str());
+            if is_field {
+                use std::os::unix::process::ExitStatusExt as _;
+                self.field_exit = Some(super::FieldExit {
+                    code: st.code(),
+                    signal: st.signal(),
+                    before_kernel_done: !self.job_done,
+                    stopped_by_supervisor: false,
+                });
+            } else if let Some(sig) = std::os::unix::process::ExitStatusExt::signal(&st)
+                && !signalled
+            {
+                self.foreign_signals.push(format!(
+                    "{name} (signal {sig}) after {:.1} s",
+                    uptime.as_secs_f64()
+                ));
+            }
+            if is_field && st.success() {
+                if self.job_done {
+                    self.say(&format!("{name} finished ({desc})"));
+                    self.finished = true;
+                } else {
+                    // its end is not the job's: the kernel never said it was done
+                    let msg = format!("{name} exited ({desc}) before the kernel ended the job");
+                    self.say(&format!("{msg}; the run ends"));
+                    self.end_by(msg);
+                    self.shutdown = true;
+                }
                 continue;
             }
             self.say(&format!(
@@ -167,6 +197,7 @@ impl Supervisor {
                     "{name} (simulation) exited ({desc}) and is not restarted (restart = false); the run ends"
                 );
                 self.say(&msg);
+                self.end_by(format!("{name} (simulation) exited ({desc})"));
                 self.failure = Some(msg);
                 self.shutdown = true;
             }
@@ -197,6 +228,7 @@ impl Supervisor {
             if let Some(r) = &self.procs[j].run {
                 self.say(&format!("{name}: its field is gone, restarting it"));
                 r.signal(libc::SIGTERM);
+                self.procs[j].signalled = true;
             }
         }
     }
@@ -272,6 +304,7 @@ impl Supervisor {
                 // SIGKILL alone ends a stopped process too; a SIGCONT first would let
                 // it run (and write a stale frame) before the kill lands
                 r.signal(libc::SIGKILL);
+                self.procs[i].signalled = true;
                 self.monitor.process_hung(&name, now);
             }
         }

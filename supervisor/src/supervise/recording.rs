@@ -138,6 +138,9 @@ mod tests {
             kernel_latency: None,
             kernel: None,
             failure: None,
+            outcome: crate::outcome::RunOutcome::NotCompleted(
+                "the kernel did not end the job (shutdown requested)".into(),
+            ),
             recording: Some(RecordingView {
                 process: "recorder".into(),
                 dir: Some("/run/x/recording".into()),
@@ -158,6 +161,12 @@ mod tests {
             "{r}"
         );
         assert!(r.contains("dir: /run/x/recording"), "{r}");
+        // the line scripts/soak-main-job.sh reads
+        assert!(
+            r.lines().any(|l| l
+                == "outcome: NOT COMPLETED: the kernel did not end the job (shutdown requested)"),
+            "{r}"
+        );
         assert!(r.contains("  rec-m1-20261218T093003Z-0000.mcap"), "{r}");
         assert!(r.contains("1234 messages, 3 dropped"), "{r}");
         assert!(r.contains("WARNING: 3 samples dropped"), "{r}");

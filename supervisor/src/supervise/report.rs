@@ -32,6 +32,9 @@ pub struct Summary {
     /// Why the run ended in failure, if not by a stop the operator can answer (a
     /// crashed field that is not restarted).
     pub failure: Option<String>,
+    /// The run's true outcome ([`crate::outcome`]): the supervisor exits non-zero when
+    /// it is not completed.
+    pub outcome: crate::outcome::RunOutcome,
     /// The flight recorder at the end of the run, if the stack has one.
     pub recording: Option<control::RecordingView>,
     /// Its segment files, in name (= time) order.
@@ -173,6 +176,10 @@ impl Supervisor {
                     .collect()
             }),
             recording: self.recording_view(),
+            arm: match self.latch.state() {
+                SafetyState::Armed { .. } => None,
+                SafetyState::SafeStopped { .. } => self.arm_refusal(now, &self.active(now)),
+            },
         }
     }
 
@@ -185,7 +192,10 @@ impl Supervisor {
         let st = self.status(now);
         let safety = match &st.safety {
             SafetyState::Armed { .. } => "ARMED".to_string(),
-            SafetyState::SafeStopped { cause, .. } => format!("SAFE-STOPPED ({cause})"),
+            SafetyState::SafeStopped { cause, .. } => match &self.arm_waiting {
+                Some(why) => format!("SAFE-STOPPED (arm_on_start waits: {why})"),
+                None => format!("SAFE-STOPPED ({cause})"),
+            },
         };
         let mut line = format!("[{:8.3}] {safety}", now.as_secs_f64());
         if let Some(k) = &st.kernel {
@@ -260,6 +270,7 @@ pub fn final_report(s: &Summary, budget_ms: f64) -> String {
     if let Some(f) = &s.failure {
         let _ = writeln!(out, "RUN FAILED: {f}");
     }
+    let _ = writeln!(out, "{}", s.outcome);
     for (name, text) in &s.reports {
         let _ = writeln!(out, "--- {name} report ---\n{}", text.trim_end());
     }
