@@ -4,9 +4,13 @@
 #   scripts/soak-main-job.sh N [stack file] [-- extra supervisor args]
 #
 # Each run gets its own run directory under ${SOAK_DIR:-target/soak}/run-<i>; a run
-# counts as completed when `supervisor run` exits 0 (the field covered the course and
-# the drives stopped, no safe stop other than the job's own end). To measure under load,
-# start the load yourself (e.g. `stress-ng --cpu 1 &` or a parallel `cargo build`).
+# counts as completed only when it truly completed: `supervisor run` exits 0 AND its
+# report says `outcome: completed` (the kernel ended the job on its course, the field
+# exited 0 by itself and its true x agrees with the kernel's within the field's stated
+# tolerance; docs/supervisor.md, "Run outcomes"). Anything else is listed with the
+# report's outcome line (e.g. `field exited early (signal 15, SIGTERM) at 0.41 of 40 m`)
+# and its safe stops. To measure under load, start the load yourself (e.g.
+# `stress-ng --cpu 1 &` or a parallel `cargo build`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -39,17 +43,19 @@ for i in $(seq 1 "$n"); do
         rc=$?
     fi
     secs=$(($(date +%s) - start))
-    # every safe stop of the run, from the report's safety events (the job's own end
-    # is "safe stop: job done")
-    stops=$(grep -E '^ +[0-9.]+ s  safe stop: ' "$root/run-$i.out" | sed -E 's/^ +([0-9.]+) s  safe stop: /\1 s: /' |
+    # every safe stop of the run, from the report's safety events
+    # (`<t> s  <UTC>  safe stop: <cause>`; the job's own end is "safe stop: job done")
+    stops=$(grep -E '^ +[0-9.]+ s  [0-9T:.Z-]+  safe stop: ' "$root/run-$i.out" |
+        sed -E 's/^ +([0-9.]+) s  [0-9T:.Z-]+  safe stop: /\1 s: /' |
         grep -v ': job done' | paste -sd ';' - || true)
-    if [[ $rc -eq 0 ]]; then
+    outcome=$(grep -E '^outcome: ' "$root/run-$i.out" | tail -1 || true)
+    if [[ $rc -eq 0 && $outcome == "outcome: completed"* ]]; then
         completed=$((completed + 1))
         echo "run $i/$n: completed in ${secs} s${stops:+ (stops: $stops)}"
     else
         last=$(grep -E '^error:' "$root/run-$i.out" | tail -1 || true)
-        echo "run $i/$n: NOT completed (exit $rc, ${secs} s): ${stops:-no safe stop recorded}${last:+; $last}"
-        causes+=("run $i: ${stops:-exit $rc}")
+        echo "run $i/$n: NOT completed (exit $rc, ${secs} s): ${outcome:-no outcome line}; stops: ${stops:-none}${last:+; $last}"
+        causes+=("run $i: ${outcome:-exit $rc}${stops:+ (stops: $stops)}")
     fi
 done
 echo "completed $completed/$n"
