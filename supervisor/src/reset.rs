@@ -28,6 +28,9 @@ pub struct PendingReset {
     pub faulted: Vec<(String, u32)>,
     pub seq: u32,
     pub started: Instant,
+    /// What the drives said when they first cleared (an arm after the reset then still
+    /// waits for their health window; the reply keeps that first word).
+    pub cleared: Option<String>,
 }
 
 /// Where a pending order stands, given the drives' faults now.

@@ -641,13 +641,21 @@ impl Supervisor {
             faulted,
             seq: self.fault_reset_seq,
             started: Instant::now(),
+            cleared: None,
         });
         self.advance_reset();
     }
 
     fn advance_reset(&mut self) {
-        let Some(p) = &self.reset else { return };
-        let progress = p.progress(&self.monitor.drive_faults(), Instant::now());
+        let faults = self.monitor.drive_faults();
+        let Some(p) = &mut self.reset else { return };
+        let progress = match &p.cleared {
+            Some(m) => Progress::Cleared(m.clone()),
+            None => p.progress(&faults, Instant::now()),
+        };
+        if let Progress::Cleared(m) = &progress {
+            p.cleared.get_or_insert_with(|| m.clone());
+        }
         let (arm, started) = (p.arm, p.started);
         let reply = match progress {
             Progress::Waiting => return,
