@@ -151,6 +151,10 @@ pub struct Status {
     /// at most `SAFETY_REPUBLISH` (20 ms) plus the tick's lateness.
     #[serde(default)]
     pub safety_republish: Option<HistSummary>,
+    /// Safe-stopped: why `fieldctl arm` would be refused now (None: it would be
+    /// accepted, or the machine is armed).
+    #[serde(default)]
+    pub arm: Option<String>,
 }
 
 /// The flight recorder as `fieldctl status` shows it.
