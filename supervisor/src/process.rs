@@ -230,6 +230,8 @@ mod tests {
 
     #[test]
     fn spawn_reap_and_stop_real_processes() {
+        // spawn hands every child the run key: this test process holds one
+        fieldctl_ipc::mac::install_generated().unwrap();
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("x.log");
         let mut p = spawn(

@@ -430,7 +430,7 @@ mod tests {
             lines[at("rtk2") + 1].contains("health: ok, peer-takeover"),
             "{t}"
         );
-        assert!(!t.contains("refused:"), "{t}");
+        assert!(!t.contains("forged/replayed"), "{t}");
         let mut st = st;
         st.processes[0] = crate::control::ProcStatus {
             auth_refused: 12,

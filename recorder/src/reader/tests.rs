@@ -20,7 +20,7 @@ fn recording(dir: &Path, n: u64) {
         rel: "hb/kernel/main".into(),
         service: "fieldctl/m1/hb/kernel/main".into(),
         type_name: Heartbeat::type_name().into(),
-        size: 32,
+        size: size_of::<Heartbeat>(),
         json: crate::json::codec(Heartbeat::type_name()),
     });
     for i in 1..=n {
@@ -47,7 +47,7 @@ fn a_closed_recording_reads_back_raw_messages_metadata_and_attachments() {
         .for_each_raw(ReadMode::Strict, |m| {
             assert_eq!(m.rel, "hb/kernel/main");
             assert_eq!(m.service, "fieldctl/m1/hb/kernel/main");
-            assert_eq!(m.type_name, "fieldctl.Heartbeat.v1");
+            assert_eq!(m.type_name, "fieldctl.Heartbeat.v2");
             seqs.push(Heartbeat::from_bytes(m.data).unwrap().seq);
         })
         .unwrap();
