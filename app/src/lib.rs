@@ -12,6 +12,7 @@
 
 #![forbid(unsafe_op_in_unsafe_fn)]
 
+pub mod clock_discipline;
 pub mod signals;
 
 use std::path::PathBuf;

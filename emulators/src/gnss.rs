@@ -70,6 +70,17 @@ impl GnssTime {
     }
 
     /// This time plus `ms`, rolling the week.
+    /// This time moved by `ms` (either way; a receiver clock error or glitch),
+    /// clamped at the GPS epoch.
+    pub fn shifted_ms(&self, ms: i64) -> Self {
+        let t = (i64::from(self.gps_week) * 604_800_000 + i64::from(self.gps_tow_ms) + ms).max(0);
+        Self {
+            gps_week: (t / 604_800_000) as u16,
+            gps_tow_ms: (t % 604_800_000) as u32,
+            leap_seconds: self.leap_seconds,
+        }
+    }
+
     pub fn plus_ms(&self, ms: u32) -> Self {
         let t = u64::from(self.gps_tow_ms) + u64::from(ms);
         Self {

@@ -175,7 +175,7 @@ fn stop_text(reason: u8, detail: u32) -> String {
 }
 
 fn health_text(bits: u32) -> String {
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (health::OK, "ok"),
         (health::DEGRADED, "degraded"),
         (health::RT_DEGRADED, "rt_degraded"),
@@ -187,6 +187,7 @@ fn health_text(bits: u32) -> String {
         (health::IMPLAUSIBLE_INPUT, "implausible_input"),
         (health::PEER_TAKEOVER, "peer_takeover"),
         (health::DROPPING_INPUT, "dropping_input"),
+        (health::CLOCK_AHEAD, "clock_ahead"),
     ];
     let v: Vec<&str> = NAMES
         .iter()

@@ -32,6 +32,10 @@ pub enum Cause {
     /// A sensor bridge (rtk, imu) delivers less than its share of the device's
     /// messages (heartbeat `STALE_INPUT`): its input counts as stale.
     LowDelivery { input: String },
+    /// An rtk-bridge refuses epoch after epoch because the receiver's time is ahead of
+    /// the host clock by more than the clock-discipline tolerance (heartbeat
+    /// `CLOCK_AHEAD`): the receiver's stamps would hide link delay.
+    ReceiverClockAhead { input: String },
     /// A sub-tower's sync error predicted at standstill (the kernel's standstill guard:
     /// if every drive stopped now) beyond the field limit less the stop margin.
     SyncAtStandstill { tower: u32, predicted_mm: i32 },
@@ -73,6 +77,7 @@ impl Cause {
             Cause::SafetyIntrusion { .. } => 13,
             Cause::SyncAtStandstill { .. } => 14,
             Cause::LowDelivery { .. } => 15,
+            Cause::ReceiverClockAhead { .. } => 16,
         }
     }
 
@@ -88,6 +93,7 @@ impl Cause {
             (SyncError { tower: a, .. }, SyncError { tower: b, .. }) => a == b,
             (SyncAtStandstill { tower: a, .. }, SyncAtStandstill { tower: b, .. }) => a == b,
             (LowDelivery { input: a }, LowDelivery { input: b }) => a == b,
+            (ReceiverClockAhead { input: a }, ReceiverClockAhead { input: b }) => a == b,
             (SwapFailed { bridge: a, .. }, SwapFailed { bridge: b, .. }) => a == b,
             (SafetyIntrusion { what: a }, SafetyIntrusion { what: b }) => a == b,
             (a, b) => std::mem::discriminant(a) == std::mem::discriminant(b),
@@ -116,6 +122,11 @@ impl fmt::Display for Cause {
             Cause::LowDelivery { input } => write!(
                 f,
                 "input {input} stale: its bridge delivers less than its minimum share of the device's messages"
+            ),
+            Cause::ReceiverClockAhead { input } => write!(
+                f,
+                "input {input} refused: the receiver's clock is ahead of the host clock \
+                 beyond the clock-discipline tolerance ([clock] max_lead_ms)"
             ),
             Cause::SyncAtStandstill {
                 tower,
@@ -343,6 +354,8 @@ pub struct Monitor {
     stop_sync_m: BTreeMap<u32, f64>,
     /// Inputs whose bridge says it delivers too little.
     undelivered: std::collections::BTreeSet<String>,
+    /// Inputs whose bridge refuses them for a receiver clock ahead of the host's.
+    clock_ahead: std::collections::BTreeSet<String>,
     worst_latency: Option<Duration>,
     kernel_stop: Option<(u32, u32)>,
     /// (bridge, reason) of a failed swap.
@@ -364,6 +377,7 @@ impl Monitor {
             sync_errors_m: BTreeMap::new(),
             stop_sync_m: BTreeMap::new(),
             undelivered: std::collections::BTreeSet::new(),
+            clock_ahead: std::collections::BTreeSet::new(),
             worst_latency: None,
             kernel_stop: None,
             swap_failed: None,
@@ -560,6 +574,16 @@ impl Monitor {
         }
     }
 
+    /// Whether the bridge of `input` says its receiver's clock is ahead of the host's
+    /// (heartbeat `CLOCK_AHEAD`).
+    pub fn receiver_clock_ahead(&mut self, input: &str, ahead: bool) {
+        if ahead {
+            self.clock_ahead.insert(input.to_string());
+        } else {
+            self.clock_ahead.remove(input);
+        }
+    }
+
     /// The kernel's predicted sync error at standstill of `tower` (None: no prediction
     /// now, e.g. while stopped; a stale figure must not hold a stop after it).
     pub fn sync_at_standstill(&mut self, tower: u32, predicted_m: Option<f64>) {
@@ -723,6 +747,11 @@ impl Monitor {
         }
         for input in &self.undelivered {
             out.push(Cause::LowDelivery {
+                input: input.clone(),
+            });
+        }
+        for input in &self.clock_ahead {
+            out.push(Cause::ReceiverClockAhead {
                 input: input.clone(),
             });
         }
@@ -999,6 +1028,41 @@ mod tests {
         assert!(a[0].to_string().contains("rtk/tower2 stale"), "{}", a[0]);
         m.undelivered("rtk/tower2", false);
         assert!(m.active(t(0)).is_empty());
+    }
+
+    #[test]
+    fn a_receiver_clock_ahead_stops_latches_and_refuses_rearm_while_it_lasts() {
+        let mut m = Monitor::new(limits());
+        let mut latch = Latch::new();
+        latch.arm(t(0), &m.active(t(0))).unwrap();
+        m.receiver_clock_ahead("rtk/tower1", true);
+        let a = m.active(t(1));
+        assert_eq!(
+            a,
+            vec![Cause::ReceiverClockAhead {
+                input: "rtk/tower1".into()
+            }]
+        );
+        assert_eq!(a[0].code(), 16);
+        let text = a[0].to_string();
+        assert!(
+            text.contains("rtk/tower1") && text.contains("clock"),
+            "{text}"
+        );
+        latch.update(t(1), &a);
+        assert!(matches!(
+            latch.state(),
+            SafetyState::SafeStopped {
+                cause: Cause::ReceiverClockAhead { .. },
+                ..
+            }
+        ));
+        // Re-arm is refused while the bridge still says so, allowed once it stops.
+        assert!(latch.arm(t(2), &m.active(t(2))).is_err());
+        m.receiver_clock_ahead("rtk/tower1", false);
+        assert!(m.active(t(3)).is_empty());
+        latch.arm(t(3), &m.active(t(3))).unwrap();
+        assert!(latch.state().is_armed());
     }
 
     #[test]

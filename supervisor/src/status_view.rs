@@ -11,7 +11,7 @@ use crate::safety::SafetyState;
 /// separated; bits this view does not know are shown in hex.
 pub fn health_names(bits: u32) -> String {
     use fieldctl_ipc::health as h;
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (h::OK, "ok"),
         (h::DEGRADED, "degraded"),
         (h::RT_DEGRADED, "rt-degraded"),
@@ -23,6 +23,7 @@ pub fn health_names(bits: u32) -> String {
         (h::IMPLAUSIBLE_INPUT, "implausible-input"),
         (h::DROPPING_INPUT, "dropping-input"),
         (h::PEER_TAKEOVER, "peer-takeover"),
+        (h::CLOCK_AHEAD, "clock-ahead"),
     ];
     let mut out: Vec<String> = NAMES
         .iter()

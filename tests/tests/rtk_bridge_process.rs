@@ -1097,3 +1097,167 @@ allowed_peers = ["127.0.0.1"]
         "one throttled warning\n{log}"
     );
 }
+
+/// A pty bridge (host-utc clock) for `gga,hdt` at 10 Hz from `rtk-emulator` run with
+/// `events`; returns both and the emulator's start on CLOCK_MONOTONIC (ns).
+fn clock_rig(tag: &str, events: &[&str]) -> (tempfile::TempDir, Proc, Proc, Listener, u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("rtk-tower0");
+    let link_s = link.to_str().unwrap().to_owned();
+    let mut args = vec![
+        "--pty",
+        "--pty-link",
+        &link_s,
+        "--messages",
+        "gga,hdt",
+        "--rate-hz",
+        "10",
+    ];
+    for e in events {
+        args.extend(["--event", e]);
+    }
+    let (emu, _) = emulator(&args);
+    let start = fieldctl_ipc::time::monotonic_ns();
+    let instance = unique_instance(tag);
+    let l = listen(&instance, "tower0");
+    let br = bridge(
+        dir.path(),
+        &instance,
+        &format!(
+            r#"
+tower_id = 0
+[gnss]
+messages = ["gga", "hdt"]
+[transport]
+kind = "serial"
+path = "{link_s}"
+baud = 115200
+[timing]
+reopen_wall_ms = 50
+"#
+        ),
+    );
+    (dir, emu, br, l, start)
+}
+
+/// Samples and heartbeats until `until_ns` (CLOCK_MONOTONIC).
+fn collect_until(
+    l: &Listener,
+    br: &mut Proc,
+    until_ns: u64,
+    samples: &mut Vec<RtkSample>,
+    hbs: &mut Vec<Heartbeat>,
+) {
+    while fieldctl_ipc::time::monotonic_ns() < until_ns {
+        assert!(br.alive(), "rtk-bridge died");
+        while let Some(s) = l.rtk.receive().unwrap() {
+            samples.push(*s.payload());
+        }
+        hbs.extend(drain_heartbeats(l));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn exit_count(log: &str, key: &str) -> u64 {
+    log.lines()
+        .find(|l| l.contains("rtk-bridge stopped"))
+        .and_then(|l| l.split(&format!("{key}=")).nth(1))
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("exit line has no {key}:\n{log}"))
+}
+
+const S: u64 = 1_000_000_000;
+
+#[test]
+fn a_receiver_clock_ahead_of_the_host_is_refused_counted_and_flagged() {
+    // Right until 8 s, then 150 ms ahead, then 550 ms ahead, right again from 14 s.
+    let (_dir, _emu, mut br, l, t0) =
+        clock_rig("ahead", &["8:clock=150", "11:clock=550", "14:clock=0"]);
+    let first = wait_samples(&l, 10, &mut br, near_origin);
+    assert!(
+        first[0].receive_mono_ns < t0 + 7 * S,
+        "the bridge published only {:.1} s after the emulator started",
+        (first[0].receive_mono_ns - t0) as f64 / 1e9
+    );
+    let (mut samples, mut hbs) = (first, Vec::new());
+    collect_until(&l, &mut br, t0 + 19 * S, &mut samples, &mut hbs);
+    // Every published sample is fresh and correctly placed (epoch at most the
+    // clock tolerance after its receipt)...
+    check_samples(&samples, 0);
+    // ...so none of the receiver's ahead epochs was published: nothing in 8..14 s.
+    let ahead = samples
+        .iter()
+        .filter(|s| (t0 + 17 * S / 2..t0 + 27 * S / 2).contains(&s.receive_mono_ns))
+        .count();
+    assert_eq!(
+        ahead, 0,
+        "{ahead} samples published while the clock was ahead"
+    );
+    let after = samples
+        .iter()
+        .filter(|s| s.receive_mono_ns > t0 + 15 * S)
+        .count();
+    assert!(after >= 20, "publishing resumed with only {after} samples");
+    // Flagged: a persistent lead says CLOCK_AHEAD with IMPLAUSIBLE_INPUT | DEGRADED.
+    let flagged: Vec<_> = hbs
+        .iter()
+        .filter(|h| h.health & health::CLOCK_AHEAD != 0)
+        .collect();
+    assert!(!flagged.is_empty(), "heartbeat never said CLOCK_AHEAD");
+    assert!(
+        flagged
+            .iter()
+            .all(|h| h.health & health::IMPLAUSIBLE_INPUT != 0
+                && h.health & health::DEGRADED != 0
+                && h.health & health::OK == 0)
+    );
+    let last = hbs.last().unwrap();
+    assert_eq!(
+        last.health & (health::CLOCK_AHEAD | health::IMPLAUSIBLE_INPUT),
+        0,
+        "flags clear once the clock is right: {:#x}",
+        last.health
+    );
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    // 6 s at 10 Hz refused for the lead, and counted.
+    let refused = exit_count(&log, "clock_ahead_refused");
+    assert!((50..=62).contains(&refused), "counted {refused}:\n{log}");
+    assert!(log.contains("solution refused, not published"), "{log}");
+    assert!(log.contains("no longer ahead of the host clock"), "{log}");
+}
+
+#[test]
+fn a_glitched_epoch_of_plus_1_h_or_minus_13_h_never_deafens_the_bridge() {
+    let (_dir, _emu, mut br, l, t0) =
+        clock_rig("glitch", &["6:glitch=3600000", "8:glitch=-46800000"]);
+    let first = wait_samples(&l, 10, &mut br, near_origin);
+    assert!(
+        first[0].receive_mono_ns < t0 + 5 * S,
+        "the bridge published only {:.1} s after the emulator started",
+        (first[0].receive_mono_ns - t0) as f64 / 1e9
+    );
+    let (mut samples, mut hbs) = (first, Vec::new());
+    collect_until(&l, &mut br, t0 + 11 * S, &mut samples, &mut hbs);
+    check_samples(&samples, 0);
+    // The epoch after each glitch is published: consecutive samples are at most two
+    // receiver periods apart in receiver time (the glitched one missing).
+    let mut skipped = 0;
+    for w in samples.windows(2) {
+        let dt = w[1].receiver_time_ms - w[0].receiver_time_ms;
+        assert!(dt <= 200, "{dt} ms of receiver time without a sample");
+        skipped += usize::from(dt > 100);
+    }
+    assert_eq!(skipped, 2, "exactly the two glitched epochs are missing");
+    let late = samples
+        .iter()
+        .filter(|s| s.receive_mono_ns > t0 + 17 * S / 2)
+        .count();
+    assert!(late >= 20, "only {late} samples after the second glitch");
+    // One glitch is not a persistent clock fault.
+    assert!(hbs.iter().all(|h| h.health & health::CLOCK_AHEAD == 0));
+    let (st, log) = br.terminate();
+    assert!(st.success(), "exit {st:?}\n{log}");
+    assert_eq!(exit_count(&log, "clock_ahead_refused"), 2, "{log}");
+}

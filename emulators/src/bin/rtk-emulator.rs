@@ -7,7 +7,10 @@
 //!
 //! Script events (`--event`, repeatable) take effect at a time in seconds from
 //! the start: `5:quality=float`, `8:heading=none`, `12:silent=2.5` (send nothing
-//! for 2.5 s), `20:quality=fixed`.
+//! for 2.5 s), `20:quality=fixed`, `3:clock=550` (the receiver's clock runs 550 ms
+//! ahead from then on; negative: behind; `clock=0` puts it right), `4:glitch=3600000`
+//! (one epoch stamped 1 h ahead, the next ones right again).
+//! `--clock-offset-ms` sets the clock error from the start.
 #![forbid(unsafe_code)]
 
 use std::io::Write as _;
@@ -86,6 +89,10 @@ struct Args {
     /// Fault injection: send 16 bytes of noise before every Nth epoch.
     #[arg(long)]
     noise_every: Option<u32>,
+    /// Fault injection: the receiver's clock is this many ms ahead of true time
+    /// (negative: behind), -86400000..=86400000.
+    #[arg(long, default_value = "0", allow_negative_numbers = true, value_parser = parse_offset)]
+    clock_offset_ms: i64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -93,6 +100,10 @@ enum Action {
     Quality(FixQuality),
     HeadingQuality(FixQuality),
     Silent(f64),
+    /// Receiver clock error from now on, ms.
+    Clock(i64),
+    /// One epoch's time off by this much, ms.
+    Glitch(i64),
 }
 
 fn parse_quality(s: &str) -> Result<FixQuality> {
@@ -104,6 +115,17 @@ fn parse_quality(s: &str) -> Result<FixQuality> {
         "none" => FixQuality::NoFix,
         _ => bail!("quality {s:?}: allowed fixed, float, dgps, single, none"),
     })
+}
+
+/// A receiver clock error in ms, at most a day either way.
+fn parse_offset(v: &str) -> Result<i64> {
+    let ms: i64 = v
+        .parse()
+        .with_context(|| format!("{v:?}: clock offset in whole ms"))?;
+    if ms.abs() > 86_400_000 {
+        bail!("{v:?}: clock offset allowed -86400000..=86400000 ms (a day)");
+    }
+    Ok(ms)
 }
 
 fn parse_event(s: &str) -> Result<(f64, Action)> {
@@ -120,7 +142,9 @@ fn parse_event(s: &str) -> Result<(f64, Action)> {
         "quality" => Action::Quality(parse_quality(v)?),
         "heading" => Action::HeadingQuality(parse_quality(v)?),
         "silent" => Action::Silent(v.parse().with_context(|| format!("event {s:?}: seconds"))?),
-        _ => bail!("event {s:?}: key must be quality, heading or silent"),
+        "clock" => Action::Clock(parse_offset(v).with_context(|| format!("event {s:?}"))?),
+        "glitch" => Action::Glitch(parse_offset(v).with_context(|| format!("event {s:?}"))?),
+        _ => bail!("event {s:?}: key must be quality, heading, silent, clock or glitch"),
     };
     Ok((t, a))
 }
@@ -319,6 +343,7 @@ fn stream(
     let (hs, hc) = args.heading.to_radians().sin_cos();
     let mut buf = [0u8; MAX_EPOCH_BYTES + 32];
     let mut silent_until = 0.0f64;
+    let mut clock_ms = args.clock_offset_ms;
     let mut next_event = 0;
     let mut k: u32 = 0;
     loop {
@@ -335,11 +360,14 @@ fn stream(
         if args.duration.is_some_and(|d| t >= d) {
             break;
         }
+        let mut glitch_ms = 0;
         while next_event < events.len() && events[next_event].0 <= t {
             match events[next_event].1 {
                 Action::Quality(q) => emu.set_quality(q),
                 Action::HeadingQuality(q) => emu.set_heading_quality(q),
                 Action::Silent(s) => silent_until = t + s,
+                Action::Clock(ms) => clock_ms = ms,
+                Action::Glitch(ms) => glitch_ms = ms,
             }
             next_event += 1;
         }
@@ -349,7 +377,9 @@ fn stream(
             Dropout::None
         });
         let truth = truth_at(args, frame, hs, hc, t)?;
-        let gt = t0.plus_ms(k.wrapping_mul(period_ms));
+        let gt = t0
+            .plus_ms(k.wrapping_mul(period_ms))
+            .shifted_ms(clock_ms + glitch_ms);
         let mut start_at = 0;
         if args.noise_every.is_some_and(|n| n > 0 && k % n == n - 1) {
             buf[..16].copy_from_slice(b"\x00\xff\x13noise\x01\x02garbag");

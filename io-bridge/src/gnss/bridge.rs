@@ -137,8 +137,11 @@ pub struct RawClock {
     pub file: Option<std::path::PathBuf>,
     /// `arrival`: worst-case delay from measurement to arrival (machine ms).
     pub assumed_link_delay_ms: Option<u64>,
-    /// Largest lead of a solution time over the host clock still accepted, the clock
-    /// discipline's error (machine ms, default 50).
+    /// The clock-discipline tolerance (machine ms, default 44 = the 440 ms budget / 10,
+    /// the limit `fieldctl check-host` verifies the host clock against): the largest
+    /// lead of a solution time over the host clock still accepted.
+    pub max_lead_ms: Option<u64>,
+    /// Deprecated alias of `max_lead_ms` (same meaning, same range).
     pub max_ahead_ms: Option<u64>,
 }
 
@@ -218,7 +221,8 @@ pub struct BridgeConfig {
     pub reopen: Duration,
     pub heartbeat: Duration,
     pub clock: ClockSpec,
-    /// Machine time (the sim-field relation scales it by itself).
+    /// `clock.max_lead_ms`, the clock-discipline tolerance; machine time (the
+    /// sim-field relation scales it by itself).
     pub clock_max_ahead: Duration,
     pub plausibility: PlausibilityConfig,
     pub health: HealthConfig,
@@ -329,7 +333,7 @@ impl RawBridgeConfig {
             100,
         )?;
         let clock = self.clock_spec(ov, k)?;
-        let clock_max_ahead = ms("clock.max_ahead_ms", self.clock.max_ahead_ms, 50, 1, 1000)?;
+        let clock_max_ahead = self.clock_max_lead()?;
         let plausibility = self
             .plausibility
             .validate(k)
@@ -428,6 +432,38 @@ impl RawBridgeConfig {
             ));
         }
         Ok(expected)
+    }
+
+    /// `clock.max_lead_ms` (or its deprecated alias `max_ahead_ms`): the
+    /// clock-discipline tolerance, checked against the budget.
+    fn clock_max_lead(&self) -> Result<Duration, ConfigError> {
+        use fieldctl_app::clock_discipline as cd;
+        let (name, v) = match (self.clock.max_lead_ms, self.clock.max_ahead_ms) {
+            (Some(_), Some(_)) => {
+                return Err(field(
+                    "clock.max_ahead_ms",
+                    "deprecated alias of clock.max_lead_ms: set only clock.max_lead_ms",
+                ));
+            }
+            (None, Some(v)) => ("clock.max_ahead_ms", Some(v)),
+            (v, None) => ("clock.max_lead_ms", v),
+        };
+        let v = v.unwrap_or(cd::DEFAULT_MAX_LEAD_MS);
+        if !(cd::MIN_LEAD_MS..=cd::MAX_LEAD_LIMIT_MS).contains(&v) {
+            return Err(field(
+                name,
+                format!(
+                    "{v} ms is out of range, allowed {} ..= {} ms (below a quarter of the \
+                     {} ms budget; the clock discipline fieldctl check-host verifies \
+                     is {} ms)",
+                    cd::MIN_LEAD_MS,
+                    cd::MAX_LEAD_LIMIT_MS,
+                    cd::BUDGET_MS,
+                    cd::DEFAULT_MAX_LEAD_MS
+                ),
+            ));
+        }
+        Ok(Duration::from_millis(v))
     }
 
     /// The `[clock]` section: where the solutions' UTC comes from.
@@ -531,6 +567,54 @@ pub enum BridgeEvent {
     LinkDown(LinkDownReason),
     /// A wire error (already counted).
     WireError(DecodeError),
+}
+
+/// What the caller did with a [`BridgeEvent::Epoch`]: a refused epoch (clock,
+/// plausibility) must not become the merger's "latest" (docs in [`super::epoch`]).
+/// Other events' answers are ignored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    Published,
+    Refused,
+}
+
+/// Hands one merged epoch to `emit` and tells the merger the verdict.
+fn emit_epoch(
+    merger: &mut EpochMerger,
+    counters: &mut WireCounters,
+    e: Epoch,
+    emit: &mut dyn FnMut(BridgeEvent) -> Verdict,
+) {
+    counters.epochs += 1;
+    match emit(BridgeEvent::Epoch(e)) {
+        Verdict::Published => merger.accepted(&e),
+        Verdict::Refused => merger.refused(&e),
+    }
+}
+
+/// Decodes `bytes` (received at `now`), merges the messages and hands every epoch
+/// and wire error to `emit`: the core's read path, sans-IO.
+pub fn feed_bytes(
+    decoder: &mut Decoder,
+    merger: &mut EpochMerger,
+    counters: &mut WireCounters,
+    bytes: &[u8],
+    now: u64,
+    emit: &mut dyn FnMut(BridgeEvent) -> Verdict,
+) {
+    for ev in decoder.feed(bytes) {
+        match ev {
+            Ok(msg) => {
+                for e in merger.push(&msg, now).into_iter().flatten() {
+                    emit_epoch(merger, counters, e, emit);
+                }
+            }
+            Err(e) => {
+                count(counters, &e);
+                emit(BridgeEvent::WireError(e));
+            }
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -638,7 +722,7 @@ impl RtkBridgeCore {
         }
     }
 
-    fn go_down(&mut self, reason: LinkDownReason, emit: &mut dyn FnMut(BridgeEvent)) {
+    fn go_down(&mut self, reason: LinkDownReason, emit: &mut dyn FnMut(BridgeEvent) -> Verdict) {
         if !self.up {
             return;
         }
@@ -649,8 +733,7 @@ impl RtkBridgeCore {
             emit(BridgeEvent::WireError(e));
         }
         if let Some(e) = self.merger.poll(u64::MAX) {
-            self.counters.epochs += 1;
-            emit(BridgeEvent::Epoch(e));
+            emit_epoch(&mut self.merger, &mut self.counters, e, emit);
         }
         self.merger.reset();
         emit(BridgeEvent::LinkDown(reason));
@@ -663,7 +746,7 @@ impl RtkBridgeCore {
     pub fn poll(
         &mut self,
         timeout: Duration,
-        emit: &mut dyn FnMut(BridgeEvent),
+        emit: &mut dyn FnMut(BridgeEvent) -> Verdict,
     ) -> Result<(), TransportError> {
         let opened = self.ensure_open(monotonic_ns());
         let Some(link) = self.link.as_mut() else {
@@ -699,20 +782,7 @@ impl RtkBridgeCore {
                     counters,
                     ..
                 } = self;
-                for ev in decoder.feed(&buf[..n]) {
-                    match ev {
-                        Ok(msg) => {
-                            for e in merger.push(&msg, now).into_iter().flatten() {
-                                counters.epochs += 1;
-                                emit(BridgeEvent::Epoch(e));
-                            }
-                        }
-                        Err(e) => {
-                            count(counters, &e);
-                            emit(BridgeEvent::WireError(e));
-                        }
-                    }
-                }
+                feed_bytes(decoder, merger, counters, &buf[..n], now, emit);
             }
             ReadOutcome::Closed => {
                 self.drop_if_plain();
@@ -752,10 +822,9 @@ impl RtkBridgeCore {
         }
     }
 
-    fn finish_poll(&mut self, now: u64, emit: &mut dyn FnMut(BridgeEvent)) {
+    fn finish_poll(&mut self, now: u64, emit: &mut dyn FnMut(BridgeEvent) -> Verdict) {
         if let Some(e) = self.merger.poll(now) {
-            self.counters.epochs += 1;
-            emit(BridgeEvent::Epoch(e));
+            emit_epoch(&mut self.merger, &mut self.counters, e, emit);
         }
         let ds = self.decoder.stats();
         self.counters.frames = ds.frames;
@@ -1120,6 +1189,38 @@ baud = 115200
             field_of(e("max_ahead_ms = 0", Overrides::default())),
             "clock.max_ahead_ms"
         );
+        // The clock-discipline tolerance: tens of ms, below a quarter of the budget.
+        let c = cfg(CFG).unwrap();
+        assert_eq!(c.clock_max_ahead, Duration::from_millis(44));
+        assert_eq!(c.plausibility.max_time_lead_ms, 440);
+        let c = e("max_lead_ms = 60", Overrides::default()).unwrap();
+        assert_eq!(c.clock_max_ahead, Duration::from_millis(60));
+        // The deprecated alias still reads, but not together with the new key.
+        let c = e("max_ahead_ms = 30", Overrides::default()).unwrap();
+        assert_eq!(c.clock_max_ahead, Duration::from_millis(30));
+        assert_eq!(
+            field_of(e(
+                "max_ahead_ms = 30\nmax_lead_ms = 30",
+                Overrides::default()
+            )),
+            "clock.max_ahead_ms"
+        );
+        for bad in ["max_lead_ms = 110", "max_lead_ms = 5000", "max_lead_ms = 5"] {
+            let err = e(bad, Overrides::default()).unwrap_err().to_string();
+            assert!(err.starts_with("clock.max_lead_ms"), "{err}");
+            assert!(err.contains("allowed 10 ..= 109 ms"), "{err}");
+            assert!(err.contains("440 ms budget"), "{err}");
+        }
+        assert!(e("max_lead_ms = 109", Overrides::default()).is_ok());
+        // The old seconds-scale plausibility lead is refused and points to the key.
+        let err = RawBridgeConfig::from_toml(&format!(
+            "{CFG}\n[plausibility]\nmax_time_lead_ms = 5000\n"
+        ))
+        .and_then(|r| r.validate(&Overrides::default()))
+        .unwrap_err()
+        .to_string();
+        assert!(err.starts_with("plausibility.max_time_lead_ms"), "{err}");
+        assert!(err.contains("clock.max_lead_ms"), "{err}");
         // host-utc on a time-scaled field would read every fix as from the future.
         let k5 = Overrides {
             time_scale: Some(5.0),

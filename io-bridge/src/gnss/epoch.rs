@@ -18,6 +18,13 @@
 //! [`MergeConfig::max_wait_ns`] (see [`EpochMerger::poll`]). Messages for an
 //! epoch already emitted are counted as late and dropped.
 //!
+//! **Refused epochs do not move "latest".** The bridge refuses an epoch after the
+//! merger emitted it (its time ahead of the host, behind the last one, implausible)
+//! and says so with [`EpochMerger::refused`]: the key that makes later messages
+//! "late" goes back to the last epoch not refused. A single glitched time (+1 h, or
+//! -13 h, which reads as +11 h modulo the day) therefore never makes every correct
+//! epoch after it look late: the next one is merged and emitted as usual.
+//!
 //! Times passed in are CLOCK_MONOTONIC nanoseconds of the receipt of the
 //! message's last byte; the merger never reads a clock.
 
@@ -154,6 +161,9 @@ pub struct EpochMerger {
     open: Option<Epoch>,
     open_key: Option<i64>,
     last_emitted_key: Option<i64>,
+    /// The newest emitted key the bridge did not refuse: where a refusal sends
+    /// `last_emitted_key` back to.
+    accepted_key: Option<i64>,
     pending_keyless: Option<(Part, u64)>,
     leap_ms: i64,
     /// A GPS-UTC offset seen in NAV-PVT and how many epochs in a row agreed, ms.
@@ -174,6 +184,7 @@ impl EpochMerger {
             open: None,
             open_key: None,
             last_emitted_key: None,
+            accepted_key: None,
             pending_keyless: None,
             leap_ms: i64::from(cfg.default_leap_seconds) * 1000,
             leap_candidate: None,
@@ -506,12 +517,39 @@ impl EpochMerger {
         None
     }
 
+    /// The bridge took the emitted epoch `e` (published it): its key is the newest
+    /// accepted one.
+    pub fn accepted(&mut self, e: &Epoch) {
+        if let Some(k) = e.utc_ms_of_day.map(i64::from)
+            && self.accepted_key.is_none_or(|a| key_diff(k, a) > 0)
+        {
+            self.accepted_key = Some(k);
+        }
+    }
+
+    /// The bridge refused the emitted epoch `e`: if it is the newest emitted one, the
+    /// newest accepted epoch becomes "latest" again, so the correct epochs after a
+    /// glitched time are not dropped as late. An epoch superseded since (a newer one
+    /// already emitted) changes nothing.
+    pub fn refused(&mut self, e: &Epoch) {
+        let Some(k) = e.utc_ms_of_day.map(i64::from) else {
+            return;
+        };
+        if self
+            .last_emitted_key
+            .is_some_and(|l| key_diff(l, k).abs() <= SAME_EPOCH_MS)
+        {
+            self.last_emitted_key = self.accepted_key;
+        }
+    }
+
     /// Forgets all state (after a link loss: the next bytes start a new stream).
     pub fn reset(&mut self) {
         self.open = None;
         self.open_key = None;
         self.pending_keyless = None;
         self.last_emitted_key = None;
+        self.accepted_key = None;
     }
 }
 

@@ -18,6 +18,7 @@
 pub mod bridge;
 pub mod clock;
 pub mod epoch;
+pub mod gate;
 pub mod plausible;
 pub mod run;
 pub mod stream;

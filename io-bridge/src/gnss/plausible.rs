@@ -10,9 +10,13 @@
 //! - per sample: non-finite or out-of-range coordinates, a height outside
 //!   `[height_min_m, height_max_m]`, HDOP above `max_hdop`, horizontal sigma above
 //!   `max_sigma_m` (when the messages carry them);
-//! - against the last *accepted* epoch: receiver time not later than it, or ahead of
-//!   the host's elapsed time by more than `max_time_lead_ms`, and a horizontal jump
-//!   larger than `max_speed_mps * dt + jump_margin_m`.
+//! - against the last *accepted* epoch: receiver time not later than it, and a
+//!   horizontal jump larger than `max_speed_mps * dt + jump_margin_m`;
+//! - against the *fastest delivery* accepted on this link: receiver time ahead of the
+//!   host's elapsed time by more than `max_time_lead_ms` (the 440 ms budget; a lead
+//!   over the host clock itself is the epoch clock's, at the clock-discipline
+//!   tolerance). Against the last epoch instead, a link catching up after a delay
+//!   would read as the receiver's clock stepping ahead.
 //!
 //! **Jumps and re-anchoring.** After a refusal the next fix is still measured against
 //! the last accepted one, with `dt` growing, so a single outlier never moves the
@@ -52,7 +56,8 @@ pub struct RawPlausibility {
     pub max_hdop: Option<f64>,
     /// Largest horizontal 1-sigma accepted, m.
     pub max_sigma_m: Option<f64>,
-    /// Largest lead of the receiver's elapsed time over the host's (machine ms).
+    /// Removed: the time-lead check uses the clock-discipline tolerance
+    /// `clock.max_lead_ms`. Set, it is refused with an error saying so.
     pub max_time_lead_ms: Option<u64>,
     /// Self-consistent refusals for this long (machine ms of host time) re-anchor.
     pub reanchor_after_ms: Option<u64>,
@@ -82,9 +87,11 @@ pub mod defaults {
     pub const MAX_HDOP: f64 = 50.0;
     /// A receiver still acquiring reports tens of metres; 100 m is not a position.
     pub const MAX_SIGMA_M: f64 = 100.0;
-    /// Receiver time may lead the host's elapsed time by the previous fix's link
-    /// delay (a DTU delay of seconds is already stale); a lead of 5 s is a clock jump.
-    pub const MAX_TIME_LEAD_MS: u64 = 5000;
+    /// A step of the receiver's time ahead of the host's, measured from the fastest
+    /// delivery seen, larger than the whole budget is a clock fault, never link
+    /// jitter. (A lead over the host clock itself is refused by the epoch clock at the
+    /// clock-discipline tolerance, `clock.max_lead_ms`.)
+    pub const MAX_TIME_LEAD_MS: u64 = fieldctl_app::clock_discipline::BUDGET_MS;
     /// Far beyond every staleness limit, so the machine has stopped before it.
     pub const REANCHOR_AFTER_MS: u64 = 10_000;
 }
@@ -218,13 +225,22 @@ impl RawPlausibility {
                 100_000.0,
                 "m",
             )?,
-            max_time_lead_ms: int_in(
-                "plausibility.max_time_lead_ms",
-                self.max_time_lead_ms,
-                d::MAX_TIME_LEAD_MS,
-                100,
-                600_000,
-            )?,
+            max_time_lead_ms: match self.max_time_lead_ms {
+                None => d::MAX_TIME_LEAD_MS,
+                Some(v) => {
+                    return Err(PlausibilityConfigError {
+                        field: "plausibility.max_time_lead_ms",
+                        message: format!(
+                            "{v} ms: removed, a seconds-scale lead hides link delay; set \
+                             the clock-discipline tolerance clock.max_lead_ms instead \
+                             (default {} ms, allowed {} ..= {} ms)",
+                            fieldctl_app::clock_discipline::DEFAULT_MAX_LEAD_MS,
+                            fieldctl_app::clock_discipline::MIN_LEAD_MS,
+                            fieldctl_app::clock_discipline::MAX_LEAD_LIMIT_MS
+                        ),
+                    });
+                }
+            },
             // At least 1 s: the re-anchor must come long after the staleness stop.
             reanchor_after_ms: int_in(
                 "plausibility.reanchor_after_ms",
@@ -377,6 +393,11 @@ pub struct Plausibility {
     last: Option<Mark>,
     /// Last accepted position fix (may be older than `last`).
     anchor: Option<Mark>,
+    /// The accepted epoch delivered fastest (largest receiver time minus host
+    /// receive time): the time-lead reference. Against the last accepted epoch a
+    /// link recovering from a delay (an outage's burst, DTU jitter) would read as
+    /// the receiver's clock stepping ahead.
+    fastest: Option<Mark>,
     candidate: Option<Candidate>,
     counters: PlausibilityCounters,
 }
@@ -387,6 +408,7 @@ impl Plausibility {
             cfg,
             last: None,
             anchor: None,
+            fastest: None,
             candidate: None,
             counters: PlausibilityCounters::default(),
         }
@@ -479,6 +501,14 @@ impl Plausibility {
     }
 
     fn accept(&mut self, mark: Mark) {
+        let faster = match (&self.fastest, mark.utc_ms) {
+            (_, None) => false,
+            (None, Some(_)) => true,
+            (Some(f), Some(_)) => Self::lead_ms(&self.cfg, f, &mark).is_some_and(|l| l > 0.0),
+        };
+        if faster {
+            self.fastest = Some(mark);
+        }
         self.last = Some(mark);
         if mark.pos.is_some() {
             self.anchor = Some(mark);
@@ -551,9 +581,18 @@ impl Plausibility {
         Ok(Some((p.lat_deg, p.lon_deg)))
     }
 
+    /// Forgets the time-lead reference: a new link (reconnect) may be routed
+    /// differently, with another delay.
+    pub fn link_reset(&mut self) {
+        self.fastest = None;
+    }
+
     fn relative_checks(&self, m: &Mark) -> Result<(), Implausible> {
         if let Some(last) = &self.last {
             Self::time_between(&self.cfg, last, m)?;
+        }
+        if let Some(f) = &self.fastest {
+            Self::lead_between(&self.cfg, f, m)?;
         }
         if let Some(anchor) = &self.anchor {
             Self::jump_between(&self.cfg, anchor, m)?;
@@ -564,10 +603,20 @@ impl Plausibility {
     /// Both relative checks of `b` against `a` (for the re-anchor candidate run).
     fn relative_between(cfg: &PlausibilityConfig, a: &Mark, b: &Mark) -> Result<(), Implausible> {
         Self::time_between(cfg, a, b)?;
+        Self::lead_between(cfg, a, b)?;
         Self::jump_between(cfg, a, b)
     }
 
-    fn time_between(cfg: &PlausibilityConfig, a: &Mark, b: &Mark) -> Result<(), Implausible> {
+    /// Receiver time advanced from `a` to `b` minus host time (machine ms): how much
+    /// faster `b` was delivered than `a`, or how far the receiver's clock stepped.
+    fn lead_ms(cfg: &PlausibilityConfig, a: &Mark, b: &Mark) -> Option<f64> {
+        let (ta, tb) = (a.utc_ms?, b.utc_ms?);
+        let host_dt_ms = (b.rx_mono_ns as f64 - a.rx_mono_ns as f64) * 1e-6 * cfg.time_scale;
+        Some((tb - ta) as f64 - host_dt_ms)
+    }
+
+    /// Receiver time must go forward from `a`.
+    fn time_between(_cfg: &PlausibilityConfig, a: &Mark, b: &Mark) -> Result<(), Implausible> {
         let (Some(ta), Some(tb)) = (a.utc_ms, b.utc_ms) else {
             return Ok(());
         };
@@ -575,10 +624,15 @@ impl Plausibility {
         if rx_dt_ms <= 0 {
             return Err(Implausible::TimeBackwards { back_ms: -rx_dt_ms });
         }
-        // The receiver's clock cannot run ahead of the host's by more than the link
-        // delay of the earlier fix (TCP keeps order: b arrived after a).
-        let host_dt_ms = b.rx_mono_ns.saturating_sub(a.rx_mono_ns) as f64 * 1e-6 * cfg.time_scale;
-        let lead_ms = rx_dt_ms as f64 - host_dt_ms;
+        Ok(())
+    }
+
+    /// The receiver's clock cannot run ahead of the host's by more than the link
+    /// delay of the earlier fix (TCP keeps order: b arrived after a).
+    fn lead_between(cfg: &PlausibilityConfig, a: &Mark, b: &Mark) -> Result<(), Implausible> {
+        let Some(lead_ms) = Self::lead_ms(cfg, a, b) else {
+            return Ok(());
+        };
         if lead_ms > cfg.max_time_lead_ms as f64 {
             return Err(Implausible::TimeLead {
                 lead_ms: lead_ms.round() as i64,
@@ -955,6 +1009,53 @@ mod tests {
         assert!(k5.check(&e, Some(DAY0_MS), 1_000_000_000).is_ok());
         // 10 s of receiver time in 2 s of wall time is on time at K = 5.
         assert!(k5.check(&e, Some(DAY0_MS + 10_000), 3_000_000_000).is_ok());
+    }
+
+    #[test]
+    fn time_lead_is_measured_from_the_fastest_delivery_not_the_last() {
+        let mut f = filt();
+        let e = gga(50.0, LAT, LON, 400.0, FixQuality::RtkFixed);
+        let ms = 1_000_000u64;
+        // Epoch i at receiver time 100 i ms, received `delay` ms later.
+        let at = |f: &mut Plausibility, i: i64, delay: u64, step: i64| {
+            f.check(
+                &e,
+                Some(DAY0_MS + i * 100 + step),
+                1_000 * ms + i as u64 * 100 * ms + delay * ms,
+            )
+        };
+        for i in 0..10 {
+            assert!(at(&mut f, i, 20, 0).is_ok());
+        }
+        // The link slows to 600 ms (DTU, outage) and recovers at once: the first fast
+        // epoch after it leads the last slow one by 580 ms, which is the link, not the
+        // clock, and is accepted.
+        for i in 10..20 {
+            assert!(at(&mut f, i, 600, 0).is_ok());
+        }
+        for i in 20..30 {
+            assert_eq!(at(&mut f, i, 20, 0), Ok(Accepted::Plausible), "epoch {i}");
+        }
+        // The receiver's clock steps 500 ms ahead on the same link: refused, and so
+        // is every epoch after it while the step lasts.
+        for i in 30..40 {
+            assert!(
+                matches!(
+                    at(&mut f, i, 20, 500),
+                    Err(Implausible::TimeLead {
+                        lead_ms: 500,
+                        limit_ms: 440
+                    })
+                ),
+                "epoch {i}"
+            );
+        }
+        assert_eq!(f.counters().time, 10);
+        // The clock is right again: accepted.
+        assert!(at(&mut f, 40, 20, 0).is_ok());
+        // A new link starts a new reference.
+        f.link_reset();
+        assert!(at(&mut f, 41, 20, 500).is_ok());
     }
 
     #[test]

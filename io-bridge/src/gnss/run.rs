@@ -21,9 +21,10 @@ use fieldctl_ipc::{EpochSource, Heartbeat, Names, Role, RtkSample, health};
 use iceoryx2::prelude::SignalHandlingMode;
 
 use super::DecodeError;
-use super::bridge::{BridgeConfig, BridgeEvent, ClockSpec, RtkBridgeCore, SampleBuilder};
+use super::bridge::{BridgeConfig, BridgeEvent, ClockSpec, RtkBridgeCore, SampleBuilder, Verdict};
 use super::clock::{AnchorError, ClockSource, EpochClock, HostClocks, SimAnchor};
 use super::epoch::Epoch;
+use super::gate::{EpochGate, GateRefusal};
 use super::plausible::{Accepted, Implausible, Plausibility, VerdictLine, VerdictLog};
 use crate::health::{DROP_MIN, DROP_WINDOW_NS, DropWindow, Say, Throttle};
 
@@ -158,14 +159,15 @@ fn log_verdict(line: Option<VerdictLine>, why: Option<Implausible>, plaus: &Plau
 /// at once while the core polls.
 struct Samples {
     out: Publisher<RtkSample>,
-    clock: EpochClock,
+    // The epoch clock, then plausibility: a well-formed solution that cannot be true
+    // for this machine (or whose time is ahead of the host's) is refused and counted,
+    // never published. While refusals go on the heartbeat says IMPLAUSIBLE_INPUT |
+    // DEGRADED (and CLOCK_AHEAD for a persistent receiver clock lead), and the missing
+    // samples make the input stale for the kernel and the supervisor, which stop the
+    // machine.
+    gate: EpochGate,
     source: EpochSource,
     builder: SampleBuilder,
-    // Plausibility before validity: a well-formed solution that cannot be true for
-    // this machine is refused and counted, never published. While refusals go on the
-    // heartbeat says IMPLAUSIBLE_INPUT | DEGRADED, and the missing samples make the
-    // input stale for the kernel and the supervisor, which stop the machine.
-    plaus: Plausibility,
     verdicts: VerdictLog,
     last_why: Option<Implausible>,
     last_implausible_ns: u64,
@@ -173,40 +175,32 @@ struct Samples {
     // refusal is recent (a receiver clock that jumped stays visible in `fieldctl status`).
     last_refusal_log: Instant,
     last_refusal_ns: u64,
+    // Last refusal for a receiver clock ahead of the host's.
+    last_lead_ns: u64,
     errors: ErrorLog,
 }
 
 impl Samples {
-    fn on_event(&mut self, ev: BridgeEvent) {
+    fn on_event(&mut self, ev: BridgeEvent) -> Verdict {
         match ev {
-            BridgeEvent::Epoch(e) => self.on_epoch(&e),
+            BridgeEvent::Epoch(e) => return self.on_epoch(&e),
             BridgeEvent::LinkUp => tracing::info!("receiver data flowing"),
             BridgeEvent::LinkDown(reason) => {
                 tracing::warn!(?reason, "receiver link lost");
+                // The next link may have another delay: a new time-lead reference.
+                self.gate.link_reset();
             }
             BridgeEvent::WireError(e) => self.errors.log(&e),
         }
+        Verdict::Published
     }
 
-    /// Clock, then plausibility, then publish.
-    fn on_epoch(&mut self, e: &Epoch) {
-        let placed = match self
-            .clock
-            .place(e.utc_ms_of_day, e.last_rx_ns, HostClocks::now())
-        {
-            Ok(placed) => placed,
-            Err(why) => {
-                self.last_refusal_ns = monotonic_ns();
-                if self.last_refusal_log.elapsed() >= Duration::from_secs(1) {
-                    self.last_refusal_log = Instant::now();
-                    let c = self.clock.counters();
-                    tracing::warn!(%why, refused = c.refused(), "solution refused, not published");
-                }
-                return;
-            }
-        };
-        match self.plaus.check(e, placed.utc_ms, e.last_rx_ns) {
-            Ok(accepted) => {
+    /// Clock, then plausibility, then publish. A refused epoch is not published and
+    /// does not become the merger's latest (the caller tells it).
+    fn on_epoch(&mut self, e: &Epoch) -> Verdict {
+        let run_before = self.gate.lead_run();
+        match self.gate.judge(e, HostClocks::now()) {
+            Ok((placed, accepted)) => {
                 if let Accepted::Reanchored {
                     jump_m,
                     refused_for_ms,
@@ -215,25 +209,53 @@ impl Samples {
                     tracing::warn!(
                         jump_m,
                         refused_for_ms,
-                        reanchors = self.plaus.counters().reanchors,
+                        reanchors = self.gate.plaus.counters().reanchors,
                         "refused solutions agreed with each other for the re-anchor \
                          window: re-anchored on the receiver's new position"
                     );
                 }
-                log_verdict(self.verdicts.note(monotonic_ns(), None), None, &self.plaus);
+                log_verdict(
+                    self.verdicts.note(monotonic_ns(), None),
+                    None,
+                    &self.gate.plaus,
+                );
+                if run_before > 0 {
+                    tracing::info!(
+                        refused_in_a_row = run_before,
+                        clock_ahead_refused = self.gate.lead_refusals(),
+                        "receiver time no longer ahead of the host clock, publishing"
+                    );
+                }
                 let mut s = self.builder.build(e, placed, self.source);
                 s.publish_mono_ns = monotonic_ns();
                 if let Err(err) = ports::send(&self.out, s) {
                     tracing::warn!(error = ?err, "publishing RtkSample failed");
                 }
+                Verdict::Published
             }
             Err(why) => {
-                self.last_implausible_ns = monotonic_ns();
-                self.last_why = Some(why);
-                let line = self
-                    .verdicts
-                    .note(self.last_implausible_ns, Some(why.kind()));
-                log_verdict(line, Some(why), &self.plaus);
+                let now = monotonic_ns();
+                if why.clock_ahead() {
+                    self.last_lead_ns = now;
+                }
+                match why {
+                    GateRefusal::Clock(why) => {
+                        self.last_refusal_ns = now;
+                        if self.last_refusal_log.elapsed() >= Duration::from_secs(1) {
+                            self.last_refusal_log = Instant::now();
+                            let c = self.gate.clock.counters();
+                            tracing::warn!(%why, refused = c.refused(), refused_ahead = c.future,
+                                "solution refused, not published");
+                        }
+                    }
+                    GateRefusal::Implausible(why) => {
+                        self.last_implausible_ns = now;
+                        self.last_why = Some(why);
+                        let line = self.verdicts.note(now, Some(why.kind()));
+                        log_verdict(line, Some(why), &self.gate.plaus);
+                    }
+                }
+                Verdict::Refused
             }
         }
     }
@@ -285,15 +307,15 @@ impl<'c> RtkLoop<'c> {
         let core = RtkBridgeCore::new(cfg);
         let samples = Samples {
             out,
-            clock,
+            gate: EpochGate::new(clock, Plausibility::new(cfg.plausibility)),
             source,
             builder: SampleBuilder::new(cfg),
-            plaus: Plausibility::new(cfg.plausibility),
             verdicts: VerdictLog::default(),
             last_why: None,
             last_implausible_ns: 0,
             last_refusal_log: Instant::now() - Duration::from_secs(2),
             last_refusal_ns: 0,
+            last_lead_ns: 0,
             errors: ErrorLog {
                 window_start: Instant::now() - Duration::from_secs(2),
                 suppressed: 0,
@@ -389,12 +411,20 @@ impl<'c> RtkLoop<'c> {
         if implausible {
             h |= health::IMPLAUSIBLE_INPUT;
         }
+        // Solutions refused in a row for a receiver clock ahead of the host's: the
+        // supervisor stops the machine on it, with the clock as the cause.
+        if recent(self.samples.last_lead_ns, REFUSAL_HEALTH_NS) {
+            h |= health::IMPLAUSIBLE_INPUT;
+            if self.samples.gate.clock_ahead() {
+                h |= health::CLOCK_AHEAD;
+            }
+        }
         if recent(self.last_takeover_ns, TAKEOVER_HEALTH_NS) {
             h |= health::PEER_TAKEOVER;
         }
         // A verdict change inside the last second is logged once it is over.
         let s = &mut self.samples;
-        log_verdict(s.verdicts.flush(now), s.last_why, &s.plaus);
+        log_verdict(s.verdicts.flush(now), s.last_why, &s.gate.plaus);
         let _ = ports::send(&self.hb, self.beat(self.hb_seq, h));
     }
 
@@ -412,16 +442,17 @@ impl<'c> RtkLoop<'c> {
             garbage_bytes = c.garbage_bytes,
             late = c.late_messages,
             link_losses = c.link_losses,
-            clock_refused_future = s.clock.counters().future,
-            clock_refused_backwards = s.clock.counters().backwards,
-            clock_refused_no_time = s.clock.counters().no_time,
-            implausible_height = s.plaus.counters().height,
-            implausible_jump = s.plaus.counters().jump,
-            implausible_time = s.plaus.counters().time,
-            implausible_hdop = s.plaus.counters().hdop,
-            implausible_sigma = s.plaus.counters().sigma,
-            implausible_non_finite = s.plaus.counters().non_finite,
-            reanchors = s.plaus.counters().reanchors,
+            clock_refused_future = s.gate.clock.counters().future,
+            clock_ahead_refused = s.gate.lead_refusals(),
+            clock_refused_backwards = s.gate.clock.counters().backwards,
+            clock_refused_no_time = s.gate.clock.counters().no_time,
+            implausible_height = s.gate.plaus.counters().height,
+            implausible_jump = s.gate.plaus.counters().jump,
+            implausible_time = s.gate.plaus.counters().time,
+            implausible_hdop = s.gate.plaus.counters().hdop,
+            implausible_sigma = s.gate.plaus.counters().sigma,
+            implausible_non_finite = s.gate.plaus.counters().non_finite,
+            reanchors = s.gate.plaus.counters().reanchors,
             peer_busy_refusals = self.core.link_stats().map_or(0, |l| l.busy_refusals),
             peer_takeovers = self.seen_takeovers,
             "status"
@@ -438,9 +469,10 @@ impl<'c> RtkLoop<'c> {
             frames = c.frames,
             errors = c.errors(),
             link_losses = c.link_losses,
-            clock_refused = s.clock.counters().refused(),
-            implausible = s.plaus.counters().refused(),
-            reanchors = s.plaus.counters().reanchors,
+            clock_refused = s.gate.clock.counters().refused(),
+            clock_ahead_refused = s.gate.lead_refusals(),
+            implausible = s.gate.plaus.counters().refused(),
+            reanchors = s.gate.plaus.counters().reanchors,
             peer_busy_refusals = self.core.link_stats().map_or(0, |l| l.busy_refusals),
             peer_takeovers = self
                 .core

@@ -231,4 +231,10 @@ pub mod health {
     /// window (5 s) more than 5 % (and at least 3) of what was offered was dropped
     /// (late or unmatched messages, exception replies). Comes with `DEGRADED`.
     pub const DROPPING_INPUT: u32 = 1 << 10;
+    /// An rtk-bridge refuses solutions whose receiver time is ahead of the host clock
+    /// by more than the clock-discipline tolerance (`[clock] max_lead_ms`), or
+    /// stepped ahead, for several epochs in a row with none published in between
+    /// (a single glitch does not set it). Comes with `IMPLAUSIBLE_INPUT | DEGRADED`;
+    /// the supervisor stops the machine on it (cause `receiver_clock_ahead`).
+    pub const CLOCK_AHEAD: u32 = 1 << 11;
 }

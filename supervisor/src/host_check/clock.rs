@@ -144,19 +144,22 @@ pub struct ClockLimits {
 pub const DEFAULT_BUDGET_MS: f64 = 440.0;
 
 impl ClockLimits {
-    /// `warn` above budget / 44 (10 ms of 440 ms, 2.3 %), `fail` above budget / 10
-    /// (44 ms of 440 ms).
+    /// `warn` above budget / 44 (10 ms of 440 ms, 2.3 %), `fail` above the
+    /// clock-discipline tolerance, budget / 10 (44 ms of 440 ms): the same figure the
+    /// rtk-bridge refuses receiver leads beyond (`[clock] max_lead_ms`, default
+    /// [`fieldctl_app::clock_discipline::DEFAULT_MAX_LEAD_MS`]).
     pub fn for_budget(budget_ms: f64) -> Self {
         ClockLimits {
             budget_ms,
             warn_ms: budget_ms / 44.0,
-            fail_ms: budget_ms / 10.0,
+            fail_ms: fieldctl_app::clock_discipline::tolerance_ms(budget_ms),
         }
     }
 
     pub(super) fn describe(&self) -> String {
         format!(
-            "warn > {:.1} ms, fail > {:.1} ms of the {:.0} ms budget",
+            "warn > {:.1} ms, fail > {:.1} ms of the {:.0} ms budget (the rtk-bridge's \
+             clock tolerance, [clock] max_lead_ms)",
             self.warn_ms, self.fail_ms, self.budget_ms
         )
     }

@@ -414,7 +414,7 @@ fn kernel_clock_synced_is_ok_with_thresholds_shown() {
     assert!(f.detail.contains("offset -0.012 ms"), "{}", f.detail);
     assert!(
         f.detail
-            .ends_with("warn > 10.0 ms, fail > 44.0 ms of the 440 ms budget"),
+            .ends_with("warn > 10.0 ms, fail > 44.0 ms of the 440 ms budget (the rtk-bridge's clock tolerance, [clock] max_lead_ms)"),
         "{}",
         f.detail
     );

@@ -75,6 +75,8 @@ impl Supervisor {
         if let Some(t @ (DataTopic::Rtk(_) | DataTopic::Imu(_))) = &self.procs[i].spec.data {
             self.monitor
                 .undelivered(&t.label(), health & fieldctl_ipc::health::STALE_INPUT != 0);
+            self.monitor
+                .receiver_clock_ahead(&t.label(), health & fieldctl_ipc::health::CLOCK_AHEAD != 0);
         }
         if self.procs[i].swap_failed && self.swap.is_none() {
             self.procs[i].swap_failed = false;

@@ -183,6 +183,7 @@ fn wire_reason(c: &Cause, kind_of: impl Fn(&str) -> Option<ProcessKind>) -> (Sto
         Cause::DriveFault { code, .. } => (StopReason::DriveFault, *code),
         Cause::RtkFixLost { lost_ms, .. } => (StopReason::FixLost, *lost_ms),
         Cause::LowDelivery { .. } => (StopReason::StaleSample, 0),
+        Cause::ReceiverClockAhead { .. } => (StopReason::StaleSample, 0),
         Cause::SyncError { tower, .. } | Cause::SyncAtStandstill { tower, .. } => {
             (StopReason::SyncLimit, *tower)
         }
