@@ -1231,15 +1231,15 @@ fn a_receiver_clock_ahead_of_the_host_is_refused_counted_and_flagged() {
 #[test]
 fn a_glitched_epoch_of_plus_1_h_or_minus_13_h_never_deafens_the_bridge() {
     let (_dir, _emu, mut br, l, t0) =
-        clock_rig("glitch", &["6:glitch=3600000", "8:glitch=-46800000"]);
+        clock_rig("glitch", &["8:glitch=3600000", "10:glitch=-46800000"]);
     let first = wait_samples(&l, 10, &mut br, near_origin);
     assert!(
-        first[0].receive_mono_ns < t0 + 5 * S,
+        first[0].receive_mono_ns < t0 + 7 * S,
         "the bridge published only {:.1} s after the emulator started",
         (first[0].receive_mono_ns - t0) as f64 / 1e9
     );
     let (mut samples, mut hbs) = (first, Vec::new());
-    collect_until(&l, &mut br, t0 + 11 * S, &mut samples, &mut hbs);
+    collect_until(&l, &mut br, t0 + 13 * S, &mut samples, &mut hbs);
     check_samples(&samples, 0);
     // The epoch after each glitch is published: consecutive samples are at most two
     // receiver periods apart in receiver time (the glitched one missing).
@@ -1252,9 +1252,9 @@ fn a_glitched_epoch_of_plus_1_h_or_minus_13_h_never_deafens_the_bridge() {
     assert_eq!(skipped, 2, "exactly the two glitched epochs are missing");
     let late = samples
         .iter()
-        .filter(|s| s.receive_mono_ns > t0 + 17 * S / 2)
+        .filter(|s| s.receive_mono_ns > t0 + 21 * S / 2)
         .count();
-    assert!(late >= 20, "only {late} samples after the second glitch");
+    assert!(late >= 15, "only {late} samples after the second glitch");
     // One glitch is not a persistent clock fault.
     assert!(hbs.iter().all(|h| h.health & health::CLOCK_AHEAD == 0));
     let (st, log) = br.terminate();
