@@ -25,14 +25,19 @@ pub const MAX_LEAD_LIMIT_MS: u64 = BUDGET_MS / 4 - 1;
 /// Smallest `[clock] max_lead_ms`: NMEA times have 10 ms steps.
 pub const MIN_LEAD_MS: u64 = 10;
 
+// The default is check-host's limit and inside the range the bridge accepts.
+const _: () = assert!(DEFAULT_MAX_LEAD_MS * 10 == BUDGET_MS);
+const _: () =
+    assert!(MIN_LEAD_MS <= DEFAULT_MAX_LEAD_MS && DEFAULT_MAX_LEAD_MS <= MAX_LEAD_LIMIT_MS);
+const _: () = assert!(MAX_LEAD_LIMIT_MS * 4 < BUDGET_MS);
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn the_default_is_check_hosts_limit_and_inside_the_range() {
-        assert_eq!(DEFAULT_MAX_LEAD_MS as f64, tolerance_ms(BUDGET_MS as f64));
-        assert!((MIN_LEAD_MS..=MAX_LEAD_LIMIT_MS).contains(&DEFAULT_MAX_LEAD_MS));
-        assert!(MAX_LEAD_LIMIT_MS * 4 < BUDGET_MS);
+    fn the_tolerance_scales_with_the_budget() {
+        assert_eq!(tolerance_ms(BUDGET_MS as f64), DEFAULT_MAX_LEAD_MS as f64);
+        assert_eq!(tolerance_ms(88.0), 8.8);
     }
 }
