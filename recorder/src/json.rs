@@ -175,7 +175,7 @@ fn stop_text(reason: u8, detail: u32) -> String {
 }
 
 fn health_text(bits: u32) -> String {
-    const NAMES: [(u32, &str); 13] = [
+    const NAMES: [(u32, &str); 14] = [
         (health::OK, "ok"),
         (health::DEGRADED, "degraded"),
         (health::RT_DEGRADED, "rt_degraded"),
@@ -189,6 +189,7 @@ fn health_text(bits: u32) -> String {
         (health::IMPLAUSIBLE_INPUT, "implausible_input"),
         (health::PEER_TAKEOVER, "peer_takeover"),
         (health::DROPPING_INPUT, "dropping_input"),
+        (health::CLOCK_AHEAD, "clock_ahead"),
     ];
     let v: Vec<&str> = NAMES
         .iter()

@@ -11,7 +11,7 @@ use crate::safety::SafetyState;
 /// separated; bits this view does not know are shown in hex.
 pub fn health_names(bits: u32) -> String {
     use fieldctl_ipc::health as h;
-    const NAMES: [(u32, &str); 13] = [
+    const NAMES: [(u32, &str); 14] = [
         (h::OK, "ok"),
         (h::DEGRADED, "degraded"),
         (h::RT_DEGRADED, "rt-degraded"),
@@ -25,6 +25,7 @@ pub fn health_names(bits: u32) -> String {
         (h::DROPPING_INPUT, "dropping-input"),
         (h::PEER_TAKEOVER, "peer-takeover"),
         (h::LATE_SETPOINT, "late-setpoint"),
+        (h::CLOCK_AHEAD, "clock-ahead"),
     ];
     let mut out: Vec<String> = NAMES
         .iter()

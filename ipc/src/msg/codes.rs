@@ -241,4 +241,10 @@ pub mod health {
     /// within the last 2 s. The sample was refused; the supervisor latches a stop
     /// naming the process and `Heartbeat::auth_topic`.
     pub const FORGED_INPUT: u32 = 1 << 15;
+    /// An rtk-bridge refuses solutions whose receiver time is ahead of the host clock
+    /// by more than the clock-discipline tolerance (`[clock] max_lead_ms`), or
+    /// stepped ahead, for several epochs in a row with none published in between
+    /// (a single glitch does not set it). Comes with `IMPLAUSIBLE_INPUT | DEGRADED`;
+    /// the supervisor stops the machine on it (cause `receiver_clock_ahead`).
+    pub const CLOCK_AHEAD: u32 = 1 << 12;
 }

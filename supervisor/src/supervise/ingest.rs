@@ -84,6 +84,8 @@ impl Supervisor {
                 &t.label(),
                 health & fieldctl_ipc::health::IMPLAUSIBLE_INPUT != 0,
             );
+            self.monitor
+                .receiver_clock_ahead(&t.label(), health & fieldctl_ipc::health::CLOCK_AHEAD != 0);
         }
         if self.procs[i].swap_failed && self.swap.is_none() {
             self.procs[i].swap_failed = false;
