@@ -438,7 +438,7 @@ fn watch_acks(
         let names = Names::for_instance(&instance).expect("instance");
         let node = ports::open_node(&names, Role::Cli, "test-acks", SignalHandlingMode::Disabled)
             .expect("node");
-        let sub = ports::subscriber::<fieldctl_ipc::DriveStatus>(
+        let sub = ports::observer::<fieldctl_ipc::DriveStatus>(
             &node,
             &names.drive_status("rs485-0").expect("bus name"),
         )
