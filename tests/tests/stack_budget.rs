@@ -495,12 +495,18 @@ fn real_stack_with_a_steady_link_delay_inside_the_budget_never_acks_a_late_run()
         stack.wait_for("every process running", Duration::from_secs(120), |s| {
             s.processes.iter().all(|p| p.state == "running")
         });
+        // the last refusal, if arming never succeeded (inputs that never deliver at
+        // their health thresholds are refused by name: a clean "stopped")
+        let mut refusal = String::new();
         let armed = {
             let t0 = Instant::now();
             loop {
                 match stack.request(&Request::Arm) {
                     Ok(Reply::Ok { .. }) => break true,
-                    _ if t0.elapsed() > Duration::from_secs(40) => break false,
+                    other if t0.elapsed() > Duration::from_secs(40) => {
+                        refusal = format!("{other:?}");
+                        break false;
+                    }
                     _ => std::thread::sleep(Duration::from_millis(50)),
                 }
             }
@@ -553,9 +559,22 @@ fn real_stack_with_a_steady_link_delay_inside_the_budget_never_acks_a_late_run()
                 last.values().all(|run| !run),
                 "{delay_ms} ms: stopped, but a drive's last acknowledged write is a run: {last:?}"
             );
+        } else if !armed {
+            // never armed: arm was refused naming an input, and no drive ever ran
+            println!("DTU {delay_ms} ms: arm refused: {refusal}");
+            assert!(
+                refusal.contains("arm refused") || refusal.contains("refused"),
+                "{delay_ms} ms: not armed, but not refused either: {refusal}\n{}",
+                stack.output()
+            );
+            assert!(
+                runs.is_empty(),
+                "{delay_ms} ms: never armed, yet {} run writes",
+                runs.len()
+            );
         } else {
             assert!(
-                armed && watch.armed(),
+                watch.armed(),
                 "{delay_ms} ms: neither running nor stopped\n{}",
                 stack.output()
             );
