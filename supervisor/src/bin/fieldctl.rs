@@ -105,8 +105,12 @@ enum Cmd {
     /// Run one stack process by hand (a bridge on the bench, the kernel beside
     /// cyclictest) with a fresh run key on an inherited descriptor, as the supervisor
     /// hands it: `fieldctl with-key -- rtk-bridge --config rtk.toml`. The command
-    /// replaces this process (exec); it can talk only to processes started under the
-    /// same `with-key`, never to a running stack (which has its own key).
+    /// replaces this process (exec). Each `with-key` makes a fresh key, so the
+    /// process is authenticated to no other process: for a process on its own (the
+    /// kernel beside cyclictest, a bridge's start-up on the bench), never a way into a
+    /// running stack. Unless
+    /// FIELDCTL_SAFETY_KEY is set, it also gets a safety key nobody holds, so a kernel
+    /// or drive bridge run this way starts and stays SafeStopped.
     WithKey {
         /// The program and its arguments.
         #[arg(required = true, trailing_var_arg = true, allow_hyphen_values = true)]
@@ -146,6 +150,13 @@ fn with_key(command: &[String]) -> anyhow::Result<()> {
     let mut c = std::process::Command::new(prog);
     c.args(args);
     key.hand_to(&mut c)?;
+    // A safety key nobody holds (its private half ends with this process): the
+    // kernel and the drive bridges start, and stay SafeStopped, as no state can be
+    // signed for them. A key already in the environment is kept.
+    if std::env::var_os(fieldctl_ipc::auth::PUBLIC_KEY_ENV).is_none() {
+        let signer = fieldctl_ipc::auth::SafetySigner::generate("with-key")?;
+        c.env(fieldctl_ipc::auth::PUBLIC_KEY_ENV, signer.public_hex());
+    }
     let e = c.exec();
     Err(anyhow::anyhow!("cannot run {prog}: {e}"))
 }
