@@ -338,8 +338,14 @@ fn wrap_publisher<T: Wire + Debug>(
 /// run key (`crate::mac::process_key`): a process without one cannot publish.
 pub fn publisher<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Publisher<T>, IpcError> {
     key_for(topic)?;
-    let svc = open_service(node, topic)?;
-    let inner = svc
+    wrap_publisher(raw_publisher(node, topic)?, topic)
+}
+
+fn create_publisher<T: Wire + Debug>(
+    factory: &Factory<T>,
+    topic: &Topic<T>,
+) -> Result<RawPublisher<T>, IpcError> {
+    factory
         .publisher_builder()
         .max_loaned_samples(topic.qos().max_loans)
         .create()
@@ -347,8 +353,7 @@ pub fn publisher<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Publi
             kind: "publisher",
             service: topic.name().to_owned(),
             detail: format!("{e:?}"),
-        })?;
-    wrap_publisher(inner, topic)
+        })
 }
 
 /// Port factory of a topic's service.
@@ -387,7 +392,6 @@ pub fn sole_publisher<T: Wire + Debug>(
     topic: &Topic<T>,
 ) -> Result<SolePublisher<T>, IpcError> {
     key_for(topic)?;
-    let q = topic.qos();
     let factory = open_service(node, topic)?;
     let mut before = Vec::new();
     factory.dynamic_config().list_publishers(|p| {
@@ -407,16 +411,7 @@ pub fn sole_publisher<T: Wire + Debug>(
             ),
         });
     }
-    let publisher = factory
-        .publisher_builder()
-        .max_loaned_samples(q.max_loans)
-        .create()
-        .map_err(|e| IpcError::Port {
-            kind: "publisher",
-            service: topic.name().to_owned(),
-            detail: format!("{e:?}"),
-        })?;
-    let publisher = wrap_publisher(publisher, topic)?;
+    let publisher = wrap_publisher(create_publisher(&factory, topic)?, topic)?;
     Ok(SolePublisher { factory, publisher })
 }
 
@@ -429,28 +424,20 @@ pub fn subscriber<T: Wire + Debug>(
     topic: &Topic<T>,
 ) -> Result<Subscriber<T>, IpcError> {
     let verifier = key_for(topic)?.verifier(topic.name());
-    let svc = open_service(node, topic)?;
-    let q = topic.qos();
-    let inner = svc
-        .subscriber_builder()
-        .buffer_size(q.buffer)
-        .history_request(q.history)
-        .create()
-        .map_err(|e| IpcError::Port {
-            kind: "subscriber",
-            service: topic.name().to_owned(),
-            detail: format!("{e:?}"),
-        })?;
-    Ok(Subscriber {
-        inner,
-        verifier: Some(RefCell::new(verifier)),
-        topic: short_topic(topic.name()),
-    })
+    open_subscriber(node, topic, Some(verifier))
 }
 
 /// A subscriber that verifies nothing: for tools and tests that only watch (no key
 /// needed). Nothing that acts on a sample may use one.
 pub fn observer<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Subscriber<T>, IpcError> {
+    open_subscriber(node, topic, None)
+}
+
+fn open_subscriber<T: Wire + Debug>(
+    node: &Node,
+    topic: &Topic<T>,
+    verifier: Option<Verifier>,
+) -> Result<Subscriber<T>, IpcError> {
     let svc = open_service(node, topic)?;
     let q = topic.qos();
     let inner = svc
@@ -465,7 +452,7 @@ pub fn observer<T: Wire + Debug>(node: &Node, topic: &Topic<T>) -> Result<Subscr
         })?;
     Ok(Subscriber {
         inner,
-        verifier: None,
+        verifier: verifier.map(RefCell::new),
         topic: short_topic(topic.name()),
     })
 }
@@ -477,15 +464,7 @@ pub fn raw_publisher<T: Wire + Debug>(
     node: &Node,
     topic: &Topic<T>,
 ) -> Result<RawPublisher<T>, IpcError> {
-    let svc = open_service(node, topic)?;
-    svc.publisher_builder()
-        .max_loaned_samples(topic.qos().max_loans)
-        .create()
-        .map_err(|e| IpcError::Port {
-            kind: "publisher",
-            service: topic.name().to_owned(),
-            detail: format!("{e:?}"),
-        })
+    create_publisher(&open_service(node, topic)?, topic)
 }
 
 /// Sends `value` with the header `auth` as it is (a replay, or a forgery).
